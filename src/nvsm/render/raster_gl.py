@@ -51,6 +51,19 @@ _MAX_FBO = 4096
 _GL_CLIP_DISTANCE0 = 0x3000
 
 
+def _preload_triton() -> None:
+    """Load triton's bundled LLVM before Mesa's llvmpipe loads its own.
+
+    With the CUDA builds of torch, importing triton (which ``torch.optim`` and ``torch._dynamo`` do
+    lazily) *after* an EGL context exists crashes the process (two LLVMs in one process, measured
+    here: a segmentation fault in ``triton/knobs.py``). Loading it first is safe.
+    """
+    try:
+        import triton._C.libtriton  # noqa: F401
+    except Exception:  # triton absent (CPU-only torch): nothing to protect against
+        pass
+
+
 class GLUnavailable(RuntimeError):
     """Raised when no headless OpenGL context can be created."""
 
@@ -68,6 +81,7 @@ class GLRasterizer:
     name = "gl"
 
     def __init__(self) -> None:
+        _preload_triton()
         try:
             import moderngl
         except ImportError as exc:  # pragma: no cover - depends on the machine
