@@ -1,0 +1,64 @@
+"""Pictures people would rather look at than read: feature maps as RGB, image grids."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+
+def pca_rgb(features: torch.Tensor, mask: torch.Tensor | None = None, basis: torch.Tensor | None = None) -> np.ndarray:
+    """Project features onto their first three principal components and map them to RGB.
+
+    Args:
+        features: ``(B, H, W, D)`` (channels last, as the renderer returns) feature maps.
+        mask: ``(B, H, W)`` bool; the PCA is fitted on these pixels, others are drawn black.
+        basis: optional ``(D, 3)`` projection to reuse (e.g. the one fitted on the mesh features).
+
+    Returns:
+        ``(B, H, W, 3)`` uint8 images.
+    """
+    f = features.detach().float().cpu()
+    b, h, w, d = f.shape
+    m = torch.ones(b, h, w, dtype=torch.bool) if mask is None else mask.detach().cpu().bool()
+    x = f[m]
+    if x.shape[0] < 3:
+        return np.zeros((b, h, w, 3), dtype=np.uint8)
+    mean = x.mean(0)
+    if basis is None:
+        _, _, v = torch.linalg.svd(x - mean, full_matrices=False)
+        basis = v[:3].T
+    y = (f - mean) @ basis  # (B, H, W, 3)
+    ym = y[m]
+    lo, hi = ym.quantile(0.01, dim=0), ym.quantile(0.99, dim=0)
+    rgb = ((y - lo) / (hi - lo).clamp_min(1e-8)).clamp(0, 1)
+    rgb[~m] = 0
+    return (rgb.numpy() * 255).astype(np.uint8)
+
+
+def save_grid(images: Sequence[np.ndarray], path: str | Path, titles: Sequence[str] | None = None, cols: int = 4, scale: float = 2.0) -> Path:
+    """Save images ``(H, W[, 3])`` as one titled grid PNG (matplotlib, no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(images)
+    cols = min(cols, n)
+    rows = (n + cols - 1) // cols
+    h, w = images[0].shape[:2]
+    fig, axes = plt.subplots(rows, cols, figsize=(cols * scale * w / max(h, w) * 1.6, rows * scale * h / max(h, w) * 1.6 + 0.3), squeeze=False)
+    for i, ax in enumerate(axes.flat):
+        ax.axis("off")
+        if i < n:
+            ax.imshow(images[i], cmap=None if images[i].ndim == 3 else "gray", interpolation="nearest")
+            if titles:
+                ax.set_title(titles[i], fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
