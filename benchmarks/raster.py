@@ -32,7 +32,7 @@ from nvsm.mesh import category_cuboid
 from nvsm.render import get_rasterizer, gl_available, render_features
 
 
-def brute_force_face_index(uv, depth, faces, image_size, chunk=8):
+def brute_force_face_index(uv, depth, faces, image_size, chunk=2):
     """Every face against every pixel centre (vectorised per chunk of poses)."""
     h, w = image_size
     b = uv.shape[0]
@@ -56,14 +56,15 @@ def brute_force_face_index(uv, depth, faces, image_size, chunk=8):
     return torch.cat(out)
 
 
-def timed(fn, repeat):
+def timed(fn, repeat) -> tuple[float, float]:
+    """``(median, minimum)`` seconds over ``repeat`` runs after a warm-up."""
     fn()  # warm-up
     ts = []
     for _ in range(repeat):
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+    return statistics.median(ts), min(ts)
 
 
 def machine_info() -> dict:
@@ -93,6 +94,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--no-brute-force", action="store_true")
     ap.add_argument("--out", default=None, help="also write the JSON here")
+    ap.add_argument("--markdown", default=None, help="also write a markdown table of the results here")
     args = ap.parse_args(argv)
 
     torch.manual_seed(0)
@@ -139,21 +141,27 @@ def main(argv=None) -> dict:
 
             uv, depth = project_points(mesh.vertices, poses, cam)
             one = poses[:1]
-            t_one = timed(lambda: (render_features(mesh.vertices, mesh.faces, feats.requires_grad_(True), one.clone().requires_grad_(True), cam, backend=rast).features.sum().backward()), args.repeat)
-            feats.requires_grad_(False)
-            rec[name] = {
-                "forward_s": timed(lambda: fwd(), args.repeat),
-                "forward_nograd_s": timed(fwd_nograd, args.repeat),
-                "forward_backward_s": timed(fwd_bwd, args.repeat),
-                "rasterise_only_s": timed(lambda: rast.face_index(uv, depth, mesh.faces, cam.image_size), args.repeat),
-                "single_pose_forward_backward_s": t_one,
+            def one_pose():
+                f = feats.clone().requires_grad_(True)
+                p = one.clone().requires_grad_(True)
+                render_features(mesh.vertices, mesh.faces, f, p, cam, backend=rast).features.sum().backward()
+
+            runs = {
+                "forward_s": fwd,
+                "forward_nograd_s": fwd_nograd,
+                "forward_backward_s": fwd_bwd,
+                "rasterise_only_s": lambda: rast.face_index(uv, depth, mesh.faces, cam.image_size),
+                "single_pose_forward_backward_s": one_pose,
             }
+            times = {k: timed(fn, args.repeat) for k, fn in runs.items()}
+            rec[name] = {k: v[0] for k, v in times.items()}
+            rec[name]["min_s"] = {k: v[1] for k, v in times.items()}
             outs[name] = fwd_nograd()
             rec[name]["coverage"] = float(outs[name].mask.float().mean())
         if not args.no_brute_force:
             uv, depth = project_points(mesh.vertices, poses, cam)
             rec["torch_bruteforce"] = {
-                "rasterise_only_s": timed(lambda: brute_force_face_index(uv, depth, mesh.faces, cam.image_size), max(1, args.repeat // 2)),
+                "rasterise_only_s": timed(lambda: brute_force_face_index(uv, depth, mesh.faces, cam.image_size), 1)[0],
             }
         if "gl" in outs:
             a, b = outs["torch"], outs["gl"]
@@ -173,12 +181,72 @@ def main(argv=None) -> dict:
                     rec["torch_bruteforce"]["rasterise_only_s"] / rec["gl"]["rasterise_only_s"]
                 )
         result["sizes"][f"{s}x{s}"] = rec
+
+    # rasterisation at a full car crop (vertex visibility for training labels, data rendering)
+    crop = Camera.canonical((256, 672))
+    uv, depth = project_points(mesh.vertices, poses, crop)
+    rec = {}
+    for name in backends:
+        rast = get_rasterizer(name)
+        med, mn = timed(lambda: rast.face_index(uv, depth, mesh.faces, crop.image_size), max(1, args.repeat // 2))
+        rec[name] = {"rasterise_only_s": med, "min_s": mn}
+    if "gl" in rec:
+        rec["speedup_gl_over_torch"] = rec["torch"]["rasterise_only_s"] / rec["gl"]["rasterise_only_s"]
+    result["sizes"]["crop_256x672_rasterise_only"] = rec
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:
         with open(args.out, "w") as fh:
             fh.write(text + "\n")
+    if args.markdown:
+        with open(args.markdown, "w") as fh:
+            fh.write(to_markdown(result))
     return result
+
+
+def to_markdown(r: dict) -> str:
+    """The README's table: medians in seconds, speed-ups as torch / gl within the run."""
+    m = r["machine"]
+    lines = [
+        f"{r['poses']} poses, car cuboid of {r['mesh']['vertices']} vertices / {r['mesh']['faces']} faces, "
+        f"D = {r['dim']}, median of {r['repeat']} runs; {m['cpu']}, {m['torch_threads']} threads, torch {m['torch']}, "
+        f"gl = {r['gl_renderer']}.",
+        "",
+        "| size | backend | forward (s) | forward+backward (s) | rasterise only (s) | 1 pose fwd+bwd (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for size, rec in r["sizes"].items():
+        if size.startswith("crop"):
+            continue
+        for b in ("torch", "gl"):
+            if b in rec:
+                x = rec[b]
+                lines.append(
+                    f"| {size} | {b} | {x['forward_s']:.3f} | {x['forward_backward_s']:.3f} | "
+                    f"{x['rasterise_only_s']:.3f} | {x['single_pose_forward_backward_s']:.4f} |"
+                )
+        if "torch_bruteforce" in rec:
+            lines.append(f"| {size} | brute-force torch (context) | | | {rec['torch_bruteforce']['rasterise_only_s']:.2f} | |")
+    lines.append("")
+    crop = r["sizes"].get("crop_256x672_rasterise_only")
+    if crop and "gl" in crop:
+        lines.append(
+            f"Rasterising at the full 256x672 car crop (vertex visibility, data rendering), {r['poses']} poses: "
+            f"torch {crop['torch']['rasterise_only_s']:.2f} s, gl {crop['gl']['rasterise_only_s']:.2f} s "
+            f"({crop['speedup_gl_over_torch']:.1f}x)."
+        )
+    for size, rec in r["sizes"].items():
+        if "agreement" in rec:
+            a = rec["agreement"]
+            sp = rec["speedup_gl_over_torch"]
+            lines.append(
+                f"{size}: coverage mismatch {a['coverage_mismatch_fraction']:.2%}, face mismatch "
+                f"{a['face_mismatch_fraction']:.2%}, max feature difference where faces agree "
+                f"{a['max_feature_diff_where_faces_agree']:.1e}; gl speed-up forward+backward "
+                f"{sp['forward_backward_s']:.2f}x, rasterise only {sp['rasterise_only_s']:.2f}x "
+                f"({sp.get('rasterise_only_vs_bruteforce', float('nan')):.0f}x over brute force)."
+            )
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
