@@ -2,6 +2,13 @@
 
     nvsm info                 versions, threads, and which rasteriser backends work here
     nvsm smoke [--out DIR]    a small end-to-end run of what exists (render, agree, recover a pose)
+    nvsm data install         install the Debian 3D models and backgrounds (root, apt-get)
+    nvsm data synth           build the rendered benchmark
+    nvsm data sheet           contact sheets of the 3D models at azimuth 0/90/180/270
+    nvsm data card            a dataset's card: counts per category, split and occlusion level
+    nvsm data pascal3d        convert a PASCAL3D+ release into the nvsm format
+    nvsm data kitti           convert KITTI object data into the nvsm format
+    nvsm data split           draw a few-shot labelled subset, reproducible from its seed
 """
 
 from __future__ import annotations
@@ -120,6 +127,91 @@ def cmd_smoke(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def cmd_data_install(args: argparse.Namespace) -> int:
+    from nvsm.data.synth import install_assets
+
+    return install_assets(args.categories)
+
+
+def cmd_data_synth(args: argparse.Namespace) -> int:
+    from nvsm.data.assets import AssetError
+    from nvsm.data.card import dataset_card
+    from nvsm.data.synth import SynthConfig, build_synth
+
+    cfg = SynthConfig(
+        categories=tuple(args.categories), n_train=args.train, n_test=args.test, scale=args.scale,
+        seed=args.seed, procedural=args.procedural, max_instances=args.max_instances,
+    )
+    if args.procedural:
+        log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
+    try:
+        out = build_synth(args.out, cfg, overwrite=args.overwrite, progress=not args.no_progress)
+    except AssetError as exc:
+        log.error("%s", exc)
+        return 2
+    except FileExistsError as exc:
+        log.error("%s", exc)
+        return 2
+    card = dataset_card(out)
+    (Path(out) / "CARD.md").write_text(card)
+    print(card)
+    return 0
+
+
+def cmd_data_sheet(args: argparse.Namespace) -> int:
+    import math as _m
+
+    from nvsm.data.card import contact_sheet
+    from nvsm.data.synth import SynthConfig, load_instances
+
+    cfg = SynthConfig(scale=args.scale, procedural=args.procedural, max_instances=args.max_instances)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for cat in args.categories:
+        meshes = load_instances(cat, cfg)
+        h, w = cfg.crop(cat)
+        pages = _m.ceil(len(meshes) / args.per_page)
+        for k in range(pages):
+            page = meshes[k * args.per_page : (k + 1) * args.per_page]
+            name = f"{cat}.png" if pages == 1 else f"{cat}_{k + 1:02d}.png"
+            contact_sheet(page, (h, w), 3000.0 * args.scale).save(out / name)
+            log.info("wrote %s (%d instances)", out / name, len(page))
+    return 0
+
+
+def cmd_data_card(args: argparse.Namespace) -> int:
+    from nvsm.data.card import dataset_card
+
+    print(dataset_card(args.data))
+    return 0
+
+
+def cmd_data_pascal3d(args: argparse.Namespace) -> int:
+    from nvsm.data.pascal3d import convert_pascal3d
+
+    convert_pascal3d(args.root, args.out, categories=args.categories, scale=args.scale, on_error=args.on_error, overwrite=args.overwrite)
+    return 0
+
+
+def cmd_data_kitti(args: argparse.Namespace) -> int:
+    from nvsm.data.kitti import convert_kitti
+
+    convert_kitti(args.root, args.out, scale=args.scale, min_box_side=args.min_box_side, max_truncation=args.max_truncation,
+                  on_error=args.on_error, overwrite=args.overwrite, seed=args.seed)
+    return 0
+
+
+def cmd_data_split(args: argparse.Namespace) -> int:
+    from nvsm.data.format import Dataset
+    from nvsm.data.splits import fewshot_split, save_split
+
+    ds = Dataset(args.data)
+    info = fewshot_split(ds.split(args.category, args.split), args.shots, args.seed)
+    path = save_split(args.data, info)
+    print(json.dumps({"file": str(path), **info}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="nvsm", description="Neural View Synthesis and Matching (NeurIPS 2021)")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -131,6 +223,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_smoke)
+
+    data = sub.add_parser("data", help="datasets: build, convert, inspect, split").add_subparsers(dest="data_command", required=True)
+    cats = ["car", "aeroplane", "boat"]
+    p = data.add_parser("install", help="install the Debian 3D models and backgrounds (root)")
+    p.add_argument("--categories", nargs="+", default=cats, choices=cats)
+    p.set_defaults(func=cmd_data_install)
+    p = data.add_parser("synth", help="build the rendered benchmark")
+    p.add_argument("--out", default="data/synth")
+    p.add_argument("--categories", nargs="+", default=cats, choices=cats)
+    p.add_argument("--train", type=int, default=600, help="training images per category")
+    p.add_argument("--test", type=int, default=200, help="test images per category (each at every occlusion level)")
+    p.add_argument("--scale", type=float, default=0.5, help="crop scale (1 = NeMo's crops, focal 3000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-instances", type=int, default=48)
+    p.add_argument("--procedural", action="store_true", help="parametric vehicles instead of the Debian models (fallback; never the benchmark)")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_data_synth)
+    p = data.add_parser("sheet", help="contact sheets of the 3D models")
+    p.add_argument("--out", default="data/sheets")
+    p.add_argument("--categories", nargs="+", default=cats, choices=cats)
+    p.add_argument("--scale", type=float, default=0.5)
+    p.add_argument("--per-page", type=int, default=12)
+    p.add_argument("--max-instances", type=int, default=48)
+    p.add_argument("--procedural", action="store_true")
+    p.set_defaults(func=cmd_data_sheet)
+    p = data.add_parser("card", help="a dataset's card (markdown)")
+    p.add_argument("--data", required=True)
+    p.set_defaults(func=cmd_data_card)
+    for name, fn, help_ in (("pascal3d", cmd_data_pascal3d, "convert PASCAL3D+ release1.1"), ("kitti", cmd_data_kitti, "convert KITTI object data")):
+        p = data.add_parser(name, help=help_)
+        p.add_argument("--root", required=True)
+        p.add_argument("--out", required=True)
+        p.add_argument("--scale", type=float, default=1.0)
+        p.add_argument("--on-error", choices=["stop", "skip"], default="stop")
+        p.add_argument("--overwrite", action="store_true")
+        if name == "pascal3d":
+            p.add_argument("--categories", nargs="+", default=None)
+        else:
+            p.add_argument("--min-box-side", type=float, default=100)
+            p.add_argument("--max-truncation", type=float, default=0.2)
+            p.add_argument("--seed", type=int, default=0)
+        p.set_defaults(func=fn)
+    p = data.add_parser("split", help="few-shot labelled subset (7: spread over pose space; more: random)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--category", required=True)
+    p.add_argument("--split", default="train")
+    p.add_argument("--shots", type=int, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_data_split)
     return ap
 
 

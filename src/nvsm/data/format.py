@@ -1,0 +1,353 @@
+"""The one on-disk dataset format that every source is converted into.
+
+Layout (documented in the README too)::
+
+    <root>/
+      dataset.json                  format, version, source, categories and splits with counts,
+                                    generator settings, content hash
+      <category>/<split>/
+        annotations.jsonl           one JSON record per image (below), sorted by id
+        images/<id>.png|.jpg        the NeMo-normalised crop
+        masks/<id>.png              optional: 255 where the object is visible (synthetic data)
+
+Each record (:class:`Annotation`) holds, for its crop:
+
+==================  =========================================================================
+``id``              unique within the category and split
+``image``           path relative to the split folder
+``category``        e.g. ``"car"``
+``azimuth``         radians, PASCAL3D+ convention (see :mod:`nvsm.geometry`)
+``elevation``       radians
+``theta``           radians, in-plane rotation
+``distance``        camera distance for this crop (5 after crop normalisation)
+``focal``           focal length of this crop in pixels (3000 x the crop's scale factor)
+``principal``       ``[u, v]`` pixels: where the object origin projects in the crop
+``bbox``            ``[x0, y0, x1, y1]`` pixels in the crop (may extend past the border)
+``height, width``   crop size in pixels
+``occlusion_level`` 0 none; synthetic/OccludedPASCAL3D+: 1 20-40%, 2 40-60%, 3 60-80% of the object
+                    covered; KITTI: its own 0 fully visible, 1 partly, 2 largely occluded
+``occlusion``       the measured occluded fraction of the object's area, or ``null``
+``instance``        the object instance (CAD model, car model, KITTI track) -- splits are by instance
+``source``          ``"synthetic"``, ``"procedural"``, ``"pascal3d"`` or ``"kitti"``
+``mask``            optional mask path relative to the split folder
+``extra``           source-specific fields (truncation, difficult, KITTI's raw label, ...)
+==================  =========================================================================
+
+Writing is atomic: :class:`DatasetWriter` builds the dataset in a temporary folder beside the target
+and renames it into place only when everything was written, so a failed or interrupted run never
+leaves a half-made dataset where a good one is expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+log = logging.getLogger(__name__)
+
+CROP_SIZES: dict[str, tuple[int, int]] = {
+    # NeMo's per-category crop (H, W) at full scale (kp_list.py top_50_size_dict rounded to 32)
+    "aeroplane": (320, 1024),
+    "bicycle": (608, 608),
+    "boat": (480, 1120),
+    "bottle": (512, 736),
+    "bus": (320, 800),
+    "car": (256, 672),
+    "chair": (544, 384),
+    "diningtable": (320, 800),
+    "motorbike": (512, 512),
+    "sofa": (352, 736),
+    "train": (256, 608),
+    "tvmonitor": (480, 480),
+}
+"""NeMo's crop size ``(H, W)`` per category, at scale 1 (focal 3000, distance 5)."""
+
+
+def crop_size(category: str, scale: float = 1.0, multiple: int = 8) -> tuple[int, int]:
+    """The crop ``(H, W)`` of a category scaled by ``scale``, rounded to a multiple of ``multiple``
+    (so that stride-8 feature maps tile it exactly).
+
+    Raises:
+        ValueError: an unknown category or a non-positive scale.
+    """
+    if category not in CROP_SIZES:
+        raise ValueError(f"category: unknown {category!r}; known: {sorted(CROP_SIZES)}")
+    if not scale > 0:
+        raise ValueError(f"scale: must be positive, got {scale}")
+    h, w = CROP_SIZES[category]
+    return (max(multiple, int(round(h * scale / multiple)) * multiple), max(multiple, int(round(w * scale / multiple)) * multiple))
+
+
+FORMAT_NAME = "nvsm-dataset"
+FORMAT_VERSION = 1
+SOURCES = ("synthetic", "procedural", "pascal3d", "kitti")
+
+
+class DatasetError(ValueError):
+    """A dataset folder or record that does not follow the format (the message names the file)."""
+
+
+@dataclass
+class Annotation:
+    """One image's record; see the module docstring for the meaning and units of each field."""
+
+    id: str
+    image: str
+    category: str
+    azimuth: float
+    elevation: float
+    theta: float
+    distance: float
+    focal: float
+    principal: list[float]
+    bbox: list[float]
+    height: int
+    width: int
+    instance: str
+    source: str
+    occlusion_level: int = 0
+    occlusion: float | None = None
+    mask: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def pose(self) -> list[float]:
+        """``[azimuth, elevation, theta, distance]`` (radians), the order of :data:`nvsm.geometry.POSE_FIELDS`."""
+        return [self.azimuth, self.elevation, self.theta, self.distance]
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any], where: str = "") -> "Annotation":
+        names = {f.name for f in dataclasses.fields(Annotation)}
+        required = {f.name for f in dataclasses.fields(Annotation) if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}  # type: ignore[misc]
+        missing = required - d.keys()
+        if missing:
+            raise DatasetError(f"{where}: record lacks {sorted(missing)}")
+        unknown = d.keys() - names
+        if unknown:
+            raise DatasetError(f"{where}: record has unknown fields {sorted(unknown)}")
+        a = Annotation(**d)
+        a.validate(where)
+        return a
+
+    def validate(self, where: str = "") -> None:
+        import math
+
+        for k in ("azimuth", "elevation", "theta", "distance", "focal"):
+            v = getattr(self, k)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise DatasetError(f"{where}: {k} must be a finite number, got {v!r}")
+        if self.distance <= 0 or self.focal <= 0:
+            raise DatasetError(f"{where}: distance and focal must be positive")
+        if len(self.principal) != 2 or len(self.bbox) != 4:
+            raise DatasetError(f"{where}: principal needs 2 values and bbox 4")
+        if self.source not in SOURCES:
+            raise DatasetError(f"{where}: source must be one of {SOURCES}, got {self.source!r}")
+
+
+@dataclass
+class Split:
+    """The records of one category and split, with paths resolved against its folder."""
+
+    root: Path
+    category: str
+    name: str
+    records: list[Annotation]
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __iter__(self) -> Iterator[Annotation]:
+        return iter(self.records)
+
+    def image_path(self, rec: Annotation) -> Path:
+        return self.root / rec.image
+
+    def mask_path(self, rec: Annotation) -> Path | None:
+        return None if rec.mask is None else self.root / rec.mask
+
+    def load_image(self, rec: Annotation):
+        """The record's crop as an RGB ``PIL.Image`` (raises :class:`DatasetError` naming the file)."""
+        from PIL import Image
+
+        p = self.image_path(rec)
+        try:
+            with Image.open(p) as im:
+                return im.convert("RGB")
+        except (OSError, SyntaxError) as exc:
+            raise DatasetError(f"{p}: cannot read image ({exc})") from exc
+
+    def by_id(self) -> dict[str, Annotation]:
+        return {r.id: r for r in self.records}
+
+
+class Dataset:
+    """A dataset folder in the nvsm format.
+
+    Raises:
+        DatasetError: the folder is not a dataset of this format version.
+    """
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        meta_path = self.root / "dataset.json"
+        if not meta_path.is_file():
+            raise DatasetError(f"{meta_path}: not found; is {self.root} an nvsm dataset (nvsm data synth/pascal3d/kitti)?")
+        self.meta = json.loads(meta_path.read_text())
+        if self.meta.get("format") != FORMAT_NAME:
+            raise DatasetError(f"{meta_path}: format is {self.meta.get('format')!r}, expected {FORMAT_NAME!r}")
+        if self.meta.get("version") != FORMAT_VERSION:
+            raise DatasetError(
+                f"{meta_path}: format version {self.meta.get('version')} but this nvsm reads version {FORMAT_VERSION}; rebuild the dataset"
+            )
+        self._splits: dict[tuple[str, str], Split] = {}
+
+    @property
+    def categories(self) -> list[str]:
+        return sorted(self.meta.get("categories", {}))
+
+    def splits(self, category: str) -> list[str]:
+        return sorted(self.meta["categories"].get(category, {}).get("splits", {}))
+
+    def split(self, category: str, name: str) -> Split:
+        """Load (and cache) the records of a category's split."""
+        key = (category, name)
+        if key in self._splits:
+            return self._splits[key]
+        if category not in self.meta.get("categories", {}):
+            raise DatasetError(f"{self.root}: no category {category!r}; it has {self.categories}")
+        folder = self.root / category / name
+        ann = folder / "annotations.jsonl"
+        if not ann.is_file():
+            raise DatasetError(f"{ann}: not found; splits of {category!r}: {self.splits(category)}")
+        recs = []
+        with ann.open() as fh:
+            for i, line in enumerate(fh, 1):
+                if line.strip():
+                    try:
+                        recs.append(Annotation.from_dict(json.loads(line), where=f"{ann}:{i}"))
+                    except json.JSONDecodeError as exc:
+                        raise DatasetError(f"{ann}:{i}: not JSON ({exc})") from exc
+        split = Split(folder, category, name, recs)
+        self._splits[key] = split
+        return split
+
+
+SPLITS_DIR = "fewshot"
+"""Folder of a dataset that holds few-shot split files (not part of the content hash)."""
+
+
+def hash_tree(root: Path) -> str:
+    """SHA-256 over every file below ``root`` except ``dataset.json`` and few-shot split files."""
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root)
+        if p.is_file() and p.name != "dataset.json" and rel.parts[0] != SPLITS_DIR:
+            h.update(str(rel).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+class DatasetWriter:
+    """Write a dataset atomically.
+
+    Usage::
+
+        with DatasetWriter(out, source="synthetic", generator={...}) as w:
+            w.add(record, image, mask=None, split="train")
+
+    Records are written under ``<tmp>/<category>/<split>/`` and the temporary folder replaces ``out``
+    only when the block finishes without an exception (an existing ``out`` is kept until then and
+    replaced only with ``overwrite=True``).
+
+    Raises:
+        FileExistsError: ``out`` exists and ``overwrite`` is false.
+    """
+
+    def __init__(self, out: str | Path, source: str, generator: dict[str, Any] | None = None, overwrite: bool = False, image_format: str = "png"):
+        self.out = Path(out)
+        if self.out.exists() and not overwrite:
+            raise FileExistsError(f"{self.out}: exists; pass --overwrite to replace it")
+        if source not in SOURCES:
+            raise ValueError(f"source: must be one of {SOURCES}, got {source!r}")
+        self.source = source
+        self.generator = generator or {}
+        self.overwrite = overwrite
+        self.image_format = image_format
+        self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
+        self._records: dict[tuple[str, str], list[Annotation]] = {}
+
+    def __enter__(self) -> "DatasetWriter":
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        self.tmp.mkdir(parents=True)
+        return self
+
+    def add(self, rec: Annotation, image, split: str, mask=None) -> Annotation:
+        """Write one image (a ``PIL.Image``), its optional mask (``PIL.Image`` mode ``L``) and record."""
+        folder = self.tmp / rec.category / split
+        (folder / "images").mkdir(parents=True, exist_ok=True)
+        ext = self.image_format
+        rec.image = f"images/{rec.id}.{ext}"
+        kw = {"quality": 95} if ext in ("jpg", "jpeg") else {}
+        image.save(folder / rec.image, **kw)
+        if mask is not None:
+            (folder / "masks").mkdir(exist_ok=True)
+            rec.mask = f"masks/{rec.id}.png"
+            mask.save(folder / rec.mask)
+        rec.validate(f"record {rec.id}")
+        self._records.setdefault((rec.category, split), []).append(rec)
+        return rec
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            log.error("dataset not written: %s", exc)
+            return
+        cats: dict[str, Any] = {}
+        for (cat, split), recs in sorted(self._records.items()):
+            recs.sort(key=lambda r: r.id)
+            ids = [r.id for r in recs]
+            if len(set(ids)) != len(ids):
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                raise DatasetError(f"{cat}/{split}: duplicate record ids")
+            with (self.tmp / cat / split / "annotations.jsonl").open("w") as fh:
+                for r in recs:
+                    fh.write(r.to_json() + "\n")
+            levels: dict[str, int] = {}
+            for r in recs:
+                levels[str(r.occlusion_level)] = levels.get(str(r.occlusion_level), 0) + 1
+            cats.setdefault(cat, {"splits": {}})["splits"][split] = {
+                "images": len(recs),
+                "instances": len({r.instance for r in recs}),
+                "occlusion_levels": levels,
+            }
+        meta = {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "source": self.source,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "categories": cats,
+            "generator": self.generator,
+            "content_sha256": hash_tree(self.tmp),
+        }
+        (self.tmp / "dataset.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        if self.out.exists():
+            old = self.out.parent / f".{self.out.name}.old-{os.getpid()}"
+            self.out.rename(old)
+            self.tmp.rename(self.out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            self.out.parent.mkdir(parents=True, exist_ok=True)
+            self.tmp.rename(self.out)
+        log.info("wrote dataset %s (%s)", self.out, ", ".join(f"{c}: {sum(s['images'] for s in v['splits'].values())} images" for c, v in cats.items()))

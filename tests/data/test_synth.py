@@ -1,0 +1,102 @@
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from nvsm.data.format import Dataset, DatasetError
+from nvsm.data.synth import OCCLUSION_RANGES, SynthConfig, build_synth, load_instances
+from nvsm.geometry import Camera, make_poses, project_points
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "ds"
+    cfg = SynthConfig(categories=("car", "boat"), n_train=10, n_test=4, scale=0.25, seed=3, procedural=True)
+    build_synth(out, cfg, progress=False)
+    return out, cfg
+
+
+def test_layout_counts_and_levels(tiny):
+    out, cfg = tiny
+    ds = Dataset(out)
+    assert ds.categories == ["boat", "car"]
+    assert ds.meta["source"] == "procedural" and "PROCEDURAL" in ds.meta["generator"]["warning"]
+    for cat in ds.categories:
+        tr, te = ds.split(cat, "train"), ds.split(cat, "test")
+        assert len(tr) == 10 and len(te) == 4 * len(cfg.occlusion_levels)
+        # splits by instance
+        assert not ({r.instance for r in tr} & {r.instance for r in te})
+        assert set(ds.meta["generator"]["instances"][cat]["test"]) >= {r.instance for r in te}
+        for r in te:
+            lo, hi = OCCLUSION_RANGES[r.occlusion_level]
+            assert lo <= r.occlusion <= hi
+            assert r.id.endswith(f"_L{r.occlusion_level}")
+        h, w = cfg.crop(cat)
+        for sp in (tr, te):
+            for r in sp:
+                assert (r.height, r.width) == (h, w)
+                assert Image.open(sp.image_path(r)).size == (w, h)
+                assert 0 <= r.azimuth < 2 * math.pi and -math.radians(15) - 1e-9 <= r.elevation <= math.radians(60) + 1e-9
+
+
+def test_images_match_their_poses(tiny):
+    """The rendered object mask lies where the record's pose projects the object's mesh."""
+    out, cfg = tiny
+    ds = Dataset(out)
+    meshes = {m.spec.name: m for m in load_instances("car", cfg)}
+    split = ds.split("car", "train")
+    for r in split.records[:6]:
+        m = meshes[r.instance]
+        cam = Camera(r.focal, (r.height, r.width), torch.tensor(r.principal, dtype=torch.float64))
+        uv, _ = project_points(torch.from_numpy(m.vertices).double(), make_poses(*r.pose, dtype=torch.float64), cam)
+        uv = uv[0].numpy()
+        mask = np.asarray(Image.open(split.mask_path(r))) > 127
+        ys, xs = np.nonzero(mask)
+        # the mask's box equals the projected vertices' box (clipped to the crop) within a pixel
+        x0, x1 = max(0, uv[:, 0].min()), min(r.width, uv[:, 0].max())
+        y0, y1 = max(0, uv[:, 1].min()), min(r.height, uv[:, 1].max())
+        assert abs(xs.min() - x0) <= 1.5 and abs(xs.max() + 1 - x1) <= 1.5
+        assert abs(ys.min() - y0) <= 1.5 and abs(ys.max() + 1 - y1) <= 1.5
+        assert r.bbox == [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
+
+
+def test_deterministic_from_seed(tiny, tmp_path):
+    out, cfg = tiny
+    again = build_synth(tmp_path / "again", cfg, progress=False)
+    assert Dataset(again).meta["content_sha256"] == Dataset(out).meta["content_sha256"]
+    other = SynthConfig(**{**cfg.__dict__, "seed": 4, "categories": ("car",)})
+    assert Dataset(build_synth(tmp_path / "other", other, progress=False)).meta["content_sha256"] != Dataset(out).meta["content_sha256"]
+
+
+def test_existing_output_is_kept_and_failures_leave_nothing(tiny, tmp_path):
+    out, cfg = tiny
+    with pytest.raises(FileExistsError):
+        build_synth(out, cfg, progress=False)
+    bad = tmp_path / "bad"
+    with pytest.raises(ValueError, match="category"):
+        build_synth(bad, SynthConfig(categories=("bicycle",), procedural=True), progress=False)
+    assert not bad.exists()
+    assert not any(p.name.startswith(".bad") for p in tmp_path.iterdir())
+
+
+def test_dataset_reader_errors(tiny, tmp_path):
+    out, _ = tiny
+    with pytest.raises(DatasetError, match="dataset.json"):
+        Dataset(tmp_path)
+    meta = json.loads((out / "dataset.json").read_text())
+    (tmp_path / "dataset.json").write_text(json.dumps({**meta, "version": 99}))
+    with pytest.raises(DatasetError, match="version"):
+        Dataset(tmp_path)
+    ds = Dataset(out)
+    with pytest.raises(DatasetError, match="category"):
+        ds.split("bicycle", "train")
+    rec = ds.split("car", "train").records[0]
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"not an image")
+    split = ds.split("car", "train")
+    rec2 = type(rec)(**{**rec.__dict__, "image": str(broken)})
+    with pytest.raises(DatasetError, match="broken.jpg"):
+        split.load_image(rec2)
