@@ -4,7 +4,7 @@ from nvsm.cli import main
 
 
 def test_smoke_run_end_to_end(tmp_path, capsys):
-    rc = main(["smoke", "--out", str(tmp_path), "--steps", "60"])
+    rc = main(["smoke", "--out", str(tmp_path), "--steps", "60", "--skip-data"])
     assert rc == 0
     report = json.loads((tmp_path / "smoke.json").read_text())
     assert report["pose_recovery"]["final_error_deg"] < 2.0

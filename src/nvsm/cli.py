@@ -105,6 +105,19 @@ def cmd_smoke(args: argparse.Namespace) -> int:
         loss.backward()
         opt.step()
     pred = torch.cat([angles.detach(), start[3:]])[None]
+
+    # the data pipeline: a tiny rendered car set (the Debian models if installed, else procedural)
+    if not args.skip_data:
+        from nvsm.data.assets import missing_requirements
+        from nvsm.data.format import Dataset
+        from nvsm.data.synth import SynthConfig, build_synth
+
+        procedural = bool(missing_requirements(["car"]))
+        if procedural:
+            log.warning("Debian car models not installed (nvsm data install): smoke-testing the procedural fallback")
+        cfg = SynthConfig(categories=("car",), n_train=8, n_test=2, scale=0.25, seed=args.seed, procedural=procedural)
+        ds = Dataset(build_synth(out_dir / "data", cfg, overwrite=True, progress=False))
+        report["data"] = {"source": ds.meta["source"], "splits": ds.meta["categories"]["car"]["splits"], "path": str(ds.root)}
     report["pose_recovery"] = {
         "backend": backend,
         "initial_error_deg": math.degrees(pose_error(start[None], gt).item()),
@@ -221,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("smoke", help="small end-to-end run of what exists")
     p.add_argument("--out", default="runs/smoke")
     p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--skip-data", action="store_true", help="skip the tiny rendered-data build")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_smoke)
 

@@ -89,6 +89,8 @@ def _object_struct(o: dict) -> dict:
         vp = {"azimuth_coarse": o["a"], "azimuth": o["a"], "elevation_coarse": o["e"], "elevation": o["e"], "distance": o["d"],
               "focal": o["focal"], "px": o["px"], "py": o["py"], "theta": o["theta"], "error": 1.2, "interval_azimuth": 7.5,
               "interval_elevation": 7.5, "num_anchor": 6.0, "viewport": o["viewport"]}
+        for f in o.get("vp_drop", ()):
+            del vp[f]
     return {"class": o["cls"], "view": "Frontal", "bbox": np.array([o.get("bbox", [1, 1, 10, 10])], dtype=np.float64),
             "truncated": float(o.get("truncated", 0)), "occluded": float(o.get("occluded", 0)), "difficult": float(o.get("difficult", 0)),
             "viewpoint": vp, "cad_index": float(o.get("cad", 1)), "anchors": np.zeros((0, 0))}
@@ -244,9 +246,8 @@ def test_records_crops_and_markers(converted):
 def test_generator_metadata_cuboid_and_counts(converted):
     meta = Dataset(converted).meta
     gen = meta["generator"]
-    xs = [CAD_BOXES[k][0] for k in CAD_BOXES]
     want = [[min(r[a][0] for r in CAD_BOXES.values()), max(r[a][1] for r in CAD_BOXES.values())] for a in range(3)]
-    assert np.allclose(gen["cuboid_ranges"]["car"], want) and len(xs) == 2
+    assert np.allclose(gen["cuboid_ranges"]["car"], want)
     assert gen["counts"]["kept"] == 3 and gen["counts"]["no_distance"] == 1 and gen["counts"]["filtered"] == 2
     assert gen["scale"] == SCALE and meta["source"] == "pascal3d"
 
@@ -278,7 +279,14 @@ def _no_viewpoint(root: Path) -> Path:
     return p
 
 
-@pytest.mark.parametrize("breaker", [_missing_image, _truncated_image, _no_viewpoint])
+def _incomplete_viewpoint(root: Path) -> Path:
+    p = root / "Annotations/car_imagenet/n0001_b.mat"
+    objs = [{**IMAGES["n0001_b"][2][0], "vp_drop": ["focal"]}, IMAGES["n0001_b"][2][1]]
+    write_mat(p, "n0001_b", IMAGES["n0001_b"][1], objs)
+    return p
+
+
+@pytest.mark.parametrize("breaker", [_missing_image, _truncated_image, _no_viewpoint, _incomplete_viewpoint])
 def test_bad_input_stop_and_skip(release_copy, tmp_path, caplog, breaker):
     bad = breaker(release_copy)
     out = tmp_path / "out"

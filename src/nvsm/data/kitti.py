@@ -32,20 +32,29 @@ all labelled frames (before filtering, so the split does not depend on the filte
 
 This gives the geometric elevation ``asin(c_y / |c|) > 0`` for a camera above the car (NeMo's
 public code uses ``-asin``, a sign error), the azimuth ``ry + pi + atan2(c_z, c_x) (mod 2 pi)`` (NeMo's
-value, here wrapped) and a small theta (the virtual camera's roll about its axis relative to the
+formula, wrapped, and with camera 2's 6 cm offset: < 0.3 deg apart on the sample) and a small theta (the virtual camera's roll about its axis relative to the
 car's up direction; NeMo sets it to 0).
 
 **Crop and its approximation.** As in NeMo the crop is cut from the real image: centred on the
 projection ``P2 [c3d; 1]`` of the box centre and rescaled by :func:`nvsm.geometry.normalise_crop`
-with the real focal ``P2[0, 0]`` and the distance ``|c| / s``. The real image and the virtual
-camera's image agree at the crop centre, but around it the real image is the virtual one stretched
-by the off-axis angle ``phi`` between the optical axis and ``c``: by ``1/cos^2(phi)`` along the
-radial direction (from the image centre towards the car) and ``1/cos(phi)`` across it, with no
-rotation (the smallest rotation makes this map's Jacobian symmetric). KITTI cars lie within
-``phi ~ 25 deg`` (stretches ~1.23 and ~1.10); cars near the image centre are nearly exact. Each
-record stores ``phi`` and both stretches in ``extra`` so that users can filter or correct.
-The distance normalisation carries NeMo's usual perspective approximation as well (the crop is
-the image at distance ``|c| / s``, annotated as distance 5).
+with the real focal ``P2[0, 0]`` and the distance ``|c| / s``. The record (pose, distance 5, focal
+``3000 * scale``, principal at the crop centre) describes the virtual camera's view, which differs
+from the crop in two ways:
+
+* *Off-axis stretch.* The real image and the virtual camera's image agree at the crop centre, but
+  around it the real image is the virtual one stretched by ``1/cos^2(phi)`` along the radial
+  direction (from the image centre towards the car) and by ``1/cos(phi)`` across it, with no
+  rotation (the smallest rotation makes this map's Jacobian symmetric), where ``phi`` is the angle
+  between the optical axis and ``c``. KITTI's half field of view is ~41 deg; on the sample frames
+  ``phi`` reaches 22 deg (stretches 1.17 and 1.08); cars near the image centre are nearly exact.
+* *Distance normalisation* (NeMo's, shared with PASCAL3D+): the crop is the image at distance
+  ``|c| / s`` rescaled, annotated as distance 5, so perspective foreshortening differs (most for
+  near cars, ``|c| / s`` far from 5).
+
+On the sample cars the object box projected from the record overlaps the exact reprojection of the
+labelled 3D box into the crop with IoU 0.81-0.92; at the true distance and with the stretch applied
+it is 0.98-0.995. Each record stores ``phi`` (``off_axis_deg``), both stretches and the true
+distance in ``extra`` so that users can filter (e.g. ``off_axis_deg < 15``) or correct.
 
 **Pixels.** KITTI/P2 pixel coordinates have pixel centres at integers; nvsm's continuous
 coordinates have them at ``+0.5`` (see :mod:`nvsm.geometry`), so projected points and 2D boxes are

@@ -52,9 +52,10 @@ import logging
 import math
 import re
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -234,6 +235,15 @@ class PascalRecord:
     objects: list[PascalObject] = field(default_factory=list)
 
 
+def _number(v: Any) -> float | None:
+    if v is None:
+        return None
+    try:
+        return float(np.asarray(v, dtype=np.float64).reshape(-1)[0])
+    except (TypeError, ValueError, IndexError):
+        return None
+
+
 def _flag(v: Any) -> bool:
     return bool(v) if isinstance(v, (int, float, bool)) else False
 
@@ -242,9 +252,12 @@ def parse_record(raw: Any, path: str | Path = "<record>") -> PascalRecord:
     """Parse the ``record`` variable of a PASCAL3D+ ``.mat`` file, as returned by ``loadmat`` with
     any ``squeeze_me`` / ``struct_as_record`` options.
 
+    Viewpoint fields that are missing or empty become ``None`` (the converter rejects such objects
+    only if they are of the category being converted).
+
     Raises:
         DatasetError: a structural problem (no ``imgsize`` or ``objects``, objects without a
-            ``viewpoint`` field, or a viewpoint lacking one of :data:`VIEWPOINT_FIELDS`).
+            ``viewpoint`` field, a malformed ``bbox``).
     """
     path = Path(path)
     rec = _plain(raw)
@@ -271,10 +284,8 @@ def parse_record(raw: Any, path: str | Path = "<record>") -> PascalRecord:
         if vp is not None:
             if not isinstance(vp, dict):
                 raise DatasetError(f"{path}: record.objects({k + 1}).viewpoint is not a struct")
-            missing = [f for f in VIEWPOINT_FIELDS if f not in vp]
-            if missing:
-                raise DatasetError(f"{path}: record.objects({k + 1}).viewpoint lacks {missing}")
-            vp = {f: (None if vp[f] is None else float(np.asarray(vp[f]).reshape(-1)[0])) for f in VIEWPOINT_FIELDS}
+            # a missing or empty field becomes None; _check_viewpoint rejects it for kept objects only
+            vp = {f: _number(vp.get(f)) for f in VIEWPOINT_FIELDS}
         bbox = o.get("bbox")
         bbox_t = None
         if bbox is not None:
@@ -282,13 +293,13 @@ def parse_record(raw: Any, path: str | Path = "<record>") -> PascalRecord:
             if b.size != 4:
                 raise DatasetError(f"{path}: record.objects({k + 1}).bbox needs 4 values, got {b.size}")
             bbox_t = tuple(float(v) for v in b)
-        cad = o.get("cad_index")
+        cad = _number(o.get("cad_index"))
         out.objects.append(
             PascalObject(
                 index=k,
                 cls=str(o.get("class") or ""),
                 bbox=bbox_t,  # type: ignore[arg-type]
-                cad_index=None if cad is None else int(np.asarray(cad).reshape(-1)[0]),
+                cad_index=None if cad is None or not math.isfinite(cad) else int(cad),
                 truncated=_flag(o.get("truncated")),
                 occluded=_flag(o.get("occluded")),
                 difficult=_flag(o.get("difficult")),
@@ -434,7 +445,7 @@ def _check_viewpoint(path: Path, obj: PascalObject) -> str | None:
     assert vp is not None
     bad = [f for f in VIEWPOINT_FIELDS if vp[f] is None or not math.isfinite(vp[f])]
     if bad:
-        return f"{path}: record.objects({obj.index + 1}).viewpoint has empty or non-finite {bad}"
+        return f"{path}: record.objects({obj.index + 1}).viewpoint lacks, or has empty or non-finite, {bad}"
     if not vp["focal"] * vp["viewport"] > 0:
         return f"{path}: record.objects({obj.index + 1}).viewpoint focal*viewport must be positive"
     if obj.bbox is None:
@@ -525,7 +536,7 @@ def convert_pascal3d(
             jobs.extend((cat, split, n) for n in split_names[split])
         both = set(split_names.get("train", ())) & set(split_names.get("test", ()))
         if both:
-            log.warning("%s: %d images are listed for both train and test (e.g. %s)", cat, len(both), sorted(both)[0])
+            log.warning("%s: %d images are listed for both train and test (e.g. %s)", cat, len(both), min(both))
     if not jobs:
         raise DatasetError(f"{root}: nothing to convert (categories {categories})")
 

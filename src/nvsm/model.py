@@ -1,0 +1,149 @@
+"""The pose model of NeMo and NVSM: a feature extractor plus a neural cuboid with vertex features.
+
+:class:`PoseModel` bundles the backbone (:mod:`nvsm.backbones`), the category's cuboid
+(:mod:`nvsm.mesh`), the vertex bank and the clutter bank (:mod:`nvsm.memory`) and the crop camera;
+it saves to and loads from one checkpoint file that also records the nvsm version, the method and
+the category, so that a run folder from another version, method or category is refused with a clear
+message.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import nvsm
+from nvsm.geometry import Camera
+from nvsm.memory import ClutterBank, VertexMemory
+from nvsm.mesh import CuboidMesh, make_cuboid
+from nvsm.pose import PoseConfig, PoseEstimator
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class ModelConfig:
+    """What defines a pose model (saved in every checkpoint).
+
+    Attributes:
+        category: the object category.
+        cuboid_ranges: ``((x0, x1), (y0, y1), (z0, z1))`` of the neural cuboid.
+        crop_size: ``(H, W)`` of the normalised crops.
+        focal: focal length of the crops in pixels (3000 x crop scale).
+        backbone: a name of :func:`nvsm.backbones.list_backbones`.
+        dim: feature dimension ``D``.
+        n_vertices: target vertex count of the cuboid.
+        momentum: vertex-bank momentum.
+        clutter_size: clutter-bank capacity.
+    """
+
+    category: str
+    cuboid_ranges: tuple
+    crop_size: tuple[int, int]
+    focal: float
+    backbone: str = "effnet-lite0"
+    dim: int = 128
+    n_vertices: int = 1000
+    momentum: float = 0.9
+    clutter_size: int = 2560
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["cuboid_ranges"] = [list(r) for r in self.cuboid_ranges]
+        d["crop_size"] = list(self.crop_size)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> "ModelConfig":
+        d = dict(d)
+        d["cuboid_ranges"] = tuple(tuple(r) for r in d["cuboid_ranges"])
+        d["crop_size"] = tuple(d["crop_size"])
+        return ModelConfig(**d)
+
+
+class PoseModel(torch.nn.Module):
+    """Backbone + neural cuboid + vertex and clutter banks.
+
+    Args:
+        config: the :class:`ModelConfig`.
+        pretrained: load the backbone's ImageNet weights (``False`` only for tests).
+    """
+
+    def __init__(self, config: ModelConfig, pretrained: bool = True):
+        super().__init__()
+        from nvsm.backbones import build_backbone
+
+        self.config = config
+        self.backbone = build_backbone(config.backbone, dim=config.dim, pretrained=pretrained)
+        self.mesh: CuboidMesh = make_cuboid(*config.cuboid_ranges, n_vertices=config.n_vertices)
+        self.register_buffer("vertices", self.mesh.vertices.clone())
+        self.register_buffer("faces", self.mesh.faces.clone())
+        self.memory = VertexMemory(self.mesh.n_vertices, config.dim, momentum=config.momentum)
+        self.clutter = ClutterBank(config.clutter_size, config.dim)
+
+    @property
+    def stride(self) -> int:
+        return int(self.backbone.stride)
+
+    def crop_camera(self, principal: torch.Tensor | None = None) -> Camera:
+        """The crop's camera (principal point at the crop centre unless given, ``(2,)`` or ``(B, 2)``)."""
+        return Camera(self.config.focal, self.config.crop_size, principal)
+
+    def grid_camera(self) -> Camera:
+        """The camera of the stride-8 feature grid of a centred crop."""
+        return self.crop_camera().for_stride(self.stride)
+
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, H, W)`` RGB in [0, 1] -> ``(B, D, H/8, W/8)`` unit features."""
+        return self.backbone(images)
+
+    def estimator(self, config: PoseConfig | None = None) -> PoseEstimator:
+        """A render-and-compare estimator with the current vertex features and clutter model."""
+        clutter = self.clutter.mean() if int(self.clutter.filled) > 0 else None
+        return PoseEstimator(self.vertices.cpu(), self.faces.cpu(), self.memory.features.cpu(), None if clutter is None else clutter.cpu(), self.grid_camera(), config)
+
+    # ---------------------------------------------------------------- persistence
+    def checkpoint(self, method: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "nvsm_version": nvsm.__version__,
+            "method": method,
+            "model_config": self.config.to_dict(),
+            "state": self.state_dict(),
+            **(extra or {}),
+        }
+
+    def save(self, path: str | Path, method: str, extra: dict[str, Any] | None = None) -> None:
+        path = Path(path)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        torch.save(self.checkpoint(method, extra), tmp)
+        tmp.replace(path)
+
+    @staticmethod
+    def load(path: str | Path, method: str | None = None, category: str | None = None, map_location: str = "cpu") -> tuple["PoseModel", dict[str, Any]]:
+        """Load a checkpoint; check its format, method and category.
+
+        Raises:
+            ValueError: the file is from another nvsm checkpoint format, method or category.
+        """
+        path = Path(path)
+        try:
+            ck = torch.load(path, map_location=map_location, weights_only=False)
+        except Exception as exc:
+            raise ValueError(f"{path}: not an nvsm checkpoint ({exc})") from exc
+        if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path}: checkpoint format {ck.get('format') if isinstance(ck, dict) else '?'} is not {CHECKPOINT_FORMAT} (made by another nvsm version); retrain")
+        if method is not None and ck["method"] != method:
+            raise ValueError(f"{path}: a {ck['method']!r} run, not {method!r}")
+        cfg = ModelConfig.from_dict(ck["model_config"])
+        if category is not None and cfg.category != category:
+            raise ValueError(f"{path}: trained for category {cfg.category!r}, not {category!r}")
+        model = PoseModel(cfg, pretrained=False)
+        model.load_state_dict(ck["state"])
+        return model, ck

@@ -1,0 +1,206 @@
+r"""Render-and-compare pose estimation with the neural cuboid (NeMo's inference, batched).
+
+Given an image's unit feature map ``F`` (``(D, h, w)`` at stride 8), the vertex features ``m``
+(:class:`nvsm.memory.VertexMemory`) and the clutter vector ``c`` (:class:`nvsm.memory.ClutterBank`),
+the loss of a pose ``p`` is NeMo's outlier-robust feature agreement, averaged over all cells::
+
+    L(p) = 1 - mean_{h,w} ReLU( <R_p(h,w), F(h,w)> - <F(h,w), c> )
+
+where ``R_p`` is the cuboid's feature map rendered at ``p`` (zero where nothing is rendered). Because
+rendering is barycentric interpolation, ``<R_p, F>`` at a pixel equals ``sum_k lambda_k <m_{v_k}, F>``:
+the per-vertex similarities ``S = m F`` (``(V, h w)``) are computed once per image, and each pose
+only gathers three of them per covered cell. That makes scoring the initial grid (default: NeMo's
+144 poses = 12 azimuths x 4 elevations x 3 in-plane rotations, whose rasterisation is shared by all
+images) and every refinement step cheap.
+
+The best grid pose is refined with Adam on (azimuth, elevation, theta, distance), all images of a
+batch at once. The confidence of a prediction is ``1 - L`` at the final pose.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from nvsm._checks import check_shape
+from nvsm.geometry import Camera, make_poses
+from nvsm.render import get_rasterizer, rasterize
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PoseConfig:
+    """The render-and-compare schedule.
+
+    Attributes:
+        azimuths: number of initial azimuths, evenly spaced over ``[0, 2 pi)``.
+        elevations_deg: initial elevations.
+        thetas_deg: initial in-plane rotations.
+        steps: Adam refinement steps (NeMo: 300).
+        lr: Adam learning rate (NeMo: 0.05), decayed by ``decay`` at each fraction in ``milestones``.
+        betas: Adam betas (NeMo: 0.4, 0.6).
+        distance: initial distance (crops are normalised to 5).
+        use_clutter: use the clutter vector in the loss (NeMo's default).
+        batch_size: images refined together.
+        backend: rasteriser backend.
+    """
+
+    azimuths: int = 12
+    elevations_deg: tuple[float, ...] = (-30.0, 0.0, 30.0, 60.0)
+    thetas_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
+    steps: int = 30
+    lr: float = 0.05
+    betas: tuple[float, float] = (0.4, 0.6)
+    milestones: tuple[float, ...] = (1 / 3, 2 / 3)
+    decay: float = 0.2
+    distance: float = 5.0
+    use_clutter: bool = True
+    batch_size: int = 16
+    backend: str = "auto"
+
+    @staticmethod
+    def nemo() -> "PoseConfig":
+        """NeMo's own schedule: 144 initial poses, 300 Adam steps with decays at 100 and 200."""
+        return PoseConfig(steps=300)
+
+    def initial_poses(self) -> torch.Tensor:
+        """``(P, 4)`` grid of initial poses."""
+        az = torch.arange(self.azimuths, dtype=torch.float64) * (2 * math.pi / self.azimuths)
+        el = torch.tensor(self.elevations_deg, dtype=torch.float64).deg2rad()
+        th = torch.tensor(self.thetas_deg, dtype=torch.float64).deg2rad()
+        a, e, t = torch.meshgrid(az, el, th, indexing="ij")
+        return make_poses(a.reshape(-1), e.reshape(-1), t.reshape(-1), self.distance, dtype=torch.float32)
+
+
+@dataclass
+class PoseResult:
+    """Predictions for a batch: ``poses (B, 4)``, ``confidence (B,)`` (``1 - loss``), the best
+    initial pose ``init (B, 4)`` and ``failed`` (bool ``(B,)``: the refinement produced NaN and the
+    initial pose was kept)."""
+
+    poses: torch.Tensor
+    confidence: torch.Tensor
+    init: torch.Tensor
+    failed: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.bool))
+
+
+class PoseEstimator:
+    """Render-and-compare on features (see the module docstring).
+
+    Args:
+        vertices: ``(V, 3)`` cuboid vertices; faces: ``(F, 3)``.
+        memory: ``(V, D)`` vertex features.
+        clutter: ``(D,)`` clutter vector or ``None``.
+        camera: the camera of the **feature grid** (e.g. ``crop_camera.for_stride(8)``).
+        config: the schedule.
+    """
+
+    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor, memory: torch.Tensor, clutter: torch.Tensor | None, camera: Camera, config: PoseConfig | None = None):
+        self.cfg = config or PoseConfig()
+        self.vertices = vertices.float()
+        self.faces = faces.long()
+        check_shape(memory, [self.vertices.shape[0], "D"], "memory")
+        self.memory = memory.detach().float()
+        self.clutter = None if (clutter is None or not self.cfg.use_clutter) else clutter.detach().float()
+        self.camera = camera
+        self.init_poses = self.cfg.initial_poses()
+        with torch.no_grad():
+            frags, _, _ = rasterize(self.vertices, self.faces, self.init_poses, camera, self.cfg.backend)
+        self._init = frags
+
+    # ---------------------------------------------------------------- scoring
+    def _similarities(self, fmaps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        b, d, h, w = fmaps.shape
+        if (h, w) != tuple(self.camera.image_size):
+            raise ValueError(f"fmaps: feature maps are {h}x{w} but the pose camera's grid is {self.camera.image_size}")
+        flat = fmaps.reshape(b, d, h * w).float()
+        s = torch.einsum("vd,bdn->bvn", self.memory.to(flat.device), flat)  # (B, V, N)
+        if self.clutter is not None:
+            clu = torch.einsum("d,bdn->bn", self.clutter.to(flat.device), flat)
+        else:
+            clu = torch.zeros(b, h * w, device=flat.device)
+        return s, clu
+
+    def _loss(self, s: torch.Tensor, clu: torch.Tensor, pix: torch.Tensor, face: torch.Tensor, bary: torch.Tensor, n_poses: int, img_of_pose: torch.Tensor) -> torch.Tensor:
+        """Loss per pose. ``pix`` flat indices into ``n_poses * N``; ``img_of_pose`` (n_poses,) image index."""
+        n = s.shape[2]
+        pose_i = torch.div(pix, n, rounding_mode="floor")
+        cell = pix - pose_i * n
+        img = img_of_pose[pose_i]
+        vid = self.faces.to(s.device)[face]  # (P, 3)
+        obj = (bary * s[img[:, None], vid, cell[:, None]]).sum(-1)  # (P,)
+        c = clu[img, cell]
+        covered = torch.zeros(n_poses, device=s.device).index_add(0, pose_i, torch.relu(obj - c) - torch.relu(-c))
+        base = torch.relu(-clu).sum(1)[img_of_pose]  # uncovered cells contribute ReLU(0 - clu)
+        return 1.0 - (covered + base) / n
+
+    @torch.no_grad()
+    def score_grid(self, fmaps: torch.Tensor) -> torch.Tensor:
+        """``(B, P)`` loss of every initial pose for every image."""
+        s, clu = self._similarities(fmaps)
+        b = s.shape[0]
+        p = self.init_poses.shape[0]
+        fr = self._init
+        hw = s.shape[2]
+        out = []
+        for i in range(b):
+            out.append(self._loss(s[i : i + 1], clu[i : i + 1], fr.pix, fr.pix_face, fr.bary.to(s.device), p, torch.zeros(p, dtype=torch.long, device=s.device)))
+        del hw
+        return torch.stack(out)
+
+    def refine(self, fmaps: torch.Tensor, init: torch.Tensor, steps: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Adam refinement of ``(B, 4)`` initial poses; returns ``(poses, loss)``. A pose whose
+        parameters become non-finite is reset to its initial value and frozen (``self.last_failed``)."""
+        steps = self.cfg.steps if steps is None else steps
+        s, clu = self._similarities(fmaps)
+        b = s.shape[0]
+        params = init.detach().clone().float().requires_grad_(True)
+        img = torch.arange(b, device=s.device)
+        self.last_failed = torch.zeros(b, dtype=torch.bool, device=s.device)
+        if steps == 0:
+            with torch.no_grad():
+                return params.detach(), self._pose_loss(params, s, clu, img)
+        opt = torch.optim.Adam([params], lr=self.cfg.lr, betas=self.cfg.betas)
+        miles = sorted({max(1, int(round(m * steps))) for m in self.cfg.milestones})
+        sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=miles, gamma=self.cfg.decay)
+        for _ in range(steps):
+            loss = self._pose_loss(params, s, clu, img)
+            opt.zero_grad()
+            loss.sum().backward()
+            opt.step()
+            sched.step()
+            with torch.no_grad():
+                bad = ~torch.isfinite(params).all(1)
+                if bad.any():
+                    self.last_failed |= bad
+                    params[bad] = init[bad].float()
+                params[:, 3].clamp_(min=1.5)  # keep the camera outside the object
+            if self.last_failed.any():
+                params.grad = None
+        with torch.no_grad():
+            final = self._pose_loss(params, s, clu, img)
+        out = params.detach().clone()
+        out[:, 0] = torch.remainder(out[:, 0], 2 * math.pi)
+        return out, final
+
+    def _pose_loss(self, poses: torch.Tensor, s: torch.Tensor, clu: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
+        frags, _, _ = rasterize(self.vertices.to(poses.device), self.faces.to(poses.device), poses, self.camera, self.cfg.backend)
+        return self._loss(s, clu, frags.pix, frags.pix_face, frags.bary, poses.shape[0], img)
+
+    def __call__(self, fmaps: torch.Tensor) -> PoseResult:
+        """Estimate the pose of each image from its ``(B, D, h, w)`` feature map."""
+        check_shape(fmaps, ["B", self.memory.shape[1], "h", "w"], "fmaps")
+        grid = self.score_grid(fmaps)
+        best = grid.argmin(1)
+        init = self.init_poses.to(fmaps.device)[best]
+        poses, loss = self.refine(fmaps, init)
+        failed = self.last_failed | ~torch.isfinite(poses).all(1) | ~torch.isfinite(loss)
+        if failed.any():
+            log.warning("pose refinement produced NaN for %d image(s); keeping their initial poses", int(failed.sum()))
+            poses = torch.where(failed[:, None], init, poses)
+            loss = torch.where(failed, grid.gather(1, best[:, None])[:, 0], loss)
+        return PoseResult(poses=poses, confidence=1.0 - loss, init=init, failed=failed)

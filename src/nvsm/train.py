@@ -1,0 +1,368 @@
+"""Contrastive training of the pose model on labelled images (NeMo), and its evaluation.
+
+One training step (NeMo's recipe, paper eqs. 4-5):
+
+1. extract unit features ``F = Psi(I)`` at stride 8;
+2. project the cuboid's vertices with each image's pose and crop camera, find the visible ones
+   (z-buffer at crop resolution) and sample ``F`` bilinearly at their projections;
+3. sample background features at random cells outside the rendered cuboid;
+4. the contrastive loss against the vertex bank and the clutter bank (:mod:`nvsm.losses`);
+5. a gradient step on the backbone, then the moving-average update of the vertex bank and a push of
+   the background features into the clutter bank.
+
+Images are flipped horizontally with probability 0.5, with the pose ``(2 pi - a, e, -theta)`` and the
+principal point mirrored. Every run folder holds ``config.json`` (the resolved configuration),
+``checkpoint.pt`` (the latest epoch, with the optimiser, for resuming), ``model.pt`` (the final model),
+``log.jsonl`` (one line of statistics per epoch) and the evaluations' JSON and markdown.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from nvsm.data.format import Annotation, Dataset, Split
+from nvsm.geometry import Camera, flip_poses, pose_error, pose_metrics, project_points
+from nvsm.losses import vertex_contrastive_loss
+from nvsm.memory import sample_features
+from nvsm.mesh import vertex_visibility
+from nvsm.model import ModelConfig, PoseModel
+from nvsm.pose import PoseConfig
+from nvsm.render import rasterize
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainConfig:
+    """Training settings (all saved in the run's ``config.json``)."""
+
+    data: str
+    category: str
+    method: str = "nemo"
+    shots: int | None = None
+    """Train on this many labelled images only (a few-shot split drawn with ``split_seed``)."""
+    split_seed: int = 0
+    backbone: str = "effnet-lite0"
+    dim: int = 128
+    n_vertices: int = 1000
+    epochs: int = 40
+    batch_size: int = 16
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    momentum: float = 0.9
+    temperature: float = 0.07
+    radius: float = 48.0
+    """Neighbour-exclusion radius in pixels at full crop scale (scaled with the crops)."""
+    clutter_weight: float = 5e-3
+    bg_weight: float = 0.1
+    bg_per_image: int = 20
+    clutter_size: int = 2560
+    flip: bool = True
+    seed: int = 0
+    device: str = "cpu"
+    amp: bool = True
+    """Mixed precision on CUDA (ignored on the CPU)."""
+    max_minutes: float | None = None
+    """Stop (and save) after this many minutes of training."""
+    pretrained: bool = True
+    num_workers: int = 0
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+class PoseImages(torch.utils.data.Dataset):
+    """Labelled crops of one split as tensors.
+
+    Items: ``image (3, H, W)`` float in [0, 1], ``pose (4,)``, ``principal (2,)``, ``index``.
+    With ``flip``, each item is mirrored with probability 0.5 (pose and principal point too).
+    """
+
+    def __init__(self, split: Split, records: Sequence[Annotation], flip: bool = False, seed: int = 0):
+        self.split = split
+        self.records = list(records)
+        self.flip = flip
+        self.rng = np.random.default_rng(seed)
+        if not self.records:
+            raise ValueError(f"{split.root}: no images selected")
+        sizes = {(r.height, r.width) for r in self.records}
+        if len(sizes) != 1:
+            raise ValueError(f"{split.root}: crops of different sizes {sorted(sizes)}; one size per category is expected")
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, i: int):
+        r = self.records[i]
+        img = torch.from_numpy(np.asarray(self.split.load_image(r), dtype=np.float32) / 255.0).permute(2, 0, 1)
+        pose = torch.tensor(r.pose, dtype=torch.float32)
+        principal = torch.tensor(r.principal, dtype=torch.float32)
+        if self.flip and self.rng.random() < 0.5:
+            img = img.flip(-1)
+            pose = flip_poses(pose[None])[0]
+            principal = torch.tensor([r.width - r.principal[0], r.principal[1]], dtype=torch.float32)
+        return img.contiguous(), pose, principal, i
+
+
+def select_records(split: Split, shots: int | None, seed: int) -> list[Annotation]:
+    """All records, or the few-shot subset of ``shots`` images (:func:`nvsm.data.splits.fewshot_split`)."""
+    if shots is None:
+        return list(split.records)
+    from nvsm.data.splits import fewshot_split
+
+    ids = set(fewshot_split(split, shots, seed)["ids"])
+    return [r for r in split.records if r.id in ids]
+
+
+def model_config_for(cfg: TrainConfig, ds: Dataset, split: Split) -> ModelConfig:
+    gen = ds.meta.get("generator", {})
+    ranges = gen.get("cuboid_ranges", {}).get(cfg.category)
+    if ranges is None:
+        from nvsm.mesh import CATEGORY_DIMENSIONS
+
+        if cfg.category not in CATEGORY_DIMENSIONS:
+            raise ValueError(f"{ds.root}: no cuboid ranges for {cfg.category!r} in dataset.json and no default")
+        ranges = CATEGORY_DIMENSIONS[cfg.category]
+        log.warning("dataset has no cuboid for %s: using the default box %s", cfg.category, ranges)
+    r0 = split.records[0]
+    return ModelConfig(
+        category=cfg.category, cuboid_ranges=tuple(tuple(x) for x in ranges), crop_size=(r0.height, r0.width),
+        focal=float(r0.focal), backbone=cfg.backbone, dim=cfg.dim, n_vertices=cfg.n_vertices,
+        momentum=cfg.momentum, clutter_size=cfg.clutter_size,
+    )
+
+
+def vertex_targets(model: PoseModel, poses: torch.Tensor, principal: torch.Tensor, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Vertex projections ``uv (B, V, 2)`` (crop pixels), visibility ``(B, V)`` and the rendered
+    cuboid's coverage on the feature grid ``(B, h, w)`` for a batch of labelled crops."""
+    verts = model.vertices.cpu()
+    faces = model.faces.cpu()
+    cam = model.crop_camera(principal.cpu().double())
+    with torch.no_grad():
+        uv, _ = project_points(verts, poses.cpu(), cam)
+        vis = vertex_visibility(model.mesh, poses.cpu(), cam, backend=backend)
+        frags, _, _ = rasterize(verts, faces, poses.cpu(), cam.for_stride(model.stride), backend)
+    return uv.float(), vis, frags.mask
+
+
+def sample_background(fmap: torch.Tensor, covered: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+    """``(B, n, D)`` features at random cells outside the rendered object (with replacement if few)."""
+    b, d, h, w = fmap.shape
+    out = []
+    flat = fmap.flatten(2)  # (B, D, hw)
+    for i in range(b):
+        free = torch.nonzero(~covered[i].reshape(-1).to(fmap.device)).squeeze(1)
+        if free.numel() == 0:
+            free = torch.arange(h * w, device=fmap.device)
+        pick = free[torch.randint(free.numel(), (n,), generator=gen).to(fmap.device)]
+        out.append(flat[i, :, pick].T)
+    return torch.stack(out)
+
+
+def train_step(model: PoseModel, batch, cfg: TrainConfig, scale: float, gen: torch.Generator, optimizer, scaler=None) -> dict[str, float]:
+    images, poses, principal, _ = batch
+    dev = torch.device(cfg.device)
+    uv, vis, covered = vertex_targets(model, poses, principal)
+    images = images.to(dev, non_blocking=True)
+    use_amp = scaler is not None
+    with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
+        fmap = model.features(images)
+    fmap = fmap.float()
+    vf = sample_features(fmap, uv.to(dev), model.stride)
+    bg = sample_background(fmap, covered, cfg.bg_per_image, gen)
+    loss, stats = vertex_contrastive_loss(
+        vf, vis.to(dev), model.memory.features, uv.to(dev), clutter=model.clutter.features(), background=bg,
+        temperature=cfg.temperature, radius=cfg.radius * scale, clutter_weight=cfg.clutter_weight, bg_weight=cfg.bg_weight,
+    )
+    optimizer.zero_grad(set_to_none=True)
+    if scaler is not None:
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        loss.backward()
+        optimizer.step()
+    model.memory.update(vf.detach(), vis.to(dev))
+    model.clutter.push(bg.detach().reshape(-1, bg.shape[-1]))
+    stats["loss"] = float(loss.detach())
+    return stats
+
+
+def _json_default(o):
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o))
+
+
+def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Sequence[Annotation] | None = None, model: PoseModel | None = None) -> Path:
+    """Train (or resume) a run in ``out``; returns the run folder.
+
+    Raises:
+        ValueError: a resumed run folder whose config differs, an unknown category, bad data.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = Dataset(cfg.data)
+    if cfg.category not in ds.categories:
+        raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
+    split = ds.split(cfg.category, "train")
+    recs = list(records) if records is not None else select_records(split, cfg.shots, cfg.split_seed)
+    cfg_path = out / "config.json"
+    resolved = {"train": asdict(cfg), "n_images": len(recs), "image_ids": sorted(r.id for r in recs)}
+    ck_path = out / "checkpoint.pt"
+    if cfg_path.exists() and ck_path.exists():
+        old = json.loads(cfg_path.read_text())
+        keep = {k: v for k, v in old["train"].items() if k not in ("epochs", "max_minutes", "device", "num_workers")}
+        new = {k: v for k, v in resolved["train"].items() if k not in ("epochs", "max_minutes", "device", "num_workers")}
+        if keep != new:
+            diff = sorted(k for k in new if keep.get(k) != new.get(k))
+            raise ValueError(f"{out}: holds a run with a different configuration ({diff}); use another --out")
+    seed_everything(cfg.seed)
+    dev = torch.device(cfg.device)
+    mcfg = model_config_for(cfg, ds, split)
+    scale = mcfg.focal / 3000.0
+    if model is None:
+        model = PoseModel(mcfg, pretrained=cfg.pretrained)
+    model.to(dev)
+    opt = torch.optim.Adam(model.backbone.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scaler = torch.amp.GradScaler("cuda") if (cfg.amp and dev.type == "cuda") else None
+    start_epoch = 0
+    if ck_path.exists():
+        ck = torch.load(ck_path, map_location=dev, weights_only=False)
+        model.load_state_dict(ck["state"])
+        opt.load_state_dict(ck["optimizer"])
+        start_epoch = int(ck["epoch"])
+        torch.set_rng_state(ck["torch_rng"])
+        log.info("resuming %s from epoch %d", out, start_epoch)
+    cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=_json_default) + "\n")
+    data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + start_epoch)
+    loader = torch.utils.data.DataLoader(data, batch_size=min(cfg.batch_size, len(data)), shuffle=True, drop_last=len(data) > cfg.batch_size, num_workers=cfg.num_workers)
+    gen = torch.Generator().manual_seed(cfg.seed + 1000 * start_epoch)
+    t0 = time.perf_counter()
+    elapsed_before = float(torch.load(ck_path, weights_only=False).get("train_seconds", 0.0)) if ck_path.exists() else 0.0
+    stopped = False
+    for epoch in range(start_epoch, cfg.epochs):
+        model.train()
+        sums: dict[str, float] = {}
+        n = 0
+        bar = tqdm(loader, desc=f"{cfg.method} {cfg.category} epoch {epoch + 1}/{cfg.epochs}", disable=not progress, leave=False)
+        for batch in bar:
+            st = train_step(model, batch, cfg, scale, gen, opt, scaler)
+            n += 1
+            for k, v in st.items():
+                sums[k] = sums.get(k, 0.0) + v
+            bar.set_postfix(loss=f"{st['loss']:.3f}", acc=f"{st['vertex_accuracy']:.2f}")
+        secs = elapsed_before + time.perf_counter() - t0
+        row = {"epoch": epoch + 1, "seconds": round(secs, 1), **{k: v / max(n, 1) for k, v in sums.items()}}
+        with (out / "log.jsonl").open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        log.info("epoch %d: %s", epoch + 1, {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
+        torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1, "torch_rng": torch.get_rng_state(), "train_seconds": secs}, ck_path.with_suffix(".tmp"))
+        ck_path.with_suffix(".tmp").replace(ck_path)
+        if cfg.max_minutes is not None and secs > 60 * cfg.max_minutes:
+            log.warning("stopping after %.1f minutes (max_minutes=%s)", secs / 60, cfg.max_minutes)
+            stopped = True
+            break
+    model.save(out / "model.pt", cfg.method, {"train_config": asdict(cfg), "train_seconds": elapsed_before + time.perf_counter() - t0, "stopped_early": stopped})
+    return out
+
+
+# ------------------------------------------------------------------------------------ evaluation
+
+
+@torch.no_grad()
+def extract_features(model: PoseModel, split: Split, records: Sequence[Annotation], device: str = "cpu", batch_size: int = 16, progress: bool = True) -> torch.Tensor:
+    """``(N, D, h, w)`` feature maps of the records' crops (eval mode)."""
+    from tqdm import tqdm
+
+    model.eval().to(device)
+    data = PoseImages(split, records)
+    out = []
+    for imgs, _, _, _ in tqdm(torch.utils.data.DataLoader(data, batch_size=batch_size), desc="features", disable=not progress, leave=False):
+        out.append(model.features(imgs.to(device)).float().cpu())
+    return torch.cat(out)
+
+
+def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = None, device: str = "cpu", progress: bool = True, records: Sequence[Annotation] | None = None) -> dict[str, Any]:
+    """Estimate every record's pose; return metrics overall and per occlusion level, with timings.
+
+    Images whose pose estimation fails are reported in ``failed`` and counted with error pi/2.
+    """
+    from tqdm import tqdm
+
+    recs = list(records) if records is not None else list(split.records)
+    pc = pose_config or PoseConfig()
+    t0 = time.perf_counter()
+    feats = extract_features(model, split, recs, device, progress=progress)
+    t_feat = time.perf_counter() - t0
+    est = model.estimator(pc)
+    t1 = time.perf_counter()
+    preds, confs, failed = [], [], []
+    for s in tqdm(range(0, len(recs), pc.batch_size), desc="pose", disable=not progress, leave=False):
+        fm = feats[s : s + pc.batch_size]
+        try:
+            res = est(fm)
+            preds.append(res.poses)
+            confs.append(res.confidence)
+            failed += [recs[s + i].id for i in torch.nonzero(res.failed).flatten().tolist()]
+        except Exception as exc:  # a batch never lost: fall back to one image at a time
+            log.warning("pose batch at %d failed (%s); retrying image by image", s, exc)
+            for i in range(fm.shape[0]):
+                try:
+                    r1 = est(fm[i : i + 1])
+                    preds.append(r1.poses)
+                    confs.append(r1.confidence)
+                except Exception as exc1:
+                    log.error("pose estimation failed for %s: %s", recs[s + i].id, exc1)
+                    failed.append(recs[s + i].id)
+                    preds.append(torch.full((1, 4), float("nan")))
+                    confs.append(torch.zeros(1))
+    t_pose = time.perf_counter() - t1
+    pred = torch.cat(preds)
+    gt = torch.tensor([r.pose for r in recs])
+    err = pose_error(pred, gt)
+    levels = sorted({r.occlusion_level for r in recs})
+    by_level = {}
+    for lv in levels:
+        m = torch.tensor([r.occlusion_level == lv for r in recs])
+        by_level[f"L{lv}"] = pose_metrics(err[m]).to_dict()
+    n = len(recs)
+    return {
+        "overall": pose_metrics(err).to_dict(),
+        "by_occlusion": by_level,
+        "n_images": n,
+        "failed": failed,
+        "seconds_per_image": {"features": t_feat / n, "pose": t_pose / n},
+        "pose_config": asdict(pc),
+        "predictions": [
+            {"id": r.id, "pose": pred[i].tolist(), "confidence": float(torch.cat(confs)[i]), "error_deg": math.degrees(float(err[i])), "occlusion_level": r.occlusion_level}
+            for i, r in enumerate(recs)
+        ],
+    }
+
+
+def metrics_markdown(result: dict[str, Any], title: str = "") -> str:
+    """A markdown table: Acc@pi/6, Acc@pi/18, median error per occlusion level and overall."""
+    cols = list(result["by_occlusion"].items()) + [("all", result["overall"])]
+    lines = [title] if title else []
+    lines += ["| metric | " + " | ".join(k for k, _ in cols) + " |", "|---|" + "---|" * len(cols)]
+    lines.append("| Acc@pi/6 (%) | " + " | ".join(f"{100 * m['acc_pi_6']:.1f}" for _, m in cols) + " |")
+    lines.append("| Acc@pi/18 (%) | " + " | ".join(f"{100 * m['acc_pi_18']:.1f}" for _, m in cols) + " |")
+    lines.append("| median error (deg) | " + " | ".join(f"{m['median_error_deg']:.1f}" for _, m in cols) + " |")
+    lines.append("| images | " + " | ".join(str(m["n"]) for _, m in cols) + " |")
+    return "\n".join(lines) + "\n"
