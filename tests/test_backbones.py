@@ -76,12 +76,13 @@ def test_output_contract(random_nets, name):
     net = random_nets[name].eval()
     assert net.stride == 8 and net.dim == 32 and net.name == name and net.pretrained is False
     assert net.input_mean.shape == net.input_std.shape == (1, 3, 1, 1)
-    x = torch.rand(2, 3, 64, 96)
+    b = 2 if name == "effnet-lite0" else 1  # resnet50's NeMo decoder is heavy on 2 CPU cores
+    x = torch.rand(b, 3, 64, 96)
     with torch.no_grad():
         y = net(x)
-    assert y.shape == (2, 32, 64 // 8, 96 // 8)
+    assert y.shape == (b, 32, 64 // 8, 96 // 8)
     assert torch.isfinite(y).all()
-    torch.testing.assert_close(y.norm(dim=1), torch.ones(2, 8, 12), atol=1e-5, rtol=0)
+    torch.testing.assert_close(y.norm(dim=1), torch.ones(b, 8, 12), atol=1e-5, rtol=0)
     # multiples of 8 that are not multiples of 32 still give exactly H/8 x W/8
     with torch.no_grad():
         assert net(torch.rand(1, 3, 72, 40)).shape == (1, 32, 9, 5)

@@ -9,6 +9,9 @@
     nvsm data pascal3d        convert a PASCAL3D+ release into the nvsm format
     nvsm data kitti           convert KITTI object data into the nvsm format
     nvsm data split           draw a few-shot labelled subset, reproducible from its seed
+    nvsm train                train a pose model (--method nemo) into a run folder (resumable)
+    nvsm eval                 evaluate a run on a dataset split (JSON + markdown)
+    nvsm predict              pose and confidence of images, optionally drawn
 """
 
 from __future__ import annotations
@@ -209,7 +212,7 @@ def cmd_data_pascal3d(args: argparse.Namespace) -> int:
 def cmd_data_kitti(args: argparse.Namespace) -> int:
     from nvsm.data.kitti import convert_kitti
 
-    convert_kitti(args.root, args.out, scale=args.scale, min_box_side=args.min_box_side, max_truncation=args.max_truncation,
+    convert_kitti(args.root, args.out, scale=args.scale, min_box_side=args.min_box_side, max_truncation=args.max_truncation, metres_per_unit=args.metres_per_unit,
                   on_error=args.on_error, overwrite=args.overwrite, seed=args.seed)
     return 0
 
@@ -223,6 +226,113 @@ def cmd_data_split(args: argparse.Namespace) -> int:
     path = save_split(args.data, info)
     print(json.dumps({"file": str(path), **info}, indent=2))
     return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from nvsm.train import TrainConfig, train
+
+    if args.method != "nemo":
+        log.error("method %r is not available yet (implemented: nemo)", args.method)
+        return 2
+    cfg = TrainConfig(
+        data=args.data, category=args.category, method=args.method, shots=args.shots, split_seed=args.split_seed,
+        backbone=args.backbone, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+        device=args.device, max_minutes=args.max_minutes,
+    )
+    try:
+        run = train(cfg, args.out, progress=not args.no_progress)
+    except (ValueError, RuntimeError) as exc:
+        log.error("%s", exc)
+        return 2
+    log.info("trained run %s", run)
+    return 0
+
+
+def _load_run(run: str, category: str | None = None):
+    from nvsm.model import PoseModel
+
+    path = Path(run)
+    ck = path / "model.pt" if path.is_dir() else path
+    if not ck.exists():
+        raise ValueError(f"{run}: no model.pt (is the run finished? nvsm train writes it at the end)")
+    return PoseModel.load(ck, category=category)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from nvsm.data.format import Dataset
+    from nvsm.pose import PoseConfig
+    from nvsm.train import evaluate, metrics_markdown
+
+    try:
+        model, ck = _load_run(args.run)
+        ds = Dataset(args.data)
+        split = ds.split(model.config.category, args.split)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
+    pc = PoseConfig.nemo() if args.schedule == "nemo" else PoseConfig(steps=args.steps if args.steps is not None else PoseConfig().steps)
+    pc.backend = args.backend
+    recs = list(split.records)[: args.limit] if args.limit else None
+    res = evaluate(model, split, pc, device=args.device, progress=not args.no_progress, records=recs)
+    res.update({"run": str(args.run), "data": str(args.data), "split": args.split, "method": ck["method"], "category": model.config.category})
+    out = Path(args.out) if args.out else (Path(args.run) if Path(args.run).is_dir() else Path(args.run).parent)
+    stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}"
+    (out / f"{stem}.json").write_text(json.dumps(res, indent=2) + "\n")
+    md = metrics_markdown(res, f"{ck['method']} on {args.data} {model.config.category}/{args.split} ({args.schedule} schedule)")
+    (out / f"{stem}.md").write_text(md)
+    print(md)
+    log.info("wrote %s.json and .md in %s", stem, out)
+    return 0
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+    from PIL import Image
+
+    from nvsm.pose import PoseConfig
+
+    try:
+        model, ck = _load_run(args.run)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
+    model.eval()
+    h, w = model.config.crop_size
+    est = model.estimator(PoseConfig())
+    results = []
+    for path in args.images:
+        try:
+            with Image.open(path) as im:
+                img = im.convert("RGB")
+        except (OSError, SyntaxError) as exc:
+            log.error("%s: not an image (%s)", path, exc)
+            results.append({"image": path, "error": f"not an image: {exc}"})
+            continue
+        if img.size != (w, h):
+            log.warning("%s: %dx%d, not the model's %dx%d crop; resizing (poses assume a NeMo-normalised crop)", path, img.width, img.height, w, h)
+            img = img.resize((w, h), Image.Resampling.BILINEAR)
+        x = torch.from_numpy(np.asarray(img, dtype=np.float32) / 255.0).permute(2, 0, 1)[None]
+        with torch.no_grad():
+            fm = model.features(x)
+        res = est(fm)
+        p = res.poses[0]
+        rec = {
+            "image": path, "azimuth_deg": math.degrees(float(p[0])), "elevation_deg": math.degrees(float(p[1])),
+            "theta_deg": math.degrees(float(p[2])), "distance": float(p[3]), "confidence": float(res.confidence[0]),
+            "failed": bool(res.failed[0]),
+        }
+        if args.viz:
+            from nvsm.viz import draw_cuboid
+
+            out = Path(args.viz)
+            out.mkdir(parents=True, exist_ok=True)
+            vp = out / (Path(path).stem + "_pose.png")
+            draw_cuboid(img, model.mesh.ranges, p, model.crop_camera()).save(vp)
+            rec["viz"] = str(vp)
+        results.append(rec)
+    print(json.dumps(results, indent=2))
+    return 0 if all("error" not in r for r in results) else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -278,8 +388,43 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("--min-box-side", type=float, default=100)
             p.add_argument("--max-truncation", type=float, default=0.2)
+            p.add_argument("--metres-per-unit", type=float, default=4.0)
             p.add_argument("--seed", type=int, default=0)
         p.set_defaults(func=fn)
+    p = sub.add_parser("train", help="train a pose model")
+    p.add_argument("--method", default="nemo", choices=["nemo", "nvsm"])
+    p.add_argument("--data", required=True)
+    p.add_argument("--category", required=True)
+    p.add_argument("--shots", type=int, default=None, help="train on this many labelled images only")
+    p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="the run folder (resumed if it holds a checkpoint)")
+    p.add_argument("--backbone", default="effnet-lite0")
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--max-minutes", type=float, default=None)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_train)
+    p = sub.add_parser("eval", help="evaluate a run")
+    p.add_argument("--run", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--schedule", choices=["default", "nemo"], default="default", help="default: 144 initial poses + 30 steps; nemo: 300 steps")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--backend", default="auto")
+    p.add_argument("--limit", type=int, default=None, help="evaluate only the first N images")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", default=None)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_eval)
+    p = sub.add_parser("predict", help="pose of images")
+    p.add_argument("--run", required=True)
+    p.add_argument("images", nargs="+")
+    p.add_argument("--viz", default=None, metavar="DIR", help="draw the fitted cuboid over each image into DIR")
+    p.set_defaults(func=cmd_predict)
+
     p = data.add_parser("split", help="few-shot labelled subset (7: spread over pose space; more: random)")
     p.add_argument("--data", required=True)
     p.add_argument("--category", required=True)

@@ -65,18 +65,20 @@ def vertex_contrastive_loss(
     if not visible.any():
         raise ValueError("visible: no visible vertex in the batch")
     memory = memory.detach().to(vertex_feats.dtype)
-    logits = vertex_feats @ memory.T / temperature  # (B, V, V)
-    dist = torch.cdist(uv.to(vertex_feats.dtype), uv.to(vertex_feats.dtype))  # (B, V, V)
-    eye = torch.eye(v, dtype=torch.bool, device=logits.device)
-    near = (dist <= radius) & ~eye
+    bi, vi = torch.nonzero(visible, as_tuple=True)  # the P visible (image, vertex) rows
+    f = vertex_feats[bi, vi]  # (P, D)
+    logits = f @ memory.T / temperature  # (P, V)
+    uvf = uv.to(vertex_feats.dtype)
+    dist = (uvf[bi, vi][:, None, :] - uvf[bi]).norm(dim=-1)  # (P, V): image distance to every vertex
+    near = dist <= radius
+    near[torch.arange(vi.numel(), device=near.device), vi] = False  # keep the positive
     logits = logits.masked_fill(near, float("-inf"))
     parts = [logits]
     if clutter is not None and clutter.shape[0] > 0:
         check_shape(clutter, ["K", d], "clutter")
-        parts.append(vertex_feats @ clutter.detach().to(vertex_feats.dtype).T / temperature + math.log(clutter_weight))
+        parts.append(f @ clutter.detach().to(vertex_feats.dtype).T / temperature + math.log(clutter_weight))
     full = torch.cat(parts, dim=-1)
-    target = torch.arange(v, device=logits.device).expand(b, v)
-    ce = F.cross_entropy(full[visible], target[visible])
+    ce = F.cross_entropy(full, vi)
     loss = ce
     stats = {"contrastive": float(ce.detach())}
     if background is not None and background.numel() > 0 and bg_weight > 0:
@@ -85,5 +87,5 @@ def vertex_contrastive_loss(
         loss = loss + bg_weight * rep
         stats["background"] = float(rep.detach())
     with torch.no_grad():
-        stats["vertex_accuracy"] = float((logits[visible].argmax(-1) == target[visible]).float().mean())
+        stats["vertex_accuracy"] = float((logits.argmax(-1) == vi).float().mean())
     return loss, stats

@@ -167,6 +167,15 @@ class PoseEstimator:
         opt = torch.optim.Adam([params], lr=self.cfg.lr, betas=self.cfg.betas)
         miles = sorted({max(1, int(round(m * steps))) for m in self.cfg.milestones})
         sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=miles, gamma=self.cfg.decay)
+        with torch.enable_grad():
+            self._adam(params, init, s, clu, img, opt, sched, steps)
+        with torch.no_grad():
+            final = self._pose_loss(params, s, clu, img)
+        out = params.detach().clone()
+        out[:, 0] = torch.remainder(out[:, 0], 2 * math.pi)
+        return out, final
+
+    def _adam(self, params, init, s, clu, img, opt, sched, steps: int) -> None:
         for _ in range(steps):
             loss = self._pose_loss(params, s, clu, img)
             opt.zero_grad()
@@ -179,13 +188,6 @@ class PoseEstimator:
                     self.last_failed |= bad
                     params[bad] = init[bad].float()
                 params[:, 3].clamp_(min=1.5)  # keep the camera outside the object
-            if self.last_failed.any():
-                params.grad = None
-        with torch.no_grad():
-            final = self._pose_loss(params, s, clu, img)
-        out = params.detach().clone()
-        out[:, 0] = torch.remainder(out[:, 0], 2 * math.pi)
-        return out, final
 
     def _pose_loss(self, poses: torch.Tensor, s: torch.Tensor, clu: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
         frags, _, _ = rasterize(self.vertices.to(poses.device), self.faces.to(poses.device), poses, self.camera, self.cfg.backend)

@@ -68,6 +68,10 @@ class TrainConfig:
     bg_per_image: int = 20
     clutter_size: int = 2560
     flip: bool = True
+    freeze_stages: int = 2
+    """Freeze the backbone's stem and first stages (stride 2 and 4 for effnet-lite0)."""
+    channels_last: bool = True
+    """Channels-last memory format (about 1.7x faster convolutions on the CPU)."""
     seed: int = 0
     device: str = "cpu"
     amp: bool = True
@@ -101,13 +105,20 @@ class PoseImages(torch.utils.data.Dataset):
         sizes = {(r.height, r.width) for r in self.records}
         if len(sizes) != 1:
             raise ValueError(f"{split.root}: crops of different sizes {sorted(sizes)}; one size per category is expected")
+        self._cache: dict[int, np.ndarray] = {}
+
+    def image(self, i: int) -> np.ndarray:
+        """The decoded crop ``(H, W, 3)`` uint8, cached in memory after the first read."""
+        if i not in self._cache:
+            self._cache[i] = np.array(self.split.load_image(self.records[i]), dtype=np.uint8)
+        return self._cache[i]
 
     def __len__(self) -> int:
         return len(self.records)
 
     def __getitem__(self, i: int):
         r = self.records[i]
-        img = torch.from_numpy(np.asarray(self.split.load_image(r), dtype=np.float32) / 255.0).permute(2, 0, 1)
+        img = torch.from_numpy(self.image(i)).permute(2, 0, 1).float() / 255.0
         pose = torch.tensor(r.pose, dtype=torch.float32)
         principal = torch.tensor(r.principal, dtype=torch.float32)
         if self.flip and self.rng.random() < 0.5:
@@ -177,6 +188,8 @@ def train_step(model: PoseModel, batch, cfg: TrainConfig, scale: float, gen: tor
     dev = torch.device(cfg.device)
     uv, vis, covered = vertex_targets(model, poses, principal)
     images = images.to(dev, non_blocking=True)
+    if cfg.channels_last:
+        images = images.contiguous(memory_format=torch.channels_last)
     use_amp = scaler is not None
     with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
         fmap = model.features(images)
@@ -239,7 +252,13 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     if model is None:
         model = PoseModel(mcfg, pretrained=cfg.pretrained)
     model.to(dev)
-    opt = torch.optim.Adam(model.backbone.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if cfg.channels_last:
+        model.backbone.to(memory_format=torch.channels_last)
+    if cfg.freeze_stages > 0:
+        n_frozen = model.backbone.freeze_early(cfg.freeze_stages)
+        log.info("froze %d backbone parameters (stem + %d stages)", n_frozen, cfg.freeze_stages)
+    params = [p for p in model.backbone.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     scaler = torch.amp.GradScaler("cuda") if (cfg.amp and dev.type == "cuda") else None
     start_epoch = 0
     if ck_path.exists():

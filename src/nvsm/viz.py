@@ -62,3 +62,25 @@ def save_grid(images: Sequence[np.ndarray], path: str | Path, titles: Sequence[s
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def draw_cuboid(image, ranges, pose, camera, colour=(255, 40, 40), width: int = 2):
+    """Draw the edges of the cuboid ``ranges`` at ``pose`` (``(4,)`` radians) over a ``PIL.Image``.
+
+    The front face (``y = y0``, the object's front) is drawn in green so the azimuth can be read.
+    """
+    from PIL import ImageDraw
+
+    from nvsm.geometry import project_points
+
+    (x0, x1), (y0, y1), (z0, z1) = ranges
+    corners = torch.tensor([[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)], dtype=torch.float64)
+    uv, _ = project_points(corners, torch.as_tensor(pose, dtype=torch.float64).reshape(1, 4), camera, check_depth=False)
+    uv = uv[0].tolist()
+    edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+    img = image.convert("RGB").copy()
+    d = ImageDraw.Draw(img)
+    for a, b in edges:
+        front = ((a >> 1) & 1) == 0 and ((b >> 1) & 1) == 0  # both corners on y = y0
+        d.line([tuple(uv[a]), tuple(uv[b])], fill=(40, 220, 40) if front else colour, width=width)
+    return img

@@ -1,0 +1,61 @@
+import math
+
+import torch
+import torch.nn.functional as F
+
+from nvsm.geometry import Camera, make_poses, pose_error
+from nvsm.mesh import category_cuboid
+from nvsm.pose import PoseConfig, PoseEstimator
+from nvsm.render import render_features
+
+
+def synthetic_feature_maps(mesh, mem, poses, cam, noise=0.3, seed=0):
+    """Feature maps of a known pose: the cuboid's own features rendered, plus noise; random clutter."""
+    g = torch.Generator().manual_seed(seed)
+    out = render_features(mesh.vertices, mesh.faces, mem, poses, cam, backend="torch")
+    h, w = cam.image_size
+    rnd = F.normalize(torch.randn(poses.shape[0], h, w, mem.shape[1], generator=g), dim=-1)
+    fm = torch.where(out.mask[..., None], F.normalize(out.features + noise * rnd, dim=-1), rnd)
+    return fm.permute(0, 3, 1, 2).contiguous()
+
+
+def smooth_memory(mesh, d=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    w = torch.randn(3, d // 2, generator=g) * 4
+    return F.normalize(torch.cat([torch.sin(mesh.vertices @ w), torch.cos(mesh.vertices @ w)], 1), dim=1)
+
+
+def test_recovers_known_poses_from_rendered_features():
+    mesh = category_cuboid("car")
+    cam = Camera.canonical((128, 336), 0.5).for_stride(8)
+    mem = smooth_memory(mesh)
+    g = torch.Generator().manual_seed(1)
+    b = 6
+    gt = make_poses(torch.rand(b, generator=g) * 2 * math.pi, torch.rand(b, generator=g) * 0.6 - 0.1, torch.randn(b, generator=g) * 0.08, 4.7 + 0.6 * torch.rand(b, generator=g))
+    fm = synthetic_feature_maps(mesh, mem, gt, cam)
+    est = PoseEstimator(mesh.vertices, mesh.faces, mem, F.normalize(torch.randn(32), dim=0), cam, PoseConfig(steps=30, backend="torch"))
+    res = est(fm)
+    err = pose_error(res.poses, gt)
+    assert math.degrees(err.max()) < 3.0, [math.degrees(e) for e in err]
+    assert (pose_error(res.init, gt) < math.radians(35)).all()  # the grid found the right basin
+    assert not res.failed.any() and (res.confidence > 0.3).all()
+    # the true pose scores better than a pose turned by 180 degrees
+    flipped = gt.clone()
+    flipped[:, 0] += math.pi
+    _, l_true = est.refine(fm, gt, steps=0)
+    _, l_flip = est.refine(fm, flipped, steps=0)
+    assert (l_true < l_flip).all()
+
+
+def test_grid_is_nemos_144_poses_and_nan_inputs_do_not_crash():
+    cfg = PoseConfig()
+    assert cfg.initial_poses().shape == (144, 4)
+    assert PoseConfig.nemo().steps == 300
+    mesh = category_cuboid("car", n_vertices=300)
+    cam = Camera.canonical((64, 168), 0.25).for_stride(8)
+    mem = smooth_memory(mesh, 16)
+    fm = F.normalize(torch.randn(2, 16, 8, 21), dim=1)
+    fm[1] = float("nan")
+    res = PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(steps=3, backend="torch"))(fm)
+    assert torch.isfinite(res.poses).all()
+    assert res.failed.tolist() == [False, True]

@@ -1,0 +1,67 @@
+"""End to end on a tiny procedural dataset with a randomly initialised backbone (fast, offline)."""
+
+import json
+
+import pytest
+import torch
+
+from nvsm.cli import main
+from nvsm.data.format import Dataset
+from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.model import PoseModel
+from nvsm.pose import PoseConfig
+from nvsm.train import TrainConfig, evaluate, train
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tr") / "ds"
+    build_synth(out, SynthConfig(categories=("car",), n_train=12, n_test=3, scale=0.25, seed=1, procedural=True), progress=False)
+    return out
+
+
+def cfg(data, **kw):
+    base = dict(data=str(data), category="car", epochs=1, batch_size=6, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_train_resume_eval_predict(tiny_data, tmp_path):
+    run = train(cfg(tiny_data), tmp_path / "run", progress=False)
+    for f in ("config.json", "checkpoint.pt", "model.pt", "log.jsonl"):
+        assert (run / f).exists()
+    conf = json.loads((run / "config.json").read_text())
+    assert conf["train"]["method"] == "nemo" and conf["n_images"] == 12
+    # resume: a second call with more epochs continues at epoch 2
+    train(cfg(tiny_data, epochs=2), run, progress=False)
+    rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2]
+    # a different configuration in the same folder is refused
+    with pytest.raises(ValueError, match="different configuration"):
+        train(cfg(tiny_data, epochs=3, lr=1e-3), run, progress=False)
+    model, ck = PoseModel.load(run / "model.pt", method="nemo", category="car")
+    assert int(model.clutter.filled) > 0 and model.memory.count.sum() > 0
+    with pytest.raises(ValueError, match="category"):
+        PoseModel.load(run / "model.pt", category="boat")
+    with pytest.raises(ValueError, match="nvsm"):
+        PoseModel.load(run / "model.pt", method="nvsm")
+    split = Dataset(tiny_data).split("car", "test")
+    res = evaluate(model, split, PoseConfig(steps=2, backend="torch"), progress=False)
+    assert res["n_images"] == 12 and set(res["by_occlusion"]) == {"L0", "L1", "L2", "L3"}
+    assert 0.0 <= res["overall"]["acc_pi_6"] <= 1.0 and not res["failed"]
+    # the commands
+    assert main(["eval", "--run", str(run), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
+    assert any(p.name.startswith("eval_") and p.suffix == ".json" for p in run.iterdir())
+    img = split.image_path(split.records[0])
+    bad = tmp_path / "bad.jpg"
+    bad.write_text("not an image")
+    assert main(["predict", "--run", str(run), str(img), str(bad), "--viz", str(tmp_path / "viz")]) == 1  # one bad image reported
+    assert (tmp_path / "viz" / f"{img.stem}_pose.png").exists()
+
+
+def test_bad_inputs(tiny_data, tmp_path):
+    with pytest.raises(ValueError, match="category"):
+        train(cfg(tiny_data, category="boat"), tmp_path / "r", progress=False)
+    with pytest.raises(ValueError, match="shots"):
+        train(cfg(tiny_data, shots=50), tmp_path / "r2", progress=False)
+    assert main(["eval", "--run", str(tmp_path / "nothing"), "--data", str(tiny_data)]) == 2
