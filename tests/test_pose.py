@@ -59,3 +59,35 @@ def test_grid_is_nemos_144_poses_and_nan_inputs_do_not_crash():
     res = PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(steps=3, backend="torch"))(fm)
     assert torch.isfinite(res.poses).all()
     assert res.failed.tolist() == [False, True]
+
+
+def test_recovers_the_pose_of_a_rendered_image():
+    """The whole image pipeline on a rendered photo: ImageNet features of a rendered car, vertex
+    features sampled from that image at its known pose; render-and-compare from the 144-pose grid
+    must find that pose again (a consistency check of projection, visibility, sampling, rendering
+    and the pose search: any convention mismatch between them breaks it)."""
+    import numpy as np
+
+    from nvsm.backbones import build_backbone
+    from nvsm.data.procedural import procedural_instances
+    from nvsm.data.synth import MeshRenderer, composite
+    from nvsm.geometry import project_points
+    from nvsm.memory import VertexMemory, sample_features
+    from nvsm.mesh import cuboid_dimensions_from_points, make_cuboid, vertex_visibility
+
+    car = procedural_instances("car", n=1, seed=0)[0]
+    h, w = 128, 336
+    cam = Camera.canonical((h, w), 0.5)
+    rgba = MeshRenderer((h, w)).render(car, (math.radians(60), math.radians(20), 0.05, 5.0), cam.focal, (w / 2, h / 2))
+    img = torch.from_numpy(composite(rgba, np.full((h, w, 3), 120, np.uint8))).permute(2, 0, 1).float()[None] / 255
+    gt = make_poses(math.radians(60), math.radians(20), 0.05, 5.0)
+    net = build_backbone("effnet-lite0").eval()
+    with torch.no_grad():
+        fm = net(img)
+    cub = make_cuboid(*cuboid_dimensions_from_points([car.vertices]))
+    uv, _ = project_points(cub.vertices, gt, cam)
+    mem = VertexMemory(cub.n_vertices, net.dim)
+    mem.set_mean(sample_features(fm, uv, 8), vertex_visibility(cub, gt, cam))
+    res = PoseEstimator(cub.vertices, cub.faces, mem.features, None, cam.for_stride(8), PoseConfig(steps=30))(fm)
+    assert math.degrees(pose_error(res.init, gt).item()) < 35  # the grid pose nearest the truth wins
+    assert math.degrees(pose_error(res.poses, gt).item()) < 3.0

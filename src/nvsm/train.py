@@ -82,6 +82,13 @@ class TrainConfig:
     num_workers: int = 0
 
 
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, in MiB (Linux ``ru_maxrss``)."""
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -287,7 +294,7 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
                 sums[k] = sums.get(k, 0.0) + v
             bar.set_postfix(loss=f"{st['loss']:.3f}", acc=f"{st['vertex_accuracy']:.2f}")
         secs = elapsed_before + time.perf_counter() - t0
-        row = {"epoch": epoch + 1, "seconds": round(secs, 1), **{k: v / max(n, 1) for k, v in sums.items()}}
+        row = {"epoch": epoch + 1, "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb(), **{k: v / max(n, 1) for k, v in sums.items()}}
         with (out / "log.jsonl").open("a") as fh:
             fh.write(json.dumps(row) + "\n")
         log.info("epoch %d: %s", epoch + 1, {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
@@ -367,6 +374,7 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
         "n_images": n,
         "failed": failed,
         "seconds_per_image": {"features": t_feat / n, "pose": t_pose / n},
+        "peak_rss_mb": peak_rss_mb(),
         "pose_config": asdict(pc),
         "predictions": [
             {"id": r.id, "pose": pred[i].tolist(), "confidence": float(torch.cat(confs)[i]), "error_deg": math.degrees(float(err[i])), "occlusion_level": r.occlusion_level}
