@@ -144,6 +144,12 @@ class PoseModel(torch.nn.Module):
         cfg = ModelConfig.from_dict(ck["model_config"])
         if category is not None and cfg.category != category:
             raise ValueError(f"{path}: trained for category {cfg.category!r}, not {category!r}")
-        model = PoseModel(cfg, pretrained=False)
+        blog = logging.getLogger("nvsm.backbones")
+        level = blog.level
+        blog.setLevel(logging.ERROR)  # the random init is overwritten by the checkpoint next
+        try:
+            model = PoseModel(cfg, pretrained=False)
+        finally:
+            blog.setLevel(level)
         model.load_state_dict(ck["state"])
         return model, ck

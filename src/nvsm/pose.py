@@ -61,11 +61,16 @@ class PoseConfig:
     use_clutter: bool = True
     batch_size: int = 16
     backend: str = "auto"
+    starts: int = 1
+    """Refine this many grid poses per image (the best, then the next best at least
+    ``start_separation_deg`` away in rotation) and keep the lowest final loss. NeMo refines one."""
+    start_separation_deg: float = 60.0
 
     @staticmethod
     def nemo() -> "PoseConfig":
-        """NeMo's own schedule: 144 initial poses, 300 Adam steps with decays at 100 and 200."""
-        return PoseConfig(steps=300)
+        """NeMo's own schedule: 144 initial poses, the best one refined by 300 Adam steps with
+        decays at 100 and 200."""
+        return PoseConfig(steps=300, starts=1)
 
     def initial_poses(self) -> torch.Tensor:
         """``(P, 4)`` grid of initial poses."""
@@ -152,6 +157,32 @@ class PoseEstimator:
         del hw
         return torch.stack(out)
 
+    def select_starts(self, grid: torch.Tensor) -> torch.Tensor:
+        """``(B, S)`` indices of the starting grid poses: greedily the lowest losses, each at least
+        ``start_separation_deg`` (rotation error) from those already chosen."""
+        from nvsm.geometry import pose_to_rotation, rotation_error
+
+        k = max(1, min(self.cfg.starts, grid.shape[1]))
+        if k == 1:
+            return grid.argmin(1, keepdim=True)
+        if not hasattr(self, "_grid_dist"):
+            rot = pose_to_rotation(self.init_poses.double())
+            self._grid_dist = rotation_error(rot[:, None], rot[None, :])  # (P, P)
+        sep = math.radians(self.cfg.start_separation_deg)
+        out = []
+        for row in grid:
+            order = torch.argsort(row)
+            chosen = [int(order[0])]
+            for j in order[1:].tolist():
+                if len(chosen) == k:
+                    break
+                if all(self._grid_dist[j, c] >= sep for c in chosen):
+                    chosen.append(j)
+            while len(chosen) < k:  # tiny grids: repeat the best
+                chosen.append(chosen[0])
+            out.append(chosen)
+        return torch.tensor(out, dtype=torch.long, device=grid.device)
+
     def refine(self, fmaps: torch.Tensor, init: torch.Tensor, steps: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Adam refinement of ``(B, 4)`` initial poses; returns ``(poses, loss)``. A pose whose
         parameters become non-finite is reset to its initial value and frozen (``self.last_failed``)."""
@@ -197,10 +228,21 @@ class PoseEstimator:
         """Estimate the pose of each image from its ``(B, D, h, w)`` feature map."""
         check_shape(fmaps, ["B", self.memory.shape[1], "h", "w"], "fmaps")
         grid = self.score_grid(fmaps)
-        best = grid.argmin(1)
-        init = self.init_poses.to(fmaps.device)[best]
-        poses, loss = self.refine(fmaps, init)
-        failed = self.last_failed | ~torch.isfinite(poses).all(1) | ~torch.isfinite(loss)
+        b = grid.shape[0]
+        starts = self.select_starts(grid)  # (B, S) grid indices
+        k = starts.shape[1]
+        inits = self.init_poses.to(fmaps.device)[starts]  # (B, S, 4)
+        fm_rep = fmaps.repeat_interleave(k, dim=0)
+        poses_all, loss_all = self.refine(fm_rep, inits.reshape(b * k, 4))
+        failed_all = self.last_failed.reshape(b, k)
+        loss_all = torch.where(torch.isfinite(loss_all), loss_all, torch.full_like(loss_all, float("inf"))).reshape(b, k)
+        pick = loss_all.argmin(1)
+        ar = torch.arange(b, device=fmaps.device)
+        poses = poses_all.reshape(b, k, 4)[ar, pick]
+        loss = loss_all[ar, pick]
+        init = inits[ar, pick]
+        best = starts[ar, pick]
+        failed = failed_all[ar, pick] | ~torch.isfinite(poses).all(1) | ~torch.isfinite(loss)
         if failed.any():
             log.warning("pose refinement produced NaN for %d image(s); keeping their initial poses", int(failed.sum()))
             poses = torch.where(failed[:, None], init, poses)
