@@ -272,11 +272,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return 2
     pc = PoseConfig.nemo() if args.schedule == "nemo" else PoseConfig(steps=args.steps if args.steps is not None else PoseConfig().steps)
     pc.backend = args.backend
+    if args.starts is not None:
+        pc.starts = args.starts
     recs = list(split.records)[: args.limit] if args.limit else None
     res = evaluate(model, split, pc, device=args.device, progress=not args.no_progress, records=recs)
     res.update({"run": str(args.run), "data": str(args.data), "split": args.split, "method": ck["method"], "category": model.config.category})
     out = Path(args.out) if args.out else (Path(args.run) if Path(args.run).is_dir() else Path(args.run).parent)
-    stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}"
+    stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}" + (f"_starts{args.starts}" if args.starts else "")
     (out / f"{stem}.json").write_text(json.dumps(res, indent=2) + "\n")
     md = metrics_markdown(res, f"{ck['method']} on {args.data} {model.config.category}/{args.split} ({args.schedule} schedule)")
     (out / f"{stem}.md").write_text(md)
@@ -413,6 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="test")
     p.add_argument("--schedule", choices=["default", "nemo"], default="default", help="default: 144 initial poses + 30 steps; nemo: 300 steps")
     p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--starts", type=int, default=None, help="grid poses refined per image (default 1, as NeMo)")
     p.add_argument("--backend", default="auto")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N images")
     p.add_argument("--device", default="cpu")

@@ -363,14 +363,23 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     gt = torch.tensor([r.pose for r in recs])
     err = pose_error(pred, gt)
     levels = sorted({r.occlusion_level for r in recs})
+    # misses (error > pi/6) whose azimuth is off by more than 150 degrees: front/back confusions
+    daz = torch.remainder(pred[:, 0].double() - gt[:, 0].double() + math.pi, 2 * math.pi) - math.pi
+    flip = (daz.abs() > math.radians(150)) & (err > math.pi / 6)
     by_level = {}
     for lv in levels:
         m = torch.tensor([r.occlusion_level == lv for r in recs])
-        by_level[f"L{lv}"] = pose_metrics(err[m]).to_dict()
+        miss = (err[m] > math.pi / 6).sum().item()
+        by_level[f"L{lv}"] = {**pose_metrics(err[m]).to_dict(), "misses_front_back": (flip[m].sum().item() / miss) if miss else 0.0}
+    by_instance = {}
+    for inst in sorted({r.instance for r in recs}):
+        m = torch.tensor([r.instance == inst for r in recs])
+        by_instance[inst] = {f"L{lv}": pose_metrics(err[m & torch.tensor([r.occlusion_level == lv for r in recs])]).to_dict() for lv in levels}
     n = len(recs)
     return {
         "overall": pose_metrics(err).to_dict(),
         "by_occlusion": by_level,
+        "by_instance": by_instance,
         "n_images": n,
         "failed": failed,
         "seconds_per_image": {"features": t_feat / n, "pose": t_pose / n},
@@ -392,4 +401,11 @@ def metrics_markdown(result: dict[str, Any], title: str = "") -> str:
     lines.append("| Acc@pi/18 (%) | " + " | ".join(f"{100 * m['acc_pi_18']:.1f}" for _, m in cols) + " |")
     lines.append("| median error (deg) | " + " | ".join(f"{m['median_error_deg']:.1f}" for _, m in cols) + " |")
     lines.append("| images | " + " | ".join(str(m["n"]) for _, m in cols) + " |")
+    if all("misses_front_back" in m for _, m in cols[:-1]):
+        lines.append("| misses that are front/back flips (%) | " + " | ".join(f"{100 * m['misses_front_back']:.0f}" for _, m in cols[:-1]) + " | |")
+    if result.get("by_instance"):
+        lv0 = next(iter(result["by_occlusion"]))
+        lines.append("")
+        lines.append(f"Acc@pi/6 at {lv0} per instance: " + ", ".join(
+            f"{k} {100 * v[lv0]['acc_pi_6']:.0f}% ({v[lv0]['n']})" for k, v in result["by_instance"].items() if v[lv0]["n"]))
     return "\n".join(lines) + "\n"
