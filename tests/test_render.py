@@ -217,3 +217,27 @@ def test_barycentrics_sum_to_one_and_reproduce_pixel():
     rem = fr.pix % (24 * 24)
     centre = torch.stack([rem % 24, rem // 24], -1).double() + 0.5
     assert torch.allclose(p, centre, atol=1e-9)
+
+
+def test_gl_backend_is_unaffected_by_other_gl_contexts():
+    """Another moderngl context made current after ours (e.g. the data renderer) must not receive
+    the rasteriser's calls (it did: wrong face ids, found by a test-order-dependent failure)."""
+    if not R.gl_available():
+        pytest.skip("gl backend unavailable")
+    import moderngl
+
+    m = category_cuboid("car")
+    cam = Camera(120.0, (32, 84))
+    poses = random_poses(6, seed=9)
+    uv, depth = project_points(m.vertices, poses, cam)
+    gl = R.get_rasterizer("gl")
+    before = gl.face_index(uv, depth, m.faces, cam.image_size)
+    other = moderngl.create_standalone_context(backend="egl")  # becomes current
+    fbo = other.simple_framebuffer((16, 16))
+    fbo.use()
+    after = gl.face_index(uv, depth, m.faces, cam.image_size)
+    other.release()
+    released = gl.face_index(uv, depth, m.faces, cam.image_size)
+    assert torch.equal(before, after) and torch.equal(before, released)
+    ref = TorchRasterizer().face_index(uv, depth, m.faces, cam.image_size)
+    assert (after == ref).float().mean() > 0.99

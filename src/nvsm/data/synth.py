@@ -202,6 +202,12 @@ class MeshRenderer:
         h, w = self.size
         ss = self.ss
         proj = gl_projection(focal * ss, w * ss, h * ss, principal[0] * ss, principal[1] * ss)
+        with self.ctx:  # this context must be current (other moderngl contexts may exist)
+            return self._draw(mesh, proj, view, light_dir, ambient, intensity)
+
+    def _draw(self, mesh, proj, view, light_dir, ambient, intensity) -> np.ndarray:
+        h, w = self.size
+        ss = self.ss
         vao, tex, _ = self._upload(mesh)
         self.fbo.use()
         self.ctx.enable(self._mgl.DEPTH_TEST)

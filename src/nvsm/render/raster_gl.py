@@ -134,7 +134,9 @@ class GLRasterizer:
         per_col = max(1, _MAX_FBO // h)
         per_pass = per_row * per_col
         out = np.empty((b, h, w), dtype=np.int64)
-        with self._lock:
+        # make this context current for the block: other moderngl contexts in the process (the data
+        # renderer, a user's) would otherwise receive these calls
+        with self._lock, self.ctx:
             for s in range(0, b, per_pass):
                 chunk = verts[s : s + per_pass]
                 nb = chunk.shape[0]
