@@ -57,7 +57,7 @@ class TrainConfig:
     n_vertices: int = 1000
     epochs: int = 40
     batch_size: int = 16
-    lr: float = 1e-4
+    lr: float = 3e-4
     weight_decay: float = 1e-4
     momentum: float = 0.9
     temperature: float = 0.07
