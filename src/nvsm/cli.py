@@ -175,8 +175,6 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_data_sheet(args: argparse.Namespace) -> int:
-    import math as _m
-
     from nvsm.data.card import contact_sheet
     from nvsm.data.synth import SynthConfig, load_instances
 
@@ -186,7 +184,7 @@ def cmd_data_sheet(args: argparse.Namespace) -> int:
     for cat in args.categories:
         meshes = load_instances(cat, cfg)
         h, w = cfg.crop(cat)
-        pages = _m.ceil(len(meshes) / args.per_page)
+        pages = math.ceil(len(meshes) / args.per_page)
         for k in range(pages):
             page = meshes[k * args.per_page : (k + 1) * args.per_page]
             name = f"{cat}.png" if pages == 1 else f"{cat}_{k + 1:02d}.png"

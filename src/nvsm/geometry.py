@@ -51,7 +51,7 @@ as ``arccos((tr(R1^T R2) - 1) / 2)`` through ``atan2`` (exact near 0 and pi) -- 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np

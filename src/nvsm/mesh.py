@@ -23,7 +23,6 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from nvsm._checks import check_shape
 
 Range = tuple[float, float]
 

@@ -27,7 +27,7 @@ import torch
 
 from nvsm._checks import check_shape
 from nvsm.geometry import Camera, make_poses
-from nvsm.render import get_rasterizer, rasterize
+from nvsm.render import rasterize
 
 log = logging.getLogger(__name__)
 
@@ -150,11 +150,9 @@ class PoseEstimator:
         b = s.shape[0]
         p = self.init_poses.shape[0]
         fr = self._init
-        hw = s.shape[2]
         out = []
         for i in range(b):
             out.append(self._loss(s[i : i + 1], clu[i : i + 1], fr.pix, fr.pix_face, fr.bary.to(s.device), p, torch.zeros(p, dtype=torch.long, device=s.device)))
-        del hw
         return torch.stack(out)
 
     def select_starts(self, grid: torch.Tensor) -> torch.Tensor:

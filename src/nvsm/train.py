@@ -23,7 +23,7 @@ import logging
 import math
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from nvsm.data.format import Annotation, Dataset, Split
-from nvsm.geometry import Camera, flip_poses, pose_error, pose_metrics, project_points
+from nvsm.geometry import flip_poses, pose_error, pose_metrics, project_points
 from nvsm.losses import vertex_contrastive_loss
 from nvsm.memory import sample_features
 from nvsm.mesh import vertex_visibility
@@ -268,11 +268,13 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     scaler = torch.amp.GradScaler("cuda") if (cfg.amp and dev.type == "cuda") else None
     start_epoch = 0
+    elapsed_before = 0.0
     if ck_path.exists():
         ck = torch.load(ck_path, map_location=dev, weights_only=False)
         model.load_state_dict(ck["state"])
         opt.load_state_dict(ck["optimizer"])
         start_epoch = int(ck["epoch"])
+        elapsed_before = float(ck.get("train_seconds", 0.0))
         torch.set_rng_state(ck["torch_rng"])
         log.info("resuming %s from epoch %d", out, start_epoch)
     cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=_json_default) + "\n")
@@ -280,7 +282,6 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     loader = torch.utils.data.DataLoader(data, batch_size=min(cfg.batch_size, len(data)), shuffle=True, drop_last=len(data) > cfg.batch_size, num_workers=cfg.num_workers)
     gen = torch.Generator().manual_seed(cfg.seed + 1000 * start_epoch)
     t0 = time.perf_counter()
-    elapsed_before = float(torch.load(ck_path, weights_only=False).get("train_seconds", 0.0)) if ck_path.exists() else 0.0
     stopped = False
     for epoch in range(start_epoch, cfg.epochs):
         model.train()
@@ -360,21 +361,22 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
                     confs.append(torch.zeros(1))
     t_pose = time.perf_counter() - t1
     pred = torch.cat(preds)
+    conf = torch.cat(confs)
     gt = torch.tensor([r.pose for r in recs])
     err = pose_error(pred, gt)
     levels = sorted({r.occlusion_level for r in recs})
     # misses (error > pi/6) whose azimuth is off by more than 150 degrees: front/back confusions
     daz = torch.remainder(pred[:, 0].double() - gt[:, 0].double() + math.pi, 2 * math.pi) - math.pi
     flip = (daz.abs() > math.radians(150)) & (err > math.pi / 6)
+    level_mask = {lv: torch.tensor([r.occlusion_level == lv for r in recs]) for lv in levels}
     by_level = {}
-    for lv in levels:
-        m = torch.tensor([r.occlusion_level == lv for r in recs])
+    for lv, m in level_mask.items():
         miss = (err[m] > math.pi / 6).sum().item()
         by_level[f"L{lv}"] = {**pose_metrics(err[m]).to_dict(), "misses_front_back": (flip[m].sum().item() / miss) if miss else 0.0}
     by_instance = {}
     for inst in sorted({r.instance for r in recs}):
         m = torch.tensor([r.instance == inst for r in recs])
-        by_instance[inst] = {f"L{lv}": pose_metrics(err[m & torch.tensor([r.occlusion_level == lv for r in recs])]).to_dict() for lv in levels}
+        by_instance[inst] = {f"L{lv}": pose_metrics(err[m & lm]).to_dict() for lv, lm in level_mask.items()}
     n = len(recs)
     return {
         "overall": pose_metrics(err).to_dict(),
@@ -386,7 +388,7 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
         "peak_rss_mb": peak_rss_mb(),
         "pose_config": asdict(pc),
         "predictions": [
-            {"id": r.id, "pose": pred[i].tolist(), "confidence": float(torch.cat(confs)[i]), "error_deg": math.degrees(float(err[i])), "occlusion_level": r.occlusion_level}
+            {"id": r.id, "pose": pred[i].tolist(), "confidence": float(conf[i]), "error_deg": math.degrees(float(err[i])), "occlusion_level": r.occlusion_level}
             for i, r in enumerate(recs)
         ],
     }

@@ -49,7 +49,8 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from collections import Counter
+from typing import Any, Callable, Iterator
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +94,61 @@ SOURCES = ("synthetic", "procedural", "pascal3d", "kitti")
 
 class DatasetError(ValueError):
     """A dataset folder or record that does not follow the format (the message names the file)."""
+
+
+ON_ERROR = ("stop", "skip")
+
+
+class ErrorPolicy:
+    """What to do with bad input: ``stop`` raises :class:`DatasetError`; ``skip`` logs a warning
+    naming the file and records the message in :attr:`skipped` (shared by the converters)."""
+
+    def __init__(self, mode: str):
+        if mode not in ON_ERROR:
+            raise ValueError(f"on_error: must be one of {ON_ERROR}, got {mode!r}")
+        self.mode = mode
+        self.skipped: list[str] = []
+
+    def __call__(self, message: str) -> None:
+        if self.mode == "stop":
+            raise DatasetError(message)
+        log.warning("skipped: %s", message)
+        self.skipped.append(message)
+
+    def caught(self, exc: DatasetError) -> None:
+        """Handle an error raised further down: re-raise it (``stop``) or log and count it."""
+        if self.mode == "stop":
+            raise exc
+        self(str(exc))
+
+
+def open_image(path: Path):
+    """Decode an image fully as RGB (a truncated file fails here, not later).
+
+    Raises:
+        DatasetError: a missing or unreadable image, naming the file.
+    """
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            im.load()  # decode now: a truncated file raises here
+            return im.convert("RGB")
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: image not found") from None
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+        raise DatasetError(f"{path}: cannot read image ({exc})") from exc
+
+
+def read_text_lines(path: Path, what: str) -> list[str]:
+    """The lines of a text file; a missing or unreadable file raises :class:`DatasetError`
+    naming the file and ``what`` it is (e.g. ``"label file"``)."""
+    try:
+        return Path(path).read_text().splitlines()
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: {what} not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path}: cannot read {what} ({exc})") from exc
 
 
 @dataclass
@@ -245,6 +301,39 @@ class Dataset:
 
 SPLITS_DIR = "fewshot"
 """Folder of a dataset that holds few-shot split files (not part of the content hash)."""
+
+
+def write_conversion(
+    out: Path,
+    source: str,
+    generator: dict[str, Any],
+    items,
+    convert: Callable[[DatasetWriter, Any], None],
+    errors: ErrorPolicy,
+    counts: Counter,
+    *,
+    nothing_kept: str,
+    overwrite: bool,
+    progress: bool,
+    unit: str,
+) -> Path:
+    """The converters' common loop: ``convert(writer, item)`` for every item into one atomic
+    :class:`DatasetWriter`, bad items handled by ``errors``; stops with ``nothing_kept`` when
+    ``counts["kept"]`` stays 0, and records ``counts`` in the generator metadata."""
+    from tqdm import tqdm
+
+    with DatasetWriter(out, source=source, generator=generator, overwrite=overwrite, image_format="jpg") as writer:
+        for item in tqdm(items, desc=source, unit=unit, disable=not progress):
+            try:
+                convert(writer, item)
+            except DatasetError as exc:
+                errors.caught(exc)
+        if counts["kept"] == 0:
+            raise DatasetError(nothing_kept)
+        counts["skipped_errors"] = len(errors.skipped)
+        generator["counts"] = dict(sorted(counts.items()))
+    log.info("%s: %s", source, ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    return out
 
 
 def hash_tree(root: Path) -> str:

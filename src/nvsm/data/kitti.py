@@ -78,8 +78,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from nvsm.data.format import Annotation, DatasetError, DatasetWriter, crop_size
-from nvsm.data.pascal3d import ErrorPolicy, open_image
+from nvsm.data.format import Annotation, DatasetError, DatasetWriter, ErrorPolicy, crop_size, open_image, read_text_lines, write_conversion
 from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL, normalise_crop, rotation_to_angles
 
 log = logging.getLogger(__name__)
@@ -164,12 +163,7 @@ def read_labels(path: str | Path, errors: ErrorPolicy | None = None) -> list[Kit
     """
     path = Path(path)
     errors = errors or ErrorPolicy("stop")
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: label file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read label file ({exc})") from exc
+    lines = read_text_lines(path, "label file")
     out = []
     for k, text in enumerate(lines):
         if not text.strip():
@@ -188,12 +182,7 @@ def read_p2(path: str | Path) -> np.ndarray:
         DatasetError: a missing file, no ``P2`` line, or a malformed one (naming the file and line).
     """
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: calibration file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read calibration file ({exc})") from exc
+    lines = read_text_lines(path, "calibration file")
     for k, text in enumerate(lines, 1):
         key, _, rest = text.partition(":")
         if key.strip() == "P2":
@@ -360,8 +349,6 @@ def convert_kitti(
         FileExistsError: ``out`` exists and ``overwrite`` is false.
         ValueError: bad arguments.
     """
-    from tqdm import tqdm
-
     root, out = Path(root), Path(out)
     errors = ErrorPolicy(on_error)
     if not scale > 0 or not metres_per_unit > 0:
@@ -391,18 +378,12 @@ def convert_kitti(
         "frames": splits,
         "on_error": on_error,
     }
-    with DatasetWriter(out, source="kitti", generator=generator, overwrite=overwrite, image_format="jpg") as writer:
-        for frame in tqdm(frames, desc="kitti", unit="frame", disable=not progress):
-            try:
-                _convert_frame(root, frame, split_of[frame], scale, out_size, min_box_side, max_truncation, metres_per_unit, writer, counts, errors)
-            except DatasetError as exc:
-                errors.caught(exc)
-        if counts["kept"] == 0:
-            raise DatasetError(f"{root}: no car passed the filters; nothing written to {out}")
-        counts["skipped_errors"] = len(errors.skipped)
-        generator["counts"] = dict(sorted(counts.items()))
-    log.info("kitti: %s", ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
-    return out
+    return write_conversion(
+        out, "kitti", generator, frames,
+        lambda writer, frame: _convert_frame(root, frame, split_of[frame], scale, out_size, min_box_side, max_truncation, metres_per_unit, writer, counts, errors),
+        errors, counts, nothing_kept=f"{root}: no car passed the filters; nothing written to {out}",
+        overwrite=overwrite, progress=progress, unit="frame",
+    )
 
 
 def _convert_frame(

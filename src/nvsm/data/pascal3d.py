@@ -59,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from nvsm.data.format import CROP_SIZES, Annotation, DatasetError, DatasetWriter, crop_size
+from nvsm.data.format import CROP_SIZES, Annotation, DatasetError, DatasetWriter, ErrorPolicy, crop_size, open_image, read_text_lines, write_conversion
 from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL, normalise_crop
 from nvsm.mesh import cuboid_dimensions_from_points
 
@@ -74,7 +74,6 @@ IMAGE_EXTENSIONS = (".JPEG", ".jpg", ".jpeg", ".JPG", ".png", ".PNG")
 VIEWPOINT_FIELDS = ("azimuth", "elevation", "theta", "distance", "focal", "px", "py", "viewport")
 """Viewpoint fields every annotated object must have."""
 
-_ON_ERROR = ("stop", "skip")
 
 
 # --------------------------------------------------------------------------------------------
@@ -99,13 +98,8 @@ def load_off(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         DatasetError: a missing file or a malformed mesh; the message names the file (and line).
     """
     path = Path(path)
-    try:
-        text = path.read_text(errors="strict")
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: OFF file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read OFF file ({exc})") from exc
-    lines = [(i, ln.split("#", 1)[0].strip()) for i, ln in enumerate(text.splitlines(), 1)]
+    text = read_text_lines(path, "OFF file")
+    lines = [(i, ln.split("#", 1)[0].strip()) for i, ln in enumerate(text, 1)]
     lines = [(i, ln) for i, ln in lines if ln]
     if not lines or not lines[0][1].startswith("OFF"):
         raise DatasetError(f"{path}: not an OFF file (the first line must start with 'OFF')")
@@ -334,47 +328,6 @@ def read_annotation(path: str | Path) -> PascalRecord:
 # --------------------------------------------------------------------------------------------
 
 
-class ErrorPolicy:
-    """What to do with bad input: ``stop`` raises :class:`DatasetError`; ``skip`` logs a warning
-    naming the file and records the message in :attr:`skipped` (shared by the converters)."""
-
-    def __init__(self, mode: str):
-        if mode not in _ON_ERROR:
-            raise ValueError(f"on_error: must be one of {_ON_ERROR}, got {mode!r}")
-        self.mode = mode
-        self.skipped: list[str] = []
-
-    def __call__(self, message: str) -> None:
-        if self.mode == "stop":
-            raise DatasetError(message)
-        log.warning("skipped: %s", message)
-        self.skipped.append(message)
-
-    def caught(self, exc: DatasetError) -> None:
-        """Handle an error raised further down: re-raise it (``stop``) or log and count it."""
-        if self.mode == "stop":
-            raise exc
-        self(str(exc))
-
-
-def open_image(path: Path):
-    """Decode an image fully as RGB (a truncated file fails here, not later).
-
-    Raises:
-        DatasetError: a missing or unreadable image, naming the file.
-    """
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            im.load()  # decode now: a truncated file raises here
-            return im.convert("RGB")
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: image not found") from None
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
-        raise DatasetError(f"{path}: cannot read image ({exc})") from exc
-
-
 def _find_image(folder: Path, name: str) -> Path:
     for ext in IMAGE_EXTENSIONS:
         p = folder / f"{name}{ext}"
@@ -490,8 +443,6 @@ def convert_pascal3d(
         FileExistsError: ``out`` exists and ``overwrite`` is false.
         ValueError: bad arguments.
     """
-    from tqdm import tqdm
-
     root, out = Path(root), Path(out)
     if subset != "imagenet":
         raise ValueError(f"subset: only 'imagenet' is supported (NeMo's choice), got {subset!r}")
@@ -553,18 +504,12 @@ def convert_pascal3d(
         "filters": {"keep_truncated": keep_truncated, "keep_occluded": keep_occluded, "keep_difficult": keep_difficult},
         "on_error": on_error,
     }
-    with DatasetWriter(out, source="pascal3d", generator=generator, overwrite=overwrite, image_format="jpg") as writer:
-        for cat, split, name in tqdm(jobs, desc="pascal3d", unit="img", disable=not progress):
-            try:
-                _convert_image(root, subset, cat, split, name, scale, keep_truncated, keep_occluded, keep_difficult, writer, counts, errors)
-            except DatasetError as exc:
-                errors.caught(exc)
-        if counts["kept"] == 0:
-            raise DatasetError(f"{root}: no object passed the filters; nothing written to {out}")
-        counts["skipped_errors"] = len(errors.skipped)
-        generator["counts"] = dict(sorted(counts.items()))
-    log.info("pascal3d: %s", ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
-    return out
+    return write_conversion(
+        out, "pascal3d", generator, jobs,
+        lambda writer, job: _convert_image(root, subset, *job, scale, keep_truncated, keep_occluded, keep_difficult, writer, counts, errors),
+        errors, counts, nothing_kept=f"{root}: no object passed the filters; nothing written to {out}",
+        overwrite=overwrite, progress=progress, unit="img",
+    )
 
 
 def _convert_image(
