@@ -231,6 +231,27 @@ class FeatureExtractor(nn.Module):
         """``(B, 3, H, W)`` in [0, 1] -> ``(B, dim, H/8, W/8)``, unit L2 norm over channels."""
         return F.normalize(self.head(self.forward_features(images)), p=2.0, dim=1)
 
+    def pretrained_features(self, images: torch.Tensor) -> torch.Tensor:
+        """The trunk's own (ImageNet) features at stride 8, without the decoder and head:
+        ``(B, 3, H, W)`` in [0, 1] -> ``(B, C, H/8, W/8)``, unit L2 norm over channels, where the
+        stride-8 map is concatenated with the bilinearly upsampled stride-16 map (each part
+        normalised first, so both weigh equally). ``C`` is 40 + 112 = 152 for ``effnet-lite0`` and
+        512 + 1024 = 1536 for ``resnet50``.
+
+        These are NVSM's starting features (paper section 3.2: "an ImageNet pre-trained CNN"):
+        the decoder and head of a fresh model are randomly initialised, the trunk is not. The
+        feasibility probe measured this combination as the best offline matcher of poses.
+
+        Raises:
+            NotImplementedError: the backbone's body has no ``trunk_maps``.
+        """
+        h, w = self._check_images(images)
+        if not hasattr(self.body, "trunk_maps"):
+            raise NotImplementedError(f"backbone {self.name!r} does not expose its trunk's maps")
+        c8, c16 = self.body.trunk_maps(self.normalize_input(images))
+        c16 = _upsample_to(c16, c8, align_corners=False)
+        return F.normalize(torch.cat([F.normalize(c8, dim=1), F.normalize(c16, dim=1)], 1), dim=1)
+
     def freeze_early(self, stages: int) -> int:
         """Freeze the trunk's stem and its first ``stages`` stages (generic low-level filters):
         their parameters stop receiving gradients and their BatchNorms stay in eval mode (ImageNet
@@ -473,6 +494,11 @@ class _EffNetLite0Body(nn.Module):
         c8, c16, c32 = self.trunk(x)
         return self.decoder(c8, c16, c32)
 
+    def trunk_maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The trunk's stride-8 and stride-16 maps (40 and 112 channels)."""
+        c8, c16, _ = self.trunk(x)
+        return c8, c16
+
     def early_modules(self, stages: int) -> list[nn.Module]:
         """The stem and the first ``stages`` stages (stride 2 and 4 for ``stages = 2``)."""
         return [self.trunk.conv_stem, self.trunk.bn1] + [self.trunk.blocks[i] for i in range(min(stages, len(self.trunk.blocks)))]
@@ -535,6 +561,11 @@ class _ResNet50Body(nn.Module):
     def early_modules(self, stages: int) -> list[nn.Module]:
         """The stem and the first ``stages`` residual layers."""
         return [self.stem] + [self.layer1, self.layer2, self.layer3, self.layer4][: max(0, stages)]
+
+    def trunk_maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """layer2 (stride 8, 512 channels) and layer3 (stride 16, 1024 channels)."""
+        x1 = self.layer2(self.layer1(self.stem(x)))
+        return x1, self.layer3(x1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x1 = self.layer2(self.layer1(self.stem(x)))  # 512 ch, stride 8

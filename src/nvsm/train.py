@@ -102,7 +102,7 @@ class PoseImages(torch.utils.data.Dataset):
     With ``flip``, each item is mirrored with probability 0.5 (pose and principal point too).
     """
 
-    def __init__(self, split: Split, records: Sequence[Annotation], flip: bool = False, seed: int = 0):
+    def __init__(self, split: Split, records: Sequence[Annotation], flip: bool = False, seed: int = 0, cache: dict[str, np.ndarray] | None = None):
         self.split = split
         self.records = list(records)
         self.flip = flip
@@ -112,13 +112,15 @@ class PoseImages(torch.utils.data.Dataset):
         sizes = {(r.height, r.width) for r in self.records}
         if len(sizes) != 1:
             raise ValueError(f"{split.root}: crops of different sizes {sorted(sizes)}; one size per category is expected")
-        self._cache: dict[int, np.ndarray] = {}
+        self._cache: dict[str, np.ndarray] = {} if cache is None else cache
 
     def image(self, i: int) -> np.ndarray:
-        """The decoded crop ``(H, W, 3)`` uint8, cached in memory after the first read."""
-        if i not in self._cache:
-            self._cache[i] = np.array(self.split.load_image(self.records[i]), dtype=np.uint8)
-        return self._cache[i]
+        """The decoded crop ``(H, W, 3)`` uint8, cached in memory (by record id, in ``cache`` if one
+        was given, so several datasets over the same split decode each image once)."""
+        key = self.records[i].id
+        if key not in self._cache:
+            self._cache[key] = np.array(self.split.load_image(self.records[i]), dtype=np.uint8)
+        return self._cache[key]
 
     def __len__(self) -> int:
         return len(self.records)

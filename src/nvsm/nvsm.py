@@ -1,0 +1,675 @@
+r"""NVSM: neural view synthesis and matching, pseudo-labels, and the EM-type training (paper 3.1-3.3).
+
+The three steps of one pseudo-labelling pass, each a small function:
+
+1. **Mesh features from the anchors** (:func:`anchor_mesh_features`, paper eqs. 1 and 7): project
+   the cuboid's vertices with each labelled image's pose, keep the visible ones (z-buffer), sample
+   the image's unit feature map there and average over the anchors. A vertex that no anchor sees
+   gets a zero feature (no evidence) and is never drawn.
+2. **Neural view synthesis** (:func:`synthesis_poses`, :func:`synthesize_views`, eq. 2): rotate the
+   cuboid to ``theta + delta`` (azimuth offsets ``delta`` at fixed steps, 10 degrees by default,
+   within the current half-range ``R``; elevation and in-plane rotation are the anchor's, plus
+   optional elevation offsets) and rasterise the vertex features into stride-8 feature maps.
+3. **Spatial matching and pseudo-labels** (:func:`match_scores`, :func:`select_pseudo_labels`,
+   eq. 3): the similarity of a synthesized view ``R`` and an unlabelled map ``F`` is the mean cosine
+   similarity over cells,
+
+       S(R, F) = 1 / |C| * sum_{(h, w) in C} <R(h, w) / |R(h, w)|, F(h, w)>
+
+   where ``C`` is the set of cells the synthesized object covers (``region="object"``, the default:
+   the feasibility probe found that averaging over the whole map lets the background dominate) or
+   all ``H W`` cells (``region="full"``, the paper's literal eq. 3; uncovered cells count as 0).
+   Every unlabelled image is assigned the synthesized pose it matches best; for each pose the
+   ``per_pose`` best of its images whose (calibrated) score reaches ``tau`` become pseudo-labelled
+   with that pose, so an image claimed by several poses goes to the one it matches best.
+
+**Calibrated threshold.** Raw cosine levels depend on the feature extractor (ImageNet trunk
+features of 152 channels score differently from trained 128-d ones), so ``tau`` is applied to the
+score divided by a reference: the median score that the *labelled* images reach at their own,
+true poses. In the first round, when the mesh features come from the anchors themselves, the
+reference is leave-one-out (each anchor is scored against the features of the others), so it is
+what a correctly posed unseen image can be expected to score. ``tau = 0.9`` thus reads "at least
+90% as similar as a labelled image is at its true pose". If nothing passes, ``tau`` is lowered by
+``tau_decrement`` until at least ``min_pseudo`` images pass or ``tau_min`` is reached; a round in
+which nothing passes even then trains on the labelled images only and says so in the log.
+
+**EM-type training** (:func:`train_nvsm`, section 3.3): round ``r`` pseudo-labels the unlabelled
+pool with half-range ``R_r = start_range + r * range_step`` (until 180 degrees, the whole circle),
+then trains the feature extractor with NeMo's contrastive loss (eqs. 4-5, :mod:`nvsm.losses`) on the
+labelled plus the pseudo-labelled images, updating the vertex features by moving average (eq. 8).
+The first round matches with the backbone's ImageNet trunk features
+(:meth:`nvsm.backbones.FeatureExtractor.pretrained_features`) and mesh features from the anchors;
+later rounds use the trained features and the learned vertex bank. After the last round, pose is
+estimated by render-and-compare with the learned mesh features (:mod:`nvsm.pose`), exactly as for
+NeMo, so ``nvsm eval`` and ``nvsm predict`` work on NVSM runs unchanged.
+
+Anchors are mirrored by default (``flip_anchors``): a left-right mirrored labelled image is a
+labelled image of the mirrored pose ``(2 pi - a, e, -theta)`` (the categories are symmetric), which
+doubles the labelled views at no cost (NVSM's public script has the same idea, disabled).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from nvsm._checks import check_shape
+from nvsm.data.format import Annotation, Dataset, Split
+from nvsm.geometry import Camera, flip_poses, make_poses, pose_error, pose_to_rotation, project_points, rotation_error
+from nvsm.memory import sample_features
+from nvsm.mesh import CuboidMesh, vertex_visibility
+from nvsm.render import render_features
+
+log = logging.getLogger(__name__)
+
+FeatureFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+# --------------------------------------------------------------------------------------------
+# 1. mesh features from anchors
+# --------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def anchor_mesh_features(fmaps: torch.Tensor, poses: torch.Tensor, principal: torch.Tensor, mesh: CuboidMesh, crop_camera: Camera, stride: int = 8, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """Mesh features from labelled images (paper eqs. 1 and 7).
+
+    Args:
+        fmaps: ``(A, C, h, w)`` unit feature maps of the anchors (stride ``stride``).
+        poses: ``(A, 4)`` their poses (radians, :mod:`nvsm.geometry` convention).
+        principal: ``(A, 2)`` their principal points in crop pixels.
+        mesh: the cuboid.
+        crop_camera: the crop camera (its principal point is replaced by ``principal``).
+
+    Returns:
+        ``(sigma (V, C), seen (V,) long)``: the unit mean feature of each vertex over the anchors
+        where it is visible (zero rows where no anchor sees it) and the number of those anchors.
+    """
+    a = check_shape(fmaps, ["A", "C", "h", "w"], "fmaps")["A"]
+    check_shape(poses, [a, 4], "poses")
+    check_shape(principal, [a, 2], "principal")
+    cam = Camera(crop_camera.focal, crop_camera.image_size, principal.double())
+    uv, _ = project_points(mesh.vertices, poses.double(), cam)
+    vis = vertex_visibility(mesh, poses.double(), cam, backend=backend)
+    f = sample_features(fmaps.float(), uv.float(), stride)  # (A, V, C)
+    w = vis.float()[..., None]
+    s = (f * w).sum(0)
+    n = vis.sum(0)
+    sigma = torch.where((n > 0)[:, None], F.normalize(s, dim=1), torch.zeros_like(s))
+    return sigma, n
+
+
+# --------------------------------------------------------------------------------------------
+# 2. neural view synthesis
+# --------------------------------------------------------------------------------------------
+
+
+def azimuth_offsets(half_range_deg: float, step_deg: float = 10.0) -> torch.Tensor:
+    """Offsets ``delta`` (radians) in ``[-R, R]`` at ``step`` spacing; the whole circle (``360 / step``
+    offsets, no duplicate at +-180) once ``R >= 180``."""
+    if step_deg <= 0:
+        raise ValueError(f"step_deg: must be positive, got {step_deg}")
+    if half_range_deg < 0:
+        raise ValueError(f"half_range_deg: must be >= 0, got {half_range_deg}")
+    if half_range_deg >= 180.0:
+        n = int(round(360.0 / step_deg))
+        return torch.arange(n, dtype=torch.float64) * math.radians(360.0 / n) - math.pi
+    k = int(math.floor(half_range_deg / step_deg + 1e-9))
+    return torch.arange(-k, k + 1, dtype=torch.float64) * math.radians(step_deg)
+
+
+def synthesis_poses(anchor_poses: torch.Tensor, half_range_deg: float, step_deg: float = 10.0, elevation_offsets_deg: Sequence[float] = (0.0,), distance: float = 5.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The poses of one round's synthesized views.
+
+    Args:
+        anchor_poses: ``(A, 4)`` labelled poses.
+        half_range_deg: current half-range ``R`` of azimuth offsets.
+        step_deg: spacing of the offsets (the paper: 10 degrees).
+        elevation_offsets_deg: elevation offsets added to each anchor's elevation (clamped to
+            [-89, 89] degrees).
+        distance: the distance of the synthesized views (normalised crops: 5).
+
+    Returns:
+        ``(poses (S, 4) float32, anchor (S,) long)``: each synthesized pose and the anchor it came from.
+    """
+    check_shape(anchor_poses, ["A", 4], "anchor_poses")
+    d = azimuth_offsets(half_range_deg, step_deg)
+    de = torch.tensor([math.radians(x) for x in elevation_offsets_deg], dtype=torch.float64)
+    a_idx, e_idx, d_idx = torch.meshgrid(torch.arange(anchor_poses.shape[0]), torch.arange(de.numel()), torch.arange(d.numel()), indexing="ij")
+    a_idx, e_idx, d_idx = a_idx.reshape(-1), e_idx.reshape(-1), d_idx.reshape(-1)
+    p = anchor_poses.double()[a_idx]
+    az = torch.remainder(p[:, 0] + d[d_idx], 2 * math.pi)
+    el = (p[:, 1] + de[e_idx]).clamp(math.radians(-89), math.radians(89))
+    return make_poses(az, el, p[:, 2], distance, dtype=torch.float32), a_idx
+
+
+@dataclass
+class SynthViews:
+    """Synthesized feature maps: ``features (S, h, w, C)`` unit per covered cell (zero elsewhere),
+    ``mask (S, h, w)`` bool (the cells the object covers with a non-zero feature), ``poses (S, 4)``."""
+
+    features: torch.Tensor
+    mask: torch.Tensor
+    poses: torch.Tensor
+
+    @property
+    def n_cells(self) -> torch.Tensor:
+        """``(S,)`` covered cells per view."""
+        return self.mask.flatten(1).sum(1)
+
+
+@torch.no_grad()
+def synthesize_views(vertices: torch.Tensor, faces: torch.Tensor, sigma: torch.Tensor, poses: torch.Tensor, grid_camera: Camera, backend: str = "auto", chunk: int = 64) -> SynthViews:
+    """Rasterise the cuboid with vertex features ``sigma (V, C)`` at ``poses (S, 4)`` on the feature
+    grid (paper eq. 2). Rendered features are renormalised per cell; cells whose interpolated
+    feature is (near) zero, i.e. drawn only from unseen vertices, are left out of the mask."""
+    check_shape(sigma, [vertices.shape[0], "C"], "sigma")
+    check_shape(poses, ["S", 4], "poses")
+    feats, masks = [], []
+    for s in range(0, poses.shape[0], chunk):
+        out = render_features(vertices, faces, sigma.float(), poses[s : s + chunk], grid_camera, backend=backend)
+        norm = out.features.norm(dim=-1)
+        m = out.mask & (norm > 1e-4)
+        feats.append(torch.where(m[..., None], out.features / norm.clamp_min(1e-4)[..., None], torch.zeros_like(out.features)))
+        masks.append(m)
+    return SynthViews(torch.cat(feats), torch.cat(masks), poses)
+
+
+# --------------------------------------------------------------------------------------------
+# 3. spatial matching and pseudo-labels
+# --------------------------------------------------------------------------------------------
+
+REGIONS = ("object", "full")
+
+
+@torch.no_grad()
+def match_scores(views: SynthViews, fmaps: torch.Tensor, region: str = "object", chunk: int = 128) -> torch.Tensor:
+    """Mean cosine similarity of every synthesized view with every feature map (paper eq. 3).
+
+    Args:
+        views: ``S`` synthesized views on an ``(h, w)`` grid with ``C`` channels.
+        fmaps: ``(M, C, h, w)`` unit feature maps.
+        region: ``"object"`` (mean over the cells the view covers) or ``"full"`` (mean over all
+            ``h w`` cells, uncovered cells counting 0).
+
+    Returns:
+        ``(S, M)`` scores in [-1, 1]; a view that covers no cell scores ``-inf``.
+
+    Raises:
+        ValueError: unknown region, or the maps' grid/channels differ from the views'.
+    """
+    if region not in REGIONS:
+        raise ValueError(f"region: must be one of {REGIONS}, got {region!r}")
+    s, h, w, c = views.features.shape
+    check_shape(fmaps, ["M", c, h, w], "fmaps")
+    r = views.features.reshape(s, h * w * c)
+    denom = views.n_cells.float().clamp_min(1) if region == "object" else torch.full((s,), float(h * w))
+    out = []
+    for m in range(0, fmaps.shape[0], chunk):
+        f = fmaps[m : m + chunk].float().permute(0, 2, 3, 1).reshape(-1, h * w * c)
+        out.append(r @ f.T)
+    scores = torch.cat(out, 1) / denom[:, None]
+    return torch.where((views.n_cells > 0)[:, None], scores, torch.full_like(scores, float("-inf")))
+
+
+@dataclass
+class PseudoLabels:
+    """One round's pseudo-labels: ``index (N,)`` into the unlabelled pool, ``poses (N, 4)``,
+    ``score (N,)`` (calibrated), ``view (N,)`` the synthesized view each came from, and the
+    threshold actually used."""
+
+    index: torch.Tensor
+    poses: torch.Tensor
+    score: torch.Tensor
+    view: torch.Tensor
+    tau: float
+    lowered: bool = False
+
+    def __len__(self) -> int:
+        return int(self.index.numel())
+
+
+def select_pseudo_labels(scores: torch.Tensor, poses: torch.Tensor, tau: float = 0.9, per_pose: int = 20, min_pseudo: int = 1, tau_min: float = 0.5, tau_decrement: float = 0.05) -> PseudoLabels:
+    """Pseudo-labels from calibrated match scores.
+
+    Every image goes to the view it matches best (which resolves images claimed by several views);
+    per view, its ``per_pose`` best images with a score of at least ``tau`` are kept. If fewer than
+    ``min_pseudo`` images pass, ``tau`` is lowered by ``tau_decrement`` while it stays at or above
+    ``tau_min``; the result may still be empty.
+
+    Args:
+        scores: ``(S, M)`` calibrated scores (views x unlabelled images).
+        poses: ``(S, 4)`` the views' poses.
+
+    Raises:
+        ValueError: bad shapes or settings.
+    """
+    s, m = check_shape(scores, ["S", "M"], "scores").values()
+    check_shape(poses, [s, 4], "poses")
+    if per_pose < 1:
+        raise ValueError(f"per_pose: must be >= 1, got {per_pose}")
+    if tau_decrement <= 0:
+        raise ValueError(f"tau_decrement: must be positive, got {tau_decrement}")
+    best, view = scores.max(0)  # (M,)
+    t = float(tau)
+    lowered = False
+    while True:
+        keep = []
+        ok = best >= t
+        for v in torch.unique(view[ok]).tolist():
+            idx = torch.nonzero(ok & (view == v)).flatten()
+            keep.append(idx[torch.argsort(best[idx], descending=True)[:per_pose]])
+        idx = torch.cat(keep) if keep else torch.zeros(0, dtype=torch.long)
+        if idx.numel() >= min_pseudo or t - tau_decrement < tau_min - 1e-9:
+            break
+        t = round(t - tau_decrement, 6)
+        lowered = True
+    idx = idx.sort().values
+    return PseudoLabels(index=idx, poses=poses[view[idx]].clone(), score=best[idx].clone(), view=view[idx].clone(), tau=t, lowered=lowered)
+
+
+@torch.no_grad()
+def score_poses(vertices: torch.Tensor, faces: torch.Tensor, sigma: torch.Tensor, poses: torch.Tensor, grid_camera: Camera, fmaps: torch.Tensor, region: str = "object", chunk: int = 96, backend: str = "auto") -> torch.Tensor:
+    """:func:`synthesize_views` then :func:`match_scores`, ``chunk`` views at a time (so thousands of
+    views never sit in memory at once). Returns ``(S, M)`` scores."""
+    out = []
+    for s in range(0, poses.shape[0], chunk):
+        views = synthesize_views(vertices, faces, sigma, poses[s : s + chunk], grid_camera, backend=backend, chunk=chunk)
+        out.append(match_scores(views, fmaps, region=region))
+    return torch.cat(out)
+
+
+def calibrate(best: torch.Tensor, quantile: float = 0.95) -> float:
+    """The reference score of a round: the ``quantile`` of the unlabelled images' best scores
+    (scores are divided by it before ``tau`` applies; see the module docstring)."""
+    finite = best[torch.isfinite(best)]
+    if finite.numel() == 0:
+        return float("nan")
+    return float(torch.quantile(finite.float(), quantile))
+
+
+# --------------------------------------------------------------------------------------------
+# 4. the EM-type training
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class NVSMConfig:
+    """NVSM's pseudo-labelling and EM settings (saved in the run's ``config.json``).
+
+    Attributes:
+        rounds: EM rounds (pseudo-label, then train). ``None``: until the pose space is covered,
+            then ``extra_rounds`` more.
+        extra_rounds: rounds at full coverage when ``rounds`` is ``None``.
+        start_range_deg: half-range ``R`` of the azimuth offsets in the first round.
+        range_step_deg: ``R`` grows by this after each round (the paper: 10 degrees).
+        sample_step_deg: spacing of the azimuth offsets (the paper: 10 degrees).
+        elevation_offsets_deg: elevation offsets around each anchor's elevation.
+        tau: the threshold on calibrated scores (the paper: 0.9).
+        reference_quantile: the calibration reference, a quantile of the pool's best scores.
+        tau_min, tau_decrement, min_pseudo: how ``tau`` is lowered when fewer than ``min_pseudo``
+            images pass.
+        per_pose: at most this many pseudo-labels per synthesized view (the paper: 20-50).
+        region: ``"object"`` or ``"full"`` (see :func:`match_scores`).
+        flip_anchors: add the mirrored anchors as labelled views.
+        initial_features: ``"imagenet"`` (the trunk's ImageNet features in the first round) or
+            ``"model"`` (the model's own features, random decoder included).
+        steps_per_round: training steps (batches) per round.
+        anchor_fraction: the labelled images' share of each round's training samples (at least
+            their natural share).
+    """
+
+    rounds: int | None = None
+    extra_rounds: int = 2
+    start_range_deg: float = 10.0
+    range_step_deg: float = 10.0
+    sample_step_deg: float = 10.0
+    elevation_offsets_deg: tuple[float, ...] = (-20.0, -10.0, 0.0, 10.0, 20.0)
+    tau: float = 0.9
+    reference_quantile: float = 0.95
+    tau_min: float = 0.5
+    tau_decrement: float = 0.05
+    min_pseudo: int = 7
+    per_pose: int = 20
+    region: str = "object"
+    flip_anchors: bool = True
+    initial_features: str = "imagenet"
+    steps_per_round: int = 100
+    anchor_fraction: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.region not in REGIONS:
+            raise ValueError(f"region: must be one of {REGIONS}, got {self.region!r}")
+        if self.initial_features not in ("imagenet", "model"):
+            raise ValueError(f"initial_features: 'imagenet' or 'model', got {self.initial_features!r}")
+        if self.rounds is not None and self.rounds < 1:
+            raise ValueError(f"rounds: must be >= 1, got {self.rounds}")
+        if not 0 < self.tau_min <= self.tau:
+            raise ValueError(f"tau_min: must lie in (0, tau], got {self.tau_min}")
+        self.elevation_offsets_deg = tuple(float(x) for x in self.elevation_offsets_deg)
+
+
+def coverage_range_deg(anchor_azimuths: torch.Tensor) -> float:
+    """The smallest half-range ``R`` (degrees) for which the anchors' azimuth ranges ``[a - R, a + R]``
+    cover the whole circle: half the largest gap between neighbouring anchor azimuths."""
+    a = torch.sort(torch.remainder(anchor_azimuths.double(), 2 * math.pi)).values
+    gaps = torch.diff(torch.cat([a, a[:1] + 2 * math.pi]))
+    return math.degrees(float(gaps.max())) / 2.0
+
+
+def range_schedule(cfg: NVSMConfig, cover_deg: float) -> list[float]:
+    """The half-range of every round: ``start + r * step`` until it reaches ``cover_deg``, then 180
+    (every azimuth from every anchor view: the whole pose space)."""
+    ranges: list[float] = []
+    r = cfg.start_range_deg
+    n = cfg.rounds
+    while True:
+        ranges.append(180.0 if r >= cover_deg else r)
+        if n is not None and len(ranges) >= n:
+            break
+        if n is None and ranges[-1] >= 180.0:
+            ranges += [180.0] * cfg.extra_rounds
+            break
+        r += cfg.range_step_deg
+    return ranges
+
+
+def _pseudo_record(rec: Annotation, pose: Sequence[float], score: float, round_: int) -> Annotation:
+    """The unlabelled record with its pseudo-label: the synthesized pose, distance 5 and the crop
+    centre as principal point (nothing of its ground truth is kept)."""
+    return replace(
+        rec, azimuth=float(pose[0]), elevation=float(pose[1]), theta=float(pose[2]), distance=float(pose[3]),
+        principal=[rec.width / 2.0, rec.height / 2.0], extra={"pseudo_label": {"round": round_, "score": score}},
+    )
+
+
+@torch.no_grad()
+def extract(fn: FeatureFn, images: torch.utils.data.Dataset, indices: Sequence[int] | None = None, flip: bool = False, batch_size: int = 16, progress: bool = False, desc: str = "features") -> torch.Tensor:
+    """``(N, C, h, w)`` features ``fn(images)`` of the dataset's items (optionally mirrored)."""
+    from tqdm import tqdm
+
+    idx = list(range(len(images))) if indices is None else list(indices)
+    out = []
+    for s in tqdm(range(0, len(idx), batch_size), desc=desc, disable=not progress, leave=False):
+        x = torch.stack([images[i][0] for i in idx[s : s + batch_size]])
+        if flip:
+            x = x.flip(-1)
+        out.append(fn(x).float())
+    return torch.cat(out) if out else torch.zeros(0)
+
+
+def _readable(split: Split, records: Sequence[Annotation], cache: dict[str, np.ndarray]) -> tuple[list[Annotation], list[str]]:
+    """Decode every record's crop into ``cache``; return the readable records and a message per
+    unreadable one."""
+    ok, bad = [], []
+    for r in records:
+        if r.id in cache:
+            ok.append(r)
+            continue
+        try:
+            cache[r.id] = np.array(split.load_image(r), dtype=np.uint8)
+            ok.append(r)
+        except Exception as exc:  # DatasetError, truncated files, ...
+            bad.append(f"{r.id}: {exc}")
+    return ok, bad
+
+
+def _anchor_views(anchors: Sequence[Annotation], flip: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(poses (A', 4), principal (A', 2))`` of the labelled views (mirrored copies appended)."""
+    poses = torch.tensor([r.pose for r in anchors], dtype=torch.float64)
+    principal = torch.tensor([r.principal for r in anchors], dtype=torch.float64)
+    if flip:
+        w = torch.tensor([float(r.width) for r in anchors], dtype=torch.float64)
+        poses = torch.cat([poses, flip_poses(poses)])
+        principal = torch.cat([principal, torch.stack([w - principal[:, 0], principal[:, 1]], 1)])
+    return poses, principal
+
+
+def _max_spread_deg(poses: torch.Tensor) -> float:
+    if poses.shape[0] < 2:
+        return 0.0
+    rot = pose_to_rotation(poses.double())
+    return math.degrees(float(rotation_error(rot[:, None], rot[None, :]).max()))
+
+
+def plot_em(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -> Path:
+    """The EM plot: pseudo-labelled images per round (bars) and, where ground truth exists, their
+    accuracy within pi/6 and median error (lines)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = [row["round"] for row in rows]
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    ax.bar(r, [row["n_pseudo"] for row in rows], color="#9ecae1", label="pseudo-labelled images")
+    ax.set_xlabel("EM round (synthesis half-range in degrees)")
+    ax.set_xticks(r, [f"{row['round']}\n({row['range_deg']:.0f})" for row in rows])
+    ax.set_ylabel("pseudo-labelled images")
+    if rows and rows[0].get("pool"):
+        ax.set_ylim(0, rows[0]["pool"])
+    ax2 = ax.twinx()
+    if any(row.get("pseudo_acc_pi_6") is not None for row in rows):
+        acc = [100 * row["pseudo_acc_pi_6"] if row.get("pseudo_acc_pi_6") is not None else float("nan") for row in rows]
+        med = [row.get("pseudo_median_error_deg") if row.get("pseudo_median_error_deg") is not None else float("nan") for row in rows]
+        ax2.plot(r, acc, "o-", color="#d62728", label="accuracy within pi/6 (%)")
+        ax2.plot(r, med, "s--", color="#555555", label="median error (deg)")
+        ax2.axhline(80, color="#d62728", lw=0.6, ls=":")
+        ax2.set_ylim(0, 100)
+        ax2.set_ylabel("% / degrees")
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, loc="lower right", fontsize=8)
+    ax.set_title(title or "NVSM pseudo-labels per EM round", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+RESUME_FREE = ("rounds", "extra_rounds", "max_minutes", "device", "num_workers", "epochs")
+
+
+def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm", progress: bool = True) -> Path:
+    """Train NVSM (section 3.3) into the run folder ``out``; resumes from its last finished round.
+
+    Args:
+        cfg: a :class:`nvsm.train.TrainConfig` (data, category, ``shots`` labelled images, optimiser,
+            batch size, seed, device). The rest of the category's training split is the unlabelled
+            pool: its ground truth is never used for training, only to report pseudo-label accuracy.
+        ncfg: the :class:`NVSMConfig`.
+        out: the run folder: ``config.json``, ``checkpoint.pt`` (after every round), ``model.pt``,
+            ``em_log.jsonl`` (one line per round), ``em.png`` and ``rounds/round_XX.json`` (every
+            pseudo-label with its score, and its error where ground truth exists).
+
+    Raises:
+        ValueError: no ``shots``, too few labelled images, unreadable labelled images, an empty
+            pool, or a run folder holding a run with another configuration.
+    """
+    from tqdm import tqdm
+
+    from nvsm.model import PoseModel
+    from nvsm.train import PoseImages, _json_default, model_config_for, peak_rss_mb, seed_everything, select_records, train_step
+
+    ncfg = ncfg or NVSMConfig()
+    out = Path(out)
+    ds = Dataset(cfg.data)
+    if cfg.category not in ds.categories:
+        raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
+    if cfg.shots is None:
+        raise ValueError("NVSM needs --shots: the number of labelled images (the rest of the split is the unlabelled pool)")
+    split = ds.split(cfg.category, "train")
+    if cfg.shots >= len(split.records):
+        raise ValueError(f"shots: {cfg.shots} labelled images leave no unlabelled pool in {cfg.category}/train ({len(split.records)} images)")
+    anchors = select_records(split, cfg.shots, cfg.split_seed)
+    cache: dict[str, np.ndarray] = {}
+    anchors, bad_a = _readable(split, anchors, cache)
+    if bad_a:
+        raise ValueError(f"{len(bad_a)} labelled image(s) cannot be read, e.g. {bad_a[0]}; fix or remove them")
+    aid = {r.id for r in anchors}
+    pool, bad = _readable(split, [r for r in split.records if r.id not in aid], cache)
+    if bad:
+        log.warning("%d unlabelled image(s) cannot be read and are left out (listed in %s), e.g. %s", len(bad), out / "unreadable.txt", bad[0])
+    if not pool:
+        raise ValueError(f"{cfg.data}: no readable unlabelled images in {cfg.category}/train")
+    a_poses, a_principal = _anchor_views(anchors, ncfg.flip_anchors)
+    spread = _max_spread_deg(a_poses[: len(anchors)])
+    cover = coverage_range_deg(a_poses[:, 0])
+    ranges = range_schedule(ncfg, cover)
+    if len(anchors) > 1 and spread < 20.0:
+        log.warning("the %d labelled poses are all alike (at most %.0f degrees apart): matching must reach %.0f degrees from them; "
+                    "the schedule has %d rounds (%s degrees). Label more varied poses if you can.", len(anchors), spread, cover, len(ranges), ranges)
+    if ranges[-1] < 180.0:
+        log.warning("with %d rounds the synthesis range reaches %.0f degrees only; %.0f are needed to cover the pose space", len(ranges), ranges[-1], cover)
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "rounds").mkdir(exist_ok=True)
+    if bad:
+        (out / "unreadable.txt").write_text("\n".join(bad) + "\n")
+    resolved = {
+        "train": asdict(cfg), "nvsm": asdict(ncfg), "anchors": sorted(aid), "n_labelled": len(anchors),
+        "pool_size": len(pool), "unreadable": len(bad), "coverage_range_deg": cover, "ranges_deg": ranges,
+    }
+    cfg_path, ck_path = out / "config.json", out / "checkpoint.pt"
+    if cfg_path.exists() and ck_path.exists():
+        old = json.loads(cfg_path.read_text())
+        for part in ("train", "nvsm"):
+            a = {k: v for k, v in old.get(part, {}).items() if k not in RESUME_FREE}
+            b = {k: v for k, v in json.loads(json.dumps(resolved[part], default=_json_default)).items() if k not in RESUME_FREE}
+            if a != b:
+                diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+                raise ValueError(f"{out}: holds a run with a different configuration ({part}: {diff}); use another --out")
+    seed_everything(cfg.seed)
+    dev = torch.device(cfg.device)
+    mcfg = model_config_for(cfg, ds, split)
+    scale = mcfg.focal / 3000.0
+    model = PoseModel(mcfg, pretrained=cfg.pretrained).to(dev)
+    if cfg.channels_last:
+        model.backbone.to(memory_format=torch.channels_last)
+    if cfg.freeze_stages > 0:
+        model.backbone.freeze_early(cfg.freeze_stages)
+    params = [p for p in model.backbone.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+    scaler = torch.amp.GradScaler("cuda") if (cfg.amp and dev.type == "cuda") else None
+    start, secs_before = 0, 0.0
+    if ck_path.exists():
+        ck = torch.load(ck_path, map_location=dev, weights_only=False)
+        model.load_state_dict(ck["state"])
+        opt.load_state_dict(ck["optimizer"])
+        start, secs_before = int(ck["round"]), float(ck.get("seconds", 0.0))
+        torch.set_rng_state(ck["torch_rng"])
+        log.info("resuming %s after round %d", out, start)
+    rows = [row for row in _read_jsonl(out / "em_log.jsonl") if row["round"] <= start]
+    (out / "em_log.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+    cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=_json_default) + "\n")
+
+    pool_data = PoseImages(split, pool, cache=cache)
+    anchor_data = PoseImages(split, anchors, cache=cache)
+    gt = torch.tensor([r.pose for r in pool], dtype=torch.float64)
+    t0 = time.perf_counter()
+    verts, faces = model.vertices.cpu(), model.faces.cpu()
+    for rnd in range(start, len(ranges)):
+        tr = time.perf_counter()
+        model.eval()
+        imagenet = rnd == 0 and ncfg.initial_features == "imagenet"
+        fn = model.backbone.pretrained_features if imagenet else model.features
+
+        def feats(data, flip=False, desc="features"):
+            return extract(lambda x: fn(x.to(dev)).cpu(), data, flip=flip, batch_size=cfg.batch_size, progress=progress, desc=desc)
+
+        if rnd == 0:  # eq. 7: mesh features from the labelled (and mirrored) images
+            fa = feats(anchor_data)
+            if ncfg.flip_anchors:
+                fa = torch.cat([fa, feats(anchor_data, flip=True)])
+            sigma, seen = anchor_mesh_features(fa, a_poses, a_principal, model.mesh, model.crop_camera(), model.stride)
+        else:  # eq. 8: the vertex bank learned by moving average
+            seen = model.memory.count.cpu()
+            sigma = torch.where((seen > 0)[:, None], model.memory.features.cpu(), torch.zeros_like(model.memory.features.cpu()))
+        fp = feats(pool_data, desc=f"round {rnd + 1}: unlabelled features")
+        syn, _ = synthesis_poses(a_poses, ranges[rnd], ncfg.sample_step_deg, ncfg.elevation_offsets_deg)
+        scores = score_poses(verts, faces, sigma, syn, model.grid_camera(), fp, region=ncfg.region)
+        del fp
+        best = scores.max(0).values
+        ref = calibrate(best, ncfg.reference_quantile)
+        if not math.isfinite(ref) or ref <= 0:
+            log.warning("round %d: match scores are not positive (reference %.3g); no pseudo-labels", rnd + 1, ref)
+            pl = select_pseudo_labels(torch.full_like(scores, -1.0), syn, tau=ncfg.tau, per_pose=ncfg.per_pose, min_pseudo=ncfg.min_pseudo, tau_min=ncfg.tau_min, tau_decrement=ncfg.tau_decrement)
+        else:
+            pl = select_pseudo_labels(scores / ref, syn, tau=ncfg.tau, per_pose=ncfg.per_pose, min_pseudo=ncfg.min_pseudo, tau_min=ncfg.tau_min, tau_decrement=ncfg.tau_decrement)
+        if pl.lowered:
+            log.warning("round %d: fewer than %d images passed tau=%.2f; lowered it to %.2f", rnd + 1, ncfg.min_pseudo, ncfg.tau, pl.tau)
+        err = pose_error(pl.poses.double(), gt[pl.index]) if len(pl) else torch.zeros(0)
+        all_err = pose_error(syn[scores.argmax(0)].double(), gt)
+        row: dict[str, Any] = {
+            "round": rnd + 1, "range_deg": ranges[rnd], "features": "imagenet" if imagenet else "trained",
+            "views": int(syn.shape[0]), "vertices_seen": int((seen > 0).sum()), "reference_score": ref, "tau": pl.tau,
+            "tau_lowered": pl.lowered, "pool": len(pool), "n_pseudo": len(pl),
+            "pseudo_acc_pi_6": float((err < math.pi / 6).double().mean()) if len(pl) else None,
+            "pseudo_median_error_deg": math.degrees(float(err.median())) if len(pl) else None,
+            "best_match_acc_pi_6_all": float((all_err < math.pi / 6).double().mean()),
+        }
+        pseudo = [_pseudo_record(pool[i], pl.poses[k].tolist(), float(pl.score[k]), rnd + 1) for k, i in enumerate(pl.index.tolist())]
+        (out / "rounds" / f"round_{rnd + 1:02d}.json").write_text(json.dumps({
+            "round": rnd + 1, **{k: row[k] for k in ("range_deg", "features", "tau", "reference_score")},
+            "pseudo_labels": [{"id": pool[i].id, "pose": pl.poses[k].tolist(), "score": float(pl.score[k]), "error_deg": math.degrees(float(err[k]))}
+                              for k, i in enumerate(pl.index.tolist())],
+        }) + "\n")
+        if not pseudo:
+            log.warning("round %d: no unlabelled image passed the threshold (tau down to %.2f); training on the %d labelled images only", rnd + 1, pl.tau, len(anchors))
+        log.info("round %d (range %.0f deg, %s features): %d of %d unlabelled images pseudo-labelled, tau %.2f%s",
+                 rnd + 1, ranges[rnd], row["features"], len(pl), len(pool), pl.tau,
+                 f", {100 * row['pseudo_acc_pi_6']:.1f}% within pi/6, median {row['pseudo_median_error_deg']:.1f} deg" if len(pl) else "")
+
+        # M-step: contrastive training on labelled + pseudo-labelled images (eqs. 4-5, 8)
+        recs = list(anchors) + pseudo
+        data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + 7919 * rnd, cache=cache)
+        n_a, n_p = len(anchors), len(pseudo)
+        w_a = max(1.0, ncfg.anchor_fraction * n_p / max(1e-9, (1 - ncfg.anchor_fraction) * n_a)) if n_p else 1.0
+        weights = torch.tensor([w_a] * n_a + [1.0] * n_p, dtype=torch.double)
+        gen = torch.Generator().manual_seed(cfg.seed + 1000 * (rnd + 1))
+        bs = min(cfg.batch_size, len(recs)) if len(recs) > 1 else 1
+        sampler = torch.utils.data.WeightedRandomSampler(weights, num_samples=ncfg.steps_per_round * bs, replacement=True, generator=gen)
+        loader = torch.utils.data.DataLoader(data, batch_size=bs, sampler=sampler, num_workers=cfg.num_workers, drop_last=True)
+        model.train()
+        sums: dict[str, float] = {}
+        n = 0
+        bar = tqdm(loader, desc=f"round {rnd + 1}/{len(ranges)}: training on {n_a} + {n_p}", disable=not progress, leave=False)
+        for batch in bar:
+            st = train_step(model, batch, cfg, scale, gen, opt, scaler)
+            n += 1
+            for k, v in st.items():
+                sums[k] = sums.get(k, 0.0) + v
+            bar.set_postfix(loss=f"{st['loss']:.3f}", acc=f"{st['vertex_accuracy']:.2f}")
+        secs = secs_before + time.perf_counter() - t0
+        row.update({f"train_{k}": v / max(n, 1) for k, v in sums.items()})
+        row.update({"round_seconds": round(time.perf_counter() - tr, 1), "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb()})
+        rows.append(row)
+        with (out / "em_log.jsonl").open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        tmp = ck_path.with_suffix(".tmp")
+        torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "round": rnd + 1, "torch_rng": torch.get_rng_state(), "seconds": secs}, tmp)
+        tmp.replace(ck_path)
+        plot_em(rows, out / "em.png", f"NVSM {cfg.category}, {len(anchors)} labels: pseudo-labels per round")
+        if cfg.max_minutes is not None and secs > 60 * cfg.max_minutes and rnd + 1 < len(ranges):
+            log.warning("stopping after round %d: %.1f minutes (max_minutes=%s); run again to resume", rnd + 1, secs / 60, cfg.max_minutes)
+            break
+    done = bool(rows) and rows[-1]["round"] >= len(ranges)
+    model.save(out / "model.pt", "nvsm", {"train_config": asdict(cfg), "nvsm_config": asdict(ncfg), "rounds_done": rows[-1]["round"] if rows else 0,
+                                          "rounds": len(ranges), "train_seconds": rows[-1]["seconds"] if rows else 0.0, "stopped_early": not done})
+    return out
