@@ -9,9 +9,12 @@
     nvsm data pascal3d        convert a PASCAL3D+ release into the nvsm format
     nvsm data kitti           convert KITTI object data into the nvsm format
     nvsm data split           draw a few-shot labelled subset, reproducible from its seed
-    nvsm train                train a pose model (--method nemo) into a run folder (resumable)
+    nvsm train                train a pose model (--method nemo|nvsm) into a run folder (resumable)
     nvsm eval                 evaluate a run on a dataset split (JSON + markdown)
     nvsm predict              pose and confidence of images, optionally drawn
+    nvsm demo [--quick]       NVSM vs NeMo from 7 labels on the rendered cars, with a report
+    nvsm analyse matching     matching quality vs azimuth offset (ImageNet vs trained features)
+    nvsm analyse pca          PCA of a run's features and mesh features
 """
 
 from __future__ import annotations
@@ -229,20 +232,84 @@ def cmd_data_split(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from nvsm.train import TrainConfig, train
 
-    if args.method != "nemo":
-        log.error("method %r is not available yet (implemented: nemo)", args.method)
-        return 2
     cfg = TrainConfig(
         data=args.data, category=args.category, method=args.method, shots=args.shots, split_seed=args.split_seed,
         backbone=args.backbone, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
         device=args.device, max_minutes=args.max_minutes,
     )
     try:
-        run = train(cfg, args.out, progress=not args.no_progress)
+        if args.method == "nvsm":
+            from nvsm.nvsm import NVSMConfig, train_nvsm
+
+            ncfg = NVSMConfig(
+                rounds=args.rounds, steps_per_round=args.steps_per_round, tau=args.tau, per_pose=args.per_pose,
+                region=args.region, start_range_deg=args.start_range, initial_features=args.initial_features,
+            )
+            run = train_nvsm(cfg, ncfg, args.out, progress=not args.no_progress)
+        else:
+            run = train(cfg, args.out, progress=not args.no_progress)
     except (ValueError, RuntimeError) as exc:
         log.error("%s", exc)
         return 2
     log.info("trained run %s", run)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from nvsm.data.assets import AssetError
+    from nvsm.demo import run_demo
+
+    try:
+        report = run_demo(out=args.out, data=args.data, quick=args.quick, shots=args.shots, seed=args.seed, progress=not args.no_progress)
+    except (ValueError, RuntimeError, AssetError) as exc:
+        log.error("%s", exc)
+        return 2
+    print(Path(report).read_text())
+    print(f"report: {report}")
+    return 0
+
+
+def cmd_analyse_matching(args: argparse.Namespace) -> int:
+    from nvsm.analysis import matching_quality, plot_matching
+    from nvsm.data.format import Dataset
+    from nvsm.model import PoseModel
+    from nvsm.train import TrainConfig, model_config_for
+
+    try:
+        ds = Dataset(args.data)
+        split = ds.split(args.category, args.split)
+        fresh = PoseModel(model_config_for(TrainConfig(data=args.data, category=args.category), ds, ds.split(args.category, "train"))).eval()
+        feats = {"ImageNet features": fresh.backbone.pretrained_features}
+        for run in args.runs:
+            m, ck = _load_run(run, category=args.category)
+            feats[f"{ck['method']} ({Path(run).name})"] = m.eval().features
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
+    recs = [r for r in split.records if r.occlusion_level == args.level]
+    res = matching_quality(feats, split, fresh.mesh, fresh.crop_camera(), records=recs, n_anchors=args.anchors, top=args.top, region=args.region, seed=args.seed, progress=not args.no_progress)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "matching.json").write_text(json.dumps(res, indent=2) + "\n")
+    plot_matching(res, out / "matching.png")
+    print(json.dumps({"offsets_deg": res["offsets_deg"], "curves": {k: [round(v, 1) for v in vs] for k, vs in res["curves"].items()}}, indent=1))
+    log.info("wrote %s/matching.json and matching.png", out)
+    return 0
+
+
+def cmd_analyse_pca(args: argparse.Namespace) -> int:
+    from nvsm.analysis import pca_figure
+    from nvsm.data.format import Dataset
+
+    try:
+        model, _ = _load_run(args.run)
+        split = Dataset(args.data).split(model.config.category, args.split)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
+    recs = [r for r in split.records if r.occlusion_level == 0][: args.n]
+    path = pca_figure(model, split, recs, args.out)
+    log.info("wrote %s", path)
     return 0
 
 
@@ -406,6 +473,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument("--max-minutes", type=float, default=None)
     p.add_argument("--no-progress", action="store_true")
+    g = p.add_argument_group("nvsm", "NVSM's EM training (--method nvsm; see nvsm.nvsm.NVSMConfig)")
+    g.add_argument("--rounds", type=int, default=None, help="EM rounds (default: until the pose space is covered, then 2 more)")
+    g.add_argument("--steps-per-round", type=int, default=100, help="training steps (batches) per round")
+    g.add_argument("--tau", type=float, default=0.9, help="threshold on calibrated match scores")
+    g.add_argument("--per-pose", type=int, default=20, help="at most this many pseudo-labels per synthesized view")
+    g.add_argument("--region", choices=["object", "full"], default="object", help="cells averaged by the matching score")
+    g.add_argument("--start-range", type=float, default=10.0, help="azimuth half-range of the first round, degrees")
+    g.add_argument("--initial-features", choices=["imagenet", "model"], default="imagenet")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("eval", help="evaluate a run")
     p.add_argument("--run", required=True)
@@ -420,6 +495,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval)
+    p = sub.add_parser("demo", help="NVSM vs NeMo from 7 labels on the rendered cars, with a report")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--data", default=None, help="dataset (default: data/synth, or data/synth-quick with --quick; built if missing)")
+    p.add_argument("--quick", action="store_true", help="a smoke run of a few minutes (small data, short training)")
+    p.add_argument("--shots", type=int, default=7)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_demo)
+
+    an = sub.add_parser("analyse", help="the paper's analyses").add_subparsers(dest="analyse_command", required=True)
+    p = an.add_parser("matching", help="matching quality vs azimuth offset (paper section 4.3)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--category", default="car")
+    p.add_argument("--split", default="test")
+    p.add_argument("--level", type=int, default=0, help="occlusion level of the pool")
+    p.add_argument("--runs", nargs="*", default=[], help="trained runs whose features to compare with ImageNet's")
+    p.add_argument("--anchors", type=int, default=20)
+    p.add_argument("--top", type=int, default=3)
+    p.add_argument("--region", choices=["object", "full"], default="object")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/analysis")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_analyse_matching)
+    p = an.add_parser("pca", help="PCA of a run's features and mesh features (paper section 4.4)")
+    p.add_argument("--run", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--n", type=int, default=3)
+    p.add_argument("--out", default="runs/analysis/pca.png")
+    p.set_defaults(func=cmd_analyse_pca)
+
     p = sub.add_parser("predict", help="pose of images")
     p.add_argument("--run", required=True)
     p.add_argument("images", nargs="+")

@@ -1,0 +1,211 @@
+"""``nvsm demo``: NVSM against NeMo from the same few labels on the rendered car benchmark, end to end.
+
+Stages (each skipped when its output exists, so an interrupted demo resumes where it stopped):
+
+1. the data: reuse ``--data`` if it holds a dataset, else build the rendered benchmark there
+   (``--quick``: a small car-only one, 160 training and 40 test images per occlusion level);
+2. NeMo trained on the ``shots`` labelled images only (``nemo/``);
+3. NVSM trained on the same labelled images plus the rest of the training split, unlabelled
+   (``nvsm/``; its EM log and plot);
+4. both evaluated on the test split (every occlusion level; ``--quick``: L0 only);
+5. the analyses: matching quality (ImageNet vs NVSM-trained features), PCA of features and mesh
+   features, overlays of predicted poses;
+6. ``report.md``: the table, the EM plot, the matching plot and the overlays, with the machine,
+   the settings and the time of every stage.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class DemoProfile:
+    """What the demo trains and measures (``default`` and ``quick``)."""
+
+    name: str
+    data_train: int
+    data_test: int
+    nemo_steps: int
+    nvsm_rounds: int | None
+    nvsm_steps_per_round: int
+    eval_levels: tuple[int, ...] | None
+    """Occlusion levels evaluated (``None``: all)."""
+    matching_anchors: int
+    eval_limit: int | None = None
+
+
+PROFILES = {
+    "default": DemoProfile("default", 600, 200, nemo_steps=300, nvsm_rounds=None, nvsm_steps_per_round=100, eval_levels=None, matching_anchors=20),
+    "quick": DemoProfile("quick", 160, 40, nemo_steps=40, nvsm_rounds=2, nvsm_steps_per_round=25, eval_levels=(0,), matching_anchors=8),
+}
+
+
+def machine() -> dict[str, Any]:
+    """A short description of the machine (for reports)."""
+    return {
+        "platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+
+
+def _ensure_data(path: Path, prof: DemoProfile, category: str, progress: bool) -> dict[str, Any]:
+    from nvsm.data.format import Dataset
+    from nvsm.data.synth import SynthConfig, build_synth
+
+    if (path / "dataset.json").exists():
+        ds = Dataset(path)
+        if category not in ds.categories:
+            raise ValueError(f"{path}: holds a dataset without {category!r} ({ds.categories}); pass another --data")
+        log.info("reusing the dataset in %s", path)
+        return {"built": False}
+    if prof.name == "quick":
+        cfg = SynthConfig(categories=(category,), n_train=prof.data_train, n_test=prof.data_test)
+    else:
+        cfg = SynthConfig()  # the default rendered benchmark (all categories), as `nvsm data synth`
+    log.info("building the rendered benchmark in %s (%s)", path, ", ".join(cfg.categories))
+    t = time.perf_counter()
+    build_synth(path, cfg, progress=progress)
+    return {"built": True, "seconds": time.perf_counter() - t}
+
+
+def _eval(run: Path, data: Path, prof: DemoProfile, progress: bool) -> dict[str, Any]:
+    from nvsm.data.format import Dataset
+    from nvsm.model import PoseModel
+    from nvsm.train import evaluate, metrics_markdown
+
+    path = run / "eval_test.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    model, ck = PoseModel.load(run / "model.pt")
+    split = Dataset(data).split(model.config.category, "test")
+    recs = [r for r in split.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
+    res = evaluate(model, split, progress=progress, records=recs)
+    res.update({"run": str(run), "data": str(data), "method": ck["method"]})
+    path.write_text(json.dumps(res, indent=2) + "\n")
+    (run / "eval_test.md").write_text(metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/test"))
+    return res
+
+
+def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quick: bool = False, category: str = "car", shots: int = 7, seed: int = 0, progress: bool = True) -> Path:
+    """Run the demo (see the module docstring); returns the path of ``report.md``."""
+    from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
+    from nvsm.data.format import Dataset
+    from nvsm.model import PoseModel
+    from nvsm.nvsm import NVSMConfig, train_nvsm
+    from nvsm.train import TrainConfig, model_config_for, train
+
+    prof = PROFILES["quick" if quick else "default"]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = Path(data) if data is not None else Path("data/synth-quick" if quick else "data/synth")
+    times: dict[str, float] = json.loads((out / "times.json").read_text()) if (out / "times.json").exists() else {}
+
+    def stage(name: str, t0: float) -> None:
+        times[name] = round(times.get(name, 0.0) + time.perf_counter() - t0, 1)
+        (out / "times.json").write_text(json.dumps(times, indent=2) + "\n")
+
+    t = time.perf_counter()
+    built = _ensure_data(data, prof, category, progress)
+    if built["built"]:
+        stage("data", t)
+
+    base = dict(data=str(data), category=category, shots=shots, seed=seed, split_seed=seed)
+    nemo_dir, nvsm_dir = out / "nemo", out / "nvsm"
+    if not (nemo_dir / "model.pt").exists():
+        t = time.perf_counter()
+        log.info("training NeMo on %d labelled images (%d steps)", shots, prof.nemo_steps)
+        # with `shots` <= batch size, one epoch is one step
+        train(TrainConfig(method="nemo", epochs=prof.nemo_steps, **base), nemo_dir, progress=progress)
+        stage("nemo_train", t)
+    nvsm_done = (nvsm_dir / "model.pt").exists() and not torch.load(nvsm_dir / "model.pt", map_location="cpu", weights_only=False).get("stopped_early", False)
+    if not nvsm_done:
+        t = time.perf_counter()
+        log.info("training NVSM on %d labelled + the unlabelled rest of the split", shots)
+        train_nvsm(TrainConfig(method="nvsm", **base), NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round), nvsm_dir, progress=progress)
+        stage("nvsm_train", t)
+    t = time.perf_counter()
+    res = {"NeMo": _eval(nemo_dir, data, prof, progress), "NVSM": _eval(nvsm_dir, data, prof, progress)}
+    stage("eval", t) if "eval" not in times else None
+
+    ds = Dataset(data)
+    split = ds.split(category, "test")
+    test0 = [r for r in split.records if r.occlusion_level == 0]
+    nvsm_model, _ = PoseModel.load(nvsm_dir / "model.pt")
+    nvsm_model.eval()
+    if not (out / "matching.json").exists():
+        t = time.perf_counter()
+        fresh = PoseModel(model_config_for(TrainConfig(**{k: base[k] for k in ("data", "category")}), ds, ds.split(category, "train"))).eval()
+        nemo_model, _ = PoseModel.load(nemo_dir / "model.pt")
+        nemo_model.eval()
+        mq = matching_quality(
+            {"ImageNet features": fresh.backbone.pretrained_features, f"NeMo, {shots} labels": nemo_model.features, f"NVSM, {shots} labels": nvsm_model.features},
+            split, nvsm_model.mesh, nvsm_model.crop_camera(), records=test0, n_anchors=prof.matching_anchors, seed=seed, progress=progress,
+        )
+        (out / "matching.json").write_text(json.dumps(mq, indent=2) + "\n")
+        plot_matching(mq, out / "matching.png", f"Matching quality: {mq['n_anchors']} anchors, {mq['pool']} test L0 images")
+        stage("matching", t)
+    mq = json.loads((out / "matching.json").read_text())
+    show = test0[:: max(1, len(test0) // 6)][:6]
+    preds = {name: {p["id"]: p["pose"] for p in r["predictions"]} for name, r in res.items()}
+    overlay_figure(split, show, preds, nvsm_model.mesh.ranges, nvsm_model.crop_camera, out / "overlays.png", cols=3)
+    pca_figure(nvsm_model, split, show[:3], out / "pca.png")
+    report = write_report(out, res, mq, prof, data, shots, times)
+    log.info("report: %s", report)
+    return report
+
+
+def _acc(m: dict[str, Any]) -> str:
+    return f"{100 * m['acc_pi_6']:.1f}"
+
+
+def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], prof: DemoProfile, data: Path, shots: int, times: dict[str, float]) -> Path:
+    """``report.md`` from the evaluations, the EM log and the matching result (nothing typed in)."""
+    em = [json.loads(line) for line in (out / "nvsm" / "em_log.jsonl").read_text().splitlines() if line.strip()]
+    levels = list(next(iter(res.values()))["by_occlusion"])
+    lines = [f"# nvsm demo ({prof.name} profile)", "",
+             f"NVSM and NeMo trained from the same {shots} labelled car images of `{data}`; NVSM also uses the rest of the "
+             "training split without labels. Evaluated on the test split (unseen car instances and backgrounds).", "",
+             "| method | " + " | ".join(f"Acc@pi/6 {lv} (%)" for lv in levels) + " | Acc@pi/18 L0 (%) | median error L0 (deg) |",
+             "|---|" + "---|" * (len(levels) + 2)]
+    for name, r in res.items():
+        b = r["by_occlusion"]
+        lines.append(f"| {name} | " + " | ".join(_acc(b[lv]) for lv in levels) + f" | {100 * b[levels[0]]['acc_pi_18']:.1f} | {b[levels[0]]['median_error_deg']:.1f} |")
+    gap = 100 * (res["NVSM"]["by_occlusion"][levels[0]]["acc_pi_6"] - res["NeMo"]["by_occlusion"][levels[0]]["acc_pi_6"])
+    lines += ["", f"NVSM - NeMo at {levels[0]}: **{gap:+.1f} points** of Acc@pi/6 (target: at least +15).", ""]
+    accs = [row["pseudo_acc_pi_6"] for row in em if row.get("pseudo_acc_pi_6") is not None]
+    lines += ["## EM rounds", "", "![EM](nvsm/em.png)", "",
+              "| round | half-range (deg) | features | pseudo-labelled | within pi/6 (%) | median error (deg) | tau used |", "|---|---|---|---|---|---|---|"]
+    for row in em:
+        acc = f"{100 * row['pseudo_acc_pi_6']:.1f}" if row.get("pseudo_acc_pi_6") is not None else "-"
+        med = f"{row['pseudo_median_error_deg']:.1f}" if row.get("pseudo_median_error_deg") is not None else "-"
+        lines.append(f"| {row['round']} | {row['range_deg']:.0f} | {row['features']} | {row['n_pseudo']} / {row['pool']} | {acc} | {med} | {row['tau']:.2f} |")
+    if accs:
+        n = sum(row["n_pseudo"] for row in em if row.get("pseudo_acc_pi_6") is not None)
+        pooled = sum(row["pseudo_acc_pi_6"] * row["n_pseudo"] for row in em if row.get("pseudo_acc_pi_6") is not None) / max(n, 1)
+        lines += ["", f"Pseudo-label accuracy over the rounds: {100 * min(accs):.1f}% (worst round) to {100 * max(accs):.1f}% (best), "
+                  f"{100 * pooled:.1f}% over all pseudo-labels (target: at least 80%)."]
+    lines += ["", "## Matching quality", "", "![matching](matching.png)", "",
+              f"Mean rotation error (deg) of the top-{mq['top']} retrieved images, {mq['n_anchors']} anchors, pool {mq['pool']} test L0 images:", "",
+              "| features | " + " | ".join(f"{o:+.0f}" for o in mq["offsets_deg"]) + " |", "|---|" + "---|" * len(mq["offsets_deg"])]
+    for name, ys in mq["curves"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
+    lines += ["", "## Poses and features", "", "Test crops: ground truth (white), NeMo's and NVSM's predictions (red; the front face green):", "",
+              "![overlays](overlays.png)", "", "PCA of NVSM's features and of its mesh features rendered at the true pose:", "", "![pca](pca.png)", "",
+              "## Machine and time", "", "```", json.dumps({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2), "```", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path

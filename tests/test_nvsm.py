@@ -1,0 +1,180 @@
+"""NVSM: synthesis of known features, matching with a known best match, pseudo-label selection,
+the round schedule, and full EM rounds (with resume and bad input) on a tiny procedural dataset."""
+
+import json
+import logging
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from nvsm.cli import main
+from nvsm.data.format import Dataset
+from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.geometry import Camera, make_poses
+from nvsm.mesh import make_cuboid
+from nvsm.model import PoseModel
+from nvsm.nvsm import (
+    NVSMConfig, anchor_mesh_features, azimuth_offsets, coverage_range_deg, match_scores, range_schedule,
+    score_poses, select_pseudo_labels, synthesis_poses, synthesize_views, train_nvsm,
+)
+from nvsm.render import render_features
+from nvsm.train import TrainConfig
+
+
+@pytest.fixture(scope="module")
+def scene():
+    mesh = make_cuboid((-0.22, 0.22), (-0.5, 0.5), (0.0, 0.3), n_vertices=400)
+    crop = Camera(750.0, (64, 168))
+    grid = crop.for_stride(8)
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(3, 16, generator=g) * 3.0
+    sigma = F.normalize(torch.cat([torch.sin(mesh.vertices @ w), torch.cos(mesh.vertices @ w)], 1), dim=1)  # smooth, distinct
+    return mesh, crop, grid, sigma
+
+
+def test_offsets_and_synthesis_poses():
+    assert torch.allclose(azimuth_offsets(20, 10), torch.tensor([-20.0, -10, 0, 10, 20], dtype=torch.float64).deg2rad())
+    assert azimuth_offsets(5, 10).numel() == 1
+    full = azimuth_offsets(180, 10)
+    assert full.numel() == 36 and len(set(torch.remainder(full, 2 * math.pi).round(decimals=6).tolist())) == 36
+    anchors = make_poses(torch.tensor([0.1, 3.0]), torch.tensor([0.2, 0.0]), torch.tensor([0.05, 0.0]), 5.0)
+    poses, idx = synthesis_poses(anchors, 10, 10, elevation_offsets_deg=(-10.0, 0.0))
+    assert poses.shape == (2 * 2 * 3, 4) and idx.tolist() == [0] * 6 + [1] * 6
+    assert torch.allclose(poses[idx == 0][:, 2], torch.tensor(0.05))  # theta is the anchor's
+    with pytest.raises(ValueError, match="step_deg"):
+        azimuth_offsets(10, 0)
+
+
+def test_schedule_and_coverage():
+    az = torch.tensor([0.0, 90.0, 180.0, 270.0]).deg2rad()
+    assert coverage_range_deg(az) == pytest.approx(45.0)
+    assert range_schedule(NVSMConfig(), 45.0) == [10.0, 20.0, 30.0, 40.0, 180.0, 180.0, 180.0]
+    assert range_schedule(NVSMConfig(rounds=2), 45.0) == [10.0, 20.0]
+    # anchors all alike: half the circle must be bridged
+    assert coverage_range_deg(torch.zeros(3)) == pytest.approx(180.0)
+    with pytest.raises(ValueError, match="region"):
+        NVSMConfig(region="everywhere")
+
+
+def test_synthesis_of_known_features(scene):
+    mesh, crop, grid, sigma = scene
+    pose = make_poses(torch.tensor([0.7]), torch.tensor([0.3]), torch.tensor([0.1]), 5.0)
+    ren = render_features(mesh.vertices, mesh.faces, sigma, pose, grid, backend="torch")
+    fmap = F.normalize(ren.features.permute(0, 3, 1, 2), dim=1)  # an "image" whose features are the rendered ones
+    # eq. 1: sampling the map at the visible vertices recovers their features
+    est, seen = anchor_mesh_features(fmap, pose, torch.tensor([[84.0, 32.0]]), mesh, crop, 8, backend="torch")
+    vis = seen > 0
+    assert vis.sum() > 50 and (~vis).sum() > 50  # a view sees part of the cuboid only
+    cos = (est[vis] * sigma[vis]).sum(1)
+    assert cos.median() > 0.9
+    assert torch.all(est[~vis] == 0)
+    # eq. 2: synthesizing the known features at the pose reproduces the rendering (unit per cell)
+    views = synthesize_views(mesh.vertices, mesh.faces, sigma, pose, grid, backend="torch")
+    assert views.features.shape == (1, 8, 21, 32) and views.mask.sum() == ren.mask.sum()
+    ref = F.normalize(ren.features, dim=-1)
+    assert torch.allclose(views.features[views.mask], ref[views.mask], atol=1e-5)
+    # unseen vertices are never drawn: synthesizing est at the opposite side covers few cells
+    back = make_poses(torch.tensor([0.7 + math.pi]), torch.tensor([0.3]), torch.tensor([0.1]), 5.0)
+    vb = synthesize_views(mesh.vertices, mesh.faces, est, back, grid, backend="torch")
+    assert vb.mask.sum() < 0.6 * views.mask.sum()
+
+
+def test_matching_known_best_match(scene):
+    mesh, crop, grid, sigma = scene
+    az = torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0])
+    poses = make_poses(az, torch.full((5,), 0.2), torch.zeros(5), 5.0)
+    ren = render_features(mesh.vertices, mesh.faces, sigma, poses, grid, backend="torch")
+    noise = 0.3 * torch.randn(ren.features.shape, generator=torch.Generator().manual_seed(1))
+    pool = F.normalize(ren.features.permute(0, 3, 1, 2) + noise.permute(0, 3, 1, 2), dim=1)
+    views = synthesize_views(mesh.vertices, mesh.faces, sigma, poses[[3, 1]], grid, backend="torch")
+    s = match_scores(views, pool)
+    assert s.shape == (2, 5) and s.argmax(1).tolist() == [3, 1]
+    full = match_scores(views, pool, region="full")
+    assert torch.all(full.abs() <= s.abs() + 1e-6)  # the same sums over more cells
+    assert torch.allclose(score_poses(mesh.vertices, mesh.faces, sigma, poses[[3, 1]], grid, pool, chunk=1, backend="torch"), s, atol=1e-5)
+    with pytest.raises(ValueError, match="region"):
+        match_scores(views, pool, region="all")
+    with pytest.raises(ValueError, match="fmaps"):
+        match_scores(views, pool[:, :8])
+
+
+def test_select_pseudo_labels():
+    poses = make_poses(torch.tensor([0.0, 1.0, 2.0]), torch.zeros(3), torch.zeros(3), 5.0)
+    scores = torch.tensor([
+        [0.95, 0.97, 0.20, 0.99, 0.50],
+        [0.10, 0.98, 0.93, 0.30, 0.40],
+        [0.00, 0.00, 0.91, 0.00, 0.60],
+    ])
+    pl = select_pseudo_labels(scores, poses, tau=0.9, per_pose=20, min_pseudo=1)
+    assert pl.index.tolist() == [0, 1, 2, 3]
+    assert pl.view.tolist() == [0, 1, 1, 0]  # image 1 is claimed by views 0 and 1: it goes to view 1
+    assert torch.allclose(pl.poses, poses[pl.view])
+    capped = select_pseudo_labels(scores, poses, tau=0.9, per_pose=1, min_pseudo=1)
+    assert capped.index.tolist() == [1, 3]  # view 0 keeps image 3 (0.99), view 1 image 1 (0.98)
+    lowered = select_pseudo_labels(scores, poses, tau=0.995, per_pose=20, min_pseudo=2, tau_min=0.5, tau_decrement=0.05)
+    assert lowered.lowered and lowered.tau < 0.995 and len(lowered) >= 2
+    none = select_pseudo_labels(scores - 2.0, poses, tau=0.9, tau_min=0.8)
+    assert len(none) == 0 and none.tau == pytest.approx(0.8)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("nv") / "ds"
+    build_synth(out, SynthConfig(categories=("car",), n_train=12, n_test=2, scale=0.25, seed=2, procedural=True), progress=False)
+    return out
+
+
+def tcfg(data, **kw):
+    base = dict(data=str(data), category="car", method="nvsm", shots=3, batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_em_rounds_resume_and_eval(tiny_data, tmp_path):
+    ncfg = NVSMConfig(rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,))
+    run = train_nvsm(tcfg(tiny_data), ncfg, tmp_path / "run", progress=False)
+    for f in ("config.json", "checkpoint.pt", "model.pt", "em_log.jsonl", "em.png", "rounds/round_01.json"):
+        assert (run / f).exists(), f
+    rows = [json.loads(x) for x in (run / "em_log.jsonl").read_text().splitlines()]
+    assert len(rows) == 1 and rows[0]["features"] == "imagenet" and rows[0]["pool"] == 9
+    assert 1 <= rows[0]["n_pseudo"] <= 9 and 0.0 <= rows[0]["pseudo_acc_pi_6"] <= 1.0
+    pl = json.loads((run / "rounds" / "round_01.json").read_text())["pseudo_labels"]
+    assert len(pl) == rows[0]["n_pseudo"] and all(len(p["pose"]) == 4 for p in pl)
+    anchors = set(json.loads((run / "config.json").read_text())["anchors"])
+    assert len(anchors) == 3 and not anchors & {p["id"] for p in pl}  # labelled images are never pseudo-labelled
+    model, ck = PoseModel.load(run / "model.pt", method="nvsm")
+    assert ck["rounds_done"] == 1 and model.memory.count.sum() > 0
+    # resume with more rounds: round 2 uses the trained features and the learned vertex bank
+    train_nvsm(tcfg(tiny_data), NVSMConfig(rounds=2, steps_per_round=2, elevation_offsets_deg=(0.0,)), run, progress=False)
+    rows = [json.loads(x) for x in (run / "em_log.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [1, 2] and rows[1]["features"] == "trained"
+    with pytest.raises(ValueError, match="different configuration"):
+        train_nvsm(tcfg(tiny_data, lr=1e-2), NVSMConfig(rounds=3, steps_per_round=2), run, progress=False)
+    # nvsm eval works on the run exactly as on NeMo's
+    assert main(["eval", "--run", str(run), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
+
+
+def test_em_bad_input(tiny_data, tmp_path, caplog):
+    with pytest.raises(ValueError, match="--shots"):
+        train_nvsm(tcfg(tiny_data, shots=None), NVSMConfig(rounds=1), tmp_path / "a", progress=False)
+    with pytest.raises(ValueError, match="shots"):
+        train_nvsm(tcfg(tiny_data, shots=12), NVSMConfig(rounds=1), tmp_path / "b", progress=False)
+    # a broken unlabelled image is left out with a warning, and the run goes on
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_data, broken)
+    split = Dataset(broken).split("car", "train")
+    from nvsm.train import select_records
+
+    anchors = {r.id for r in select_records(split, 3, 0)}
+    victim = next(r for r in split.records if r.id not in anchors)
+    split.image_path(victim).write_bytes(b"not a jpeg")
+    with caplog.at_level(logging.WARNING, logger="nvsm.nvsm"):
+        run = train_nvsm(tcfg(broken), NVSMConfig(rounds=1, steps_per_round=1, elevation_offsets_deg=(0.0,)), tmp_path / "c", progress=False)
+    assert "cannot be read" in caplog.text and victim.id in (run / "unreadable.txt").read_text()
+    assert json.loads((run / "config.json").read_text())["pool_size"] == 8
+    # the command reports errors instead of raising
+    assert main(["train", "--method", "nvsm", "--data", str(tiny_data), "--category", "car", "--out", str(tmp_path / "d"), "--no-progress"]) == 2
