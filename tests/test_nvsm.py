@@ -122,7 +122,7 @@ def test_select_pseudo_labels():
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("nv") / "ds"
-    build_synth(out, SynthConfig(categories=("car",), n_train=12, n_test=2, scale=0.25, seed=2, procedural=True), progress=False)
+    build_synth(out, SynthConfig(categories=("car",), n_train=12, n_test=5, scale=0.25, seed=2, procedural=True), progress=False)
     return out
 
 
@@ -178,3 +178,22 @@ def test_em_bad_input(tiny_data, tmp_path, caplog):
     assert json.loads((run / "config.json").read_text())["pool_size"] == 8
     # the command reports errors instead of raising
     assert main(["train", "--method", "nvsm", "--data", str(tiny_data), "--category", "car", "--out", str(tmp_path / "d"), "--no-progress"]) == 2
+
+
+def test_demo_pipeline_tiny(tiny_data, tmp_path):
+    from nvsm.demo import DemoProfile, run_demo
+
+    tiny = DemoProfile(
+        "tiny", 12, 2, nemo_steps=2, nvsm_rounds=1, nvsm_steps_per_round=2, eval_levels=(0,), matching_anchors=2,
+        train_kwargs=dict(batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4),
+        nvsm_kwargs=dict(elevation_offsets_deg=(0.0,)),
+    )
+    report = run_demo(tmp_path / "demo", data=tiny_data, shots=3, progress=False, profile=tiny)
+    text = report.read_text()
+    assert "| NVSM |" in text and "| NeMo |" in text and "NVSM - NeMo at L0" in text
+    for f in ("matching.png", "overlays.png", "pca.png", "nvsm/em.png", "nemo/eval_test.json", "nvsm/eval_test.json", "times.json"):
+        assert (tmp_path / "demo" / f).exists(), f
+    mq = json.loads((tmp_path / "demo" / "matching.json").read_text())
+    assert set(mq["curves"]) == {"ImageNet features", "NeMo, 3 labels", "NVSM, 3 labels"} and len(mq["curves"]["ImageNet features"]) == 13
+    # a second call reuses everything and rewrites the same report
+    assert run_demo(tmp_path / "demo", data=tiny_data, shots=3, progress=False, profile=tiny).read_text().split("## Machine")[0] == text.split("## Machine")[0]

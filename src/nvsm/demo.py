@@ -44,7 +44,10 @@ class DemoProfile:
     eval_levels: tuple[int, ...] | None
     """Occlusion levels evaluated (``None``: all)."""
     matching_anchors: int
-    eval_limit: int | None = None
+    train_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra :class:`nvsm.train.TrainConfig` fields (tests: tiny random models)."""
+    nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra :class:`nvsm.nvsm.NVSMConfig` fields."""
 
 
 PROFILES = {
@@ -100,15 +103,17 @@ def _eval(run: Path, data: Path, prof: DemoProfile, progress: bool) -> dict[str,
     return res
 
 
-def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quick: bool = False, category: str = "car", shots: int = 7, seed: int = 0, progress: bool = True) -> Path:
-    """Run the demo (see the module docstring); returns the path of ``report.md``."""
+def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quick: bool = False, category: str = "car", shots: int = 7, seed: int = 0, progress: bool = True, profile: DemoProfile | None = None) -> Path:
+    """Run the demo (see the module docstring); returns the path of ``report.md``.
+
+    ``profile`` replaces the ``default``/``quick`` profiles (tests use a tiny one)."""
     from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
     from nvsm.data.format import Dataset
     from nvsm.model import PoseModel
     from nvsm.nvsm import NVSMConfig, train_nvsm
-    from nvsm.train import TrainConfig, model_config_for, train
+    from nvsm.train import TrainConfig, train
 
-    prof = PROFILES["quick" if quick else "default"]
+    prof = profile or PROFILES["quick" if quick else "default"]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     data = Path(data) if data is not None else Path("data/synth-quick" if quick else "data/synth")
@@ -123,7 +128,7 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
     if built["built"]:
         stage("data", t)
 
-    base = dict(data=str(data), category=category, shots=shots, seed=seed, split_seed=seed)
+    base = dict(data=str(data), category=category, shots=shots, seed=seed, split_seed=seed, **prof.train_kwargs)
     nemo_dir, nvsm_dir = out / "nemo", out / "nvsm"
     if not (nemo_dir / "model.pt").exists():
         t = time.perf_counter()
@@ -135,7 +140,7 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
     if not nvsm_done:
         t = time.perf_counter()
         log.info("training NVSM on %d labelled + the unlabelled rest of the split", shots)
-        train_nvsm(TrainConfig(method="nvsm", **base), NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round), nvsm_dir, progress=progress)
+        train_nvsm(TrainConfig(method="nvsm", **base), NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs), nvsm_dir, progress=progress)
         stage("nvsm_train", t)
     t = time.perf_counter()
     res = {"NeMo": _eval(nemo_dir, data, prof, progress), "NVSM": _eval(nvsm_dir, data, prof, progress)}
@@ -148,7 +153,7 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
     nvsm_model.eval()
     if not (out / "matching.json").exists():
         t = time.perf_counter()
-        fresh = PoseModel(model_config_for(TrainConfig(**{k: base[k] for k in ("data", "category")}), ds, ds.split(category, "train"))).eval()
+        fresh = PoseModel(nvsm_model.config, pretrained=prof.train_kwargs.get("pretrained", True)).eval()
         nemo_model, _ = PoseModel.load(nemo_dir / "model.pt")
         nemo_model.eval()
         mq = matching_quality(
