@@ -24,19 +24,21 @@ The three steps of one pseudo-labelling pass, each a small function:
    with that pose, so an image claimed by several poses goes to the one it matches best.
 
 **Calibrated threshold.** Raw cosine levels depend on the feature extractor (ImageNet trunk
-features of 152 channels score differently from trained 128-d ones), so ``tau`` is applied to the
-score divided by a reference: the median score that the *labelled* images reach at their own,
-true poses. In the first round, when the mesh features come from the anchors themselves, the
-reference is leave-one-out (each anchor is scored against the features of the others), so it is
-what a correctly posed unseen image can be expected to score. ``tau = 0.9`` thus reads "at least
-90% as similar as a labelled image is at its true pose". If nothing passes, ``tau`` is lowered by
-``tau_decrement`` until at least ``min_pseudo`` images pass or ``tau_min`` is reached; a round in
+features of 152 channels score around 0.4, trained 128-d ones above 0.9), so ``tau`` is applied to
+each image's best score divided by a reference: the ``reference_quantile`` (0.95) quantile of the
+pool's best scores in that round. ``tau = 0.9`` thus reads "at least 90% of the score that the
+best-matching 5% of the unlabelled images reach". (A first design divided by the labelled images'
+leave-one-out scores at their true poses; with 7 labels spread over the pose space those
+references were far below the pool's scores, and ``tau`` selected nearly everything.) If fewer than
+``min_pseudo`` images pass, ``tau`` is lowered by ``tau_decrement`` down to ``tau_min``; a round in
 which nothing passes even then trains on the labelled images only and says so in the log.
 
 **EM-type training** (:func:`train_nvsm`, section 3.3): round ``r`` pseudo-labels the unlabelled
-pool with half-range ``R_r = start_range + r * range_step`` (until 180 degrees, the whole circle),
-then trains the feature extractor with NeMo's contrastive loss (eqs. 4-5, :mod:`nvsm.losses`) on the
-labelled plus the pseudo-labelled images, updating the vertex features by moving average (eq. 8).
+pool with half-range ``R_r = start_range + r * range_step`` until the anchors' ranges cover every
+azimuth (:func:`coverage_range_deg`), from then on with every azimuth around every anchor view
+(180 degrees: the whole pose space; :func:`range_schedule`), then trains the feature extractor with NeMo's contrastive loss (eqs. 4-5, :mod:`nvsm.losses`) on the
+labelled plus the pseudo-labelled images (each round re-labels the whole pool with the improved
+features), updating the vertex features by moving average (eq. 8).
 The first round matches with the backbone's ImageNet trunk features
 (:meth:`nvsm.backbones.FeatureExtractor.pretrained_features`) and mesh features from the anchors;
 later rounds use the trained features and the learned vertex bank. After the last round, pose is
@@ -345,6 +347,10 @@ class NVSMConfig:
     initial_features: str = "imagenet"
     steps_per_round: int = 100
     anchor_fraction: float = 0.1
+    refine_steps: int = 0
+    """Refine each pseudo-label by this many render-and-compare steps (:mod:`nvsm.pose`) from its
+    synthesized pose, with the round's features and mesh features (0: the paper's pseudo-label,
+    the synthesized pose itself)."""
 
     def __post_init__(self) -> None:
         if self.region not in REGIONS:
@@ -477,6 +483,19 @@ def plot_em(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -
     return path
 
 
+def _refine(poses: torch.Tensor, fmaps: torch.Tensor, sigma: torch.Tensor, clutter: torch.Tensor | None, vertices: torch.Tensor, faces: torch.Tensor, grid: Camera, steps: int) -> torch.Tensor:
+    """Render-and-compare refinement of pseudo-labels (``(N, 4)`` from their synthesized poses)."""
+    from nvsm.pose import PoseConfig, PoseEstimator
+
+    est = PoseEstimator(vertices, faces, sigma, clutter, grid, PoseConfig(steps=steps, azimuths=1, elevations_deg=(0.0,), thetas_deg=(0.0,)))
+    out = []
+    for s in range(0, poses.shape[0], 32):
+        p, _ = est.refine(fmaps[s : s + 32], poses[s : s + 32], steps)
+        bad = ~torch.isfinite(p).all(1) | est.last_failed
+        out.append(torch.where(bad[:, None], poses[s : s + 32], p))
+    return torch.cat(out)
+
+
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         return []
@@ -604,7 +623,6 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         fp = feats(pool_data, desc=f"round {rnd + 1}: unlabelled features")
         syn, _ = synthesis_poses(a_poses, ranges[rnd], ncfg.sample_step_deg, ncfg.elevation_offsets_deg)
         scores = score_poses(verts, faces, sigma, syn, model.grid_camera(), fp, region=ncfg.region)
-        del fp
         best = scores.max(0).values
         ref = calibrate(best, ncfg.reference_quantile)
         if not math.isfinite(ref) or ref <= 0:
@@ -612,6 +630,10 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
             pl = select_pseudo_labels(torch.full_like(scores, -1.0), syn, tau=ncfg.tau, per_pose=ncfg.per_pose, min_pseudo=ncfg.min_pseudo, tau_min=ncfg.tau_min, tau_decrement=ncfg.tau_decrement)
         else:
             pl = select_pseudo_labels(scores / ref, syn, tau=ncfg.tau, per_pose=ncfg.per_pose, min_pseudo=ncfg.min_pseudo, tau_min=ncfg.tau_min, tau_decrement=ncfg.tau_decrement)
+        if ncfg.refine_steps > 0 and len(pl):
+            pl.poses = _refine(pl.poses, fp[pl.index], sigma, None if imagenet or int(model.clutter.filled) == 0 else model.clutter.mean().cpu(),
+                               verts, faces, model.grid_camera(), ncfg.refine_steps)
+        del fp
         if pl.lowered:
             log.warning("round %d: fewer than %d images passed tau=%.2f; lowered it to %.2f", rnd + 1, ncfg.min_pseudo, ncfg.tau, pl.tau)
         err = pose_error(pl.poses.double(), gt[pl.index]) if len(pl) else torch.zeros(0)
