@@ -55,7 +55,10 @@ def matching_quality(
 
     Returns:
         ``{"offsets_deg", "n_anchors", "pool", "top", "curves": {name: [mean error per offset]},
-        "per_anchor": {name: [[error per offset] per anchor]}, "anchors": [ids]}``.
+        "median_curves": {name: [median over anchors and retrievals]}, "per_anchor": {name:
+        [[mean error of the top per offset] per anchor]}, "anchors": [ids]}``. The mean (the
+        paper's figure) is dominated by front/back confusions (errors near 180 degrees); the median
+        shows the typical retrieval.
 
     Raises:
         ValueError: a pool with fewer than ``top + 1`` images.
@@ -72,7 +75,7 @@ def matching_quality(
     gt = torch.tensor([r.pose for r in recs], dtype=torch.float64)
     offs = torch.tensor([math.radians(o) for o in offsets_deg], dtype=torch.float64)
     grid = crop_camera.for_stride(8)
-    curves, per_anchor = {}, {}
+    curves, medians, per_anchor = {}, {}, {}
     for name, fn in features.items():
         fm = extract(fn, data, progress=progress, desc=f"matching: {name} features")
         errs = []
@@ -84,12 +87,14 @@ def matching_quality(
             sc[:, a] = float("-inf")
             idx = sc.topk(top, dim=1).indices  # (O, top)
             e = pose_error(poses.double()[:, None].expand(-1, top, -1).reshape(-1, 4), gt[idx.reshape(-1)]).reshape(len(offs), top)
-            errs.append(np.degrees(e.mean(1).numpy()).tolist())
-        per_anchor[name] = errs
-        curves[name] = np.mean(np.array(errs), axis=0).tolist()
+            errs.append(np.degrees(e.numpy()))  # (O, top)
+        errs = np.stack(errs)  # (anchors, O, top)
+        per_anchor[name] = errs.mean(2).tolist()
+        curves[name] = errs.mean((0, 2)).tolist()
+        medians[name] = np.median(errs.transpose(1, 0, 2).reshape(len(offs), -1), axis=1).tolist()
     return {
         "offsets_deg": list(map(float, offsets_deg)), "n_anchors": len(anchors), "pool": len(recs), "top": top, "region": region,
-        "anchors": [recs[a].id for a in anchors], "curves": curves, "per_anchor": per_anchor,
+        "anchors": [recs[a].id for a in anchors], "curves": curves, "median_curves": medians, "per_anchor": per_anchor,
     }
 
 
@@ -100,16 +105,18 @@ def plot_matching(result: Mapping[str, Any], path: str | Path, title: str = "") 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5.6, 3.6))
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 3.8), sharey=True)
     colours = ["#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e"]
-    for i, (name, ys) in enumerate(result["curves"].items()):
-        ax.plot(result["offsets_deg"], ys, "o-", color=colours[i % len(colours)], label=name)
-    ax.set_xlabel("azimuth offset of the synthesized view (deg)")
-    ax.set_ylabel(f"rotation error of the top-{result['top']} (deg)")
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title(title or f"Matching quality ({result['n_anchors']} anchors, pool {result['pool']})", fontsize=10)
+    for ax, key, label in ((axes[0], "curves", "mean"), (axes[1], "median_curves", "median")):
+        for i, (name, ys) in enumerate(result.get(key, {}).items()):
+            ax.plot(result["offsets_deg"], ys, "o-", color=colours[i % len(colours)], label=name)
+        ax.set_xlabel("azimuth offset of the synthesized view (deg)")
+        ax.set_title(f"{label} rotation error of the top-{result['top']}", fontsize=9)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("degrees")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title or f"Matching quality ({result['n_anchors']} anchors, pool {result['pool']})", fontsize=10)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -207,7 +207,9 @@ def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], 
               f"Mean rotation error (deg) of the top-{mq['top']} retrieved images, {mq['n_anchors']} anchors, pool {mq['pool']} test L0 images:", "",
               "| features | " + " | ".join(f"{o:+.0f}" for o in mq["offsets_deg"]) + " |", "|---|" + "---|" * len(mq["offsets_deg"])]
     for name, ys in mq["curves"].items():
-        lines.append(f"| {name} | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
+        lines.append(f"| {name}, mean | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
+    for name, ys in mq.get("median_curves", {}).items():
+        lines.append(f"| {name}, median | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
     lines += ["", "## Poses and features", "", "Test crops: ground truth (white), NeMo's and NVSM's predictions (red; the front face green):", "",
               "![overlays](overlays.png)", "", "PCA of NVSM's features and of its mesh features rendered at the true pose:", "", "![pca](pca.png)", "",
               "## Machine and time", "", "```", json.dumps({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2), "```", ""]

@@ -347,10 +347,11 @@ class NVSMConfig:
     initial_features: str = "imagenet"
     steps_per_round: int = 100
     anchor_fraction: float = 0.1
-    refine_steps: int = 0
+    refine_steps: int = 30
     """Refine each pseudo-label by this many render-and-compare steps (:mod:`nvsm.pose`) from its
-    synthesized pose, with the round's features and mesh features (0: the paper's pseudo-label,
-    the synthesized pose itself)."""
+    synthesized pose, with the round's features and mesh features. 0 gives the paper's
+    pseudo-label, the synthesized pose itself (quantised to the 10-degree synthesis grid); on the
+    rendered cars refinement raised the final L0 accuracy from 61.5% to 75.0% (README)."""
 
     def __post_init__(self) -> None:
         if self.region not in REGIONS:
