@@ -204,7 +204,8 @@ def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], 
         lines += ["", f"Pseudo-label accuracy over the rounds: {100 * min(accs):.1f}% (worst round) to {100 * max(accs):.1f}% (best), "
                   f"{100 * pooled:.1f}% over all pseudo-labels (target: at least 80%)."]
     lines += ["", "## Matching quality", "", "![matching](matching.png)", "",
-              f"Mean rotation error (deg) of the top-{mq['top']} retrieved images, {mq['n_anchors']} anchors, pool {mq['pool']} test L0 images:", "",
+              f"Rotation error (deg) of the top-{mq['top']} retrieved images against the azimuth offset of the synthesized view, mean and median over "
+              f"{mq['n_anchors']} anchors and their retrievals, pool {mq['pool']} test L0 images (the mean is dominated by front/back confusions):", "",
               "| features | " + " | ".join(f"{o:+.0f}" for o in mq["offsets_deg"]) + " |", "|---|" + "---|" * len(mq["offsets_deg"])]
     for name, ys in mq["curves"].items():
         lines.append(f"| {name}, mean | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
