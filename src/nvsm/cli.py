@@ -15,6 +15,7 @@
     nvsm demo [--quick]       NVSM vs NeMo from 7 labels on the rendered cars, with a report
     nvsm analyse matching     matching quality vs azimuth offset (ImageNet vs trained features)
     nvsm analyse pca          PCA of a run's features and mesh features
+    nvsm bench --config P     the paper's experiments: methods x categories x budgets x seeds
 """
 
 from __future__ import annotations
@@ -314,6 +315,27 @@ def cmd_analyse_pca(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from nvsm.bench import BenchConfig, run_bench, validate, write_tables
+
+    try:
+        cfg = BenchConfig.load(args.config)
+        if args.out:
+            cfg.out = args.out
+        if args.tables_only:
+            res = json.loads((cfg.out_dir / "results.json").read_text())
+            print(write_tables(res, cfg.out_dir, cfg).read_text())
+            return 0
+        validate(cfg)
+        path = run_bench(cfg, progress=not args.no_progress)
+    except (ValueError, FileNotFoundError) as exc:
+        log.error("%s", exc)
+        return 2
+    print((path.parent / "tables.md").read_text())
+    log.info("wrote %s and %s", path, path.parent / "tables.md")
+    return 0
+
+
 def _load_run(run: str, category: str | None = None):
     from nvsm.model import PoseModel
 
@@ -527,6 +549,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=int, default=3)
     p.add_argument("--out", default="runs/analysis/pca.png")
     p.set_defaults(func=cmd_analyse_pca)
+
+    p = sub.add_parser("bench", help="the paper's experiments as one command (results.json, tables, plots)")
+    p.add_argument("--config", required=True, help="a shipped profile (small, default, paper-pascal3d, paper-kitti) or a YAML file")
+    p.add_argument("--out", default=None, help="output folder (default runs/bench/<name>)")
+    p.add_argument("--tables-only", action="store_true", help="rewrite tables and plots from results.json")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("predict", help="pose of images")
     p.add_argument("--run", required=True)

@@ -1,0 +1,133 @@
+"""The paper's pseudo-label protocol for the baselines (section 4.1).
+
+Train a model on the labelled images, predict the unlabelled pool, keep the predictions whose
+confidence passes ``tau`` (0.9), and train the final model from scratch on the labelled plus the
+pseudo-labelled images. NVSM uses its own EM instead (:mod:`nvsm.nvsm`).
+
+Confidences are calibrated as NVSM's match scores are (:func:`nvsm.nvsm.calibrate`): divided by the
+95% quantile of the pool's confidences before ``tau`` applies, so one threshold means the same for
+softmax products, NeMo's render-and-compare score (``1 - loss``, around 0.3-0.7) and NVSM's cosine
+scores. With ``calibrated=False`` the raw confidence is thresholded (the paper's literal rule,
+which for NeMo's score selects nothing).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from nvsm.data.format import Annotation, Split
+from nvsm.geometry import pose_error
+
+log = logging.getLogger(__name__)
+
+
+def select_confident(conf: torch.Tensor, tau: float = 0.9, calibrated: bool = True, quantile: float = 0.95) -> torch.Tensor:
+    """Bool mask ``(N,)`` of the predictions kept as pseudo-labels."""
+    conf = conf.double()
+    ok = torch.isfinite(conf)
+    if not ok.any():
+        return torch.zeros_like(ok)
+    if calibrated:
+        ref = float(torch.quantile(conf[ok], quantile))
+        if ref <= 0:
+            return torch.zeros_like(ok)
+        conf = conf / ref
+    return ok & (conf >= tau)
+
+
+def pseudo_records(records: Sequence[Annotation], poses: torch.Tensor, keep: torch.Tensor) -> list[Annotation]:
+    """The kept records with their predicted poses (distance from the prediction, principal point at
+    the crop centre: nothing of their ground truth is kept)."""
+    out = []
+    for i in torch.nonzero(keep).flatten().tolist():
+        r, p = records[i], poses[i].tolist()
+        out.append(replace(r, azimuth=float(p[0]), elevation=float(p[1]), theta=float(p[2]), distance=float(p[3]) if len(p) > 3 else 5.0,
+                           principal=[r.width / 2.0, r.height / 2.0], extra={"pseudo_label": True}))
+    return out
+
+
+def pseudo_stats(records: Sequence[Annotation], poses: torch.Tensor, keep: torch.Tensor) -> dict[str, Any]:
+    """How many were kept and, against the ground truth the training never sees, how accurate."""
+    n = int(keep.sum())
+    if n == 0:
+        return {"n_pseudo": 0, "pool": len(records), "pseudo_acc_pi_6": None, "pseudo_median_error_deg": None}
+    gt = torch.tensor([records[i].pose for i in torch.nonzero(keep).flatten().tolist()], dtype=torch.float64)
+    err = pose_error(poses[keep].double(), gt)
+    return {"n_pseudo": n, "pool": len(records), "pseudo_acc_pi_6": float((err < math.pi / 6).double().mean()), "pseudo_median_error_deg": math.degrees(float(err.median()))}
+
+
+def nemo_with_pseudo_labels(cfg, out: str | Path, tau: float = 0.9, calibrated: bool = True, final_passes: int = 8000, progress: bool = True) -> tuple[Path, dict[str, Any]]:
+    """NeMo under the protocol: ``out/stage1`` (``cfg``: labelled only), then ``out`` (final model,
+    trained for about ``final_passes`` image passes: NVSM's default budget is 5 rounds x 100 steps
+    x 16). Returns the final run folder and the pseudo-label statistics (also ``out/pseudo.json``)."""
+    from nvsm.data.format import Dataset
+    from nvsm.model import PoseModel
+    from nvsm.train import evaluate, select_records, train
+
+    out = Path(out)
+    stats_path = out / "pseudo.json"
+    split = Dataset(cfg.data).split(cfg.category, "train")
+    labelled = select_records(split, cfg.shots, cfg.split_seed)
+    ids = {r.id for r in labelled}
+    pool = [r for r in split.records if r.id not in ids]
+    if stats_path.exists():
+        stats = json.loads(stats_path.read_text())
+    else:
+        s1 = train(cfg, out / "stage1", progress=progress)
+        model, _ = PoseModel.load(s1 / "model.pt")
+        res = evaluate(model, split, progress=progress, records=pool)
+        poses = torch.tensor([p["pose"] for p in res["predictions"]])
+        conf = torch.tensor([p["confidence"] for p in res["predictions"]])
+        keep = select_confident(conf, tau, calibrated)
+        stats = {**pseudo_stats(pool, poses, keep), "tau": tau, "calibrated": calibrated,
+                 "pseudo_labels": [{"id": pool[i].id, "pose": poses[i].tolist()} for i in torch.nonzero(keep).flatten().tolist()]}
+        out.mkdir(parents=True, exist_ok=True)
+        stats_path.write_text(json.dumps(stats) + "\n")
+    by_id = {r.id: r for r in pool}
+    pseudo = pseudo_records([by_id[p["id"]] for p in stats["pseudo_labels"]], torch.tensor([p["pose"] for p in stats["pseudo_labels"]]).reshape(-1, 4),
+                            torch.ones(len(stats["pseudo_labels"]), dtype=torch.bool))
+    log.info("NeMo pseudo-labels: %d of %d kept (%s within pi/6)", stats["n_pseudo"], len(pool), stats["pseudo_acc_pi_6"])
+    if not (out / "model.pt").exists():
+        recs = list(labelled) + pseudo
+        epochs = max(1, int(math.ceil(final_passes / len(recs)))) if pseudo else cfg.epochs
+        train(replace(cfg, epochs=epochs), out, progress=progress, records=recs)
+    return out, {k: v for k, v in stats.items() if k != "pseudo_labels"}
+
+
+def classifier_with_pseudo_labels(ccfg, data: str | Path, categories: Sequence[str], shots: int, split_seed: int, out: str | Path, tau: float = 0.9,
+                                  calibrated: bool = True, progress: bool = True):
+    """A classification baseline under the protocol. One category: Spec; several: Gene (one model
+    for all, pseudo-labels selected per category). Writes ``out/stage1`` and ``out`` (final) and
+    ``out/pseudo.json``; returns ``(final model, {category: pseudo-label statistics})``."""
+    from nvsm.baselines.classification import PoseClassifier, predict_records, train_classifier
+    from nvsm.data.format import Dataset
+    from nvsm.train import select_records
+
+    out = Path(out)
+    ds = Dataset(data)
+    splits = {c: ds.split(c, "train") for c in categories}
+    labelled = {c: select_records(splits[c], shots, split_seed) for c in categories}
+    pools = {c: [r for r in splits[c].records if r.id not in {x.id for x in labelled[c]}] for c in categories}
+    if (out / "classifier.pt").exists() and (out / "pseudo.json").exists():
+        return PoseClassifier.load(out / "classifier.pt").to(ccfg.device), json.loads((out / "pseudo.json").read_text())
+    stage1 = out / "stage1"
+    model = PoseClassifier.load(stage1 / "classifier.pt").to(ccfg.device) if (stage1 / "classifier.pt").exists() else \
+        train_classifier(ccfg, [(splits[c], r) for c in categories for r in labelled[c]], stage1, progress=progress)
+    items = [(splits[c], r) for c in categories for r in labelled[c]]
+    stats = {}
+    for c in categories:
+        poses, conf = predict_records(model, splits[c], pools[c], progress=progress)
+        keep = select_confident(conf, tau, calibrated)
+        stats[c] = {**pseudo_stats(pools[c], poses, keep), "tau": tau, "calibrated": calibrated}
+        items += [(splits[c], r) for r in pseudo_records(pools[c], poses, keep)]
+        log.info("%s pseudo-labels: %d of %d kept (%s within pi/6)", c, stats[c]["n_pseudo"], len(pools[c]), stats[c]["pseudo_acc_pi_6"])
+    final = train_classifier(ccfg, items, out, progress=progress)
+    (out / "pseudo.json").write_text(json.dumps(stats) + "\n")
+    return final, stats

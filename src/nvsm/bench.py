@@ -1,0 +1,440 @@
+"""``nvsm bench``: the paper's experiments as one command (tables 1 and 2 of section 4).
+
+A profile (YAML; ``small``, ``default``, ``paper-pascal3d`` and ``paper-kitti`` ship in
+``nvsm/configs/bench/``, or pass a path) names the dataset, the methods, categories, label budgets
+and seeds. Every (method, category, budget, seed) is one run in ``<out>/runs/...``, evaluated on the
+test split at every occlusion level; ``<out>/results.json`` holds one record per run and level::
+
+    {"method", "category", "shots", "seed", "occlusion_level", "status", "acc_pi_6", "acc_pi_18",
+     "median_error_deg", "n", "train_seconds", "inference_seconds_per_image", "pseudo": {...},
+     "machine", "nvsm_version"}
+
+plus ``tables.md`` (laid out like the paper's tables: mean over categories at L0 per budget, per
+category, and accuracy per occlusion level) and plots (accuracy against label budget, accuracy
+against occlusion level). Methods:
+
+* ``spec`` / ``gene``: the classification baselines (:mod:`nvsm.baselines.classification`), each
+  with the pseudo-label protocol (:mod:`nvsm.baselines.protocol`); ``gene`` trains one model per
+  budget and seed over all the profile's categories;
+* ``nemo``: NeMo with the same protocol;
+* ``nvsm``: NVSM's EM (:mod:`nvsm.nvsm`).
+
+Finished runs are skipped on a re-run; a failing run is recorded with ``status: failed`` and the
+rest go on. The configuration is checked completely (methods, categories, budgets against the
+pools, an existing results file's version) before anything trains, and nothing computed is
+overwritten.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+import traceback
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import nvsm
+
+log = logging.getLogger(__name__)
+
+METHODS = ("spec", "gene", "nemo", "nvsm")
+RESULTS_FORMAT = 1
+PROFILE_DIR = Path(__file__).parent / "configs" / "bench"
+
+
+@dataclass
+class BenchConfig:
+    """A benchmark profile (see the module docstring)."""
+
+    name: str
+    data: str = "data/synth"
+    build_data: bool = False
+    """Build the default rendered benchmark into ``data`` when it is missing."""
+    methods: tuple[str, ...] = ("spec", "nemo", "nvsm")
+    categories: tuple[str, ...] = ("car",)
+    shots: tuple[int, ...] = (7, 20)
+    seeds: tuple[int, ...] = (0,)
+    tau: float = 0.9
+    parallel: int = 1
+    """Categories run in this many processes at once (threads are shared out)."""
+    device: str = "cpu"
+    backbone: str = "effnet-lite0"
+    train: dict[str, Any] = field(default_factory=dict)
+    """:class:`nvsm.train.TrainConfig` fields for NeMo and NVSM (batch size, lr, ...)."""
+    nemo: dict[str, Any] = field(default_factory=dict)
+    """:class:`nvsm.train.TrainConfig` fields for NeMo's stage 1 (e.g. ``epochs``), plus
+    ``final_passes`` (image passes of its final training)."""
+    nvsm: dict[str, Any] = field(default_factory=dict)
+    """:class:`nvsm.nvsm.NVSMConfig` fields."""
+    classifier: dict[str, Any] = field(default_factory=dict)
+    """:class:`nvsm.baselines.classification.ClassifierConfig` fields."""
+    out: str | None = None
+    """Output folder (default ``runs/bench/<name>``)."""
+
+    @staticmethod
+    def load(spec: str) -> "BenchConfig":
+        """A shipped profile name or a YAML path.
+
+        Raises:
+            ValueError: unknown profile, unreadable YAML, unknown keys.
+        """
+        import yaml
+
+        path = Path(spec)
+        if not path.exists():
+            path = PROFILE_DIR / f"{spec}.yaml"
+        if not path.exists():
+            shipped = sorted(p.stem for p in PROFILE_DIR.glob("*.yaml"))
+            raise ValueError(f"--config: {spec!r} is neither a file nor a shipped profile ({', '.join(shipped)})")
+        try:
+            raw = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{path}: not valid YAML ({exc})") from exc
+        known = {f.name for f in fields(BenchConfig)}
+        unknown = sorted(set(raw) - known)
+        if unknown:
+            raise ValueError(f"{path}: unknown keys {unknown} (known: {sorted(known)})")
+        raw.setdefault("name", path.stem)
+        for k in ("methods", "categories", "shots", "seeds"):
+            if k in raw:
+                raw[k] = tuple(raw[k]) if isinstance(raw[k], (list, tuple)) else (raw[k],)
+        return BenchConfig(**raw)
+
+    @property
+    def out_dir(self) -> Path:
+        return Path(self.out) if self.out else Path("runs/bench") / self.name
+
+
+@dataclass(frozen=True)
+class Job:
+    method: str
+    category: str  # "all" for gene
+    shots: int
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.method}/{self.category}/shots{self.shots}_seed{self.seed}"
+
+
+def validate(cfg: BenchConfig) -> list[Job]:
+    """Check everything before training; return the jobs.
+
+    Raises:
+        ValueError: unknown method, category or budget; a budget the pool cannot hold; a results
+            file from another version.
+    """
+    from nvsm.data.format import Dataset
+    from nvsm.nvsm import NVSMConfig
+    from nvsm.baselines.classification import ClassifierConfig
+    from nvsm.train import TrainConfig
+
+    bad = sorted(set(cfg.methods) - set(METHODS))
+    if bad:
+        raise ValueError(f"methods: unknown {bad} (known: {list(METHODS)})")
+    if not cfg.methods or not cfg.categories or not cfg.shots or not cfg.seeds:
+        raise ValueError("methods, categories, shots and seeds must each name at least one value")
+    for s in cfg.shots:
+        if isinstance(s, bool) or not isinstance(s, int) or s < 1:
+            raise ValueError(f"shots: label budgets must be positive integers, got {s!r}")
+    for name, cls, kw in (("nvsm", NVSMConfig, cfg.nvsm), ("classifier", ClassifierConfig, cfg.classifier)):
+        try:
+            cls(**kw)
+        except TypeError as exc:
+            raise ValueError(f"{name}: {exc}") from exc
+    nemo_kw = {k: v for k, v in cfg.nemo.items() if k != "final_passes"}
+    try:
+        TrainConfig(data=cfg.data, category="car", **{**cfg.train, **nemo_kw})
+    except TypeError as exc:
+        raise ValueError(f"nemo: {exc}") from exc
+    if Path(cfg.data, "dataset.json").exists():
+        ds = Dataset(cfg.data)
+        missing = sorted(set(cfg.categories) - set(ds.categories))
+        if missing:
+            raise ValueError(f"categories: {missing} are not in {cfg.data} (it has {ds.categories})")
+        for c in cfg.categories:
+            n = len(ds.split(c, "train").records)
+            too_big = [s for s in cfg.shots if s >= n]
+            if too_big:
+                raise ValueError(f"shots: budgets {too_big} leave no unlabelled pool in {c}/train ({n} images)")
+    elif not cfg.build_data:
+        raise ValueError(f"data: {cfg.data} holds no dataset (build it with `nvsm data synth --out {cfg.data}` or set build_data: true)")
+    res = cfg.out_dir / "results.json"
+    if res.exists():
+        try:
+            old = json.loads(res.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{res}: unreadable results file ({exc}); move it away") from exc
+        if not isinstance(old, dict) or old.get("format") != RESULTS_FORMAT:
+            raise ValueError(f"{res}: a results file from another nvsm version (format {old.get('format') if isinstance(old, dict) else '?'}, "
+                             f"expected {RESULTS_FORMAT}); move it away or choose another out folder; nothing was overwritten")
+    jobs = []
+    for m in cfg.methods:
+        for s in cfg.shots:
+            for seed in cfg.seeds:
+                if m == "gene":
+                    jobs.append(Job(m, "all", s, seed))
+                else:
+                    jobs += [Job(m, c, s, seed) for c in cfg.categories]
+    return jobs
+
+
+def _metrics_by_level(records, errors: torch.Tensor) -> dict[int, dict[str, Any]]:
+    from nvsm.geometry import pose_metrics
+
+    out = {}
+    for lv in sorted({r.occlusion_level for r in records}):
+        m = torch.tensor([r.occlusion_level == lv for r in records])
+        out[lv] = pose_metrics(errors[m]).to_dict()
+    return out
+
+
+def run_job(cfg: BenchConfig, job: Job, progress: bool = False) -> list[dict[str, Any]]:
+    """Train and evaluate one job; returns its result records (one per category and level)."""
+    from nvsm.data.format import Dataset
+    from nvsm.geometry import pose_error
+    from nvsm.model import PoseModel
+    from nvsm.train import TrainConfig, evaluate
+
+    run = cfg.out_dir / "runs" / job.key
+    run.mkdir(parents=True, exist_ok=True)
+    ds = Dataset(cfg.data)
+    t0 = time.perf_counter()
+    recs: list[dict[str, Any]] = []
+    base = dict(method=job.method, shots=job.shots, seed=job.seed)
+    if job.method in ("spec", "gene"):
+        from nvsm.baselines.classification import ClassifierConfig, predict_records
+        from nvsm.baselines.protocol import classifier_with_pseudo_labels
+
+        cats = list(cfg.categories) if job.method == "gene" else [job.category]
+        ccfg = ClassifierConfig(**{"backbone": cfg.backbone, "device": cfg.device, **cfg.classifier, "seed": job.seed})
+        model, stats = classifier_with_pseudo_labels(ccfg, cfg.data, cats, job.shots, job.seed, run, tau=cfg.tau, progress=progress)
+        train_s = time.perf_counter() - t0
+        for c in cats:
+            split = ds.split(c, "test")
+            t1 = time.perf_counter()
+            poses, _ = predict_records(model, split, split.records)
+            inf = (time.perf_counter() - t1) / max(1, len(split.records))
+            err = pose_error(poses.double(), torch.tensor([r.pose for r in split.records], dtype=torch.float64))
+            for lv, m in _metrics_by_level(split.records, err).items():
+                recs.append({**base, "category": c, "occlusion_level": lv, **m, "train_seconds": train_s, "inference_seconds_per_image": inf, "pseudo": stats.get(c)})
+        return recs
+    tcfg = TrainConfig(data=cfg.data, category=job.category, method=job.method, shots=job.shots, split_seed=job.seed, seed=job.seed,
+                       **{"backbone": cfg.backbone, "device": cfg.device, **cfg.train,
+                          **({k: v for k, v in cfg.nemo.items() if k != "final_passes"} if job.method == "nemo" else {})})
+    if job.method == "nemo":
+        from nvsm.baselines.protocol import nemo_with_pseudo_labels
+
+        final, stats = nemo_with_pseudo_labels(tcfg, run, tau=cfg.tau, final_passes=int(cfg.nemo.get("final_passes", 8000)), progress=progress)
+    else:
+        from nvsm.nvsm import NVSMConfig, train_nvsm
+
+        final = train_nvsm(tcfg, NVSMConfig(**{"tau": cfg.tau, **cfg.nvsm}), run, progress=progress)
+        rows = [json.loads(x) for x in (run / "em_log.jsonl").read_text().splitlines() if x.strip()]
+        stats = {"rounds": len(rows), "n_pseudo": rows[-1]["n_pseudo"] if rows else 0, "pool": rows[-1]["pool"] if rows else None,
+                 "pseudo_acc_pi_6": rows[-1]["pseudo_acc_pi_6"] if rows else None, "pseudo_median_error_deg": rows[-1]["pseudo_median_error_deg"] if rows else None}
+    train_s = time.perf_counter() - t0
+    model, _ = PoseModel.load(Path(final) / "model.pt")
+    split = ds.split(job.category, "test")
+    res = evaluate(model, split, device=cfg.device, progress=progress)
+    (run / "eval_test.json").write_text(json.dumps(res, indent=2) + "\n")
+    inf = sum(res["seconds_per_image"].values())
+    for lv, m in res["by_occlusion"].items():
+        recs.append({**base, "category": job.category, "occlusion_level": int(lv[1:]), **{k: m[k] for k in ("n", "acc_pi_6", "acc_pi_18", "median_error_deg")},
+                     "train_seconds": train_s, "inference_seconds_per_image": inf, "pseudo": stats})
+    return recs
+
+
+def _load_results(path: Path) -> dict[str, Any]:
+    if path.exists():
+        return json.loads(path.read_text())
+    return {"format": RESULTS_FORMAT, "nvsm_version": nvsm.__version__, "runs": {}}
+
+
+def _save_results(path: Path, res: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(res, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def _worker(cfg_dict: dict[str, Any], jobs: list[Job], threads: int, progress: bool) -> list[tuple[str, dict[str, Any]]]:
+    """Run jobs sequentially in a process; returns ``(key, outcome)`` pairs."""
+    torch.set_num_threads(max(1, threads))
+    cfg = BenchConfig(**cfg_dict)
+    out = []
+    for job in jobs:
+        out.append((job.key, _run_safely(cfg, job, progress)))
+    return out
+
+
+def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
+    from nvsm.demo import machine
+
+    t0 = time.perf_counter()
+    try:
+        recs = run_job(cfg, job, progress)
+        status, err = "ok", None
+    except Exception as exc:  # one failed run is recorded and the rest go on
+        log.error("run %s failed: %s", job.key, exc)
+        recs, status, err = [], "failed", "".join(traceback.format_exception_only(type(exc), exc)).strip()
+        (cfg.out_dir / "runs" / job.key).mkdir(parents=True, exist_ok=True)
+        (cfg.out_dir / "runs" / job.key / "error.txt").write_text(traceback.format_exc())
+    return {"status": status, "error": err, "seconds": round(time.perf_counter() - t0, 1), "records": recs, "machine": machine(), "nvsm_version": nvsm.__version__}
+
+
+def run_bench(cfg: BenchConfig, progress: bool = True) -> Path:
+    """Run (or resume) a profile; returns ``<out>/results.json``."""
+    from tqdm import tqdm
+
+    jobs = validate(cfg)
+    out = cfg.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    if not Path(cfg.data, "dataset.json").exists():
+        from nvsm.data.synth import SynthConfig, build_synth
+
+        log.info("building the rendered benchmark in %s", cfg.data)
+        build_synth(cfg.data, SynthConfig(), progress=progress)
+        jobs = validate(cfg)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    res_path = out / "results.json"
+    res = _load_results(res_path)
+    todo = [j for j in jobs if res["runs"].get(j.key, {}).get("status") != "ok"]
+    log.info("%d runs, %d finished, %d to do", len(jobs), len(jobs) - len(todo), len(todo))
+    if cfg.parallel > 1 and len({j.category for j in todo}) > 1:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        groups: dict[str, list[Job]] = {}
+        for j in todo:
+            groups.setdefault(j.category, []).append(j)
+        threads = max(1, torch.get_num_threads() // cfg.parallel)
+        with ProcessPoolExecutor(max_workers=cfg.parallel) as ex:
+            futs = [ex.submit(_worker, asdict(cfg), g, threads, False) for g in groups.values()]
+            for f in tqdm(as_completed(futs), total=len(futs), desc="bench (categories)", disable=not progress):
+                for key, outcome in f.result():
+                    res["runs"][key] = outcome
+                    _save_results(res_path, res)
+    else:
+        for j in tqdm(todo, desc=f"bench {cfg.name}", disable=not progress):
+            log.info("run %s", j.key)
+            res["runs"][j.key] = _run_safely(cfg, j, False)
+            _save_results(res_path, res)
+    write_tables(res, out, cfg)
+    return res_path
+
+
+def flat_records(res: dict[str, Any]) -> list[dict[str, Any]]:
+    """All result records of the finished runs."""
+    return [r for run in res["runs"].values() if run["status"] == "ok" for r in run["records"]]
+
+
+NAMES = {"spec": "Spec (+PL)", "gene": "Gene (+PL)", "nemo": "NeMo (+PL)", "nvsm": "NVSM"}
+
+
+def _mean(xs):
+    xs = [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    return sum(xs) / len(xs) if xs else float("nan")
+
+
+def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
+    """``tables.md`` and the plots from ``results.json`` (nothing typed in)."""
+    recs = flat_records(res)
+    methods = [m for m in METHODS if any(r["method"] == m for r in recs)]
+    shots = sorted({r["shots"] for r in recs})
+    cats = sorted({r["category"] for r in recs})
+    levels = sorted({r["occlusion_level"] for r in recs})
+    lines = [f"# nvsm bench: {cfg.name}", "", f"Data `{cfg.data}`, categories {', '.join(cats)}, seeds {list(cfg.seeds)}; "
+             "every number is the mean over categories and seeds of the test accuracy at L0 (no occlusion) unless a column says otherwise.", ""]
+
+    def pick(m, s=None, c=None, lv=0):
+        return [r for r in recs if r["method"] == m and (s is None or r["shots"] == s) and (c is None or r["category"] == c) and r["occlusion_level"] == lv]
+
+    def per_cat_mean(rs, key):  # mean over seeds per category, then over categories
+        return _mean([_mean([r[key] for r in rs if r["category"] == c]) for c in {r["category"] for r in rs}])
+
+    lines += ["## Table 1: mean over categories, L0", "", "| method | " + " | ".join(f"{s} labels: Acc@pi/6 | Acc@pi/18 | median (deg)" for s in shots) + " |",
+              "|---|" + "---|---|---|" * len(shots)]
+    for m in methods:
+        cells = []
+        for s in shots:
+            rs = pick(m, s)
+            cells += [f"{100 * per_cat_mean(rs, 'acc_pi_6'):.1f}", f"{100 * per_cat_mean(rs, 'acc_pi_18'):.1f}", f"{per_cat_mean(rs, 'median_error_deg'):.1f}"] if rs else ["-"] * 3
+        lines.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
+    lines += ["", "## Per category: Acc@pi/6 (%) at L0", "", "| method | labels | " + " | ".join(cats) + " | mean |", "|---|---|" + "---|" * (len(cats) + 1)]
+    for m in methods:
+        for s in shots:
+            vals = [_mean([r["acc_pi_6"] for r in pick(m, s, c)]) for c in cats]
+            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + f" | {100 * _mean(vals):.1f} |")
+    lines += ["", "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories", "", "| method | labels | " + " | ".join(f"L{lv}" for lv in levels) + " |",
+              "|---|---|" + "---|" * len(levels)]
+    for m in methods:
+        for s in shots:
+            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * per_cat_mean(pick(m, s, None, lv), 'acc_pi_6'):.1f}" if pick(m, s, None, lv) else "-" for lv in levels) + " |")
+    pl = [(k, run) for k, run in res["runs"].items() if run["status"] == "ok" and run["records"] and run["records"][0].get("pseudo")]
+    if pl:
+        lines += ["", "## Pseudo-labels (training pool; accuracy against the ground truth the training never sees)", "", "| run | pseudo-labelled | within pi/6 (%) | median error (deg) |", "|---|---|---|---|"]
+        for k, run in pl:
+            seen = set()
+            for r in run["records"]:
+                p = r["pseudo"]
+                if r["category"] in seen or not p:
+                    continue
+                seen.add(r["category"])
+                acc = f"{100 * p['pseudo_acc_pi_6']:.1f}" if p.get("pseudo_acc_pi_6") is not None else "-"
+                med = f"{p['pseudo_median_error_deg']:.1f}" if p.get("pseudo_median_error_deg") is not None else "-"
+                lines.append(f"| {k}{'' if k.split('/')[1] != 'all' else ' ' + r['category']} | {p.get('n_pseudo')} / {p.get('pool')} | {acc} | {med} |")
+    failed = [k for k, run in res["runs"].items() if run["status"] != "ok"]
+    if failed:
+        lines += ["", f"Failed runs ({len(failed)}): " + ", ".join(failed) + " (see their error.txt)."]
+    secs = sum(run["seconds"] for run in res["runs"].values())
+    mach = next(iter(res["runs"].values()))["machine"] if res["runs"] else {}
+    lines += ["", f"Total run time {secs / 60:.1f} minutes on {mach.get('cpus')} CPUs ({mach.get('processor')}, GPU: {mach.get('cuda')}); "
+              f"results in `results.json`, plots `accuracy_vs_labels.png`, `accuracy_vs_occlusion.png`.", ""]
+    (out / "tables.md").write_text("\n".join(lines))
+    _plots(recs, methods, shots, levels, out)
+    return out / "tables.md"
+
+
+def _plots(recs, methods, shots, levels, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"spec": "#ff7f0e", "gene": "#9467bd", "nemo": "#1f77b4", "nvsm": "#2ca02c"}
+
+    def mean(m, s, lv):
+        rs = [r for r in recs if r["method"] == m and r["shots"] == s and r["occlusion_level"] == lv]
+        cats = {r["category"] for r in rs}
+        return 100 * _mean([_mean([r["acc_pi_6"] for r in rs if r["category"] == c]) for c in cats]) if rs else float("nan")
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for m in methods:
+        ax.plot(shots, [mean(m, s, 0) for s in shots], "o-", color=colours[m], label=NAMES[m])
+    ax.set_xlabel("labelled images")
+    ax.set_ylabel("Acc@pi/6 at L0 (%)")
+    ax.set_xticks(shots)
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "accuracy_vs_labels.png", dpi=110)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, len(shots), figsize=(4 * len(shots), 3.4), sharey=True, squeeze=False)
+    for ax, s in zip(axes[0], shots):
+        for m in methods:
+            ax.plot(levels, [mean(m, s, lv) for lv in levels], "o-", color=colours[m], label=NAMES[m])
+        ax.set_title(f"{s} labels", fontsize=9)
+        ax.set_xlabel("occlusion level")
+        ax.set_xticks(levels, [f"L{lv}" for lv in levels])
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("Acc@pi/6 (%)")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "accuracy_vs_occlusion.png", dpi=110)
+    plt.close(fig)

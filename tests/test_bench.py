@@ -1,0 +1,101 @@
+"""nvsm bench on a tiny procedural dataset: every method end to end, skipping finished runs, a
+failed run recorded, and bad configurations refused before anything trains."""
+
+import json
+
+import pytest
+import yaml
+
+from nvsm.bench import BenchConfig, run_bench, validate
+from nvsm.baselines.classification import bins_to_pose, pose_to_bins
+from nvsm.baselines.protocol import select_confident
+from nvsm.cli import main
+from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.geometry import make_poses
+
+import torch
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "ds"
+    build_synth(out, SynthConfig(categories=("car", "boat"), n_train=10, n_test=3, scale=0.25, seed=3, procedural=True), progress=False)
+    return out
+
+
+TINY_TRAIN = dict(batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4)
+
+
+def tiny_profile(data, out, **kw):
+    d = dict(name="tiny", data=str(data), out=str(out), methods=["spec", "gene", "nemo", "nvsm"], categories=["car", "boat"], shots=[3], seeds=[0],
+             train=TINY_TRAIN, nemo={"epochs": 1, "final_passes": 8}, nvsm={"rounds": 1, "steps_per_round": 1, "elevation_offsets_deg": [0.0]},
+             classifier={"steps": 2, "batch_size": 4, "pretrained": False})
+    d.update(kw)
+    return d
+
+
+def write(tmp_path, d):
+    p = tmp_path / f"{d['name']}.yaml"
+    p.write_text(yaml.safe_dump(d))
+    return p
+
+
+def test_bins_roundtrip_and_confidence():
+    poses = make_poses(torch.tensor([0.05, 3.0, 6.2]), torch.tensor([0.1, -0.4, 1.2]), torch.tensor([0.0, 0.2, -0.3]), 5.0)
+    back = bins_to_pose(pose_to_bins(poses.double(), 15.0), 15.0)
+    assert torch.all((back[:, :3] - poses[:, :3]).abs() <= torch.tensor(7.5).deg2rad() + 1e-6)
+    keep = select_confident(torch.tensor([0.1, 0.5, 0.95, 1.0]), tau=0.9)
+    assert keep.tolist() == [False, False, True, True]
+    assert select_confident(torch.tensor([0.3, 0.5]), tau=0.9, calibrated=False).sum() == 0
+
+
+def test_bench_end_to_end(tiny_data, tmp_path):
+    out = tmp_path / "out"
+    cfg = BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, out))))
+    res_path = run_bench(cfg, progress=False)
+    res = json.loads(res_path.read_text())
+    assert set(res["runs"]) == {"spec/car/shots3_seed0", "spec/boat/shots3_seed0", "gene/all/shots3_seed0", "nemo/car/shots3_seed0",
+                                "nemo/boat/shots3_seed0", "nvsm/car/shots3_seed0", "nvsm/boat/shots3_seed0"}
+    assert all(r["status"] == "ok" for r in res["runs"].values()), {k: r["error"] for k, r in res["runs"].items()}
+    recs = [r for run in res["runs"].values() for r in run["records"]]
+    assert {r["occlusion_level"] for r in recs} == {0, 1, 2, 3}
+    assert {(r["method"], r["category"]) for r in recs} >= {("gene", "car"), ("gene", "boat"), ("nvsm", "boat")}
+    for r in recs:
+        assert 0.0 <= r["acc_pi_6"] <= 1.0 and r["train_seconds"] > 0 and r["n"] == 3
+    tables = (out / "tables.md").read_text()
+    assert "Table 1" in tables and "| NVSM |" in tables and "Table 2" in tables
+    assert (out / "accuracy_vs_labels.png").exists() and (out / "accuracy_vs_occlusion.png").exists()
+    # a re-run skips what is finished
+    before = res_path.read_text()
+    run_bench(cfg, progress=False)
+    assert json.loads(res_path.read_text())["runs"] == json.loads(before)["runs"]
+
+
+def test_bench_failed_run_is_recorded(tiny_data, tmp_path):
+    # NVSM cannot run with a bad round count: that run fails, the classifier run goes on
+    d = tiny_profile(tiny_data, tmp_path / "o", methods=["spec", "nvsm"], categories=["car"], nvsm={"rounds": 1, "steps_per_round": 1, "tau_min": 5.0})
+    with pytest.raises(ValueError, match="tau_min"):  # caught by the validation, before training
+        validate(BenchConfig.load(str(write(tmp_path, d))))
+    d["nvsm"] = {"rounds": 1, "steps_per_round": 1, "elevation_offsets_deg": [0.0], "region": "object"}
+    d["train"] = {**TINY_TRAIN, "device": "no-such-device"}
+    res = json.loads(run_bench(BenchConfig.load(str(write(tmp_path, d))), progress=False).read_text())
+    assert res["runs"]["spec/car/shots3_seed0"]["status"] == "ok"
+    assert res["runs"]["nvsm/car/shots3_seed0"]["status"] == "failed" and res["runs"]["nvsm/car/shots3_seed0"]["error"]
+    assert "Failed runs (1)" in (tmp_path / "o" / "tables.md").read_text()
+
+
+def test_bench_bad_config(tiny_data, tmp_path):
+    for kw, msg in ((dict(methods=["spec", "magic"]), "unknown"), (dict(categories=["car", "zeppelin"]), "zeppelin"), (dict(shots=[50]), "no unlabelled pool"),
+                    (dict(shots=[0]), "positive"), (dict(classifier={"stepz": 1}), "classifier")):
+        d = tiny_profile(tiny_data, tmp_path / "x", name="bad", **kw)
+        with pytest.raises(ValueError, match=msg):
+            validate(BenchConfig.load(str(write(tmp_path, d))))
+    with pytest.raises(ValueError, match="unknown keys"):
+        BenchConfig.load(str(write(tmp_path, {"name": "bad2", "mehtods": ["spec"]})))
+    # a results file from another version is refused, and left as it was
+    out = tmp_path / "old"
+    out.mkdir()
+    (out / "results.json").write_text(json.dumps({"format": 0, "runs": {}}))
+    d = tiny_profile(tiny_data, out, name="old")
+    assert main(["bench", "--config", str(write(tmp_path, d)), "--no-progress"]) == 2
+    assert json.loads((out / "results.json").read_text()) == {"format": 0, "runs": {}}
