@@ -143,8 +143,10 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
         train_nvsm(TrainConfig(method="nvsm", **base), NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs), nvsm_dir, progress=progress)
         stage("nvsm_train", t)
     t = time.perf_counter()
+    fresh_eval = not ((nemo_dir / "eval_test.json").exists() and (nvsm_dir / "eval_test.json").exists())
     res = {"NeMo": _eval(nemo_dir, data, prof, progress), "NVSM": _eval(nvsm_dir, data, prof, progress)}
-    stage("eval", t) if "eval" not in times else None
+    if fresh_eval:
+        stage("eval", t)
 
     ds = Dataset(data)
     split = ds.split(category, "test")
