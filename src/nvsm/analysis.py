@@ -117,12 +117,9 @@ def plot_matching(result: Mapping[str, Any], path: str | Path, title: str = "") 
     axes[0].set_ylabel("degrees")
     axes[0].legend(fontsize=8)
     fig.suptitle(title or f"Matching quality ({result['n_anchors']} anchors, pool {result['pool']})", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from nvsm.viz import save_figure
+
+    return save_figure(fig, path)
 
 
 @torch.no_grad()

@@ -56,7 +56,7 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -522,10 +522,8 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         ValueError: no ``shots``, too few labelled images, unreadable labelled images, an empty
             pool, or a run folder holding a run with another configuration.
     """
-    from tqdm import tqdm
-
     from nvsm.model import PoseModel
-    from nvsm.train import PoseImages, _json_default, model_config_for, peak_rss_mb, seed_everything, select_records, train_step
+    from nvsm.train import PoseImages, _json_default, build_optimizer, model_config_for, peak_rss_mb, seed_everything, select_records, train_pass
 
     ncfg = ncfg or NVSMConfig()
     out = Path(out)
@@ -579,14 +577,8 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
     dev = torch.device(cfg.device)
     mcfg = model_config_for(cfg, ds, split)
     scale = mcfg.focal / 3000.0
-    model = PoseModel(mcfg, pretrained=cfg.pretrained).to(dev)
-    if cfg.channels_last:
-        model.backbone.to(memory_format=torch.channels_last)
-    if cfg.freeze_stages > 0:
-        model.backbone.freeze_early(cfg.freeze_stages)
-    params = [p for p in model.backbone.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
-    scaler = torch.amp.GradScaler("cuda") if (cfg.amp and dev.type == "cuda") else None
+    model = PoseModel(mcfg, pretrained=cfg.pretrained)
+    opt, scaler = build_optimizer(model, cfg)
     start, secs_before = 0, 0.0
     if ck_path.exists():
         ck = torch.load(ck_path, map_location=dev, weights_only=False)
@@ -669,18 +661,9 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         bs = min(cfg.batch_size, len(recs)) if len(recs) > 1 else 1
         sampler = torch.utils.data.WeightedRandomSampler(weights, num_samples=ncfg.steps_per_round * bs, replacement=True, generator=gen)
         loader = torch.utils.data.DataLoader(data, batch_size=bs, sampler=sampler, num_workers=cfg.num_workers, drop_last=True)
-        model.train()
-        sums: dict[str, float] = {}
-        n = 0
-        bar = tqdm(loader, desc=f"round {rnd + 1}/{len(ranges)}: training on {n_a} + {n_p}", disable=not progress, leave=False)
-        for batch in bar:
-            st = train_step(model, batch, cfg, scale, gen, opt, scaler)
-            n += 1
-            for k, v in st.items():
-                sums[k] = sums.get(k, 0.0) + v
-            bar.set_postfix(loss=f"{st['loss']:.3f}", acc=f"{st['vertex_accuracy']:.2f}")
+        means = train_pass(model, loader, cfg, scale, gen, opt, scaler, f"round {rnd + 1}/{len(ranges)}: training on {n_a} + {n_p}", progress)
         secs = secs_before + time.perf_counter() - t0
-        row.update({f"train_{k}": v / max(n, 1) for k, v in sums.items()})
+        row.update({f"train_{k}": v for k, v in means.items()})
         row.update({"round_seconds": round(time.perf_counter() - tr, 1), "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb()})
         rows.append(row)
         with (out / "em_log.jsonl").open("a") as fh:

@@ -223,6 +223,40 @@ def train_step(model: PoseModel, batch, cfg: TrainConfig, scale: float, gen: tor
     return stats
 
 
+def train_pass(model: PoseModel, loader, cfg: TrainConfig, scale: float, gen: torch.Generator, optimizer, scaler=None, desc: str = "training", progress: bool = True) -> dict[str, float]:
+    """One pass of :func:`train_step` over ``loader`` (model in train mode, a progress bar);
+    returns the mean of each statistic."""
+    from tqdm import tqdm
+
+    model.train()
+    sums: dict[str, float] = {}
+    n = 0
+    bar = tqdm(loader, desc=desc, disable=not progress, leave=False)
+    for batch in bar:
+        st = train_step(model, batch, cfg, scale, gen, optimizer, scaler)
+        n += 1
+        for k, v in st.items():
+            sums[k] = sums.get(k, 0.0) + v
+        bar.set_postfix(loss=f"{st['loss']:.3f}", acc=f"{st['vertex_accuracy']:.2f}")
+    return {k: v / max(n, 1) for k, v in sums.items()}
+
+
+def build_optimizer(model: PoseModel, cfg: TrainConfig):
+    """Move the model to ``cfg.device`` (channels-last if set), freeze the early stages and return
+    ``(Adam over the trainable backbone parameters, GradScaler or None)``."""
+    dev = torch.device(cfg.device)
+    model.to(dev)
+    if cfg.channels_last:
+        model.backbone.to(memory_format=torch.channels_last)
+    if cfg.freeze_stages > 0:
+        n_frozen = model.backbone.freeze_early(cfg.freeze_stages)
+        log.debug("froze %d backbone parameters (stem + %d stages)", n_frozen, cfg.freeze_stages)
+    params = [p for p in model.backbone.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+    scaler = torch.amp.GradScaler("cuda") if (cfg.amp and dev.type == "cuda") else None
+    return opt, scaler
+
+
 def _json_default(o):
     if isinstance(o, Path):
         return str(o)
@@ -235,8 +269,6 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     Raises:
         ValueError: a resumed run folder whose config differs, an unknown category, bad data.
     """
-    from tqdm import tqdm
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ds = Dataset(cfg.data)
@@ -260,15 +292,7 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     scale = mcfg.focal / 3000.0
     if model is None:
         model = PoseModel(mcfg, pretrained=cfg.pretrained)
-    model.to(dev)
-    if cfg.channels_last:
-        model.backbone.to(memory_format=torch.channels_last)
-    if cfg.freeze_stages > 0:
-        n_frozen = model.backbone.freeze_early(cfg.freeze_stages)
-        log.info("froze %d backbone parameters (stem + %d stages)", n_frozen, cfg.freeze_stages)
-    params = [p for p in model.backbone.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
-    scaler = torch.amp.GradScaler("cuda") if (cfg.amp and dev.type == "cuda") else None
+    opt, scaler = build_optimizer(model, cfg)
     start_epoch = 0
     elapsed_before = 0.0
     if ck_path.exists():
@@ -286,18 +310,9 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     t0 = time.perf_counter()
     stopped = False
     for epoch in range(start_epoch, cfg.epochs):
-        model.train()
-        sums: dict[str, float] = {}
-        n = 0
-        bar = tqdm(loader, desc=f"{cfg.method} {cfg.category} epoch {epoch + 1}/{cfg.epochs}", disable=not progress, leave=False)
-        for batch in bar:
-            st = train_step(model, batch, cfg, scale, gen, opt, scaler)
-            n += 1
-            for k, v in st.items():
-                sums[k] = sums.get(k, 0.0) + v
-            bar.set_postfix(loss=f"{st['loss']:.3f}", acc=f"{st['vertex_accuracy']:.2f}")
+        means = train_pass(model, loader, cfg, scale, gen, opt, scaler, f"{cfg.method} {cfg.category} epoch {epoch + 1}/{cfg.epochs}", progress)
         secs = elapsed_before + time.perf_counter() - t0
-        row = {"epoch": epoch + 1, "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb(), **{k: v / max(n, 1) for k, v in sums.items()}}
+        row = {"epoch": epoch + 1, "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb(), **means}
         with (out / "log.jsonl").open("a") as fh:
             fh.write(json.dumps(row) + "\n")
         log.info("epoch %d: %s", epoch + 1, {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})

@@ -56,10 +56,17 @@ def save_grid(images: Sequence[np.ndarray], path: str | Path, titles: Sequence[s
             ax.imshow(images[i], cmap=None if images[i].ndim == 3 else "gray", interpolation="nearest")
             if titles:
                 ax.set_title(titles[i], fontsize=8)
+    return save_figure(fig, path)
+
+
+def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
+    """``tight_layout``, save as PNG (creating the folder) and close a matplotlib figure."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
 

@@ -22,7 +22,7 @@ from typing import Any, Sequence
 
 import torch
 
-from nvsm.data.format import Annotation, Split
+from nvsm.data.format import Annotation
 from nvsm.geometry import pose_error
 
 log = logging.getLogger(__name__)
