@@ -315,7 +315,9 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
         row = {"epoch": epoch + 1, "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb(), **means}
         with (out / "log.jsonl").open("a") as fh:
             fh.write(json.dumps(row) + "\n")
-        log.info("epoch %d: %s", epoch + 1, {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
+        every = max(1, cfg.epochs // 20)  # at most ~20 INFO lines (7 labels x 300 one-step epochs otherwise flood the log)
+        log.log(logging.INFO if (epoch + 1) % every == 0 or epoch + 1 == cfg.epochs else logging.DEBUG,
+                "epoch %d: %s", epoch + 1, {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
         torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1, "torch_rng": torch.get_rng_state(), "train_seconds": secs}, ck_path.with_suffix(".tmp"))
         ck_path.with_suffix(".tmp").replace(ck_path)
         if cfg.max_minutes is not None and secs > 60 * cfg.max_minutes:
