@@ -63,8 +63,8 @@ def matching_quality(
     Raises:
         ValueError: a pool with fewer than ``top + 1`` images.
     """
-    from nvsm.nvsm import anchor_mesh_features, extract, score_poses
-    from nvsm.train import PoseImages
+    from nvsm.nvsm import anchor_mesh_features, score_poses
+    from nvsm.train import PoseImages, extract
 
     recs = list(records) if records is not None else list(split.records)
     if len(recs) < top + 1:

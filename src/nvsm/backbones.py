@@ -245,7 +245,7 @@ class FeatureExtractor(nn.Module):
         Raises:
             NotImplementedError: the backbone's body has no ``trunk_maps``.
         """
-        h, w = self._check_images(images)
+        self._check_images(images)
         if not hasattr(self.body, "trunk_maps"):
             raise NotImplementedError(f"backbone {self.name!r} does not expose its trunk's maps")
         c8, c16 = self.body.trunk_maps(self.normalize_input(images))
@@ -568,8 +568,7 @@ class _ResNet50Body(nn.Module):
         return x1, self.layer3(x1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x1 = self.layer2(self.layer1(self.stem(x)))  # 512 ch, stride 8
-        x2 = self.layer3(x1)  # 1024 ch, stride 16
+        x1, x2 = self.trunk_maps(x)  # 512 ch at stride 8, 1024 ch at stride 16
         x3 = self.layer4(x2)  # 2048 ch, stride 32
         return self.decoder(x1, x2, x3)
 

@@ -149,7 +149,7 @@ def validate(cfg: BenchConfig) -> list[Job]:
             raise ValueError(f"{name}: {exc}") from exc
     nemo_kw = {k: v for k, v in cfg.nemo.items() if k != "final_passes"}
     try:
-        TrainConfig(data=cfg.data, category="car", **{**cfg.train, **nemo_kw})
+        TrainConfig(data=cfg.data, category=cfg.categories[0], **{**cfg.train, **nemo_kw})
     except TypeError as exc:
         raise ValueError(f"nemo: {exc}") from exc
     if Path(cfg.data, "dataset.json").exists():
@@ -232,10 +232,10 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False) -> list[dict[str
 
         final, stats = nemo_with_pseudo_labels(tcfg, run, tau=cfg.tau, final_passes=int(cfg.nemo.get("final_passes", 8000)), progress=progress)
     else:
-        from nvsm.nvsm import NVSMConfig, train_nvsm
+        from nvsm.nvsm import NVSMConfig, read_jsonl, train_nvsm
 
         final = train_nvsm(tcfg, NVSMConfig(**{"tau": cfg.tau, **cfg.nvsm}), run, progress=progress)
-        rows = [json.loads(x) for x in (run / "em_log.jsonl").read_text().splitlines() if x.strip()]
+        rows = read_jsonl(run / "em_log.jsonl")
         stats = {"rounds": len(rows), "n_pseudo": rows[-1]["n_pseudo"] if rows else 0, "pool": rows[-1]["pool"] if rows else None,
                  "pseudo_acc_pi_6": rows[-1]["pseudo_acc_pi_6"] if rows else None, "pseudo_median_error_deg": rows[-1]["pseudo_median_error_deg"] if rows else None}
     train_s = time.perf_counter() - t0
@@ -340,6 +340,16 @@ def _mean(xs):
     return sum(xs) / len(xs) if xs else float("nan")
 
 
+def _pick(recs, m, s=None, c=None, lv=0):
+    """The records of method ``m`` (and budget ``s``, category ``c`` when given) at level ``lv``."""
+    return [r for r in recs if r["method"] == m and (s is None or r["shots"] == s) and (c is None or r["category"] == c) and r["occlusion_level"] == lv]
+
+
+def _category_mean(rs, key):
+    """Mean over seeds per category, then over categories (``nan`` without records)."""
+    return _mean([_mean([r[key] for r in rs if r["category"] == c]) for c in {r["category"] for r in rs}])
+
+
 def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     """``tables.md`` and the plots from ``results.json`` (nothing typed in)."""
     recs = flat_records(res)
@@ -350,30 +360,24 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     lines = [f"# nvsm bench: {cfg.name}", "", f"Data `{cfg.data}`, categories {', '.join(cats)}, seeds {list(cfg.seeds)}; "
              "every number is the mean over categories and seeds of the test accuracy at L0 (no occlusion) unless a column says otherwise.", ""]
 
-    def pick(m, s=None, c=None, lv=0):
-        return [r for r in recs if r["method"] == m and (s is None or r["shots"] == s) and (c is None or r["category"] == c) and r["occlusion_level"] == lv]
-
-    def per_cat_mean(rs, key):  # mean over seeds per category, then over categories
-        return _mean([_mean([r[key] for r in rs if r["category"] == c]) for c in {r["category"] for r in rs}])
-
     lines += ["## Table 1: mean over categories, L0", "", "| method | " + " | ".join(f"{s} labels: Acc@pi/6 | Acc@pi/18 | median (deg)" for s in shots) + " |",
               "|---|" + "---|---|---|" * len(shots)]
     for m in methods:
         cells = []
         for s in shots:
-            rs = pick(m, s)
-            cells += [f"{100 * per_cat_mean(rs, 'acc_pi_6'):.1f}", f"{100 * per_cat_mean(rs, 'acc_pi_18'):.1f}", f"{per_cat_mean(rs, 'median_error_deg'):.1f}"] if rs else ["-"] * 3
+            rs = _pick(recs, m, s)
+            cells += [f"{100 * _category_mean(rs, 'acc_pi_6'):.1f}", f"{100 * _category_mean(rs, 'acc_pi_18'):.1f}", f"{_category_mean(rs, 'median_error_deg'):.1f}"] if rs else ["-"] * 3
         lines.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
     lines += ["", "## Per category: Acc@pi/6 (%) at L0", "", "| method | labels | " + " | ".join(cats) + " | mean |", "|---|---|" + "---|" * (len(cats) + 1)]
     for m in methods:
         for s in shots:
-            vals = [_mean([r["acc_pi_6"] for r in pick(m, s, c)]) for c in cats]
+            vals = [_mean([r["acc_pi_6"] for r in _pick(recs, m, s, c)]) for c in cats]
             lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + f" | {100 * _mean(vals):.1f} |")
     lines += ["", "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories", "", "| method | labels | " + " | ".join(f"L{lv}" for lv in levels) + " |",
               "|---|---|" + "---|" * len(levels)]
     for m in methods:
         for s in shots:
-            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * per_cat_mean(pick(m, s, None, lv), 'acc_pi_6'):.1f}" if pick(m, s, None, lv) else "-" for lv in levels) + " |")
+            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * _category_mean(_pick(recs, m, s, None, lv), 'acc_pi_6'):.1f}" if _pick(recs, m, s, None, lv) else "-" for lv in levels) + " |")
     pl = [(k, run) for k, run in res["runs"].items() if run["status"] == "ok" and run["records"] and run["records"][0].get("pseudo")]
     if pl:
         lines += ["", "## Pseudo-labels (training pool; accuracy against the ground truth the training never sees)", "", "| run | pseudo-labelled | within pi/6 (%) | median error (deg) |", "|---|---|---|---|"]
@@ -405,12 +409,12 @@ def _plots(recs, methods, shots, levels, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from nvsm.viz import save_figure
+
     colours = {"spec": "#ff7f0e", "gene": "#9467bd", "nemo": "#1f77b4", "nvsm": "#2ca02c"}
 
     def mean(m, s, lv):
-        rs = [r for r in recs if r["method"] == m and r["shots"] == s and r["occlusion_level"] == lv]
-        cats = {r["category"] for r in rs}
-        return 100 * _mean([_mean([r["acc_pi_6"] for r in rs if r["category"] == c]) for c in cats]) if rs else float("nan")
+        return 100 * _category_mean(_pick(recs, m, s, None, lv), "acc_pi_6")
 
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for m in methods:
@@ -421,9 +425,7 @@ def _plots(recs, methods, shots, levels, out: Path) -> None:
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "accuracy_vs_labels.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "accuracy_vs_labels.png")
     fig, axes = plt.subplots(1, len(shots), figsize=(4 * len(shots), 3.4), sharey=True, squeeze=False)
     for ax, s in zip(axes[0], shots):
         for m in methods:
@@ -435,6 +437,4 @@ def _plots(recs, methods, shots, levels, out: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("Acc@pi/6 (%)")
     axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "accuracy_vs_occlusion.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "accuracy_vs_occlusion.png")

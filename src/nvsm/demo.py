@@ -180,7 +180,9 @@ def _acc(m: dict[str, Any]) -> str:
 
 def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], prof: DemoProfile, data: Path, shots: int, times: dict[str, float]) -> Path:
     """``report.md`` from the evaluations, the EM log and the matching result (nothing typed in)."""
-    em = [json.loads(line) for line in (out / "nvsm" / "em_log.jsonl").read_text().splitlines() if line.strip()]
+    from nvsm.nvsm import read_jsonl
+
+    em = read_jsonl(out / "nvsm" / "em_log.jsonl")
     levels = list(next(iter(res.values()))["by_occlusion"])
     lines = [f"# nvsm demo ({prof.name} profile)", "",
              f"NVSM and NeMo trained from the same {shots} labelled car images of `{data}`; NVSM also uses the rest of the "

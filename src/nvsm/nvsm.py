@@ -58,7 +58,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -66,14 +66,12 @@ import torch.nn.functional as F
 
 from nvsm._checks import check_shape
 from nvsm.data.format import Annotation, Dataset, Split
-from nvsm.geometry import Camera, flip_poses, make_poses, pose_error, pose_to_rotation, project_points, rotation_error
+from nvsm.geometry import Camera, flip_poses, flip_principal, make_poses, pose_error, pose_to_rotation, project_points, rotation_error
 from nvsm.memory import sample_features
 from nvsm.mesh import CuboidMesh, vertex_visibility
 from nvsm.render import render_features
 
 log = logging.getLogger(__name__)
-
-FeatureFn = Callable[[torch.Tensor], torch.Tensor]
 
 
 # --------------------------------------------------------------------------------------------
@@ -296,7 +294,7 @@ def calibrate(best: torch.Tensor, quantile: float = 0.95) -> float:
     finite = best[torch.isfinite(best)]
     if finite.numel() == 0:
         return float("nan")
-    return float(torch.quantile(finite.float(), quantile))
+    return float(torch.quantile(finite if finite.is_floating_point() else finite.float(), quantile))
 
 
 # --------------------------------------------------------------------------------------------
@@ -390,28 +388,14 @@ def range_schedule(cfg: NVSMConfig, cover_deg: float) -> list[float]:
     return ranges
 
 
-def _pseudo_record(rec: Annotation, pose: Sequence[float], score: float, round_: int) -> Annotation:
-    """The unlabelled record with its pseudo-label: the synthesized pose, distance 5 and the crop
-    centre as principal point (nothing of its ground truth is kept)."""
+def pseudo_record(rec: Annotation, pose: Sequence[float], info: Any = True) -> Annotation:
+    """The unlabelled record with a pseudo-label: the ``(azimuth, elevation, theta, distance)``
+    given, the crop centre as principal point, and ``extra = {"pseudo_label": info}``; nothing of
+    its ground truth is kept (used by NVSM and by the baselines' protocol)."""
     return replace(
         rec, azimuth=float(pose[0]), elevation=float(pose[1]), theta=float(pose[2]), distance=float(pose[3]),
-        principal=[rec.width / 2.0, rec.height / 2.0], extra={"pseudo_label": {"round": round_, "score": score}},
+        principal=[rec.width / 2.0, rec.height / 2.0], extra={"pseudo_label": info},
     )
-
-
-@torch.no_grad()
-def extract(fn: FeatureFn, images: torch.utils.data.Dataset, indices: Sequence[int] | None = None, flip: bool = False, batch_size: int = 16, progress: bool = False, desc: str = "features") -> torch.Tensor:
-    """``(N, C, h, w)`` features ``fn(images)`` of the dataset's items (optionally mirrored)."""
-    from tqdm import tqdm
-
-    idx = list(range(len(images))) if indices is None else list(indices)
-    out = []
-    for s in tqdm(range(0, len(idx), batch_size), desc=desc, disable=not progress, leave=False):
-        x = torch.stack([images[i][0] for i in idx[s : s + batch_size]])
-        if flip:
-            x = x.flip(-1)
-        out.append(fn(x).float())
-    return torch.cat(out) if out else torch.zeros(0)
 
 
 def _readable(split: Split, records: Sequence[Annotation], cache: dict[str, np.ndarray]) -> tuple[list[Annotation], list[str]]:
@@ -437,7 +421,7 @@ def _anchor_views(anchors: Sequence[Annotation], flip: bool) -> tuple[torch.Tens
     if flip:
         w = torch.tensor([float(r.width) for r in anchors], dtype=torch.float64)
         poses = torch.cat([poses, flip_poses(poses)])
-        principal = torch.cat([principal, torch.stack([w - principal[:, 0], principal[:, 1]], 1)])
+        principal = torch.cat([principal, flip_principal(principal, w)])
     return poses, principal
 
 
@@ -477,11 +461,9 @@ def plot_em(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -
     h2, l2 = ax2.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, loc="lower right", fontsize=8)
     ax.set_title(title or "NVSM pseudo-labels per EM round", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from nvsm.viz import save_figure
+
+    return save_figure(fig, path)
 
 
 def _refine(poses: torch.Tensor, fmaps: torch.Tensor, sigma: torch.Tensor, clutter: torch.Tensor | None, vertices: torch.Tensor, faces: torch.Tensor, grid: Camera, steps: int) -> torch.Tensor:
@@ -492,18 +474,20 @@ def _refine(poses: torch.Tensor, fmaps: torch.Tensor, sigma: torch.Tensor, clutt
     out = []
     for s in range(0, poses.shape[0], 32):
         p, _ = est.refine(fmaps[s : s + 32], poses[s : s + 32], steps)
-        bad = ~torch.isfinite(p).all(1) | est.last_failed
+        bad = ~torch.isfinite(p).all(1) | est.last_failed  # keep the synthesized pose of any that went non-finite
         out.append(torch.where(bad[:, None], poses[s : s + 32], p))
     return torch.cat(out)
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """The rows of a JSON-lines file (``[]`` when it does not exist)."""
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 RESUME_FREE = ("rounds", "extra_rounds", "max_minutes", "device", "num_workers", "epochs")
+"""Settings a resumed NVSM run may change (how many rounds and where it trains)."""
 
 
 def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm", progress: bool = True) -> Path:
@@ -523,7 +507,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
             pool, or a run folder holding a run with another configuration.
     """
     from nvsm.model import PoseModel
-    from nvsm.train import PoseImages, _json_default, build_optimizer, model_config_for, peak_rss_mb, seed_everything, select_records, train_pass
+    from nvsm.train import PoseImages, _json_default, build_optimizer, check_resumable, extract, model_config_for, peak_rss_mb, seed_everything, select_records, train_pass
 
     ncfg = ncfg or NVSMConfig()
     out = Path(out)
@@ -566,13 +550,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
     }
     cfg_path, ck_path = out / "config.json", out / "checkpoint.pt"
     if cfg_path.exists() and ck_path.exists():
-        old = json.loads(cfg_path.read_text())
-        for part in ("train", "nvsm"):
-            a = {k: v for k, v in old.get(part, {}).items() if k not in RESUME_FREE}
-            b = {k: v for k, v in json.loads(json.dumps(resolved[part], default=_json_default)).items() if k not in RESUME_FREE}
-            if a != b:
-                diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-                raise ValueError(f"{out}: holds a run with a different configuration ({part}: {diff}); use another --out")
+        check_resumable(out, json.loads(cfg_path.read_text()), resolved, ("train", "nvsm"), RESUME_FREE)
     seed_everything(cfg.seed)
     dev = torch.device(cfg.device)
     mcfg = model_config_for(cfg, ds, split)
@@ -587,7 +565,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         start, secs_before = int(ck["round"]), float(ck.get("seconds", 0.0))
         torch.set_rng_state(ck["torch_rng"])
         log.info("resuming %s after round %d", out, start)
-    rows = [row for row in _read_jsonl(out / "em_log.jsonl") if row["round"] <= start]
+    rows = [row for row in read_jsonl(out / "em_log.jsonl") if row["round"] <= start]
     (out / "em_log.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
     cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=_json_default) + "\n")
 
@@ -639,7 +617,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
             "pseudo_median_error_deg": math.degrees(float(err.median())) if len(pl) else None,
             "best_match_acc_pi_6_all": float((all_err < math.pi / 6).double().mean()),
         }
-        pseudo = [_pseudo_record(pool[i], pl.poses[k].tolist(), float(pl.score[k]), rnd + 1) for k, i in enumerate(pl.index.tolist())]
+        pseudo = [pseudo_record(pool[i], pl.poses[k].tolist(), {"round": rnd + 1, "score": float(pl.score[k])}) for k, i in enumerate(pl.index.tolist())]
         (out / "rounds" / f"round_{rnd + 1:02d}.json").write_text(json.dumps({
             "round": rnd + 1, **{k: row[k] for k in ("range_deg", "features", "tau", "reference_score")},
             "pseudo_labels": [{"id": pool[i].id, "pose": pl.poses[k].tolist(), "score": float(pl.score[k]), "error_deg": math.degrees(float(err[k]))}

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from nvsm.data.format import Annotation, Dataset, Split
-from nvsm.geometry import flip_poses, pose_error, pose_metrics, project_points
+from nvsm.geometry import flip_poses, flip_principal, pose_error, pose_metrics, project_points
 from nvsm.losses import vertex_contrastive_loss
 from nvsm.memory import sample_features
 from nvsm.mesh import vertex_visibility
@@ -133,7 +133,7 @@ class PoseImages(torch.utils.data.Dataset):
         if self.flip and self.rng.random() < 0.5:
             img = img.flip(-1)
             pose = flip_poses(pose[None])[0]
-            principal = torch.tensor([r.width - r.principal[0], r.principal[1]], dtype=torch.float32)
+            principal = flip_principal(torch.tensor(r.principal, dtype=torch.float64), r.width).float()
         return img.contiguous(), pose, principal, i
 
 
@@ -257,6 +257,25 @@ def build_optimizer(model: PoseModel, cfg: TrainConfig):
     return opt, scaler
 
 
+RESUME_FREE = ("epochs", "max_minutes", "device", "num_workers")
+"""Settings a resumed run may change (how long and where it trains, not what it learns)."""
+
+
+def check_resumable(out: Path, old: dict[str, Any], new: dict[str, Any], parts: Sequence[str], free: Sequence[str]) -> None:
+    """Refuse to resume ``out`` when a part of its saved configuration (``old``, from
+    ``config.json``) differs from ``new`` in any setting outside ``free``.
+
+    Raises:
+        ValueError: naming the part and the settings that differ.
+    """
+    for part in parts:
+        a = {k: v for k, v in old.get(part, {}).items() if k not in free}
+        b = {k: v for k, v in json.loads(json.dumps(new[part], default=_json_default)).items() if k not in free}
+        if a != b:
+            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+            raise ValueError(f"{out}: holds a run with a different configuration ({part}: {diff}); use another --out")
+
+
 def _json_default(o):
     if isinstance(o, Path):
         return str(o)
@@ -280,12 +299,7 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     resolved = {"train": asdict(cfg), "n_images": len(recs), "image_ids": sorted(r.id for r in recs)}
     ck_path = out / "checkpoint.pt"
     if cfg_path.exists() and ck_path.exists():
-        old = json.loads(cfg_path.read_text())
-        keep = {k: v for k, v in old["train"].items() if k not in ("epochs", "max_minutes", "device", "num_workers")}
-        new = {k: v for k, v in resolved["train"].items() if k not in ("epochs", "max_minutes", "device", "num_workers")}
-        if keep != new:
-            diff = sorted(k for k in new if keep.get(k) != new.get(k))
-            raise ValueError(f"{out}: holds a run with a different configuration ({diff}); use another --out")
+        check_resumable(out, json.loads(cfg_path.read_text()), resolved, ("train",), RESUME_FREE)
     seed_everything(cfg.seed)
     dev = torch.device(cfg.device)
     mcfg = model_config_for(cfg, ds, split)
@@ -332,16 +346,24 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
 
 
 @torch.no_grad()
-def extract_features(model: PoseModel, split: Split, records: Sequence[Annotation], device: str = "cpu", batch_size: int = 16, progress: bool = True) -> torch.Tensor:
-    """``(N, D, h, w)`` feature maps of the records' crops (eval mode)."""
+def extract(fn, images: torch.utils.data.Dataset, flip: bool = False, batch_size: int = 16, progress: bool = False, desc: str = "features") -> torch.Tensor:
+    """``(N, C, h, w)`` features ``fn(batch)`` of a dataset's images (items ``(image, ...)``,
+    optionally mirrored), as float32 on the CPU."""
     from tqdm import tqdm
 
-    model.eval().to(device)
-    data = PoseImages(split, records)
     out = []
-    for imgs, _, _, _ in tqdm(torch.utils.data.DataLoader(data, batch_size=batch_size), desc="features", disable=not progress, leave=False):
-        out.append(model.features(imgs.to(device)).float().cpu())
-    return torch.cat(out)
+    for s in tqdm(range(0, len(images), batch_size), desc=desc, disable=not progress, leave=False):
+        x = torch.stack([images[i][0] for i in range(s, min(s + batch_size, len(images)))])
+        if flip:
+            x = x.flip(-1)
+        out.append(fn(x).float().cpu())
+    return torch.cat(out) if out else torch.zeros(0)
+
+
+def extract_features(model: PoseModel, split: Split, records: Sequence[Annotation], device: str = "cpu", batch_size: int = 16, progress: bool = True) -> torch.Tensor:
+    """``(N, D, h, w)`` feature maps of the records' crops (eval mode)."""
+    model.eval().to(device)
+    return extract(lambda x: model.features(x.to(device)), PoseImages(split, records), batch_size=batch_size, progress=progress)
 
 
 def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = None, device: str = "cpu", progress: bool = True, records: Sequence[Annotation] | None = None) -> dict[str, Any]:

@@ -30,12 +30,14 @@ log = logging.getLogger(__name__)
 
 def select_confident(conf: torch.Tensor, tau: float = 0.9, calibrated: bool = True, quantile: float = 0.95) -> torch.Tensor:
     """Bool mask ``(N,)`` of the predictions kept as pseudo-labels."""
+    from nvsm.nvsm import calibrate
+
     conf = conf.double()
     ok = torch.isfinite(conf)
     if not ok.any():
         return torch.zeros_like(ok)
     if calibrated:
-        ref = float(torch.quantile(conf[ok], quantile))
+        ref = calibrate(conf, quantile)
         if ref <= 0:
             return torch.zeros_like(ok)
         conf = conf / ref
@@ -43,14 +45,11 @@ def select_confident(conf: torch.Tensor, tau: float = 0.9, calibrated: bool = Tr
 
 
 def pseudo_records(records: Sequence[Annotation], poses: torch.Tensor, keep: torch.Tensor) -> list[Annotation]:
-    """The kept records with their predicted poses (distance from the prediction, principal point at
-    the crop centre: nothing of their ground truth is kept)."""
-    out = []
-    for i in torch.nonzero(keep).flatten().tolist():
-        r, p = records[i], poses[i].tolist()
-        out.append(replace(r, azimuth=float(p[0]), elevation=float(p[1]), theta=float(p[2]), distance=float(p[3]) if len(p) > 3 else 5.0,
-                           principal=[r.width / 2.0, r.height / 2.0], extra={"pseudo_label": True}))
-    return out
+    """The kept records with their predicted ``(N, 4)`` poses (:func:`nvsm.nvsm.pseudo_record`:
+    nothing of their ground truth is kept)."""
+    from nvsm.nvsm import pseudo_record
+
+    return [pseudo_record(records[i], poses[i].tolist()) for i in torch.nonzero(keep).flatten().tolist()]
 
 
 def pseudo_stats(records: Sequence[Annotation], poses: torch.Tensor, keep: torch.Tensor) -> dict[str, Any]:
@@ -90,9 +89,10 @@ def nemo_with_pseudo_labels(cfg, out: str | Path, tau: float = 0.9, calibrated: 
                  "pseudo_labels": [{"id": pool[i].id, "pose": poses[i].tolist()} for i in torch.nonzero(keep).flatten().tolist()]}
         out.mkdir(parents=True, exist_ok=True)
         stats_path.write_text(json.dumps(stats) + "\n")
+    from nvsm.nvsm import pseudo_record
+
     by_id = {r.id: r for r in pool}
-    pseudo = pseudo_records([by_id[p["id"]] for p in stats["pseudo_labels"]], torch.tensor([p["pose"] for p in stats["pseudo_labels"]]).reshape(-1, 4),
-                            torch.ones(len(stats["pseudo_labels"]), dtype=torch.bool))
+    pseudo = [pseudo_record(by_id[p["id"]], p["pose"]) for p in stats["pseudo_labels"]]
     log.info("NeMo pseudo-labels: %d of %d kept (%s within pi/6)", stats["n_pseudo"], len(pool), stats["pseudo_acc_pi_6"])
     if not (out / "model.pt").exists():
         recs = list(labelled) + pseudo
