@@ -173,14 +173,20 @@ def validate(cfg: BenchConfig) -> list[Job]:
         if not isinstance(old, dict) or old.get("format") != RESULTS_FORMAT:
             raise ValueError(f"{res}: a results file from another nvsm version (format {old.get('format') if isinstance(old, dict) else '?'}, "
                              f"expected {RESULTS_FORMAT}); move it away or choose another out folder; nothing was overwritten")
+    return plan_jobs(cfg)
+
+
+def plan_jobs(cfg: BenchConfig) -> list[Job]:
+    """The profile's runs in the order they run: seed-major, so a profile run in pieces
+    (``max_hours``, or stopped and resumed) finishes whole (seed, budget) blocks, every category
+    and method, before the next block starts."""
     jobs = []
-    for m in cfg.methods:
+    for seed in cfg.seeds:
         for s in cfg.shots:
-            for seed in cfg.seeds:
-                if m == "gene":
-                    jobs.append(Job(m, "all", s, seed))
-                else:
-                    jobs += [Job(m, c, s, seed) for c in cfg.categories]
+            for c in cfg.categories:
+                jobs += [Job(m, c, s, seed) for m in cfg.methods if m != "gene"]
+            if "gene" in cfg.methods:
+                jobs.append(Job("gene", "all", s, seed))
     return jobs
 
 
@@ -287,8 +293,13 @@ def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
     return {"status": status, "error": err, "seconds": round(time.perf_counter() - t0, 1), "records": recs, "machine": machine(), "nvsm_version": nvsm.__version__}
 
 
-def run_bench(cfg: BenchConfig, progress: bool = True) -> Path:
-    """Run (or resume) a profile; returns ``<out>/results.json``."""
+def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None = None) -> Path:
+    """Run (or resume) a profile; returns ``<out>/results.json``.
+
+    With ``max_hours``, no run starts after that many hours (the one under way finishes): a long
+    profile can be run in pieces, each call continuing where the last stopped. Tables and plots are
+    written from whatever has finished, marked as partial.
+    """
     from tqdm import tqdm
 
     jobs = validate(cfg)
@@ -305,7 +316,10 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> Path:
     res = _load_results(res_path)
     todo = [j for j in jobs if res["runs"].get(j.key, {}).get("status") != "ok"]
     log.info("%d runs, %d finished, %d to do", len(jobs), len(jobs) - len(todo), len(todo))
-    if cfg.parallel > 1 and len({j.category for j in todo}) > 1:
+    t_start = time.perf_counter()
+    if max_hours is not None and cfg.parallel > 1:
+        log.warning("max_hours: runs categories one after another (parallel: %d ignored) so the time limit holds between runs", cfg.parallel)
+    if cfg.parallel > 1 and len({j.category for j in todo}) > 1 and max_hours is None:
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         groups: dict[str, list[Job]] = {}
@@ -320,6 +334,9 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> Path:
                     _save_results(res_path, res)
     else:
         for j in tqdm(todo, desc=f"bench {cfg.name}", disable=not progress):
+            if max_hours is not None and time.perf_counter() - t_start > 3600 * max_hours:
+                log.warning("stopping after %.2f hours (max_hours=%s): re-run the same command to continue", (time.perf_counter() - t_start) / 3600, max_hours)
+                break
             log.info("run %s", j.key)
             res["runs"][j.key] = _run_safely(cfg, j, False)
             _save_results(res_path, res)
@@ -357,8 +374,20 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     shots = sorted({r["shots"] for r in recs})
     cats = sorted({r["category"] for r in recs})
     levels = sorted({r["occlusion_level"] for r in recs})
-    lines = [f"# nvsm bench: {cfg.name}", "", f"Data `{cfg.data}`, categories {', '.join(cats)}, seeds {list(cfg.seeds)}; "
+    seeds = sorted({r["seed"] for r in recs})
+    lines = [f"# nvsm bench: {cfg.name}", "", f"Data `{cfg.data}`, categories {', '.join(cats)}, seeds {seeds}; "
              "every number is the mean over categories and seeds of the test accuracy at L0 (no occlusion) unless a column says otherwise.", ""]
+    planned = plan_jobs(cfg)
+    done = {k for k, run in res["runs"].items() if run["status"] == "ok"}
+    missing = [j.key for j in planned if j.key not in done]
+    if missing:
+        lines += [f"**Partial: {len(planned) - len(missing)} of {len(planned)} runs of the profile have finished** "
+                  f"(next to run: {', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}). "
+                  f"A value marked * is the mean over the finished runs only, not over the profile's {len(cfg.categories)} categories x {len(cfg.seeds)} seeds.", ""]
+    want = {(c, sd) for c in cfg.categories for sd in cfg.seeds}
+
+    def star(rs) -> str:
+        return "*" if missing and not want <= {(r["category"], r["seed"]) for r in rs} else ""
 
     lines += ["## Table 1: mean over categories, L0", "", "| method | " + " | ".join(f"{s} labels: Acc@pi/6 | Acc@pi/18 | median (deg)" for s in shots) + " |",
               "|---|" + "---|---|---|" * len(shots)]
@@ -366,18 +395,18 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
         cells = []
         for s in shots:
             rs = _pick(recs, m, s)
-            cells += [f"{100 * _category_mean(rs, 'acc_pi_6'):.1f}", f"{100 * _category_mean(rs, 'acc_pi_18'):.1f}", f"{_category_mean(rs, 'median_error_deg'):.1f}"] if rs else ["-"] * 3
+            cells += [f"{100 * _category_mean(rs, 'acc_pi_6'):.1f}{star(rs)}", f"{100 * _category_mean(rs, 'acc_pi_18'):.1f}{star(rs)}", f"{_category_mean(rs, 'median_error_deg'):.1f}{star(rs)}"] if rs else ["-"] * 3
         lines.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
     lines += ["", "## Per category: Acc@pi/6 (%) at L0", "", "| method | labels | " + " | ".join(cats) + " | mean |", "|---|---|" + "---|" * (len(cats) + 1)]
     for m in methods:
         for s in shots:
             vals = [_mean([r["acc_pi_6"] for r in _pick(recs, m, s, c)]) for c in cats]
-            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + f" | {100 * _mean(vals):.1f} |")
+            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + f" | {100 * _mean(vals):.1f}{star(_pick(recs, m, s))} |")
     lines += ["", "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories", "", "| method | labels | " + " | ".join(f"L{lv}" for lv in levels) + " |",
               "|---|---|" + "---|" * len(levels)]
     for m in methods:
         for s in shots:
-            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * _category_mean(_pick(recs, m, s, None, lv), 'acc_pi_6'):.1f}" if _pick(recs, m, s, None, lv) else "-" for lv in levels) + " |")
+            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * _category_mean(_pick(recs, m, s, None, lv), 'acc_pi_6'):.1f}{star(_pick(recs, m, s, None, lv))}" if _pick(recs, m, s, None, lv) else "-" for lv in levels) + " |")
     pl = [(k, run) for k, run in res["runs"].items() if run["status"] == "ok" and run["records"] and run["records"][0].get("pseudo")]
     if pl:
         lines += ["", "## Pseudo-labels (training pool; accuracy against the ground truth the training never sees)", "", "| run | pseudo-labelled | within pi/6 (%) | median error (deg) |", "|---|---|---|---|"]

@@ -327,7 +327,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print(write_tables(res, cfg.out_dir, cfg).read_text())
             return 0
         validate(cfg)
-        path = run_bench(cfg, progress=not args.no_progress)
+        if args.max_hours is not None and args.max_hours <= 0:
+            raise ValueError(f"--max-hours: must be positive, got {args.max_hours}")
+        path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours)
     except (ValueError, FileNotFoundError) as exc:
         log.error("%s", exc)
         return 2
@@ -554,6 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="a shipped profile (small, default, paper-pascal3d, paper-kitti) or a YAML file")
     p.add_argument("--out", default=None, help="output folder (default runs/bench/<name>)")
     p.add_argument("--tables-only", action="store_true", help="rewrite tables and plots from results.json")
+    p.add_argument("--max-hours", type=float, default=None, help="start no run after this many hours (re-run to continue; tables mark partial results)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)
 

@@ -68,9 +68,8 @@ def vertex_contrastive_loss(
     bi, vi = torch.nonzero(visible, as_tuple=True)  # the P visible (image, vertex) rows
     f = vertex_feats[bi, vi]  # (P, D)
     logits = f @ memory.T / temperature  # (P, V)
-    uvf = uv.to(vertex_feats.dtype)
-    dist = (uvf[bi, vi][:, None, :] - uvf[bi]).norm(dim=-1)  # (P, V): image distance to every vertex
-    near = dist <= radius
+    with torch.no_grad():  # (P, V): the vertices within `radius` of each positive in its image
+        near = (torch.cdist(uv.to(vertex_feats.dtype), uv.to(vertex_feats.dtype)) <= radius)[bi, vi]
     near[torch.arange(vi.numel(), device=near.device), vi] = False  # keep the positive
     logits = logits.masked_fill(near, float("-inf"))
     parts = [logits]

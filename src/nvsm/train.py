@@ -257,6 +257,9 @@ def build_optimizer(model: PoseModel, cfg: TrainConfig):
     return opt, scaler
 
 
+CHECKPOINT_SECONDS = 30.0
+"""Least time between two checkpoints of :func:`train` (the last epoch is always saved)."""
+
 RESUME_FREE = ("epochs", "max_minutes", "device", "num_workers")
 """Settings a resumed run may change (how long and where it trains, not what it learns)."""
 
@@ -321,7 +324,7 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + start_epoch)
     loader = torch.utils.data.DataLoader(data, batch_size=min(cfg.batch_size, len(data)), shuffle=True, drop_last=len(data) > cfg.batch_size, num_workers=cfg.num_workers)
     gen = torch.Generator().manual_seed(cfg.seed + 1000 * start_epoch)
-    t0 = time.perf_counter()
+    t0 = last_save = time.perf_counter()
     stopped = False
     for epoch in range(start_epoch, cfg.epochs):
         means = train_pass(model, loader, cfg, scale, gen, opt, scaler, f"{cfg.method} {cfg.category} epoch {epoch + 1}/{cfg.epochs}", progress)
@@ -332,9 +335,14 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
         every = max(1, cfg.epochs // 20)  # at most ~20 INFO lines (7 labels x 300 one-step epochs otherwise flood the log)
         log.log(logging.INFO if (epoch + 1) % every == 0 or epoch + 1 == cfg.epochs else logging.DEBUG,
                 "epoch %d: %s", epoch + 1, {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
-        torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1, "torch_rng": torch.get_rng_state(), "train_seconds": secs}, ck_path.with_suffix(".tmp"))
-        ck_path.with_suffix(".tmp").replace(ck_path)
-        if cfg.max_minutes is not None and secs > 60 * cfg.max_minutes:
+        stop = cfg.max_minutes is not None and secs > 60 * cfg.max_minutes
+        # a checkpoint at most every CHECKPOINT_SECONDS (few-shot runs have hundreds of one-step
+        # epochs), and always after the last epoch
+        if stop or epoch + 1 == cfg.epochs or time.perf_counter() - last_save >= CHECKPOINT_SECONDS:
+            torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1, "torch_rng": torch.get_rng_state(), "train_seconds": secs}, ck_path.with_suffix(".tmp"))
+            ck_path.with_suffix(".tmp").replace(ck_path)
+            last_save = time.perf_counter()
+        if stop:
             log.warning("stopping after %.1f minutes (max_minutes=%s)", secs / 60, cfg.max_minutes)
             stopped = True
             break
