@@ -99,3 +99,22 @@ def test_bench_bad_config(tiny_data, tmp_path):
     d = tiny_profile(tiny_data, out, name="old")
     assert main(["bench", "--config", str(write(tmp_path, d)), "--no-progress"]) == 2
     assert json.loads((out / "results.json").read_text()) == {"format": 0, "runs": {}}
+
+
+def test_bench_in_pieces(tiny_data, tmp_path):
+    # seed-major order: one (seed, budget) block, every category and method, before the next
+    from nvsm.bench import plan_jobs
+
+    d = tiny_profile(tiny_data, tmp_path / "p", name="pieces", methods=["spec", "gene"], categories=["car", "boat"], shots=[3, 4], seeds=[0])
+    cfg = BenchConfig.load(str(write(tmp_path, d)))
+    assert [j.key for j in plan_jobs(cfg)] == ["spec/car/shots3_seed0", "spec/boat/shots3_seed0", "gene/all/shots3_seed0",
+                                               "spec/car/shots4_seed0", "spec/boat/shots4_seed0", "gene/all/shots4_seed0"]
+    # a tiny time limit: one run per call, the tables say they are partial and star the incomplete means
+    res = json.loads(run_bench(cfg, progress=False, max_hours=1e-9).read_text())
+    assert list(res["runs"]) == ["spec/car/shots3_seed0"]
+    tables = (tmp_path / "p" / "tables.md").read_text()
+    assert "Partial: 1 of 6 runs" in tables and "spec/boat/shots3_seed0" in tables and "*" in tables.split("## Table 1")[1].split("## Per")[0]
+    assert main(["bench", "--config", str(write(tmp_path, d)), "--max-hours", "0", "--no-progress"]) == 2
+    # the next call continues where the last stopped
+    res = json.loads(run_bench(cfg, progress=False, max_hours=1e-9).read_text())
+    assert list(res["runs"]) == ["spec/car/shots3_seed0", "spec/boat/shots3_seed0"]

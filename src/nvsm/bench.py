@@ -296,8 +296,8 @@ def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
 def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None = None) -> Path:
     """Run (or resume) a profile; returns ``<out>/results.json``.
 
-    With ``max_hours``, no run starts after that many hours (the one under way finishes): a long
-    profile can be run in pieces, each call continuing where the last stopped. Tables and plots are
+    With ``max_hours``, no run starts after that many hours (the one under way finishes; every call
+    runs at least one): a long profile can be run in pieces, each call continuing where the last stopped. Tables and plots are
     written from whatever has finished, marked as partial.
     """
     from tqdm import tqdm
@@ -333,8 +333,8 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
                     res["runs"][key] = outcome
                     _save_results(res_path, res)
     else:
-        for j in tqdm(todo, desc=f"bench {cfg.name}", disable=not progress):
-            if max_hours is not None and time.perf_counter() - t_start > 3600 * max_hours:
+        for n_done, j in enumerate(tqdm(todo, desc=f"bench {cfg.name}", disable=not progress)):
+            if max_hours is not None and n_done > 0 and time.perf_counter() - t_start > 3600 * max_hours:
                 log.warning("stopping after %.2f hours (max_hours=%s): re-run the same command to continue", (time.perf_counter() - t_start) / 3600, max_hours)
                 break
             log.info("run %s", j.key)
