@@ -115,6 +115,8 @@ def test_bench_in_pieces(tiny_data, tmp_path):
     tables = (tmp_path / "p" / "tables.md").read_text()
     assert "Partial: 1 of 6 runs" in tables and "spec/boat/shots3_seed0" in tables and "*" in tables.split("## Table 1")[1].split("## Per")[0]
     assert main(["bench", "--config", str(write(tmp_path, d)), "--max-hours", "0", "--no-progress"]) == 2
+    with pytest.raises(ValueError, match="max_hours"):
+        run_bench(cfg, progress=False, max_hours=-1.0)
     # the next call continues where the last stopped
     res = json.loads(run_bench(cfg, progress=False, max_hours=1e-9).read_text())
     assert list(res["runs"]) == ["spec/car/shots3_seed0", "spec/boat/shots3_seed0"]

@@ -36,6 +36,12 @@ def test_train_resume_eval_predict(tiny_data, tmp_path):
     train(cfg(tiny_data, epochs=2), run, progress=False)
     rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [1, 2]
+    # checkpoints may lag the per-epoch log: a resume drops the log rows of the epochs it redoes
+    with (run / "log.jsonl").open("a") as fh:
+        fh.write(json.dumps({"epoch": 3, "loss": 0.0}) + "\n")  # as if stopped after logging epoch 3, before its checkpoint
+    train(cfg(tiny_data, epochs=3), run, progress=False)
+    rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2, 3] and rows[-1]["loss"] != 0.0
     # a different configuration in the same folder is refused
     with pytest.raises(ValueError, match="different configuration"):
         train(cfg(tiny_data, epochs=3, lr=1e-3), run, progress=False)

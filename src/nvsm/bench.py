@@ -299,9 +299,14 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
     With ``max_hours``, no run starts after that many hours (the one under way finishes; every call
     runs at least one): a long profile can be run in pieces, each call continuing where the last stopped. Tables and plots are
     written from whatever has finished, marked as partial.
+
+    Raises:
+        ValueError: a bad profile (see :func:`validate`), or ``max_hours`` not positive.
     """
     from tqdm import tqdm
 
+    if max_hours is not None and not max_hours > 0:
+        raise ValueError(f"max_hours: must be positive, got {max_hours}")
     jobs = validate(cfg)
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)

@@ -327,8 +327,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print(write_tables(res, cfg.out_dir, cfg).read_text())
             return 0
         validate(cfg)
-        if args.max_hours is not None and args.max_hours <= 0:
-            raise ValueError(f"--max-hours: must be positive, got {args.max_hours}")
         path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours)
     except (ValueError, FileNotFoundError) as exc:
         log.error("%s", exc)

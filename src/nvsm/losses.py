@@ -69,7 +69,8 @@ def vertex_contrastive_loss(
     f = vertex_feats[bi, vi]  # (P, D)
     logits = f @ memory.T / temperature  # (P, V)
     with torch.no_grad():  # (P, V): the vertices within `radius` of each positive in its image
-        near = (torch.cdist(uv.to(vertex_feats.dtype), uv.to(vertex_feats.dtype)) <= radius)[bi, vi]
+        uvf = uv.to(vertex_feats.dtype)
+        near = (torch.cdist(uvf, uvf) <= radius)[bi, vi]
     near[torch.arange(vi.numel(), device=near.device), vi] = False  # keep the positive
     logits = logits.masked_fill(near, float("-inf"))
     parts = [logits]

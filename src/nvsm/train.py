@@ -320,6 +320,11 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
         elapsed_before = float(ck.get("train_seconds", 0.0))
         torch.set_rng_state(ck["torch_rng"])
         log.info("resuming %s from epoch %d", out, start_epoch)
+        # checkpoints can lag the per-epoch log (CHECKPOINT_SECONDS): drop the rows of epochs redone
+        from nvsm.nvsm import read_jsonl
+
+        rows = [row for row in read_jsonl(out / "log.jsonl") if row["epoch"] <= start_epoch]
+        (out / "log.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
     cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=_json_default) + "\n")
     data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + start_epoch)
     loader = torch.utils.data.DataLoader(data, batch_size=min(cfg.batch_size, len(data)), shuffle=True, drop_last=len(data) > cfg.batch_size, num_workers=cfg.num_workers)
