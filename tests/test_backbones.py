@@ -88,6 +88,35 @@ def test_output_contract(random_nets, name):
         assert net(torch.rand(1, 3, 72, 40)).shape == (1, 32, 9, 5)
 
 
+
+TRUNK_CHANNELS = {"effnet-lite0": (40, 112, 320), "resnet50": (512, 1024, 2048)}
+
+
+@pytest.mark.parametrize("name", BACKBONES)
+def test_pretrained_features_strides(random_nets, name):
+    net = random_nets[name].eval()
+    x = torch.rand(1, 3, 64, 96)
+    c8, c16, c32 = TRUNK_CHANNELS[name]
+    with torch.no_grad():
+        maps = net.body.trunk_maps(net.normalize_input(x))
+        default = net.pretrained_features(x)
+        deep = net.pretrained_features(x, (16, 32))
+        only8 = net.pretrained_features(x, (8,))
+    assert [tuple(m.shape[1:]) for m in maps] == [(c8, 8, 12), (c16, 4, 6), (c32, 2, 3)]
+    assert default.shape == (1, c8 + c16, 8, 12) and deep.shape == (1, c16 + c32, 8, 12)
+    for y in (default, deep, only8):
+        torch.testing.assert_close(y.norm(dim=1), torch.ones(1, 8, 12), atol=1e-5, rtol=0)
+    # each part is normalised before concatenation: a single stride is the unit stride-8 map itself
+    torch.testing.assert_close(only8, F.normalize(maps[0], dim=1), atol=1e-6, rtol=0)
+    # (8, 16): both halves carry equal weight (norm 1/sqrt 2 each)
+    torch.testing.assert_close(default[:, :c8].norm(dim=1), torch.full((1, 8, 12), 2 ** -0.5), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("strides", [(), (4,), (8, 8), (8, 64)])
+def test_pretrained_features_bad_strides(random_nets, strides):
+    with pytest.raises(ValueError, match="strides"):
+        random_nets["effnet-lite0"].pretrained_features(torch.rand(1, 3, 64, 96), strides)
+
 def test_input_normalisation_constants(random_nets):
     torch.testing.assert_close(
         random_nets["effnet-lite0"].input_mean.flatten(), torch.full((3,), 0.5)

@@ -99,6 +99,23 @@ def test_bench_bad_config(tiny_data, tmp_path):
     d = tiny_profile(tiny_data, out, name="old")
     assert main(["bench", "--config", str(write(tmp_path, d)), "--no-progress"]) == 2
     assert json.loads((out / "results.json").read_text()) == {"format": 0, "runs": {}}
+    # finished runs made with other settings are not mixed with new ones: refused before training
+    from dataclasses import asdict
+
+    from nvsm.bench import RESULTS_FORMAT
+
+    out = tmp_path / "changed"
+    out.mkdir()
+    old = {"format": RESULTS_FORMAT, "runs": {"spec/car/shots3_seed0": {"status": "ok", "records": []}}}
+    (out / "results.json").write_text(json.dumps(old))
+    d = tiny_profile(tiny_data, out, name="changed")
+    (out / "config.json").write_text(json.dumps(asdict(BenchConfig.load(str(write(tmp_path, d))))))
+    validate(BenchConfig.load(str(write(tmp_path, {**d, "seeds": [0, 1], "parallel": 2}))))  # more runs, other processes: fine
+    d2 = {**d, "nvsm": {**d["nvsm"], "imagenet_strides": [16, 32]}}
+    with pytest.raises(ValueError, match="other settings.*nvsm"):
+        validate(BenchConfig.load(str(write(tmp_path, d2))))
+    assert main(["bench", "--config", str(write(tmp_path, d2)), "--no-progress"]) == 2
+    assert json.loads((out / "results.json").read_text()) == old
 
 
 def test_bench_in_pieces(tiny_data, tmp_path):

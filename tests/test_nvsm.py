@@ -56,6 +56,10 @@ def test_schedule_and_coverage():
     assert coverage_range_deg(torch.zeros(3)) == pytest.approx(180.0)
     with pytest.raises(ValueError, match="region"):
         NVSMConfig(region="everywhere")
+    assert NVSMConfig(imagenet_strides=[16, 32]).imagenet_strides == (16, 32)
+    for bad in ((), (4,), (16, 16)):
+        with pytest.raises(ValueError, match="imagenet_strides"):
+            NVSMConfig(imagenet_strides=bad)
 
 
 def test_synthesis_of_known_features(scene):

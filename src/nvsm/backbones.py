@@ -58,6 +58,7 @@ __all__ = [
     "IMAGENET_STD",
     "EFFNET_LITE0_MEAN",
     "EFFNET_LITE0_STD",
+    "PRETRAINED_STRIDES",
 ]
 
 logger = logging.getLogger(__name__)
@@ -65,6 +66,8 @@ logger = logging.getLogger(__name__)
 #: ImageNet normalisation used by torchvision's ResNet-50 (and by NeMo).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+PRETRAINED_STRIDES = (8, 16)
+"""The trunk strides :meth:`FeatureExtractor.pretrained_features` concatenates by default."""
 #: Normalisation of the TF-ported EfficientNet-Lite0 weights (maps [0, 1] to [-1, 1]).
 EFFNET_LITE0_MEAN = (0.5, 0.5, 0.5)
 EFFNET_LITE0_STD = (0.5, 0.5, 0.5)
@@ -231,26 +234,32 @@ class FeatureExtractor(nn.Module):
         """``(B, 3, H, W)`` in [0, 1] -> ``(B, dim, H/8, W/8)``, unit L2 norm over channels."""
         return F.normalize(self.head(self.forward_features(images)), p=2.0, dim=1)
 
-    def pretrained_features(self, images: torch.Tensor) -> torch.Tensor:
-        """The trunk's own (ImageNet) features at stride 8, without the decoder and head:
-        ``(B, 3, H, W)`` in [0, 1] -> ``(B, C, H/8, W/8)``, unit L2 norm over channels, where the
-        stride-8 map is concatenated with the bilinearly upsampled stride-16 map (each part
-        normalised first, so both weigh equally). ``C`` is 40 + 112 = 152 for ``effnet-lite0`` and
-        512 + 1024 = 1536 for ``resnet50``.
+    def pretrained_features(self, images: torch.Tensor, strides: Sequence[int] = PRETRAINED_STRIDES) -> torch.Tensor:
+        """The trunk's own (ImageNet) features on the stride-8 grid, without the decoder and head:
+        ``(B, 3, H, W)`` in [0, 1] -> ``(B, C, H/8, W/8)``, unit L2 norm over channels. The trunk's
+        maps at ``strides`` (a non-empty subset of 8, 16, 32) are each normalised (so they weigh
+        equally), bilinearly upsampled to stride 8 and concatenated. ``C`` is the sum of their
+        channels: effnet-lite0 has 40 / 112 / 320 at strides 8 / 16 / 32, resnet50 512 / 1024 / 2048.
 
         These are NVSM's starting features (paper section 3.2: "an ImageNet pre-trained CNN"):
         the decoder and head of a fresh model are randomly initialised, the trunk is not. The
-        feasibility probe measured this combination as the best offline matcher of poses.
+        feasibility probe measured strides (8, 16) as the best offline matcher of car poses; on the
+        rendered aeroplanes and boats the deeper (16, 32) match better (README, NVSM section).
 
         Raises:
             NotImplementedError: the backbone's body has no ``trunk_maps``.
+            ValueError: ``strides`` is empty or names a stride other than 8, 16, 32.
         """
         self._check_images(images)
+        strides = tuple(int(x) for x in strides)
+        if not strides or any(x not in (8, 16, 32) for x in strides) or len(set(strides)) != len(strides):
+            raise ValueError(f"strides: distinct values among (8, 16, 32), got {strides}")
         if not hasattr(self.body, "trunk_maps"):
             raise NotImplementedError(f"backbone {self.name!r} does not expose its trunk's maps")
-        c8, c16 = self.body.trunk_maps(self.normalize_input(images))
-        c16 = _upsample_to(c16, c8, align_corners=False)
-        return F.normalize(torch.cat([F.normalize(c8, dim=1), F.normalize(c16, dim=1)], 1), dim=1)
+        maps = dict(zip((8, 16, 32), self.body.trunk_maps(self.normalize_input(images))))
+        ref = maps[8]
+        parts = [F.normalize(maps[x] if x == 8 else _upsample_to(maps[x], ref, align_corners=False), dim=1) for x in strides]
+        return F.normalize(torch.cat(parts, 1), dim=1)
 
     def freeze_early(self, stages: int) -> int:
         """Freeze the trunk's stem and its first ``stages`` stages (generic low-level filters):
@@ -494,10 +503,10 @@ class _EffNetLite0Body(nn.Module):
         c8, c16, c32 = self.trunk(x)
         return self.decoder(c8, c16, c32)
 
-    def trunk_maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The trunk's stride-8 and stride-16 maps (40 and 112 channels)."""
-        c8, c16, _ = self.trunk(x)
-        return c8, c16
+    def trunk_maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The trunk's stride-8, 16 and 32 maps (40, 112 and 320 channels)."""
+        c8, c16, c32 = self.trunk(x)
+        return c8, c16, c32
 
     def early_modules(self, stages: int) -> list[nn.Module]:
         """The stem and the first ``stages`` stages (stride 2 and 4 for ``stages = 2``)."""
@@ -562,15 +571,14 @@ class _ResNet50Body(nn.Module):
         """The stem and the first ``stages`` residual layers."""
         return [self.stem] + [self.layer1, self.layer2, self.layer3, self.layer4][: max(0, stages)]
 
-    def trunk_maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """layer2 (stride 8, 512 channels) and layer3 (stride 16, 1024 channels)."""
+    def trunk_maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """layer2, layer3 and layer4 (strides 8, 16, 32; 512, 1024 and 2048 channels)."""
         x1 = self.layer2(self.layer1(self.stem(x)))
-        return x1, self.layer3(x1)
+        x2 = self.layer3(x1)
+        return x1, x2, self.layer4(x2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x1, x2 = self.trunk_maps(x)  # 512 ch at stride 8, 1024 ch at stride 16
-        x3 = self.layer4(x2)  # 2048 ch, stride 32
-        return self.decoder(x1, x2, x3)
+        return self.decoder(*self.trunk_maps(x))
 
 
 @register_backbone("resnet50")

@@ -43,6 +43,9 @@ import nvsm
 log = logging.getLogger(__name__)
 
 METHODS = ("spec", "gene", "nemo", "nvsm")
+RESULT_SETTINGS = ("data", "tau", "backbone", "train", "nemo", "nvsm", "classifier")
+"""Profile settings that change results: a profile resumed into a results folder must keep them
+(methods, categories, budgets and seeds may grow; ``parallel`` and ``device`` may change)."""
 RESULTS_FORMAT = 1
 PROFILE_DIR = Path(__file__).parent / "configs" / "bench"
 
@@ -127,7 +130,8 @@ def validate(cfg: BenchConfig) -> list[Job]:
 
     Raises:
         ValueError: unknown method, category or budget; a budget the pool cannot hold; a results
-            file from another version.
+            file from another version, or one whose finished runs were made with other settings
+            (:data:`RESULT_SETTINGS`).
     """
     from nvsm.data.format import Dataset
     from nvsm.nvsm import NVSMConfig
@@ -173,6 +177,14 @@ def validate(cfg: BenchConfig) -> list[Job]:
         if not isinstance(old, dict) or old.get("format") != RESULTS_FORMAT:
             raise ValueError(f"{res}: a results file from another nvsm version (format {old.get('format') if isinstance(old, dict) else '?'}, "
                              f"expected {RESULTS_FORMAT}); move it away or choose another out folder; nothing was overwritten")
+        prev = cfg.out_dir / "config.json"
+        finished = [k for k, v in old.get("runs", {}).items() if v.get("status") == "ok"]
+        if prev.exists() and finished:
+            then, now = json.loads(prev.read_text()), json.loads(json.dumps(asdict(cfg)))
+            diff = [f"{k}: {then.get(k)!r} then, {now[k]!r} now" for k in RESULT_SETTINGS if then.get(k) != now[k]]
+            if diff:
+                raise ValueError(f"{res}: its {len(finished)} finished runs were made with other settings ({'; '.join(diff)}); "
+                                 "continuing would mix them in one table. Choose another out folder or move it away; nothing was overwritten")
     return plan_jobs(cfg)
 
 

@@ -343,6 +343,9 @@ class NVSMConfig:
     region: str = "object"
     flip_anchors: bool = True
     initial_features: str = "imagenet"
+    imagenet_strides: tuple[int, ...] = (8, 16)
+    """The trunk strides whose ImageNet maps the first round matches with
+    (:meth:`nvsm.backbones.FeatureExtractor.pretrained_features`)."""
     steps_per_round: int = 100
     anchor_fraction: float = 0.1
     refine_steps: int = 30
@@ -361,6 +364,9 @@ class NVSMConfig:
         if not 0 < self.tau_min <= self.tau:
             raise ValueError(f"tau_min: must lie in (0, tau], got {self.tau_min}")
         self.elevation_offsets_deg = tuple(float(x) for x in self.elevation_offsets_deg)
+        self.imagenet_strides = tuple(int(x) for x in self.imagenet_strides)
+        if not self.imagenet_strides or any(x not in (8, 16, 32) for x in self.imagenet_strides) or len(set(self.imagenet_strides)) != len(self.imagenet_strides):
+            raise ValueError(f"imagenet_strides: distinct values among (8, 16, 32), got {self.imagenet_strides}")
 
 
 def coverage_range_deg(anchor_azimuths: torch.Tensor) -> float:
@@ -578,7 +584,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         tr = time.perf_counter()
         model.eval()
         imagenet = rnd == 0 and ncfg.initial_features == "imagenet"
-        fn = model.backbone.pretrained_features if imagenet else model.features
+        fn = (lambda x: model.backbone.pretrained_features(x, ncfg.imagenet_strides)) if imagenet else model.features
 
         def feats(data, flip=False, desc="features"):
             return extract(lambda x: fn(x.to(dev)).cpu(), data, flip=flip, batch_size=cfg.batch_size, progress=progress, desc=desc)
