@@ -106,17 +106,34 @@ def test_bench_bad_config(tiny_data, tmp_path):
 
     out = tmp_path / "changed"
     out.mkdir()
-    old = {"format": RESULTS_FORMAT, "runs": {"spec/car/shots3_seed0": {"status": "ok", "records": []}}}
+    old = {"format": RESULTS_FORMAT, "runs": {k: {"status": "ok", "records": []} for k in ("spec/car/shots3_seed0", "nvsm/car/shots3_seed0")}}
     (out / "results.json").write_text(json.dumps(old))
     d = tiny_profile(tiny_data, out, name="changed")
     (out / "config.json").write_text(json.dumps(asdict(BenchConfig.load(str(write(tmp_path, d))))))
     validate(BenchConfig.load(str(write(tmp_path, {**d, "seeds": [0, 1], "parallel": 2}))))  # more runs, other processes: fine
-    d2 = {**d, "nvsm": {**d["nvsm"], "imagenet_strides": [16, 32]}}
-    with pytest.raises(ValueError, match="other settings.*nvsm"):
-        validate(BenchConfig.load(str(write(tmp_path, d2))))
-    assert main(["bench", "--config", str(write(tmp_path, d2)), "--no-progress"]) == 2
+    validate(BenchConfig.load(str(write(tmp_path, {**d, "nemo": {"epochs": 2, "final_passes": 8}}))))  # no finished NeMo run
+    for change, run in ((dict(nvsm={**d["nvsm"], "imagenet_strides": [16, 32]}), "nvsm/car"), (dict(classifier={**d["classifier"], "steps": 3}), "spec/car")):
+        with pytest.raises(ValueError, match=f"{run}.*other settings"):
+            validate(BenchConfig.load(str(write(tmp_path, {**d, **change}))))
+    assert main(["bench", "--config", str(write(tmp_path, {**d, "tau": 0.8})), "--no-progress"]) == 2
     assert json.loads((out / "results.json").read_text()) == old
 
+
+def test_bench_rerun_stale(tiny_data, tmp_path):
+    d = tiny_profile(tiny_data, tmp_path / "o", methods=["nvsm"], categories=["car"])
+    res = json.loads(run_bench(BenchConfig.load(str(write(tmp_path, d))), progress=False).read_text())
+    first = res["runs"]["nvsm/car/shots3_seed0"]
+    assert first["status"] == "ok" and first["settings"]["nvsm"]["steps_per_round"] == 1
+    d["nvsm"] = {**d["nvsm"], "steps_per_round": 2}
+    cfg = BenchConfig.load(str(write(tmp_path, d)))
+    with pytest.raises(ValueError, match="--rerun-stale"):
+        run_bench(cfg, progress=False)
+    res = json.loads(run_bench(cfg, progress=False, rerun_stale=True).read_text())
+    assert res["runs"]["nvsm/car/shots3_seed0"]["status"] == "ok" and res["runs"]["nvsm/car/shots3_seed0"]["settings"]["nvsm"]["steps_per_round"] == 2
+    assert [s["key"] for s in res["superseded"]] == ["nvsm/car/shots3_seed0"] and res["superseded"][0]["records"] == first["records"]
+    assert (tmp_path / "o" / "runs" / "nvsm" / "car" / "shots3_seed0.superseded-1" / "config.json").exists()
+    assert json.loads((tmp_path / "o" / "runs" / "nvsm" / "car" / "shots3_seed0" / "config.json").read_text())["nvsm"]["steps_per_round"] == 2
+    run_bench(cfg, progress=False)  # now consistent: nothing to re-run, no error
 
 def test_bench_in_pieces(tiny_data, tmp_path):
     # seed-major order: one (seed, budget) block, every category and method, before the next

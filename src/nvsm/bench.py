@@ -43,9 +43,21 @@ import nvsm
 log = logging.getLogger(__name__)
 
 METHODS = ("spec", "gene", "nemo", "nvsm")
-RESULT_SETTINGS = ("data", "tau", "backbone", "train", "nemo", "nvsm", "classifier")
-"""Profile settings that change results: a profile resumed into a results folder must keep them
-(methods, categories, budgets and seeds may grow; ``parallel`` and ``device`` may change)."""
+SETTINGS_BY_METHOD = {
+    "spec": ("data", "tau", "backbone", "classifier"),
+    "gene": ("data", "tau", "backbone", "classifier"),
+    "nemo": ("data", "tau", "backbone", "train", "nemo"),
+    "nvsm": ("data", "tau", "backbone", "train", "nvsm"),
+}
+"""The profile settings each method's results depend on. Every finished run records its own; a
+profile resumed into a results folder must keep them for the runs it keeps (methods, categories,
+budgets and seeds may grow; ``parallel`` and ``device`` may change)."""
+
+
+def run_settings(cfg: "BenchConfig", method: str) -> dict[str, Any]:
+    """The settings a ``method`` run depends on (:data:`SETTINGS_BY_METHOD`), as JSON values."""
+    d = json.loads(json.dumps(asdict(cfg)))
+    return {k: d[k] for k in SETTINGS_BY_METHOD[method]}
 RESULTS_FORMAT = 1
 PROFILE_DIR = Path(__file__).parent / "configs" / "bench"
 
@@ -125,13 +137,35 @@ class Job:
         return f"{self.method}/{self.category}/shots{self.shots}_seed{self.seed}"
 
 
-def validate(cfg: BenchConfig) -> list[Job]:
+def stale_runs(cfg: BenchConfig, res: dict[str, Any]) -> dict[str, str]:
+    """Finished runs of ``res`` made with other settings than ``cfg``'s: ``{key: what differs}``.
+
+    A run records its settings (:func:`run_settings`); runs from before that are compared with the
+    profile saved beside them (``config.json``)."""
+    prev = cfg.out_dir / "config.json"
+    legacy = json.loads(prev.read_text()) if prev.exists() else None
+    out = {}
+    for key, run in res.get("runs", {}).items():
+        method = key.split("/", 1)[0]
+        if run.get("status") != "ok" or method not in SETTINGS_BY_METHOD:
+            continue
+        then = run.get("settings") or ({k: legacy.get(k) for k in SETTINGS_BY_METHOD[method]} if legacy else None)
+        if then is None:
+            continue
+        now = run_settings(cfg, method)
+        diff = [f"{k}: {then.get(k)!r} then, {now[k]!r} now" for k in now if then.get(k) != now[k]]
+        if diff:
+            out[key] = "; ".join(diff)
+    return out
+
+
+def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
     """Check everything before training; return the jobs.
 
     Raises:
         ValueError: unknown method, category or budget; a budget the pool cannot hold; a results
-            file from another version, or one whose finished runs were made with other settings
-            (:data:`RESULT_SETTINGS`).
+            file from another version, or finished runs made with other settings
+            (:func:`stale_runs`) unless ``rerun_stale``.
     """
     from nvsm.data.format import Dataset
     from nvsm.nvsm import NVSMConfig
@@ -177,14 +211,12 @@ def validate(cfg: BenchConfig) -> list[Job]:
         if not isinstance(old, dict) or old.get("format") != RESULTS_FORMAT:
             raise ValueError(f"{res}: a results file from another nvsm version (format {old.get('format') if isinstance(old, dict) else '?'}, "
                              f"expected {RESULTS_FORMAT}); move it away or choose another out folder; nothing was overwritten")
-        prev = cfg.out_dir / "config.json"
-        finished = [k for k, v in old.get("runs", {}).items() if v.get("status") == "ok"]
-        if prev.exists() and finished:
-            then, now = json.loads(prev.read_text()), json.loads(json.dumps(asdict(cfg)))
-            diff = [f"{k}: {then.get(k)!r} then, {now[k]!r} now" for k in RESULT_SETTINGS if then.get(k) != now[k]]
-            if diff:
-                raise ValueError(f"{res}: its {len(finished)} finished runs were made with other settings ({'; '.join(diff)}); "
-                                 "continuing would mix them in one table. Choose another out folder or move it away; nothing was overwritten")
+        stale = stale_runs(cfg, old)
+        if stale and not rerun_stale:
+            first = next(iter(stale.values()))
+            raise ValueError(f"{res}: {len(stale)} finished run(s) ({', '.join(sorted(stale)[:3])}{', ...' if len(stale) > 3 else ''}) were made with other settings "
+                             f"({first}); continuing would mix them in one table. Re-run them with --rerun-stale (the old results and run folders are kept "
+                             "as superseded), or choose another out folder; nothing was overwritten")
     return plan_jobs(cfg)
 
 
@@ -302,15 +334,18 @@ def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
         recs, status, err = [], "failed", "".join(traceback.format_exception_only(type(exc), exc)).strip()
         (cfg.out_dir / "runs" / job.key).mkdir(parents=True, exist_ok=True)
         (cfg.out_dir / "runs" / job.key / "error.txt").write_text(traceback.format_exc())
-    return {"status": status, "error": err, "seconds": round(time.perf_counter() - t0, 1), "records": recs, "machine": machine(), "nvsm_version": nvsm.__version__}
+    return {"status": status, "error": err, "seconds": round(time.perf_counter() - t0, 1), "records": recs, "machine": machine(), "nvsm_version": nvsm.__version__,
+            "settings": run_settings(cfg, job.method)}
 
 
-def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None = None) -> Path:
+def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None = None, rerun_stale: bool = False) -> Path:
     """Run (or resume) a profile; returns ``<out>/results.json``.
 
     With ``max_hours``, no run starts after that many hours (the one under way finishes; every call
     runs at least one): a long profile can be run in pieces, each call continuing where the last stopped. Tables and plots are
-    written from whatever has finished, marked as partial.
+    written from whatever has finished, marked as partial. With ``rerun_stale``, finished runs made
+    with other settings (:func:`stale_runs`) run again: their old records move to
+    ``results.json``'s ``superseded`` list and their run folders to ``<folder>.superseded-<n>``.
 
     Raises:
         ValueError: a bad profile (see :func:`validate`), or ``max_hours`` not positive.
@@ -319,18 +354,37 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
 
     if max_hours is not None and not max_hours > 0:
         raise ValueError(f"max_hours: must be positive, got {max_hours}")
-    jobs = validate(cfg)
+    jobs = validate(cfg, rerun_stale=rerun_stale)
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
+    if rerun_stale and (out / "results.json").exists():
+        res = _load_results(out / "results.json")
+        stale = stale_runs(cfg, res)
+        for key, why in stale.items():
+            folder = out / "runs" / key
+            if folder.exists():
+                n = 1
+                while folder.with_name(f"{folder.name}.superseded-{n}").exists():
+                    n += 1
+                folder.rename(folder.with_name(f"{folder.name}.superseded-{n}"))
+            res.setdefault("superseded", []).append({"key": key, "why": why, **res["runs"].pop(key)})
+            log.warning("re-running %s (%s)", key, why)
+        if stale:
+            _save_results(out / "results.json", res)
     if not Path(cfg.data, "dataset.json").exists():
         from nvsm.data.synth import SynthConfig, build_synth
 
         log.info("building the rendered benchmark in %s", cfg.data)
         build_synth(cfg.data, SynthConfig(), progress=progress)
         jobs = validate(cfg)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
     res_path = out / "results.json"
     res = _load_results(res_path)
+    if (out / "config.json").exists():  # runs from before per-run settings: record the profile they ran with
+        legacy = json.loads((out / "config.json").read_text())
+        for key, run in res["runs"].items():
+            if run.get("status") == "ok" and "settings" not in run and key.split("/", 1)[0] in SETTINGS_BY_METHOD:
+                run["settings"] = {k: legacy.get(k) for k in SETTINGS_BY_METHOD[key.split("/", 1)[0]]}
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
     todo = [j for j in jobs if res["runs"].get(j.key, {}).get("status") != "ok"]
     log.info("%d runs, %d finished, %d to do", len(jobs), len(jobs) - len(todo), len(todo))
     t_start = time.perf_counter()

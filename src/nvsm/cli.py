@@ -326,8 +326,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             res = json.loads((cfg.out_dir / "results.json").read_text())
             print(write_tables(res, cfg.out_dir, cfg).read_text())
             return 0
-        validate(cfg)
-        path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours)
+        validate(cfg, rerun_stale=args.rerun_stale)
+        path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours, rerun_stale=args.rerun_stale)
     except (ValueError, FileNotFoundError) as exc:
         log.error("%s", exc)
         return 2
@@ -556,6 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default runs/bench/<name>)")
     p.add_argument("--tables-only", action="store_true", help="rewrite tables and plots from results.json")
     p.add_argument("--max-hours", type=float, default=None, help="start no run after this many hours (re-run to continue; tables mark partial results)")
+    p.add_argument("--rerun-stale", action="store_true", help="re-run finished runs whose settings changed (the old ones are kept as superseded)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)
 
