@@ -10,5 +10,7 @@ seeds: [0, 1, 2]
 tau: 0.9
 parallel: 1
 nemo: {epochs: 300, final_passes: 8000}
-nvsm: {steps_per_round: 100}
+# The first round matches with the trunk's stride-16 and -32 ImageNet maps: on the rendered aeroplanes
+# and boats they match poses about twice as well as the library default (8, 16), on cars as well (README).
+nvsm: {steps_per_round: 100, imagenet_strides: [16, 32]}
 classifier: {steps: 300}
