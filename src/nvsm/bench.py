@@ -478,7 +478,9 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     for m in methods:
         for s in shots:
             lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * _category_mean(_pick(recs, m, s, None, lv), 'acc_pi_6'):.1f}{star(_pick(recs, m, s, None, lv))}" if _pick(recs, m, s, None, lv) else "-" for lv in levels) + " |")
-    pl = [(k, run) for k, run in res["runs"].items() if run["status"] == "ok" and run["records"] and run["records"][0].get("pseudo")]
+    order = {j.key: i for i, j in enumerate(plan_jobs(cfg))}
+    pl = sorted(((k, run) for k, run in res["runs"].items() if run["status"] == "ok" and run["records"] and run["records"][0].get("pseudo")),
+                key=lambda kv: order.get(kv[0], len(order)))  # in the order the runs are planned, re-runs included
     if pl:
         lines += ["", "## Pseudo-labels (training pool; accuracy against the ground truth the training never sees)", "", "| run | pseudo-labelled | within pi/6 (%) | median error (deg) |", "|---|---|---|---|"]
         for k, run in pl:
