@@ -52,12 +52,6 @@ SETTINGS_BY_METHOD = {
 """The profile settings each method's results depend on. Every finished run records its own; a
 profile resumed into a results folder must keep them for the runs it keeps (methods, categories,
 budgets and seeds may grow; ``parallel`` and ``device`` may change)."""
-
-
-def run_settings(cfg: "BenchConfig", method: str) -> dict[str, Any]:
-    """The settings a ``method`` run depends on (:data:`SETTINGS_BY_METHOD`), as JSON values."""
-    d = json.loads(json.dumps(asdict(cfg)))
-    return {k: d[k] for k in SETTINGS_BY_METHOD[method]}
 RESULTS_FORMAT = 1
 PROFILE_DIR = Path(__file__).parent / "configs" / "bench"
 
@@ -135,6 +129,12 @@ class Job:
     @property
     def key(self) -> str:
         return f"{self.method}/{self.category}/shots{self.shots}_seed{self.seed}"
+
+
+def run_settings(cfg: BenchConfig, method: str) -> dict[str, Any]:
+    """The settings a ``method`` run depends on (:data:`SETTINGS_BY_METHOD`), as JSON values."""
+    d = json.loads(json.dumps(asdict(cfg)))
+    return {k: d[k] for k in SETTINGS_BY_METHOD[method]}
 
 
 def stale_runs(cfg: BenchConfig, res: dict[str, Any]) -> dict[str, str]:
