@@ -134,6 +134,15 @@ def test_bench_rerun_stale(tiny_data, tmp_path):
     assert (tmp_path / "o" / "runs" / "nvsm" / "car" / "shots3_seed0.superseded-1" / "config.json").exists()
     assert json.loads((tmp_path / "o" / "runs" / "nvsm" / "car" / "shots3_seed0" / "config.json").read_text())["nvsm"]["steps_per_round"] == 2
     run_bench(cfg, progress=False)  # now consistent: nothing to re-run, no error
+    # the same profile over another library default (as if NVSMConfig's had changed since): stale too
+    path = tmp_path / "o" / "results.json"
+    res = json.loads(path.read_text())
+    assert res["runs"]["nvsm/car/shots3_seed0"]["resolved"]["nvsm"]["imagenet_strides"] == [8, 16]
+    assert "device" not in res["runs"]["nvsm/car/shots3_seed0"]["resolved"]["train"]
+    res["runs"]["nvsm/car/shots3_seed0"]["resolved"]["nvsm"]["imagenet_strides"] = [16, 32]
+    path.write_text(json.dumps(res))
+    with pytest.raises(ValueError, match="nvsm.imagenet_strides"):
+        validate(cfg)
 
 def test_bench_in_pieces(tiny_data, tmp_path):
     # seed-major order: one (seed, budget) block, every category and method, before the next

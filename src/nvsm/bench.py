@@ -140,8 +140,9 @@ def run_settings(cfg: BenchConfig, method: str) -> dict[str, Any]:
 def stale_runs(cfg: BenchConfig, res: dict[str, Any]) -> dict[str, str]:
     """Finished runs of ``res`` made with other settings than ``cfg``'s: ``{key: what differs}``.
 
-    A run records its settings (:func:`run_settings`); runs from before that are compared with the
-    profile saved beside them (``config.json``)."""
+    A run records its profile settings (:func:`run_settings`) and its resolved configuration
+    (:func:`resolved_settings`, which also sees changed library defaults); runs from before that are
+    compared with the profile saved beside them (``config.json``)."""
     prev = cfg.out_dir / "config.json"
     legacy = json.loads(prev.read_text()) if prev.exists() else None
     out = {}
@@ -154,6 +155,12 @@ def stale_runs(cfg: BenchConfig, res: dict[str, Any]) -> dict[str, str]:
             continue
         now = run_settings(cfg, method)
         diff = [f"{k}: {then.get(k)!r} then, {now[k]!r} now" for k in now if then.get(k) != now[k]]
+        if not diff and run.get("resolved"):  # the same profile, but library defaults may have changed
+            m, c, rest = key.split("/")
+            shots, seed = rest.removeprefix("shots").split("_seed")
+            res_now = resolved_settings(cfg, Job(m, c, int(shots), int(seed)))
+            diff = [f"{name}.{k}: {run['resolved'].get(name, {}).get(k)!r} then, {v!r} now"
+                    for name, d in res_now.items() for k, v in d.items() if run["resolved"].get(name, {}).get(k) != v]
         if diff:
             out[key] = "; ".join(diff)
     return out
@@ -244,12 +251,45 @@ def _metrics_by_level(records, errors: torch.Tensor) -> dict[int, dict[str, Any]
     return out
 
 
+VOLATILE = ("device", "num_workers", "max_minutes")
+"""Resolved settings that do not change a run's results (left out of :func:`resolved_settings`)."""
+
+
+def method_configs(cfg: BenchConfig, job: Job) -> dict[str, Any]:
+    """The configuration objects a job trains with: ``{"classifier": ClassifierConfig}`` for Spec
+    and Gene, ``{"train": TrainConfig}`` for NeMo (its stage 1), plus ``"nvsm": NVSMConfig`` for
+    NVSM: the profile's settings over the library's defaults."""
+    if job.method in ("spec", "gene"):
+        from nvsm.baselines.classification import ClassifierConfig
+
+        return {"classifier": ClassifierConfig(**{"backbone": cfg.backbone, "device": cfg.device, **cfg.classifier, "seed": job.seed})}
+    from nvsm.train import TrainConfig
+
+    tcfg = TrainConfig(data=cfg.data, category=job.category, method=job.method, shots=job.shots, split_seed=job.seed, seed=job.seed,
+                       **{"backbone": cfg.backbone, "device": cfg.device, **cfg.train,
+                          **({k: v for k, v in cfg.nemo.items() if k != "final_passes"} if job.method == "nemo" else {})})
+    if job.method == "nemo":
+        return {"train": tcfg}
+    from nvsm.nvsm import NVSMConfig
+
+    return {"train": tcfg, "nvsm": NVSMConfig(**{"tau": cfg.tau, **cfg.nvsm})}
+
+
+def resolved_settings(cfg: BenchConfig, job: Job) -> dict[str, Any]:
+    """:func:`method_configs` as JSON values, without :data:`VOLATILE` fields: what a run records,
+    so that a change of a library default is seen on resuming as well as a change of the profile."""
+    out = {}
+    for name, obj in method_configs(cfg, job).items():
+        out[name] = {k: v for k, v in json.loads(json.dumps(asdict(obj))).items() if k not in VOLATILE}
+    return out
+
+
 def run_job(cfg: BenchConfig, job: Job, progress: bool = False) -> list[dict[str, Any]]:
     """Train and evaluate one job; returns its result records (one per category and level)."""
     from nvsm.data.format import Dataset
     from nvsm.geometry import pose_error
     from nvsm.model import PoseModel
-    from nvsm.train import TrainConfig, evaluate
+    from nvsm.train import evaluate
 
     run = cfg.out_dir / "runs" / job.key
     run.mkdir(parents=True, exist_ok=True)
@@ -258,11 +298,11 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False) -> list[dict[str
     recs: list[dict[str, Any]] = []
     base = dict(method=job.method, shots=job.shots, seed=job.seed)
     if job.method in ("spec", "gene"):
-        from nvsm.baselines.classification import ClassifierConfig, predict_records
+        from nvsm.baselines.classification import predict_records
         from nvsm.baselines.protocol import classifier_with_pseudo_labels
 
         cats = list(cfg.categories) if job.method == "gene" else [job.category]
-        ccfg = ClassifierConfig(**{"backbone": cfg.backbone, "device": cfg.device, **cfg.classifier, "seed": job.seed})
+        ccfg = method_configs(cfg, job)["classifier"]
         model, stats = classifier_with_pseudo_labels(ccfg, cfg.data, cats, job.shots, job.seed, run, tau=cfg.tau, progress=progress)
         train_s = time.perf_counter() - t0
         for c in cats:
@@ -274,17 +314,16 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False) -> list[dict[str
             for lv, m in _metrics_by_level(split.records, err).items():
                 recs.append({**base, "category": c, "occlusion_level": lv, **m, "train_seconds": train_s, "inference_seconds_per_image": inf, "pseudo": stats.get(c)})
         return recs
-    tcfg = TrainConfig(data=cfg.data, category=job.category, method=job.method, shots=job.shots, split_seed=job.seed, seed=job.seed,
-                       **{"backbone": cfg.backbone, "device": cfg.device, **cfg.train,
-                          **({k: v for k, v in cfg.nemo.items() if k != "final_passes"} if job.method == "nemo" else {})})
+    configs = method_configs(cfg, job)
+    tcfg = configs["train"]
     if job.method == "nemo":
         from nvsm.baselines.protocol import nemo_with_pseudo_labels
 
         final, stats = nemo_with_pseudo_labels(tcfg, run, tau=cfg.tau, final_passes=int(cfg.nemo.get("final_passes", 8000)), progress=progress)
     else:
-        from nvsm.nvsm import NVSMConfig, read_jsonl, train_nvsm
+        from nvsm.nvsm import read_jsonl, train_nvsm
 
-        final = train_nvsm(tcfg, NVSMConfig(**{"tau": cfg.tau, **cfg.nvsm}), run, progress=progress)
+        final = train_nvsm(tcfg, configs["nvsm"], run, progress=progress)
         rows = read_jsonl(run / "em_log.jsonl")
         stats = {"rounds": len(rows), "n_pseudo": rows[-1]["n_pseudo"] if rows else 0, "pool": rows[-1]["pool"] if rows else None,
                  "pseudo_acc_pi_6": rows[-1]["pseudo_acc_pi_6"] if rows else None, "pseudo_median_error_deg": rows[-1]["pseudo_median_error_deg"] if rows else None}
@@ -335,7 +374,7 @@ def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
         (cfg.out_dir / "runs" / job.key).mkdir(parents=True, exist_ok=True)
         (cfg.out_dir / "runs" / job.key / "error.txt").write_text(traceback.format_exc())
     return {"status": status, "error": err, "seconds": round(time.perf_counter() - t0, 1), "records": recs, "machine": machine(), "nvsm_version": nvsm.__version__,
-            "settings": run_settings(cfg, job.method)}
+            "settings": run_settings(cfg, job.method), "resolved": resolved_settings(cfg, job)}
 
 
 def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None = None, rerun_stale: bool = False) -> Path:
