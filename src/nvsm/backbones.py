@@ -59,6 +59,7 @@ __all__ = [
     "EFFNET_LITE0_MEAN",
     "EFFNET_LITE0_STD",
     "PRETRAINED_STRIDES",
+    "check_strides",
 ]
 
 logger = logging.getLogger(__name__)
@@ -68,6 +69,19 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 PRETRAINED_STRIDES = (8, 16)
 """The trunk strides :meth:`FeatureExtractor.pretrained_features` concatenates by default."""
+
+
+def check_strides(strides: Sequence[int], name: str = "strides") -> tuple[int, ...]:
+    """``strides`` as a tuple of ints after checking they are distinct values among 8, 16, 32.
+
+    Raises:
+        ValueError: empty, repeated, or another stride (the message names ``name``).
+    """
+    out = tuple(int(x) for x in strides)
+    if not out or any(x not in (8, 16, 32) for x in out) or len(set(out)) != len(out):
+        raise ValueError(f"{name}: distinct values among (8, 16, 32), got {out}")
+    return out
+
 #: Normalisation of the TF-ported EfficientNet-Lite0 weights (maps [0, 1] to [-1, 1]).
 EFFNET_LITE0_MEAN = (0.5, 0.5, 0.5)
 EFFNET_LITE0_STD = (0.5, 0.5, 0.5)
@@ -251,9 +265,7 @@ class FeatureExtractor(nn.Module):
             ValueError: ``strides`` is empty or names a stride other than 8, 16, 32.
         """
         self._check_images(images)
-        strides = tuple(int(x) for x in strides)
-        if not strides or any(x not in (8, 16, 32) for x in strides) or len(set(strides)) != len(strides):
-            raise ValueError(f"strides: distinct values among (8, 16, 32), got {strides}")
+        strides = check_strides(strides)
         if not hasattr(self.body, "trunk_maps"):
             raise NotImplementedError(f"backbone {self.name!r} does not expose its trunk's maps")
         maps = dict(zip((8, 16, 32), self.body.trunk_maps(self.normalize_input(images))))

@@ -130,11 +130,23 @@ class Job:
     def key(self) -> str:
         return f"{self.method}/{self.category}/shots{self.shots}_seed{self.seed}"
 
+    @staticmethod
+    def from_key(key: str) -> "Job":
+        """The job of a run key ``method/category/shotsN_seedM``."""
+        method, category, rest = key.split("/")
+        shots, seed = rest.removeprefix("shots").split("_seed")
+        return Job(method, category, int(shots), int(seed))
+
 
 def run_settings(cfg: BenchConfig, method: str) -> dict[str, Any]:
     """The settings a ``method`` run depends on (:data:`SETTINGS_BY_METHOD`), as JSON values."""
     d = json.loads(json.dumps(asdict(cfg)))
     return {k: d[k] for k in SETTINGS_BY_METHOD[method]}
+
+
+def _legacy_settings(profile: dict[str, Any], method: str) -> dict[str, Any]:
+    """A ``method`` run's settings as the profile saved beside it (``config.json``) held them."""
+    return {k: profile.get(k) for k in SETTINGS_BY_METHOD[method]}
 
 
 def stale_runs(cfg: BenchConfig, res: dict[str, Any]) -> dict[str, str]:
@@ -150,15 +162,13 @@ def stale_runs(cfg: BenchConfig, res: dict[str, Any]) -> dict[str, str]:
         method = key.split("/", 1)[0]
         if run.get("status") != "ok" or method not in SETTINGS_BY_METHOD:
             continue
-        then = run.get("settings") or ({k: legacy.get(k) for k in SETTINGS_BY_METHOD[method]} if legacy else None)
+        then = run.get("settings") or (_legacy_settings(legacy, method) if legacy else None)
         if then is None:
             continue
         now = run_settings(cfg, method)
         diff = [f"{k}: {then.get(k)!r} then, {now[k]!r} now" for k in now if then.get(k) != now[k]]
         if not diff and run.get("resolved"):  # the same profile, but library defaults may have changed
-            m, c, rest = key.split("/")
-            shots, seed = rest.removeprefix("shots").split("_seed")
-            res_now = resolved_settings(cfg, Job(m, c, int(shots), int(seed)))
+            res_now = resolved_settings(cfg, Job.from_key(key))
             diff = [f"{name}.{k}: {run['resolved'].get(name, {}).get(k)!r} then, {v!r} now"
                     for name, d in res_now.items() for k, v in d.items() if run["resolved"].get(name, {}).get(k) != v]
         if diff:
@@ -421,8 +431,9 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
     if (out / "config.json").exists():  # runs from before per-run settings: record the profile they ran with
         legacy = json.loads((out / "config.json").read_text())
         for key, run in res["runs"].items():
-            if run.get("status") == "ok" and "settings" not in run and key.split("/", 1)[0] in SETTINGS_BY_METHOD:
-                run["settings"] = {k: legacy.get(k) for k in SETTINGS_BY_METHOD[key.split("/", 1)[0]]}
+            method = key.split("/", 1)[0]
+            if run.get("status") == "ok" and "settings" not in run and method in SETTINGS_BY_METHOD:
+                run["settings"] = _legacy_settings(legacy, method)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
     todo = [j for j in jobs if res["runs"].get(j.key, {}).get("status") != "ok"]
     log.info("%d runs, %d finished, %d to do", len(jobs), len(jobs) - len(todo), len(todo))

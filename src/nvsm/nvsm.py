@@ -65,6 +65,7 @@ import torch
 import torch.nn.functional as F
 
 from nvsm._checks import check_shape
+from nvsm.backbones import PRETRAINED_STRIDES, check_strides
 from nvsm.data.format import Annotation, Dataset, Split
 from nvsm.geometry import Camera, flip_poses, flip_principal, make_poses, pose_error, pose_to_rotation, project_points, rotation_error
 from nvsm.memory import sample_features
@@ -343,7 +344,7 @@ class NVSMConfig:
     region: str = "object"
     flip_anchors: bool = True
     initial_features: str = "imagenet"
-    imagenet_strides: tuple[int, ...] = (8, 16)
+    imagenet_strides: tuple[int, ...] = PRETRAINED_STRIDES
     """The trunk strides whose ImageNet maps the first round matches with
     (:meth:`nvsm.backbones.FeatureExtractor.pretrained_features`)."""
     steps_per_round: int = 100
@@ -364,9 +365,7 @@ class NVSMConfig:
         if not 0 < self.tau_min <= self.tau:
             raise ValueError(f"tau_min: must lie in (0, tau], got {self.tau_min}")
         self.elevation_offsets_deg = tuple(float(x) for x in self.elevation_offsets_deg)
-        self.imagenet_strides = tuple(int(x) for x in self.imagenet_strides)
-        if not self.imagenet_strides or any(x not in (8, 16, 32) for x in self.imagenet_strides) or len(set(self.imagenet_strides)) != len(self.imagenet_strides):
-            raise ValueError(f"imagenet_strides: distinct values among (8, 16, 32), got {self.imagenet_strides}")
+        self.imagenet_strides = check_strides(self.imagenet_strides, "imagenet_strides")
 
 
 def coverage_range_deg(anchor_azimuths: torch.Tensor) -> float:
