@@ -163,3 +163,19 @@ def test_bench_in_pieces(tiny_data, tmp_path):
     # the next call continues where the last stopped
     res = json.loads(run_bench(cfg, progress=False, max_hours=1e-9).read_text())
     assert list(res["runs"]) == ["spec/car/shots3_seed0", "spec/boat/shots3_seed0"]
+
+
+def test_bench_parallel_in_pieces(tiny_data, tmp_path):
+    # two runs at once, each in its own process: results saved as they come, the time limit holds
+    d = tiny_profile(tiny_data, tmp_path / "par", name="par", methods=["spec"], categories=["car", "boat"], shots=[3, 4], seeds=[0], parallel=2)
+    cfg = BenchConfig.load(str(write(tmp_path, d)))
+    res = json.loads(run_bench(cfg, progress=False, max_hours=1e-9).read_text())
+    assert list(res["runs"]) == ["spec/car/shots3_seed0"]  # the limit passed once the first run started
+    res = json.loads(run_bench(cfg, progress=False).read_text())
+    assert sorted(res["runs"]) == sorted(["spec/car/shots3_seed0", "spec/boat/shots3_seed0", "spec/car/shots4_seed0", "spec/boat/shots4_seed0"])
+    assert all(r["status"] == "ok" for r in res["runs"].values())
+    # every run ran in a worker process with its share of this process's threads
+    assert {r["machine"]["torch_threads"] for r in res["runs"].values()} == {max(1, torch.get_num_threads() // 2)}
+    with pytest.raises(ValueError, match="parallel"):
+        validate(BenchConfig.load(str(write(tmp_path, {**d, "parallel": 0}))))
+    assert main(["bench", "--config", str(write(tmp_path, d)), "--parallel", "0", "--no-progress"]) == 2

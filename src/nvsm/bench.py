@@ -70,7 +70,7 @@ class BenchConfig:
     seeds: tuple[int, ...] = (0,)
     tau: float = 0.9
     parallel: int = 1
-    """Categories run in this many processes at once (threads are shared out)."""
+    """Runs in this many processes at once (the CPU threads are shared out between them)."""
     device: str = "cpu"
     backbone: str = "effnet-lite0"
     train: dict[str, Any] = field(default_factory=dict)
@@ -180,7 +180,8 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
     """Check everything before training; return the jobs.
 
     Raises:
-        ValueError: unknown method, category or budget; a budget the pool cannot hold; a results
+        ValueError: unknown method, category or budget; a budget the pool cannot hold; ``parallel``
+            not a positive integer; a results
             file from another version, or finished runs made with other settings
             (:func:`stale_runs`) unless ``rerun_stale``.
     """
@@ -197,6 +198,8 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
     for s in cfg.shots:
         if isinstance(s, bool) or not isinstance(s, int) or s < 1:
             raise ValueError(f"shots: label budgets must be positive integers, got {s!r}")
+    if isinstance(cfg.parallel, bool) or not isinstance(cfg.parallel, int) or cfg.parallel < 1:
+        raise ValueError(f"parallel: must be a positive integer (runs at once), got {cfg.parallel!r}")
     for name, cls, kw in (("nvsm", NVSMConfig, cfg.nvsm), ("classifier", ClassifierConfig, cfg.classifier)):
         try:
             cls(**kw)
@@ -438,29 +441,56 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
     todo = [j for j in jobs if res["runs"].get(j.key, {}).get("status") != "ok"]
     log.info("%d runs, %d finished, %d to do", len(jobs), len(jobs) - len(todo), len(todo))
     t_start = time.perf_counter()
-    if max_hours is not None and cfg.parallel > 1:
-        log.warning("max_hours: runs categories one after another (parallel: %d ignored) so the time limit holds between runs", cfg.parallel)
-    if cfg.parallel > 1 and len({j.category for j in todo}) > 1 and max_hours is None:
-        from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        groups: dict[str, list[Job]] = {}
-        for j in todo:
-            groups.setdefault(j.category, []).append(j)
+    def out_of_time(n_started: int) -> bool:
+        if max_hours is None or n_started == 0 or time.perf_counter() - t_start <= 3600 * max_hours:
+            return False
+        log.warning("stopping after %.2f hours (max_hours=%s): re-run the same command to continue", (time.perf_counter() - t_start) / 3600, max_hours)
+        return True
+
+    bar = tqdm(total=len(todo), desc=f"bench {cfg.name}", disable=not progress)
+    if cfg.parallel > 1 and len(todo) > 1:
+        import multiprocessing
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+        # One run per task, in plan order, at most ``parallel`` at once, each in a fresh process (spawned:
+        # no OpenMP state inherited through fork); each result is saved as it arrives, so an
+        # interrupted call loses only the runs under way.
         threads = max(1, torch.get_num_threads() // cfg.parallel)
-        with ProcessPoolExecutor(max_workers=cfg.parallel) as ex:
-            futs = [ex.submit(_worker, asdict(cfg), g, threads, False) for g in groups.values()]
-            for f in tqdm(as_completed(futs), total=len(futs), desc="bench (categories)", disable=not progress):
-                for key, outcome in f.result():
+        queue, running = list(todo), {}
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=cfg.parallel, mp_context=ctx, max_tasks_per_child=1) as ex:
+            stopped = False
+            while queue or running:
+                while queue and len(running) < cfg.parallel and not stopped:
+                    if out_of_time(len(todo) - len(queue)):
+                        stopped = True
+                        break
+                    j = queue.pop(0)
+                    log.info("run %s (%d threads)", j.key, threads)
+                    running[ex.submit(_worker, asdict(cfg), [j], threads, False)] = j
+                if not running:
+                    break
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                for f in done:
+                    j = running.pop(f)
+                    try:
+                        (key, outcome), = f.result()
+                    except Exception as exc:  # the worker process itself died (e.g. out of memory)
+                        key, outcome = j.key, {"status": "failed", "error": f"worker process: {exc!r}", "seconds": None, "records": []}
+                        log.error("run %s: worker process failed: %r", j.key, exc)
                     res["runs"][key] = outcome
                     _save_results(res_path, res)
+                    bar.update()
     else:
-        for n_done, j in enumerate(tqdm(todo, desc=f"bench {cfg.name}", disable=not progress)):
-            if max_hours is not None and n_done > 0 and time.perf_counter() - t_start > 3600 * max_hours:
-                log.warning("stopping after %.2f hours (max_hours=%s): re-run the same command to continue", (time.perf_counter() - t_start) / 3600, max_hours)
+        for n_done, j in enumerate(todo):
+            if out_of_time(n_done):
                 break
             log.info("run %s", j.key)
             res["runs"][j.key] = _run_safely(cfg, j, False)
             _save_results(res_path, res)
+            bar.update()
+    bar.close()
     write_tables(res, out, cfg)
     return res_path
 

@@ -322,6 +322,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         cfg = BenchConfig.load(args.config)
         if args.out:
             cfg.out = args.out
+        if args.parallel is not None:
+            cfg.parallel = args.parallel
         if args.tables_only:
             res = json.loads((cfg.out_dir / "results.json").read_text())
             print(write_tables(res, cfg.out_dir, cfg).read_text())
@@ -557,6 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tables-only", action="store_true", help="rewrite tables and plots from results.json")
     p.add_argument("--max-hours", type=float, default=None, help="start no run after this many hours (re-run to continue; tables mark partial results)")
     p.add_argument("--rerun-stale", action="store_true", help="re-run finished runs whose settings changed (the old ones are kept as superseded)")
+    p.add_argument("--parallel", type=int, default=None, help="runs at once, each in its own process with its share of the threads (default: the profile's)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)
 
