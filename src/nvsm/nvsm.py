@@ -213,7 +213,7 @@ def match_scores(views: SynthViews, fmaps: torch.Tensor, region: str = "object",
     s, h, w, c = views.features.shape
     check_shape(fmaps, ["M", c, h, w], "fmaps")
     r = views.features.reshape(s, h * w * c)
-    denom = views.n_cells.float().clamp_min(1) if region == "object" else torch.full((s,), float(h * w))
+    denom = views.n_cells.float().clamp_min(1) if region == "object" else torch.full((s,), float(h * w), device=r.device)
     out = []
     for m in range(0, fmaps.shape[0], chunk):
         f = fmaps[m : m + chunk].float().permute(0, 2, 3, 1).reshape(-1, h * w * c)
