@@ -176,6 +176,8 @@ def test_bench_parallel_in_pieces(tiny_data, tmp_path):
     assert all(r["status"] == "ok" for r in res["runs"].values())
     # every run ran in a worker process with its share of this process's threads
     assert {r["machine"]["torch_threads"] for r in res["runs"].values()} == {max(1, torch.get_num_threads() // 2)}
+    if torch.get_num_threads() > 1:  # the tables say the run times overlap
+        assert "side by side" in (tmp_path / "par" / "tables.md").read_text()
     with pytest.raises(ValueError, match="parallel"):
         validate(BenchConfig.load(str(write(tmp_path, {**d, "parallel": 0}))))
     assert main(["bench", "--config", str(write(tmp_path, d)), "--parallel", "0", "--no-progress"]) == 2

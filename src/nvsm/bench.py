@@ -468,16 +468,19 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
                         break
                     j = queue.pop(0)
                     log.info("run %s (%d threads)", j.key, threads)
-                    running[ex.submit(_worker, asdict(cfg), [j], threads, False)] = j
+                    running[ex.submit(_worker, asdict(cfg), [j], threads, False)] = (j, time.perf_counter())
                 if not running:
                     break
                 done, _ = wait(running, return_when=FIRST_COMPLETED)
                 for f in done:
-                    j = running.pop(f)
+                    j, t_job = running.pop(f)
                     try:
                         (key, outcome), = f.result()
                     except Exception as exc:  # the worker process itself died (e.g. out of memory)
-                        key, outcome = j.key, {"status": "failed", "error": f"worker process: {exc!r}", "seconds": None, "records": []}
+                        from nvsm.demo import machine
+
+                        key, outcome = j.key, {"status": "failed", "error": f"worker process: {exc!r}", "seconds": round(time.perf_counter() - t_job, 1),
+                                               "records": [], "machine": machine(), "nvsm_version": nvsm.__version__}
                         log.error("run %s: worker process failed: %r", j.key, exc)
                     res["runs"][key] = outcome
                     _save_results(res_path, res)
@@ -576,9 +579,11 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     failed = [k for k, run in res["runs"].items() if run["status"] != "ok"]
     if failed:
         lines += ["", f"Failed runs ({len(failed)}): " + ", ".join(failed) + " (see their error.txt)."]
-    secs = sum(run["seconds"] for run in res["runs"].values())
-    mach = next(iter(res["runs"].values()))["machine"] if res["runs"] else {}
-    lines += ["", f"Total run time {secs / 60:.1f} minutes on {mach.get('cpus')} CPUs ({mach.get('processor')}, GPU: {mach.get('cuda')}); "
+    secs = sum(run.get("seconds") or 0.0 for run in res["runs"].values())
+    mach = next((run["machine"] for run in res["runs"].values() if "machine" in run), {})
+    shared = any(run.get("machine", {}).get("torch_threads", 0) < (run.get("machine", {}).get("cpus") or 0) for run in res["runs"].values())
+    side = " (some ran side by side, `parallel`, each on a share of the threads: their times overlap)" if shared else ""
+    lines += ["", f"Run time summed over the runs: {secs / 60:.1f} minutes{side}, on {mach.get('cpus')} CPUs ({mach.get('processor')}, GPU: {mach.get('cuda')}); "
               f"results in `results.json`, plots `accuracy_vs_labels.png`, `accuracy_vs_occlusion.png`.", ""]
     (out / "tables.md").write_text("\n".join(lines))
     _plots(recs, methods, shots, levels, out)
