@@ -364,14 +364,10 @@ def _save_results(path: Path, res: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def _worker(cfg_dict: dict[str, Any], jobs: list[Job], threads: int, progress: bool) -> list[tuple[str, dict[str, Any]]]:
-    """Run jobs sequentially in a process; returns ``(key, outcome)`` pairs."""
+def _worker(cfg_dict: dict[str, Any], job: Job, threads: int, progress: bool) -> dict[str, Any]:
+    """Run one job in a worker process with ``threads`` threads; returns its outcome."""
     torch.set_num_threads(max(1, threads))
-    cfg = BenchConfig(**cfg_dict)
-    out = []
-    for job in jobs:
-        out.append((job.key, _run_safely(cfg, job, progress)))
-    return out
+    return _run_safely(BenchConfig(**cfg_dict), job, progress)
 
 
 def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
@@ -460,29 +456,26 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
         queue, running = list(todo), {}
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=cfg.parallel, mp_context=ctx, max_tasks_per_child=1) as ex:
-            stopped = False
             while queue or running:
-                while queue and len(running) < cfg.parallel and not stopped:
+                while queue and len(running) < cfg.parallel:
                     if out_of_time(len(todo) - len(queue)):
-                        stopped = True
+                        queue.clear()  # start nothing more; the runs under way finish
                         break
                     j = queue.pop(0)
                     log.info("run %s (%d threads)", j.key, threads)
-                    running[ex.submit(_worker, asdict(cfg), [j], threads, False)] = (j, time.perf_counter())
-                if not running:
-                    break
+                    running[ex.submit(_worker, asdict(cfg), j, threads, False)] = (j, time.perf_counter())
                 done, _ = wait(running, return_when=FIRST_COMPLETED)
                 for f in done:
                     j, t_job = running.pop(f)
                     try:
-                        (key, outcome), = f.result()
+                        outcome = f.result()
                     except Exception as exc:  # the worker process itself died (e.g. out of memory)
                         from nvsm.demo import machine
 
-                        key, outcome = j.key, {"status": "failed", "error": f"worker process: {exc!r}", "seconds": round(time.perf_counter() - t_job, 1),
-                                               "records": [], "machine": machine(), "nvsm_version": nvsm.__version__}
+                        outcome = {"status": "failed", "error": f"worker process: {exc!r}", "seconds": round(time.perf_counter() - t_job, 1),
+                                   "records": [], "machine": machine(), "nvsm_version": nvsm.__version__}
                         log.error("run %s: worker process failed: %r", j.key, exc)
-                    res["runs"][key] = outcome
+                    res["runs"][j.key] = outcome
                     _save_results(res_path, res)
                     bar.update()
     else:
