@@ -160,6 +160,21 @@ def test_em_rounds_resume_and_eval(tiny_data, tmp_path):
     assert main(["eval", "--run", str(run), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
 
 
+def test_em_warmup_on_labels(tiny_data, tmp_path):
+    with pytest.raises(ValueError, match="warmup_steps"):
+        NVSMConfig(warmup_steps=-1)
+    base = dict(rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,))
+    plain = train_nvsm(tcfg(tiny_data), NVSMConfig(**base), tmp_path / "plain", progress=False)
+    warm = train_nvsm(tcfg(tiny_data), NVSMConfig(**base, warmup_steps=3, initial_features="model"), tmp_path / "warm", progress=False)
+    # the warm-up trained (the vertex bank saw 3 more batches) and round 1 matched with the model's features
+    n_plain = PoseModel.load(plain / "model.pt")[0].memory.count.sum()
+    n_warm = PoseModel.load(warm / "model.pt")[0].memory.count.sum()
+    assert n_warm > n_plain
+    row = json.loads((warm / "em_log.jsonl").read_text().splitlines()[0])
+    assert row["features"] == "trained" and row["warmup_steps"] == 3
+    assert json.loads((warm / "config.json").read_text())["nvsm"]["warmup_steps"] == 3
+
+
 def test_em_bad_input(tiny_data, tmp_path, caplog):
     with pytest.raises(ValueError, match="--shots"):
         train_nvsm(tcfg(tiny_data, shots=None), NVSMConfig(rounds=1), tmp_path / "a", progress=False)

@@ -244,7 +244,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
             ncfg = NVSMConfig(
                 rounds=args.rounds, steps_per_round=args.steps_per_round, tau=args.tau, per_pose=args.per_pose,
-                region=args.region, start_range_deg=args.start_range, initial_features=args.initial_features, imagenet_strides=tuple(args.imagenet_strides),
+                region=args.region, start_range_deg=args.start_range, initial_features=args.initial_features, warmup_steps=args.warmup_steps, imagenet_strides=tuple(args.imagenet_strides),
                 refine_steps=args.refine_steps,
             )
             run = train_nvsm(cfg, ncfg, args.out, progress=not args.no_progress)
@@ -506,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--region", choices=["object", "full"], default="object", help="cells averaged by the matching score")
     g.add_argument("--start-range", type=float, default=10.0, help="azimuth half-range of the first round, degrees")
     g.add_argument("--initial-features", choices=["imagenet", "model"], default="imagenet")
+    g.add_argument("--warmup-steps", type=int, default=0, help="training steps on the labelled images alone before round 1 (0: the paper)")
     g.add_argument("--imagenet-strides", type=int, nargs="+", default=[8, 16], choices=[8, 16, 32], help="trunk strides of the first round's ImageNet features")
     g.add_argument("--refine-steps", type=int, default=30, help="render-and-compare steps refining each pseudo-label (0: the paper's synthesized pose)")
     p.set_defaults(func=cmd_train)

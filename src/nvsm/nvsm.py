@@ -325,6 +325,7 @@ class NVSMConfig:
         initial_features: ``"imagenet"`` (the trunk's ImageNet features in the first round) or
             ``"model"`` (the model's own features, random decoder included).
         steps_per_round: training steps (batches) per round.
+        warmup_steps: training steps on the labelled images alone before round 1 (0: the paper).
         anchor_fraction: the labelled images' share of each round's training samples (at least
             their natural share).
     """
@@ -349,6 +350,11 @@ class NVSMConfig:
     (:meth:`nvsm.backbones.FeatureExtractor.pretrained_features`)."""
     steps_per_round: int = 100
     anchor_fraction: float = 0.1
+    warmup_steps: int = 0
+    """Train this many steps on the labelled images alone before the first round (as NeMo's
+    training on the labels). 0 is the paper: the first round matches with ImageNet features and
+    the first training already mixes in its pseudo-labels. With ``initial_features="model"`` the
+    first round then matches with the warmed-up model's features."""
     refine_steps: int = 30
     """Refine each pseudo-label by this many render-and-compare steps (:mod:`nvsm.pose`) from its
     synthesized pose, with the round's features and mesh features. 0 gives the paper's
@@ -360,6 +366,8 @@ class NVSMConfig:
             raise ValueError(f"region: must be one of {REGIONS}, got {self.region!r}")
         if self.initial_features not in ("imagenet", "model"):
             raise ValueError(f"initial_features: 'imagenet' or 'model', got {self.initial_features!r}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps: must be >= 0, got {self.warmup_steps}")
         if self.rounds is not None and self.rounds < 1:
             raise ValueError(f"rounds: must be >= 1, got {self.rounds}")
         if not 0 < self.tau_min <= self.tau:
@@ -579,6 +587,14 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
     gt = torch.tensor([r.pose for r in pool], dtype=torch.float64)
     t0 = time.perf_counter()
     verts, faces = model.vertices.cpu(), model.faces.cpu()
+    if start == 0 and ncfg.warmup_steps > 0:  # training on the labels alone (redone if a run stopped in it)
+        data = PoseImages(split, list(anchors), flip=cfg.flip, seed=cfg.seed + 104729, cache=cache)
+        gen = torch.Generator().manual_seed(cfg.seed + 104729)
+        bs = min(cfg.batch_size, len(anchors)) if len(anchors) > 1 else 1
+        sampler = torch.utils.data.RandomSampler(data, replacement=True, num_samples=ncfg.warmup_steps * bs, generator=gen)
+        loader = torch.utils.data.DataLoader(data, batch_size=bs, sampler=sampler, num_workers=cfg.num_workers, drop_last=True)
+        means = train_pass(model, loader, cfg, scale, gen, opt, scaler, f"warm-up: training on the {len(anchors)} labelled images", progress)
+        log.info("warm-up: %d steps on the %d labelled images (loss %.3f, vertex accuracy %.2f)", ncfg.warmup_steps, len(anchors), means["loss"], means["vertex_accuracy"])
     for rnd in range(start, len(ranges)):
         tr = time.perf_counter()
         model.eval()
@@ -615,7 +631,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         err = pose_error(pl.poses.double(), gt[pl.index]) if len(pl) else torch.zeros(0)
         all_err = pose_error(syn[scores.argmax(0)].double(), gt)
         row: dict[str, Any] = {
-            "round": rnd + 1, "range_deg": ranges[rnd], "features": "imagenet" if imagenet else "trained",
+            "round": rnd + 1, "range_deg": ranges[rnd], "features": "imagenet" if imagenet else "trained", "warmup_steps": ncfg.warmup_steps if rnd == 0 else 0,
             "views": int(syn.shape[0]), "vertices_seen": int((seen > 0).sum()), "reference_score": ref, "tau": pl.tau,
             "tau_lowered": pl.lowered, "pool": len(pool), "n_pseudo": len(pl),
             "pseudo_acc_pi_6": float((err < math.pi / 6).double().mean()) if len(pl) else None,
