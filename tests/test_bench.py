@@ -143,6 +143,14 @@ def test_bench_rerun_stale(tiny_data, tmp_path):
     path.write_text(json.dumps(res))
     with pytest.raises(ValueError, match="nvsm.imagenet_strides"):
         validate(cfg)
+    # a setting the library gained since the run: at its default it changes nothing, else it is stale
+    res["runs"]["nvsm/car/shots3_seed0"]["resolved"]["nvsm"]["imagenet_strides"] = [8, 16]
+    del res["runs"]["nvsm/car/shots3_seed0"]["resolved"]["nvsm"]["warmup_steps"]
+    path.write_text(json.dumps(res))
+    validate(cfg)
+    d["nvsm"] = {**d["nvsm"], "warmup_steps": 5}
+    with pytest.raises(ValueError, match="'warmup_steps': 5"):
+        validate(BenchConfig.load(str(write(tmp_path, d))))
 
 def test_bench_in_pieces(tiny_data, tmp_path):
     # seed-major order: one (seed, budget) block, every category and method, before the next

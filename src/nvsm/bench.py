@@ -149,6 +149,22 @@ def _legacy_settings(profile: dict[str, Any], method: str) -> dict[str, Any]:
     return {k: profile.get(k) for k in SETTINGS_BY_METHOD[method]}
 
 
+def _library_default(part: str, key: str) -> Any:
+    """The library default of setting ``key`` of a run's ``part`` (``train``, ``nvsm`` or
+    ``classifier``) as a JSON value, or a sentinel that equals nothing when it has none."""
+    import dataclasses
+
+    from nvsm.baselines.classification import ClassifierConfig
+    from nvsm.nvsm import NVSMConfig
+    from nvsm.train import TrainConfig
+
+    cls = {"train": TrainConfig, "nvsm": NVSMConfig, "classifier": ClassifierConfig}.get(part)
+    for f in dataclasses.fields(cls) if cls else ():
+        if f.name == key and f.default is not dataclasses.MISSING:
+            return json.loads(json.dumps(f.default, default=str))
+    return object()
+
+
 def stale_runs(cfg: BenchConfig, res: dict[str, Any]) -> dict[str, str]:
     """Finished runs of ``res`` made with other settings than ``cfg``'s: ``{key: what differs}``.
 
@@ -169,8 +185,12 @@ def stale_runs(cfg: BenchConfig, res: dict[str, Any]) -> dict[str, str]:
         diff = [f"{k}: {then.get(k)!r} then, {now[k]!r} now" for k in now if then.get(k) != now[k]]
         if not diff and run.get("resolved"):  # the same profile, but library defaults may have changed
             res_now = resolved_settings(cfg, Job.from_key(key))
-            diff = [f"{name}.{k}: {run['resolved'].get(name, {}).get(k)!r} then, {v!r} now"
-                    for name, d in res_now.items() for k, v in d.items() if run["resolved"].get(name, {}).get(k) != v]
+            then_r = run["resolved"]
+            # a setting added to the library since the run, now at its default, is no change: a new
+            # setting's default keeps the behaviour from before it existed
+            diff = [f"{name}.{k}: {then_r.get(name, {}).get(k)!r} then, {v!r} now"
+                    for name, d in res_now.items() for k, v in d.items()
+                    if then_r.get(name, {}).get(k) != v and not (k not in then_r.get(name, {}) and v == _library_default(name, k))]
         if diff:
             out[key] = "; ".join(diff)
     return out
