@@ -14,5 +14,8 @@ parallel: 2
 nemo: {epochs: 300, final_passes: 8000}
 # The first round matches with the trunk's stride-16 and -32 ImageNet maps: on the rendered aeroplanes
 # and boats they match poses about twice as well as the library default (8, 16), on cars as well (README).
-nvsm: {steps_per_round: 100, imagenet_strides: [16, 32]}
+# NVSM starts from a model trained on the labels alone (300 steps, as NeMo's training on the labels)
+# and matches with its features in round 1: with the paper's ImageNet start its 20-label pseudo-labels
+# on aeroplane were 49.6% right after round 1 and got worse every round (README).
+nvsm: {steps_per_round: 100, imagenet_strides: [16, 32], warmup_steps: 300, initial_features: model}
 classifier: {steps: 300}
