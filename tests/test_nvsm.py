@@ -175,6 +175,27 @@ def test_em_warmup_on_labels(tiny_data, tmp_path):
     assert json.loads((warm / "config.json").read_text())["nvsm"]["warmup_steps"] == 3
 
 
+def test_em_warmup_is_not_redone_on_resume(tiny_data, tmp_path, monkeypatch):
+    import nvsm.train
+
+    real, calls = nvsm.train.train_pass, []
+
+    def stop_in_round_1(*a, **kw):
+        calls.append(a[-2] if len(a) > 7 else kw.get("desc"))
+        if len(calls) == 2:
+            raise RuntimeError("stopped")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(nvsm.train, "train_pass", stop_in_round_1)
+    ncfg = NVSMConfig(rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,), warmup_steps=2, initial_features="model")
+    with pytest.raises(RuntimeError, match="stopped"):
+        train_nvsm(tcfg(tiny_data), ncfg, tmp_path / "run", progress=False)
+    assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["warmed_up"]
+    calls.clear()
+    train_nvsm(tcfg(tiny_data), ncfg, tmp_path / "run", progress=False)
+    assert len(calls) == 1 and "round 1" in str(calls[0])  # round 1's training only, no second warm-up
+
+
 def test_em_bad_input(tiny_data, tmp_path, caplog):
     with pytest.raises(ValueError, match="--shots"):
         train_nvsm(tcfg(tiny_data, shots=None), NVSMConfig(rounds=1), tmp_path / "a", progress=False)

@@ -570,12 +570,13 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
     scale = mcfg.focal / 3000.0
     model = PoseModel(mcfg, pretrained=cfg.pretrained)
     opt, scaler = build_optimizer(model, cfg)
-    start, secs_before = 0, 0.0
+    start, secs_before, warmed = 0, 0.0, False
     if ck_path.exists():
         ck = torch.load(ck_path, map_location=dev, weights_only=False)
         model.load_state_dict(ck["state"])
         opt.load_state_dict(ck["optimizer"])
         start, secs_before = int(ck["round"]), float(ck.get("seconds", 0.0))
+        warmed = start > 0 or bool(ck.get("warmed_up", False))
         torch.set_rng_state(ck["torch_rng"])
         log.info("resuming %s after round %d", out, start)
     rows = [row for row in read_jsonl(out / "em_log.jsonl") if row["round"] <= start]
@@ -587,7 +588,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
     gt = torch.tensor([r.pose for r in pool], dtype=torch.float64)
     t0 = time.perf_counter()
     verts, faces = model.vertices.cpu(), model.faces.cpu()
-    if start == 0 and ncfg.warmup_steps > 0:  # training on the labels alone (redone if a run stopped in it)
+    if not warmed and ncfg.warmup_steps > 0:  # training on the labels alone (redone if a run stopped in it)
         data = PoseImages(split, list(anchors), flip=cfg.flip, seed=cfg.seed + 104729, cache=cache)
         gen = torch.Generator().manual_seed(cfg.seed + 104729)
         bs = min(cfg.batch_size, len(anchors)) if len(anchors) > 1 else 1
@@ -595,6 +596,11 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         loader = torch.utils.data.DataLoader(data, batch_size=bs, sampler=sampler, num_workers=cfg.num_workers, drop_last=True)
         means = train_pass(model, loader, cfg, scale, gen, opt, scaler, f"warm-up: training on the {len(anchors)} labelled images", progress)
         log.info("warm-up: %d steps on the %d labelled images (loss %.3f, vertex accuracy %.2f)", ncfg.warmup_steps, len(anchors), means["loss"], means["vertex_accuracy"])
+        secs_before += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        tmp = ck_path.with_suffix(".tmp")  # a run stopped in round 1 resumes after the warm-up
+        torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "round": 0, "warmed_up": True, "torch_rng": torch.get_rng_state(), "seconds": secs_before}, tmp)
+        tmp.replace(ck_path)
     for rnd in range(start, len(ranges)):
         tr = time.perf_counter()
         model.eval()
