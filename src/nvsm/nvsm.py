@@ -586,6 +586,11 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
     pool_data = PoseImages(split, pool, cache=cache)
     anchor_data = PoseImages(split, anchors, cache=cache)
     gt = torch.tensor([r.pose for r in pool], dtype=torch.float64)
+    def save_checkpoint(rounds_done: int, seconds: float, **extra: Any) -> None:
+        tmp = ck_path.with_suffix(".tmp")
+        torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "round": rounds_done, "torch_rng": torch.get_rng_state(), "seconds": seconds, **extra}, tmp)
+        tmp.replace(ck_path)
+
     t0 = time.perf_counter()
     verts, faces = model.vertices.cpu(), model.faces.cpu()
     if not warmed and ncfg.warmup_steps > 0:  # training on the labels alone (redone if a run stopped in it)
@@ -598,9 +603,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         log.info("warm-up: %d steps on the %d labelled images (loss %.3f, vertex accuracy %.2f)", ncfg.warmup_steps, len(anchors), means["loss"], means["vertex_accuracy"])
         secs_before += time.perf_counter() - t0
         t0 = time.perf_counter()
-        tmp = ck_path.with_suffix(".tmp")  # a run stopped in round 1 resumes after the warm-up
-        torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "round": 0, "warmed_up": True, "torch_rng": torch.get_rng_state(), "seconds": secs_before}, tmp)
-        tmp.replace(ck_path)
+        save_checkpoint(0, secs_before, warmed_up=True)  # a run stopped in round 1 resumes after the warm-up
     for rnd in range(start, len(ranges)):
         tr = time.perf_counter()
         model.eval()
@@ -673,9 +676,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         rows.append(row)
         with (out / "em_log.jsonl").open("a") as fh:
             fh.write(json.dumps(row) + "\n")
-        tmp = ck_path.with_suffix(".tmp")
-        torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "round": rnd + 1, "torch_rng": torch.get_rng_state(), "seconds": secs}, tmp)
-        tmp.replace(ck_path)
+        save_checkpoint(rnd + 1, secs)
         plot_em(rows, out / "em.png", f"NVSM {cfg.category}, {len(anchors)} labels: pseudo-labels per round")
         if cfg.max_minutes is not None and secs > 60 * cfg.max_minutes and rnd + 1 < len(ranges):
             log.warning("stopping after round %d: %.1f minutes (max_minutes=%s); run again to resume", rnd + 1, secs / 60, cfg.max_minutes)
