@@ -2,6 +2,7 @@
 failed run recorded, and bad configurations refused before anything trains."""
 
 import json
+import time
 
 import pytest
 import yaml
@@ -189,3 +190,31 @@ def test_bench_parallel_in_pieces(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="parallel"):
         validate(BenchConfig.load(str(write(tmp_path, {**d, "parallel": 0}))))
     assert main(["bench", "--config", str(write(tmp_path, d)), "--parallel", "0", "--no-progress"]) == 2
+
+
+def test_run_time_counts_interrupted_calls(tiny_data, tmp_path):
+    from nvsm.bench import Job, RunClock, _run_safely
+
+    # the clock's file is rewritten while a run goes on, so a killed call leaves its time behind
+    with RunClock(tmp_path / "c" / "elapsed.json", every=0.02) as clock:
+        time.sleep(0.3)
+        mid = json.loads(clock.path.read_text())["seconds"]
+    assert 0.0 < mid <= clock.seconds()
+    assert RunClock(clock.path).before == pytest.approx(clock.seconds(), abs=0.1)
+    # a call that finds 100 s of an earlier, interrupted call counts them in the run's times
+    cfg = BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "o", methods=["spec"], categories=["car"]))))
+    job = Job("spec", "car", 3, 0)
+    folder = cfg.out_dir / "runs" / job.key
+    folder.mkdir(parents=True)
+    (folder / "elapsed.json").write_text('{"seconds": 100.0}')
+    out = _run_safely(cfg, job, False)
+    assert out["status"] == "ok" and 100.0 < out["seconds"] < 700.0
+    assert out["records"] and all(100.0 < r["train_seconds"] <= out["seconds"] for r in out["records"])
+    assert json.loads((folder / "elapsed.json").read_text())["seconds"] == pytest.approx(out["seconds"], abs=0.2)
+    # a run that fails counts only its own call and leaves no clock behind
+    bad = Job("spec", "zeppelin", 3, 0)
+    (cfg.out_dir / "runs" / bad.key).mkdir(parents=True)
+    (cfg.out_dir / "runs" / bad.key / "elapsed.json").write_text('{"seconds": 100.0}')
+    out = _run_safely(cfg, bad, False)
+    assert out["status"] == "failed" and out["seconds"] < 100.0
+    assert not (cfg.out_dir / "runs" / bad.key / "elapsed.json").exists()

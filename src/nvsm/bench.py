@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field, fields
@@ -149,16 +150,23 @@ def _legacy_settings(profile: dict[str, Any], method: str) -> dict[str, Any]:
     return {k: profile.get(k) for k in SETTINGS_BY_METHOD[method]}
 
 
-def _library_default(part: str, key: str) -> Any:
-    """The library default of setting ``key`` of a run's ``part`` (``train``, ``nvsm`` or
-    ``classifier``) as a JSON value, or a sentinel that equals nothing when it has none."""
-    import dataclasses
-
+def config_classes() -> dict[str, type]:
+    """The configuration class of each part a run records: ``train`` (NeMo's and NVSM's
+    :class:`~nvsm.train.TrainConfig`), ``nvsm`` (:class:`~nvsm.nvsm.NVSMConfig`) and
+    ``classifier`` (:class:`~nvsm.baselines.classification.ClassifierConfig`)."""
     from nvsm.baselines.classification import ClassifierConfig
     from nvsm.nvsm import NVSMConfig
     from nvsm.train import TrainConfig
 
-    cls = {"train": TrainConfig, "nvsm": NVSMConfig, "classifier": ClassifierConfig}.get(part)
+    return {"train": TrainConfig, "nvsm": NVSMConfig, "classifier": ClassifierConfig}
+
+
+def _library_default(part: str, key: str) -> Any:
+    """The library default of setting ``key`` of a run's ``part`` (a key of :func:`config_classes`)
+    as a JSON value, or a sentinel that equals nothing when it has none."""
+    import dataclasses
+
+    cls = config_classes().get(part)
     for f in dataclasses.fields(cls) if cls else ():
         if f.name == key and f.default is not dataclasses.MISSING:
             return json.loads(json.dumps(f.default, default=str))
@@ -206,10 +214,8 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
             (:func:`stale_runs`) unless ``rerun_stale``.
     """
     from nvsm.data.format import Dataset
-    from nvsm.nvsm import NVSMConfig
-    from nvsm.baselines.classification import ClassifierConfig
-    from nvsm.train import TrainConfig
 
+    classes = config_classes()
     bad = sorted(set(cfg.methods) - set(METHODS))
     if bad:
         raise ValueError(f"methods: unknown {bad} (known: {list(METHODS)})")
@@ -220,14 +226,14 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
             raise ValueError(f"shots: label budgets must be positive integers, got {s!r}")
     if isinstance(cfg.parallel, bool) or not isinstance(cfg.parallel, int) or cfg.parallel < 1:
         raise ValueError(f"parallel: must be a positive integer (runs at once), got {cfg.parallel!r}")
-    for name, cls, kw in (("nvsm", NVSMConfig, cfg.nvsm), ("classifier", ClassifierConfig, cfg.classifier)):
+    for name, kw in (("nvsm", cfg.nvsm), ("classifier", cfg.classifier)):
         try:
-            cls(**kw)
+            classes[name](**kw)
         except TypeError as exc:
             raise ValueError(f"{name}: {exc}") from exc
     nemo_kw = {k: v for k, v in cfg.nemo.items() if k != "final_passes"}
     try:
-        TrainConfig(data=cfg.data, category=cfg.categories[0], **{**cfg.train, **nemo_kw})
+        classes["train"](data=cfg.data, category=cfg.categories[0], **{**cfg.train, **nemo_kw})
     except TypeError as exc:
         raise ValueError(f"nemo: {exc}") from exc
     if Path(cfg.data, "dataset.json").exists():
@@ -292,20 +298,15 @@ def method_configs(cfg: BenchConfig, job: Job) -> dict[str, Any]:
     """The configuration objects a job trains with: ``{"classifier": ClassifierConfig}`` for Spec
     and Gene, ``{"train": TrainConfig}`` for NeMo (its stage 1), plus ``"nvsm": NVSMConfig`` for
     NVSM: the profile's settings over the library's defaults."""
+    classes = config_classes()
     if job.method in ("spec", "gene"):
-        from nvsm.baselines.classification import ClassifierConfig
-
-        return {"classifier": ClassifierConfig(**{"backbone": cfg.backbone, "device": cfg.device, **cfg.classifier, "seed": job.seed})}
-    from nvsm.train import TrainConfig
-
-    tcfg = TrainConfig(data=cfg.data, category=job.category, method=job.method, shots=job.shots, split_seed=job.seed, seed=job.seed,
-                       **{"backbone": cfg.backbone, "device": cfg.device, **cfg.train,
-                          **({k: v for k, v in cfg.nemo.items() if k != "final_passes"} if job.method == "nemo" else {})})
+        return {"classifier": classes["classifier"](**{"backbone": cfg.backbone, "device": cfg.device, **cfg.classifier, "seed": job.seed})}
+    tcfg = classes["train"](data=cfg.data, category=job.category, method=job.method, shots=job.shots, split_seed=job.seed, seed=job.seed,
+                            **{"backbone": cfg.backbone, "device": cfg.device, **cfg.train,
+                               **({k: v for k, v in cfg.nemo.items() if k != "final_passes"} if job.method == "nemo" else {})})
     if job.method == "nemo":
         return {"train": tcfg}
-    from nvsm.nvsm import NVSMConfig
-
-    return {"train": tcfg, "nvsm": NVSMConfig(**{"tau": cfg.tau, **cfg.nvsm})}
+    return {"train": tcfg, "nvsm": classes["nvsm"](**{"tau": cfg.tau, **cfg.nvsm})}
 
 
 def resolved_settings(cfg: BenchConfig, job: Job) -> dict[str, Any]:
@@ -317,8 +318,11 @@ def resolved_settings(cfg: BenchConfig, job: Job) -> dict[str, Any]:
     return out
 
 
-def run_job(cfg: BenchConfig, job: Job, progress: bool = False) -> list[dict[str, Any]]:
-    """Train and evaluate one job; returns its result records (one per category and level)."""
+def run_job(cfg: BenchConfig, job: Job, progress: bool = False, seconds_before: float = 0.0) -> list[dict[str, Any]]:
+    """Train and evaluate one job; returns its result records (one per category and level).
+
+    ``seconds_before``: time earlier, interrupted calls spent on this run (see :class:`RunClock`),
+    counted in the records' ``train_seconds`` (an interrupted call never reached the evaluation)."""
     from nvsm.data.format import Dataset
     from nvsm.geometry import pose_error
     from nvsm.model import PoseModel
@@ -337,7 +341,7 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False) -> list[dict[str
         cats = list(cfg.categories) if job.method == "gene" else [job.category]
         ccfg = method_configs(cfg, job)["classifier"]
         model, stats = classifier_with_pseudo_labels(ccfg, cfg.data, cats, job.shots, job.seed, run, tau=cfg.tau, progress=progress)
-        train_s = time.perf_counter() - t0
+        train_s = seconds_before + time.perf_counter() - t0
         for c in cats:
             split = ds.split(c, "test")
             t1 = time.perf_counter()
@@ -360,7 +364,7 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False) -> list[dict[str
         rows = read_jsonl(run / "em_log.jsonl")
         stats = {"rounds": len(rows), "n_pseudo": rows[-1]["n_pseudo"] if rows else 0, "pool": rows[-1]["pool"] if rows else None,
                  "pseudo_acc_pi_6": rows[-1]["pseudo_acc_pi_6"] if rows else None, "pseudo_median_error_deg": rows[-1]["pseudo_median_error_deg"] if rows else None}
-    train_s = time.perf_counter() - t0
+    train_s = seconds_before + time.perf_counter() - t0
     model, _ = PoseModel.load(Path(final) / "model.pt")
     split = ds.split(job.category, "test")
     res = evaluate(model, split, device=cfg.device, progress=progress)
@@ -390,19 +394,69 @@ def _worker(cfg_dict: dict[str, Any], job: Job, threads: int, progress: bool) ->
     return _run_safely(BenchConfig(**cfg_dict), job, progress)
 
 
+class RunClock:
+    """The time one run has taken over every call that worked on it.
+
+    A run stopped part-way (the process killed, Ctrl-C) resumes from its checkpoints in a later call;
+    that call alone would count only the rest. The clock keeps ``elapsed.json`` in the run folder
+    (``{"seconds": float}``), rewritten every ``every`` seconds while the run goes on, so a killed
+    call loses at most that much of its time; the next call starts from it. A run that fails with
+    an error removes the file (its record holds that call's time; a re-run counts afresh).
+
+    Use as a context manager; :attr:`before` is the earlier calls' time, :meth:`seconds` the total.
+    """
+
+    def __init__(self, path: Path, every: float = 30.0):
+        self.path, self.every = Path(path), float(every)
+        self.before = float(json.loads(self.path.read_text()).get("seconds", 0.0)) if self.path.exists() else 0.0
+        self._t0 = time.perf_counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+
+    def seconds(self) -> float:
+        return self.before + time.perf_counter() - self._t0
+
+    def write(self) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"seconds": round(self.seconds(), 1)}) + "\n")
+        tmp.replace(self.path)
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.every):
+            self.write()
+
+    def __enter__(self) -> "RunClock":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._t0 = time.perf_counter()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.write()
+
+
 def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
     from nvsm.demo import machine
 
-    t0 = time.perf_counter()
-    try:
-        recs = run_job(cfg, job, progress)
-        status, err = "ok", None
-    except Exception as exc:  # one failed run is recorded and the rest go on
-        log.error("run %s failed: %s", job.key, exc)
-        recs, status, err = [], "failed", "".join(traceback.format_exception_only(type(exc), exc)).strip()
-        (cfg.out_dir / "runs" / job.key).mkdir(parents=True, exist_ok=True)
-        (cfg.out_dir / "runs" / job.key / "error.txt").write_text(traceback.format_exc())
-    return {"status": status, "error": err, "seconds": round(time.perf_counter() - t0, 1), "records": recs, "machine": machine(), "nvsm_version": nvsm.__version__,
+    run_dir = cfg.out_dir / "runs" / job.key
+    with RunClock(run_dir / "elapsed.json") as clock:
+        try:
+            recs = run_job(cfg, job, progress, seconds_before=clock.before)
+            status, err = "ok", None
+        except Exception as exc:  # one failed run is recorded and the rest go on
+            log.error("run %s failed: %s", job.key, exc)
+            recs, status, err = [], "failed", "".join(traceback.format_exception_only(type(exc), exc)).strip()
+            run_dir.mkdir(parents=True, exist_ok=True)
+            (run_dir / "error.txt").write_text(traceback.format_exc())
+    seconds = clock.seconds()
+    if status == "failed":
+        clock.path.unlink(missing_ok=True)
+        seconds -= clock.before
+    if clock.before:
+        log.info("run %s: %.1f s in this call, %.1f s in earlier calls", job.key, seconds - clock.before, clock.before)
+    return {"status": status, "error": err, "seconds": round(seconds, 1), "records": recs, "machine": machine(), "nvsm_version": nvsm.__version__,
             "settings": run_settings(cfg, job.method), "resolved": resolved_settings(cfg, job)}
 
 
