@@ -93,6 +93,10 @@ def test_bench_bad_config(tiny_data, tmp_path):
             validate(BenchConfig.load(str(write(tmp_path, d))))
     with pytest.raises(ValueError, match="unknown keys"):
         BenchConfig.load(str(write(tmp_path, {"name": "bad2", "mehtods": ["spec"]})))
+    # a dataset folder that is not there: how to convert or build one
+    d = tiny_profile(tmp_path / "no-data", tmp_path / "x", name="nodata")
+    with pytest.raises(ValueError, match="nvsm data kitti --root"):
+        validate(BenchConfig.load(str(write(tmp_path, d))))
     # a results file from another version is refused, and left as it was
     out = tmp_path / "old"
     out.mkdir()

@@ -247,7 +247,9 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
             if too_big:
                 raise ValueError(f"shots: budgets {too_big} leave no unlabelled pool in {c}/train ({n} images)")
     elif not cfg.build_data:
-        raise ValueError(f"data: {cfg.data} holds no dataset (build it with `nvsm data synth --out {cfg.data}` or set build_data: true)")
+        raise ValueError(f"data: {cfg.data} holds no dataset (no dataset.json): convert PASCAL3D+ or KITTI into it with `nvsm data pascal3d "
+                         f"--root ... --out {cfg.data}` or `nvsm data kitti --root ... --out {cfg.data}`, or build the rendered benchmark with "
+                         f"`nvsm data synth --out {cfg.data}` (or `build_data: true` in the profile)")
     res = cfg.out_dir / "results.json"
     if res.exists():
         try:
