@@ -85,7 +85,7 @@ def test_bench_failed_run_is_recorded(tiny_data, tmp_path):
     assert "Failed runs (1)" in (tmp_path / "o" / "tables.md").read_text()
 
 
-def test_bench_bad_config(tiny_data, tmp_path):
+def test_bench_bad_config(tiny_data, tmp_path, monkeypatch):
     for kw, msg in ((dict(methods=["spec", "magic"]), "unknown"), (dict(categories=["car", "zeppelin"]), "zeppelin"), (dict(shots=[50]), "no unlabelled pool"),
                     (dict(shots=[0]), "positive"), (dict(classifier={"stepz": 1}), "classifier")):
         d = tiny_profile(tiny_data, tmp_path / "x", name="bad", **kw)
@@ -93,6 +93,22 @@ def test_bench_bad_config(tiny_data, tmp_path):
             validate(BenchConfig.load(str(write(tmp_path, d))))
     with pytest.raises(ValueError, match="unknown keys"):
         BenchConfig.load(str(write(tmp_path, {"name": "bad2", "mehtods": ["spec"]})))
+    # ImageNet weights that do not load are found before any run, not in each run
+    import nvsm.backbones
+
+    built = []
+
+    def no_weights(name, dim=128, pretrained=True):
+        built.append(name)
+        raise RuntimeError(f"could not load the ImageNet weights of the {name!r} backbone")
+
+    monkeypatch.setattr(nvsm.backbones, "build_backbone", no_weights)
+    validate(BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "x", name="w")))))  # pretrained: false
+    assert built == []
+    d = tiny_profile(tiny_data, tmp_path / "x", name="w", backbone="resnet50", methods=["spec"], classifier={"steps": 2, "pretrained": True})
+    with pytest.raises(ValueError, match="backbone: could not load the ImageNet weights of the 'resnet50'"):
+        validate(BenchConfig.load(str(write(tmp_path, d))))
+    assert built == ["resnet50"]
     # a dataset folder that is not there: how to convert or build one
     d = tiny_profile(tmp_path / "no-data", tmp_path / "x", name="nodata")
     with pytest.raises(ValueError, match="nvsm data kitti --root"):

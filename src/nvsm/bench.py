@@ -209,7 +209,8 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
 
     Raises:
         ValueError: unknown method, category or budget; a budget the pool cannot hold; ``parallel``
-            not a positive integer; a results
+            not a positive integer; the backbone's ImageNet weights do not load (e.g. ``resnet50``
+            offline); a results
             file from another version, or finished runs made with other settings
             (:func:`stale_runs`) unless ``rerun_stale``.
     """
@@ -236,6 +237,15 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
         classes["train"](data=cfg.data, category=cfg.categories[0], **{**cfg.train, **nemo_kw})
     except TypeError as exc:
         raise ValueError(f"nemo: {exc}") from exc
+    pose_methods, cls_methods = {"nemo", "nvsm"} & set(cfg.methods), {"spec", "gene"} & set(cfg.methods)
+    if (pose_methods and classes["train"](data=cfg.data, category=cfg.categories[0], **cfg.train).pretrained) or \
+            (cls_methods and classes["classifier"](**cfg.classifier).pretrained):
+        from nvsm import backbones  # the ImageNet weights must load now, not in every run hours later
+
+        try:
+            backbones.build_backbone(cfg.backbone, pretrained=True)
+        except (RuntimeError, ImportError) as exc:
+            raise ValueError(f"backbone: {exc}") from exc
     if Path(cfg.data, "dataset.json").exists():
         ds = Dataset(cfg.data)
         missing = sorted(set(cfg.categories) - set(ds.categories))
