@@ -192,6 +192,10 @@ def test_bench_in_pieces(tiny_data, tmp_path):
     # the next call continues where the last stopped
     res = json.loads(run_bench(cfg, progress=False, max_hours=1e-9).read_text())
     assert list(res["runs"]) == ["spec/car/shots3_seed0", "spec/boat/shots3_seed0"]
+    for _ in range(2):  # then gene/all/shots3_seed0 and spec/car/shots4_seed0: Gene has no run at 4 labels yet
+        run_bench(cfg, progress=False, max_hours=1e-9)
+    tables = (tmp_path / "p" / "tables.md").read_text()
+    assert "nan" not in tables and "| Gene (+PL) | 4 | - | - | - |" in tables
 
 
 def test_bench_parallel_in_pieces(tiny_data, tmp_path):

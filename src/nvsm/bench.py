@@ -634,7 +634,7 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     for m in methods:
         for s in shots:
             vals = [_mean([r["acc_pi_6"] for r in _pick(recs, m, s, c)]) for c in cats]
-            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + f" | {100 * _mean(vals):.1f}{star(_pick(recs, m, s))} |")
+            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + (f" | {100 * _mean(vals):.1f}{star(_pick(recs, m, s))} |" if _pick(recs, m, s) else " | - |"))
     lines += ["", "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories", "", "| method | labels | " + " | ".join(f"L{lv}" for lv in levels) + " |",
               "|---|---|" + "---|" * len(levels)]
     for m in methods:
