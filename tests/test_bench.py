@@ -242,3 +242,24 @@ def test_run_time_counts_interrupted_calls(tiny_data, tmp_path):
     out = _run_safely(cfg, bad, False)
     assert out["status"] == "failed" and out["seconds"] < 100.0
     assert not (cfg.out_dir / "runs" / bad.key / "elapsed.json").exists()
+
+
+def test_bench_one_call_per_folder(tiny_data, tmp_path):
+    # a second call on a folder another running process holds is refused; a lock left behind is taken over
+    import subprocess
+    import sys
+
+    cfg = BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "lk", methods=["spec"], categories=["car"]))))
+    (tmp_path / "lk").mkdir()
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / "lk" / "bench.lock").write_text(f"{other.pid}\n")
+        with pytest.raises(ValueError, match=f"another `nvsm bench` \\(process {other.pid}\\)"):
+            run_bench(cfg, progress=False)
+        assert not (tmp_path / "lk" / "results.json").exists()
+    finally:
+        other.kill()
+        other.wait()
+    res = json.loads(run_bench(cfg, progress=False).read_text())  # its process is gone: the lock is stale
+    assert res["runs"]["spec/car/shots3_seed0"]["status"] == "ok"
+    assert not (tmp_path / "lk" / "bench.lock").exists()  # released at the end

@@ -482,15 +482,60 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
     ``results.json``'s ``superseded`` list and their run folders to ``<folder>.superseded-<n>``.
 
     Raises:
-        ValueError: a bad profile (see :func:`validate`), or ``max_hours`` not positive.
+        ValueError: a bad profile (see :func:`validate`), ``max_hours`` not positive, or another
+            ``nvsm bench`` running in the same output folder (:func:`_take_lock`).
     """
-    from tqdm import tqdm
-
     if max_hours is not None and not max_hours > 0:
         raise ValueError(f"max_hours: must be positive, got {max_hours}")
     jobs = validate(cfg, rerun_stale=rerun_stale)
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
+    lock = _take_lock(out / "bench.lock")
+    try:
+        return _run_bench_locked(cfg, jobs, out, progress, max_hours, rerun_stale)
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _take_lock(path: Path) -> Path:
+    """Hold ``path`` (``<out>/bench.lock``, the holder's process id) for this process, so that two
+    ``nvsm bench`` calls never write one ``results.json`` at once; a lock left by a process that no
+    longer runs (or by this one) is taken over.
+
+    Raises:
+        ValueError: another running process holds it.
+    """
+    import os
+
+    while True:
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(path.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            alive = pid > 0 and pid != os.getpid()
+            if alive:
+                try:
+                    os.kill(pid, 0)
+                except ProcessLookupError:
+                    alive = False
+                except PermissionError:
+                    pass
+            if alive:
+                raise ValueError(f"{path.parent}: another `nvsm bench` (process {pid}) is running in this folder; wait for it to finish or "
+                                 f"stop it (if it is gone, delete {path})") from None
+            path.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{os.getpid()}\n")
+        return path
+
+
+def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bool, max_hours: float | None, rerun_stale: bool) -> Path:
+    from tqdm import tqdm
+
     if rerun_stale and (out / "results.json").exists():
         res = _load_results(out / "results.json")
         stale = stale_runs(cfg, res)
