@@ -237,9 +237,8 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
         classes["train"](data=cfg.data, category=cfg.categories[0], **{**cfg.train, **nemo_kw})
     except TypeError as exc:
         raise ValueError(f"nemo: {exc}") from exc
-    pose_methods, cls_methods = {"nemo", "nvsm"} & set(cfg.methods), {"spec", "gene"} & set(cfg.methods)
-    if (pose_methods and classes["train"](data=cfg.data, category=cfg.categories[0], **cfg.train).pretrained) or \
-            (cls_methods and classes["classifier"](**cfg.classifier).pretrained):
+    one_per_method = [Job(m, "all" if m == "gene" else cfg.categories[0], cfg.shots[0], cfg.seeds[0]) for m in cfg.methods]
+    if any(getattr(c, "pretrained", False) for j in one_per_method for c in method_configs(cfg, j).values()):
         from nvsm import backbones  # the ImageNet weights must load now, not in every run hours later
 
         try:
@@ -460,7 +459,6 @@ def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
         except Exception as exc:  # one failed run is recorded and the rest go on
             log.error("run %s failed: %s", job.key, exc)
             recs, status, err = [], "failed", "".join(traceback.format_exception_only(type(exc), exc)).strip()
-            run_dir.mkdir(parents=True, exist_ok=True)
             (run_dir / "error.txt").write_text(traceback.format_exc())
     seconds = clock.seconds()
     if status == "failed":
@@ -679,7 +677,8 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     for m in methods:
         for s in shots:
             vals = [_mean([r["acc_pi_6"] for r in _pick(recs, m, s, c)]) for c in cats]
-            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + (f" | {100 * _mean(vals):.1f}{star(_pick(recs, m, s))} |" if _pick(recs, m, s) else " | - |"))
+            rs = _pick(recs, m, s)
+            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + (f" | {100 * _mean(vals):.1f}{star(rs)} |" if rs else " | - |"))
     lines += ["", "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories", "", "| method | labels | " + " | ".join(f"L{lv}" for lv in levels) + " |",
               "|---|---|" + "---|" * len(levels)]
     for m in methods:

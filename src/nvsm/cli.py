@@ -316,7 +316,7 @@ def cmd_analyse_pca(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from nvsm.bench import BenchConfig, run_bench, validate, write_tables
+    from nvsm.bench import BenchConfig, run_bench, write_tables
 
     try:
         cfg = BenchConfig.load(args.config)
@@ -328,7 +328,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
             res = json.loads((cfg.out_dir / "results.json").read_text())
             print(write_tables(res, cfg.out_dir, cfg).read_text())
             return 0
-        validate(cfg, rerun_stale=args.rerun_stale)
         path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours, rerun_stale=args.rerun_stale)
     except (ValueError, FileNotFoundError) as exc:
         log.error("%s", exc)
