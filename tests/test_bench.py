@@ -65,6 +65,7 @@ def test_bench_end_to_end(tiny_data, tmp_path):
         assert 0.0 <= r["acc_pi_6"] <= 1.0 and r["train_seconds"] > 0 and r["n"] == 3
     tables = (out / "tables.md").read_text()
     assert "Table 1" in tables and "| NVSM |" in tables and "Table 2" in tables
+    assert "## NVSM minus each baseline" in tables and "| NeMo (+PL) | " in tables.split("## NVSM minus")[1].split("## Table 2")[0]
     assert (out / "accuracy_vs_labels.png").exists() and (out / "accuracy_vs_occlusion.png").exists()
     # a re-run skips what is finished
     before = res_path.read_text()
@@ -263,3 +264,22 @@ def test_bench_one_call_per_folder(tiny_data, tmp_path):
     res = json.loads(run_bench(cfg, progress=False).read_text())  # its process is gone: the lock is stale
     assert res["runs"]["spec/car/shots3_seed0"]["status"] == "ok"
     assert not (tmp_path / "lk" / "bench.lock").exists()  # released at the end
+
+
+def test_nvsm_lead_over_shared_runs_only():
+    from nvsm.bench import nvsm_lead
+
+    def rec(m, c, acc, seed=0, n=100):
+        return dict(method=m, category=c, seed=seed, shots=7, occlusion_level=0, acc_pi_6=acc, n=n)
+
+    recs = [rec("nvsm", "car", 0.8), rec("nvsm", "boat", 0.5), rec("nemo", "car", 0.6), rec("spec", "boat", 0.5, seed=1)]
+    diff, se, pairs = nvsm_lead(recs, "nemo", 7)
+    # boat has no NeMo run: the lead is car's alone, not NVSM's two-category mean minus NeMo's car
+    assert pairs == 1 and diff == pytest.approx(0.2)
+    assert se == pytest.approx((0.8 * 0.2 / 100 + 0.6 * 0.4 / 100) ** 0.5)
+    assert nvsm_lead(recs, "spec", 7) is None  # no shared (category, seed)
+    assert nvsm_lead(recs, "nemo", 20) is None
+    recs += [rec("nemo", "boat", 0.3, n=400)]
+    diff, se, pairs = nvsm_lead(recs, "nemo", 7)
+    assert pairs == 2 and diff == pytest.approx(0.2)
+    assert se == pytest.approx((0.8 * 0.2 / 100 + 0.6 * 0.4 / 100 + 0.5 * 0.5 / 100 + 0.3 * 0.7 / 400) ** 0.5 / 2)

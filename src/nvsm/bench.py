@@ -679,11 +679,18 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
             vals = [_mean([r["acc_pi_6"] for r in _pick(recs, m, s, c)]) for c in cats]
             rs = _pick(recs, m, s)
             lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + (f" | {100 * _mean(vals):.1f}{star(rs)} |" if rs else " | - |"))
-    lines += ["", "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories", "", "| method | labels | " + " | ".join(f"L{lv}" for lv in levels) + " |",
-              "|---|---|" + "---|" * len(levels)]
+    lines += _against_nvsm(recs, methods, shots)
+    top = levels[-1]
+    lines += ["", "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories", "",
+              "| method | labels | " + " | ".join(f"L{lv}" for lv in levels) + (f" | kept at L{top} (% of L0) |" if top else " |"),
+              "|---|---|" + "---|" * (len(levels) + bool(top))]
     for m in methods:
         for s in shots:
-            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * _category_mean(_pick(recs, m, s, None, lv), 'acc_pi_6'):.1f}{star(_pick(recs, m, s, None, lv))}" if _pick(recs, m, s, None, lv) else "-" for lv in levels) + " |")
+            accs = [100 * _category_mean(_pick(recs, m, s, None, lv), "acc_pi_6") for lv in levels]
+            cells = [f"{a:.1f}{star(_pick(recs, m, s, None, lv))}" if _pick(recs, m, s, None, lv) else "-" for a, lv in zip(accs, levels)]
+            if top:
+                cells.append(f"{100 * accs[-1] / accs[0]:.0f}{star(_pick(recs, m, s))}" if accs[0] > 0 else "-")
+            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(cells) + " |")
     order = {j.key: i for i, j in enumerate(plan_jobs(cfg))}
     pl = sorted(((k, run) for k, run in res["runs"].items() if run["status"] == "ok" and run["records"] and run["records"][0].get("pseudo")),
                 key=lambda kv: order.get(kv[0], len(order)))  # in the order the runs are planned, re-runs included
@@ -711,6 +718,47 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     (out / "tables.md").write_text("\n".join(lines))
     _plots(recs, methods, shots, levels, out)
     return out / "tables.md"
+
+
+def nvsm_lead(recs: list[dict[str, Any]], other: str, shots: int, level: int = 0) -> tuple[float, float, int] | None:
+    """NVSM's Acc@pi/6 minus ``other``'s, over the (category, seed) pairs both have finished.
+
+    Returns ``(difference, standard_error, pairs)`` as fractions, or ``None`` when they share no pair.
+    The difference is the mean over the shared pairs of the two accuracies' difference, so a partial
+    block compares like with like. The standard error is the test set's binomial sampling error alone,
+    unpaired, ``sqrt(sum_i p_i (1 - p_i) / n_i + q_i (1 - q_i) / m_i) / pairs``; both methods are scored on
+    the same images, so it overstates the noise of the difference, and seed-to-seed training variation
+    is not in it.
+    """
+    def by_pair(m):
+        return {(r["category"], r["seed"]): r for r in _pick(recs, m, shots, None, level)}
+
+    a, b = by_pair("nvsm"), by_pair(other)
+    pairs = sorted(set(a) & set(b))
+    if not pairs:
+        return None
+    diff = sum(a[k]["acc_pi_6"] - b[k]["acc_pi_6"] for k in pairs) / len(pairs)
+    var = sum(r["acc_pi_6"] * (1 - r["acc_pi_6"]) / r["n"] for k in pairs for r in (a[k], b[k]))
+    return diff, math.sqrt(var) / len(pairs), len(pairs)
+
+
+def _against_nvsm(recs, methods, shots) -> list[str]:
+    """Markdown: NVSM minus each baseline per budget, with its standard error (see :func:`nvsm_lead`)."""
+    others = [m for m in methods if m != "nvsm"]
+    if "nvsm" not in methods or not others:
+        return []
+    lines = ["", "## NVSM minus each baseline: Acc@pi/6 (points) at L0", "",
+             "Over the (category, seed) pairs both have finished (how many in brackets). +- is one standard error from the size of the "
+             "test set alone (binomial, unpaired: an overestimate for two methods scored on the same images; seed-to-seed variation "
+             "is not in it). A lead under two standard errors is within the noise.", "",
+             "| baseline | " + " | ".join(f"{s} labels" for s in shots) + " |", "|---|" + "---|" * len(shots)]
+    for m in others:
+        cells = []
+        for s in shots:
+            got = nvsm_lead(recs, m, s)
+            cells.append("-" if got is None else f"{100 * got[0]:+.1f} +- {100 * got[1]:.1f} ({got[2]})")
+        lines.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _plots(recs, methods, shots, levels, out: Path) -> None:
