@@ -67,6 +67,12 @@ def test_bench_end_to_end(tiny_data, tmp_path):
     assert "Table 1" in tables and "| NVSM |" in tables and "Table 2" in tables
     assert "## NVSM minus each baseline" in tables and "| NeMo (+PL) | " in tables.split("## NVSM minus")[1].split("## Table 2")[0]
     assert (out / "accuracy_vs_labels.png").exists() and (out / "accuracy_vs_occlusion.png").exists()
+    # Gene, one classifier over the two categories, trains the steps of the two Spec classifiers together
+    assert res["runs"]["spec/car/shots3_seed0"]["resolved"]["classifier"]["steps"] == 2
+    assert res["runs"]["gene/all/shots3_seed0"]["resolved"]["classifier"]["steps"] == 4
+    for stage in ("stage1/", ""):
+        last = json.loads((out / "runs" / "gene" / "all" / "shots3_seed0" / f"{stage}log.jsonl").read_text().splitlines()[-1])
+        assert last["step"] == 4
     # a re-run skips what is finished
     before = res_path.read_text()
     run_bench(cfg, progress=False)
@@ -173,6 +179,22 @@ def test_bench_rerun_stale(tiny_data, tmp_path):
     d["nvsm"] = {**d["nvsm"], "warmup_steps": 5}
     with pytest.raises(ValueError, match="'warmup_steps': 5"):
         validate(BenchConfig.load(str(write(tmp_path, d))))
+
+def test_bench_rerun_named_runs(tiny_data, tmp_path):
+    d = tiny_profile(tiny_data, tmp_path / "o", methods=["spec"], categories=["car"])
+    p = str(write(tmp_path, d))
+    with pytest.raises(ValueError, match="--rerun.*not finished"):  # nothing has run yet
+        run_bench(BenchConfig.load(p), progress=False, rerun=("spec/car/shots3_seed0",))
+    first = json.loads(run_bench(BenchConfig.load(p), progress=False).read_text())["runs"]["spec/car/shots3_seed0"]
+    assert main(["bench", "--config", p, "--no-progress", "--rerun", "spec/boat/shots3_seed0"]) == 2  # not in the profile
+    assert main(["bench", "--config", p, "--no-progress", "--rerun", "spec/car/shots3_seed0"]) == 0
+    res = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert res["runs"]["spec/car/shots3_seed0"]["status"] == "ok"
+    assert [(x["key"], x["why"]) for x in res["superseded"]] == [("spec/car/shots3_seed0", "asked to re-run (--rerun)")]
+    assert res["superseded"][0]["records"] == first["records"]
+    assert (tmp_path / "o" / "runs" / "spec" / "car" / "shots3_seed0.superseded-1" / "stage1" / "classifier.pt").exists()
+    assert (tmp_path / "o" / "runs" / "spec" / "car" / "shots3_seed0" / "classifier.pt").exists()
+
 
 def test_bench_in_pieces(tiny_data, tmp_path):
     # seed-major order: one (seed, budget) block, every category and method, before the next

@@ -15,7 +15,8 @@ against occlusion level). Methods:
 
 * ``spec`` / ``gene``: the classification baselines (:mod:`nvsm.baselines.classification`), each
   with the pseudo-label protocol (:mod:`nvsm.baselines.protocol`); ``gene`` trains one model per
-  budget and seed over all the profile's categories;
+  budget and seed over all the profile's categories, for as many steps as the Spec classifiers
+  together (:func:`method_configs`);
 * ``nemo``: NeMo with the same protocol;
 * ``nvsm``: NVSM's EM (:mod:`nvsm.nvsm`).
 
@@ -33,7 +34,7 @@ import math
 import threading
 import time
 import traceback
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -82,7 +83,8 @@ class BenchConfig:
     nvsm: dict[str, Any] = field(default_factory=dict)
     """:class:`nvsm.nvsm.NVSMConfig` fields."""
     classifier: dict[str, Any] = field(default_factory=dict)
-    """:class:`nvsm.baselines.classification.ClassifierConfig` fields."""
+    """:class:`nvsm.baselines.classification.ClassifierConfig` fields; ``steps`` are per category
+    (Gene trains ``steps`` times the number of categories, see :func:`method_configs`)."""
     out: str | None = None
     """Output folder (default ``runs/bench/<name>``)."""
 
@@ -308,10 +310,18 @@ VOLATILE = ("device", "num_workers", "max_minutes")
 def method_configs(cfg: BenchConfig, job: Job) -> dict[str, Any]:
     """The configuration objects a job trains with: ``{"classifier": ClassifierConfig}`` for Spec
     and Gene, ``{"train": TrainConfig}`` for NeMo (its stage 1), plus ``"nvsm": NVSMConfig`` for
-    NVSM: the profile's settings over the library's defaults."""
+    NVSM: the profile's settings over the library's defaults.
+
+    The profile's ``classifier.steps`` are per category: Gene, one classifier over the profile's k
+    categories (k times the images), trains ``k * steps`` steps in each stage, the steps of the k Spec
+    classifiers together, so that both see each labelled image about as often (with Spec's steps
+    Gene underfitted: at 50 labels its training loss ended at 1.7 against Spec's 0.35-0.55)."""
     classes = config_classes()
     if job.method in ("spec", "gene"):
-        return {"classifier": classes["classifier"](**{"backbone": cfg.backbone, "device": cfg.device, **cfg.classifier, "seed": job.seed})}
+        ccfg = classes["classifier"](**{"backbone": cfg.backbone, "device": cfg.device, **cfg.classifier, "seed": job.seed})
+        if job.method == "gene":  # one model for k categories: as many steps as the k Spec classifiers together
+            ccfg = replace(ccfg, steps=ccfg.steps * len(cfg.categories))
+        return {"classifier": ccfg}
     tcfg = classes["train"](data=cfg.data, category=job.category, method=job.method, shots=job.shots, split_seed=job.seed, seed=job.seed,
                             **{"backbone": cfg.backbone, "device": cfg.device, **cfg.train,
                                **({k: v for k, v in cfg.nemo.items() if k != "final_passes"} if job.method == "nemo" else {})})
@@ -470,7 +480,8 @@ def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
             "settings": run_settings(cfg, job.method), "resolved": resolved_settings(cfg, job)}
 
 
-def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None = None, rerun_stale: bool = False) -> Path:
+def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None = None, rerun_stale: bool = False,
+              rerun: tuple[str, ...] = ()) -> Path:
     """Run (or resume) a profile; returns ``<out>/results.json``.
 
     With ``max_hours``, no run starts after that many hours (the one under way finishes; every call
@@ -478,19 +489,30 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
     written from whatever has finished, marked as partial. With ``rerun_stale``, finished runs made
     with other settings (:func:`stale_runs`) run again: their old records move to
     ``results.json``'s ``superseded`` list and their run folders to ``<folder>.superseded-<n>``.
+    ``rerun`` names runs (``method/category/shotsN_seedS``) to run again in the same way, whatever
+    their settings (runs recorded before their resolved configuration was, which :func:`stale_runs`
+    cannot judge, or a run in doubt).
 
     Raises:
-        ValueError: a bad profile (see :func:`validate`), ``max_hours`` not positive, or another
-            ``nvsm bench`` running in the same output folder (:func:`_take_lock`).
+        ValueError: a bad profile (see :func:`validate`), ``max_hours`` not positive, a ``rerun``
+            key that is not a finished run of the profile, or another ``nvsm bench`` running in the
+            same output folder (:func:`_take_lock`).
     """
     if max_hours is not None and not max_hours > 0:
         raise ValueError(f"max_hours: must be positive, got {max_hours}")
     jobs = validate(cfg, rerun_stale=rerun_stale)
     out = cfg.out_dir
+    if rerun:
+        done = _load_results(out / "results.json")["runs"] if (out / "results.json").exists() else {}
+        planned = {j.key for j in jobs}
+        bad = [k for k in rerun if k not in planned or done.get(k, {}).get("status") != "ok"]
+        if bad:
+            raise ValueError(f"--rerun: {bad} are not finished runs of profile {cfg.name!r} in {out} "
+                             f"(keys look like {jobs[0].key}; see results.json); nothing was changed")
     out.mkdir(parents=True, exist_ok=True)
     lock = _take_lock(out / "bench.lock")
     try:
-        return _run_bench_locked(cfg, jobs, out, progress, max_hours, rerun_stale)
+        return _run_bench_locked(cfg, jobs, out, progress, max_hours, rerun_stale, tuple(rerun))
     finally:
         lock.unlink(missing_ok=True)
 
@@ -531,12 +553,14 @@ def _take_lock(path: Path) -> Path:
         return path
 
 
-def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bool, max_hours: float | None, rerun_stale: bool) -> Path:
+def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bool, max_hours: float | None, rerun_stale: bool,
+                      rerun: tuple[str, ...] = ()) -> Path:
     from tqdm import tqdm
 
-    if rerun_stale and (out / "results.json").exists():
+    if (rerun_stale or rerun) and (out / "results.json").exists():
         res = _load_results(out / "results.json")
-        stale = stale_runs(cfg, res)
+        stale = stale_runs(cfg, res) if rerun_stale else {}
+        stale.update({k: "asked to re-run (--rerun)" for k in rerun if k not in stale})
         for key, why in stale.items():
             folder = out / "runs" / key
             if folder.exists():

@@ -328,7 +328,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             res = json.loads((cfg.out_dir / "results.json").read_text())
             print(write_tables(res, cfg.out_dir, cfg).read_text())
             return 0
-        path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours, rerun_stale=args.rerun_stale)
+        path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours, rerun_stale=args.rerun_stale, rerun=tuple(args.rerun))
     except (ValueError, FileNotFoundError) as exc:
         log.error("%s", exc)
         return 2
@@ -559,6 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tables-only", action="store_true", help="rewrite tables and plots from results.json")
     p.add_argument("--max-hours", type=float, default=None, help="start no run after this many hours (re-run to continue; tables mark partial results)")
     p.add_argument("--rerun-stale", action="store_true", help="re-run finished runs whose settings changed (the old ones are kept as superseded)")
+    p.add_argument("--rerun", nargs="+", default=[], metavar="KEY", help="re-run these finished runs (e.g. gene/all/shots7_seed0; the old ones are kept as superseded)")
     p.add_argument("--parallel", type=int, default=None, help="runs at once, each in its own process with its share of the threads (default: the profile's)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)

@@ -18,4 +18,6 @@ nemo: {epochs: 300, final_passes: 8000}
 # and matches with its features in round 1: with the paper's ImageNet start its 20-label pseudo-labels
 # on aeroplane were 49.6% right after round 1 and got worse every round (README).
 nvsm: {steps_per_round: 100, imagenet_strides: [16, 32], warmup_steps: 300, initial_features: model}
+# Steps per category: Spec trains 300 per classifier, Gene (one classifier over the 3 categories) 900,
+# so that it sees each labelled image as often (with 300 it underfitted: README).
 classifier: {steps: 300}
