@@ -713,7 +713,7 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
             accs = [100 * _category_mean(_pick(recs, m, s, None, lv), "acc_pi_6") for lv in levels]
             cells = [f"{a:.1f}{star(_pick(recs, m, s, None, lv))}" if _pick(recs, m, s, None, lv) else "-" for a, lv in zip(accs, levels)]
             if top:
-                cells.append(f"{100 * accs[-1] / accs[0]:.0f}{star(_pick(recs, m, s))}" if accs[0] > 0 else "-")
+                cells.append(f"{100 * accs[-1] / accs[0]:.0f}{star(_pick(recs, m, s))}" if accs[0] > 0 and not math.isnan(accs[-1]) else "-")
             lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(cells) + " |")
     order = {j.key: i for i, j in enumerate(plan_jobs(cfg))}
     pl = sorted(((k, run) for k, run in res["runs"].items() if run["status"] == "ok" and run["records"] and run["records"][0].get("pseudo")),
