@@ -10,7 +10,8 @@ test split at every occlusion level; ``<out>/results.json`` holds one record per
      "machine", "nvsm_version"}
 
 plus ``tables.md`` (laid out like the paper's tables: mean over categories at L0 per budget, per
-category, and accuracy per occlusion level) and plots (accuracy against label budget, accuracy
+category, and accuracy per occlusion level; and NVSM's lead over each baseline with its standard
+error, :func:`nvsm_lead`) and plots (accuracy against label budget, accuracy
 against occlusion level). Methods:
 
 * ``spec`` / ``gene``: the classification baselines (:mod:`nvsm.baselines.classification`), each
