@@ -711,8 +711,9 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
               "|---|---|" + "---|" * (len(levels) + bool(top))]
     for m in methods:
         for s in shots:
-            accs = [100 * _category_mean(_pick(recs, m, s, None, lv), "acc_pi_6") for lv in levels]
-            cells = [f"{a:.1f}{star(_pick(recs, m, s, None, lv))}" if _pick(recs, m, s, None, lv) else "-" for a, lv in zip(accs, levels)]
+            per_level = [_pick(recs, m, s, None, lv) for lv in levels]
+            accs = [100 * _category_mean(rs, "acc_pi_6") for rs in per_level]
+            cells = [f"{a:.1f}{star(rs)}" if rs else "-" for a, rs in zip(accs, per_level)]
             if top:
                 cells.append(f"{100 * accs[-1] / accs[0]:.0f}{star(_pick(recs, m, s))}" if accs[0] > 0 and not math.isnan(accs[-1]) else "-")
             lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(cells) + " |")
