@@ -42,6 +42,7 @@ from typing import Any
 import torch
 
 import nvsm
+from nvsm.io import read_jsonl, run_lock
 
 log = logging.getLogger(__name__)
 
@@ -380,7 +381,7 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False, seconds_before: 
 
         final, stats = nemo_with_pseudo_labels(tcfg, run, tau=cfg.tau, final_passes=int(cfg.nemo.get("final_passes", 8000)), progress=progress)
     else:
-        from nvsm.nvsm import read_jsonl, train_nvsm
+        from nvsm.nvsm import train_nvsm
 
         final = train_nvsm(tcfg, configs["nvsm"], run, progress=progress)
         rows = read_jsonl(run / "em_log.jsonl")
@@ -497,7 +498,7 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
     Raises:
         ValueError: a bad profile (see :func:`validate`), ``max_hours`` not positive, a ``rerun``
             key that is not a finished run of the profile, or another ``nvsm bench`` running in the
-            same output folder (:func:`_take_lock`).
+            same output folder (:func:`nvsm.io.run_lock`).
     """
     if max_hours is not None and not max_hours > 0:
         raise ValueError(f"max_hours: must be positive, got {max_hours}")
@@ -511,47 +512,8 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
             raise ValueError(f"--rerun: {bad} are not finished runs of profile {cfg.name!r} in {out} "
                              f"(keys look like {jobs[0].key}; see results.json); nothing was changed")
     out.mkdir(parents=True, exist_ok=True)
-    lock = _take_lock(out / "bench.lock")
-    try:
+    with run_lock(out, "nvsm bench", name="bench.lock"):
         return _run_bench_locked(cfg, jobs, out, progress, max_hours, rerun_stale, tuple(rerun))
-    finally:
-        lock.unlink(missing_ok=True)
-
-
-def _take_lock(path: Path) -> Path:
-    """Hold ``path`` (``<out>/bench.lock``, the holder's process id) for this process, so that two
-    ``nvsm bench`` calls never write one ``results.json`` at once; a lock left by a process that no
-    longer runs (or by this one) is taken over.
-
-    Raises:
-        ValueError: another running process holds it.
-    """
-    import os
-
-    while True:
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            try:
-                pid = int(path.read_text().strip() or 0)
-            except (OSError, ValueError):
-                pid = 0
-            alive = pid > 0 and pid != os.getpid()
-            if alive:
-                try:
-                    os.kill(pid, 0)
-                except ProcessLookupError:
-                    alive = False
-                except PermissionError:
-                    pass
-            if alive:
-                raise ValueError(f"{path.parent}: another `nvsm bench` (process {pid}) is running in this folder; wait for it to finish or "
-                                 f"stop it (if it is gone, delete {path})") from None
-            path.unlink(missing_ok=True)
-            continue
-        with os.fdopen(fd, "w") as f:
-            f.write(f"{os.getpid()}\n")
-        return path
 
 
 def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bool, max_hours: float | None, rerun_stale: bool,

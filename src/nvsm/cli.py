@@ -40,7 +40,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     import torch
 
     import nvsm
-    from nvsm.render import _GL_FAILED, get_rasterizer, gl_available
+    from nvsm.render import get_rasterizer, gl_available, gl_error
 
     gl = gl_available()
     info = {
@@ -51,7 +51,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         "cuda_available": torch.cuda.is_available(),
         "gl_backend": gl,
         "gl_renderer": get_rasterizer("gl").renderer if gl else None,
-        "gl_error": None if gl else _GL_FAILED,
+        "gl_error": None if gl else gl_error(),
     }
     print(json.dumps(info, indent=2))
     return 0
@@ -154,7 +154,6 @@ def cmd_data_install(args: argparse.Namespace) -> int:
 
 
 def cmd_data_synth(args: argparse.Namespace) -> int:
-    from nvsm.data.assets import AssetError
     from nvsm.data.card import dataset_card
     from nvsm.data.synth import SynthConfig, build_synth
 
@@ -164,14 +163,7 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
     )
     if args.procedural:
         log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
-    try:
-        out = build_synth(args.out, cfg, overwrite=args.overwrite, progress=not args.no_progress)
-    except AssetError as exc:
-        log.error("%s", exc)
-        return 2
-    except FileExistsError as exc:
-        log.error("%s", exc)
-        return 2
+    out = build_synth(args.out, cfg, overwrite=args.overwrite, progress=not args.no_progress)
     card = dataset_card(out)
     (Path(out) / "CARD.md").write_text(card)
     print(card)
@@ -238,34 +230,25 @@ def cmd_train(args: argparse.Namespace) -> int:
         backbone=args.backbone, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
         device=args.device, max_minutes=args.max_minutes,
     )
-    try:
-        if args.method == "nvsm":
-            from nvsm.nvsm import NVSMConfig, train_nvsm
+    if args.method == "nvsm":
+        from nvsm.nvsm import NVSMConfig, train_nvsm
 
-            ncfg = NVSMConfig(
-                rounds=args.rounds, steps_per_round=args.steps_per_round, tau=args.tau, per_pose=args.per_pose,
-                region=args.region, start_range_deg=args.start_range, initial_features=args.initial_features, warmup_steps=args.warmup_steps, imagenet_strides=tuple(args.imagenet_strides),
-                refine_steps=args.refine_steps,
-            )
-            run = train_nvsm(cfg, ncfg, args.out, progress=not args.no_progress)
-        else:
-            run = train(cfg, args.out, progress=not args.no_progress)
-    except (ValueError, RuntimeError) as exc:
-        log.error("%s", exc)
-        return 2
+        ncfg = NVSMConfig(
+            rounds=args.rounds, steps_per_round=args.steps_per_round, tau=args.tau, per_pose=args.per_pose,
+            region=args.region, start_range_deg=args.start_range, initial_features=args.initial_features, warmup_steps=args.warmup_steps, imagenet_strides=tuple(args.imagenet_strides),
+            refine_steps=args.refine_steps,
+        )
+        run = train_nvsm(cfg, ncfg, args.out, progress=not args.no_progress)
+    else:
+        run = train(cfg, args.out, progress=not args.no_progress)
     log.info("trained run %s", run)
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from nvsm.data.assets import AssetError
     from nvsm.demo import run_demo
 
-    try:
-        report = run_demo(out=args.out, data=args.data, quick=args.quick, shots=args.shots, seed=args.seed, progress=not args.no_progress)
-    except (ValueError, RuntimeError, AssetError) as exc:
-        log.error("%s", exc)
-        return 2
+    report = run_demo(out=args.out, data=args.data, quick=args.quick, shots=args.shots, seed=args.seed, progress=not args.no_progress)
     print(Path(report).read_text())
     print(f"report: {report}")
     return 0
@@ -277,17 +260,13 @@ def cmd_analyse_matching(args: argparse.Namespace) -> int:
     from nvsm.model import PoseModel
     from nvsm.train import TrainConfig, model_config_for
 
-    try:
-        ds = Dataset(args.data)
-        split = ds.split(args.category, args.split)
-        fresh = PoseModel(model_config_for(TrainConfig(data=args.data, category=args.category), ds, ds.split(args.category, "train"))).eval()
-        feats = {"ImageNet features": fresh.backbone.pretrained_features}
-        for run in args.runs:
-            m, ck = _load_run(run, category=args.category)
-            feats[f"{ck['method']} ({Path(run).name})"] = m.eval().features
-    except ValueError as exc:
-        log.error("%s", exc)
-        return 2
+    ds = Dataset(args.data)
+    split = ds.split(args.category, args.split)
+    fresh = PoseModel(model_config_for(TrainConfig(data=args.data, category=args.category), ds, ds.split(args.category, "train"))).eval()
+    feats = {"ImageNet features": fresh.backbone.pretrained_features}
+    for run in args.runs:
+        m, ck = _load_run(run, category=args.category)
+        feats[f"{ck['method']} ({Path(run).name})"] = m.eval().features
     recs = [r for r in split.records if r.occlusion_level == args.level]
     res = matching_quality(feats, split, fresh.mesh, fresh.crop_camera(), records=recs, n_anchors=args.anchors, top=args.top, region=args.region, seed=args.seed, progress=not args.no_progress)
     out = Path(args.out)
@@ -303,12 +282,8 @@ def cmd_analyse_pca(args: argparse.Namespace) -> int:
     from nvsm.analysis import pca_figure
     from nvsm.data.format import Dataset
 
-    try:
-        model, _ = _load_run(args.run)
-        split = Dataset(args.data).split(model.config.category, args.split)
-    except ValueError as exc:
-        log.error("%s", exc)
-        return 2
+    model, _ = _load_run(args.run)
+    split = Dataset(args.data).split(model.config.category, args.split)
     recs = [r for r in split.records if r.occlusion_level == 0][: args.n]
     path = pca_figure(model, split, recs, args.out)
     log.info("wrote %s", path)
@@ -317,21 +292,18 @@ def cmd_analyse_pca(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from nvsm.bench import BenchConfig, run_bench, write_tables
+    from nvsm.io import read_json
 
-    try:
-        cfg = BenchConfig.load(args.config)
-        if args.out:
-            cfg.out = args.out
-        if args.parallel is not None:
-            cfg.parallel = args.parallel
-        if args.tables_only:
-            res = json.loads((cfg.out_dir / "results.json").read_text())
-            print(write_tables(res, cfg.out_dir, cfg).read_text())
-            return 0
-        path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours, rerun_stale=args.rerun_stale, rerun=tuple(args.rerun))
-    except (ValueError, FileNotFoundError) as exc:
-        log.error("%s", exc)
-        return 2
+    cfg = BenchConfig.load(args.config)
+    if args.out:
+        cfg.out = args.out
+    if args.parallel is not None:
+        cfg.parallel = args.parallel
+    if args.tables_only:
+        res = read_json(cfg.out_dir / "results.json", "bench results")
+        print(write_tables(res, cfg.out_dir, cfg).read_text())
+        return 0
+    path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours, rerun_stale=args.rerun_stale, rerun=tuple(args.rerun))
     print((path.parent / "tables.md").read_text())
     log.info("wrote %s and %s", path, path.parent / "tables.md")
     return 0
@@ -580,10 +552,45 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+EXIT_ERROR = 2
+"""Exit status of a command refused or stopped by bad input (as argparse's for bad options)."""
+
+
+def _user_error_types() -> tuple[type[BaseException], ...]:
+    """The errors that a command reports as one line (bad input, files, the machine), not as a crash.
+
+    The project's own classes (:class:`nvsm.data.format.DatasetError`, :class:`nvsm.io.CheckpointError`,
+    :class:`nvsm.io.FolderInUseError`) are ``ValueError``; :class:`nvsm.io.WriteError` is an ``OSError``.
+    """
+    from nvsm.data.assets import AssetError
+
+    return (ValueError, OSError, RuntimeError, AssetError)
+
+
+def report_error(exc: BaseException, verbose: bool) -> int:
+    """Log ``exc`` as one line (with its traceback only when ``verbose``); return :data:`EXIT_ERROR`."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, RuntimeError) and not verbose:
+        text += " (nvsm -v ... shows where)"
+    if verbose:
+        log.error("%s", text, exc_info=exc)
+    else:
+        log.error("%s", text)
+    return EXIT_ERROR
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; bad input of any kind ends it with one line naming the file or argument and
+    exit status 2 (:func:`report_error`), a traceback only with ``-v``."""
     args = build_parser().parse_args(argv)
     _setup_logging(args.verbose)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        log.error("interrupted")
+        return 130
+    except _user_error_types() as exc:
+        return report_error(exc, args.verbose)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,8 @@ from typing import Any
 
 import torch
 
+from nvsm.io import load_checkpoint, read_jsonl
+
 log = logging.getLogger(__name__)
 
 
@@ -135,7 +137,7 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
         # with `shots` <= batch size, one epoch is one step
         train(TrainConfig(method="nemo", epochs=prof.nemo_steps, **base), nemo_dir, progress=progress)
         stage("nemo_train", t)
-    nvsm_done = (nvsm_dir / "model.pt").exists() and not torch.load(nvsm_dir / "model.pt", map_location="cpu", weights_only=False).get("stopped_early", False)
+    nvsm_done = (nvsm_dir / "model.pt").exists() and not load_checkpoint(nvsm_dir / "model.pt", "model").get("stopped_early", False)
     if not nvsm_done:
         t = time.perf_counter()
         log.info("training NVSM on %d labelled + the unlabelled rest of the split", shots)
@@ -180,7 +182,6 @@ def _acc(m: dict[str, Any]) -> str:
 
 def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], prof: DemoProfile, data: Path, shots: int, times: dict[str, float]) -> Path:
     """``report.md`` from the evaluations, the EM log and the matching result (nothing typed in)."""
-    from nvsm.nvsm import read_jsonl
 
     em = read_jsonl(out / "nvsm" / "em_log.jsonl")
     levels = list(next(iter(res.values()))["by_occlusion"])

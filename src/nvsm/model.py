@@ -18,6 +18,7 @@ import torch
 
 import nvsm
 from nvsm.geometry import Camera
+from nvsm.io import CheckpointError, load_checkpoint, save_checkpoint
 from nvsm.memory import ClutterBank, VertexMemory
 from nvsm.mesh import CuboidMesh, make_cuboid
 from nvsm.pose import PoseConfig, PoseEstimator
@@ -120,25 +121,26 @@ class PoseModel(torch.nn.Module):
         }
 
     def save(self, path: str | Path, method: str, extra: dict[str, Any] | None = None) -> None:
-        path = Path(path)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save(self.checkpoint(method, extra), tmp)
-        tmp.replace(path)
+        """Write the checkpoint atomically (:func:`nvsm.io.save_checkpoint`; raises
+        :class:`nvsm.io.WriteError` naming the file when it cannot be written)."""
+        save_checkpoint(self.checkpoint(method, extra), path, what="model")
 
     @staticmethod
     def load(path: str | Path, method: str | None = None, category: str | None = None, map_location: str = "cpu") -> tuple["PoseModel", dict[str, Any]]:
         """Load a checkpoint; check its format, method and category.
 
+        The file is loaded without running any code from it (:func:`nvsm.io.load_checkpoint`).
+
         Raises:
-            ValueError: the file is from another nvsm checkpoint format, method or category.
+            CheckpointError: (a ``ValueError``) the file is missing, damaged, holds objects other
+                than tensors and plain data, or is from another nvsm checkpoint format.
+            ValueError: the file is from another method or category.
         """
         path = Path(path)
-        try:
-            ck = torch.load(path, map_location=map_location, weights_only=False)
-        except Exception as exc:
-            raise ValueError(f"{path}: not an nvsm checkpoint ({exc})") from exc
-        if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{path}: checkpoint format {ck.get('format') if isinstance(ck, dict) else '?'} is not {CHECKPOINT_FORMAT} (made by another nvsm version); retrain")
+        ck = load_checkpoint(path, what="model", map_location=map_location)
+        if ck.get("format") != CHECKPOINT_FORMAT or "model_config" not in ck or "state" not in ck:
+            raise CheckpointError(f"{path}: checkpoint format {ck.get('format')} is not {CHECKPOINT_FORMAT} "
+                                  "(not an nvsm model, or made by another nvsm version); retrain")
         if method is not None and ck["method"] != method:
             raise ValueError(f"{path}: a {ck['method']!r} run, not {method!r}")
         cfg = ModelConfig.from_dict(ck["model_config"])

@@ -68,6 +68,7 @@ from nvsm._checks import check_shape
 from nvsm.backbones import PRETRAINED_STRIDES, check_strides
 from nvsm.data.format import Annotation, Dataset, Split
 from nvsm.geometry import Camera, flip_poses, flip_principal, make_poses, pose_error, pose_to_rotation, project_points, rotation_error
+from nvsm.io import json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint
 from nvsm.memory import sample_features
 from nvsm.mesh import CuboidMesh, vertex_visibility
 from nvsm.render import render_features
@@ -492,13 +493,6 @@ def _refine(poses: torch.Tensor, fmaps: torch.Tensor, sigma: torch.Tensor, clutt
     return torch.cat(out)
 
 
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """The rows of a JSON-lines file (``[]`` when it does not exist)."""
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
 RESUME_FREE = ("rounds", "extra_rounds", "max_minutes", "device", "num_workers", "epochs")
 """Settings a resumed NVSM run may change (how many rounds and where it trains)."""
 
@@ -515,15 +509,29 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
             ``em_log.jsonl`` (one line per round), ``em.png`` and ``rounds/round_XX.json`` (every
             pseudo-label with its score, and its error where ground truth exists).
 
+    One process at a time trains in a folder (:func:`nvsm.io.run_lock`); a finished run asked for no
+    more rounds than it has is left as it is.
+
     Raises:
         ValueError: no ``shots``, too few labelled images, unreadable labelled images, an empty
             pool, or a run folder holding a run with another configuration.
+        nvsm.io.FolderInUseError: another process trains in ``out``.
+        nvsm.io.CheckpointError: ``out/checkpoint.pt`` is damaged or unsafe.
     """
-    from nvsm.model import PoseModel
-    from nvsm.train import PoseImages, _json_default, build_optimizer, check_resumable, extract, model_config_for, peak_rss_mb, seed_everything, select_records, train_pass
-
-    ncfg = ncfg or NVSMConfig()
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
+    with run_lock(out, "nvsm train"):
+        return _train_nvsm_locked(cfg, ncfg or NVSMConfig(), out, progress)
+
+
+def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool) -> Path:
+    from nvsm.model import PoseModel
+    from nvsm.train import (
+        RUN_CHECKPOINT_KEYS, PoseImages, build_optimizer, check_resumable, extract, finished_run, model_config_for,
+        peak_rss_mb, seed_everything, select_records, train_pass,
+    )
+
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
@@ -553,26 +561,28 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
     if ranges[-1] < 180.0:
         log.warning("with %d rounds the synthesis range reaches %.0f degrees only; %.0f are needed to cover the pose space", len(ranges), ranges[-1], cover)
 
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "rounds").mkdir(exist_ok=True)
-    if bad:
-        (out / "unreadable.txt").write_text("\n".join(bad) + "\n")
     resolved = {
         "train": asdict(cfg), "nvsm": asdict(ncfg), "anchors": sorted(aid), "n_labelled": len(anchors),
         "pool_size": len(pool), "unreadable": len(bad), "coverage_range_deg": cover, "ranges_deg": ranges,
     }
     cfg_path, ck_path = out / "config.json", out / "checkpoint.pt"
     if cfg_path.exists() and ck_path.exists():
-        check_resumable(out, json.loads(cfg_path.read_text()), resolved, ("train", "nvsm"), RESUME_FREE)
-    seed_everything(cfg.seed)
+        check_resumable(out, read_json(cfg_path, "run configuration"), resolved, ("train", "nvsm"), RESUME_FREE)
     dev = torch.device(cfg.device)
+    keys = tuple(k for k in RUN_CHECKPOINT_KEYS if k != "epoch") + ("round",)
+    ck = load_checkpoint(ck_path, "run checkpoint", map_location=dev, keys=keys) if ck_path.exists() else None
+    if ck is not None and finished_run(out, int(ck["round"]), len(ranges), "rounds"):
+        return out
+    (out / "rounds").mkdir(parents=True, exist_ok=True)
+    if bad:
+        (out / "unreadable.txt").write_text("\n".join(bad) + "\n")
+    seed_everything(cfg.seed)
     mcfg = model_config_for(cfg, ds, split)
     scale = mcfg.focal / 3000.0
     model = PoseModel(mcfg, pretrained=cfg.pretrained)
     opt, scaler = build_optimizer(model, cfg)
     start, secs_before, warmed = 0, 0.0, False
-    if ck_path.exists():
-        ck = torch.load(ck_path, map_location=dev, weights_only=False)
+    if ck is not None:
         model.load_state_dict(ck["state"])
         opt.load_state_dict(ck["optimizer"])
         start, secs_before = int(ck["round"]), float(ck.get("seconds", 0.0))
@@ -581,15 +591,14 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         log.info("resuming %s after round %d", out, start)
     rows = [row for row in read_jsonl(out / "em_log.jsonl") if row["round"] <= start]
     (out / "em_log.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
-    cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=_json_default) + "\n")
+    cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n")
 
     pool_data = PoseImages(split, pool, cache=cache)
     anchor_data = PoseImages(split, anchors, cache=cache)
     gt = torch.tensor([r.pose for r in pool], dtype=torch.float64)
-    def save_checkpoint(rounds_done: int, seconds: float, **extra: Any) -> None:
-        tmp = ck_path.with_suffix(".tmp")
-        torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "round": rounds_done, "torch_rng": torch.get_rng_state(), "seconds": seconds, **extra}, tmp)
-        tmp.replace(ck_path)
+    def save_round(rounds_done: int, seconds: float, **extra: Any) -> None:
+        save_checkpoint({"state": model.state_dict(), "optimizer": opt.state_dict(), "round": rounds_done,
+                         "torch_rng": torch.get_rng_state(), "seconds": seconds, **extra}, ck_path, "run checkpoint")
 
     t0 = time.perf_counter()
     verts, faces = model.vertices.cpu(), model.faces.cpu()
@@ -603,7 +612,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         log.info("warm-up: %d steps on the %d labelled images (loss %.3f, vertex accuracy %.2f)", ncfg.warmup_steps, len(anchors), means["loss"], means["vertex_accuracy"])
         secs_before += time.perf_counter() - t0
         t0 = time.perf_counter()
-        save_checkpoint(0, secs_before, warmed_up=True)  # a run stopped in round 1 resumes after the warm-up
+        save_round(0, secs_before, warmed_up=True)  # a run stopped in round 1 resumes after the warm-up
     for rnd in range(start, len(ranges)):
         tr = time.perf_counter()
         model.eval()
@@ -676,7 +685,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         rows.append(row)
         with (out / "em_log.jsonl").open("a") as fh:
             fh.write(json.dumps(row) + "\n")
-        save_checkpoint(rnd + 1, secs)
+        save_round(rnd + 1, secs)
         plot_em(rows, out / "em.png", f"NVSM {cfg.category}, {len(anchors)} labels: pseudo-labels per round")
         if cfg.max_minutes is not None and secs > 60 * cfg.max_minutes and rnd + 1 < len(ranges):
             log.warning("stopping after round %d: %.1f minutes (max_minutes=%s); run again to resume", rnd + 1, secs / 60, cfg.max_minutes)

@@ -32,6 +32,7 @@ import torch
 
 from nvsm.data.format import Annotation, Dataset, Split
 from nvsm.geometry import flip_poses, flip_principal, pose_error, pose_metrics, project_points
+from nvsm.io import json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint
 from nvsm.losses import vertex_contrastive_loss
 from nvsm.memory import sample_features
 from nvsm.mesh import vertex_visibility
@@ -80,6 +81,20 @@ class TrainConfig:
     """Stop (and save) after this many minutes of training."""
     pretrained: bool = True
     num_workers: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "dim", "n_vertices", "clutter_size", "bg_per_image"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: must be a whole number >= 1, got {v!r}")
+        if self.shots is not None and (isinstance(self.shots, bool) or not isinstance(self.shots, int) or self.shots < 1):
+            raise ValueError(f"shots: must be a whole number >= 1, got {self.shots!r}")
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr: must be a positive number, got {self.lr!r}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise ValueError(f"max_minutes: must be positive, got {self.max_minutes!r}")
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers: must be >= 0, got {self.num_workers!r}")
 
 
 def peak_rss_mb() -> float:
@@ -260,6 +275,9 @@ def build_optimizer(model: PoseModel, cfg: TrainConfig):
 CHECKPOINT_SECONDS = 30.0
 """Least time between two checkpoints of :func:`train` (the last epoch is always saved)."""
 
+RUN_CHECKPOINT_KEYS = ("state", "optimizer", "epoch", "torch_rng")
+"""What a training checkpoint (``checkpoint.pt``) holds."""
+
 RESUME_FREE = ("epochs", "max_minutes", "device", "num_workers")
 """Settings a resumed run may change (how long and where it trains, not what it learns)."""
 
@@ -273,26 +291,53 @@ def check_resumable(out: Path, old: dict[str, Any], new: dict[str, Any], parts: 
     """
     for part in parts:
         a = {k: v for k, v in old.get(part, {}).items() if k not in free}
-        b = {k: v for k, v in json.loads(json.dumps(new[part], default=_json_default)).items() if k not in free}
+        b = {k: v for k, v in json.loads(json.dumps(new[part], default=json_default)).items() if k not in free}
         if a != b:
             diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
             raise ValueError(f"{out}: holds a run with a different configuration ({part}: {diff}); use another --out")
 
 
-def _json_default(o):
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(type(o))
-
-
 def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Sequence[Annotation] | None = None, model: PoseModel | None = None) -> Path:
     """Train (or resume) a run in ``out``; returns the run folder.
 
+    One process at a time trains in a folder (:func:`nvsm.io.run_lock`). A run killed before its
+    first checkpoint starts over with a fresh ``log.jsonl``; a finished run asked for no more epochs
+    than it has is left as it is (a log line says so).
+
     Raises:
         ValueError: a resumed run folder whose config differs, an unknown category, bad data.
+        nvsm.io.FolderInUseError: another process trains in ``out``.
+        nvsm.io.CheckpointError: ``out/checkpoint.pt`` is damaged or unsafe.
     """
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
     out.mkdir(parents=True, exist_ok=True)
+    with run_lock(out, "nvsm train"):
+        return _train_locked(cfg, out, progress, records, model)
+
+
+def finished_run(out: Path, done: int, target: int, unit: str) -> bool:
+    """Whether the run in ``out`` (``done`` epochs or rounds in its checkpoint) is finished for a call
+    asking for ``target``: it has ``model.pt`` and ``done >= target``; nothing is changed then.
+
+    Raises:
+        ValueError: ``done > target`` without a ``model.pt`` (saving it would record a count the
+            model does not have).
+    """
+    if done < target:
+        return False
+    if (out / "model.pt").exists():
+        log.info("%s: already trained for %d %s (asked for %d); nothing to do (ask for more %s to continue)",
+                 out, done, unit, target, unit)
+        return True
+    if done > target:
+        raise ValueError(f"{out}: holds a run of {done} {unit}, more than the {target} asked for; "
+                         f"ask for at least {done} or use another --out")
+    return False
+
+
+def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence[Annotation] | None, model: PoseModel | None) -> Path:
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
@@ -302,9 +347,12 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     resolved = {"train": asdict(cfg), "n_images": len(recs), "image_ids": sorted(r.id for r in recs)}
     ck_path = out / "checkpoint.pt"
     if cfg_path.exists() and ck_path.exists():
-        check_resumable(out, json.loads(cfg_path.read_text()), resolved, ("train",), RESUME_FREE)
-    seed_everything(cfg.seed)
+        check_resumable(out, read_json(cfg_path, "run configuration"), resolved, ("train",), RESUME_FREE)
     dev = torch.device(cfg.device)
+    ck = load_checkpoint(ck_path, "run checkpoint", map_location=dev, keys=RUN_CHECKPOINT_KEYS) if ck_path.exists() else None
+    if ck is not None and finished_run(out, int(ck["epoch"]), cfg.epochs, "epochs"):
+        return out
+    seed_everything(cfg.seed)
     mcfg = model_config_for(cfg, ds, split)
     scale = mcfg.focal / 3000.0
     if model is None:
@@ -312,8 +360,9 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     opt, scaler = build_optimizer(model, cfg)
     start_epoch = 0
     elapsed_before = 0.0
-    if ck_path.exists():
-        ck = torch.load(ck_path, map_location=dev, weights_only=False)
+    if ck is None:
+        (out / "log.jsonl").unlink(missing_ok=True)  # a run killed before its first checkpoint starts over
+    else:
         model.load_state_dict(ck["state"])
         opt.load_state_dict(ck["optimizer"])
         start_epoch = int(ck["epoch"])
@@ -321,11 +370,9 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
         torch.set_rng_state(ck["torch_rng"])
         log.info("resuming %s from epoch %d", out, start_epoch)
         # checkpoints can lag the per-epoch log (CHECKPOINT_SECONDS): drop the rows of epochs redone
-        from nvsm.nvsm import read_jsonl
-
         rows = [row for row in read_jsonl(out / "log.jsonl") if row["epoch"] <= start_epoch]
         (out / "log.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
-    cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=_json_default) + "\n")
+    cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n")
     data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + start_epoch)
     loader = torch.utils.data.DataLoader(data, batch_size=min(cfg.batch_size, len(data)), shuffle=True, drop_last=len(data) > cfg.batch_size, num_workers=cfg.num_workers)
     gen = torch.Generator().manual_seed(cfg.seed + 1000 * start_epoch)
@@ -344,8 +391,8 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
         # a checkpoint at most every CHECKPOINT_SECONDS (few-shot runs have hundreds of one-step
         # epochs), and always after the last epoch
         if stop or epoch + 1 == cfg.epochs or time.perf_counter() - last_save >= CHECKPOINT_SECONDS:
-            torch.save({"state": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1, "torch_rng": torch.get_rng_state(), "train_seconds": secs}, ck_path.with_suffix(".tmp"))
-            ck_path.with_suffix(".tmp").replace(ck_path)
+            save_checkpoint({"state": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
+                             "torch_rng": torch.get_rng_state(), "train_seconds": secs}, ck_path, "run checkpoint")
             last_save = time.perf_counter()
         if stop:
             log.warning("stopping after %.1f minutes (max_minutes=%s)", secs / 60, cfg.max_minutes)

@@ -34,6 +34,7 @@ from torch import nn
 
 from nvsm.data.format import Annotation, Split
 from nvsm.geometry import flip_poses
+from nvsm.io import CheckpointError, load_checkpoint, save_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -136,16 +137,20 @@ class PoseClassifier(nn.Module):
         return bins_to_pose(bins, self.cfg.bin_deg), conf
 
     def save(self, path: str | Path, extra: dict[str, Any] | None = None) -> None:
-        path = Path(path)
-        tmp = path.with_suffix(".tmp")
-        torch.save({"format": 1, "method": "classification", "config": asdict(self.cfg), "categories": list(self.categories), "input_size": self.input_size, "state": self.state_dict(), **(extra or {})}, tmp)
-        tmp.replace(path)
+        ck = {"format": 1, "method": "classification", "config": asdict(self.cfg), "categories": list(self.categories),
+              "input_size": self.input_size, "state": self.state_dict(), **(extra or {})}
+        save_checkpoint(ck, path, what="model")
 
     @staticmethod
     def load(path: str | Path) -> "PoseClassifier":
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-        if not isinstance(ck, dict) or ck.get("method") != "classification":
-            raise ValueError(f"{path}: not a classification-baseline checkpoint")
+        """Load a saved classifier without running code from the file.
+
+        Raises:
+            CheckpointError: (a ``ValueError``) missing, damaged, unsafe, or not a classifier's checkpoint.
+        """
+        ck = load_checkpoint(path, what="model")
+        if ck.get("method") != "classification":
+            raise CheckpointError(f"{path}: not a classification-baseline checkpoint")
         cfg = ClassifierConfig(**{**ck["config"], "pretrained": False})
         m = PoseClassifier(cfg, ck["categories"])
         m.load_state_dict(ck["state"])

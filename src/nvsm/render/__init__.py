@@ -43,6 +43,13 @@ def gl_available() -> bool:
     return _gl() is not None
 
 
+def gl_error() -> str | None:
+    """Why the ``gl`` backend cannot be used here (``None`` if it can); tries to create the context
+    first, so the answer is never from before the first attempt."""
+    _gl()
+    return _GL_FAILED
+
+
 def _gl():
     global _GL_INSTANCE, _GL_FAILED
     if _GL_INSTANCE is None and _GL_FAILED is None:
@@ -199,6 +206,7 @@ __all__ = [
     "barycentrics",
     "get_rasterizer",
     "gl_available",
+    "gl_error",
     "interpolate_features",
     "rasterize",
     "render_features",

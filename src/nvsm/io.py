@@ -1,0 +1,296 @@
+"""Reading and writing the files of run folders safely: checkpoints, JSON lines, locks.
+
+Everything nvsm reads from a run folder may come from someone else (a colleague's trained model, a
+downloaded results folder), so:
+
+* :func:`load_checkpoint` never runs code from a file: it loads with ``torch.load(weights_only=True)``,
+  which rebuilds only tensors, numbers, strings and containers (and :class:`pathlib.PurePath`, which old
+  run folders hold in their settings). A file that holds anything else -- a pickled object whose
+  ``__reduce__`` would run a command -- is refused with :class:`CheckpointError` before any of it runs.
+  So is a truncated or missing file. Every message names the file and says what to do.
+* :func:`save_checkpoint` and :func:`write_text` write atomically (a temporary file beside the
+  target, then :func:`os.replace`), so a killed process or a full disk never leaves a half-written
+  file where a good one was; a failed write raises :class:`WriteError` naming the file.
+* :func:`run_lock` lets one process at a time work in a folder (``nvsm train --out``, ``nvsm bench``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import pathlib
+from pathlib import Path
+from typing import Any, Iterator
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "CheckpointError", "WriteError", "FolderInUseError", "load_checkpoint", "save_checkpoint",
+    "write_text", "read_json", "read_jsonl", "json_default", "run_lock",
+]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded: missing, truncated, not a checkpoint, or holding objects
+    other than tensors and plain data (which could run code). The message names the file."""
+
+
+class WriteError(OSError):
+    """A file that could not be written (disk full, read-only folder, ...). The message names the
+    file; nothing half-written is left in its place."""
+
+
+class FolderInUseError(ValueError):
+    """A folder another running process holds (see :func:`run_lock`)."""
+
+
+SAFE_GLOBALS = (pathlib.PosixPath, pathlib.WindowsPath, pathlib.PurePosixPath, pathlib.PureWindowsPath)
+"""Classes besides torch's own that :func:`load_checkpoint` rebuilds: paths in saved settings
+(``TrainConfig.data`` given as a :class:`~pathlib.Path`); building one runs no code of the file's."""
+
+
+def load_checkpoint(path: str | Path, what: str = "checkpoint", map_location: Any = "cpu",
+                    keys: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Load a checkpoint written by :func:`torch.save` without running any code from it.
+
+    Args:
+        path: the file.
+        what: what the file is, for messages (e.g. ``"model"``, ``"run checkpoint"``).
+        map_location: where tensors go (``"cpu"``, a :class:`torch.device`, ...).
+        keys: entries the checkpoint must have.
+
+    Returns:
+        The checkpoint's dict.
+
+    Raises:
+        CheckpointError: the file is missing, truncated or not a torch checkpoint, holds pickled
+            objects other than tensors and plain data (refused before any of them is built), or is
+            not a dict, or lacks one of ``keys``. The message names the file and says what to do.
+    """
+    import pickle
+
+    import torch
+
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: {what} not found; check the path (a run folder holds model.pt once training finished)")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: {what} is not a file")
+    try:
+        with torch.serialization.safe_globals(list(SAFE_GLOBALS)):
+            ck = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        first = str(exc).strip().splitlines()
+        detail = next((ln.strip() for ln in first if "GLOBAL" in ln or "Unsupported" in ln), first[0] if first else "")
+        raise CheckpointError(
+            f"{path}: refused: this {what} holds objects other than tensors and plain data, which could run code "
+            f"when loaded ({detail[:200]}); nvsm never loads such files. Use a checkpoint written by nvsm, "
+            f"or retrain") from None
+    except RuntimeError as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if "PytorchStreamReader" in msg or "zip archive" in msg or "central directory" in msg:
+            raise CheckpointError(f"{path}: {what} is truncated or damaged ({msg}); copy it again, or delete it "
+                                  "and retrain (a run folder resumes from its last good checkpoint)") from None
+        raise CheckpointError(f"{path}: cannot load {what} ({msg}); copy it again or retrain") from None
+    except (OSError, EOFError, ValueError, TypeError, AttributeError, KeyError, IndexError) as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: not a readable {what} ({type(exc).__name__}: {msg[:200]}); "
+                              "copy it again or retrain") from None
+    if not isinstance(ck, dict):
+        raise CheckpointError(f"{path}: not an nvsm {what} (holds a {type(ck).__name__}, not a dict); retrain")
+    missing = [k for k in keys if k not in ck]
+    if missing:
+        raise CheckpointError(f"{path}: not an nvsm {what} (lacks {missing}); delete it to start over, or use another folder")
+    return ck
+
+
+def _tmp_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def save_checkpoint(obj: dict[str, Any], path: str | Path, what: str = "checkpoint") -> Path:
+    """Write ``obj`` with :func:`torch.save` atomically: into a temporary file beside ``path``
+    (flushed to disk), then renamed over it, so ``path`` always holds either the old or the new
+    checkpoint.
+
+    Raises:
+        WriteError: the write failed (disk full, folder not writable); the temporary file is
+            removed and ``path`` is left as it was.
+    """
+    import torch
+
+    path = Path(path)
+    tmp = _tmp_path(path)
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise WriteError(f"{path}: could not write the {what} ({msg[:200]}); free disk space or make the folder "
+                         f"writable, then run again (the previous {what}, if any, is kept)") from None
+    return path
+
+
+def write_text(path: str | Path, text: str, what: str = "file") -> Path:
+    """Write ``text`` to ``path`` atomically (temporary file + :func:`os.replace`).
+
+    Raises:
+        WriteError: the write failed; ``path`` is left as it was.
+    """
+    path = Path(path)
+    tmp = _tmp_path(path)
+    try:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise WriteError(f"{path}: could not write the {what} ({exc.strerror or exc}); free disk space or make the "
+                         "folder writable, then run again") from None
+    return path
+
+
+def read_json(path: str | Path, what: str = "JSON file") -> Any:
+    """The content of a JSON file.
+
+    Raises:
+        ValueError: the file is missing, unreadable or not JSON (naming the file).
+    """
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: {what} not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the {what} ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: the {what} is not JSON ({exc}); restore it from a good copy") from None
+
+
+def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a JSON-lines file (``[]`` when it does not exist).
+
+    Raises:
+        ValueError: a line that is not JSON (naming the file and line).
+    """
+    path = Path(path)
+    if not path.exists():
+        return []
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{path}:{i}: not JSON ({exc}); fix or delete the line") from None
+    return rows
+
+
+def json_default(o: Any) -> Any:
+    """``default=`` for :func:`json.dumps` of settings: paths become strings.
+
+    Raises:
+        TypeError: anything else that JSON cannot hold.
+    """
+    if isinstance(o, pathlib.PurePath):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _process_start(pid: int) -> str | None:
+    """The start time of process ``pid`` (Linux ``/proc``; ``None`` where unknown)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return stat.rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+
+
+def _holder(lock: Path) -> int:
+    """The live process that holds ``lock``, or 0 when it is free or stale."""
+    try:
+        fields = lock.read_text().split()
+        pid = int(fields[0]) if fields else 0
+    except (OSError, ValueError):
+        return 0
+    if pid <= 0 or pid == os.getpid():
+        return 0
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return 0
+    except PermissionError:
+        pass  # alive, another user's
+    started = _process_start(pid)
+    if len(fields) > 1 and started is not None and fields[1] != started:
+        return 0  # the id was reused by a newer process
+    return pid
+
+
+@contextlib.contextmanager
+def _folder_mutex(folder: Path) -> Iterator[None]:
+    """Serialise lock take-overs of processes in ``folder`` (``flock`` on the folder itself)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def run_lock(folder: str | Path, what: str = "nvsm train", name: str = "nvsm.lock") -> Iterator[Path]:
+    """Hold ``folder`` for this process while the block runs.
+
+    The lock is the file ``folder/name`` holding the holder's process id (and its start time); it
+    is removed when the block ends. A lock left by a process that no longer runs (killed) is taken
+    over. ``folder`` is created if missing (and removed again if the block left it empty).
+
+    Args:
+        folder: the folder to hold (a run folder, a bench output folder).
+        what: the command, for the message (``"nvsm train"``).
+        name: the lock file's name.
+
+    Yields:
+        The lock file's path.
+
+    Raises:
+        FolderInUseError: another running process holds the folder (the message gives its pid).
+    """
+    folder = Path(folder)
+    created = not folder.exists()
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / name
+    with _folder_mutex(folder):
+        pid = _holder(lock) if lock.exists() else 0
+        if pid:
+            raise FolderInUseError(f"{folder}: in use by another `{what}` (process {pid}); wait for it to finish or "
+                                   f"stop it (if it is gone, delete {lock})")
+        if lock.exists():
+            log.info("%s: taking over a stale lock", lock)
+        started = _process_start(os.getpid())
+        tmp = _tmp_path(lock)
+        tmp.write_text(f"{os.getpid()} {started}\n" if started else f"{os.getpid()}\n")
+        os.replace(tmp, lock)
+    try:
+        yield lock
+    finally:
+        with contextlib.suppress(OSError):
+            if lock.read_text().split()[:1] == [str(os.getpid())]:
+                lock.unlink()
+        if created:
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only if empty: a call refused before any work leaves nothing behind
