@@ -50,6 +50,7 @@ def test_bins_roundtrip_and_confidence():
     assert select_confident(torch.tensor([0.3, 0.5]), tau=0.9, calibrated=False).sum() == 0
 
 
+@pytest.mark.slow
 def test_bench_end_to_end(tiny_data, tmp_path):
     out = tmp_path / "out"
     cfg = BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, out))))
@@ -221,6 +222,7 @@ def test_bench_in_pieces(tiny_data, tmp_path):
     assert "nan" not in tables and "| Gene (+PL) | 4 | - | - | - |" in tables
 
 
+@pytest.mark.slow
 def test_bench_parallel_in_pieces(tiny_data, tmp_path):
     # two runs at once, each in its own process: results saved as they come, the time limit holds
     d = tiny_profile(tiny_data, tmp_path / "par", name="par", methods=["spec"], categories=["car", "boat"], shots=[3, 4], seeds=[0], parallel=2)

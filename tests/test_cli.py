@@ -1,5 +1,9 @@
 import json
+import platform
 
+import torch
+
+import nvsm
 from nvsm.cli import main
 
 
@@ -16,4 +20,9 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
 def test_info(capsys):
     assert main(["info"]) == 0
     info = json.loads(capsys.readouterr().out)
-    assert info["torch"].startswith("2.14.1")
+    # it reports the interpreter and torch that run it, whichever versions they are (no pin)
+    assert info["torch"] == torch.__version__ and info["python"] == platform.python_version()
+    assert info["nvsm"] == nvsm.__version__ and info["torch_threads"] == torch.get_num_threads()
+    assert info["cuda_available"] == torch.cuda.is_available()
+    # exactly one of a renderer name and the reason there is none
+    assert (info["gl_renderer"] is None) == (not info["gl_backend"]) and (info["gl_error"] is None) == info["gl_backend"]

@@ -136,6 +136,7 @@ def tcfg(data, **kw):
     return TrainConfig(**base)
 
 
+@pytest.mark.slow
 def test_em_rounds_resume_and_eval(tiny_data, tmp_path):
     ncfg = NVSMConfig(rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,))
     run = train_nvsm(tcfg(tiny_data), ncfg, tmp_path / "run", progress=False)
@@ -220,6 +221,7 @@ def test_em_bad_input(tiny_data, tmp_path, caplog):
     assert main(["train", "--method", "nvsm", "--data", str(tiny_data), "--category", "car", "--out", str(tmp_path / "d"), "--no-progress"]) == 2
 
 
+@pytest.mark.slow
 def test_demo_pipeline_tiny(tiny_data, tmp_path):
     from nvsm.demo import DemoProfile, run_demo
 

@@ -26,6 +26,7 @@ def cfg(data, **kw):
     return TrainConfig(**base)
 
 
+@pytest.mark.slow
 def test_train_resume_eval_predict(tiny_data, tmp_path):
     run = train(cfg(tiny_data), tmp_path / "run", progress=False)
     for f in ("config.json", "checkpoint.pt", "model.pt", "log.jsonl"):
