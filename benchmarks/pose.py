@@ -51,7 +51,9 @@ def main(argv=None) -> dict:
         secs = (time.perf_counter() - t) / len(recs)
         err = pose_error(torch.cat(preds), gt)
         m = pose_metrics(err).to_dict()
-        out["schedules"][name] = {"initial_poses": pc.initial_poses().shape[0], "steps": pc.steps, "seconds_per_image": secs, **m}
+        out["schedules"][name] = {
+            "initial_poses": pc.initial_poses().shape[0], "steps": pc.steps, "seconds_per_image": secs, **m,
+        }
     out["peak_rss_mb"] = peak_rss_mb()
     text = json.dumps(out, indent=2)
     print(text)

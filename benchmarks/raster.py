@@ -7,8 +7,7 @@ a batch of poses rendering a ~1000-vertex car cuboid with D = 128 features at ea
 rasterisation step alone (visible face per pixel, the only part that differs between backends); one
 pose at a time (the latency that matters for per-image pose refinement); and the agreement of the two
 backends (coverage mismatch, face mismatch, maximum feature difference where the faces agree).
-For context it also times a brute-force PyTorch rasteriser (every face against every pixel), the kind of
-reference the "gl >= 10x faster" target was first measured against.
+For context it also times a brute-force PyTorch rasteriser (every face against every pixel).
 
 Times are medians over ``--repeat`` runs after one warm-up, on whatever machine runs it (see
 ``machine`` in the output); compare backends as ratios within one run.
@@ -17,6 +16,7 @@ Times are medians over ``--repeat`` runs after one warm-up, on whatever machine 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -43,7 +43,9 @@ def brute_force_face_index(uv, depth, faces, image_size, chunk=2):
         q = uv[s : s + chunk][:, faces]  # (c, F, 3, 2)
         iz = (1.0 / depth[s : s + chunk])[:, faces]  # (c, F, 3)
         x, y = q[..., 0, None], q[..., 1, None]  # (c, F, 3, 1)
-        area = (x[:, :, 1] - x[:, :, 0]) * (y[:, :, 2] - y[:, :, 0]) - (x[:, :, 2] - x[:, :, 0]) * (y[:, :, 1] - y[:, :, 0])
+        dx1, dy1 = x[:, :, 1] - x[:, :, 0], y[:, :, 1] - y[:, :, 0]
+        dx2, dy2 = x[:, :, 2] - x[:, :, 0], y[:, :, 2] - y[:, :, 0]
+        area = dx1 * dy2 - dx2 * dy1
         px, py = p[:, 0], p[:, 1]
         l0 = ((x[:, :, 1] - px) * (y[:, :, 2] - py) - (y[:, :, 1] - py) * (x[:, :, 2] - px)) / area
         l1 = ((x[:, :, 2] - px) * (y[:, :, 0] - py) - (y[:, :, 2] - py) * (x[:, :, 0] - px)) / area
@@ -65,6 +67,45 @@ def timed(fn, repeat) -> tuple[float, float]:
         fn()
         ts.append(time.perf_counter() - t)
     return statistics.median(ts), min(ts)
+
+
+def time_backend(rast, mesh, feats, poses, cam, target, repeat) -> tuple[dict, object]:
+    """Times of one backend at one size (medians, and minima under ``min_s``) and its no-grad output."""
+
+    def fwd():
+        p = poses.clone().requires_grad_(True)
+        f = feats.clone().requires_grad_(True)
+        return render_features(mesh.vertices, mesh.faces, f, p, cam, backend=rast), p, f
+
+    def fwd_bwd():
+        out, _, _ = fwd()
+        (out.features * target).sum().backward()
+
+    def fwd_nograd():
+        with torch.no_grad():
+            return render_features(mesh.vertices, mesh.faces, feats, poses, cam, backend=rast)
+
+    uv, depth = project_points(mesh.vertices, poses, cam)
+    one = poses[:1]
+
+    def one_pose():
+        f = feats.clone().requires_grad_(True)
+        p = one.clone().requires_grad_(True)
+        render_features(mesh.vertices, mesh.faces, f, p, cam, backend=rast).features.sum().backward()
+
+    runs = {
+        "forward_s": fwd,
+        "forward_nograd_s": fwd_nograd,
+        "forward_backward_s": fwd_bwd,
+        "rasterise_only_s": lambda: rast.face_index(uv, depth, mesh.faces, cam.image_size),
+        "single_pose_forward_backward_s": one_pose,
+    }
+    times = {k: timed(fn, repeat) for k, fn in runs.items()}
+    rec: dict = {k: v[0] for k, v in times.items()}
+    rec["min_s"] = {k: v[1] for k, v in times.items()}
+    out = fwd_nograd()
+    rec["coverage"] = float(out.mask.float().mean())
+    return rec, out
 
 
 def machine_info() -> dict:
@@ -124,45 +165,11 @@ def main(argv=None) -> dict:
         rec: dict = {}
         outs = {}
         for name in backends:
-            rast = get_rasterizer(name)
-
-            def fwd():
-                p = poses.clone().requires_grad_(True)
-                f = feats.clone().requires_grad_(True)
-                return render_features(mesh.vertices, mesh.faces, f, p, cam, backend=rast), p, f
-
-            def fwd_bwd():
-                out, p, f = fwd()
-                (out.features * target).sum().backward()
-
-            def fwd_nograd():
-                with torch.no_grad():
-                    return render_features(mesh.vertices, mesh.faces, feats, poses, cam, backend=rast)
-
-            uv, depth = project_points(mesh.vertices, poses, cam)
-            one = poses[:1]
-            def one_pose():
-                f = feats.clone().requires_grad_(True)
-                p = one.clone().requires_grad_(True)
-                render_features(mesh.vertices, mesh.faces, f, p, cam, backend=rast).features.sum().backward()
-
-            runs = {
-                "forward_s": fwd,
-                "forward_nograd_s": fwd_nograd,
-                "forward_backward_s": fwd_bwd,
-                "rasterise_only_s": lambda: rast.face_index(uv, depth, mesh.faces, cam.image_size),
-                "single_pose_forward_backward_s": one_pose,
-            }
-            times = {k: timed(fn, args.repeat) for k, fn in runs.items()}
-            rec[name] = {k: v[0] for k, v in times.items()}
-            rec[name]["min_s"] = {k: v[1] for k, v in times.items()}
-            outs[name] = fwd_nograd()
-            rec[name]["coverage"] = float(outs[name].mask.float().mean())
+            rec[name], outs[name] = time_backend(get_rasterizer(name), mesh, feats, poses, cam, target, args.repeat)
         if not args.no_brute_force:
             uv, depth = project_points(mesh.vertices, poses, cam)
-            rec["torch_bruteforce"] = {
-                "rasterise_only_s": timed(lambda: brute_force_face_index(uv, depth, mesh.faces, cam.image_size), 1)[0],
-            }
+            brute = functools.partial(brute_force_face_index, uv, depth, mesh.faces, cam.image_size)
+            rec["torch_bruteforce"] = {"rasterise_only_s": timed(brute, 1)[0]}
         if "gl" in outs:
             a, b = outs["torch"], outs["gl"]
             same = a.face_idx == b.face_idx
@@ -187,8 +194,8 @@ def main(argv=None) -> dict:
     uv, depth = project_points(mesh.vertices, poses, crop)
     rec = {}
     for name in backends:
-        rast = get_rasterizer(name)
-        med, mn = timed(lambda: rast.face_index(uv, depth, mesh.faces, crop.image_size), max(1, args.repeat // 2))
+        face_index = functools.partial(get_rasterizer(name).face_index, uv, depth, mesh.faces, crop.image_size)
+        med, mn = timed(face_index, max(1, args.repeat // 2))
         rec[name] = {"rasterise_only_s": med, "min_s": mn}
     if "gl" in rec:
         rec["speedup_gl_over_torch"] = rec["torch"]["rasterise_only_s"] / rec["gl"]["rasterise_only_s"]
@@ -226,7 +233,8 @@ def to_markdown(r: dict) -> str:
                     f"{x['rasterise_only_s']:.3f} | {x['single_pose_forward_backward_s']:.4f} |"
                 )
         if "torch_bruteforce" in rec:
-            lines.append(f"| {size} | brute-force torch (context) | | | {rec['torch_bruteforce']['rasterise_only_s']:.2f} | |")
+            brute_s = rec["torch_bruteforce"]["rasterise_only_s"]
+            lines.append(f"| {size} | brute-force torch (context) | | | {brute_s:.2f} | |")
     lines.append("")
     crop = r["sizes"].get("crop_256x672_rasterise_only")
     if crop and "gl" in crop:
