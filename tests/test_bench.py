@@ -63,7 +63,19 @@ def test_bench_end_to_end(tiny_data, tmp_path):
     assert {r["occlusion_level"] for r in recs} == {0, 1, 2, 3}
     assert {(r["method"], r["category"]) for r in recs} >= {("gene", "car"), ("gene", "boat"), ("nvsm", "boat")}
     for r in recs:
-        assert 0.0 <= r["acc_pi_6"] <= 1.0 and r["train_seconds"] > 0 and r["n"] == 3
+        # 3 test images per level: an accuracy is a count of hits over 3, and a 10-degree hit is a 30-degree hit
+        assert r["n"] == 3 and r["train_seconds"] > 0
+        for k in ("acc_pi_6", "acc_pi_18"):
+            assert r[k] * 3 == pytest.approx(round(r[k] * 3))
+        assert r["acc_pi_18"] <= r["acc_pi_6"]
+    # the render-and-compare runs' records are the metrics of the predictions in their eval_test.json
+    for key in ("nemo/car/shots3_seed0", "nvsm/boat/shots3_seed0"):
+        preds = json.loads((out / "runs" / key / "eval_test.json").read_text())["predictions"]
+        for r in res["runs"][key]["records"]:
+            err = [p["error_deg"] for p in preds if p["occlusion_level"] == r["occlusion_level"]]
+            assert len(err) == 3 and r["acc_pi_6"] == pytest.approx(sum(e < 30.0 for e in err) / 3)
+            assert r["acc_pi_18"] == pytest.approx(sum(e < 10.0 for e in err) / 3)
+            assert r["median_error_deg"] == pytest.approx(sorted(err)[1])
     tables = (out / "tables.md").read_text()
     assert "Table 1" in tables and "| NVSM |" in tables and "Table 2" in tables
     assert "## NVSM minus each baseline" in tables and "| NeMo (+PL) | " in tables.split("## NVSM minus")[1].split("## Table 2")[0]

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from nvsm.cli import main
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.geometry import Camera, make_poses
+from nvsm.geometry import Camera, make_poses, pose_error
 from nvsm.mesh import make_cuboid
 from nvsm.model import PoseModel
 from nvsm.nvsm import (
@@ -144,9 +144,14 @@ def test_em_rounds_resume_and_eval(tiny_data, tmp_path):
         assert (run / f).exists(), f
     rows = [json.loads(x) for x in (run / "em_log.jsonl").read_text().splitlines()]
     assert len(rows) == 1 and rows[0]["features"] == "imagenet" and rows[0]["pool"] == 9
-    assert 1 <= rows[0]["n_pseudo"] <= 9 and 0.0 <= rows[0]["pseudo_acc_pi_6"] <= 1.0
+    assert 1 <= rows[0]["n_pseudo"] <= 9
     pl = json.loads((run / "rounds" / "round_01.json").read_text())["pseudo_labels"]
     assert len(pl) == rows[0]["n_pseudo"] and all(len(p["pose"]) == 4 for p in pl)
+    # the round's pseudo-label accuracy is that of its pseudo-labels against the pool's ground truth
+    truth = Dataset(tiny_data).split("car", "train").by_id()
+    err = torch.rad2deg(pose_error(torch.tensor([p["pose"] for p in pl]), torch.tensor([truth[p["id"]].pose for p in pl])))
+    assert torch.allclose(err, torch.tensor([p["error_deg"] for p in pl], dtype=torch.float64), atol=1e-4)
+    assert rows[0]["pseudo_acc_pi_6"] == pytest.approx(float((err < 30.0).double().mean()))
     anchors = set(json.loads((run / "config.json").read_text())["anchors"])
     assert len(anchors) == 3 and not anchors & {p["id"] for p in pl}  # labelled images are never pseudo-labelled
     model, ck = PoseModel.load(run / "model.pt", method="nvsm")

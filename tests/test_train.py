@@ -1,6 +1,7 @@
 """End to end on a tiny procedural dataset with a randomly initialised backbone (fast, offline)."""
 
 import json
+import statistics
 
 import pytest
 import torch
@@ -8,6 +9,7 @@ import torch
 from nvsm.cli import main
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.geometry import pose_error
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig
 from nvsm.train import TrainConfig, evaluate, train
@@ -54,8 +56,8 @@ def test_train_resume_eval_predict(tiny_data, tmp_path):
         PoseModel.load(run / "model.pt", method="nvsm")
     split = Dataset(tiny_data).split("car", "test")
     res = evaluate(model, split, PoseConfig(steps=2, backend="torch"), progress=False)
-    assert res["n_images"] == 12 and set(res["by_occlusion"]) == {"L0", "L1", "L2", "L3"}
-    assert 0.0 <= res["overall"]["acc_pi_6"] <= 1.0 and not res["failed"]
+    assert res["n_images"] == 12 and set(res["by_occlusion"]) == {"L0", "L1", "L2", "L3"} and not res["failed"]
+    check_metrics_follow_predictions(res, split)
     # the commands
     assert main(["eval", "--run", str(run), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
     assert any(p.name.startswith("eval_") and p.suffix == ".json" for p in run.iterdir())
@@ -64,6 +66,23 @@ def test_train_resume_eval_predict(tiny_data, tmp_path):
     bad.write_text("not an image")
     assert main(["predict", "--run", str(run), str(img), str(bad), "--viz", str(tmp_path / "viz")]) == 1  # one bad image reported
     assert (tmp_path / "viz" / f"{img.stem}_pose.png").exists()
+
+
+def check_metrics_follow_predictions(res, split):
+    """The metrics of an evaluation are those of its per-image predictions, each prediction's error is
+    the rotation error of its pose against its own record's ground truth, and the records come in order."""
+    assert [p["id"] for p in res["predictions"]] == [r.id for r in split.records]
+    pred = torch.tensor([p["pose"] for p in res["predictions"]], dtype=torch.float64)
+    gt = torch.tensor([r.pose for r in split.records], dtype=torch.float64)
+    err = torch.rad2deg(pose_error(pred, gt))
+    assert torch.allclose(err, torch.tensor([p["error_deg"] for p in res["predictions"]], dtype=torch.float64), atol=1e-4)
+    for name, m in [("overall", res["overall"])] + [(k, v) for k, v in res["by_occlusion"].items()]:
+        sel = [i for i, r in enumerate(split.records) if name == "overall" or f"L{r.occlusion_level}" == name]
+        e = err[sel]
+        assert m["n"] == len(sel)
+        assert m["acc_pi_6"] == pytest.approx(float((e < 30.0).double().mean()))
+        assert m["acc_pi_18"] == pytest.approx(float((e < 10.0).double().mean()))
+        assert m["median_error_deg"] == pytest.approx(statistics.median(e.tolist()))
 
 
 def test_bad_inputs(tiny_data, tmp_path):
