@@ -8,6 +8,7 @@
     nvsm data card            a dataset's card: counts per category, split and occlusion level
     nvsm data pascal3d        convert a PASCAL3D+ release into the nvsm format
     nvsm data kitti           convert KITTI object data into the nvsm format
+    nvsm data photos          photos listed in an index (box, coarse viewpoint or nothing) into the nvsm format
     nvsm data split           draw a few-shot labelled subset, reproducible from its seed
     nvsm train                train a pose model (--method nemo|nvsm) into a run folder (resumable)
     nvsm eval                 evaluate a run on a dataset split (JSON + markdown)
@@ -211,6 +212,27 @@ def cmd_data_kitti(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_data_photos(args: argparse.Namespace) -> int:
+    from nvsm.data.card import dataset_card
+    from nvsm.data.format import DatasetError
+    from nvsm.data.photos import convert_photos, parse_aspect_for
+
+    try:
+        out = convert_photos(
+            args.index, args.root, args.out, category=args.category, scale=args.scale, fit=args.fit, fill=args.fill,
+            aspect=args.aspect, aspect_for=parse_aspect_for(args.aspect_for), datasets=args.datasets,
+            split_by=args.split_by, split_name=args.split_name, on_error=args.on_error, overwrite=args.overwrite,
+            progress=not args.no_progress,
+        )
+    except (DatasetError, FileExistsError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    card = dataset_card(out)
+    (Path(out) / "CARD.md").write_text(card)
+    print(card)
+    return 0
+
+
 def cmd_data_split(args: argparse.Namespace) -> int:
     from nvsm.data.format import Dataset
     from nvsm.data.splits import fewshot_split, save_split
@@ -336,7 +358,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.starts is not None:
         pc.starts = args.starts
     recs = list(split.records)[: args.limit] if args.limit else None
-    res = evaluate(model, split, pc, device=args.device, progress=not args.no_progress, records=recs)
+    try:
+        res = evaluate(model, split, pc, device=args.device, progress=not args.no_progress, records=recs)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
     res.update({"run": str(args.run), "data": str(args.data), "split": args.split, "method": ck["method"], "category": model.config.category})
     out = Path(args.out) if args.out else (Path(args.run) if Path(args.run).is_dir() else Path(args.run).parent)
     stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}" + (f"_starts{args.starts}" if args.starts else "")
@@ -454,6 +480,26 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--metres-per-unit", type=float, default=4.0)
             p.add_argument("--seed", type=int, default=0)
         p.set_defaults(func=fn)
+    p = data.add_parser("photos", help="photos listed in an index.jsonl (file, bbox, viewpoint) into the nvsm format")
+    p.add_argument("--index", required=True, help="JSON lines: file, optional bbox, viewpoint, dataset, width, height")
+    p.add_argument("--root", required=True, help="folder the index's file paths are relative to")
+    p.add_argument("--out", required=True)
+    p.add_argument("--category", default="car")
+    p.add_argument("--scale", type=float, default=0.5,
+                   help="crop scale; must match the models' data (nvsm data synth's default 0.5: car 128x336)")
+    p.add_argument("--fit", choices=["object", "crop"], default="object",
+                   help="object: the box as the category's cuboid at distance 5; crop: the box fitted into the crop")
+    p.add_argument("--fill", type=float, default=1.0, help="the object covers this share of its box (<1: boxes with a margin)")
+    p.add_argument("--aspect", type=float, default=1.0, help="stretch photos horizontally by this factor first (undo a squash)")
+    p.add_argument("--aspect-for", nargs="+", default=[], metavar="DATASET=FACTOR", help="--aspect per index dataset")
+    p.add_argument("--datasets", nargs="+", default=None, help="keep only photos of these index datasets")
+    p.add_argument("--split-by", choices=["label", "dataset"], default="label",
+                   help="label: unlabelled photos -> train, viewpoint/pose -> test; dataset: one split per index dataset")
+    p.add_argument("--split-name", default=None, help="put every photo into this one split")
+    p.add_argument("--on-error", choices=["stop", "skip"], default="stop")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_data_photos)
     p = sub.add_parser("train", help="train a pose model")
     p.add_argument("--method", default="nemo", choices=["nemo", "nvsm"])
     p.add_argument("--data", required=True)

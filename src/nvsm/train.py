@@ -23,6 +23,7 @@ import logging
 import math
 import random
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -34,6 +35,7 @@ from nvsm.data.format import Annotation, Dataset, Split
 from nvsm.geometry import flip_poses, flip_principal, pose_error, pose_metrics, project_points
 from nvsm.io import json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint
 from nvsm.losses import vertex_contrastive_loss
+from nvsm.metrics import VIEWPOINTS, coarse_markdown, coarse_viewpoint_metrics, viewpoint_bin
 from nvsm.memory import sample_features
 from nvsm.mesh import vertex_visibility
 from nvsm.model import ModelConfig, PoseModel
@@ -115,15 +117,27 @@ class PoseImages(torch.utils.data.Dataset):
 
     Items: ``image (3, H, W)`` float in [0, 1], ``pose (4,)``, ``principal (2,)``, ``index``.
     With ``flip``, each item is mirrored with probability 0.5 (pose and principal point too).
+    With ``labelled=False`` records without a pose (format label ``"viewpoint"`` or ``"none"``) are
+    allowed and give a NaN pose (for feature extraction only).
+
+    Raises:
+        ValueError: no records, crops of several sizes, or (``labelled``) a record without a pose.
     """
 
-    def __init__(self, split: Split, records: Sequence[Annotation], flip: bool = False, seed: int = 0, cache: dict[str, np.ndarray] | None = None):
+    def __init__(self, split: Split, records: Sequence[Annotation], flip: bool = False, seed: int = 0,
+                 cache: dict[str, np.ndarray] | None = None, labelled: bool = True):
         self.split = split
         self.records = list(records)
         self.flip = flip
         self.rng = np.random.default_rng(seed)
         if not self.records:
             raise ValueError(f"{split.root}: no images selected")
+        if labelled:
+            no_pose = [r.id for r in self.records if not r.has_pose]
+            if no_pose:
+                raise ValueError(f"{split.root}: {len(no_pose)} of {len(self.records)} records carry no pose (e.g. {no_pose[0]}, "
+                                 f"label {self.records[[r.id for r in self.records].index(no_pose[0])].label!r}); "
+                                 "training needs pose labels (an unlabelled pool goes to nvsm train --unlabelled)")
         sizes = {(r.height, r.width) for r in self.records}
         if len(sizes) != 1:
             raise ValueError(f"{split.root}: crops of different sizes {sorted(sizes)}; one size per category is expected")
@@ -143,7 +157,7 @@ class PoseImages(torch.utils.data.Dataset):
     def __getitem__(self, i: int):
         r = self.records[i]
         img = torch.from_numpy(self.image(i)).permute(2, 0, 1).float() / 255.0
-        pose = torch.tensor(r.pose, dtype=torch.float32)
+        pose = torch.tensor(r.pose if r.has_pose else [float("nan")] * 3 + [r.distance], dtype=torch.float32)
         principal = torch.tensor(r.principal, dtype=torch.float32)
         if self.flip and self.rng.random() < 0.5:
             img = img.flip(-1)
@@ -178,6 +192,21 @@ def model_config_for(cfg: TrainConfig, ds: Dataset, split: Split) -> ModelConfig
         focal=float(r0.focal), backbone=cfg.backbone, dim=cfg.dim, n_vertices=cfg.n_vertices,
         momentum=cfg.momentum, clutter_size=cfg.clutter_size,
     )
+
+
+def check_crops(mcfg: ModelConfig, split: Split, records: Sequence[Annotation], what: str) -> None:
+    """Check that the records' crops have the model's crop size and focal (the same crop scale).
+
+    Raises:
+        ValueError: naming the split, ``what`` it is, both sizes and the fix.
+    """
+    h, w = mcfg.crop_size
+    bad = [r for r in records if (r.height, r.width) != (h, w) or abs(r.focal - mcfg.focal) > 1e-6 * mcfg.focal]
+    if bad:
+        r = bad[0]
+        raise ValueError(f"{split.root}: the {what}'s crops are {r.height}x{r.width} with focal {r.focal:g} ({len(bad)} of {len(records)} records, "
+                         f"e.g. {r.id}); the model's are {h}x{w} with focal {mcfg.focal:g}: convert the data at crop scale "
+                         f"{mcfg.focal / 3000.0:g} (--scale)")
 
 
 def vertex_targets(model: PoseModel, poses: torch.Tensor, principal: torch.Tensor, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -423,17 +452,35 @@ def extract(fn, images: torch.utils.data.Dataset, flip: bool = False, batch_size
 def extract_features(model: PoseModel, split: Split, records: Sequence[Annotation], device: str = "cpu", batch_size: int = 16, progress: bool = True) -> torch.Tensor:
     """``(N, D, h, w)`` feature maps of the records' crops (eval mode)."""
     model.eval().to(device)
-    return extract(lambda x: model.features(x.to(device)), PoseImages(split, records), batch_size=batch_size, progress=progress)
+    return extract(lambda x: model.features(x.to(device)), PoseImages(split, records, labelled=False), batch_size=batch_size, progress=progress)
 
 
 def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = None, device: str = "cpu", progress: bool = True, records: Sequence[Annotation] | None = None) -> dict[str, Any]:
-    """Estimate every record's pose; return metrics overall and per occlusion level, with timings.
+    """Estimate every labelled record's pose; return metrics by label kind, with timings.
 
-    Images whose pose estimation fails are reported in ``failed`` and counted with error pi/2.
+    Records with a full pose (format label ``"pose"``) give today's metrics: ``overall``,
+    ``by_occlusion`` (with the share of misses that are front/back flips) and ``by_instance``.
+    Records with only a coarse viewpoint (label ``"viewpoint"``) give ``coarse_viewpoint``, the 8-bin
+    accuracy of the predicted azimuth per view with its confusion matrix
+    (:func:`nvsm.metrics.coarse_viewpoint_metrics`). Records without a label are skipped and counted
+    in ``skipped_unlabelled``; ``labels`` counts the records of each kind evaluated.
+    Images whose pose estimation fails are reported in ``failed`` and counted with error pi/2 (a
+    wrong bin for coarse records).
+
+    Raises:
+        ValueError: no record carries a pose or a viewpoint (an unlabelled pool cannot be evaluated).
     """
     from tqdm import tqdm
 
-    recs = list(records) if records is not None else list(split.records)
+    recs_all = list(records) if records is not None else list(split.records)
+    recs = [r for r in recs_all if r.label != "none"]
+    skipped = len(recs_all) - len(recs)
+    if not recs:
+        raise ValueError(f"{split.root}: none of its {len(recs_all)} records carries a pose or a viewpoint (label 'none'): "
+                         "an unlabelled split cannot be evaluated; evaluate a split with labels")
+    if skipped:
+        log.warning("%s: %d of %d records carry no label and are skipped", split.root, skipped, len(recs_all))
+    check_crops(model.config, split, recs, "evaluation data")
     pc = pose_config or PoseConfig()
     t0 = time.perf_counter()
     feats = extract_features(model, split, recs, device, progress=progress)
@@ -463,8 +510,44 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     t_pose = time.perf_counter() - t1
     pred = torch.cat(preds)
     conf = torch.cat(confs)
+    n = len(recs)
+    is_pose = [r.has_pose for r in recs]
+    err = torch.full((n,), float("nan"), dtype=torch.float64)
+    out: dict[str, Any] = {}
+    if any(is_pose):
+        ip = torch.tensor(is_pose)
+        prec = [r for r in recs if r.has_pose]
+        err[ip] = pose_error(pred[ip], torch.tensor([r.pose for r in prec]))
+        out.update(_pose_report(prec, pred[ip], err[ip]))
+    vp_idx = [i for i, r in enumerate(recs) if r.label == "viewpoint"]
+    pred_bin: dict[int, str] = {}
+    if vp_idx:
+        az = pred[vp_idx, 0].double().numpy()
+        out["coarse_viewpoint"] = coarse_viewpoint_metrics(az, [recs[i].viewpoint for i in vp_idx])
+        pred_bin = {i: VIEWPOINTS[int(viewpoint_bin(a))] for i, a in zip(vp_idx, az) if math.isfinite(a)}
+    predictions = []
+    for i, r in enumerate(recs):
+        row = {"id": r.id, "pose": pred[i].tolist(), "confidence": float(conf[i]), "occlusion_level": r.occlusion_level, "label": r.label,
+               "error_deg": math.degrees(float(err[i])) if r.has_pose else None}
+        if r.label == "viewpoint":
+            row.update({"viewpoint": r.viewpoint, "predicted_viewpoint": pred_bin.get(i)})
+        predictions.append(row)
+    return {
+        **out,
+        "labels": dict(sorted(Counter(r.label for r in recs).items())),
+        "skipped_unlabelled": skipped,
+        "n_images": n,
+        "failed": failed,
+        "seconds_per_image": {"features": t_feat / n, "pose": t_pose / n},
+        "peak_rss_mb": peak_rss_mb(),
+        "pose_config": asdict(pc),
+        "predictions": predictions,
+    }
+
+
+def _pose_report(recs: Sequence[Annotation], pred: torch.Tensor, err: torch.Tensor) -> dict[str, Any]:
+    """The pose metrics of :func:`evaluate` over records with a full pose (``pred (N, 4)``, ``err (N,)`` radians)."""
     gt = torch.tensor([r.pose for r in recs])
-    err = pose_error(pred, gt)
     levels = sorted({r.occlusion_level for r in recs})
     # misses (error > pi/6) whose azimuth is off by more than 150 degrees: front/back confusions
     daz = torch.remainder(pred[:, 0].double() - gt[:, 0].double() + math.pi, 2 * math.pi) - math.pi
@@ -478,27 +561,20 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     for inst in sorted({r.instance for r in recs}):
         m = torch.tensor([r.instance == inst for r in recs])
         by_instance[inst] = {f"L{lv}": pose_metrics(err[m & lm]).to_dict() for lv, lm in level_mask.items()}
-    n = len(recs)
-    return {
-        "overall": pose_metrics(err).to_dict(),
-        "by_occlusion": by_level,
-        "by_instance": by_instance,
-        "n_images": n,
-        "failed": failed,
-        "seconds_per_image": {"features": t_feat / n, "pose": t_pose / n},
-        "peak_rss_mb": peak_rss_mb(),
-        "pose_config": asdict(pc),
-        "predictions": [
-            {"id": r.id, "pose": pred[i].tolist(), "confidence": float(conf[i]), "error_deg": math.degrees(float(err[i])), "occlusion_level": r.occlusion_level}
-            for i, r in enumerate(recs)
-        ],
-    }
+    return {"overall": pose_metrics(err).to_dict(), "by_occlusion": by_level, "by_instance": by_instance}
 
 
 def metrics_markdown(result: dict[str, Any], title: str = "") -> str:
-    """A markdown table: Acc@pi/6, Acc@pi/18, median error per occlusion level and overall."""
-    cols = list(result["by_occlusion"].items()) + [("all", result["overall"])]
+    """A markdown table: Acc@pi/6, Acc@pi/18, median error per occlusion level and overall (records
+    with a pose), then the coarse viewpoint report (records with a coarse viewpoint) if any."""
     lines = [title] if title else []
+    if result.get("skipped_unlabelled"):
+        lines += [f"({result['skipped_unlabelled']} records without a label skipped.)", ""]
+    if "overall" not in result:
+        if "coarse_viewpoint" in result:
+            lines.append(coarse_markdown(result["coarse_viewpoint"], "8-bin viewpoint accuracy of the predicted azimuth (coarse labels):"))
+        return "\n".join(lines) + "\n"
+    cols = list(result["by_occlusion"].items()) + [("all", result["overall"])]
     lines += ["| metric | " + " | ".join(k for k, _ in cols) + " |", "|---|" + "---|" * len(cols)]
     lines.append("| Acc@pi/6 (%) | " + " | ".join(f"{100 * m['acc_pi_6']:.1f}" for _, m in cols) + " |")
     lines.append("| Acc@pi/18 (%) | " + " | ".join(f"{100 * m['acc_pi_18']:.1f}" for _, m in cols) + " |")
@@ -511,4 +587,6 @@ def metrics_markdown(result: dict[str, Any], title: str = "") -> str:
         lines.append("")
         lines.append(f"Acc@pi/6 at {lv0} per instance: " + ", ".join(
             f"{k} {100 * v[lv0]['acc_pi_6']:.0f}% ({v[lv0]['n']})" for k, v in result["by_instance"].items() if v[lv0]["n"]))
+    if "coarse_viewpoint" in result:
+        lines += ["", coarse_markdown(result["coarse_viewpoint"], "8-bin viewpoint accuracy of the predicted azimuth (coarse labels):")]
     return "\n".join(lines) + "\n"

@@ -16,9 +16,9 @@ Each record (:class:`Annotation`) holds, for its crop:
 ``id``              unique within the category and split
 ``image``           path relative to the split folder
 ``category``        e.g. ``"car"``
-``azimuth``         radians, PASCAL3D+ convention (see :mod:`nvsm.geometry`)
-``elevation``       radians
-``theta``           radians, in-plane rotation
+``azimuth``         radians, PASCAL3D+ convention (see :mod:`nvsm.geometry`); ``null`` unless ``label`` is ``"pose"``
+``elevation``       radians; ``null`` unless ``label`` is ``"pose"``
+``theta``           radians, in-plane rotation; ``null`` unless ``label`` is ``"pose"``
 ``distance``        camera distance for this crop (5 after crop normalisation)
 ``focal``           focal length of this crop in pixels (3000 x the crop's scale factor)
 ``principal``       ``[u, v]`` pixels: where the object origin projects in the crop
@@ -28,10 +28,22 @@ Each record (:class:`Annotation`) holds, for its crop:
                     covered; KITTI: its own 0 fully visible, 1 partly, 2 largely occluded
 ``occlusion``       the measured occluded fraction of the object's area, or ``null``
 ``instance``        the object instance (CAD model, car model, KITTI track) -- splits are by instance
-``source``          ``"synthetic"``, ``"procedural"``, ``"pascal3d"`` or ``"kitti"``
+``source``          ``"synthetic"``, ``"procedural"``, ``"pascal3d"``, ``"kitti"`` or ``"photos"``
+``label``           what the record is labelled with (:data:`LABELS`): ``"pose"`` (azimuth, elevation,
+                    theta), ``"viewpoint"`` (only a coarse viewpoint, in ``viewpoint``) or ``"none"``
+                    (unlabelled); absent means ``"pose"`` (format version 1 had only pose records)
+``viewpoint``       with ``label == "viewpoint"``: one of :data:`nvsm.metrics.VIEWPOINTS` (45-degree
+                    azimuth bins centred on front 0, front_left 45, ..., front_right 315); else absent
 ``mask``            optional mask path relative to the split folder
 ``extra``           source-specific fields (truncation, difficult, KITTI's raw label, ...)
 ==================  =========================================================================
+
+Records of every label kind share the crop fields (``distance``, ``focal``, ``principal``, ``bbox``,
+size): a crop without a pose is still normalised, only its angles are unknown. :attr:`Annotation.pose`
+raises :class:`DatasetError` on a record without a pose, so no code can train on a label that is
+not there. ``label`` and ``viewpoint`` are written only when they differ from ``"pose"`` and
+``null``, so pose-only datasets are byte-identical to version 1; readers accept versions
+:data:`READ_VERSIONS` (1 and 2), the writer writes :data:`FORMAT_VERSION` (2).
 
 Writing is atomic: :class:`DatasetWriter` builds the dataset in a temporary folder beside the target
 and renames it into place only when everything was written, so a failed or interrupted run never
@@ -51,6 +63,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from collections import Counter
 from typing import Any, Callable, Iterator
+
+from nvsm.metrics import VIEWPOINTS
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +102,13 @@ def crop_size(category: str, scale: float = 1.0, multiple: int = 8) -> tuple[int
 
 
 FORMAT_NAME = "nvsm-dataset"
-FORMAT_VERSION = 1
-SOURCES = ("synthetic", "procedural", "pascal3d", "kitti")
+FORMAT_VERSION = 2
+"""Written by :class:`DatasetWriter`; 2 added the record fields ``label`` and ``viewpoint``."""
+READ_VERSIONS = (1, 2)
+"""Versions :class:`Dataset` reads (a version-1 dataset holds pose records only)."""
+SOURCES = ("synthetic", "procedural", "pascal3d", "kitti", "photos")
+LABELS = ("pose", "viewpoint", "none")
+"""Label kinds of a record: a full pose, a coarse viewpoint only, or nothing."""
 
 
 class DatasetError(ValueError):
@@ -158,9 +177,9 @@ class Annotation:
     id: str
     image: str
     category: str
-    azimuth: float
-    elevation: float
-    theta: float
+    azimuth: float | None
+    elevation: float | None
+    theta: float | None
     distance: float
     focal: float
     principal: list[float]
@@ -173,14 +192,32 @@ class Annotation:
     occlusion: float | None = None
     mask: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    label: str = "pose"
+    viewpoint: str | None = None
+
+    @property
+    def has_pose(self) -> bool:
+        """Whether the record carries a full pose (``label == "pose"``)."""
+        return self.label == "pose"
 
     @property
     def pose(self) -> list[float]:
-        """``[azimuth, elevation, theta, distance]`` (radians), the order of :data:`nvsm.geometry.POSE_FIELDS`."""
-        return [self.azimuth, self.elevation, self.theta, self.distance]
+        """``[azimuth, elevation, theta, distance]`` (radians), the order of :data:`nvsm.geometry.POSE_FIELDS`.
+
+        Raises:
+            DatasetError: the record carries no pose (``label`` is ``"viewpoint"`` or ``"none"``).
+        """
+        if self.label != "pose":
+            raise DatasetError(f"record {self.id}: carries no pose (label {self.label!r}); it cannot serve as a pose label")
+        return [self.azimuth, self.elevation, self.theta, self.distance]  # type: ignore[list-item]
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        d = dataclasses.asdict(self)
+        if d["label"] == "pose":
+            del d["label"]  # version-1 records, byte for byte
+        if d["viewpoint"] is None:
+            del d["viewpoint"]
+        return json.dumps(d, sort_keys=True)
 
     @staticmethod
     def from_dict(d: dict[str, Any], where: str = "") -> "Annotation":
@@ -197,11 +234,31 @@ class Annotation:
         return a
 
     def validate(self, where: str = "") -> None:
+        """Check field types and the label kind's rules (see the module docstring).
+
+        Raises:
+            DatasetError: naming ``where`` and the offending field.
+        """
         import math
 
-        for k in ("azimuth", "elevation", "theta", "distance", "focal"):
+        if self.label not in LABELS:
+            raise DatasetError(f"{where}: label must be one of {LABELS}, got {self.label!r}")
+        angles = ("azimuth", "elevation", "theta")
+        if self.label == "pose":
+            numbers: tuple[str, ...] = (*angles, "distance", "focal")
+        else:
+            numbers = ("distance", "focal")
+            given = [k for k in angles if getattr(self, k) is not None]
+            if given:
+                raise DatasetError(f"{where}: a record with label {self.label!r} must have null {list(angles)}, got values for {given}")
+        if self.label == "viewpoint":
+            if self.viewpoint not in VIEWPOINTS:
+                raise DatasetError(f"{where}: label 'viewpoint' needs viewpoint in {list(VIEWPOINTS)}, got {self.viewpoint!r}")
+        elif self.viewpoint is not None:
+            raise DatasetError(f"{where}: viewpoint is only allowed with label 'viewpoint' (label is {self.label!r})")
+        for k in numbers:
             v = getattr(self, k)
-            if not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise DatasetError(f"{where}: {k} must be a finite number, got {v!r}")
         if self.distance <= 0 or self.focal <= 0:
             raise DatasetError(f"{where}: distance and focal must be positive")
@@ -262,9 +319,9 @@ class Dataset:
         self.meta = json.loads(meta_path.read_text())
         if self.meta.get("format") != FORMAT_NAME:
             raise DatasetError(f"{meta_path}: format is {self.meta.get('format')!r}, expected {FORMAT_NAME!r}")
-        if self.meta.get("version") != FORMAT_VERSION:
+        if self.meta.get("version") not in READ_VERSIONS:
             raise DatasetError(
-                f"{meta_path}: format version {self.meta.get('version')} but this nvsm reads version {FORMAT_VERSION}; rebuild the dataset"
+                f"{meta_path}: format version {self.meta.get('version')} but this nvsm reads versions {list(READ_VERSIONS)}; rebuild the dataset"
             )
         self._splits: dict[tuple[str, str], Split] = {}
 
@@ -420,6 +477,7 @@ class DatasetWriter:
                 "images": len(recs),
                 "instances": len({r.instance for r in recs}),
                 "occlusion_levels": levels,
+                "labels": dict(sorted(Counter(r.label for r in recs).items())),
             }
         meta = {
             "format": FORMAT_NAME,
