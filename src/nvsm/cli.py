@@ -489,12 +489,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="crop scale; must match the models' data (nvsm data synth's default 0.5: car 128x336)")
     p.add_argument("--fit", choices=["object", "crop"], default="object",
                    help="object: the box as the category's cuboid at distance 5; crop: the box fitted into the crop")
-    p.add_argument("--fill", type=float, default=1.0, help="the object covers this share of its box (<1: boxes with a margin)")
-    p.add_argument("--aspect", type=float, default=1.0, help="stretch photos horizontally by this factor first (undo a squash)")
+    p.add_argument("--fill", type=float, default=1.0,
+                   help="the object covers this share of its box (<1: boxes with a margin)")
+    p.add_argument("--aspect", type=float, default=1.0,
+                   help="stretch photos horizontally by this factor first (undo a squash)")
     p.add_argument("--aspect-for", nargs="+", default=[], metavar="DATASET=FACTOR", help="--aspect per index dataset")
     p.add_argument("--datasets", nargs="+", default=None, help="keep only photos of these index datasets")
     p.add_argument("--split-by", choices=["label", "dataset"], default="label",
-                   help="label: unlabelled photos -> train, viewpoint/pose -> test; dataset: one split per index dataset")
+                   help="label: unlabelled photos -> train, viewpoint/pose -> test; "
+                        "dataset: one split per index dataset")
     p.add_argument("--split-name", default=None, help="put every photo into this one split")
     p.add_argument("--on-error", choices=["stop", "skip"], default="stop")
     p.add_argument("--overwrite", action="store_true")

@@ -28,7 +28,8 @@ they count in each.
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -130,7 +131,8 @@ def coarse_viewpoint_metrics(pred_azimuth: Sequence[float] | np.ndarray, labels:
         "accuracy": float(hit.mean()) if n else float("nan"),
         "per_view": {
             VIEWPOINTS[b]: {"n": int((k == b).sum()), "accuracy": float(hit[k == b].mean())}
-            for b in range(8) if (k == b).any()
+            for b in range(8)
+            if (k == b).any()
         },
         "views": list(VIEWPOINTS),
         "confusion": conf.tolist(),
@@ -150,15 +152,20 @@ def coarse_markdown(m: dict[str, Any], title: str = "") -> str:
     lines = [title] if title else []
     views = [v for v in m["views"] if v in m["per_view"]]
     lines += ["| metric | " + " | ".join(views) + " | all |", "|---|" + "---|" * (len(views) + 1)]
-    lines.append("| 8-bin accuracy (%) | " + " | ".join(f"{100 * m['per_view'][v]['accuracy']:.1f}" for v in views)
-                 + f" | {100 * m['accuracy']:.1f} |")
+    lines.append(
+        "| 8-bin accuracy (%) | "
+        + " | ".join(f"{100 * m['per_view'][v]['accuracy']:.1f}" for v in views)
+        + f" | {100 * m['accuracy']:.1f} |"
+    )
     lines.append("| images | " + " | ".join(str(m["per_view"][v]["n"]) for v in views) + f" | {m['n']} |")
     lines.append("")
-    lines.append(f"Chance {100 * m['chance']:.1f}%; always the commonest label {100 * m['majority_accuracy']:.1f}%; "
-                 f"failed estimates {m['n_failed']} (counted wrong). Misses that are front/back confusions "
-                 f"{100 * m['front_back_of_misses']:.0f}%, left/right {100 * m['left_right_of_misses']:.0f}%, "
-                 f"opposite {100 * m['opposite_of_misses']:.0f}% (of all images: {100 * m['front_back']:.1f}%, "
-                 f"{100 * m['left_right']:.1f}%, {100 * m['opposite']:.1f}%).")
+    lines.append(
+        f"Chance {100 * m['chance']:.1f}%; always the commonest label {100 * m['majority_accuracy']:.1f}%; "
+        f"failed estimates {m['n_failed']} (counted wrong). Misses that are front/back confusions "
+        f"{100 * m['front_back_of_misses']:.0f}%, left/right {100 * m['left_right_of_misses']:.0f}%, "
+        f"opposite {100 * m['opposite_of_misses']:.0f}% (of all images: {100 * m['front_back']:.1f}%, "
+        f"{100 * m['left_right']:.1f}%, {100 * m['opposite']:.1f}%)."
+    )
     lines.append("")
     lines.append("Confusion (rows: labelled view, columns: predicted view):")
     lines.append("")

@@ -135,9 +135,11 @@ class PoseImages(torch.utils.data.Dataset):
         if labelled:
             no_pose = [r.id for r in self.records if not r.has_pose]
             if no_pose:
-                raise ValueError(f"{split.root}: {len(no_pose)} of {len(self.records)} records carry no pose (e.g. {no_pose[0]}, "
-                                 f"label {self.records[[r.id for r in self.records].index(no_pose[0])].label!r}); "
-                                 "training needs pose labels (an unlabelled pool goes to nvsm train --unlabelled)")
+                first = next(r for r in self.records if not r.has_pose)
+                raise ValueError(
+                    f"{split.root}: {len(no_pose)} of {len(self.records)} records carry no pose (e.g. {first.id}, "
+                    f"label {first.label!r}); training needs pose labels (an unlabelled pool goes to "
+                    "nvsm train --unlabelled)")
         sizes = {(r.height, r.width) for r in self.records}
         if len(sizes) != 1:
             raise ValueError(f"{split.root}: crops of different sizes {sorted(sizes)}; one size per category is expected")
@@ -204,9 +206,10 @@ def check_crops(mcfg: ModelConfig, split: Split, records: Sequence[Annotation], 
     bad = [r for r in records if (r.height, r.width) != (h, w) or abs(r.focal - mcfg.focal) > 1e-6 * mcfg.focal]
     if bad:
         r = bad[0]
-        raise ValueError(f"{split.root}: the {what}'s crops are {r.height}x{r.width} with focal {r.focal:g} ({len(bad)} of {len(records)} records, "
-                         f"e.g. {r.id}); the model's are {h}x{w} with focal {mcfg.focal:g}: convert the data at crop scale "
-                         f"{mcfg.focal / 3000.0:g} (--scale)")
+        raise ValueError(
+            f"{split.root}: the {what}'s crops are {r.height}x{r.width} with focal {r.focal:g} ({len(bad)} of "
+            f"{len(records)} records, e.g. {r.id}); the model's are {h}x{w} with focal {mcfg.focal:g}: "
+            f"convert the data at crop scale {mcfg.focal / 3000.0:g} (--scale)")
 
 
 def vertex_targets(model: PoseModel, poses: torch.Tensor, principal: torch.Tensor, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -452,7 +455,8 @@ def extract(fn, images: torch.utils.data.Dataset, flip: bool = False, batch_size
 def extract_features(model: PoseModel, split: Split, records: Sequence[Annotation], device: str = "cpu", batch_size: int = 16, progress: bool = True) -> torch.Tensor:
     """``(N, D, h, w)`` feature maps of the records' crops (eval mode)."""
     model.eval().to(device)
-    return extract(lambda x: model.features(x.to(device)), PoseImages(split, records, labelled=False), batch_size=batch_size, progress=progress)
+    data = PoseImages(split, records, labelled=False)
+    return extract(lambda x: model.features(x.to(device)), data, batch_size=batch_size, progress=progress)
 
 
 def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = None, device: str = "cpu", progress: bool = True, records: Sequence[Annotation] | None = None) -> dict[str, Any]:
@@ -476,8 +480,9 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     recs = [r for r in recs_all if r.label != "none"]
     skipped = len(recs_all) - len(recs)
     if not recs:
-        raise ValueError(f"{split.root}: none of its {len(recs_all)} records carries a pose or a viewpoint (label 'none'): "
-                         "an unlabelled split cannot be evaluated; evaluate a split with labels")
+        raise ValueError(
+            f"{split.root}: none of its {len(recs_all)} records carries a pose or a viewpoint (label 'none'): "
+            "an unlabelled split cannot be evaluated; evaluate a split with labels")
     if skipped:
         log.warning("%s: %d of %d records carry no label and are skipped", split.root, skipped, len(recs_all))
     check_crops(model.config, split, recs, "evaluation data")
@@ -527,8 +532,8 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
         pred_bin = {i: VIEWPOINTS[int(viewpoint_bin(a))] for i, a in zip(vp_idx, az) if math.isfinite(a)}
     predictions = []
     for i, r in enumerate(recs):
-        row = {"id": r.id, "pose": pred[i].tolist(), "confidence": float(conf[i]), "occlusion_level": r.occlusion_level, "label": r.label,
-               "error_deg": math.degrees(float(err[i])) if r.has_pose else None}
+        row = {"id": r.id, "pose": pred[i].tolist(), "confidence": float(conf[i]), "occlusion_level": r.occlusion_level,
+               "label": r.label, "error_deg": math.degrees(float(err[i])) if r.has_pose else None}
         if r.label == "viewpoint":
             row.update({"viewpoint": r.viewpoint, "predicted_viewpoint": pred_bin.get(i)})
         predictions.append(row)
@@ -564,6 +569,9 @@ def _pose_report(recs: Sequence[Annotation], pred: torch.Tensor, err: torch.Tens
     return {"overall": pose_metrics(err).to_dict(), "by_occlusion": by_level, "by_instance": by_instance}
 
 
+COARSE_TITLE = "8-bin viewpoint accuracy of the predicted azimuth (coarse labels):"
+
+
 def metrics_markdown(result: dict[str, Any], title: str = "") -> str:
     """A markdown table: Acc@pi/6, Acc@pi/18, median error per occlusion level and overall (records
     with a pose), then the coarse viewpoint report (records with a coarse viewpoint) if any."""
@@ -572,7 +580,7 @@ def metrics_markdown(result: dict[str, Any], title: str = "") -> str:
         lines += [f"({result['skipped_unlabelled']} records without a label skipped.)", ""]
     if "overall" not in result:
         if "coarse_viewpoint" in result:
-            lines.append(coarse_markdown(result["coarse_viewpoint"], "8-bin viewpoint accuracy of the predicted azimuth (coarse labels):"))
+            lines.append(coarse_markdown(result["coarse_viewpoint"], COARSE_TITLE))
         return "\n".join(lines) + "\n"
     cols = list(result["by_occlusion"].items()) + [("all", result["overall"])]
     lines += ["| metric | " + " | ".join(k for k, _ in cols) + " |", "|---|" + "---|" * len(cols)]
@@ -588,5 +596,5 @@ def metrics_markdown(result: dict[str, Any], title: str = "") -> str:
         lines.append(f"Acc@pi/6 at {lv0} per instance: " + ", ".join(
             f"{k} {100 * v[lv0]['acc_pi_6']:.0f}% ({v[lv0]['n']})" for k, v in result["by_instance"].items() if v[lv0]["n"]))
     if "coarse_viewpoint" in result:
-        lines += ["", coarse_markdown(result["coarse_viewpoint"], "8-bin viewpoint accuracy of the predicted azimuth (coarse labels):")]
+        lines += ["", coarse_markdown(result["coarse_viewpoint"], COARSE_TITLE)]
     return "\n".join(lines) + "\n"

@@ -73,7 +73,7 @@ def test_round_trip(tmp_path):
     assert ds.splits("boat") == ["train"]
     assert (ds.meta["format"], ds.meta["version"], ds.meta["source"]) == (FORMAT_NAME, FORMAT_VERSION, "synthetic")
     assert ds.meta["generator"] == {"seed": 7}
-    want = {"images": 3, "instances": 2, "occlusion_levels": {"0": 2, "2": 1}}
+    want = {"images": 3, "instances": 2, "occlusion_levels": {"0": 2, "2": 1}, "labels": {"pose": 3}}
     assert ds.meta["categories"]["car"]["splits"]["train"] == want
     assert ds.meta["content_sha256"] == hash_tree(out)
     train = ds.split("car", "train")
@@ -95,7 +95,8 @@ def test_round_trip(tmp_path):
     lines = (out / "car" / "train" / "annotations.jsonl").read_text().splitlines()
     assert [json.loads(x)["id"] for x in lines] == ["r01", "r02", "r03"]
     assert lines[0] == train.records[0].to_json()
-    assert json.loads(lines[0]) == asdict(train.records[0])
+    # pose records are written as in version 1: without the default label "pose" and viewpoint null
+    assert json.loads(lines[0]) == {k: v for k, v in asdict(train.records[0]).items() if k not in ("label", "viewpoint")}
 
 
 def test_jpeg_images(tmp_path):
@@ -216,7 +217,7 @@ def test_reader_refusals(small, tmp_path):
     with pytest.raises(DatasetError, match="format is 'coco', expected 'nvsm-dataset'"):
         Dataset(other)
     (other / "dataset.json").write_text(json.dumps({**meta, "version": FORMAT_VERSION + 1}))
-    msg = f"format version {FORMAT_VERSION + 1} but this nvsm reads version {FORMAT_VERSION}; rebuild"
+    msg = rf"format version {FORMAT_VERSION + 1} but this nvsm reads versions \[1, 2\]; rebuild"
     with pytest.raises(DatasetError, match=msg):
         Dataset(other)
     ds = Dataset(small)

@@ -43,12 +43,25 @@ def photos(tmp_path):
     for i in range(7):
         photo(root / "images" / f"p{i}.jpg")
     rows = [
-        {"file": "images/p0.jpg", "dataset": "cars", "bbox": None, "viewpoint": None, "width": 80, "height": 60, "sha256": "x"},
+        {
+            "file": "images/p0.jpg",
+            "dataset": "cars",
+            "bbox": None,
+            "viewpoint": None,
+            "width": 80,
+            "height": 60,
+            "sha256": "x",
+        },
         {"file": "images/p1.jpg", "dataset": "cars", "bbox": [20, 20, 60, 40]},
         {"file": "images/p2.jpg", "dataset": "cars"},
         {"file": "images/p3.jpg", "dataset": "web", "viewpoint": "front_left"},
         {"file": "images/p4.jpg", "dataset": "web", "viewpoint": "rear"},
-        {"file": "images/p5.jpg", "dataset": "web", "viewpoint": "front", "bbox": [-10, 10, 50, 50]},  # partly outside: clipped
+        {
+            "file": "images/p5.jpg",
+            "dataset": "web",
+            "viewpoint": "front",
+            "bbox": [-10, 10, 50, 50],
+        },  # partly outside: clipped
         {"file": "images/p6.jpg", "dataset": "posed", "azimuth_deg": 90, "elevation_deg": 10, "theta_deg": 0},
     ]
     return root, write_index(root, rows)
@@ -64,11 +77,20 @@ def test_convert_record_kinds_and_splits(photos, tmp_path):
     assert {r.id for r in train} == {"p0", "p1", "p2"} and all(r.label == "none" and r.azimuth is None for r in train)
     by = test.by_id()
     assert by["p3"].label == "viewpoint" and by["p3"].viewpoint == "front_left" and by["p3"].azimuth is None
-    assert by["p6"].label == "pose" and by["p6"].azimuth == pytest.approx(math.pi / 2) and by["p6"].elevation == pytest.approx(math.radians(10))
+    assert (
+        by["p6"].label == "pose"
+        and by["p6"].azimuth == pytest.approx(math.pi / 2)
+        and by["p6"].elevation == pytest.approx(math.radians(10))
+    )
     assert ds.meta["categories"]["car"]["splits"]["test"]["labels"] == {"pose": 1, "viewpoint": 3}
     h, w = crop_size("car", SCALE)
     for r in [*train, *test]:
-        assert (r.height, r.width) == (h, w) and r.principal == [w / 2, h / 2] and r.focal == 3000 * SCALE and r.distance == 5
+        assert (
+            (r.height, r.width) == (h, w)
+            and r.principal == [w / 2, h / 2]
+            and r.focal == 3000 * SCALE
+            and r.distance == 5
+        )
         assert Image.open(train.image_path(r) if r.label == "none" else test.image_path(r)).size == (w, h)
         b = r.bbox  # the box is centred on the crop
         assert (b[0] + b[2]) / 2 == pytest.approx(w / 2) and (b[1] + b[3]) / 2 == pytest.approx(h / 2)
@@ -92,15 +114,29 @@ def test_convert_record_kinds_and_splits(photos, tmp_path):
 
 def test_fit_crop_aspect_and_options(photos, tmp_path):
     root, index = photos
-    out = convert_photos(index, root, tmp_path / "ds", scale=SCALE, fit="crop", fill=0.5, aspect_for={"cars": 2.0},
-                         datasets=["cars"], split_name="pool", progress=False)
+    out = convert_photos(
+        index,
+        root,
+        tmp_path / "ds",
+        scale=SCALE,
+        fit="crop",
+        fill=0.5,
+        aspect_for={"cars": 2.0},
+        datasets=["cars"],
+        split_name="pool",
+        progress=False,
+    )
     ds = Dataset(out)
     assert ds.splits("car") == ["pool"]
     r1 = ds.split("car", "pool").by_id()["p1"]
     h, w = crop_size("car", SCALE)
     # stretched 2x: the box is 80x20 photo pixels; fitted into 64x168 at half fill
     s = 0.5 * min(w / 80, h / 20)
-    assert r1.extra["aspect"] == 2.0 and r1.bbox[2] - r1.bbox[0] == pytest.approx(80 * s) and r1.bbox[3] - r1.bbox[1] == pytest.approx(20 * s)
+    assert (
+        r1.extra["aspect"] == 2.0
+        and r1.bbox[2] - r1.bbox[0] == pytest.approx(80 * s)
+        and r1.bbox[3] - r1.bbox[1] == pytest.approx(20 * s)
+    )
     # split by index dataset
     ds2 = Dataset(convert_photos(index, root, tmp_path / "ds2", scale=SCALE, split_by="dataset", progress=False))
     assert ds2.splits("car") == ["cars", "posed", "web"]
@@ -121,23 +157,29 @@ def test_box_clipping():
         crop_scale_for_box((10, 10), "car", fill=0)
 
 
-@pytest.mark.parametrize("line, match", [
-    ("{not json", "not JSON"),
-    ('["images/p1.jpg"]', "JSON object"),
-    ('{"bbox": null}', "needs 'file'"),
-    ('{"file": "../x.jpg"}', "relative path"),
-    ('{"file": "/etc/x.jpg"}', "relative path"),
-    ('{"file": "images/p1.jpg", "viewpoint": "frontal"}', "viewpoint 'frontal'"),
-    ('{"file": "images/p1.jpg", "bbox": [1, 2, 3]}', "bbox must be"),
-    ('{"file": "images/p1.jpg", "bbox": [10, 2, 3, 8]}', "empty"),
-    ('{"file": "images/p1.jpg", "azimuth_deg": 10}', "pose needs"),
-    ('{"file": "images/p1.jpg", "viewpoint": "rear", "azimuth_deg": 1, "elevation_deg": 2, "theta_deg": 3}', "not both"),
-    ('{"file": "images/p1.jpg", "width": -3}', "width"),
-    ('{"file": "images/p0.jpg"}', "repeats line 1"),
-    ('{"file": "images/p1.jpg", "width": 81, "height": 60}', "the index says 81x60"),
-    ('{"file": "images/missing.jpg"}', "not found"),
-    ('{"file": "images/p1.jpg", "bbox": [100, 100, 120, 120]}', "outside"),
-])
+@pytest.mark.parametrize(
+    "line, match",
+    [
+        ("{not json", "not JSON"),
+        ('["images/p1.jpg"]', "JSON object"),
+        ('{"bbox": null}', "needs 'file'"),
+        ('{"file": "../x.jpg"}', "relative path"),
+        ('{"file": "/etc/x.jpg"}', "relative path"),
+        ('{"file": "images/p1.jpg", "viewpoint": "frontal"}', "viewpoint 'frontal'"),
+        ('{"file": "images/p1.jpg", "bbox": [1, 2, 3]}', "bbox must be"),
+        ('{"file": "images/p1.jpg", "bbox": [10, 2, 3, 8]}', "empty"),
+        ('{"file": "images/p1.jpg", "azimuth_deg": 10}', "pose needs"),
+        (
+            '{"file": "images/p1.jpg", "viewpoint": "rear", "azimuth_deg": 1, "elevation_deg": 2, "theta_deg": 3}',
+            "not both",
+        ),
+        ('{"file": "images/p1.jpg", "width": -3}', "width"),
+        ('{"file": "images/p0.jpg"}', "repeats line 1"),
+        ('{"file": "images/p1.jpg", "width": 81, "height": 60}', "the index says 81x60"),
+        ('{"file": "images/missing.jpg"}', "not found"),
+        ('{"file": "images/p1.jpg", "bbox": [100, 100, 120, 120]}', "outside"),
+    ],
+)
 def test_bad_index_lines_name_file_and_line(photos, tmp_path, line, match):
     root, _ = photos
     index = write_index(root, ['{"file": "images/p0.jpg"}', "", line], name="bad.jsonl")
@@ -152,24 +194,79 @@ def test_bad_index_lines_name_file_and_line(photos, tmp_path, line, match):
 
 def test_cli_and_missing_index(photos, tmp_path):
     root, index = photos
-    assert main(["data", "photos", "--index", str(index), "--root", str(root), "--out", str(tmp_path / "c"), "--scale", str(SCALE),
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "data",
+                "photos",
+                "--index",
+                str(index),
+                "--root",
+                str(root),
+                "--out",
+                str(tmp_path / "c"),
+                "--scale",
+                str(SCALE),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert "viewpoint 3" in (tmp_path / "c" / "CARD.md").read_text()
-    assert main(["data", "photos", "--index", str(root / "none.jsonl"), "--root", str(root), "--out", str(tmp_path / "d")]) == 2
-    assert main(["data", "photos", "--index", str(index), "--root", str(root), "--out", str(tmp_path / "e"), "--aspect-for", "x"]) == 2
+    assert (
+        main(["data", "photos", "--index", str(root / "none.jsonl"), "--root", str(root), "--out", str(tmp_path / "d")])
+        == 2
+    )
+    assert (
+        main(
+            [
+                "data",
+                "photos",
+                "--index",
+                str(index),
+                "--root",
+                str(root),
+                "--out",
+                str(tmp_path / "e"),
+                "--aspect-for",
+                "x",
+            ]
+        )
+        == 2
+    )
 
 
 def base_record(**kw):
-    d = dict(id="a", image="images/a.png", category="car", azimuth=0.1, elevation=0.2, theta=0.0, distance=5.0, focal=750.0,
-             principal=[84.0, 32.0], bbox=[0.0, 0.0, 10.0, 10.0], height=64, width=168, instance="a", source="photos")
+    d = dict(
+        id="a",
+        image="images/a.png",
+        category="car",
+        azimuth=0.1,
+        elevation=0.2,
+        theta=0.0,
+        distance=5.0,
+        focal=750.0,
+        principal=[84.0, 32.0],
+        bbox=[0.0, 0.0, 10.0, 10.0],
+        height=64,
+        width=168,
+        instance="a",
+        source="photos",
+    )
     d.update(kw)
     return d
 
 
 def test_format_validates_label_kinds():
     pose = Annotation.from_dict(base_record())
-    assert pose.label == "pose" and "label" not in json.loads(pose.to_json()) and "viewpoint" not in json.loads(pose.to_json())
-    vp = Annotation.from_dict(base_record(azimuth=None, elevation=None, theta=None, label="viewpoint", viewpoint="rear"))
+    assert (
+        pose.label == "pose"
+        and "label" not in json.loads(pose.to_json())
+        and "viewpoint" not in json.loads(pose.to_json())
+    )
+    vp = Annotation.from_dict(
+        base_record(azimuth=None, elevation=None, theta=None, label="viewpoint", viewpoint="rear")
+    )
     assert json.loads(vp.to_json())["viewpoint"] == "rear"
     Annotation.from_dict(base_record(azimuth=None, elevation=None, theta=None, label="none"))
     for bad, match in [
@@ -200,8 +297,15 @@ def tiny_model(scale=SCALE) -> PoseModel:
     from nvsm.mesh import CATEGORY_DIMENSIONS
 
     torch.manual_seed(0)
-    cfg = ModelConfig(category="car", cuboid_ranges=CATEGORY_DIMENSIONS["car"], crop_size=crop_size("car", scale), focal=3000 * scale,
-                      dim=16, n_vertices=200, clutter_size=32)
+    cfg = ModelConfig(
+        category="car",
+        cuboid_ranges=CATEGORY_DIMENSIONS["car"],
+        crop_size=crop_size("car", scale),
+        focal=3000 * scale,
+        dim=16,
+        n_vertices=200,
+        clutter_size=32,
+    )
     return PoseModel(cfg, pretrained=False).eval()
 
 
@@ -213,9 +317,17 @@ def test_eval_coarse_report(photos, tmp_path):
     res = evaluate(model, ds.split("car", "test"), pc, progress=False)
     assert res["labels"] == {"pose": 1, "viewpoint": 3} and res["overall"]["n"] == 1
     cv = res["coarse_viewpoint"]
-    assert cv["n"] == 3 and set(cv["per_view"]) == {"front", "front_left", "rear"} and np.array(cv["confusion"]).sum() + cv["n_failed"] == 3
+    assert (
+        cv["n"] == 3
+        and set(cv["per_view"]) == {"front", "front_left", "rear"}
+        and np.array(cv["confusion"]).sum() + cv["n_failed"] == 3
+    )
     preds = {p["id"]: p for p in res["predictions"]}
-    assert preds["p3"]["viewpoint"] == "front_left" and preds["p3"]["error_deg"] is None and preds["p6"]["error_deg"] is not None
+    assert (
+        preds["p3"]["viewpoint"] == "front_left"
+        and preds["p3"]["error_deg"] is None
+        and preds["p6"]["error_deg"] is not None
+    )
     md = metrics_markdown(res, "t")
     assert "8-bin viewpoint accuracy" in md and "Acc@pi/6" in md
     # an unlabelled split is refused with a clear message
@@ -228,13 +340,22 @@ def test_eval_coarse_report(photos, tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     model.save(run / "model.pt", "nemo")
-    assert main(["eval", "--run", str(run), "--data", str(ds.root), "--steps", "1", "--backend", "torch", "--no-progress"]) == 0
+    assert (
+        main(["eval", "--run", str(run), "--data", str(ds.root), "--steps", "1", "--backend", "torch", "--no-progress"])
+        == 0
+    )
     js = json.loads(next(run.glob("eval_*.json")).read_text())
     assert js["coarse_viewpoint"]["n"] == 3 and "Confusion" in next(run.glob("eval_*.md")).read_text()
-    assert main(["eval", "--run", str(run), "--data", str(ds.root), "--split", "train", "--steps", "1", "--no-progress"]) == 2
+    assert (
+        main(["eval", "--run", str(run), "--data", str(ds.root), "--split", "train", "--steps", "1", "--no-progress"])
+        == 2
+    )
 
 
-@pytest.mark.skipif(not (SHARED / "data/real_car_photos/index.jsonl").is_file(), reason=f"real photos not found under {SHARED}")
+@pytest.mark.slow  # ~7-15 s: decodes 1813 photos
+@pytest.mark.skipif(
+    not (SHARED / "data/real_car_photos/index.jsonl").is_file(), reason=f"real photos not found under {SHARED}"
+)
 def test_convert_real_car_photos(tmp_path):
     src = SHARED / "data/real_car_photos"
     ds = Dataset(convert_photos(src / "index.jsonl", src, tmp_path / "real", progress=False))
@@ -244,5 +365,12 @@ def test_convert_real_car_photos(tmp_path):
     test = ds.split("car", "test")
     from collections import Counter
 
-    assert Counter(r.viewpoint for r in test) == {"front": 186, "front_left": 430, "rear_left": 408, "rear": 197, "front_right": 3, "rear_right": 1}
+    assert Counter(r.viewpoint for r in test) == {
+        "front": 186,
+        "front_left": 430,
+        "rear_left": 408,
+        "rear": 197,
+        "front_right": 3,
+        "rear_right": 1,
+    }
     assert {(r.height, r.width) for r in test} == {crop_size("car", 0.5)}

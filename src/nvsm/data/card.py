@@ -59,14 +59,16 @@ def dataset_card(root: str | Path) -> str:
     levels = sorted({lv for c in meta["categories"].values() for s in c["splits"].values() for lv in s["occlusion_levels"]}, key=int)
     # label kinds (format version 2): shown when any split holds records without a full pose
     kinds = any(set(s.get("labels", {})) - {"pose"} for c in meta["categories"].values() for s in c["splits"].values())
-    head = "| category | split | instances | images | " + " | ".join(f"L{lv}" for lv in levels) + " |" + (" labels |" if kinds else "")
+    head = ("| category | split | instances | images | " + " | ".join(f"L{lv}" for lv in levels) + " |"
+            + (" labels |" if kinds else ""))
     lines += ["", head, "|" + "---|" * (4 + len(levels) + kinds)]
     for cat, c in sorted(meta["categories"].items()):
         for split, s in sorted(c["splits"].items()):
             labels = ", ".join(f"{k} {v}" for k, v in sorted(s.get("labels", {"pose": s["images"]}).items()))
             lines.append(
                 f"| {cat} | {split} | {s['instances']} | {s['images']} | "
-                + " | ".join(str(s["occlusion_levels"].get(lv, 0)) for lv in levels) + " |" + (f" {labels} |" if kinds else "")
+                + " | ".join(str(s["occlusion_levels"].get(lv, 0)) for lv in levels) + " |"
+                + (f" {labels} |" if kinds else "")
             )
     cfg = gen.get("config")
     if cfg:

@@ -208,7 +208,8 @@ class Annotation:
             DatasetError: the record carries no pose (``label`` is ``"viewpoint"`` or ``"none"``).
         """
         if self.label != "pose":
-            raise DatasetError(f"record {self.id}: carries no pose (label {self.label!r}); it cannot serve as a pose label")
+            raise DatasetError(
+                f"record {self.id}: carries no pose (label {self.label!r}); it cannot serve as a pose label")
         return [self.azimuth, self.elevation, self.theta, self.distance]  # type: ignore[list-item]
 
     def to_json(self) -> str:
@@ -250,10 +251,13 @@ class Annotation:
             numbers = ("distance", "focal")
             given = [k for k in angles if getattr(self, k) is not None]
             if given:
-                raise DatasetError(f"{where}: a record with label {self.label!r} must have null {list(angles)}, got values for {given}")
+                raise DatasetError(
+                    f"{where}: a record with label {self.label!r} must have null {list(angles)}, "
+                    f"got values for {given}")
         if self.label == "viewpoint":
             if self.viewpoint not in VIEWPOINTS:
-                raise DatasetError(f"{where}: label 'viewpoint' needs viewpoint in {list(VIEWPOINTS)}, got {self.viewpoint!r}")
+                raise DatasetError(
+                    f"{where}: label 'viewpoint' needs viewpoint in {list(VIEWPOINTS)}, got {self.viewpoint!r}")
         elif self.viewpoint is not None:
             raise DatasetError(f"{where}: viewpoint is only allowed with label 'viewpoint' (label is {self.label!r})")
         for k in numbers:
@@ -321,7 +325,8 @@ class Dataset:
             raise DatasetError(f"{meta_path}: format is {self.meta.get('format')!r}, expected {FORMAT_NAME!r}")
         if self.meta.get("version") not in READ_VERSIONS:
             raise DatasetError(
-                f"{meta_path}: format version {self.meta.get('version')} but this nvsm reads versions {list(READ_VERSIONS)}; rebuild the dataset"
+                f"{meta_path}: format version {self.meta.get('version')} but this nvsm reads versions "
+                f"{list(READ_VERSIONS)}; rebuild the dataset"
             )
         self._splits: dict[tuple[str, str], Split] = {}
 

@@ -73,14 +73,32 @@ import json
 import logging
 import math
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
-from nvsm.data.format import Annotation, DatasetError, DatasetWriter, ErrorPolicy, crop_size, open_image, read_text_lines, write_conversion
-from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL, Camera, make_poses, normalisation_scale, normalise_crop, project_points
+from nvsm.data.format import (
+    Annotation,
+    DatasetError,
+    DatasetWriter,
+    ErrorPolicy,
+    crop_size,
+    open_image,
+    read_text_lines,
+    write_conversion,
+)
+from nvsm.geometry import (
+    CANONICAL_DISTANCE,
+    CANONICAL_FOCAL,
+    Camera,
+    make_poses,
+    normalisation_scale,
+    normalise_crop,
+    project_points,
+)
 from nvsm.mesh import CATEGORY_DIMENSIONS
 from nvsm.metrics import VIEWPOINTS
 
@@ -94,7 +112,18 @@ REFERENCE_ELEVATION_DEG = 10.0
 
 FITS = ("object", "crop")
 SPLIT_BY = ("label", "dataset")
-INDEX_FIELDS = ("file", "bbox", "viewpoint", "azimuth_deg", "elevation_deg", "theta_deg", "dataset", "width", "height", "id")
+INDEX_FIELDS = (
+    "file",
+    "bbox",
+    "viewpoint",
+    "azimuth_deg",
+    "elevation_deg",
+    "theta_deg",
+    "dataset",
+    "width",
+    "height",
+    "id",
+)
 POSE_KEYS = ("azimuth_deg", "elevation_deg", "theta_deg")
 
 
@@ -105,8 +134,12 @@ def default_focal(width: float, height: float, fov_deg: float = DEFAULT_FOV_DEG)
     return max(width, height) / (2.0 * math.tan(math.radians(fov_deg) / 2.0))
 
 
-def reference_box(category: str, scale: float = 1.0, elevation_deg: float = REFERENCE_ELEVATION_DEG,
-                  ranges: Sequence[Sequence[float]] | None = None) -> tuple[float, float]:
+def reference_box(
+    category: str,
+    scale: float = 1.0,
+    elevation_deg: float = REFERENCE_ELEVATION_DEG,
+    ranges: Sequence[Sequence[float]] | None = None,
+) -> tuple[float, float]:
     """``(W_ref, H_ref)``: the largest box width and height (crop pixels) of the category's cuboid at
     distance 5, focal ``3000 * scale``, elevation ``elevation_deg``, over azimuths every 5 degrees.
 
@@ -115,7 +148,9 @@ def reference_box(category: str, scale: float = 1.0, elevation_deg: float = REFE
     """
     if ranges is None:
         if category not in CATEGORY_DIMENSIONS:
-            raise ValueError(f"category: no default cuboid for {category!r} (known: {sorted(CATEGORY_DIMENSIONS)}); pass ranges")
+            raise ValueError(
+                f"category: no default cuboid for {category!r} (known: {sorted(CATEGORY_DIMENSIONS)}); pass ranges"
+            )
         ranges = CATEGORY_DIMENSIONS[category]
     (x0, x1), (y0, y1), (z0, z1) = ranges
     corners = torch.tensor([[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)], dtype=torch.float64)
@@ -184,7 +219,9 @@ def parse_index_line(text: str, line: int, where: str) -> PhotoEntry:
     pose = None
     if given:
         if len(given) != 3 or not all(_finite(d[k]) for k in POSE_KEYS):
-            raise DatasetError(f"{where}: a pose needs all of {list(POSE_KEYS)} as finite numbers (degrees), got {given}")
+            raise DatasetError(
+                f"{where}: a pose needs all of {list(POSE_KEYS)} as finite numbers (degrees), got {given}"
+            )
         if vp is not None:
             raise DatasetError(f"{where}: give a pose or a viewpoint, not both")
         a, e, t = (math.radians(float(d[k])) for k in POSE_KEYS)
@@ -230,7 +267,9 @@ def read_index(path: str | Path, errors: ErrorPolicy | None = None) -> list[Phot
     return out
 
 
-def clip_box(box: tuple[float, float, float, float], width: float, height: float) -> tuple[tuple[float, float, float, float], bool]:
+def clip_box(
+    box: tuple[float, float, float, float], width: float, height: float
+) -> tuple[tuple[float, float, float, float], bool]:
     """The box clipped to ``[0, width] x [0, height]`` and whether clipping changed it.
 
     Raises:
@@ -243,8 +282,14 @@ def clip_box(box: tuple[float, float, float, float], width: float, height: float
     return out, out != tuple(box)
 
 
-def crop_scale_for_box(box_size: tuple[float, float], category: str, scale: float = 1.0, fit: str = "object", fill: float = 1.0,
-                       reference: tuple[float, float] | None = None) -> float:
+def crop_scale_for_box(
+    box_size: tuple[float, float],
+    category: str,
+    scale: float = 1.0,
+    fit: str = "object",
+    fill: float = 1.0,
+    reference: tuple[float, float] | None = None,
+) -> float:
     """The resize factor ``r`` (crop pixels per photo pixel) for a box of ``(w, h)`` photo pixels
     (see the module docstring, ``fit``).
 
@@ -280,8 +325,18 @@ class PhotoCrop:
     distance_est: float
 
 
-def photo_crop(image, box: Sequence[float] | None, category: str, scale: float = 1.0, *, fit: str = "object", fill: float = 1.0,
-               aspect: float = 1.0, focal: float | None = None, reference: tuple[float, float] | None = None) -> PhotoCrop:
+def photo_crop(
+    image,
+    box: Sequence[float] | None,
+    category: str,
+    scale: float = 1.0,
+    *,
+    fit: str = "object",
+    fill: float = 1.0,
+    aspect: float = 1.0,
+    focal: float | None = None,
+    reference: tuple[float, float] | None = None,
+) -> PhotoCrop:
     """Normalise a photo around an object box, as the converters do (:func:`nvsm.geometry.normalise_crop`):
     centred on the box centre, scaled by :func:`crop_scale_for_box`, size
     :func:`nvsm.data.format.crop_size` ``(category, scale)``.
@@ -432,7 +487,9 @@ def convert_photos(
         where = f"{index}:{e.line}"
         image = open_image(root / e.file)
         if (e.width is not None and e.width != image.width) or (e.height is not None and e.height != image.height):
-            raise DatasetError(f"{where}: {e.file} is {image.width}x{image.height}, the index says {e.width}x{e.height}")
+            raise DatasetError(
+                f"{where}: {e.file} is {image.width}x{image.height}, the index says {e.width}x{e.height}"
+            )
         a = aspect_for.get(e.dataset, aspect)
         try:
             pc = photo_crop(image, e.bbox, category, scale, fit=fit, fill=fill, aspect=a, reference=reference)
@@ -441,14 +498,33 @@ def convert_photos(
         h, w = out_size
         az, el, th = e.pose if e.pose is not None else (None, None, None)
         rec = Annotation(
-            id=e.id, image="", category=category, azimuth=az, elevation=el, theta=th,
-            distance=CANONICAL_DISTANCE, focal=CANONICAL_FOCAL * scale, principal=[w / 2.0, h / 2.0],
-            bbox=[float(v) for v in pc.info.bbox], height=h, width=w, instance=e.id, source="photos",
-            label=e.label, viewpoint=e.viewpoint,
+            id=e.id,
+            image="",
+            category=category,
+            azimuth=az,
+            elevation=el,
+            theta=th,
+            distance=CANONICAL_DISTANCE,
+            focal=CANONICAL_FOCAL * scale,
+            principal=[w / 2.0, h / 2.0],
+            bbox=[float(v) for v in pc.info.bbox],
+            height=h,
+            width=w,
+            instance=e.id,
+            source="photos",
+            label=e.label,
+            viewpoint=e.viewpoint,
             extra={
-                "file": e.file, "index_line": e.line, "dataset": e.dataset, "source_size": [image.width, image.height],
-                "source_bbox": list(e.bbox) if e.bbox is not None else None, "box_clipped": pc.clipped,
-                "aspect": a, "crop_scale": pc.info.scale, "source_focal": pc.source_focal, "distance_est": pc.distance_est,
+                "file": e.file,
+                "index_line": e.line,
+                "dataset": e.dataset,
+                "source_size": [image.width, image.height],
+                "source_bbox": list(e.bbox) if e.bbox is not None else None,
+                "box_clipped": pc.clipped,
+                "aspect": a,
+                "crop_scale": pc.info.scale,
+                "source_focal": pc.source_focal,
+                "distance_est": pc.distance_est,
                 "index": e.rest,
             },
         )
@@ -458,9 +534,17 @@ def convert_photos(
         counts["box_clipped"] += int(pc.clipped)
 
     return write_conversion(
-        out, "photos", generator, entries, convert, errors, counts,
+        out,
+        "photos",
+        generator,
+        entries,
+        convert,
+        errors,
+        counts,
         nothing_kept=f"{index}: no photo converted; nothing written to {out}",
-        overwrite=overwrite, progress=progress, unit="photo",
+        overwrite=overwrite,
+        progress=progress,
+        unit="photo",
     )
 
 
@@ -480,4 +564,3 @@ def parse_aspect_for(items: Sequence[str]) -> dict[str, float]:
         if not sep or not name:
             raise ValueError(f"--aspect-for: expected DATASET=FACTOR, got {it!r}")
     return out
-
