@@ -42,6 +42,7 @@ from typing import Any
 import torch
 
 import nvsm
+from nvsm.report import provenance_lines
 from nvsm.io import read_jsonl, run_lock
 
 log = logging.getLogger(__name__)
@@ -630,6 +631,12 @@ def _category_mean(rs, key):
     return _mean([_mean([r[key] for r in rs if r["category"] == c]) for c in {r["category"] for r in rs}])
 
 
+def bench_command(cfg: BenchConfig) -> str:
+    """The ``nvsm bench`` command line that runs the profile ``cfg`` into its output folder."""
+    spec = cfg.name if (PROFILE_DIR / f"{cfg.name}.yaml").exists() else f"PROFILE.yaml (profile {cfg.name})"
+    return f"nvsm bench --config {spec}" + (f" --out {cfg.out}" if cfg.out else "")
+
+
 def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     """``tables.md`` and the plots from ``results.json`` (nothing typed in)."""
     recs = flat_records(res)
@@ -638,8 +645,11 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     cats = sorted({r["category"] for r in recs})
     levels = sorted({r["occlusion_level"] for r in recs})
     seeds = sorted({r["seed"] for r in recs})
-    lines = [f"# nvsm bench: {cfg.name}", "", f"Data `{cfg.data}`, categories {', '.join(cats)}, seeds {seeds}; "
-             "every number is the mean over categories and seeds of the test accuracy at L0 (no occlusion) unless a column says otherwise.", ""]
+    machines = [run["machine"] for run in res["runs"].values() if run.get("status") == "ok" and "machine" in run]
+    lines = [f"# nvsm bench: {cfg.name}", "", *provenance_lines(bench_command(cfg), cfg.data, machines),
+             f"Categories {', '.join(cats)}, seeds {seeds}; every number is the mean over categories and seeds of "
+             "the test accuracy at L0 (no occlusion) unless a column says otherwise. The tables are computed from "
+             "`results.json` (`--tables-only` rewrites them without running anything).", ""]
     planned = plan_jobs(cfg)
     done = {k for k, run in res["runs"].items() if run["status"] == "ok"}
     missing = [j.key for j in planned if j.key not in done]

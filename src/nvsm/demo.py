@@ -28,6 +28,7 @@ from typing import Any
 import torch
 
 from nvsm.io import load_checkpoint, read_jsonl
+from nvsm.report import provenance_lines
 
 log = logging.getLogger(__name__)
 
@@ -171,21 +172,42 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
     preds = {name: {p["id"]: p["pose"] for p in r["predictions"]} for name, r in res.items()}
     overlay_figure(split, show, preds, nvsm_model.mesh.ranges, nvsm_model.crop_camera, out / "overlays.png", cols=3)
     pca_figure(nvsm_model, split, show[:3], out / "pca.png")
-    report = write_report(out, res, mq, prof, data, shots, times)
+    command = demo_command(out, data, quick, category, shots, seed, profile)
+    report = write_report(out, res, mq, prof, data, shots, times, command)
     log.info("report: %s", report)
     return report
+
+
+def demo_command(out: Path, data: Path, quick: bool, category: str, shots: int, seed: int,
+                 profile: DemoProfile | None = None) -> str:
+    """The ``nvsm demo`` command line with these settings (defaults left out); what only Python can
+    pass (another category, a ``profile``) is named after it."""
+    cmd = "nvsm demo" + (" --quick" if quick else "")
+    if Path(out) != Path("runs/demo"):
+        cmd += f" --out {out}"
+    if Path(data) != Path("data/synth-quick" if quick else "data/synth"):
+        cmd += f" --data {data}"
+    for flag, value, default in (("--shots", shots, 7), ("--seed", seed, 0)):
+        if value != default:
+            cmd += f" {flag} {value}"
+    python_only = [f"category {category!r}"] if category != "car" else []
+    if profile is not None:
+        python_only.append(f"profile {profile.name!r}")
+    return cmd + (f" ({', '.join(python_only)} from Python)" if python_only else "")
 
 
 def _acc(m: dict[str, Any]) -> str:
     return f"{100 * m['acc_pi_6']:.1f}"
 
 
-def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], prof: DemoProfile, data: Path, shots: int, times: dict[str, float]) -> Path:
-    """``report.md`` from the evaluations, the EM log and the matching result (nothing typed in)."""
+def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], prof: DemoProfile, data: Path,
+                 shots: int, times: dict[str, float], command: str = "nvsm demo") -> Path:
+    """``report.md`` from the evaluations, the EM log and the matching result (nothing typed in);
+    it starts with ``command``, the data and this machine (:func:`nvsm.report.provenance_lines`)."""
 
     em = read_jsonl(out / "nvsm" / "em_log.jsonl")
     levels = list(next(iter(res.values()))["by_occlusion"])
-    lines = [f"# nvsm demo ({prof.name} profile)", "",
+    lines = [f"# nvsm demo ({prof.name} profile)", "", *provenance_lines(command, data, [machine()]),
              f"NVSM and NeMo trained from the same {shots} labelled car images of `{data}`; NVSM also uses the rest of the "
              "training split without labels. Evaluated on the test split (unseen car instances and backgrounds).", "",
              "| method | " + " | ".join(f"Acc@pi/6 {lv} (%)" for lv in levels) + " | Acc@pi/18 L0 (%) | median error L0 (deg) |",
@@ -194,7 +216,7 @@ def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], 
         b = r["by_occlusion"]
         lines.append(f"| {name} | " + " | ".join(_acc(b[lv]) for lv in levels) + f" | {100 * b[levels[0]]['acc_pi_18']:.1f} | {b[levels[0]]['median_error_deg']:.1f} |")
     gap = 100 * (res["NVSM"]["by_occlusion"][levels[0]]["acc_pi_6"] - res["NeMo"]["by_occlusion"][levels[0]]["acc_pi_6"])
-    lines += ["", f"NVSM - NeMo at {levels[0]}: **{gap:+.1f} points** of Acc@pi/6 (target: at least +15).", ""]
+    lines += ["", f"NVSM - NeMo at {levels[0]}: **{gap:+.1f} points** of Acc@pi/6.", ""]
     accs = [row["pseudo_acc_pi_6"] for row in em if row.get("pseudo_acc_pi_6") is not None]
     lines += ["## EM rounds", "", "![EM](nvsm/em.png)", "",
               "| round | half-range (deg) | features | pseudo-labelled | within pi/6 (%) | median error (deg) | tau used |", "|---|---|---|---|---|---|---|"]
@@ -206,7 +228,7 @@ def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], 
         n = sum(row["n_pseudo"] for row in em if row.get("pseudo_acc_pi_6") is not None)
         pooled = sum(row["pseudo_acc_pi_6"] * row["n_pseudo"] for row in em if row.get("pseudo_acc_pi_6") is not None) / max(n, 1)
         lines += ["", f"Pseudo-label accuracy over the rounds: {100 * min(accs):.1f}% (worst round) to {100 * max(accs):.1f}% (best), "
-                  f"{100 * pooled:.1f}% over all pseudo-labels (target: at least 80%)."]
+                  f"{100 * pooled:.1f}% over all pseudo-labels."]
     lines += ["", "## Matching quality", "", "![matching](matching.png)", "",
               f"Rotation error (deg) of the top-{mq['top']} retrieved images against the azimuth offset of the synthesized view, mean and median over "
               f"{mq['n_anchors']} anchors and their retrievals, pool {mq['pool']} test L0 images (the mean is dominated by front/back confusions):", "",
