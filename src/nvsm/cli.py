@@ -244,6 +244,16 @@ def cmd_data_split(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shots(text: str) -> int | None:
+    """``--shots``: a whole number, or ``all`` (``None``: every labelled training image)."""
+    if text == "all":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number or 'all', got {text!r}") from None
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from nvsm.train import TrainConfig, train
 
@@ -260,8 +270,12 @@ def cmd_train(args: argparse.Namespace) -> int:
             region=args.region, start_range_deg=args.start_range, initial_features=args.initial_features, warmup_steps=args.warmup_steps, imagenet_strides=tuple(args.imagenet_strides),
             refine_steps=args.refine_steps,
         )
-        run = train_nvsm(cfg, ncfg, args.out, progress=not args.no_progress)
+        run = train_nvsm(cfg, ncfg, args.out, progress=not args.no_progress, unlabelled=args.unlabelled,
+                         unlabelled_split=args.unlabelled_split)
     else:
+        if args.unlabelled is not None:
+            log.error("--unlabelled: an unlabelled pool is for --method nvsm only")
+            return 2
         run = train(cfg, args.out, progress=not args.no_progress)
     log.info("trained run %s", run)
     return 0
@@ -507,7 +521,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="nemo", choices=["nemo", "nvsm"])
     p.add_argument("--data", required=True)
     p.add_argument("--category", required=True)
-    p.add_argument("--shots", type=int, default=None, help="train on this many labelled images only")
+    p.add_argument("--shots", type=_shots, default=None,
+                   help="train on this many labelled images only; 'all' (the default): every labelled training image")
     p.add_argument("--split-seed", type=int, default=0)
     p.add_argument("--out", required=True, help="the run folder (resumed if it holds a checkpoint)")
     p.add_argument("--backbone", default="effnet-lite0")
@@ -528,6 +543,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--initial-features", choices=["imagenet", "model"], default="imagenet")
     g.add_argument("--warmup-steps", type=int, default=0, help="training steps on the labelled images alone before round 1 (0: the paper)")
     g.add_argument("--imagenet-strides", type=int, nargs="+", default=[8, 16], choices=[8, 16, 32], help="trunk strides of the first round's ImageNet features")
+    g.add_argument("--unlabelled", default=None, metavar="DATA",
+                   help="the unlabelled pool from this dataset (e.g. photos from nvsm data photos) instead of the rest "
+                        "of --data's training split; its crops must match --data's")
+    g.add_argument("--unlabelled-split", default="train", help="the split of --unlabelled that is the pool")
     g.add_argument("--refine-steps", type=int, default=30, help="render-and-compare steps refining each pseudo-label (0: the paper's synthesized pose)")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("eval", help="evaluate a run")

@@ -39,6 +39,8 @@ azimuth (:func:`coverage_range_deg`), from then on with every azimuth around eve
 (180 degrees: the whole pose space; :func:`range_schedule`), then trains the feature extractor with NeMo's contrastive loss (eqs. 4-5, :mod:`nvsm.losses`) on the
 labelled plus the pseudo-labelled images (each round re-labels the whole pool with the improved
 features), updating the vertex features by moving average (eq. 8).
+The unlabelled pool is the rest of the training split, or another dataset's split
+(``unlabelled``, e.g. real photos; :func:`unlabelled_pool`) whose labels, if any, are never used.
 The first round matches with the backbone's ImageNet trunk features
 (:meth:`nvsm.backbones.FeatureExtractor.pretrained_features`) and mesh features from the anchors;
 later rounds use the trained features and the learned vertex bank. After the last round, pose is
@@ -56,6 +58,7 @@ import json
 import logging
 import math
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -70,6 +73,7 @@ from nvsm.data.format import Annotation, Dataset, Split
 from nvsm.geometry import Camera, flip_poses, flip_principal, make_poses, pose_error, pose_to_rotation, project_points, rotation_error
 from nvsm.io import json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint
 from nvsm.memory import sample_features
+from nvsm.metrics import viewpoint_bin, viewpoint_index
 from nvsm.mesh import CuboidMesh, vertex_visibility
 from nvsm.render import render_features
 
@@ -408,8 +412,23 @@ def pseudo_record(rec: Annotation, pose: Sequence[float], info: Any = True) -> A
     its ground truth is kept (used by NVSM and by the baselines' protocol)."""
     return replace(
         rec, azimuth=float(pose[0]), elevation=float(pose[1]), theta=float(pose[2]), distance=float(pose[3]),
-        principal=[rec.width / 2.0, rec.height / 2.0], extra={"pseudo_label": info},
+        principal=[rec.width / 2.0, rec.height / 2.0], extra={"pseudo_label": info}, label="pose", viewpoint=None,
     )
+
+
+def pseudo_coarse_diagnostic(pool: Sequence[Annotation], pl: PseudoLabels) -> dict[str, Any]:
+    """For pseudo-labelled pool records with a coarse viewpoint: how many (``pseudo_coarse_n``) and
+    the share whose pseudo-label azimuth falls in the labelled 8-bin viewpoint
+    (``pseudo_coarse_acc_diagnostic``, :mod:`nvsm.metrics`). A diagnostic for the log only: it is
+    computed after the selection and never feeds it. ``{}`` when no pool record has a viewpoint."""
+    if not any(r.label == "viewpoint" for r in pool):
+        return {}
+    idx = [k for k, i in enumerate(pl.index.tolist()) if pool[i].label == "viewpoint"]
+    if not idx:
+        return {"pseudo_coarse_n": 0, "pseudo_coarse_acc_diagnostic": None}
+    bins = viewpoint_bin(pl.poses[idx, 0].double().numpy())
+    want = np.array([viewpoint_index(pool[int(pl.index[k])].viewpoint) for k in idx])
+    return {"pseudo_coarse_n": len(idx), "pseudo_coarse_acc_diagnostic": float((bins == want).mean())}
 
 
 def _readable(split: Split, records: Sequence[Annotation], cache: dict[str, np.ndarray]) -> tuple[list[Annotation], list[str]]:
@@ -497,14 +516,24 @@ RESUME_FREE = ("rounds", "extra_rounds", "max_minutes", "device", "num_workers",
 """Settings a resumed NVSM run may change (how many rounds and where it trains)."""
 
 
-def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm", progress: bool = True) -> Path:
+def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm", progress: bool = True,
+               unlabelled: str | Path | None = None, unlabelled_split: str = "train") -> Path:
     """Train NVSM (section 3.3) into the run folder ``out``; resumes from its last finished round.
 
     Args:
         cfg: a :class:`nvsm.train.TrainConfig` (data, category, ``shots`` labelled images, optimiser,
-            batch size, seed, device). The rest of the category's training split is the unlabelled
-            pool: its ground truth is never used for training, only to report pseudo-label accuracy.
+            batch size, seed, device). Without ``unlabelled`` the rest of the category's training split
+            is the unlabelled pool: its ground truth is never used for training, only to report
+            pseudo-label accuracy. ``shots=None`` makes every record of the training split an anchor
+            (needs ``unlabelled``).
         ncfg: the :class:`NVSMConfig`.
+        unlabelled: another dataset whose ``<category>/<unlabelled_split>`` is the unlabelled pool
+            (e.g. real photos from ``nvsm data photos``; records of any label kind). Its crops must
+            have the labelled data's size and focal. Pseudo-label accuracy is reported only for
+            pool records with a pose; for records with a coarse viewpoint the log gives, as a
+            diagnostic never used for selection, the share of pseudo-labels in the labelled bin
+            (``pseudo_coarse_acc_diagnostic``). If it names the labelled split itself, the anchors
+            are left out of the pool (as without it).
         out: the run folder: ``config.json``, ``checkpoint.pt`` (after every round), ``model.pt``,
             ``em_log.jsonl`` (one line per round), ``em.png`` and ``rounds/round_XX.json`` (every
             pseudo-label with its score, and its error where ground truth exists).
@@ -522,23 +551,63 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
     with run_lock(out, "nvsm train"):
-        return _train_nvsm_locked(cfg, ncfg or NVSMConfig(), out, progress)
+        return _train_nvsm_locked(cfg, ncfg or NVSMConfig(), out, progress, unlabelled, unlabelled_split)
 
 
-def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool) -> Path:
+def unlabelled_pool(cfg, split: Split, anchors: Sequence[Annotation], unlabelled: str | Path | None,
+                    unlabelled_split: str = "train") -> tuple[Split, list[Annotation], dict[str, Any]]:
+    """The unlabelled pool of an NVSM run: ``(its split, its records, its settings for config.json)``.
+
+    Without ``unlabelled``: the training split less the anchors. With it: the records of
+    ``<unlabelled>/<category>/<unlabelled_split>`` (less the anchors if that is the labelled split).
+
+    Raises:
+        ValueError: the pool dataset lacks the category or split, its record ids collide with the
+            anchors', or the pool is empty.
+        nvsm.data.format.DatasetError: the pool dataset cannot be read.
+    """
+    aid = {r.id for r in anchors}
+    if unlabelled is None:
+        return split, [r for r in split.records if r.id not in aid], {}
+    uds = Dataset(unlabelled)
+    if cfg.category not in uds.categories:
+        raise ValueError(f"--unlabelled: {unlabelled} has no category {cfg.category!r} (it has {uds.categories})")
+    if unlabelled_split not in uds.splits(cfg.category):
+        raise ValueError(f"--unlabelled-split: {unlabelled} has no split {cfg.category}/{unlabelled_split!r} "
+                         f"(it has {uds.splits(cfg.category)})")
+    psplit = uds.split(cfg.category, unlabelled_split)
+    if psplit.root.resolve() == split.root.resolve():
+        recs = [r for r in psplit.records if r.id not in aid]
+    else:
+        clash = sorted(aid & {r.id for r in psplit.records})
+        if clash:
+            raise ValueError(f"--unlabelled: {len(clash)} record ids of {psplit.root} are also labelled ids of "
+                             f"{split.root} (e.g. {clash[0]}); give the pool unique ids")
+        recs = list(psplit.records)
+    if not recs:
+        raise ValueError(f"--unlabelled: {psplit.root} holds no unlabelled record")
+    kinds = dict(sorted(Counter(r.label for r in recs).items()))
+    log.info("unlabelled pool: %d records of %s (%s)", len(recs), psplit.root,
+             ", ".join(f"{k} {v}" for k, v in kinds.items()))
+    return psplit, recs, {"data": str(unlabelled), "split": unlabelled_split, "labels": kinds}
+
+
+def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabelled=None,
+                       unlabelled_split="train") -> Path:
     from nvsm.model import PoseModel
     from nvsm.train import (
-        RUN_CHECKPOINT_KEYS, PoseImages, build_optimizer, check_resumable, extract, finished_run, model_config_for,
-        peak_rss_mb, seed_everything, select_records, train_pass,
+        RUN_CHECKPOINT_KEYS, PoseImages, build_optimizer, check_crops, check_resumable, extract, finished_run,
+        model_config_for, peak_rss_mb, seed_everything, select_records, train_pass,
     )
 
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
-    if cfg.shots is None:
-        raise ValueError("NVSM needs --shots: the number of labelled images (the rest of the split is the unlabelled pool)")
+    if cfg.shots is None and unlabelled is None:
+        raise ValueError("NVSM needs --shots: the number of labelled images (the rest of the split is the "
+                         "unlabelled pool), or --shots all with an --unlabelled pool")
     split = ds.split(cfg.category, "train")
-    if cfg.shots >= len(split.records):
+    if unlabelled is None and cfg.shots >= len(split.records):
         raise ValueError(f"shots: {cfg.shots} labelled images leave no unlabelled pool in {cfg.category}/train ({len(split.records)} images)")
     anchors = select_records(split, cfg.shots, cfg.split_seed)
     cache: dict[str, np.ndarray] = {}
@@ -546,11 +615,14 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool) -> Path
     if bad_a:
         raise ValueError(f"{len(bad_a)} labelled image(s) cannot be read, e.g. {bad_a[0]}; fix or remove them")
     aid = {r.id for r in anchors}
-    pool, bad = _readable(split, [r for r in split.records if r.id not in aid], cache)
+    mcfg = model_config_for(cfg, ds, split)
+    pool_split, pool, pool_settings = unlabelled_pool(cfg, split, anchors, unlabelled, unlabelled_split)
+    check_crops(mcfg, pool_split, pool, "unlabelled pool")
+    pool, bad = _readable(pool_split, pool, cache)
     if bad:
         log.warning("%d unlabelled image(s) cannot be read and are left out (listed in %s), e.g. %s", len(bad), out / "unreadable.txt", bad[0])
     if not pool:
-        raise ValueError(f"{cfg.data}: no readable unlabelled images in {cfg.category}/train")
+        raise ValueError(f"{pool_split.root}: no readable unlabelled images")
     a_poses, a_principal = _anchor_views(anchors, ncfg.flip_anchors)
     spread = _max_spread_deg(a_poses[: len(anchors)])
     cover = coverage_range_deg(a_poses[:, 0])
@@ -564,10 +636,12 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool) -> Path
     resolved = {
         "train": asdict(cfg), "nvsm": asdict(ncfg), "anchors": sorted(aid), "n_labelled": len(anchors),
         "pool_size": len(pool), "unreadable": len(bad), "coverage_range_deg": cover, "ranges_deg": ranges,
+        "unlabelled": pool_settings,  # {} : the rest of the training split
     }
     cfg_path, ck_path = out / "config.json", out / "checkpoint.pt"
     if cfg_path.exists() and ck_path.exists():
-        check_resumable(out, read_json(cfg_path, "run configuration"), resolved, ("train", "nvsm"), RESUME_FREE)
+        check_resumable(out, read_json(cfg_path, "run configuration"), resolved, ("train", "nvsm", "unlabelled"),
+                        RESUME_FREE)
     dev = torch.device(cfg.device)
     keys = tuple(k for k in RUN_CHECKPOINT_KEYS if k != "epoch") + ("round",)
     ck = load_checkpoint(ck_path, "run checkpoint", map_location=dev, keys=keys) if ck_path.exists() else None
@@ -577,7 +651,6 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool) -> Path
     if bad:
         (out / "unreadable.txt").write_text("\n".join(bad) + "\n")
     seed_everything(cfg.seed)
-    mcfg = model_config_for(cfg, ds, split)
     scale = mcfg.focal / 3000.0
     model = PoseModel(mcfg, pretrained=cfg.pretrained)
     opt, scaler = build_optimizer(model, cfg)
@@ -593,9 +666,11 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool) -> Path
     (out / "em_log.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
     cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n")
 
-    pool_data = PoseImages(split, pool, cache=cache)
+    pool_data = PoseImages(pool_split, pool, cache=cache, labelled=False)
     anchor_data = PoseImages(split, anchors, cache=cache)
-    gt = torch.tensor([r.pose for r in pool], dtype=torch.float64)
+    # ground truth of the pool, only to report (NaN where a record has none)
+    gt = torch.tensor([r.pose if r.has_pose else [math.nan] * 4 for r in pool], dtype=torch.float64)
+    has_gt = torch.tensor([r.has_pose for r in pool])
     def save_round(rounds_done: int, seconds: float, **extra: Any) -> None:
         save_checkpoint({"state": model.state_dict(), "optimizer": opt.state_dict(), "round": rounds_done,
                          "torch_rng": torch.get_rng_state(), "seconds": seconds, **extra}, ck_path, "run checkpoint")
@@ -646,27 +721,33 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool) -> Path
         del fp
         if pl.lowered:
             log.warning("round %d: fewer than %d images passed tau=%.2f; lowered it to %.2f", rnd + 1, ncfg.min_pseudo, ncfg.tau, pl.tau)
-        err = pose_error(pl.poses.double(), gt[pl.index]) if len(pl) else torch.zeros(0)
+        err = pose_error(pl.poses.double(), gt[pl.index]) if len(pl) else torch.zeros(0)  # NaN without ground truth
         all_err = pose_error(syn[scores.argmax(0)].double(), gt)
+        known = has_gt[pl.index] if len(pl) else torch.zeros(0, dtype=torch.bool)
         row: dict[str, Any] = {
             "round": rnd + 1, "range_deg": ranges[rnd], "features": "imagenet" if imagenet else "trained", "warmup_steps": ncfg.warmup_steps if rnd == 0 else 0,
             "views": int(syn.shape[0]), "vertices_seen": int((seen > 0).sum()), "reference_score": ref, "tau": pl.tau,
             "tau_lowered": pl.lowered, "pool": len(pool), "n_pseudo": len(pl),
-            "pseudo_acc_pi_6": float((err < math.pi / 6).double().mean()) if len(pl) else None,
-            "pseudo_median_error_deg": math.degrees(float(err.median())) if len(pl) else None,
-            "best_match_acc_pi_6_all": float((all_err < math.pi / 6).double().mean()),
+            "pseudo_acc_pi_6": float((err[known] < math.pi / 6).double().mean()) if known.any() else None,
+            "pseudo_median_error_deg": math.degrees(float(err[known].median())) if known.any() else None,
+            "best_match_acc_pi_6_all": float((all_err[has_gt] < math.pi / 6).double().mean()) if has_gt.any() else None,
+            **pseudo_coarse_diagnostic(pool, pl),
         }
         pseudo = [pseudo_record(pool[i], pl.poses[k].tolist(), {"round": rnd + 1, "score": float(pl.score[k])}) for k, i in enumerate(pl.index.tolist())]
         (out / "rounds" / f"round_{rnd + 1:02d}.json").write_text(json.dumps({
             "round": rnd + 1, **{k: row[k] for k in ("range_deg", "features", "tau", "reference_score")},
-            "pseudo_labels": [{"id": pool[i].id, "pose": pl.poses[k].tolist(), "score": float(pl.score[k]), "error_deg": math.degrees(float(err[k]))}
+            "pseudo_labels": [{"id": pool[i].id, "pose": pl.poses[k].tolist(), "score": float(pl.score[k]),
+                               "error_deg": math.degrees(float(err[k])) if pool[i].has_pose else None}
                               for k, i in enumerate(pl.index.tolist())],
         }) + "\n")
         if not pseudo:
             log.warning("round %d: no unlabelled image passed the threshold (tau down to %.2f); training on the %d labelled images only", rnd + 1, pl.tau, len(anchors))
-        log.info("round %d (range %.0f deg, %s features): %d of %d unlabelled images pseudo-labelled, tau %.2f%s",
+        log.info("round %d (range %.0f deg, %s features): %d of %d unlabelled images pseudo-labelled, tau %.2f%s%s",
                  rnd + 1, ranges[rnd], row["features"], len(pl), len(pool), pl.tau,
-                 f", {100 * row['pseudo_acc_pi_6']:.1f}% within pi/6, median {row['pseudo_median_error_deg']:.1f} deg" if len(pl) else "")
+                 f", {100 * row['pseudo_acc_pi_6']:.1f}% within pi/6, median {row['pseudo_median_error_deg']:.1f} deg"
+                 if row["pseudo_acc_pi_6"] is not None else "",
+                 f"; diagnostic only: {100 * row['pseudo_coarse_acc_diagnostic']:.1f}% of {row['pseudo_coarse_n']} "
+                 "in their coarse viewpoint bin" if row.get("pseudo_coarse_acc_diagnostic") is not None else "")
 
         # M-step: contrastive training on labelled + pseudo-labelled images (eqs. 4-5, 8)
         recs = list(anchors) + pseudo
