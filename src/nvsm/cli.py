@@ -221,7 +221,8 @@ def cmd_data_photos(args: argparse.Namespace) -> int:
         out = convert_photos(
             args.index, args.root, args.out, category=args.category, scale=args.scale, fit=args.fit, fill=args.fill,
             aspect=args.aspect, aspect_for=parse_aspect_for(args.aspect_for), datasets=args.datasets,
-            split_by=args.split_by, split_name=args.split_name, on_error=args.on_error, overwrite=args.overwrite,
+            split_by=args.split_by, split_name=args.split_name, reference_elevation_deg=args.reference_elevation,
+            on_error=args.on_error, overwrite=args.overwrite,
             progress=not args.no_progress,
         )
     except (DatasetError, FileExistsError, ValueError) as exc:
@@ -503,6 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="crop scale; must match the models' data (nvsm data synth's default 0.5: car 128x336)")
     p.add_argument("--fit", choices=["object", "crop"], default="object",
                    help="object: the box as the category's cuboid at distance 5; crop: the box fitted into the crop")
+    p.add_argument("--reference-elevation", type=float, default=0.0,
+                   help="camera elevation (degrees) of the cuboid box that --fit object matches boxes to")
     p.add_argument("--fill", type=float, default=1.0,
                    help="the object covers this share of its box (<1: boxes with a margin)")
     p.add_argument("--aspect", type=float, default=1.0,

@@ -148,6 +148,27 @@ def test_fit_crop_aspect_and_options(photos, tmp_path):
         convert_photos(index, root, out, progress=False)
 
 
+def test_fit_ratios_known_answers():
+    from nvsm.data.photos import fit_ratios
+
+    wr, hr = reference_box("car", SCALE)
+    assert (wr, hr) == pytest.approx(reference_box("car", SCALE, 0.0))  # the default reference elevation is 0
+    assert reference_box("car", SCALE, 10.0)[1] > hr  # a higher camera sees the top: a taller box
+    c = (84.0, 32.0)
+    exact = Annotation.from_dict(base_record(bbox=[c[0] - wr / 2, c[1] - hr / 2, c[0] + wr / 2, c[1] + hr / 2]))
+    # twice as far: half the box, and normalising it to distance 5 doubles it again
+    far = Annotation.from_dict(
+        base_record(distance=10.0, bbox=[c[0] - wr / 4, c[1] - hr / 4, c[0] + wr / 4, c[1] + hr / 4])
+    )
+    # a side view twice as wide as tall: limited by its width, half the reference -> the fit doubles it
+    side = Annotation.from_dict(base_record(bbox=[0, 0, wr / 2, hr / 8]))
+    assert fit_ratios([exact, far, side], (wr, hr)) == pytest.approx([1.0, 1.0, 2.0])
+    with pytest.raises(ValueError, match="needs records with a pose"):
+        fit_ratios(
+            [Annotation.from_dict(base_record(azimuth=None, elevation=None, theta=None, label="none"))], (wr, hr)
+        )
+
+
 def test_box_clipping():
     assert clip_box((-5, 0, 50, 70), 80, 60) == ((0.0, 0.0, 50.0, 60.0), True)
     assert clip_box((1, 2, 3, 4), 80, 60) == ((1, 2, 3, 4), False)

@@ -38,10 +38,13 @@ crop centre) and scaled so that the object looks as if it were at distance 5 see
 * ``"object"`` (default): the box is matched to the category's reference box, the largest width
   ``W_ref`` and height ``H_ref`` over azimuths that the category's cuboid
   (:data:`nvsm.mesh.CATEGORY_DIMENSIONS`) projects to at distance 5, elevation
-  ``reference_elevation_deg`` (10) and focal ``3000 * scale``: ``r = fill * min(W_ref / w_box,
+  ``reference_elevation_deg`` (0) and focal ``3000 * scale``: ``r = fill * min(W_ref / w_box,
   H_ref / h_box)``. A tight box of a car seen from the side is then limited by its width, seen from
-  the front by its height; for a cuboid the resulting size is within ~10% of the true one at every
-  azimuth. ``fill < 1`` is for boxes with a margin around the object (e.g. whole-photo boxes).
+  the front by its height. Calibration (:func:`fit_ratios`, on the 600 rendered car training
+  images of ``nvsm data synth``'s default ``data/synth``, their true boxes): the fitted scale over the
+  true one has median 0.97 (10th-90th percentile 0.83-1.08) with elevation 0, and 1.15 (1.07-1.42)
+  with elevation 10 (the cuboid's box is taller than a car's), hence 0. ``fill < 1`` is for boxes
+  with a margin around the object (e.g. whole-photo boxes).
 * ``"crop"``: the box is fitted into the crop keeping its aspect, ``r = fill * min(W / w_box,
   H / h_box)``.
 
@@ -107,8 +110,8 @@ log = logging.getLogger(__name__)
 DEFAULT_FOV_DEG = 55.0
 """Field of view (degrees, over the photo's larger side) assumed when a photo has no focal length."""
 
-REFERENCE_ELEVATION_DEG = 10.0
-"""Camera elevation of the reference box (street-level photos sit at 0-15 degrees)."""
+REFERENCE_ELEVATION_DEG = 0.0
+"""Camera elevation of the reference box (calibrated on rendered cars: see the module docstring)."""
 
 FITS = ("object", "crop")
 SPLIT_BY = ("label", "dataset")
@@ -389,6 +392,7 @@ def convert_photos(
     datasets: Sequence[str] | None = None,
     split_by: str = "label",
     split_name: str | None = None,
+    reference_elevation_deg: float = REFERENCE_ELEVATION_DEG,
     on_error: str = "stop",
     overwrite: bool = False,
     progress: bool = True,
@@ -430,7 +434,7 @@ def convert_photos(
         if not (v > 0 and math.isfinite(v)):
             raise ValueError(f"aspect ({k}): must be a positive number, got {v}")
     out_size = crop_size(category, scale)
-    reference = reference_box(category, scale) if fit == "object" else None
+    reference = reference_box(category, scale, reference_elevation_deg) if fit == "object" else None
     crop_scale_for_box((1.0, 1.0), category, scale, fit, fill, reference)  # validates fit and fill early
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
@@ -472,7 +476,7 @@ def convert_photos(
         "fit": fit,
         "fill": fill,
         "reference_box": list(reference) if reference else None,
-        "reference_elevation_deg": REFERENCE_ELEVATION_DEG,
+        "reference_elevation_deg": reference_elevation_deg,
         "aspect": aspect,
         "aspect_for": aspect_for,
         "datasets": list(datasets) if datasets is not None else None,
@@ -546,6 +550,27 @@ def convert_photos(
         progress=progress,
         unit="photo",
     )
+
+
+def fit_ratios(records: Sequence[Annotation], reference: tuple[float, float]) -> list[float]:
+    """How well ``fit="object"`` sizes objects whose true scale is known: for each record with a pose
+    (a normalised crop, e.g. a render), the scale :func:`crop_scale_for_box` gives its box (crop
+    pixels) with ``reference`` over the scale that puts it at distance 5, ``distance / 5``. 1 is
+    exact; above 1 the fit makes the object too large.
+
+    Raises:
+        ValueError: a record without a pose or with an empty box.
+    """
+    out = []
+    for r in records:
+        if not r.has_pose:
+            raise ValueError(f"record {r.id}: fit_ratios needs records with a pose (label {r.label!r})")
+        w, h = r.bbox[2] - r.bbox[0], r.bbox[3] - r.bbox[1]
+        out.append(
+            crop_scale_for_box((w, h), r.category, fit="object", reference=reference)
+            / (r.distance / CANONICAL_DISTANCE)
+        )
+    return out
 
 
 def parse_aspect_for(items: Sequence[str]) -> dict[str, float]:
