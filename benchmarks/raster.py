@@ -212,7 +212,7 @@ def main(argv=None) -> dict:
 
 
 def to_markdown(r: dict) -> str:
-    """The README's table: medians in seconds, speed-ups as torch / gl within the run."""
+    """The table of docs/rasteriser.md: medians in seconds, speed-ups as torch / gl within the run."""
     m = r["machine"]
     lines = [
         f"{r['poses']} poses, car cuboid of {r['mesh']['vertices']} vertices / {r['mesh']['faces']} faces, "
