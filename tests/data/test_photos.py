@@ -130,8 +130,8 @@ def test_fit_crop_aspect_and_options(photos, tmp_path):
     assert ds.splits("car") == ["pool"]
     r1 = ds.split("car", "pool").by_id()["p1"]
     h, w = crop_size("car", SCALE)
-    # stretched 2x: the box is 80x20 photo pixels; fitted into 64x168 at half fill
-    s = 0.5 * min(w / 80, h / 20)
+    # stretched 2x: the box is 80x20 photo pixels; the object spans half of it: its 40x10 box fills the crop
+    s = min(w / 80, h / 20) / 0.5
     assert (
         r1.extra["aspect"] == 2.0
         and r1.bbox[2] - r1.bbox[0] == pytest.approx(80 * s)

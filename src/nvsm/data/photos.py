@@ -35,18 +35,21 @@ implementation): the crop is centred on the box centre (the principal point of t
 crop centre) and scaled so that the object looks as if it were at distance 5 seen with focal
 ``3000 * scale``. A photo has no distance, so the scale comes from the box (``fit``):
 
-* ``"object"`` (default): the box is matched to the category's reference box, the largest width
-  ``W_ref`` and height ``H_ref`` over azimuths that the category's cuboid
+``fill`` is the share of the box's width and height that the object spans (1: a tight box; less for
+boxes with a margin, e.g. whole photos with background around the object): the object's own box
+is ``fill`` times the given one, and it is that box that is matched:
+
+* ``"object"`` (default): the object's box is matched to the category's reference box, the largest
+  width ``W_ref`` and height ``H_ref`` over azimuths that the category's cuboid
   (:data:`nvsm.mesh.CATEGORY_DIMENSIONS`) projects to at distance 5, elevation
-  ``reference_elevation_deg`` (0) and focal ``3000 * scale``: ``r = fill * min(W_ref / w_box,
-  H_ref / h_box)``. A tight box of a car seen from the side is then limited by its width, seen from
+  ``reference_elevation_deg`` (0) and focal ``3000 * scale``: ``r = min(W_ref / w_box,
+  H_ref / h_box) / fill``. A tight box of a car seen from the side is then limited by its width, seen from
   the front by its height. Calibration (:func:`fit_ratios`, on the 600 rendered car training
   images of ``nvsm data synth``'s default ``data/synth``, their true boxes): the fitted scale over the
   true one has median 0.97 (10th-90th percentile 0.83-1.08) with elevation 0, and 1.15 (1.07-1.42)
-  with elevation 10 (the cuboid's box is taller than a car's), hence 0. ``fill < 1`` is for boxes
-  with a margin around the object (e.g. whole-photo boxes).
-* ``"crop"``: the box is fitted into the crop keeping its aspect, ``r = fill * min(W / w_box,
-  H / h_box)``.
+  with elevation 10 (the cuboid's box is taller than a car's), hence 0.
+* ``"crop"``: the object's box is fitted into the crop keeping its aspect, ``r = min(W / w_box,
+  H / h_box) / fill``.
 
 The scale is recorded in ``extra`` (``crop_scale``) with the estimated distance ``distance_est = 5 /
 (r / normalisation(5))`` of the object at the stated default focal (below).
@@ -310,7 +313,7 @@ def crop_scale_for_box(
         wr, hr = reference if reference is not None else reference_box(category, scale)
     else:
         hr, wr = crop_size(category, scale)
-    return fill * min(wr / bw, hr / bh)
+    return min(wr / bw, hr / bh) / fill
 
 
 @dataclass
