@@ -250,9 +250,12 @@ def _shots(text: str) -> int | None:
     if text == "all":
         return None
     try:
-        return int(text)
+        v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number or 'all', got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (or 'all'), got {v}")
+    return v
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -352,22 +355,25 @@ def _load_run(run: str, category: str | None = None):
     path = Path(run)
     ck = path / "model.pt" if path.is_dir() else path
     if not ck.exists():
-        raise ValueError(f"{run}: no model.pt (is the run finished? nvsm train writes it at the end)")
+        raise ValueError(f"{run}: no model.pt (is the run finished? nvsm train writes it at the end)" if path.is_dir()
+                         else f"{run}: not found; give a run folder or its model.pt")
     return PoseModel.load(ck, category=category)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from nvsm.data.format import Dataset
+    from nvsm.io import check_writable, write_text
     from nvsm.pose import PoseConfig
-    from nvsm.train import evaluate, metrics_markdown
+    from nvsm.train import check_device, evaluate, metrics_markdown
 
-    try:
-        model, ck = _load_run(args.run)
-        ds = Dataset(args.data)
-        split = ds.split(model.config.category, args.split)
-    except ValueError as exc:
-        log.error("%s", exc)
-        return 2
+    check_device(args.device, "--device")
+    out = Path(args.out) if args.out else (Path(args.run) if Path(args.run).is_dir() else Path(args.run).parent)
+    model, ck = _load_run(args.run)
+    ds = Dataset(args.data)
+    split = ds.split(model.config.category, args.split)
+    if not split.records:
+        raise ValueError(f"{split.root}: split {model.config.category}/{args.split} has no images to evaluate")
+    check_writable(out, "--out" if args.out else "the run folder (choose another with --out)")
     pc = PoseConfig.nemo() if args.schedule == "nemo" else PoseConfig(steps=args.steps if args.steps is not None else PoseConfig().steps)
     pc.backend = args.backend
     if args.starts is not None:
@@ -379,11 +385,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         return 2
     res.update({"run": str(args.run), "data": str(args.data), "split": args.split, "method": ck["method"], "category": model.config.category})
-    out = Path(args.out) if args.out else (Path(args.run) if Path(args.run).is_dir() else Path(args.run).parent)
     stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}" + (f"_starts{args.starts}" if args.starts else "")
-    (out / f"{stem}.json").write_text(json.dumps(res, indent=2) + "\n")
+    write_text(out / f"{stem}.json", json.dumps(res, indent=2) + "\n", "evaluation")
     md = metrics_markdown(res, f"{ck['method']} on {args.data} {model.config.category}/{args.split} ({args.schedule} schedule)")
-    (out / f"{stem}.md").write_text(md)
+    write_text(out / f"{stem}.md", md, "evaluation")
     print(md)
     log.info("wrote %s.json and .md in %s", stem, out)
     return 0
@@ -437,6 +442,17 @@ def cmd_predict(args: argparse.Namespace) -> int:
         results.append(rec)
     print(json.dumps(results, indent=2))
     return 0 if all("error" not in r for r in results) else 1
+
+
+def _at_least_1(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -529,8 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split-seed", type=int, default=0)
     p.add_argument("--out", required=True, help="the run folder (resumed if it holds a checkpoint)")
     p.add_argument("--backbone", default="effnet-lite0")
-    p.add_argument("--epochs", type=int, default=40)
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--epochs", type=_at_least_1, default=40)
+    p.add_argument("--batch-size", type=_at_least_1, default=16)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
@@ -560,7 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--starts", type=int, default=None, help="grid poses refined per image (default 1, as NeMo)")
     p.add_argument("--backend", default="auto")
-    p.add_argument("--limit", type=int, default=None, help="evaluate only the first N images")
+    p.add_argument("--limit", type=_at_least_1, default=None, help="evaluate only the first N images")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default=None)
     p.add_argument("--no-progress", action="store_true")

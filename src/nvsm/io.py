@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "CheckpointError", "WriteError", "FolderInUseError", "load_checkpoint", "save_checkpoint",
-    "write_text", "read_json", "read_jsonl", "json_default", "run_lock",
+    "write_text", "check_writable", "read_json", "read_jsonl", "json_default", "run_lock",
 ]
 
 
@@ -158,6 +158,29 @@ def write_text(path: str | Path, text: str, what: str = "file") -> Path:
     return path
 
 
+def check_writable(folder: str | Path, what: str = "output folder") -> Path:
+    """Make sure files can be written in ``folder`` (created if missing) before any work is done,
+    by creating and removing a small file there.
+
+    Raises:
+        ValueError: ``folder`` is an existing file.
+        WriteError: the folder cannot be created or written (read-only, no space, no permission).
+    """
+    import tempfile
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{folder}: is a file, not a folder ({what}); choose another path")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".nvsm-write-test-"):
+            pass
+    except OSError as exc:
+        raise WriteError(f"{folder}: cannot write here ({exc.strerror or exc}); {what} must be a writable folder "
+                         "(nothing was done)") from None
+    return folder
+
+
 def read_json(path: str | Path, what: str = "JSON file") -> Any:
     """The content of a JSON file.
 
@@ -282,9 +305,7 @@ def run_lock(folder: str | Path, what: str = "nvsm train", name: str = "nvsm.loc
         if lock.exists():
             log.info("%s: taking over a stale lock", lock)
         started = _process_start(os.getpid())
-        tmp = _tmp_path(lock)
-        tmp.write_text(f"{os.getpid()} {started}\n" if started else f"{os.getpid()}\n")
-        os.replace(tmp, lock)
+        write_text(lock, f"{os.getpid()} {started}\n" if started else f"{os.getpid()}\n", "lock file")
     try:
         yield lock
     finally:

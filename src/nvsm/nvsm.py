@@ -76,6 +76,7 @@ from nvsm.memory import sample_features
 from nvsm.metrics import viewpoint_bin, viewpoint_index
 from nvsm.mesh import CuboidMesh, vertex_visibility
 from nvsm.render import render_features
+from nvsm.train import check_device
 
 log = logging.getLogger(__name__)
 
@@ -550,6 +551,7 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
+    check_device(cfg.device)
     with run_lock(out, "nvsm train"):
         return _train_nvsm_locked(cfg, ncfg or NVSMConfig(), out, progress, unlabelled, unlabelled_split)
 
@@ -595,7 +597,7 @@ def unlabelled_pool(cfg, split: Split, anchors: Sequence[Annotation], unlabelled
 def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabelled=None,
                        unlabelled_split="train") -> Path:
     from nvsm.model import PoseModel
-    from nvsm.train import (
+    from nvsm.train import (  # at call time: tests replace train_pass
         RUN_CHECKPOINT_KEYS, PoseImages, build_optimizer, check_crops, check_resumable, extract, finished_run,
         model_config_for, peak_rss_mb, seed_everything, select_records, train_pass,
     )

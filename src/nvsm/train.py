@@ -31,7 +31,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from nvsm.data.format import Annotation, Dataset, Split
+from nvsm.data.format import Annotation, Dataset, DatasetError, Split
 from nvsm.geometry import flip_poses, flip_principal, pose_error, pose_metrics, project_points
 from nvsm.io import json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint
 from nvsm.losses import vertex_contrastive_loss
@@ -99,6 +99,27 @@ class TrainConfig:
             raise ValueError(f"num_workers: must be >= 0, got {self.num_workers!r}")
 
 
+def check_device(name: str, what: str = "device") -> "torch.device":
+    """The :class:`torch.device` ``name``, if this machine has it.
+
+    Raises:
+        ValueError: not a device name, or CUDA/MPS asked for where there is none (naming ``what``).
+    """
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"{what}: {name!r} is not a device (cpu, cuda, cuda:0, ...): {exc}") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{what}: {name!r} asked for, but CUDA is not available on this machine "
+                             f"(torch {torch.__version__}); use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"{what}: {name!r} asked for, but this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"{what}: {name!r} asked for, but MPS is not available on this machine; use --device cpu")
+    return dev
+
+
 def peak_rss_mb() -> float:
     """Peak resident memory of this process so far, in MiB (Linux ``ru_maxrss``)."""
     import resource
@@ -120,13 +141,17 @@ class PoseImages(torch.utils.data.Dataset):
     With ``labelled=False`` records without a pose (format label ``"viewpoint"`` or ``"none"``) are
     allowed and give a NaN pose (for feature extraction only).
 
+    With ``unreadable`` (a dict), an image that cannot be read (:class:`~nvsm.data.format.DatasetError`)
+    is recorded there (id -> message) and served as a black crop instead of raising.
+
     Raises:
         ValueError: no records, crops of several sizes, or (``labelled``) a record without a pose.
     """
 
     def __init__(self, split: Split, records: Sequence[Annotation], flip: bool = False, seed: int = 0,
-                 cache: dict[str, np.ndarray] | None = None, labelled: bool = True):
+                 cache: dict[str, np.ndarray] | None = None, labelled: bool = True, unreadable: dict[str, str] | None = None):
         self.split = split
+        self.unreadable = unreadable
         self.records = list(records)
         self.flip = flip
         self.rng = np.random.default_rng(seed)
@@ -150,7 +175,15 @@ class PoseImages(torch.utils.data.Dataset):
         was given, so several datasets over the same split decode each image once)."""
         key = self.records[i].id
         if key not in self._cache:
-            self._cache[key] = np.array(self.split.load_image(self.records[i]), dtype=np.uint8)
+            try:
+                self._cache[key] = np.array(self.split.load_image(self.records[i]), dtype=np.uint8)
+            except DatasetError as exc:
+                if self.unreadable is None:
+                    raise
+                log.error("%s (counted as a failed prediction)", exc)
+                self.unreadable[key] = str(exc)
+                r = self.records[i]
+                return np.zeros((r.height, r.width, 3), dtype=np.uint8)
         return self._cache[key]
 
     def __len__(self) -> int:
@@ -344,7 +377,7 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
-    out.mkdir(parents=True, exist_ok=True)
+    check_device(cfg.device)
     with run_lock(out, "nvsm train"):
         return _train_locked(cfg, out, progress, records, model)
 
@@ -452,10 +485,12 @@ def extract(fn, images: torch.utils.data.Dataset, flip: bool = False, batch_size
     return torch.cat(out) if out else torch.zeros(0)
 
 
-def extract_features(model: PoseModel, split: Split, records: Sequence[Annotation], device: str = "cpu", batch_size: int = 16, progress: bool = True) -> torch.Tensor:
-    """``(N, D, h, w)`` feature maps of the records' crops (eval mode)."""
+def extract_features(model: PoseModel, split: Split, records: Sequence[Annotation], device: str = "cpu", batch_size: int = 16, progress: bool = True,
+                     unreadable: dict[str, str] | None = None) -> torch.Tensor:
+    """``(N, D, h, w)`` feature maps of the records' crops (eval mode); with ``unreadable`` (a dict),
+    images that cannot be read are listed there instead of raising (see :class:`PoseImages`)."""
     model.eval().to(device)
-    data = PoseImages(split, records, labelled=False)
+    data = PoseImages(split, records, labelled=False, unreadable=unreadable)
     return extract(lambda x: model.features(x.to(device)), data, batch_size=batch_size, progress=progress)
 
 
@@ -469,14 +504,18 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     (:func:`nvsm.metrics.coarse_viewpoint_metrics`). Records without a label are skipped and counted
     in ``skipped_unlabelled``; ``labels`` counts the records of each kind evaluated.
     Images whose pose estimation fails are reported in ``failed`` and counted with error pi/2 (a
-    wrong bin for coarse records).
+    wrong bin for coarse records); so are images that cannot be read (missing, truncated, or of
+    another size than their record says), which are also listed with their message in ``unreadable``.
 
     Raises:
+        DatasetError: no records to evaluate (an empty split).
         ValueError: no record carries a pose or a viewpoint (an unlabelled pool cannot be evaluated).
     """
     from tqdm import tqdm
 
     recs_all = list(records) if records is not None else list(split.records)
+    if not recs_all:
+        raise DatasetError(f"{split.root}: split {split.category}/{split.name} has no images to evaluate")
     recs = [r for r in recs_all if r.label != "none"]
     skipped = len(recs_all) - len(recs)
     if not recs:
@@ -488,7 +527,8 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     check_crops(model.config, split, recs, "evaluation data")
     pc = pose_config or PoseConfig()
     t0 = time.perf_counter()
-    feats = extract_features(model, split, recs, device, progress=progress)
+    unreadable: dict[str, str] = {}
+    feats = extract_features(model, split, recs, device, progress=progress, unreadable=unreadable)
     t_feat = time.perf_counter() - t0
     est = model.estimator(pc)
     t1 = time.perf_counter()
@@ -515,6 +555,11 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     t_pose = time.perf_counter() - t1
     pred = torch.cat(preds)
     conf = torch.cat(confs)
+    if unreadable:  # no pose for an image that was never seen
+        bad = torch.tensor([r.id in unreadable for r in recs])
+        pred[bad] = float("nan")
+        conf[bad] = 0.0
+        failed = sorted(set(failed) | set(unreadable))
     n = len(recs)
     is_pose = [r.has_pose for r in recs]
     err = torch.full((n,), float("nan"), dtype=torch.float64)
@@ -533,7 +578,7 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     predictions = []
     for i, r in enumerate(recs):
         row = {"id": r.id, "pose": pred[i].tolist(), "confidence": float(conf[i]), "occlusion_level": r.occlusion_level,
-               "label": r.label, "error_deg": math.degrees(float(err[i])) if r.has_pose else None}
+               "label": r.label, "error_deg": _error_deg(err[i]) if r.has_pose else None}
         if r.label == "viewpoint":
             row.update({"viewpoint": r.viewpoint, "predicted_viewpoint": pred_bin.get(i)})
         predictions.append(row)
@@ -543,11 +588,18 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
         "skipped_unlabelled": skipped,
         "n_images": n,
         "failed": failed,
+        "unreadable": dict(sorted(unreadable.items())),
         "seconds_per_image": {"features": t_feat / n, "pose": t_pose / n},
         "peak_rss_mb": peak_rss_mb(),
         "pose_config": asdict(pc),
         "predictions": predictions,
     }
+
+
+def _error_deg(err: torch.Tensor) -> float:
+    """A prediction's error in degrees for the JSON; a failed one (NaN) counts as pi/2, as in the metrics."""
+    e = float(err)
+    return math.degrees(e) if math.isfinite(e) else 90.0
 
 
 def _pose_report(recs: Sequence[Annotation], pred: torch.Tensor, err: torch.Tensor) -> dict[str, Any]:

@@ -115,6 +115,41 @@ class DatasetError(ValueError):
     """A dataset folder or record that does not follow the format (the message names the file)."""
 
 
+def check_name(name: Any, what: str, where: str) -> str:
+    """``name`` if it is a plain file or folder name (a record id, a category, a split): a non-empty
+    string without ``/``, ``\\`` or NUL that is not ``.`` or ``..`` -- so that a path built from it
+    stays in its folder.
+
+    Raises:
+        DatasetError: naming ``where`` and the bad name.
+    """
+    if not isinstance(name, str) or not name or name in (".", "..") or any(c in name for c in "/\\\0"):
+        raise DatasetError(f"{where}: {what} {name!r} is not a plain name (no '/', '\\', '..'); refused, "
+                           "as a path made from it could reach outside the dataset")
+    return name
+
+
+def check_relative(folder: Path, rel: Any, what: str, where: str) -> Path:
+    """``folder / rel`` for a path ``rel`` from a record, if it stays inside ``folder``.
+
+    Refused: an absolute path, and one that resolves (``..``, symbolic links) outside ``folder``.
+
+    Raises:
+        DatasetError: naming ``where`` (the record's file and line) and the path.
+    """
+    if not isinstance(rel, str) or not rel:
+        raise DatasetError(f"{where}: {what} must be a path relative to {folder}, got {rel!r}")
+    if Path(rel).is_absolute() or rel.startswith(("/", "\\")) or (len(rel) > 1 and rel[1] == ":"):
+        raise DatasetError(f"{where}: {what} {rel!r} is an absolute path; records hold paths relative to their "
+                           f"split folder {folder} (refused, nothing read)")
+    path = folder / rel
+    base = folder.resolve()
+    if not path.resolve().is_relative_to(base):
+        raise DatasetError(f"{where}: {what} {rel!r} resolves outside its split folder {folder} "
+                           "(refused, nothing read)")
+    return path
+
+
 ON_ERROR = ("stop", "skip")
 
 
@@ -294,15 +329,18 @@ class Split:
         return None if rec.mask is None else self.root / rec.mask
 
     def load_image(self, rec: Annotation):
-        """The record's crop as an RGB ``PIL.Image`` (raises :class:`DatasetError` naming the file)."""
-        from PIL import Image
+        """The record's crop as an RGB ``PIL.Image`` of the record's ``width x height``.
 
+        Raises:
+            DatasetError: a missing, unreadable or truncated image, or one of another size than its
+                record says (naming the file).
+        """
         p = self.image_path(rec)
-        try:
-            with Image.open(p) as im:
-                return im.convert("RGB")
-        except (OSError, SyntaxError) as exc:
-            raise DatasetError(f"{p}: cannot read image ({exc})") from exc
+        img = open_image(p)
+        if img.size != (rec.width, rec.height):
+            raise DatasetError(f"{p}: image is {img.width}x{img.height} but record {rec.id!r} says "
+                               f"{rec.width}x{rec.height}; fix the record or the image")
+        return img
 
     def by_id(self) -> dict[str, Annotation]:
         return {r.id: r for r in self.records}
@@ -320,7 +358,14 @@ class Dataset:
         meta_path = self.root / "dataset.json"
         if not meta_path.is_file():
             raise DatasetError(f"{meta_path}: not found; is {self.root} an nvsm dataset (nvsm data synth/pascal3d/kitti)?")
-        self.meta = json.loads(meta_path.read_text())
+        try:
+            self.meta = json.loads(meta_path.read_text())
+        except (OSError, UnicodeDecodeError) as exc:
+            raise DatasetError(f"{meta_path}: cannot read ({exc})") from None
+        except json.JSONDecodeError as exc:
+            raise DatasetError(f"{meta_path}: not JSON ({exc}); rebuild or re-copy the dataset") from None
+        if not isinstance(self.meta, dict):
+            raise DatasetError(f"{meta_path}: not an nvsm dataset description (a JSON object is expected)")
         if self.meta.get("format") != FORMAT_NAME:
             raise DatasetError(f"{meta_path}: format is {self.meta.get('format')!r}, expected {FORMAT_NAME!r}")
         if self.meta.get("version") not in READ_VERSIONS:
@@ -328,6 +373,13 @@ class Dataset:
                 f"{meta_path}: format version {self.meta.get('version')} but this nvsm reads versions "
                 f"{list(READ_VERSIONS)}; rebuild the dataset"
             )
+        cats = self.meta.get("categories", {})
+        if not isinstance(cats, dict) or not all(isinstance(v, dict) and isinstance(v.get("splits", {}), dict) for v in cats.values()):
+            raise DatasetError(f"{meta_path}: 'categories' must map each category to {{'splits': {{...}}}}")
+        for cat, v in cats.items():
+            check_name(cat, "category", str(meta_path))
+            for sp in v.get("splits", {}):
+                check_name(sp, "split", str(meta_path))
         self._splits: dict[tuple[str, str], Split] = {}
 
     @property
@@ -344,6 +396,7 @@ class Dataset:
             return self._splits[key]
         if category not in self.meta.get("categories", {}):
             raise DatasetError(f"{self.root}: no category {category!r}; it has {self.categories}")
+        check_name(name, "split", str(self.root))
         folder = self.root / category / name
         ann = folder / "annotations.jsonl"
         if not ann.is_file():
@@ -352,10 +405,18 @@ class Dataset:
         with ann.open() as fh:
             for i, line in enumerate(fh, 1):
                 if line.strip():
+                    where = f"{ann}:{i}"
                     try:
-                        recs.append(Annotation.from_dict(json.loads(line), where=f"{ann}:{i}"))
+                        d = json.loads(line)
                     except json.JSONDecodeError as exc:
-                        raise DatasetError(f"{ann}:{i}: not JSON ({exc})") from exc
+                        raise DatasetError(f"{where}: not JSON ({exc})") from None
+                    if not isinstance(d, dict):
+                        raise DatasetError(f"{where}: a record must be a JSON object")
+                    rec = Annotation.from_dict(d, where=where)
+                    check_relative(folder, rec.image, f"record {rec.id!r}: image", where)
+                    if rec.mask is not None:
+                        check_relative(folder, rec.mask, f"record {rec.id!r}: mask", where)
+                    recs.append(rec)
         split = Split(folder, category, name, recs)
         self._splits[key] = split
         return split
@@ -446,6 +507,10 @@ class DatasetWriter:
 
     def add(self, rec: Annotation, image, split: str, mask=None) -> Annotation:
         """Write one image (a ``PIL.Image``), its optional mask (``PIL.Image`` mode ``L``) and record."""
+        where = f"record {rec.id!r}"
+        check_name(rec.id, "record id", where)
+        check_name(rec.category, "category", where)
+        check_name(split, "split", where)
         folder = self.tmp / rec.category / split
         (folder / "images").mkdir(parents=True, exist_ok=True)
         ext = self.image_format
@@ -463,7 +528,7 @@ class DatasetWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
             shutil.rmtree(self.tmp, ignore_errors=True)
-            log.error("dataset not written: %s", exc)
+            log.info("%s: dataset not written (%s)", self.out, type(exc).__name__)  # the error itself says why
             return
         cats: dict[str, Any] = {}
         for (cat, split), recs in sorted(self._records.items()):

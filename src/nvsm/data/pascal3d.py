@@ -59,7 +59,10 @@ from typing import Any
 
 import numpy as np
 
-from nvsm.data.format import CROP_SIZES, Annotation, DatasetError, DatasetWriter, ErrorPolicy, crop_size, open_image, read_text_lines, write_conversion
+from nvsm.data.format import (
+    CROP_SIZES, Annotation, DatasetError, DatasetWriter, ErrorPolicy, check_name, crop_size, open_image, read_text_lines,
+    write_conversion,
+)
 from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL, normalise_crop
 from nvsm.mesh import cuboid_dimensions_from_points
 
@@ -336,14 +339,19 @@ def _find_image(folder: Path, name: str) -> Path:
     raise DatasetError(f"{folder / (name + IMAGE_EXTENSIONS[0])}: image not found")
 
 
-def _read_list(path: Path) -> list[str]:
-    if not path.is_file():
-        raise DatasetError(f"{path}: image list not found")
+def _read_list(path: Path, errors: ErrorPolicy) -> list[str]:
+    """The image names of an ``Image_sets`` list. An entry that is not a plain file name (``/``,
+    ``..``: it would make the converter read, and name its output, outside the release) is refused
+    by ``errors`` (naming the list and line)."""
     names = []
-    for line in path.read_text().splitlines():
+    for i, line in enumerate(read_text_lines(path, "image list"), 1):
         s = line.strip()
         if s:
-            names.append(s.split()[0])
+            name = s.split()[0]
+            try:
+                names.append(check_name(name, "image-set entry", f"{path}:{i}"))
+            except DatasetError as exc:
+                errors.caught(exc)
     return names
 
 
@@ -478,7 +486,7 @@ def convert_pascal3d(
         for split, suffix in SPLIT_LISTS.items():
             list_path = root / "Image_sets" / f"{cat}_{subset}_{suffix}.txt"
             try:
-                names = _read_list(list_path)
+                names = _read_list(list_path, errors)
             except DatasetError as exc:
                 errors.caught(exc)
                 continue
