@@ -29,7 +29,16 @@ from nvsm.io import CheckpointError, FolderInUseError, WriteError, load_checkpoi
 from nvsm.model import PoseModel
 from nvsm.train import TrainConfig, train
 
-TINY = dict(category="car", method="nemo", batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4)
+TINY = dict(
+    category="car",
+    method="nemo",
+    batch_size=4,
+    pretrained=False,
+    dim=16,
+    n_vertices=300,
+    clutter_size=64,
+    bg_per_image=4,
+)
 
 
 # ------------------------------------------------------------------------------------------ helpers
@@ -37,7 +46,11 @@ TINY = dict(category="car", method="nemo", batch_size=4, pretrained=False, dim=1
 
 def snapshot(folder: Path) -> dict[str, str]:
     """Every file below ``folder`` (relative path -> SHA-256): what "nothing written or lost" compares."""
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def errors_of(caplog) -> list[logging.LogRecord]:
@@ -73,7 +86,9 @@ def plant(path: Path, marker: Path, base: dict | None = None) -> None:
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("rb") / "ds"
-    build_synth(out, SynthConfig(categories=("car",), n_train=6, n_test=1, scale=0.25, seed=5, procedural=True), progress=False)
+    build_synth(
+        out, SynthConfig(categories=("car",), n_train=6, n_test=1, scale=0.25, seed=5, procedural=True), progress=False
+    )
     return out
 
 
@@ -94,7 +109,21 @@ def data_copy(data, tmp_path) -> Path:
 
 
 def eval_args(run: Path, data: Path, *extra: str) -> list[str]:
-    return ["eval", "--run", str(run), "--data", str(data), "--steps", "1", "--starts", "1", "--limit", "2", "--no-progress", *extra]
+    return [
+        "eval",
+        "--run",
+        str(run),
+        "--data",
+        str(data),
+        "--steps",
+        "1",
+        "--starts",
+        "1",
+        "--limit",
+        "2",
+        "--no-progress",
+        *extra,
+    ]
 
 
 # ------------------------------------------------------------------- 1. no code runs from a checkpoint
@@ -115,12 +144,19 @@ def test_payload_model_refused_by_every_loader(run_copy, data, tmp_path, caplog)
     model_pt = run_copy / "model.pt"
     plant(model_pt, marker, load_checkpoint(model_pt))
     before = snapshot(run_copy)
-    for loader in (lambda: PoseModel.load(model_pt), lambda: PoseModel.load(run_copy / "model.pt", method="nemo"),
-                   lambda: load_checkpoint(model_pt), lambda: PoseClassifier.load(model_pt)):
+    for loader in (
+        lambda: PoseModel.load(model_pt),
+        lambda: PoseModel.load(run_copy / "model.pt", method="nemo"),
+        lambda: load_checkpoint(model_pt),
+        lambda: PoseClassifier.load(model_pt),
+    ):
         with pytest.raises(CheckpointError, match="refused") as exc:
             loader()
         assert str(model_pt) in str(exc.value) and "could run code" in str(exc.value)
-    for argv in (eval_args(run_copy, data), ["predict", "--run", str(run_copy), str(data / "car/test/images" / os.listdir(data / "car/test/images")[0])]):
+    for argv in (
+        eval_args(run_copy, data),
+        ["predict", "--run", str(run_copy), str(data / "car/test/images" / os.listdir(data / "car/test/images")[0])],
+    ):
         caplog.clear()
         assert main(argv) == 2, argv
         one_line_error(caplog, str(model_pt), "refused")
@@ -141,7 +177,10 @@ def test_payload_checkpoint_refused_on_resume(data, tmp_path, caplog):
     # the command, as someone handed the folder would run it (a planted file needs no config.json)
     (out / "config.json").unlink()
     before = snapshot(out)
-    assert main(["train", "--data", str(data), "--category", "car", "--out", str(out), "--epochs", "2", "--no-progress"]) == 2
+    assert (
+        main(["train", "--data", str(data), "--category", "car", "--out", str(out), "--epochs", "2", "--no-progress"])
+        == 2
+    )
     one_line_error(caplog, str(ck), "refused")
     assert not marker.exists() and snapshot(out) == before
 
@@ -154,7 +193,12 @@ def test_payload_refused_by_nvsm_resume(data, tmp_path):
     out.mkdir()
     plant(out / "checkpoint.pt", marker, {"round": 1})
     with pytest.raises(CheckpointError, match="checkpoint.pt"):
-        train_nvsm(TrainConfig(data=str(data), **{**TINY, "method": "nvsm", "shots": 3}), NVSMConfig(rounds=1, steps_per_round=1), out, progress=False)
+        train_nvsm(
+            TrainConfig(data=str(data), **{**TINY, "method": "nvsm", "shots": 3}),
+            NVSMConfig(rounds=1, steps_per_round=1),
+            out,
+            progress=False,
+        )
     assert not marker.exists()
 
 
@@ -217,8 +261,22 @@ def test_writer_writes_only_inside_its_folder(tmp_path):
     from nvsm.data.format import Annotation
 
     def rec(**kw):
-        d = dict(id="a", image="", category="car", azimuth=0.0, elevation=0.0, theta=0.0, distance=5.0, focal=750.0, principal=[4.0, 4.0],
-                 bbox=[0.0, 0.0, 8.0, 8.0], height=8, width=8, instance="i", source="procedural")
+        d = dict(
+            id="a",
+            image="",
+            category="car",
+            azimuth=0.0,
+            elevation=0.0,
+            theta=0.0,
+            distance=5.0,
+            focal=750.0,
+            principal=[4.0, 4.0],
+            bbox=[0.0, 0.0, 8.0, 8.0],
+            height=8,
+            width=8,
+            instance="i",
+            source="procedural",
+        )
         return Annotation(**{**d, **kw})
 
     for bad in (dict(id="../../evil"), dict(id="sub/evil"), dict(category=".."), dict(category="../x")):
@@ -263,7 +321,10 @@ def test_pascal3d_image_set_entry_cannot_escape(release, tmp_path, caplog):
     assert snapshot(tmp_path) == outside_before and not out.exists()  # nothing written anywhere
     # with --on-error skip the entry is left out and the rest converted, all inside --out
     caplog.clear()
-    assert main(["data", "pascal3d", "--root", str(release), "--out", str(out), "--scale", "0.25", "--on-error", "skip"]) == 0
+    assert (
+        main(["data", "pascal3d", "--root", str(release), "--out", str(out), "--scale", "0.25", "--on-error", "skip"])
+        == 0
+    )
     new = set(snapshot(tmp_path)) - set(outside_before)
     assert new and all(p.startswith(str(out.relative_to(tmp_path))) for p in new), new
     assert not any("evil" in p for p in new)
@@ -291,7 +352,23 @@ def other_process():
 def test_busy_run_folder_is_refused(run_copy, data, other_process, caplog):
     (run_copy / "nvsm.lock").write_text(f"{other_process.pid}\n")
     before = snapshot(run_copy)
-    assert main(["train", "--data", str(data), "--category", "car", "--out", str(run_copy), "--epochs", "3", "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(data),
+                "--category",
+                "car",
+                "--out",
+                str(run_copy),
+                "--epochs",
+                "3",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     one_line_error(caplog, str(run_copy), "in use", f"process {other_process.pid}")
     assert snapshot(run_copy) == before
     with pytest.raises(FolderInUseError, match=f"process {other_process.pid}"):
@@ -299,7 +376,12 @@ def test_busy_run_folder_is_refused(run_copy, data, other_process, caplog):
     with pytest.raises(FolderInUseError):
         from nvsm.nvsm import NVSMConfig, train_nvsm
 
-        train_nvsm(TrainConfig(data=str(data), **{**TINY, "method": "nvsm", "shots": 3}), NVSMConfig(rounds=1), run_copy, progress=False)
+        train_nvsm(
+            TrainConfig(data=str(data), **{**TINY, "method": "nvsm", "shots": 3}),
+            NVSMConfig(rounds=1),
+            run_copy,
+            progress=False,
+        )
     assert snapshot(run_copy) == before
 
 
@@ -328,13 +410,23 @@ def test_run_lock_between_processes(tmp_path):
 # ------------------------------------------------------------------- 4. arguments that make no sense
 
 
-@pytest.mark.parametrize("argv", [
-    ["train", "--epochs", "0"], ["train", "--epochs", "-1"], ["train", "--batch-size", "0"], ["train", "--shots", "0"],
-    ["eval", "--limit", "0"], ["eval", "--limit", "-5"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "--epochs", "0"],
+        ["train", "--epochs", "-1"],
+        ["train", "--batch-size", "0"],
+        ["train", "--shots", "0"],
+        ["eval", "--limit", "0"],
+        ["eval", "--limit", "-5"],
+    ],
+)
 def test_nonsense_numbers_are_refused_before_work(argv, data, tmp_path, capsys):
     out = tmp_path / "o"
-    base = {"train": ["--data", str(data), "--category", "car", "--out", str(out)], "eval": ["--run", str(out), "--data", str(data)]}[argv[0]]
+    base = {
+        "train": ["--data", str(data), "--category", "car", "--out", str(out)],
+        "eval": ["--run", str(out), "--data", str(data)],
+    }[argv[0]]
     with pytest.raises(SystemExit) as exc:
         main([argv[0], *base, *argv[1:]])
     assert exc.value.code == 2
@@ -348,7 +440,10 @@ def test_nonsense_numbers_are_refused_before_work(argv, data, tmp_path, capsys):
 def test_out_that_is_a_file(run, data, tmp_path, caplog):
     f = tmp_path / "file.txt"
     f.write_text("keep me\n")
-    assert main(["train", "--data", str(data), "--category", "car", "--out", str(f), "--epochs", "1", "--no-progress"]) == 2
+    assert (
+        main(["train", "--data", str(data), "--category", "car", "--out", str(f), "--epochs", "1", "--no-progress"])
+        == 2
+    )
     one_line_error(caplog, str(f), "is a file")
     caplog.clear()
     assert main(eval_args(run, data, "--out", str(f))) == 2
@@ -398,7 +493,12 @@ def test_cuda_without_cuda(run, data, tmp_path, caplog):
     one_line_error(caplog, "--device", "CUDA is not available")
     caplog.clear()
     out = tmp_path / "o"
-    assert main(["train", "--data", str(data), "--category", "car", "--out", str(out), "--device", "cuda", "--no-progress"]) == 2
+    assert (
+        main(
+            ["train", "--data", str(data), "--category", "car", "--out", str(out), "--device", "cuda", "--no-progress"]
+        )
+        == 2
+    )
     one_line_error(caplog, "CUDA is not available")
     assert not out.exists()
 
@@ -414,7 +514,20 @@ def test_bad_images_are_failed_predictions(run_copy, data_copy, caplog):
     split.image_path(recs[1]).write_bytes(full[: len(full) // 2])  # truncated
     Image.new("RGB", (50, 40)).save(split.image_path(recs[2]))  # another size than its record says
     bad = {r.id for r in recs[:3]}
-    args = ["eval", "--run", str(run_copy), "--data", str(data_copy), "--steps", "1", "--limit", "4", "--no-progress", "--out", str(run_copy / "ev")]
+    args = [
+        "eval",
+        "--run",
+        str(run_copy),
+        "--data",
+        str(data_copy),
+        "--steps",
+        "1",
+        "--limit",
+        "4",
+        "--no-progress",
+        "--out",
+        str(run_copy / "ev"),
+    ]
     assert main(args) == 0
     res = json.loads(next((run_copy / "ev").glob("*.json")).read_text())
     assert res["n_images"] == 4 and bad <= set(res["failed"]) and set(res["unreadable"]) == bad
@@ -442,7 +555,23 @@ def test_truncated_checkpoint(run_copy, data, caplog):
         train(TrainConfig(data=str(data), epochs=3, **TINY), run_copy, progress=False)
     (run_copy / "config.json").unlink()  # the command's default settings are not the tiny run's
     before = snapshot(run_copy)
-    assert main(["train", "--data", str(data), "--category", "car", "--out", str(run_copy), "--epochs", "3", "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(data),
+                "--category",
+                "car",
+                "--out",
+                str(run_copy),
+                "--epochs",
+                "3",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     one_line_error(caplog, str(ck), "truncated")
     assert snapshot(run_copy) == before
     with pytest.raises(CheckpointError, match="truncated"):
@@ -467,7 +596,9 @@ def test_cli_errors_print_no_traceback(run_copy, data):
     m = run_copy / "model.pt"
     m.write_bytes(m.read_bytes()[:5000])
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src")}
-    r = subprocess.run([sys.executable, "-m", "nvsm.cli", *eval_args(run_copy, data)], capture_output=True, text=True, env=env)
+    r = subprocess.run(
+        [sys.executable, "-m", "nvsm.cli", *eval_args(run_copy, data)], capture_output=True, text=True, env=env
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and str(m) in lines[0], r.stderr
@@ -504,7 +635,10 @@ def test_failed_checkpoint_write(run_copy, data, monkeypatch, caplog):
     assert str(ck) in str(exc.value) and "free disk space" in str(exc.value) and "inline_container" in str(exc.value)
     # the command: one line, exit 2 (a fresh run folder, whose first checkpoint cannot be written)
     new = run_copy.parent / "new"
-    assert main(["train", "--data", str(data), "--category", "car", "--out", str(new), "--epochs", "1", "--no-progress"]) == 2
+    assert (
+        main(["train", "--data", str(data), "--category", "car", "--out", str(new), "--epochs", "1", "--no-progress"])
+        == 2
+    )
     one_line_error(caplog, str(new / "checkpoint.pt"), "free disk space")
     assert not [p.name for p in new.iterdir() if "tmp" in p.name]
     monkeypatch.setattr(torch, "save", real)
@@ -529,7 +663,9 @@ def test_run_killed_before_first_checkpoint_starts_over(data, tmp_path, monkeypa
     monkeypatch.setattr(nvsm.train, "train_pass", die_in_epoch_2)  # the first checkpoint comes after 30 s or at the end
     with pytest.raises(KeyboardInterrupt):
         train(TrainConfig(data=str(data), epochs=3, **TINY), tmp_path / "r", progress=False)
-    assert not (tmp_path / "r" / "checkpoint.pt").exists() and (tmp_path / "r" / "log.jsonl").read_text().count("\n") == 1
+    assert (
+        not (tmp_path / "r" / "checkpoint.pt").exists() and (tmp_path / "r" / "log.jsonl").read_text().count("\n") == 1
+    )
     assert not (tmp_path / "r" / "nvsm.lock").exists()
     monkeypatch.setattr(nvsm.train, "train_pass", real)
     train(TrainConfig(data=str(data), epochs=3, **TINY), tmp_path / "r", progress=False)
@@ -563,7 +699,9 @@ def test_finished_nvsm_run_is_left_alone(data, tmp_path, caplog):
     from nvsm.nvsm import NVSMConfig, train_nvsm
 
     tc = TrainConfig(data=str(data), **{**TINY, "method": "nvsm", "shots": 3})
-    out = train_nvsm(tc, NVSMConfig(rounds=2, steps_per_round=1, elevation_offsets_deg=(0.0,)), tmp_path / "nv", progress=False)
+    out = train_nvsm(
+        tc, NVSMConfig(rounds=2, steps_per_round=1, elevation_offsets_deg=(0.0,)), tmp_path / "nv", progress=False
+    )
     before = snapshot(out)
     with caplog.at_level(logging.INFO):
         train_nvsm(tc, NVSMConfig(rounds=1, steps_per_round=1, elevation_offsets_deg=(0.0,)), out, progress=False)

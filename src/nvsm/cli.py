@@ -271,7 +271,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         ncfg = NVSMConfig(
             rounds=args.rounds, steps_per_round=args.steps_per_round, tau=args.tau, per_pose=args.per_pose,
-            region=args.region, start_range_deg=args.start_range, initial_features=args.initial_features, warmup_steps=args.warmup_steps, imagenet_strides=tuple(args.imagenet_strides),
+            region=args.region, start_range_deg=args.start_range, initial_features=args.initial_features,
+            warmup_steps=args.warmup_steps, imagenet_strides=tuple(args.imagenet_strides),
             refine_steps=args.refine_steps,
         )
         run = train_nvsm(cfg, ncfg, args.out, progress=not args.no_progress, unlabelled=args.unlabelled,
@@ -288,7 +289,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from nvsm.demo import run_demo
 
-    report = run_demo(out=args.out, data=args.data, quick=args.quick, shots=args.shots, seed=args.seed, progress=not args.no_progress)
+    report = run_demo(out=args.out, data=args.data, quick=args.quick, shots=args.shots, seed=args.seed,
+                      progress=not args.no_progress)
     print(Path(report).read_text())
     print(f"report: {report}")
     return 0
@@ -302,7 +304,8 @@ def cmd_analyse_matching(args: argparse.Namespace) -> int:
 
     ds = Dataset(args.data)
     split = ds.split(args.category, args.split)
-    fresh = PoseModel(model_config_for(TrainConfig(data=args.data, category=args.category), ds, ds.split(args.category, "train"))).eval()
+    mcfg = model_config_for(TrainConfig(data=args.data, category=args.category), ds, ds.split(args.category, "train"))
+    fresh = PoseModel(mcfg).eval()
     feats = {"ImageNet features": fresh.backbone.pretrained_features}
     for run in args.runs:
         m, ck = _load_run(run, category=args.category)
@@ -343,7 +346,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         res = read_json(cfg.out_dir / "results.json", "bench results")
         print(write_tables(res, cfg.out_dir, cfg).read_text())
         return 0
-    path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours, rerun_stale=args.rerun_stale, rerun=tuple(args.rerun))
+    path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours, rerun_stale=args.rerun_stale,
+                     rerun=tuple(args.rerun))
     print((path.parent / "tables.md").read_text())
     log.info("wrote %s and %s", path, path.parent / "tables.md")
     return 0

@@ -138,7 +138,8 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
         # with `shots` <= batch size, one epoch is one step
         train(TrainConfig(method="nemo", epochs=prof.nemo_steps, **base), nemo_dir, progress=progress)
         stage("nemo_train", t)
-    nvsm_done = (nvsm_dir / "model.pt").exists() and not load_checkpoint(nvsm_dir / "model.pt", "model").get("stopped_early", False)
+    nvsm_done = (nvsm_dir / "model.pt").exists() and not load_checkpoint(nvsm_dir / "model.pt", "model").get(
+        "stopped_early", False)
     if not nvsm_done:
         t = time.perf_counter()
         log.info("training NVSM on %d labelled + the unlabelled rest of the split", shots)

@@ -21,14 +21,25 @@ import json
 import logging
 import os
 import pathlib
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "CheckpointError", "WriteError", "FolderInUseError", "load_checkpoint", "save_checkpoint",
-    "write_text", "check_writable", "read_json", "read_jsonl", "json_default", "run_lock",
+    "CheckpointError",
+    "WriteError",
+    "FolderInUseError",
+    "load_checkpoint",
+    "save_checkpoint",
+    "write_text",
+    "append_jsonl",
+    "check_writable",
+    "read_json",
+    "read_jsonl",
+    "json_default",
+    "run_lock",
 ]
 
 
@@ -51,8 +62,9 @@ SAFE_GLOBALS = (pathlib.PosixPath, pathlib.WindowsPath, pathlib.PurePosixPath, p
 (``TrainConfig.data`` given as a :class:`~pathlib.Path`); building one runs no code of the file's."""
 
 
-def load_checkpoint(path: str | Path, what: str = "checkpoint", map_location: Any = "cpu",
-                    keys: tuple[str, ...] = ()) -> dict[str, Any]:
+def load_checkpoint(
+    path: str | Path, what: str = "checkpoint", map_location: Any = "cpu", keys: tuple[str, ...] = ()
+) -> dict[str, Any]:
     """Load a checkpoint written by :func:`torch.save` without running any code from it.
 
     Args:
@@ -75,7 +87,9 @@ def load_checkpoint(path: str | Path, what: str = "checkpoint", map_location: An
 
     path = Path(path)
     if not path.exists():
-        raise CheckpointError(f"{path}: {what} not found; check the path (a run folder holds model.pt once training finished)")
+        raise CheckpointError(
+            f"{path}: {what} not found; check the path (a run folder holds model.pt once training finished)"
+        )
     if not path.is_file():
         raise CheckpointError(f"{path}: {what} is not a file")
     try:
@@ -87,22 +101,28 @@ def load_checkpoint(path: str | Path, what: str = "checkpoint", map_location: An
         raise CheckpointError(
             f"{path}: refused: this {what} holds objects other than tensors and plain data, which could run code "
             f"when loaded ({detail[:200]}); nvsm never loads such files. Use a checkpoint written by nvsm, "
-            f"or retrain") from None
+            f"or retrain"
+        ) from None
     except RuntimeError as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         if "PytorchStreamReader" in msg or "zip archive" in msg or "central directory" in msg:
-            raise CheckpointError(f"{path}: {what} is truncated or damaged ({msg}); copy it again, or delete it "
-                                  "and retrain (a run folder resumes from its last good checkpoint)") from None
+            raise CheckpointError(
+                f"{path}: {what} is truncated or damaged ({msg}); copy it again, or delete it "
+                "and retrain (a run folder resumes from its last good checkpoint)"
+            ) from None
         raise CheckpointError(f"{path}: cannot load {what} ({msg}); copy it again or retrain") from None
     except (OSError, EOFError, ValueError, TypeError, AttributeError, KeyError, IndexError) as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: not a readable {what} ({type(exc).__name__}: {msg[:200]}); "
-                              "copy it again or retrain") from None
+        raise CheckpointError(
+            f"{path}: not a readable {what} ({type(exc).__name__}: {msg[:200]}); copy it again or retrain"
+        ) from None
     if not isinstance(ck, dict):
         raise CheckpointError(f"{path}: not an nvsm {what} (holds a {type(ck).__name__}, not a dict); retrain")
     missing = [k for k in keys if k not in ck]
     if missing:
-        raise CheckpointError(f"{path}: not an nvsm {what} (lacks {missing}); delete it to start over, or use another folder")
+        raise CheckpointError(
+            f"{path}: not an nvsm {what} (lacks {missing}); delete it to start over, or use another folder"
+        )
     return ck
 
 
@@ -133,8 +153,10 @@ def save_checkpoint(obj: dict[str, Any], path: str | Path, what: str = "checkpoi
         with contextlib.suppress(OSError):
             tmp.unlink()
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise WriteError(f"{path}: could not write the {what} ({msg[:200]}); free disk space or make the folder "
-                         f"writable, then run again (the previous {what}, if any, is kept)") from None
+        raise WriteError(
+            f"{path}: could not write the {what} ({msg[:200]}); free disk space or make the folder "
+            f"writable, then run again (the previous {what}, if any, is kept)"
+        ) from None
     return path
 
 
@@ -153,8 +175,10 @@ def write_text(path: str | Path, text: str, what: str = "file") -> Path:
     except OSError as exc:
         with contextlib.suppress(OSError):
             tmp.unlink()
-        raise WriteError(f"{path}: could not write the {what} ({exc.strerror or exc}); free disk space or make the "
-                         "folder writable, then run again") from None
+        raise WriteError(
+            f"{path}: could not write the {what} ({exc.strerror or exc}); free disk space or make the "
+            "folder writable, then run again"
+        ) from None
     return path
 
 
@@ -176,8 +200,9 @@ def check_writable(folder: str | Path, what: str = "output folder") -> Path:
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".nvsm-write-test-"):
             pass
     except OSError as exc:
-        raise WriteError(f"{folder}: cannot write here ({exc.strerror or exc}); {what} must be a writable folder "
-                         "(nothing was done)") from None
+        raise WriteError(
+            f"{folder}: cannot write here ({exc.strerror or exc}); {what} must be a writable folder (nothing was done)"
+        ) from None
     return folder
 
 
@@ -196,6 +221,23 @@ def read_json(path: str | Path, what: str = "JSON file") -> Any:
         raise ValueError(f"{path}: cannot read the {what} ({exc})") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: the {what} is not JSON ({exc}); restore it from a good copy") from None
+
+
+def append_jsonl(path: str | Path, row: dict[str, Any], what: str = "log") -> None:
+    """Append one JSON line to ``path`` (a run's log).
+
+    Raises:
+        WriteError: the line could not be written (naming the file).
+    """
+    path = Path(path)
+    try:
+        with path.open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+    except OSError as exc:
+        raise WriteError(
+            f"{path}: could not write the {what} ({exc.strerror or exc}); free disk space or make the folder "
+            "writable, then run again"
+        ) from None
 
 
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
@@ -300,8 +342,10 @@ def run_lock(folder: str | Path, what: str = "nvsm train", name: str = "nvsm.loc
     with _folder_mutex(folder):
         pid = _holder(lock) if lock.exists() else 0
         if pid:
-            raise FolderInUseError(f"{folder}: in use by another `{what}` (process {pid}); wait for it to finish or "
-                                   f"stop it (if it is gone, delete {lock})")
+            raise FolderInUseError(
+                f"{folder}: in use by another `{what}` (process {pid}); wait for it to finish or "
+                f"stop it (if it is gone, delete {lock})"
+            )
         if lock.exists():
             log.info("%s: taking over a stale lock", lock)
         started = _process_start(os.getpid())

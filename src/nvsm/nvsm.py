@@ -71,7 +71,9 @@ from nvsm._checks import check_shape
 from nvsm.backbones import PRETRAINED_STRIDES, check_strides
 from nvsm.data.format import Annotation, Dataset, Split
 from nvsm.geometry import Camera, flip_poses, flip_principal, make_poses, pose_error, pose_to_rotation, project_points, rotation_error
-from nvsm.io import json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint
+from nvsm.io import (
+    append_jsonl, json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint, write_text,
+)
 from nvsm.memory import sample_features
 from nvsm.metrics import viewpoint_bin, viewpoint_index
 from nvsm.mesh import CuboidMesh, vertex_visibility
@@ -665,8 +667,9 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabel
         torch.set_rng_state(ck["torch_rng"])
         log.info("resuming %s after round %d", out, start)
     rows = [row for row in read_jsonl(out / "em_log.jsonl") if row["round"] <= start]
-    (out / "em_log.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
-    cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n")
+    write_text(out / "em_log.jsonl", "".join(json.dumps(row) + "\n" for row in rows), "log")
+    write_text(cfg_path, json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n",
+               "run configuration")
 
     pool_data = PoseImages(pool_split, pool, cache=cache, labelled=False)
     anchor_data = PoseImages(split, anchors, cache=cache)
@@ -766,8 +769,7 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabel
         row.update({f"train_{k}": v for k, v in means.items()})
         row.update({"round_seconds": round(time.perf_counter() - tr, 1), "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb()})
         rows.append(row)
-        with (out / "em_log.jsonl").open("a") as fh:
-            fh.write(json.dumps(row) + "\n")
+        append_jsonl(out / "em_log.jsonl", row)
         save_round(rnd + 1, secs)
         plot_em(rows, out / "em.png", f"NVSM {cfg.category}, {len(anchors)} labels: pseudo-labels per round")
         if cfg.max_minutes is not None and secs > 60 * cfg.max_minutes and rnd + 1 < len(ranges):

@@ -33,7 +33,9 @@ import torch
 
 from nvsm.data.format import Annotation, Dataset, DatasetError, Split
 from nvsm.geometry import flip_poses, flip_principal, pose_error, pose_metrics, project_points
-from nvsm.io import json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint
+from nvsm.io import (
+    append_jsonl, json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint, write_text,
+)
 from nvsm.losses import vertex_contrastive_loss
 from nvsm.metrics import VIEWPOINTS, coarse_markdown, coarse_viewpoint_metrics, viewpoint_bin
 from nvsm.memory import sample_features
@@ -89,7 +91,8 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: must be a whole number >= 1, got {v!r}")
-        if self.shots is not None and (isinstance(self.shots, bool) or not isinstance(self.shots, int) or self.shots < 1):
+        bad_shots = isinstance(self.shots, bool) or not isinstance(self.shots, int) or self.shots < 1
+        if self.shots is not None and bad_shots:
             raise ValueError(f"shots: must be a whole number >= 1, got {self.shots!r}")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr: must be a positive number, got {self.lr!r}")
@@ -114,7 +117,8 @@ def check_device(name: str, what: str = "device") -> "torch.device":
             raise ValueError(f"{what}: {name!r} asked for, but CUDA is not available on this machine "
                              f"(torch {torch.__version__}); use --device cpu")
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ValueError(f"{what}: {name!r} asked for, but this machine has {torch.cuda.device_count()} CUDA device(s)")
+            raise ValueError(f"{what}: {name!r} asked for, but this machine has "
+                             f"{torch.cuda.device_count()} CUDA device(s)")
     if dev.type == "mps" and not torch.backends.mps.is_available():
         raise ValueError(f"{what}: {name!r} asked for, but MPS is not available on this machine; use --device cpu")
     return dev
@@ -149,7 +153,8 @@ class PoseImages(torch.utils.data.Dataset):
     """
 
     def __init__(self, split: Split, records: Sequence[Annotation], flip: bool = False, seed: int = 0,
-                 cache: dict[str, np.ndarray] | None = None, labelled: bool = True, unreadable: dict[str, str] | None = None):
+                 cache: dict[str, np.ndarray] | None = None, labelled: bool = True,
+                 unreadable: dict[str, str] | None = None):
         self.split = split
         self.unreadable = unreadable
         self.records = list(records)
@@ -402,7 +407,8 @@ def finished_run(out: Path, done: int, target: int, unit: str) -> bool:
     return False
 
 
-def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence[Annotation] | None, model: PoseModel | None) -> Path:
+def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence[Annotation] | None,
+                  model: PoseModel | None) -> Path:
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
@@ -414,7 +420,9 @@ def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence
     if cfg_path.exists() and ck_path.exists():
         check_resumable(out, read_json(cfg_path, "run configuration"), resolved, ("train",), RESUME_FREE)
     dev = torch.device(cfg.device)
-    ck = load_checkpoint(ck_path, "run checkpoint", map_location=dev, keys=RUN_CHECKPOINT_KEYS) if ck_path.exists() else None
+    ck = None
+    if ck_path.exists():
+        ck = load_checkpoint(ck_path, "run checkpoint", map_location=dev, keys=RUN_CHECKPOINT_KEYS)
     if ck is not None and finished_run(out, int(ck["epoch"]), cfg.epochs, "epochs"):
         return out
     seed_everything(cfg.seed)
@@ -436,8 +444,9 @@ def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence
         log.info("resuming %s from epoch %d", out, start_epoch)
         # checkpoints can lag the per-epoch log (CHECKPOINT_SECONDS): drop the rows of epochs redone
         rows = [row for row in read_jsonl(out / "log.jsonl") if row["epoch"] <= start_epoch]
-        (out / "log.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
-    cfg_path.write_text(json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n")
+        write_text(out / "log.jsonl", "".join(json.dumps(row) + "\n" for row in rows), "log")
+    write_text(cfg_path, json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n",
+               "run configuration")
     data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + start_epoch)
     loader = torch.utils.data.DataLoader(data, batch_size=min(cfg.batch_size, len(data)), shuffle=True, drop_last=len(data) > cfg.batch_size, num_workers=cfg.num_workers)
     gen = torch.Generator().manual_seed(cfg.seed + 1000 * start_epoch)
@@ -447,8 +456,7 @@ def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence
         means = train_pass(model, loader, cfg, scale, gen, opt, scaler, f"{cfg.method} {cfg.category} epoch {epoch + 1}/{cfg.epochs}", progress)
         secs = elapsed_before + time.perf_counter() - t0
         row = {"epoch": epoch + 1, "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb(), **means}
-        with (out / "log.jsonl").open("a") as fh:
-            fh.write(json.dumps(row) + "\n")
+        append_jsonl(out / "log.jsonl", row)
         every = max(1, cfg.epochs // 20)  # at most ~20 INFO lines (7 labels x 300 one-step epochs otherwise flood the log)
         log.log(logging.INFO if (epoch + 1) % every == 0 or epoch + 1 == cfg.epochs else logging.DEBUG,
                 "epoch %d: %s", epoch + 1, {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
@@ -485,7 +493,8 @@ def extract(fn, images: torch.utils.data.Dataset, flip: bool = False, batch_size
     return torch.cat(out) if out else torch.zeros(0)
 
 
-def extract_features(model: PoseModel, split: Split, records: Sequence[Annotation], device: str = "cpu", batch_size: int = 16, progress: bool = True,
+def extract_features(model: PoseModel, split: Split, records: Sequence[Annotation], device: str = "cpu",
+                     batch_size: int = 16, progress: bool = True,
                      unreadable: dict[str, str] | None = None) -> torch.Tensor:
     """``(N, D, h, w)`` feature maps of the records' crops (eval mode); with ``unreadable`` (a dict),
     images that cannot be read are listed there instead of raising (see :class:`PoseImages`)."""

@@ -374,7 +374,8 @@ class Dataset:
                 f"{list(READ_VERSIONS)}; rebuild the dataset"
             )
         cats = self.meta.get("categories", {})
-        if not isinstance(cats, dict) or not all(isinstance(v, dict) and isinstance(v.get("splits", {}), dict) for v in cats.values()):
+        if not isinstance(cats, dict) or not all(
+                isinstance(v, dict) and isinstance(v.get("splits", {}), dict) for v in cats.values()):
             raise DatasetError(f"{meta_path}: 'categories' must map each category to {{'splits': {{...}}}}")
         for cat, v in cats.items():
             check_name(cat, "category", str(meta_path))
@@ -488,6 +489,8 @@ class DatasetWriter:
 
     def __init__(self, out: str | Path, source: str, generator: dict[str, Any] | None = None, overwrite: bool = False, image_format: str = "png"):
         self.out = Path(out)
+        if self.out.exists() and not self.out.is_dir():
+            raise DatasetError(f"{self.out}: is a file, not a dataset folder; choose another --out")
         if self.out.exists() and not overwrite:
             raise FileExistsError(f"{self.out}: exists; pass --overwrite to replace it")
         if source not in SOURCES:
