@@ -12,7 +12,7 @@
     nvsm data split           draw a few-shot labelled subset, reproducible from its seed
     nvsm train                train a pose model (--method nemo|nvsm) into a run folder (resumable)
     nvsm eval                 evaluate a run on a dataset split (JSON + markdown)
-    nvsm predict              pose and confidence of images, optionally drawn
+    nvsm predict              pose of objects in photos (a box each), as JSON/CSV, drawn on the photos
     nvsm demo [--quick]       NVSM vs NeMo from 7 labels on the rendered cars, with a report
     nvsm analyse matching     matching quality vs azimuth offset (ImageNet vs trained features)
     nvsm analyse pca          PCA of a run's features and mesh features
@@ -365,33 +365,23 @@ def _load_run(run: str, category: str | None = None):
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from nvsm.api import evaluate, load_run
     from nvsm.data.format import Dataset
     from nvsm.io import check_writable, write_text
-    from nvsm.pose import PoseConfig
-    from nvsm.train import check_device, evaluate, metrics_markdown
+    from nvsm.train import check_device, metrics_markdown
 
     check_device(args.device, "--device")
     out = Path(args.out) if args.out else (Path(args.run) if Path(args.run).is_dir() else Path(args.run).parent)
-    model, ck = _load_run(args.run)
+    run = load_run(args.run)
     ds = Dataset(args.data)
-    split = ds.split(model.config.category, args.split)
-    if not split.records:
-        raise ValueError(f"{split.root}: split {model.config.category}/{args.split} has no images to evaluate")
+    ds.split(run.category, args.split)  # a missing split is refused before anything is written
     check_writable(out, "--out" if args.out else "the run folder (choose another with --out)")
-    pc = PoseConfig.nemo() if args.schedule == "nemo" else PoseConfig(steps=args.steps if args.steps is not None else PoseConfig().steps)
-    pc.backend = args.backend
-    if args.starts is not None:
-        pc.starts = args.starts
-    recs = list(split.records)[: args.limit] if args.limit else None
-    try:
-        res = evaluate(model, split, pc, device=args.device, progress=not args.no_progress, records=recs)
-    except ValueError as exc:
-        log.error("%s", exc)
-        return 2
-    res.update({"run": str(args.run), "data": str(args.data), "split": args.split, "method": ck["method"], "category": model.config.category})
+    res = evaluate(run, ds, args.split, schedule=args.schedule, steps=args.steps, starts=args.starts,
+                   backend=args.backend, limit=args.limit, device=args.device, progress=not args.no_progress)
+    res.update({"run": str(args.run), "data": str(args.data)})
     stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}" + (f"_starts{args.starts}" if args.starts else "")
     write_text(out / f"{stem}.json", json.dumps(res, indent=2) + "\n", "evaluation")
-    md = metrics_markdown(res, f"{ck['method']} on {args.data} {model.config.category}/{args.split} ({args.schedule} schedule)")
+    md = metrics_markdown(res, f"{res['method']} on {args.data} {res['category']}/{args.split} ({args.schedule} schedule)")
     write_text(out / f"{stem}.md", md, "evaluation")
     print(md)
     log.info("wrote %s.json and .md in %s", stem, out)
@@ -399,53 +389,34 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
-    from PIL import Image
-
-    from nvsm.pose import PoseConfig
+    from nvsm.api import check_device, load_run
+    from nvsm.predict import check_output, jobs_from_paths, predict_jobs, read_boxes, write_results
 
     try:
-        model, ck = _load_run(args.run)
+        if args.boxes and args.images:
+            raise ValueError("give images or --boxes FILE.jsonl, not both")
+        if args.boxes and args.box:
+            raise ValueError("--box and --boxes: give one (a boxes file names each image's boxes)")
+        if not args.boxes and not args.images:
+            raise ValueError("no images: give IMAGE or FOLDER arguments, or --boxes FILE.jsonl")
+        if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):
+            raise ValueError(f"--focal: must be a positive number of pixels, got {args.focal}")
+        out = check_output(args.out)
+        check_device(args.device)
+        jobs = read_boxes(args.boxes, args.focal) if args.boxes else jobs_from_paths(args.images, args.box, args.focal)
+        run = load_run(args.run)
     except ValueError as exc:
         log.error("%s", exc)
         return 2
-    model.eval()
-    h, w = model.config.crop_size
-    est = model.estimator(PoseConfig())
-    results = []
-    for path in args.images:
-        try:
-            with Image.open(path) as im:
-                img = im.convert("RGB")
-        except (OSError, SyntaxError) as exc:
-            log.error("%s: not an image (%s)", path, exc)
-            results.append({"image": path, "error": f"not an image: {exc}"})
-            continue
-        if img.size != (w, h):
-            log.warning("%s: %dx%d, not the model's %dx%d crop; resizing (poses assume a NeMo-normalised crop)", path, img.width, img.height, w, h)
-            img = img.resize((w, h), Image.Resampling.BILINEAR)
-        x = torch.from_numpy(np.asarray(img, dtype=np.float32) / 255.0).permute(2, 0, 1)[None]
-        with torch.no_grad():
-            fm = model.features(x)
-        res = est(fm)
-        p = res.poses[0]
-        rec = {
-            "image": path, "azimuth_deg": math.degrees(float(p[0])), "elevation_deg": math.degrees(float(p[1])),
-            "theta_deg": math.degrees(float(p[2])), "distance": float(p[3]), "confidence": float(res.confidence[0]),
-            "failed": bool(res.failed[0]),
-        }
-        if args.viz:
-            from nvsm.viz import draw_cuboid
-
-            out = Path(args.viz)
-            out.mkdir(parents=True, exist_ok=True)
-            vp = out / (Path(path).stem + "_pose.png")
-            draw_cuboid(img, model.mesh.ranges, p, model.crop_camera()).save(vp)
-            rec["viz"] = str(vp)
-        results.append(rec)
-    print(json.dumps(results, indent=2))
-    return 0 if all("error" not in r for r in results) else 1
+    records = predict_jobs(run, jobs, device=args.device, viz=args.viz, progress=not args.no_progress)
+    if out is not None:
+        write_results(records, out)
+        log.info("wrote %d records to %s", len(records), out)
+    print(json.dumps(records, indent=2))
+    bad = sum("error" in r for r in records)
+    if bad:
+        log.error("%d of %d predictions failed (see their error entries)", bad, len(records))
+    return 1 if bad else 0
 
 
 def _at_least_1(text: str) -> int:
@@ -627,10 +598,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("predict", help="pose of images")
-    p.add_argument("--run", required=True)
-    p.add_argument("images", nargs="+")
-    p.add_argument("--viz", default=None, metavar="DIR", help="draw the fitted cuboid over each image into DIR")
+    p = sub.add_parser("predict", help="pose of the object in photos (a box each, or the whole image)",
+                       description="Crop each photo around its box (the whole image without one) as the converters do, estimate the pose "
+                                   "and print one JSON record per box: the viewpoint relative to the ray through the box centre (degrees), "
+                                   "the 3x3 rotation in the photo's camera frame, distance, confidence, or an error. Exit 1 if any failed.")
+    p.add_argument("--run", required=True, help="a NeMo or NVSM run folder, or its model.pt")
+    p.add_argument("images", nargs="*", metavar="IMAGE|FOLDER", help="image files, or folders (their images, sorted by name)")
+    p.add_argument("--box", type=float, nargs=4, default=None, metavar=("X0", "Y0", "X1", "Y1"), help="the object's box in image pixels (every image)")
+    p.add_argument("--boxes", default=None, metavar="FILE.jsonl", help='JSON lines {"image": PATH, "box": [x0, y0, x1, y1], "focal": PX (optional)}; several per image allowed; paths relative to the file')
+    p.add_argument("--focal", type=float, default=None, metavar="PX", help="focal length in pixels (default: a 60-degree field of view across the longer side)")
+    p.add_argument("--viz", default=None, metavar="DIR", help="draw each fitted cuboid and its box over the original photo into DIR/<stem>_pose.png")
+    p.add_argument("--out", default=None, metavar="FILE.jsonl|.csv", help="also write the records here")
+    p.add_argument("--device", default="cpu", help="where the backbone runs (pose fitting runs on the CPU)")
+    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_predict)
 
     p = data.add_parser("split", help="few-shot labelled subset (7: spread over pose space; more: random)")

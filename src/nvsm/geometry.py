@@ -43,6 +43,15 @@ division; the two orders agree because ``Rz`` does not change depth).
 if it were at distance 5 seen with focal 3000 px, and centred on the principal point (the projection
 of the object origin) -- see :func:`normalise_crop`.
 
+**Photos and their camera frame.** A crop is centred on the object: its camera is a *virtual*
+camera that shares the photo camera's centre and is turned by the smallest rotation ``W`` taking the
+ray through the object centre onto the optical axis. A pose (azimuth, elevation, theta) read from a
+crop is therefore the PASCAL3D+ viewpoint **relative to that ray**; the object's rotation in the
+photo's own camera frame (PASCAL3D+ camera axes: ``x`` right, ``y`` up, looking along ``-z``) is
+``R_cam = W^T camera_rotation(a, e, t)`` -- :func:`viewpoint_to_camera_rotation` and its inverse
+:func:`camera_rotation_to_viewpoint` (used by the KITTI converter and by :mod:`nvsm.api`). OpenCV's
+and KITTI's camera axes (``y`` down, ``z`` forward) are ``CV_FROM_PASCAL_CAMERA @`` these.
+
 **Rotation error**: ``Delta(R1, R2) = ||logm(R1^T R2)||_F / sqrt(2)``, the geodesic angle, computed
 as ``arccos((tr(R1^T R2) - 1) / 2)`` through ``atan2`` (exact near 0 and pi) -- see
 :func:`rotation_error`.
@@ -67,6 +76,15 @@ CANONICAL_DISTANCE = 5.0
 
 CANONICAL_FOCAL = 3000.0
 """Focal length (pixels) of every crop after normalisation (NeMo)."""
+
+CANONICAL_BOX_SIDE = 224.0
+"""Shorter side (pixels, at focal 3000) of an object's box in a normalised crop when only the box is
+known: NeMo's rule for PASCAL3D+ objects without a distance (``resize = 224 / min(box side)``); see
+:func:`box_distance`."""
+
+CV_FROM_PASCAL_CAMERA = np.diag([1.0, -1.0, -1.0])
+"""PASCAL3D+ camera axes (``y`` up, looking along ``-z``) -> OpenCV/KITTI camera axes (``y`` down,
+``z`` forward): ``X_cv = CV_FROM_PASCAL_CAMERA @ X_pascal`` (a rotation by pi about ``x``)."""
 
 MIN_DEPTH = 1e-4
 """Points closer to the camera plane than this (in world units) count as behind the camera."""
@@ -203,6 +221,87 @@ def camera_center_to_angles(center: torch.Tensor) -> torch.Tensor:
     azim = torch.atan2(center[..., 0], -center[..., 1]) % (2 * math.pi)
     elev = torch.asin((center[..., 2] / d.clamp_min(1e-12)).clamp(-1.0, 1.0))
     return torch.stack([azim, elev, d], dim=-1)
+
+
+def ray_rotation(ray: torch.Tensor | np.ndarray | Sequence[float]) -> torch.Tensor:
+    """The smallest rotation ``W`` with ``W ray / |ray| = (0, 0, -1)``: from a camera to the virtual
+    camera at the same centre that looks along ``ray`` (PASCAL3D+ camera axes, so a ray in front of the
+    camera has ``z < 0``).
+
+    Args:
+        ray: ``(..., 3)`` directions in the camera frame (any length; float64 is used).
+
+    Returns:
+        ``(..., 3, 3)`` float64 rotations (Rodrigues: ``I + [v]x + [v]x^2 / (1 + c)``, ``v = r x (-z)``,
+        ``c = r . (-z)``).
+
+    Raises:
+        ValueError: a zero or non-finite ray, or one pointing straight backwards (along ``+z``,
+            where no smallest rotation is unique).
+    """
+    r = torch.as_tensor(np.asarray(ray, dtype=np.float64) if not torch.is_tensor(ray) else ray, dtype=torch.float64)
+    if r.shape[-1] != 3:
+        raise ValueError(f"ray: expected shape (..., 3), got {tuple(r.shape)}")
+    n = r.norm(dim=-1, keepdim=True)
+    if not torch.isfinite(r).all() or (n == 0).any():
+        raise ValueError("ray: must be finite and non-zero")
+    r = r / n
+    c = -r[..., 2]
+    if (c <= -1 + 1e-9).any():
+        raise ValueError("ray: points straight backwards (+z); no unique smallest rotation")
+    v = torch.stack([-r[..., 1], r[..., 0], torch.zeros_like(c)], dim=-1)  # r x (0, 0, -1)
+    z = torch.zeros_like(c)
+    vx = torch.stack([z, -v[..., 2], v[..., 1], v[..., 2], z, -v[..., 0], -v[..., 1], v[..., 0], z], -1)
+    vx = vx.reshape(*c.shape, 3, 3)
+    eye = torch.eye(3, dtype=torch.float64).expand_as(vx)
+    return eye + vx + vx @ vx / (1.0 + c)[..., None, None]
+
+
+def pixel_ray(uv: torch.Tensor | Sequence[float], camera: "Camera") -> torch.Tensor:
+    """The ray ``((u - px) / f, -(v - py) / f, -1)`` through pixel coordinates ``uv (..., 2)`` of a
+    camera, in PASCAL3D+ camera axes; ``(..., 3)`` float64 (not normalised)."""
+    uv = torch.as_tensor(uv, dtype=torch.float64)
+    f = torch.as_tensor(camera.focal, dtype=torch.float64)
+    p = torch.as_tensor(camera.principal, dtype=torch.float64)
+    x = (uv[..., 0] - p[..., 0]) / f
+    y = -(uv[..., 1] - p[..., 1]) / f
+    return torch.stack([x, y, -torch.ones_like(x)], dim=-1)
+
+
+def viewpoint_to_camera_rotation(angles: torch.Tensor, ray: torch.Tensor | Sequence[float]) -> torch.Tensor:
+    """The object's rotation in a camera's frame from its viewpoint relative to a ray.
+
+    ``R_cam = W^T camera_rotation(a, e, t)`` with ``W = ray_rotation(ray)`` (module docstring).
+
+    Args:
+        angles: ``(..., 3+)`` (azimuth, elevation, theta[, distance]) radians, as seen by the virtual
+            camera looking along ``ray``.
+        ray: ``(..., 3)`` the ray through the object centre, PASCAL3D+ camera axes.
+
+    Returns:
+        ``(..., 3, 3)`` float64 object-to-camera rotation, PASCAL3D+ camera axes (``x`` right, ``y``
+        up, looking along ``-z``); ``CV_FROM_PASCAL_CAMERA @ R_cam`` for OpenCV's axes.
+    """
+    a = torch.as_tensor(angles, dtype=torch.float64)
+    return ray_rotation(ray).transpose(-1, -2) @ pose_to_rotation(a)
+
+
+def camera_rotation_to_viewpoint(
+    rotation: torch.Tensor | np.ndarray, ray: torch.Tensor | Sequence[float]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of :func:`viewpoint_to_camera_rotation`.
+
+    Args:
+        rotation: ``(..., 3, 3)`` object-to-camera rotation (PASCAL3D+ object and camera axes).
+        ray: ``(..., 3)`` the ray through the object centre.
+
+    Returns:
+        ``(angles (..., 3), R_virtual (..., 3, 3))``: (azimuth, elevation, theta) radians
+        (:func:`rotation_to_angles` ranges) and the object-to-virtual-camera rotation ``W R``, float64.
+    """
+    rot = torch.as_tensor(np.asarray(rotation) if not torch.is_tensor(rotation) else rotation, dtype=torch.float64)
+    rv = ray_rotation(ray) @ rot
+    return rotation_to_angles(rv), rv
 
 
 def wrap_angle(x: torch.Tensor) -> torch.Tensor:
@@ -362,6 +461,28 @@ def project_points(
     return torch.stack([u, v], dim=-1), depth
 
 
+def project_camera_points(points: torch.Tensor | np.ndarray, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+    """Perspective projection of points given in camera coordinates (PASCAL3D+ camera axes).
+
+    Args:
+        points: ``(..., 3)`` camera-frame points ``X_cam`` (e.g. ``R @ X + t`` of a pose in a photo's
+            camera frame); the camera looks along ``-z``.
+        camera: a camera with one focal and principal point.
+
+    Returns:
+        ``uv (..., 2)`` pixel coordinates (``u = px + f x / (-z)``, ``v = py - f y / (-z)``, as
+        :func:`project_points`) and ``depth (...,)`` = ``-z`` (points at or behind the camera get
+        non-finite or mirrored ``uv``: check ``depth > 0``).
+    """
+    xc = torch.as_tensor(np.asarray(points) if not torch.is_tensor(points) else points, dtype=torch.float64)
+    f = torch.as_tensor(camera.focal, dtype=torch.float64)
+    p = torch.as_tensor(camera.principal, dtype=torch.float64)
+    depth = -xc[..., 2]
+    u = p[..., 0] + f * xc[..., 0] / depth
+    v = p[..., 1] - f * xc[..., 1] / depth
+    return torch.stack([u, v], dim=-1), depth
+
+
 def to_feature_grid(uv: torch.Tensor, stride: int) -> torch.Tensor:
     """Image pixel coordinates -> continuous coordinates on a stride-``stride`` feature grid."""
     return uv / stride
@@ -452,9 +573,27 @@ def normalise_crop(
     Returns:
         ``(crop, info)``: the crop as a ``PIL.Image`` and a :class:`CropInfo`.
     """
+    return crop_at_scale(image, principal, normalisation_scale(distance, focal) * out_scale, out_size, bbox)
+
+
+def crop_at_scale(
+    image, principal: tuple[float, float], r: float, out_size: tuple[int, int],
+    bbox: tuple[float, float, float, float] | None = None,
+):
+    """The resampling of :func:`normalise_crop`: rescale ``image`` by ``r`` about ``principal`` and cut
+    ``out_size = (H, W)`` so that ``principal`` lands exactly on the crop centre (zeros outside the
+    source; an integer pre-reduction when ``r < 0.5``, so that bilinear sampling does not alias).
+
+    Returns:
+        ``(crop, info)`` as :func:`normalise_crop`.
+
+    Raises:
+        ValueError: a non-positive or non-finite ``r``.
+    """
     from PIL import Image
 
-    r = normalisation_scale(distance, focal) * out_scale
+    if not (math.isfinite(r) and r > 0):
+        raise ValueError(f"crop scale: must be positive and finite, got {r}")
     h_out, w_out = int(out_size[0]), int(out_size[1])
     src = image
     k = 1
@@ -476,6 +615,62 @@ def normalise_crop(
         hi = info.to_crop(np.array(bbox[2:]))
         info.bbox = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
     return crop, info
+
+
+def box_distance(box: Sequence[float], focal: float, box_side: float = CANONICAL_BOX_SIDE) -> float:
+    """The object distance that the crop normalisation assumes when only a box is known.
+
+    An object at this distance seen with ``focal`` px would, at :data:`CANONICAL_DISTANCE` and
+    :data:`CANONICAL_FOCAL`, show a box whose shorter side is ``box_side`` px: so
+    ``normalise_crop(image, centre, box_distance(box, f), f, ...)`` rescales the box's shorter side to
+    ``box_side * out_scale`` crop pixels (NeMo's ``224 / min(box side)``), whatever ``focal`` is::
+
+        d = CANONICAL_DISTANCE * focal * box_side / (CANONICAL_FOCAL * min(x1 - x0, y1 - y0))
+
+    Args:
+        box: ``(x0, y0, x1, y1)`` pixels, ``x1 > x0``, ``y1 > y0``.
+        focal: the photo's focal length in pixels.
+
+    Raises:
+        ValueError: an empty or non-finite box, or a non-positive focal.
+    """
+    x0, y0, x1, y1 = (float(b) for b in box)
+    side = min(x1 - x0, y1 - y0)
+    if not all(math.isfinite(b) for b in (x0, y0, x1, y1)) or not side > 0:
+        raise ValueError(f"box: expected finite (x0, y0, x1, y1) with x1 > x0 and y1 > y0, got {tuple(box)}")
+    if not (math.isfinite(focal) and focal > 0):
+        raise ValueError(f"focal: must be positive and finite, got {focal}")
+    return CANONICAL_DISTANCE * focal * box_side / (CANONICAL_FOCAL * side)
+
+
+def normalise_box_crop(image, box: Sequence[float], focal: float, out_size: tuple[int, int], *, out_scale: float = 1.0):
+    """:func:`normalise_crop` around a box: centred on the box centre, at :func:`box_distance`.
+
+    This is the converters' crop (:mod:`nvsm.data.kitti`, :mod:`nvsm.data.pascal3d`) for an object of
+    which only the box is known: the box centre stands in for the projection of the object centre and
+    the box size for the distance. The crop's virtual camera looks along the ray through the box
+    centre (:func:`pixel_ray`), so poses read from it are relative to that ray.
+
+    Args:
+        image: a ``PIL.Image``.
+        box: ``(x0, y0, x1, y1)`` in the image's pixels.
+        focal: the image's focal length in pixels (it sets the distance, not the crop).
+        out_size: ``(H, W)`` of the crop; out_scale: as in :func:`normalise_crop`.
+
+    Returns:
+        ``(crop, info, distance)``: the ``PIL.Image`` crop, its :class:`CropInfo` and the assumed
+        source distance (object units at ``focal``).
+
+    Raises:
+        ValueError: as :func:`box_distance`.
+    """
+    x0, y0, x1, y1 = (float(b) for b in box)
+    dist = box_distance(box, focal)
+    # the scale normalise_crop(image, centre, dist, focal, ..., out_scale) would use, computed without
+    # the focal (it cancels), so that the crop is bit-for-bit the same whatever the focal is
+    r = CANONICAL_BOX_SIDE * out_scale / min(x1 - x0, y1 - y0)
+    crop, info = crop_at_scale(image, ((x0 + x1) / 2, (y0 + y1) / 2), r, out_size, (x0, y0, x1, y1))
+    return crop, info, dist
 
 
 # --------------------------------------------------------------------------------------------

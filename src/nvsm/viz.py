@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import torch
+
+from nvsm.geometry import project_camera_points, project_points
 
 
 def pca_rgb(features: torch.Tensor, mask: torch.Tensor | None = None, basis: torch.Tensor | None = None) -> np.ndarray:
@@ -71,23 +74,62 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     return path
 
 
-def draw_cuboid(image, ranges, pose, camera, colour=(255, 40, 40), width: int = 2):
-    """Draw the edges of the cuboid ``ranges`` at ``pose`` (``(4,)`` radians) over a ``PIL.Image``.
+CUBOID_EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+"""Edges of :func:`cuboid_corners`' 8 corners (index bits: x, y, z)."""
 
-    The front face (``y = y0``, the object's front) is drawn in green so the azimuth can be read.
+
+def cuboid_corners(ranges) -> torch.Tensor:
+    """The 8 corners ``(8, 3)`` of the cuboid ``((x0, x1), (y0, y1), (z0, z1))``; corner ``i`` takes
+    ``x1`` if bit 2 of ``i`` is set, ``y1`` if bit 1 is, ``z1`` if bit 0 is."""
+    (x0, x1), (y0, y1), (z0, z1) = ranges
+    return torch.tensor([[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)], dtype=torch.float64)
+
+
+def draw_cuboid_edges(image, uv, colour=(255, 40, 40), width: int = 2, visible=None):
+    """Draw the cuboid's edges from its corners' pixel coordinates ``uv (8, 2)`` over a copy of a
+    ``PIL.Image``; the front face (``y = y0``, the object's front) in green so the azimuth can be read.
+    Edges with a corner whose ``visible`` entry is false (e.g. behind the camera) are skipped."""
+    from PIL import ImageDraw
+
+    uv = [tuple(map(float, p)) for p in np.asarray(uv, dtype=np.float64)]
+    img = image.convert("RGB").copy()
+    d = ImageDraw.Draw(img)
+    for a, b in CUBOID_EDGES:
+        if visible is not None and not (visible[a] and visible[b]):
+            continue
+        if not all(math.isfinite(x) and abs(x) < 1e6 for x in uv[a] + uv[b]):
+            continue
+        front = ((a >> 1) & 1) == 0 and ((b >> 1) & 1) == 0  # both corners on y = y0
+        d.line([uv[a], uv[b]], fill=(40, 220, 40) if front else colour, width=width)
+    return img
+
+
+def draw_cuboid(image, ranges, pose, camera, colour=(255, 40, 40), width: int = 2):
+    """Draw the edges of the cuboid ``ranges`` at ``pose`` (``(4,)`` radians) over a ``PIL.Image``
+    seen by ``camera`` (e.g. a normalised crop's); the front face in green."""
+    pose = torch.as_tensor(pose, dtype=torch.float64).reshape(1, 4)
+    uv, _ = project_points(cuboid_corners(ranges), pose, camera, check_depth=False)
+    return draw_cuboid_edges(image, uv[0].numpy(), colour, width)
+
+
+def draw_cuboid_in_camera(image, ranges, rotation, translation, camera, box=None, colour=(255, 40, 40), width: int = 2):
+    """Draw the cuboid posed in a photo's camera frame over the photo (and the box, in yellow).
+
+    Args:
+        image: the photo, a ``PIL.Image``.
+        ranges: the cuboid ``((x0, x1), (y0, y1), (z0, z1))`` in object units.
+        rotation: ``(3, 3)`` object-to-camera rotation, translation: ``(3,)`` object centre, both in
+            the photo's camera frame with PASCAL3D+ axes (:class:`nvsm.api.PosePrediction`).
+        camera: the photo's :class:`~nvsm.geometry.Camera`.
+        box: optional ``(x0, y0, x1, y1)`` drawn as a rectangle.
     """
     from PIL import ImageDraw
 
-    from nvsm.geometry import project_points
-
-    (x0, x1), (y0, y1), (z0, z1) = ranges
-    corners = torch.tensor([[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)], dtype=torch.float64)
-    uv, _ = project_points(corners, torch.as_tensor(pose, dtype=torch.float64).reshape(1, 4), camera, check_depth=False)
-    uv = uv[0].tolist()
-    edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
-    img = image.convert("RGB").copy()
-    d = ImageDraw.Draw(img)
-    for a, b in edges:
-        front = ((a >> 1) & 1) == 0 and ((b >> 1) & 1) == 0  # both corners on y = y0
-        d.line([tuple(uv[a]), tuple(uv[b])], fill=(40, 220, 40) if front else colour, width=width)
-    return img
+    xc = cuboid_corners(ranges) @ torch.as_tensor(np.asarray(rotation), dtype=torch.float64).T
+    xc = xc + torch.as_tensor(np.asarray(translation), dtype=torch.float64)
+    uv, depth = project_camera_points(xc, camera)
+    img = image.convert("RGB")
+    if box is not None:
+        img = img.copy()
+        ImageDraw.Draw(img).rectangle([float(b) for b in box], outline=(255, 220, 0), width=max(1, width - 1))
+    return draw_cuboid_edges(img, uv.numpy(), colour, width, visible=(depth > 1e-6).tolist())

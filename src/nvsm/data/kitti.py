@@ -27,8 +27,10 @@ all labelled frames (before filtering, so the split does not depend on the filte
 3. The **virtual camera** sits at camera 2's centre and looks at ``c``: it is camera 2 turned by
    the smallest rotation ``V`` that takes its optical axis onto ``c`` (``V c / |c| = z``).
 4. PASCAL's camera axes are KITTI's with y and z negated, ``F = diag(1, -1, -1)``, so the object's
-   world-to-camera rotation is ``R = F V Ry(ry) M``, and ``(azimuth, elevation, theta) =``
-   :func:`nvsm.geometry.rotation_to_angles` ``(R)``; distance ``|c| / s`` object units.
+   world-to-camera rotation is ``R = F V Ry(ry) M`` (``F V F`` is :func:`nvsm.geometry.ray_rotation`
+   of the ray ``F c``: the car's rotation in camera 2's frame is ``R_cam = F Ry(ry) M`` and
+   ``(azimuth, elevation, theta) =`` :func:`nvsm.geometry.camera_rotation_to_viewpoint` ``(R_cam, F c)``,
+   the relation ``nvsm predict`` uses the other way round); distance ``|c| / s`` object units.
 
 This gives the geometric elevation ``asin(c_y / |c|) > 0`` for a camera above the car (NeMo's
 public code uses ``-asin``, a sign error), the azimuth ``ry + pi + atan2(c_z, c_x) (mod 2 pi)`` (NeMo's
@@ -76,10 +78,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from nvsm.data.format import Annotation, DatasetError, DatasetWriter, ErrorPolicy, crop_size, open_image, read_text_lines, write_conversion
-from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL, normalise_crop, rotation_to_angles
+from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL, camera_rotation_to_viewpoint, normalise_crop, ray_rotation
 
 log = logging.getLogger(__name__)
 
@@ -217,16 +218,13 @@ def _rot_y(phi: float) -> np.ndarray:
 
 
 def look_at_rotation(direction: np.ndarray) -> np.ndarray:
-    """The smallest rotation ``V`` with ``V d / |d| = (0, 0, 1)`` (``d`` must not point backwards)."""
-    d = np.asarray(direction, dtype=np.float64)
-    d = d / np.linalg.norm(d)
-    z = np.array([0.0, 0.0, 1.0])
-    v = np.cross(d, z)
-    c = float(d @ z)
-    if c <= -1 + 1e-9:
-        raise ValueError(f"direction {direction} points backwards; no unique smallest rotation")
-    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+    """The smallest rotation ``V`` with ``V d / |d| = (0, 0, 1)`` in KITTI's camera axes (``d`` must
+    not point backwards): :func:`nvsm.geometry.ray_rotation` seen through ``F``, ``V = F W(F d) F``."""
+    f = KITTI_TO_PASCAL_CAMERA
+    try:
+        return f @ ray_rotation(f @ np.asarray(direction, dtype=np.float64)).numpy() @ f
+    except ValueError as exc:
+        raise ValueError(f"direction {direction}: {exc}") from None
 
 
 @dataclass
@@ -279,9 +277,11 @@ def car_view(label: KittiLabel, p2: np.ndarray, metres_per_unit: float = 4.0) ->
         raise ValueError(f"box centre {c.round(3).tolist()} is not in front of the camera")
     uvw = p2 @ np.append(c3d, 1.0)
     principal = (float(uvw[0] / uvw[2] + 0.5), float(uvw[1] / uvw[2] + 0.5))
-    v = look_at_rotation(c)
-    rot = KITTI_TO_PASCAL_CAMERA @ v @ _rot_y(label.rotation_y) @ KITTI_TO_PASCAL_OBJECT
-    a, e, th = rotation_to_angles(torch.from_numpy(rot)).tolist()
+    # the car in camera 2's frame (PASCAL3D+ camera axes), then seen from the ray to its centre
+    rot_cam = KITTI_TO_PASCAL_CAMERA @ _rot_y(label.rotation_y) @ KITTI_TO_PASCAL_OBJECT
+    angles, rot_t = camera_rotation_to_viewpoint(rot_cam, KITTI_TO_PASCAL_CAMERA @ c)
+    a, e, th = angles.tolist()
+    rot = rot_t.numpy()
     dist = float(np.linalg.norm(c))
     return CarView(
         azimuth=a,

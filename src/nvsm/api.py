@@ -1,0 +1,485 @@
+r"""The Python API: load a trained run, predict the pose of objects in photographs, evaluate a run.
+
+::
+
+    import nvsm
+    from PIL import Image
+
+    run = nvsm.load_run("runs/demo/nvsm")           # a run folder or its model.pt
+    pose = run.predict(Image.open("car.jpg"), box=(120, 80, 610, 330))
+    pose.azimuth, pose.elevation, pose.theta          # radians, relative to the ray through the box centre
+    pose.rotation                                     # 3x3, object -> the photo's camera (PASCAL3D+ axes)
+    metrics = nvsm.evaluate(run, "data/synth", "test")  # the dict `nvsm eval` writes
+
+**From a photo to the model's crop.** The box ``(x0, y0, x1, y1)`` (photo pixels, continuous
+coordinates of :mod:`nvsm.geometry`; the whole image when no box is given) is cut out and
+normalised as the dataset converters do (:func:`nvsm.geometry.normalise_box_crop`): the crop is
+centred on the box centre and rescaled so that the object looks as if it were at distance 5 seen
+with focal 3000 (times the model's crop scale). Only the box is known, so the distance comes from
+its size: NeMo's rule for objects without a distance, the box's shorter side becomes 224 px at focal
+3000 (:data:`nvsm.geometry.CANONICAL_BOX_SIDE`; on rendered cars the median shorter side of the
+object's box in the training crops is within 2% of it -- see docs/python-api.md). The crop does not
+depend on the focal length.
+
+**Poses.** ``azimuth``, ``elevation`` and ``theta`` are PASCAL3D+'s viewpoint (:mod:`nvsm.geometry`)
+as seen by the virtual camera that looks along the ray through the box centre (the crop's camera).
+``rotation`` is the object's rotation in the photo's camera frame, ``X_cam = rotation @ X_object``,
+PASCAL3D+ camera axes (``x`` right, ``y`` up, looking along ``-z``; ``rotation_opencv`` gives OpenCV's
+``y`` down, ``z`` forward), from :func:`nvsm.geometry.viewpoint_to_camera_rotation` -- the relation the
+KITTI converter uses the other way round. The photo's camera has its principal point at the image
+centre and the given focal length; ``distance`` (camera centre to object centre, object units) is
+the refined distance in the crop scaled back to the photo, so it is proportional to the focal.
+
+**Default focal length.** Without ``focal`` a field of view of :data:`DEFAULT_FOV_DEG` (60 degrees)
+across the image's **longer** side is assumed: a phone's main camera (about 26 mm equivalent) covers
+65-70 degrees across the long side of its 4:3 frame and a "normal" 50 mm lens about 40 degrees; web
+photos are often zoomed or cropped, so 60 degrees sits between the two (the longer side, so that a
+portrait photo gets the same focal as its landscape twin). The focal does not change the crop nor
+the viewpoint relative to the ray; it changes the ray (a box centred at the edge of the image by
+``+-(FOV/2 - atan(tan(FOV/2) W' / W))``, a few degrees for a FOV off by 10) and scales the distance.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from nvsm.data.format import Dataset, open_image
+from nvsm.geometry import (
+    CANONICAL_DISTANCE,
+    CANONICAL_FOCAL,
+    CV_FROM_PASCAL_CAMERA,
+    Camera,
+    normalise_box_crop,
+    pixel_ray,
+    viewpoint_to_camera_rotation,
+)
+from nvsm.model import PoseModel
+from nvsm.pose import PoseConfig, PoseEstimator
+from nvsm.train import evaluate as evaluate_model
+
+log = logging.getLogger(__name__)
+
+DEFAULT_FOV_DEG = 60.0
+"""Field of view (degrees) across the image's longer side assumed when no focal length is given."""
+
+MIN_BOX_SIDE = 8.0
+"""Boxes (or whole images) whose shorter side is below this many pixels are refused."""
+
+METHODS = ("nemo", "nvsm")
+"""Methods whose runs :func:`load_run` loads (their ``model.pt`` holds a :class:`~nvsm.model.PoseModel`)."""
+
+Box = tuple[float, float, float, float]
+
+
+def default_focal(width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG) -> float:
+    """Focal length in pixels of a ``width x height`` image whose longer side spans ``fov_deg``."""
+    if not 0 < fov_deg < 180:
+        raise ValueError(f"fov_deg: must lie in (0, 180), got {fov_deg}")
+    return max(width, height) / 2.0 / math.tan(math.radians(fov_deg) / 2.0)
+
+
+@dataclass
+class PosePrediction:
+    """The pose of one object in one photo.
+
+    Attributes:
+        azimuth, elevation, theta: radians, PASCAL3D+'s viewpoint relative to the ray through the box
+            centre (azimuth in ``[0, 2 pi)``).
+        distance: camera centre to object centre in object units, in the photo (proportional to ``focal``).
+        confidence: the render-and-compare score ``1 - loss`` (higher is better; not a probability).
+        failed: the refinement produced NaN and the best initial pose was kept.
+        rotation: ``(3, 3)`` object-to-camera rotation in the photo's camera frame, PASCAL3D+ camera
+            axes (``x`` right, ``y`` up, looking along ``-z``).
+        box: the box used, ``(x0, y0, x1, y1)`` photo pixels.
+        focal: the photo's focal length used, pixels.
+        image_size: ``(H, W)`` of the photo.
+        crop_distance: the refined distance in the normalised crop (5 = as the box size predicted).
+        crop_scale: crop pixels per photo pixel.
+    """
+
+    azimuth: float
+    elevation: float
+    theta: float
+    distance: float
+    confidence: float
+    failed: bool
+    rotation: np.ndarray = field(repr=False)
+    box: Box
+    focal: float
+    image_size: tuple[int, int]
+    crop_distance: float
+    crop_scale: float
+
+    @property
+    def camera(self) -> Camera:
+        """The photo's camera: ``focal``, principal point at the image centre."""
+        return Camera(self.focal, self.image_size)
+
+    @property
+    def ray(self) -> np.ndarray:
+        """``(3,)`` unit ray through the box centre, PASCAL3D+ camera axes."""
+        x0, y0, x1, y1 = self.box
+        r = pixel_ray([(x0 + x1) / 2, (y0 + y1) / 2], self.camera).numpy()
+        return r / np.linalg.norm(r)
+
+    @property
+    def translation(self) -> np.ndarray:
+        """``(3,)`` the object centre in the photo's camera frame (PASCAL3D+ axes): ``distance * ray``."""
+        return self.distance * self.ray
+
+    @property
+    def rotation_opencv(self) -> np.ndarray:
+        """``(3, 3)`` the rotation in OpenCV's camera axes (``x`` right, ``y`` down, ``z`` forward)."""
+        return CV_FROM_PASCAL_CAMERA @ self.rotation
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready record (angles in degrees, as reports are; rotation as nested lists)."""
+        return {
+            "azimuth_deg": math.degrees(self.azimuth),
+            "elevation_deg": math.degrees(self.elevation),
+            "theta_deg": math.degrees(self.theta),
+            "distance": self.distance,
+            "confidence": self.confidence,
+            "failed": self.failed,
+            "box": list(self.box),
+            "focal": self.focal,
+            "image_size": list(self.image_size),
+            "rotation": np.asarray(self.rotation).tolist(),
+            "crop_distance": self.crop_distance,
+        }
+
+
+def as_pil(image) -> Any:
+    """A PIL image, an ``(H, W, 3)`` (or ``(H, W)``) uint8 array, or a path -> an RGB ``PIL.Image``.
+
+    Raises:
+        ValueError: an array of another shape or dtype; an unreadable file (naming it; a
+            decompression bomb, Pillow's ``DecompressionBombError``, is unreadable).
+        TypeError: anything else.
+    """
+    from PIL import Image
+
+    if isinstance(image, Image.Image):
+        return image if image.mode == "RGB" else image.convert("RGB")
+    if isinstance(image, (str, Path)):
+        return open_image(Path(image))
+    if isinstance(image, np.ndarray):
+        if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+            raise ValueError(f"image: expected an (H, W, 3) uint8 array, got {image.dtype} {image.shape}")
+        return Image.fromarray(image).convert("RGB")
+    raise TypeError(f"image: expected a PIL image, an (H, W, 3) uint8 array or a path, got {type(image).__name__}")
+
+
+def check_box(box: Sequence[float] | None, size: tuple[int, int]) -> Box:
+    """The box to crop for an image of ``size = (W, H)``: ``box`` checked, or the whole image.
+
+    Raises:
+        ValueError: not 4 finite numbers, empty, shorter side under :data:`MIN_BOX_SIDE`, or no
+            overlap with the image.
+    """
+    w, h = size
+    if box is None:
+        box = (0.0, 0.0, float(w), float(h))
+        what = f"image: {w}x{h} pixels"
+    else:
+        what = f"box {list(box)}"
+    try:
+        b = tuple(float(x) for x in box)
+    except (TypeError, ValueError):
+        raise ValueError(f"box: expected (x0, y0, x1, y1), got {box!r}") from None
+    if len(b) != 4 or not all(math.isfinite(x) for x in b):
+        raise ValueError(f"box: expected 4 finite numbers (x0, y0, x1, y1), got {box!r}")
+    x0, y0, x1, y1 = b
+    if not (x1 > x0 and y1 > y0):
+        raise ValueError(f"{what}: needs x1 > x0 and y1 > y0")
+    if min(x1 - x0, y1 - y0) < MIN_BOX_SIDE:
+        raise ValueError(f"{what}: shorter side under {MIN_BOX_SIDE:g} pixels, too small to see a pose")
+    if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
+        raise ValueError(f"{what}: lies outside the {w}x{h} image")
+    return b  # type: ignore[return-value]
+
+
+def check_device(device: str | torch.device | None) -> torch.device:
+    """``device`` as a ``torch.device`` (``None``: the CPU).
+
+    Raises:
+        ValueError: CUDA asked for where it is not available, or an unknown device string.
+    """
+    try:
+        dev = torch.device(device if device is not None else "cpu")
+    except RuntimeError as exc:
+        raise ValueError(f"device: {exc}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device: {device!r} asked for, but CUDA is not available here (torch {torch.__version__})")
+    return dev
+
+
+def _boxes_for(box, n: int) -> list:
+    if box is None:
+        return [None] * n
+    seq = (list, tuple, np.ndarray)
+    if isinstance(box, (list, tuple)) and len(box) == n and all(b is None or isinstance(b, seq) for b in box):
+        return list(box)
+    raise ValueError(f"box: with a list of {n} images give None or a list of {n} boxes (or None each), got {box!r}")
+
+
+def _focals_for(focal, n: int) -> list:
+    if focal is None or isinstance(focal, (int, float)):
+        return [focal] * n
+    if isinstance(focal, (list, tuple)) and len(focal) == n:
+        return list(focal)
+    raise ValueError(f"focal: with a list of {n} images give None, one number or a list of {n}, got {focal!r}")
+
+
+@dataclass
+class PreparedCrop:
+    """A photo's normalised crop (:meth:`LoadedRun.prepare`) and what relates it to the photo.
+
+    Attributes:
+        crop: the ``PIL.Image`` crop, the model's crop size.
+        info: its :class:`~nvsm.geometry.CropInfo` (photo <-> crop pixels).
+        box, focal, image_size: as in :class:`PosePrediction`.
+        distance: the object distance in the photo that the crop assumes (:func:`nvsm.geometry.box_distance`).
+    """
+
+    crop: Any
+    info: Any
+    box: Box
+    focal: float
+    distance: float
+    image_size: tuple[int, int]
+
+    def tensor(self) -> torch.Tensor:
+        """``(3, H, W)`` float RGB in [0, 1]."""
+        return torch.from_numpy(np.asarray(self.crop, dtype=np.float32) / 255.0).permute(2, 0, 1)
+
+    def prediction(self, pose: torch.Tensor, confidence: float, failed: bool) -> PosePrediction:
+        """The photo's :class:`PosePrediction` from a pose ``(4,)`` estimated in the crop."""
+        p = torch.as_tensor(pose, dtype=torch.float64)
+        x0, y0, x1, y1 = self.box
+        ray = pixel_ray([(x0 + x1) / 2, (y0 + y1) / 2], Camera(self.focal, self.image_size))
+        return PosePrediction(
+            azimuth=float(p[0]), elevation=float(p[1]), theta=float(p[2]),
+            distance=float(p[3]) * self.distance / CANONICAL_DISTANCE, confidence=confidence, failed=failed,
+            rotation=viewpoint_to_camera_rotation(p[:3], ray).numpy(), box=self.box, focal=self.focal,
+            image_size=self.image_size, crop_distance=float(p[3]), crop_scale=float(self.info.scale),
+        )
+
+
+class LoadedRun:
+    """A trained run, ready to predict (made by :func:`load_run`).
+
+    Attributes:
+        path: the checkpoint file.
+        model: the :class:`~nvsm.model.PoseModel` (eval mode).
+        method: ``"nemo"`` or ``"nvsm"``.
+        category: the object category it was trained on.
+        checkpoint: the checkpoint's metadata (everything but the weights).
+        pose_config: the render-and-compare schedule of :meth:`predict` (the default of ``nvsm eval``).
+    """
+
+    def __init__(self, model: PoseModel, checkpoint: dict[str, Any], path: Path):
+        self.model = model.eval()
+        self.path = Path(path)
+        self.method = str(checkpoint.get("method"))
+        self.category = model.config.category
+        self.checkpoint = {k: v for k, v in checkpoint.items() if k != "state"}
+        self.pose_config = PoseConfig()
+        self._estimators: dict[str, PoseEstimator] = {}
+
+    def __repr__(self) -> str:
+        return f"LoadedRun({str(self.path)!r}, method={self.method!r}, category={self.category!r})"
+
+    @property
+    def crop_size(self) -> tuple[int, int]:
+        """``(H, W)`` of the model's normalised crops."""
+        return tuple(self.model.config.crop_size)  # type: ignore[return-value]
+
+    @property
+    def crop_scale(self) -> float:
+        """The crops' focal over 3000 (NeMo's full-size crops: 1)."""
+        return float(self.model.config.focal) / CANONICAL_FOCAL
+
+    def estimator(self) -> PoseEstimator:
+        """The render-and-compare estimator for :attr:`pose_config` (built once: it rasterises the
+        initial pose grid)."""
+        key = repr(asdict(self.pose_config))
+        if key not in self._estimators:
+            self._estimators = {key: self.model.estimator(self.pose_config)}
+        return self._estimators[key]
+
+    def prepare(self, image, box: Sequence[float] | None = None, focal: float | None = None) -> PreparedCrop:
+        """The normalised crop :meth:`predict` estimates from, with what relates it to the photo.
+
+        Args:
+            image, box, focal: as :meth:`predict` (one image).
+
+        Raises:
+            ValueError, TypeError: as :func:`as_pil` and :func:`check_box`; a non-positive focal.
+        """
+        img = as_pil(image)
+        b = check_box(box, img.size)
+        f = default_focal(*img.size) if focal is None else focal
+        if isinstance(f, bool) or not isinstance(f, (int, float)) or not (math.isfinite(f) and f > 0):
+            raise ValueError(f"focal: must be a positive number of pixels, got {focal!r}")
+        crop, info, dist = normalise_box_crop(img, b, float(f), self.crop_size, out_scale=self.crop_scale)
+        return PreparedCrop(crop, info, b, float(f), dist, (img.height, img.width))
+
+    @torch.no_grad()
+    def predict(self, image, box: Sequence[float] | None = None, focal: float | None = None,
+                device: str | torch.device | None = None):
+        """Estimate the pose of the object in a photo (or in each of a list of photos).
+
+        Args:
+            image: a ``PIL.Image``, an ``(H, W, 3)`` uint8 array or an image path; or a list of them
+                (predicted as one batch).
+            box: ``(x0, y0, x1, y1)`` photo pixels around the object; ``None``: the whole image. For a
+                list of images, ``None`` or a list with one box (or ``None``) per image.
+            focal: the photo's focal length in pixels; ``None``: :func:`default_focal` (a 60-degree
+                field of view across the longer side). A number, or a list for a list of images.
+            device: where the backbone runs (``None``: the CPU); pose fitting runs on the CPU.
+
+        Returns:
+            A :class:`PosePrediction`, or a list of them for a list of images.
+
+        Raises:
+            ValueError: a bad image, box, focal or device (naming the image's index in a list).
+            TypeError: an image of an unsupported type.
+        """
+        single = not isinstance(image, (list, tuple))
+        images = [image] if single else list(image)
+        n = len(images)
+        boxes = [box] if single else _boxes_for(box, n)
+        focals = [focal] if single else _focals_for(focal, n)
+        dev = check_device(device)
+        prepared = []
+        for i, (im, b, f) in enumerate(zip(images, boxes, focals)):
+            try:
+                prepared.append(self.prepare(im, b, f))
+            except (ValueError, TypeError) as exc:
+                if single:
+                    raise
+                raise type(exc)(f"image {i}: {exc}") from None
+        out = self.predict_prepared(prepared, dev)
+        return out[0] if single else out
+
+    @torch.no_grad()
+    def predict_prepared(
+        self, prepared: Sequence[PreparedCrop], device: str | torch.device | None = None
+    ) -> list[PosePrediction]:
+        """Estimate poses from crops made by :meth:`prepare`, in batches of ``pose_config.batch_size``.
+
+        Raises:
+            ValueError: a bad device.
+        """
+        dev = check_device(device)
+        if not prepared:
+            return []
+        self.model.to(dev)
+        est = self.estimator()
+        bs = max(1, self.pose_config.batch_size)
+        out = []
+        for s in range(0, len(prepared), bs):
+            part = prepared[s : s + bs]
+            x = torch.stack([c.tensor() for c in part]).to(dev)
+            res = est(self.model.features(x).float().cpu())
+            out += [c.prediction(res.poses[j], float(res.confidence[j]), bool(res.failed[j]))
+                    for j, c in enumerate(part)]
+        return out
+
+
+def load_run(path: str | Path) -> LoadedRun:
+    """Load a trained run for prediction.
+
+    Args:
+        path: a run folder (``nvsm train --out``) or its ``model.pt``.
+
+    Returns:
+        A :class:`LoadedRun` (its ``predict`` estimates poses of photos).
+
+    Raises:
+        ValueError: no ``model.pt`` (an unfinished run), a classification-baseline (Spec/Gene) run, a
+            file that is not an nvsm checkpoint (naming it), or a method other than NeMo or NVSM.
+    """
+    p = Path(path)
+    ck_path = p / "model.pt" if p.is_dir() else p
+    if p.is_dir() and not ck_path.exists():
+        if (p / "classifier.pt").exists():
+            raise ValueError(f"{p}: a classification-baseline run (Spec/Gene, classifier.pt); "
+                             "load_run loads NeMo and NVSM runs (model.pt)")
+        hint = " (is the run finished? nvsm train writes it at the end)" if (p / "checkpoint.pt").exists() else ""
+        raise ValueError(f"{p}: no model.pt{hint}")
+    if not ck_path.exists():
+        raise ValueError(f"{path}: no such run folder or model.pt")
+    model, ck = PoseModel.load(ck_path)
+    if ck.get("method") not in METHODS:
+        raise ValueError(f"{ck_path}: a {ck.get('method')!r} run; load_run loads {', '.join(METHODS)} runs")
+    return LoadedRun(model, ck, ck_path)
+
+
+def evaluate(
+    run: LoadedRun | str | Path,
+    data: str | Path | Dataset,
+    split: str = "test",
+    *,
+    schedule: str = "default",
+    steps: int | None = None,
+    starts: int | None = None,
+    backend: str = "auto",
+    limit: int | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate a run on a dataset split: the metrics dict ``nvsm eval`` writes as JSON.
+
+    Args:
+        run: a :class:`LoadedRun` or a path for :func:`load_run`.
+        data: a dataset folder (or :class:`~nvsm.data.format.Dataset`) holding the run's category.
+        split: the split name.
+        schedule: ``"default"`` (144 initial poses + ``steps`` Adam steps, 30 unless given) or
+            ``"nemo"`` (NeMo's 300 steps).
+        steps, starts, backend: :class:`~nvsm.pose.PoseConfig` overrides.
+        limit: evaluate only the first ``limit`` records.
+        device: where the backbone runs.
+        progress: tqdm progress bars.
+
+    Returns:
+        :func:`nvsm.train.evaluate`'s dict (``overall``, ``by_occlusion``, ``predictions``, ...) plus
+        ``run``, ``data``, ``split``, ``method``, ``category`` and ``schedule``.
+
+    Raises:
+        ValueError: a bad run, dataset, split, schedule, ``limit < 1`` or device.
+    """
+    loaded = run if isinstance(run, LoadedRun) else load_run(run)
+    ds = data if isinstance(data, Dataset) else Dataset(data)
+    if schedule not in ("default", "nemo"):
+        raise ValueError(f"schedule: 'default' or 'nemo', got {schedule!r}")
+    if limit is not None and limit < 1:
+        raise ValueError(f"limit: must be at least 1, got {limit}")
+    check_device(device)
+    sp = ds.split(loaded.category, split)
+    pc = PoseConfig.nemo() if schedule == "nemo" else PoseConfig()
+    if steps is not None and schedule != "nemo":
+        pc.steps = steps
+    pc.backend = backend
+    if starts is not None:
+        pc.starts = starts
+    recs = list(sp.records)[:limit] if limit else None
+    t0 = time.perf_counter()
+    res = evaluate_model(loaded.model, sp, pc, device=device, progress=progress, records=recs)
+    log.debug("evaluated %s in %.1f s", loaded.path, time.perf_counter() - t0)
+    if isinstance(run, LoadedRun):
+        run_name = str(loaded.path.parent if loaded.path.name == "model.pt" else loaded.path)
+    else:
+        run_name = str(run)
+    res.update({"run": run_name, "data": str(ds.root if isinstance(data, Dataset) else data), "split": split,
+                "method": loaded.method, "category": loaded.category, "schedule": schedule})
+    return res
