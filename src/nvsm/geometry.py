@@ -581,8 +581,9 @@ def crop_at_scale(
     bbox: tuple[float, float, float, float] | None = None,
 ):
     """The resampling of :func:`normalise_crop`: rescale ``image`` by ``r`` about ``principal`` and cut
-    ``out_size = (H, W)`` so that ``principal`` lands exactly on the crop centre (zeros outside the
-    source; an integer pre-reduction when ``r < 0.5``, so that bilinear sampling does not alias).
+    ``out_size = (H, W)`` so that ``principal`` lands exactly on the crop centre: bilinear sampling of the
+    source padded with zeros (so a crop of an image equals the crop of that image pasted into a larger
+    black one), after an integer pre-reduction when ``r < 0.5`` so that it does not alias.
 
     Returns:
         ``(crop, info)`` as :func:`normalise_crop`.
@@ -590,7 +591,7 @@ def crop_at_scale(
     Raises:
         ValueError: a non-positive or non-finite ``r``.
     """
-    from PIL import Image
+    from PIL import Image, ImageOps
 
     if not (math.isfinite(r) and r > 0):
         raise ValueError(f"crop scale: must be positive and finite, got {r}")
@@ -601,8 +602,11 @@ def crop_at_scale(
         k = int(math.floor(1.0 / r))
         if k > 1:
             src = image.reduce(k)
+    # a one-pixel black border: bilinear samples near the edge blend with the zeros outside, as they
+    # would in a larger black image (PIL alone clamps to the edge pixel there)
+    src = ImageOps.expand(src, border=1, fill=0)
     r_eff = r * k  # scale from the (possibly reduced) source
-    px, py = principal[0] / k, principal[1] / k
+    px, py = principal[0] / k + 1.0, principal[1] / k + 1.0
     # output pixel centre x_o + 0.5 maps to source x_s = (x_o + 0.5 - W/2) / r_eff + px.
     a = 1.0 / r_eff
     c = px - (w_out / 2.0) * a
