@@ -598,16 +598,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("predict", help="pose of the object in photos (a box each, or the whole image)",
-                       description="Crop each photo around its box (the whole image without one) as the converters do, estimate the pose "
-                                   "and print one JSON record per box: the viewpoint relative to the ray through the box centre (degrees), "
-                                   "the 3x3 rotation in the photo's camera frame, distance, confidence, or an error. Exit 1 if any failed.")
+    p = sub.add_parser(
+        "predict", help="pose of the object in photos (a box each, or the whole image)",
+        description="Crop each photo around its box (the whole image without one) as the converters do, estimate "
+                    "the pose and print one JSON record per box: the viewpoint relative to the ray through the box "
+                    "centre (degrees), the 3x3 rotation in the photo's camera frame, distance, confidence, or an "
+                    "error. Exit 1 if any failed.")
     p.add_argument("--run", required=True, help="a NeMo or NVSM run folder, or its model.pt")
-    p.add_argument("images", nargs="*", metavar="IMAGE|FOLDER", help="image files, or folders (their images, sorted by name)")
-    p.add_argument("--box", type=float, nargs=4, default=None, metavar=("X0", "Y0", "X1", "Y1"), help="the object's box in image pixels (every image)")
-    p.add_argument("--boxes", default=None, metavar="FILE.jsonl", help='JSON lines {"image": PATH, "box": [x0, y0, x1, y1], "focal": PX (optional)}; several per image allowed; paths relative to the file')
-    p.add_argument("--focal", type=float, default=None, metavar="PX", help="focal length in pixels (default: a 60-degree field of view across the longer side)")
-    p.add_argument("--viz", default=None, metavar="DIR", help="draw each fitted cuboid and its box over the original photo into DIR/<stem>_pose.png")
+    p.add_argument("images", nargs="*", metavar="IMAGE|FOLDER",
+                   help="image files, or folders (their images, sorted by name)")
+    p.add_argument("--box", type=float, nargs=4, default=None, metavar=("X0", "Y0", "X1", "Y1"),
+                   help="the object's box in image pixels (every image)")
+    p.add_argument("--boxes", default=None, metavar="FILE.jsonl",
+                   help='JSON lines {"image": PATH, "box": [x0, y0, x1, y1], "focal": PX (optional)}; several per '
+                        "image allowed; paths relative to the file")
+    p.add_argument("--focal", type=float, default=None, metavar="PX",
+                   help="focal length in pixels (default: a 60-degree field of view across the longer side)")
+    p.add_argument("--viz", default=None, metavar="DIR",
+                   help="draw each fitted cuboid and its box over the original photo into DIR/<stem>_pose.png")
     p.add_argument("--out", default=None, metavar="FILE.jsonl|.csv", help="also write the records here")
     p.add_argument("--device", default="cpu", help="where the backbone runs (pose fitting runs on the CPU)")
     p.add_argument("--no-progress", action="store_true")

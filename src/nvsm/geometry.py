@@ -257,7 +257,7 @@ def ray_rotation(ray: torch.Tensor | np.ndarray | Sequence[float]) -> torch.Tens
     return eye + vx + vx @ vx / (1.0 + c)[..., None, None]
 
 
-def pixel_ray(uv: torch.Tensor | Sequence[float], camera: "Camera") -> torch.Tensor:
+def pixel_ray(uv: torch.Tensor | Sequence[float], camera: Camera) -> torch.Tensor:
     """The ray ``((u - px) / f, -(v - py) / f, -1)`` through pixel coordinates ``uv (..., 2)`` of a
     camera, in PASCAL3D+ camera axes; ``(..., 3)`` float64 (not normalised)."""
     uv = torch.as_tensor(uv, dtype=torch.float64)

@@ -21,9 +21,10 @@ import json
 import logging
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from nvsm.api import LoadedRun, PreparedCrop, as_pil
 from nvsm.viz import draw_cuboid_in_camera

@@ -79,8 +79,23 @@ from typing import Any
 
 import numpy as np
 
-from nvsm.data.format import Annotation, DatasetError, DatasetWriter, ErrorPolicy, crop_size, open_image, read_text_lines, write_conversion
-from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL, camera_rotation_to_viewpoint, normalise_crop, ray_rotation
+from nvsm.data.format import (
+    Annotation,
+    DatasetError,
+    DatasetWriter,
+    ErrorPolicy,
+    crop_size,
+    open_image,
+    read_text_lines,
+    write_conversion,
+)
+from nvsm.geometry import (
+    CANONICAL_DISTANCE,
+    CANONICAL_FOCAL,
+    camera_rotation_to_viewpoint,
+    normalise_crop,
+    ray_rotation,
+)
 
 log = logging.getLogger(__name__)
 
