@@ -21,6 +21,6 @@ neural cuboid), :mod:`nvsm.render` (the differentiable feature rasteriser), :mod
 
 __version__ = "0.1.0"
 
-from nvsm.api import DEFAULT_FOV_DEG, LoadedRun, PosePrediction, evaluate, load_run  # noqa: E402
+from nvsm.api import LoadedRun, PosePrediction, evaluate, load_run  # noqa: E402
 
-__all__ = ["DEFAULT_FOV_DEG", "LoadedRun", "PosePrediction", "__version__", "evaluate", "load_run"]
+__all__ = ["LoadedRun", "PosePrediction", "__version__", "evaluate", "load_run"]

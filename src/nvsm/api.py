@@ -12,14 +12,12 @@ r"""The Python API: load a trained run, predict the pose of objects in photograp
     metrics = nvsm.evaluate(run, "data/synth", "test")  # the dict `nvsm eval` writes
 
 **From a photo to the model's crop.** The box ``(x0, y0, x1, y1)`` (photo pixels, continuous
-coordinates of :mod:`nvsm.geometry`; the whole image when no box is given) is cut out and
-normalised as the dataset converters do (:func:`nvsm.geometry.normalise_box_crop`): the crop is
-centred on the box centre and rescaled so that the object looks as if it were at distance 5 seen
-with focal 3000 (times the model's crop scale). Only the box is known, so the distance comes from
-its size: NeMo's rule for objects without a distance, the box's shorter side becomes 224 px at focal
-3000 (:data:`nvsm.geometry.CANONICAL_BOX_SIDE`; on rendered cars the median shorter side of the
-object's box in the training crops is within 2% of it -- see docs/python-api.md). The crop does not
-depend on the focal length.
+coordinates of :mod:`nvsm.geometry`, clipped to the photo; the whole image when no box is given) is
+cut out and normalised exactly as ``nvsm data photos`` does (:func:`nvsm.data.photos.photo_crop`, on
+the converters' :func:`nvsm.geometry.normalise_crop`): centred on the box centre and scaled so that
+the object looks as if it were at distance 5 seen with focal 3000 times the model's crop scale. A
+photo has no distance, so the scale comes from the box: it is matched to the category's reference
+box (``fit="object"``, :func:`nvsm.data.photos.reference_box`). The crop does not depend on the focal.
 
 **Poses.** ``azimuth``, ``elevation`` and ``theta`` are PASCAL3D+'s viewpoint (:mod:`nvsm.geometry`)
 as seen by the virtual camera that looks along the ray through the box centre (the crop's camera).
@@ -30,13 +28,14 @@ KITTI converter uses the other way round. The photo's camera has its principal p
 centre and the given focal length; ``distance`` (camera centre to object centre, object units) is
 the refined distance in the crop scaled back to the photo, so it is proportional to the focal.
 
-**Default focal length.** Without ``focal`` a field of view of :data:`DEFAULT_FOV_DEG` (60 degrees)
-across the image's **longer** side is assumed: a phone's main camera (about 26 mm equivalent) covers
-65-70 degrees across the long side of its 4:3 frame and a "normal" 50 mm lens about 40 degrees; web
-photos are often zoomed or cropped, so 60 degrees sits between the two (the longer side, so that a
-portrait photo gets the same focal as its landscape twin). The focal does not change the crop nor
-the viewpoint relative to the ray; it changes the ray (a box centred at the edge of the image by
-``+-(FOV/2 - atan(tan(FOV/2) W' / W))``, a few degrees for a FOV off by 10) and scales the distance.
+**Default focal length.** Without ``focal`` the photo is given a field of view of
+:data:`nvsm.data.photos.DEFAULT_FOV_DEG` (55 degrees) across its **longer** side, the default of
+``nvsm data photos``: a phone's main camera (about 26 mm equivalent) covers 65-70 degrees across the
+long side of its 4:3 frame and a "normal" 50 mm lens about 40 degrees; web photos are often zoomed or
+cropped, so 55 degrees sits between the two (across the longer side, so that a portrait photo gets
+the focal of its landscape twin). The focal changes neither the crop nor the viewpoint relative to
+the ray: it changes the ray (for a box at the image's edge by ``FOV/2`` minus the true half-angle,
+a few degrees for a FOV off by 10) and scales the distance.
 """
 
 from __future__ import annotations
@@ -52,13 +51,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from nvsm.data.format import Dataset, open_image
+from nvsm.data.format import CROP_SIZES, Dataset, crop_size, open_image
+from nvsm.data.photos import clip_box, default_focal, photo_crop, reference_box
 from nvsm.geometry import (
     CANONICAL_DISTANCE,
     CANONICAL_FOCAL,
     CV_FROM_PASCAL_CAMERA,
     Camera,
-    normalise_box_crop,
     pixel_ray,
     viewpoint_to_camera_rotation,
 )
@@ -68,9 +67,6 @@ from nvsm.train import evaluate as evaluate_model
 
 log = logging.getLogger(__name__)
 
-DEFAULT_FOV_DEG = 60.0
-"""Field of view (degrees) across the image's longer side assumed when no focal length is given."""
-
 MIN_BOX_SIDE = 8.0
 """Boxes (or whole images) whose shorter side is below this many pixels are refused."""
 
@@ -78,13 +74,6 @@ METHODS = ("nemo", "nvsm")
 """Methods whose runs :func:`load_run` loads (their ``model.pt`` holds a :class:`~nvsm.model.PoseModel`)."""
 
 Box = tuple[float, float, float, float]
-
-
-def default_focal(width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG) -> float:
-    """Focal length in pixels of a ``width x height`` image whose longer side spans ``fov_deg``."""
-    if not 0 < fov_deg < 180:
-        raise ValueError(f"fov_deg: must lie in (0, 180), got {fov_deg}")
-    return max(width, height) / 2.0 / math.tan(math.radians(fov_deg) / 2.0)
 
 
 @dataclass
@@ -180,32 +169,31 @@ def as_pil(image) -> Any:
 
 
 def check_box(box: Sequence[float] | None, size: tuple[int, int]) -> Box:
-    """The box to crop for an image of ``size = (W, H)``: ``box`` checked, or the whole image.
+    """The box to crop for an image of ``size = (W, H)``: ``box`` checked and clipped to the image
+    (:func:`nvsm.data.photos.clip_box`), or the whole image.
 
     Raises:
-        ValueError: not 4 finite numbers, empty, shorter side under :data:`MIN_BOX_SIDE`, or no
-            overlap with the image.
+        ValueError: not 4 finite numbers, empty, no overlap with the image, or a shorter side (after
+            clipping) under :data:`MIN_BOX_SIDE`.
     """
     w, h = size
     if box is None:
-        box = (0.0, 0.0, float(w), float(h))
+        b: Box = (0.0, 0.0, float(w), float(h))
         what = f"image: {w}x{h} pixels"
     else:
-        what = f"box {list(box)}"
-    try:
-        b = tuple(float(x) for x in box)
-    except (TypeError, ValueError):
-        raise ValueError(f"box: expected (x0, y0, x1, y1), got {box!r}") from None
-    if len(b) != 4 or not all(math.isfinite(x) for x in b):
-        raise ValueError(f"box: expected 4 finite numbers (x0, y0, x1, y1), got {box!r}")
-    x0, y0, x1, y1 = b
-    if not (x1 > x0 and y1 > y0):
-        raise ValueError(f"{what}: needs x1 > x0 and y1 > y0")
-    if min(x1 - x0, y1 - y0) < MIN_BOX_SIDE:
+        try:
+            vals = tuple(float(x) for x in box)
+        except (TypeError, ValueError):
+            raise ValueError(f"box: expected (x0, y0, x1, y1), got {box!r}") from None
+        if len(vals) != 4 or not all(math.isfinite(x) for x in vals):
+            raise ValueError(f"box: expected 4 finite numbers (x0, y0, x1, y1), got {box!r}")
+        if not (vals[2] > vals[0] and vals[3] > vals[1]):
+            raise ValueError(f"box {list(vals)}: needs x1 > x0 and y1 > y0")
+        b, _ = clip_box(vals, w, h)  # type: ignore[arg-type]
+        what = f"box {list(vals)}"
+    if min(b[2] - b[0], b[3] - b[1]) < MIN_BOX_SIDE:
         raise ValueError(f"{what}: shorter side under {MIN_BOX_SIDE:g} pixels, too small to see a pose")
-    if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
-        raise ValueError(f"{what}: lies outside the {w}x{h} image")
-    return b  # type: ignore[return-value]
+    return b
 
 
 def check_device(device: str | torch.device | None) -> torch.device:
@@ -248,7 +236,8 @@ class PreparedCrop:
         crop: the ``PIL.Image`` crop, the model's crop size.
         info: its :class:`~nvsm.geometry.CropInfo` (photo <-> crop pixels).
         box, focal, image_size: as in :class:`PosePrediction`.
-        distance: the object distance in the photo that the crop assumes (:func:`nvsm.geometry.box_distance`).
+        distance: the object distance in the photo that the crop assumes (object units at ``focal``:
+            ``distance_est`` of :func:`nvsm.data.photos.photo_crop`).
     """
 
     crop: Any
@@ -295,6 +284,11 @@ class LoadedRun:
         self.checkpoint = {k: v for k, v in checkpoint.items() if k != "state"}
         self.pose_config = PoseConfig()
         self._estimators: dict[str, PoseEstimator] = {}
+        self._reference: tuple[float, float] | None = None
+        want = crop_size(self.category, self.crop_scale) if self.category in CROP_SIZES else None
+        if want is not None and tuple(want) != self.crop_size:
+            raise ValueError(f"{path}: the model's crops are {self.crop_size}, not {tuple(want)} (the size "
+                             f"photo crops of {self.category!r} at scale {self.crop_scale:g} get)")
 
     def __repr__(self) -> str:
         return f"LoadedRun({str(self.path)!r}, method={self.method!r}, category={self.category!r})"
@@ -308,6 +302,13 @@ class LoadedRun:
     def crop_scale(self) -> float:
         """The crops' focal over 3000 (NeMo's full-size crops: 1)."""
         return float(self.model.config.focal) / CANONICAL_FOCAL
+
+    @property
+    def reference_box(self) -> tuple[float, float]:
+        """``(W_ref, H_ref)`` crop pixels a box is matched to (:func:`nvsm.data.photos.reference_box`)."""
+        if self._reference is None:
+            self._reference = reference_box(self.category, self.crop_scale)
+        return self._reference
 
     def estimator(self) -> PoseEstimator:
         """The render-and-compare estimator for :attr:`pose_config` (built once: it rasterises the
@@ -328,11 +329,12 @@ class LoadedRun:
         """
         img = as_pil(image)
         b = check_box(box, img.size)
-        f = default_focal(*img.size) if focal is None else focal
-        if isinstance(f, bool) or not isinstance(f, (int, float)) or not (math.isfinite(f) and f > 0):
+        if focal is not None and (isinstance(focal, bool) or not isinstance(focal, (int, float))
+                                  or not (math.isfinite(focal) and focal > 0)):
             raise ValueError(f"focal: must be a positive number of pixels, got {focal!r}")
-        crop, info, dist = normalise_box_crop(img, b, float(f), self.crop_size, out_scale=self.crop_scale)
-        return PreparedCrop(crop, info, b, float(f), dist, (img.height, img.width))
+        f = default_focal(*img.size) if focal is None else float(focal)
+        pc = photo_crop(img, b, self.category, self.crop_scale, focal=f, reference=self.reference_box)
+        return PreparedCrop(pc.crop, pc.info, pc.box, f, pc.distance_est, (img.height, img.width))
 
     @torch.no_grad()
     def predict(self, image, box: Sequence[float] | None = None, focal: float | None = None,
@@ -344,8 +346,8 @@ class LoadedRun:
                 (predicted as one batch).
             box: ``(x0, y0, x1, y1)`` photo pixels around the object; ``None``: the whole image. For a
                 list of images, ``None`` or a list with one box (or ``None``) per image.
-            focal: the photo's focal length in pixels; ``None``: :func:`default_focal` (a 60-degree
-                field of view across the longer side). A number, or a list for a list of images.
+            focal: the photo's focal length in pixels; ``None``: :func:`nvsm.data.photos.default_focal`
+                (a 55-degree field of view across the longer side). A number, or a list of them.
             device: where the backbone runs (``None``: the CPU); pose fitting runs on the CPU.
 
         Returns:

@@ -613,7 +613,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help='JSON lines {"image": PATH, "box": [x0, y0, x1, y1], "focal": PX (optional)}; several per '
                         "image allowed; paths relative to the file")
     p.add_argument("--focal", type=float, default=None, metavar="PX",
-                   help="focal length in pixels (default: a 60-degree field of view across the longer side)")
+                   help="focal length in pixels (default: a 55-degree field of view across the longer side)")
     p.add_argument("--viz", default=None, metavar="DIR",
                    help="draw each fitted cuboid and its box over the original photo into DIR/<stem>_pose.png")
     p.add_argument("--out", default=None, metavar="FILE.jsonl|.csv", help="also write the records here")

@@ -77,11 +77,6 @@ CANONICAL_DISTANCE = 5.0
 CANONICAL_FOCAL = 3000.0
 """Focal length (pixels) of every crop after normalisation (NeMo)."""
 
-CANONICAL_BOX_SIDE = 224.0
-"""Shorter side (pixels, at focal 3000) of an object's box in a normalised crop when only the box is
-known: NeMo's rule for PASCAL3D+ objects without a distance (``resize = 224 / min(box side)``); see
-:func:`box_distance`."""
-
 CV_FROM_PASCAL_CAMERA = np.diag([1.0, -1.0, -1.0])
 """PASCAL3D+ camera axes (``y`` up, looking along ``-z``) -> OpenCV/KITTI camera axes (``y`` down,
 ``z`` forward): ``X_cv = CV_FROM_PASCAL_CAMERA @ X_pascal`` (a rotation by pi about ``x``)."""
@@ -573,28 +568,9 @@ def normalise_crop(
     Returns:
         ``(crop, info)``: the crop as a ``PIL.Image`` and a :class:`CropInfo`.
     """
-    return crop_at_scale(image, principal, normalisation_scale(distance, focal) * out_scale, out_size, bbox)
-
-
-def crop_at_scale(
-    image, principal: tuple[float, float], r: float, out_size: tuple[int, int],
-    bbox: tuple[float, float, float, float] | None = None,
-):
-    """The resampling of :func:`normalise_crop`: rescale ``image`` by ``r`` about ``principal`` and cut
-    ``out_size = (H, W)`` so that ``principal`` lands exactly on the crop centre: bilinear sampling of the
-    source padded with zeros (so a crop of an image equals the crop of that image pasted into a larger
-    black one), after an integer pre-reduction when ``r < 0.5`` so that it does not alias.
-
-    Returns:
-        ``(crop, info)`` as :func:`normalise_crop`.
-
-    Raises:
-        ValueError: a non-positive or non-finite ``r``.
-    """
     from PIL import Image, ImageOps
 
-    if not (math.isfinite(r) and r > 0):
-        raise ValueError(f"crop scale: must be positive and finite, got {r}")
+    r = normalisation_scale(distance, focal) * out_scale
     h_out, w_out = int(out_size[0]), int(out_size[1])
     src = image
     k = 1
@@ -619,62 +595,6 @@ def crop_at_scale(
         hi = info.to_crop(np.array(bbox[2:]))
         info.bbox = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
     return crop, info
-
-
-def box_distance(box: Sequence[float], focal: float, box_side: float = CANONICAL_BOX_SIDE) -> float:
-    """The object distance that the crop normalisation assumes when only a box is known.
-
-    An object at this distance seen with ``focal`` px would, at :data:`CANONICAL_DISTANCE` and
-    :data:`CANONICAL_FOCAL`, show a box whose shorter side is ``box_side`` px: so
-    ``normalise_crop(image, centre, box_distance(box, f), f, ...)`` rescales the box's shorter side to
-    ``box_side * out_scale`` crop pixels (NeMo's ``224 / min(box side)``), whatever ``focal`` is::
-
-        d = CANONICAL_DISTANCE * focal * box_side / (CANONICAL_FOCAL * min(x1 - x0, y1 - y0))
-
-    Args:
-        box: ``(x0, y0, x1, y1)`` pixels, ``x1 > x0``, ``y1 > y0``.
-        focal: the photo's focal length in pixels.
-
-    Raises:
-        ValueError: an empty or non-finite box, or a non-positive focal.
-    """
-    x0, y0, x1, y1 = (float(b) for b in box)
-    side = min(x1 - x0, y1 - y0)
-    if not all(math.isfinite(b) for b in (x0, y0, x1, y1)) or not side > 0:
-        raise ValueError(f"box: expected finite (x0, y0, x1, y1) with x1 > x0 and y1 > y0, got {tuple(box)}")
-    if not (math.isfinite(focal) and focal > 0):
-        raise ValueError(f"focal: must be positive and finite, got {focal}")
-    return CANONICAL_DISTANCE * focal * box_side / (CANONICAL_FOCAL * side)
-
-
-def normalise_box_crop(image, box: Sequence[float], focal: float, out_size: tuple[int, int], *, out_scale: float = 1.0):
-    """:func:`normalise_crop` around a box: centred on the box centre, at :func:`box_distance`.
-
-    This is the converters' crop (:mod:`nvsm.data.kitti`, :mod:`nvsm.data.pascal3d`) for an object of
-    which only the box is known: the box centre stands in for the projection of the object centre and
-    the box size for the distance. The crop's virtual camera looks along the ray through the box
-    centre (:func:`pixel_ray`), so poses read from it are relative to that ray.
-
-    Args:
-        image: a ``PIL.Image``.
-        box: ``(x0, y0, x1, y1)`` in the image's pixels.
-        focal: the image's focal length in pixels (it sets the distance, not the crop).
-        out_size: ``(H, W)`` of the crop; out_scale: as in :func:`normalise_crop`.
-
-    Returns:
-        ``(crop, info, distance)``: the ``PIL.Image`` crop, its :class:`CropInfo` and the assumed
-        source distance (object units at ``focal``).
-
-    Raises:
-        ValueError: as :func:`box_distance`.
-    """
-    x0, y0, x1, y1 = (float(b) for b in box)
-    dist = box_distance(box, focal)
-    # the scale normalise_crop(image, centre, dist, focal, ..., out_scale) would use, computed without
-    # the focal (it cancels), so that the crop is bit-for-bit the same whatever the focal is
-    r = CANONICAL_BOX_SIDE * out_scale / min(x1 - x0, y1 - y0)
-    crop, info = crop_at_scale(image, ((x0 + x1) / 2, (y0 + y1) / 2), r, out_size, (x0, y0, x1, y1))
-    return crop, info, dist
 
 
 # --------------------------------------------------------------------------------------------
