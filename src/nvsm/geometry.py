@@ -568,7 +568,7 @@ def normalise_crop(
     Returns:
         ``(crop, info)``: the crop as a ``PIL.Image`` and a :class:`CropInfo`.
     """
-    from PIL import Image, ImageOps
+    from PIL import Image
 
     r = normalisation_scale(distance, focal) * out_scale
     h_out, w_out = int(out_size[0]), int(out_size[1])
@@ -578,17 +578,26 @@ def normalise_crop(
         k = int(math.floor(1.0 / r))
         if k > 1:
             src = image.reduce(k)
-    # a one-pixel black border: bilinear samples near the edge blend with the zeros outside, as they
-    # would in a larger black image (PIL alone clamps to the edge pixel there)
-    src = ImageOps.expand(src, border=1, fill=0)
     r_eff = r * k  # scale from the (possibly reduced) source
-    px, py = principal[0] / k + 1.0, principal[1] / k + 1.0
+    px, py = principal[0] / k, principal[1] / k
     # output pixel centre x_o + 0.5 maps to source x_s = (x_o + 0.5 - W/2) / r_eff + px.
     a = 1.0 / r_eff
-    c = px - (w_out / 2.0) * a
-    f = py - (h_out / 2.0) * a
+    hw, hh = (w_out / 2.0) * a, (h_out / 2.0) * a  # half the crop's extent in source pixels
+    # Cut the source window the crop samples, with a 2-pixel margin, at integer offsets: PIL fills
+    # what lies outside the image with zeros, so samples near an edge blend with black as in a larger
+    # black image (PIL's transform alone clamps to the edge pixel), and the arithmetic below only sees
+    # the principal point relative to the window: content moved by whole pixels (multiples of k after a
+    # reduction) gives the same crop to the bit when the principal point is a multiple of 1/2.
+    x_lo = math.floor(px) - math.ceil(hw) - 2
+    y_lo = math.floor(py) - math.ceil(hh) - 2
+    x_hi = math.floor(px) + math.ceil(hw) + 3
+    y_hi = math.floor(py) + math.ceil(hh) + 3
+    window = src.crop((x_lo, y_lo, x_hi, y_hi))
+    c = (px - x_lo) - hw
+    f = (py - y_lo) - hh
     # PIL samples the source at (a*(x+0.5) + c) for output pixel x (pixel-centre convention)
-    crop = src.transform((w_out, h_out), Image.Transform.AFFINE, (a, 0.0, c, 0.0, a, f), resample=Image.Resampling.BILINEAR, fillcolor=0)
+    crop = window.transform((w_out, h_out), Image.Transform.AFFINE, (a, 0.0, c, 0.0, a, f),
+                            resample=Image.Resampling.BILINEAR, fillcolor=0)
     info = CropInfo(scale=r, principal_src=(float(principal[0]), float(principal[1])), out_size=(h_out, w_out))
     if bbox is not None:
         lo = info.to_crop(np.array(bbox[:2]))
