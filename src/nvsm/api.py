@@ -63,6 +63,7 @@ from nvsm.geometry import (
 )
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig, PoseEstimator
+from nvsm.train import check_device as train_check_device
 from nvsm.train import evaluate as evaluate_model
 
 log = logging.getLogger(__name__)
@@ -197,18 +198,12 @@ def check_box(box: Sequence[float] | None, size: tuple[int, int]) -> Box:
 
 
 def check_device(device: str | torch.device | None) -> torch.device:
-    """``device`` as a ``torch.device`` (``None``: the CPU).
+    """``device`` as a ``torch.device`` (``None``: the CPU); :func:`nvsm.train.check_device`.
 
     Raises:
-        ValueError: CUDA asked for where it is not available, or an unknown device string.
+        ValueError: not a device, or CUDA/MPS asked for where there is none.
     """
-    try:
-        dev = torch.device(device if device is not None else "cpu")
-    except RuntimeError as exc:
-        raise ValueError(f"device: {exc}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device: {device!r} asked for, but CUDA is not available here (torch {torch.__version__})")
-    return dev
+    return train_check_device("cpu" if device is None else str(device), "device")
 
 
 def _boxes_for(box, n: int) -> list:
@@ -469,6 +464,8 @@ def evaluate(
         raise ValueError(f"limit: must be at least 1, got {limit}")
     check_device(device)
     sp = ds.split(loaded.category, split)
+    if not sp.records:
+        raise ValueError(f"{sp.root}: split {loaded.category}/{split} has no images to evaluate")
     pc = PoseConfig.nemo() if schedule == "nemo" else PoseConfig()
     if steps is not None and schedule != "nemo":
         pc.steps = steps

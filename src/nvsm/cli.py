@@ -389,8 +389,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from nvsm.api import check_device, load_run
+    from nvsm.api import load_run
     from nvsm.predict import check_output, jobs_from_paths, predict_jobs, read_boxes, write_results
+    from nvsm.train import check_device
 
     try:
         if args.boxes and args.images:
@@ -402,7 +403,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
         if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):
             raise ValueError(f"--focal: must be a positive number of pixels, got {args.focal}")
         out = check_output(args.out)
-        check_device(args.device)
+        check_device(args.device, "--device")
         jobs = read_boxes(args.boxes, args.focal) if args.boxes else jobs_from_paths(args.images, args.box, args.focal)
         run = load_run(args.run)
     except ValueError as exc:
