@@ -233,6 +233,21 @@ def test_predict_refuses_bad_input(run, kwargs, match):
         run.predict(photo, **kwargs)
 
 
+def test_photo_files_are_turned_as_their_exif_says(run, tmp_path):
+    """A phone photo stored sideways with EXIF Orientation 6 (turn 90 degrees clockwise) is predicted
+    as a viewer shows it: the box refers to the upright photo."""
+    upright = np.zeros((120, 200, 3), np.uint8)
+    upright[20:60, 30:170] = (250, 30, 30)
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    Image.fromarray(np.rot90(upright, 1).copy()).save(tmp_path / "phone.jpg", exif=exif, quality=95)  # stored 200 x 120
+    box = (30, 20, 170, 60)
+    got = run.prepare(tmp_path / "phone.jpg", box=box)
+    want = run.prepare(upright, box=box)
+    assert got.image_size == (120, 200)
+    assert np.abs(np.asarray(got.crop, dtype=int) - np.asarray(want.crop, dtype=int)).mean() < 3  # JPEG noise
+
+
 def test_predict_refuses_bad_images(run):
     with pytest.raises(ValueError, match="too small"):
         run.predict(np.zeros((1, 1, 3), np.uint8))

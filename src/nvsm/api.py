@@ -151,6 +151,9 @@ class PosePrediction:
 def as_pil(image) -> Any:
     """A PIL image, an ``(H, W, 3)`` (or ``(H, W)``) uint8 array, or a path -> an RGB ``PIL.Image``.
 
+    A file is turned upright as its EXIF ``Orientation`` tag says (as viewers show it, so boxes drawn
+    in a viewer fit); a ``PIL.Image`` or an array is used as it is.
+
     Raises:
         ValueError: an array of another shape or dtype; an unreadable file (naming it; a
             decompression bomb, Pillow's ``DecompressionBombError``, is unreadable).
@@ -161,7 +164,7 @@ def as_pil(image) -> Any:
     if isinstance(image, Image.Image):
         return image if image.mode == "RGB" else image.convert("RGB")
     if isinstance(image, (str, Path)):
-        return open_image(Path(image))
+        return open_image(Path(image), exif_orientation=True)
     if isinstance(image, np.ndarray):
         if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
             raise ValueError(f"image: expected an (H, W, 3) uint8 array, got {image.dtype} {image.shape}")

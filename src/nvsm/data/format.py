@@ -176,18 +176,24 @@ class ErrorPolicy:
         self(str(exc))
 
 
-def open_image(path: Path):
+def open_image(path: Path, exif_orientation: bool = False):
     """Decode an image fully as RGB (a truncated file fails here, not later).
+
+    Args:
+        path: the image file.
+        exif_orientation: turn the image as its EXIF ``Orientation`` tag says (phone photos are often
+            stored sideways with such a tag; viewers show them turned, so boxes drawn on them refer to
+            the turned image). Off by default: dataset images are used as stored.
 
     Raises:
         DatasetError: a missing or unreadable image, naming the file.
     """
-    from PIL import Image
+    from PIL import Image, ImageOps
 
     try:
         with Image.open(path) as im:
             im.load()  # decode now: a truncated file raises here
-            return im.convert("RGB")
+            return (ImageOps.exif_transpose(im) if exif_orientation else im).convert("RGB")
     except FileNotFoundError:
         raise DatasetError(f"{path}: image not found") from None
     except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
