@@ -24,10 +24,13 @@ import time
 import torch
 
 from nvsm.data.format import Dataset
+from nvsm.data.images import PoseImages
+from nvsm.data.splits import select_records
 from nvsm.geometry import pose_error
 from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig, _anchor_views, anchor_mesh_features, calibrate, score_poses, select_pseudo_labels, synthesis_poses
-from nvsm.train import PoseImages, TrainConfig, extract, model_config_for, select_records
+from nvsm.nvsm import NVSMConfig, anchor_mesh_features, anchor_views, score_poses, synthesis_poses
+from nvsm.pseudo import calibrate, select_pseudo_labels
+from nvsm.train import TrainConfig, extract, model_config_for
 
 
 def main(argv=None) -> dict:
@@ -48,7 +51,7 @@ def main(argv=None) -> dict:
     ids = {r.id for r in anchors}
     pool = [r for r in split.records if r.id not in ids]
     model = PoseModel(model_config_for(cfg, ds, split), pretrained=True).eval()
-    poses, principal = _anchor_views(anchors, ncfg.flip_anchors)
+    poses, principal = anchor_views(anchors, ncfg.flip_anchors)
     syn, _ = synthesis_poses(poses, args.range, ncfg.sample_step_deg, ncfg.elevation_offsets_deg)
     gt = torch.tensor([r.pose for r in pool], dtype=torch.float64)
     a_data, p_data = PoseImages(split, anchors), PoseImages(split, pool)

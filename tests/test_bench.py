@@ -5,16 +5,15 @@ import json
 import time
 
 import pytest
+import torch
 import yaml
 
-from nvsm.bench import BenchConfig, run_bench, validate
 from nvsm.baselines.classification import bins_to_pose, pose_to_bins
-from nvsm.baselines.protocol import select_confident
+from nvsm.bench import BenchConfig, run_bench, validate
 from nvsm.cli import main
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.geometry import make_poses
-
-import torch
+from nvsm.pseudo import select_confident
 
 
 @pytest.fixture(scope="module")

@@ -16,9 +16,18 @@ from nvsm.geometry import Camera, make_poses, pose_error
 from nvsm.mesh import make_cuboid
 from nvsm.model import PoseModel
 from nvsm.nvsm import (
-    NVSMConfig, anchor_mesh_features, azimuth_offsets, coverage_range_deg, match_scores, range_schedule,
-    score_poses, select_pseudo_labels, synthesis_poses, synthesize_views, train_nvsm,
+    NVSMConfig,
+    anchor_mesh_features,
+    azimuth_offsets,
+    coverage_range_deg,
+    match_scores,
+    range_schedule,
+    score_poses,
+    synthesis_poses,
+    synthesize_views,
+    train_nvsm,
 )
+from nvsm.pseudo import select_pseudo_labels
 from nvsm.render import render_features
 from nvsm.train import TrainConfig
 
@@ -182,9 +191,9 @@ def test_em_warmup_on_labels(tiny_data, tmp_path):
 
 
 def test_em_warmup_is_not_redone_on_resume(tiny_data, tmp_path, monkeypatch):
-    import nvsm.train
+    import nvsm.nvsm
 
-    real, calls = nvsm.train.train_pass, []
+    real, calls = nvsm.nvsm.train_pass, []
 
     def stop_in_round_1(*a, **kw):
         calls.append(a[-2] if len(a) > 7 else kw.get("desc"))
@@ -192,7 +201,7 @@ def test_em_warmup_is_not_redone_on_resume(tiny_data, tmp_path, monkeypatch):
             raise RuntimeError("stopped")
         return real(*a, **kw)
 
-    monkeypatch.setattr(nvsm.train, "train_pass", stop_in_round_1)
+    monkeypatch.setattr(nvsm.nvsm, "train_pass", stop_in_round_1)
     ncfg = NVSMConfig(rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,), warmup_steps=2, initial_features="model")
     with pytest.raises(RuntimeError, match="stopped"):
         train_nvsm(tcfg(tiny_data), ncfg, tmp_path / "run", progress=False)
@@ -213,7 +222,7 @@ def test_em_bad_input(tiny_data, tmp_path, caplog):
     broken = tmp_path / "broken"
     shutil.copytree(tiny_data, broken)
     split = Dataset(broken).split("car", "train")
-    from nvsm.train import select_records
+    from nvsm.data.splits import select_records
 
     anchors = {r.id for r in select_records(split, 3, 0)}
     victim = next(r for r in split.records if r.id not in anchors)

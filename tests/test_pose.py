@@ -42,8 +42,8 @@ def test_recovers_known_poses_from_rendered_features():
     # the true pose scores better than a pose turned by 180 degrees
     flipped = gt.clone()
     flipped[:, 0] += math.pi
-    _, l_true = est.refine(fm, gt, steps=0)
-    _, l_flip = est.refine(fm, flipped, steps=0)
+    _, l_true, _ = est.refine(fm, gt, steps=0)
+    _, l_flip, _ = est.refine(fm, flipped, steps=0)
     assert (l_true < l_flip).all()
 
 

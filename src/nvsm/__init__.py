@@ -19,8 +19,7 @@ neural cuboid), :mod:`nvsm.render` (the differentiable feature rasteriser), :mod
 :mod:`nvsm.train` and :mod:`nvsm.nvsm` (training), :mod:`nvsm.data` (datasets).
 """
 
-__version__ = "0.1.0"
-
-from nvsm.api import LoadedRun, PosePrediction, evaluate, load_run  # noqa: E402
+from nvsm.api import LoadedRun, PosePrediction, evaluate, load_run
+from nvsm.version import __version__
 
 __all__ = ["LoadedRun", "PosePrediction", "__version__", "evaluate", "load_run"]

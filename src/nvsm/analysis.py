@@ -24,7 +24,12 @@ import numpy as np
 import torch
 
 from nvsm.data.format import Annotation, Split
+from nvsm.data.images import PoseImages
 from nvsm.geometry import make_poses, pose_error
+from nvsm.nvsm import anchor_mesh_features, score_poses
+from nvsm.render import render_features
+from nvsm.train import extract
+from nvsm.viz import draw_cuboid, pca_rgb, save_figure, save_grid
 
 log = logging.getLogger(__name__)
 
@@ -63,9 +68,6 @@ def matching_quality(
     Raises:
         ValueError: a pool with fewer than ``top + 1`` images.
     """
-    from nvsm.nvsm import anchor_mesh_features, score_poses
-    from nvsm.train import PoseImages, extract
-
     recs = list(records) if records is not None else list(split.records)
     if len(recs) < top + 1:
         raise ValueError(f"matching_quality: a pool of {len(recs)} images is too small for top-{top} retrieval")
@@ -100,7 +102,7 @@ def matching_quality(
 
 def plot_matching(result: Mapping[str, Any], path: str | Path, title: str = "") -> Path:
     """The matching-quality plot: mean rotation error of the retrieved images vs the azimuth offset."""
-    import matplotlib
+    import matplotlib  # imported on use: about a second of start-up that only plots need
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -117,8 +119,6 @@ def plot_matching(result: Mapping[str, Any], path: str | Path, title: str = "") 
     axes[0].set_ylabel("degrees")
     axes[0].legend(fontsize=8)
     fig.suptitle(title or f"Matching quality ({result['n_anchors']} anchors, pool {result['pool']})", fontsize=10)
-    from nvsm.viz import save_figure
-
     return save_figure(fig, path)
 
 
@@ -126,10 +126,6 @@ def plot_matching(result: Mapping[str, Any], path: str | Path, title: str = "") 
 def pca_figure(model, split: Split, records: Sequence[Annotation], path: str | Path) -> Path:
     """For each record: the crop, its features in PCA colours, and the model's mesh features rendered
     at the record's pose in the same colours (the PCA is fitted on the mesh features, as figure 5)."""
-    from nvsm.render import render_features
-    from nvsm.train import PoseImages
-    from nvsm.viz import pca_rgb, save_grid
-
     model.eval()
     data = PoseImages(split, records)
     x = torch.stack([data[i][0] for i in range(len(records))])
@@ -155,8 +151,6 @@ def pca_figure(model, split: Split, records: Sequence[Annotation], path: str | P
 def overlay_figure(split: Split, records: Sequence[Annotation], predictions: Mapping[str, Mapping[str, Sequence[float]]], ranges, camera_fn, path: str | Path, cols: int = 4) -> Path:
     """Crops with the cuboid at each method's predicted pose (one tile per record and method; the
     ground truth in the first tile of each record). ``predictions``: method -> record id -> pose."""
-    from nvsm.viz import draw_cuboid, save_grid
-
     tiles, titles = [], []
     for r in records:
         img = split.load_image(r)

@@ -28,6 +28,12 @@ Registered backbones (see :func:`list_backbones`):
 ``pretrained=False`` builds randomly initialised networks; that is meant for tests only and logs
 a warning.
 
+Pose classifiers (the Spec/Gene baselines) use a backbone's *pooled trunk* instead
+(:func:`build_pooled_trunk`: ``(B, 3, H, W)`` in [0, 1] -> ``(B, C)``): ``effnet-lite0`` and
+``resnet50`` register their ImageNet classifiers' pooled features (:func:`register_pooled_trunk`);
+any other registered backbone works too, as its body (trunk + decoder) followed by global average
+pooling.
+
 Example::
 
     net = build_backbone("effnet-lite0", dim=128)      # ImageNet trunk, offline
@@ -43,7 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from nvsm._checks import check_shape
+from nvsm.checks import check_shape
 from nvsm.io import CheckpointError, load_checkpoint
 
 __all__ = [
@@ -61,6 +67,9 @@ __all__ = [
     "EFFNET_LITE0_STD",
     "PRETRAINED_STRIDES",
     "check_strides",
+    "PooledTrunk",
+    "build_pooled_trunk",
+    "register_pooled_trunk",
 ]
 
 logger = logging.getLogger(__name__)
@@ -601,3 +610,81 @@ def _build_resnet50(dim: int = 128, pretrained: bool = True) -> FeatureExtractor
     return FeatureExtractor(
         body, body.out_channels, dim, "resnet50", pretrained, IMAGENET_MEAN, IMAGENET_STD
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Pooled trunks (the classification baselines)
+# --------------------------------------------------------------------------------------------
+
+
+class PooledTrunk(nn.Module):
+    """A trunk with global average pooling: ``(B, 3, H, W)`` in [0, 1] -> ``(B, dim)``.
+
+    ``net`` maps normalised images to ``(B, dim)``; the input normalisation (``mean``, ``std``) is
+    applied here, so callers pass images in [0, 1] as to a :class:`FeatureExtractor`.
+    """
+
+    def __init__(self, net: nn.Module, dim: int, mean: Sequence[float], std: Sequence[float]) -> None:
+        super().__init__()
+        self.net = net
+        self.dim = int(dim)
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net((x - self.mean) / self.std)
+
+
+PooledTrunkConstructor = Callable[[bool], PooledTrunk]
+_POOLED: dict[str, PooledTrunkConstructor] = {}
+
+
+def register_pooled_trunk(name: str) -> Callable[[PooledTrunkConstructor], PooledTrunkConstructor]:
+    """Decorator registering ``constructor(pretrained: bool) -> PooledTrunk`` as backbone ``name``'s
+    pooled trunk (without one, :func:`build_pooled_trunk` pools the backbone's body).
+
+    Raises:
+        ValueError: ``name`` empty or already has a pooled trunk.
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"backbone name must be a non-empty string, got {name!r}")
+
+    def decorator(constructor: PooledTrunkConstructor) -> PooledTrunkConstructor:
+        if name in _POOLED:
+            raise ValueError(f"backbone {name!r} already has a pooled trunk")
+        _POOLED[name] = constructor
+        return constructor
+
+    return decorator
+
+
+def build_pooled_trunk(name: str, pretrained: bool = True) -> PooledTrunk:
+    """The pooled trunk of backbone ``name``: its registered one (:func:`register_pooled_trunk`), or
+    else the registered backbone's body (trunk + decoder, :func:`build_backbone`) with global
+    average pooling over its ``body_channels``.
+
+    Raises:
+        ValueError: ``name`` is not a registered backbone (the message lists the known ones).
+        RuntimeError: ``pretrained`` weights that cannot be loaded (see :func:`build_backbone`).
+    """
+    if name in _POOLED:
+        return _POOLED[name](bool(pretrained))
+    fe = build_backbone(name, dim=1, pretrained=pretrained)  # ValueError naming the known backbones
+    net = nn.Sequential(fe.body, nn.AdaptiveAvgPool2d(1), nn.Flatten())
+    return PooledTrunk(net, fe.body_channels, fe.input_mean.flatten().tolist(), fe.input_std.flatten().tolist())
+
+
+@register_pooled_trunk("effnet-lite0")
+def _pooled_effnet_lite0(pretrained: bool) -> PooledTrunk:
+    """timm's ``tf_efficientnet_lite0`` classifier without its last layer: 1280 pooled features."""
+    net = efficientnet_lite0_classifier(pretrained=pretrained)
+    net.reset_classifier(0)
+    return PooledTrunk(net, int(net.num_features), EFFNET_LITE0_MEAN, EFFNET_LITE0_STD)
+
+
+@register_pooled_trunk("resnet50")
+def _pooled_resnet50(pretrained: bool) -> PooledTrunk:
+    """ResNet-50 up to layer4, average-pooled: 2048 features."""
+    body = _ResNet50Body(pretrained=pretrained)
+    net = nn.Sequential(body.stem, body.layer1, body.layer2, body.layer3, body.layer4, nn.AdaptiveAvgPool2d(1), nn.Flatten())
+    return PooledTrunk(net, 2048, IMAGENET_MEAN, IMAGENET_STD)

@@ -29,21 +29,37 @@ overwritten.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
+import multiprocessing
 import threading
 import time
 import traceback
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import torch
+import yaml
+from tqdm import tqdm
 
-import nvsm
-from nvsm.report import provenance_lines
+from nvsm import backbones
+from nvsm.baselines.classification import ClassifierConfig, predict_records
+from nvsm.baselines.protocol import classifier_with_pseudo_labels, nemo_with_pseudo_labels
+from nvsm.data.format import Dataset
+from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.demo import machine
+from nvsm.geometry import pose_error, pose_metrics
 from nvsm.io import read_jsonl, run_lock
+from nvsm.model import PoseModel
+from nvsm.nvsm import NVSMConfig, train_nvsm
+from nvsm.report import provenance_lines
+from nvsm.train import TrainConfig, evaluate
+from nvsm.version import __version__
+from nvsm.viz import save_figure
 
 log = logging.getLogger(__name__)
 
@@ -98,8 +114,6 @@ class BenchConfig:
         Raises:
             ValueError: unknown profile, unreadable YAML, unknown keys.
         """
-        import yaml
-
         path = Path(spec)
         if not path.exists():
             path = PROFILE_DIR / f"{spec}.yaml"
@@ -159,18 +173,12 @@ def config_classes() -> dict[str, type]:
     """The configuration class of each part a run records: ``train`` (NeMo's and NVSM's
     :class:`~nvsm.train.TrainConfig`), ``nvsm`` (:class:`~nvsm.nvsm.NVSMConfig`) and
     ``classifier`` (:class:`~nvsm.baselines.classification.ClassifierConfig`)."""
-    from nvsm.baselines.classification import ClassifierConfig
-    from nvsm.nvsm import NVSMConfig
-    from nvsm.train import TrainConfig
-
     return {"train": TrainConfig, "nvsm": NVSMConfig, "classifier": ClassifierConfig}
 
 
 def _library_default(part: str, key: str) -> Any:
     """The library default of setting ``key`` of a run's ``part`` (a key of :func:`config_classes`)
     as a JSON value, or a sentinel that equals nothing when it has none."""
-    import dataclasses
-
     cls = config_classes().get(part)
     for f in dataclasses.fields(cls) if cls else ():
         if f.name == key and f.default is not dataclasses.MISSING:
@@ -219,8 +227,6 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
             file from another version, or finished runs made with other settings
             (:func:`stale_runs`) unless ``rerun_stale``.
     """
-    from nvsm.data.format import Dataset
-
     classes = config_classes()
     bad = sorted(set(cfg.methods) - set(METHODS))
     if bad:
@@ -244,8 +250,6 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
         raise ValueError(f"nemo: {exc}") from exc
     one_per_method = [Job(m, "all" if m == "gene" else cfg.categories[0], cfg.shots[0], cfg.seeds[0]) for m in cfg.methods]
     if any(getattr(c, "pretrained", False) for j in one_per_method for c in method_configs(cfg, j).values()):
-        from nvsm import backbones  # the ImageNet weights must load now, not in every run hours later
-
         try:
             backbones.build_backbone(cfg.backbone, pretrained=True)
         except (RuntimeError, ImportError) as exc:
@@ -297,8 +301,6 @@ def plan_jobs(cfg: BenchConfig) -> list[Job]:
 
 
 def _metrics_by_level(records, errors: torch.Tensor) -> dict[int, dict[str, Any]]:
-    from nvsm.geometry import pose_metrics
-
     out = {}
     for lv in sorted({r.occlusion_level for r in records}):
         m = torch.tensor([r.occlusion_level == lv for r in records])
@@ -347,11 +349,6 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False, seconds_before: 
 
     ``seconds_before``: time earlier, interrupted calls spent on this run (see :class:`RunClock`),
     counted in the records' ``train_seconds`` (an interrupted call never reached the evaluation)."""
-    from nvsm.data.format import Dataset
-    from nvsm.geometry import pose_error
-    from nvsm.model import PoseModel
-    from nvsm.train import evaluate
-
     run = cfg.out_dir / "runs" / job.key
     run.mkdir(parents=True, exist_ok=True)
     ds = Dataset(cfg.data)
@@ -359,9 +356,6 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False, seconds_before: 
     recs: list[dict[str, Any]] = []
     base = dict(method=job.method, shots=job.shots, seed=job.seed)
     if job.method in ("spec", "gene"):
-        from nvsm.baselines.classification import predict_records
-        from nvsm.baselines.protocol import classifier_with_pseudo_labels
-
         cats = list(cfg.categories) if job.method == "gene" else [job.category]
         ccfg = method_configs(cfg, job)["classifier"]
         model, stats = classifier_with_pseudo_labels(ccfg, cfg.data, cats, job.shots, job.seed, run, tau=cfg.tau, progress=progress)
@@ -378,12 +372,8 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False, seconds_before: 
     configs = method_configs(cfg, job)
     tcfg = configs["train"]
     if job.method == "nemo":
-        from nvsm.baselines.protocol import nemo_with_pseudo_labels
-
         final, stats = nemo_with_pseudo_labels(tcfg, run, tau=cfg.tau, final_passes=int(cfg.nemo.get("final_passes", 8000)), progress=progress)
     else:
-        from nvsm.nvsm import train_nvsm
-
         final = train_nvsm(tcfg, configs["nvsm"], run, progress=progress)
         rows = read_jsonl(run / "em_log.jsonl")
         stats = {"rounds": len(rows), "n_pseudo": rows[-1]["n_pseudo"] if rows else 0, "pool": rows[-1]["pool"] if rows else None,
@@ -403,7 +393,7 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False, seconds_before: 
 def _load_results(path: Path) -> dict[str, Any]:
     if path.exists():
         return json.loads(path.read_text())
-    return {"format": RESULTS_FORMAT, "nvsm_version": nvsm.__version__, "runs": {}}
+    return {"format": RESULTS_FORMAT, "nvsm_version": __version__, "runs": {}}
 
 
 def _save_results(path: Path, res: dict[str, Any]) -> None:
@@ -462,8 +452,6 @@ class RunClock:
 
 
 def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
-    from nvsm.demo import machine
-
     run_dir = cfg.out_dir / "runs" / job.key
     with RunClock(run_dir / "elapsed.json") as clock:
         try:
@@ -479,7 +467,7 @@ def _run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
         seconds -= clock.before
     if clock.before:
         log.info("run %s: %.1f s in this call, %.1f s in earlier calls", job.key, seconds - clock.before, clock.before)
-    return {"status": status, "error": err, "seconds": round(seconds, 1), "records": recs, "machine": machine(), "nvsm_version": nvsm.__version__,
+    return {"status": status, "error": err, "seconds": round(seconds, 1), "records": recs, "machine": machine(), "nvsm_version": __version__,
             "settings": run_settings(cfg, job.method), "resolved": resolved_settings(cfg, job)}
 
 
@@ -519,8 +507,6 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
 
 def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bool, max_hours: float | None, rerun_stale: bool,
                       rerun: tuple[str, ...] = ()) -> Path:
-    from tqdm import tqdm
-
     if (rerun_stale or rerun) and (out / "results.json").exists():
         res = _load_results(out / "results.json")
         stale = stale_runs(cfg, res) if rerun_stale else {}
@@ -537,8 +523,6 @@ def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bo
         if stale:
             _save_results(out / "results.json", res)
     if not Path(cfg.data, "dataset.json").exists():
-        from nvsm.data.synth import SynthConfig, build_synth
-
         log.info("building the rendered benchmark in %s", cfg.data)
         build_synth(cfg.data, SynthConfig(), progress=progress)
         jobs = validate(cfg)
@@ -563,9 +547,6 @@ def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bo
 
     bar = tqdm(total=len(todo), desc=f"bench {cfg.name}", disable=not progress)
     if cfg.parallel > 1 and len(todo) > 1:
-        import multiprocessing
-        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
         # One run per task, in plan order, at most ``parallel`` at once, each in a fresh process (spawned:
         # no OpenMP state inherited through fork); each result is saved as it arrives, so an
         # interrupted call loses only the runs under way.
@@ -587,10 +568,9 @@ def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bo
                     try:
                         outcome = f.result()
                     except Exception as exc:  # the worker process itself died (e.g. out of memory)
-                        from nvsm.demo import machine
 
                         outcome = {"status": "failed", "error": f"worker process: {exc!r}", "seconds": round(time.perf_counter() - t_job, 1),
-                                   "records": [], "machine": machine(), "nvsm_version": nvsm.__version__}
+                                   "records": [], "machine": machine(), "nvsm_version": __version__}
                         log.error("run %s: worker process failed: %r", j.key, exc)
                     res["runs"][j.key] = outcome
                     _save_results(res_path, res)
@@ -760,12 +740,11 @@ def _against_nvsm(recs, methods, shots) -> list[str]:
 
 
 def _plots(recs, methods, shots, levels, out: Path) -> None:
-    import matplotlib
+    import matplotlib  # imported on use: about a second of start-up that only plots need
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from nvsm.viz import save_figure
 
     colours = {"spec": "#ff7f0e", "gene": "#9467bd", "nemo": "#1f77b4", "nvsm": "#2ca02c"}
 

@@ -30,6 +30,31 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
+from nvsm.analysis import matching_quality, pca_figure, plot_matching
+from nvsm.api import evaluate, load_run
+from nvsm.bench import BenchConfig, run_bench, write_tables
+from nvsm.data.assets import AssetError, missing_requirements
+from nvsm.data.card import contact_sheet, dataset_card
+from nvsm.data.format import Dataset, DatasetError
+from nvsm.data.kitti import convert_kitti
+from nvsm.data.pascal3d import convert_pascal3d
+from nvsm.data.photos import convert_photos, parse_aspect_for
+from nvsm.data.splits import fewshot_split, save_split
+from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_instances
+from nvsm.demo import run_demo
+from nvsm.geometry import Camera, make_poses, pose_error
+from nvsm.io import check_writable, read_json, write_text
+from nvsm.mesh import category_cuboid, vertex_visibility
+from nvsm.model import PoseModel
+from nvsm.nvsm import NVSMConfig, train_nvsm
+from nvsm.predict import check_output, jobs_from_paths, predict_jobs, read_boxes, write_results
+from nvsm.render import get_rasterizer, gl_available, gl_error, render_features
+from nvsm.train import TrainConfig, check_device, metrics_markdown, model_config_for, train
+from nvsm.version import __version__
+from nvsm.viz import pca_rgb, save_grid
+
 log = logging.getLogger("nvsm")
 
 
@@ -38,14 +63,9 @@ def _setup_logging(verbose: bool) -> None:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    import torch
-
-    import nvsm
-    from nvsm.render import get_rasterizer, gl_available, gl_error
-
     gl = gl_available()
     info = {
-        "nvsm": nvsm.__version__,
+        "nvsm": __version__,
         "python": platform.python_version(),
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
@@ -61,12 +81,6 @@ def cmd_info(args: argparse.Namespace) -> int:
 def cmd_smoke(args: argparse.Namespace) -> int:
     """Render the car cuboid's features from several views with every backend, check that the
     backends agree, and recover a pose by render-and-compare on the rendered features."""
-    import torch
-
-    from nvsm.geometry import Camera, make_poses, pose_error
-    from nvsm.mesh import category_cuboid, vertex_visibility
-    from nvsm.render import gl_available, render_features
-    from nvsm.viz import pca_rgb, save_grid
 
     t0 = time.perf_counter()
     torch.manual_seed(args.seed)
@@ -116,10 +130,6 @@ def cmd_smoke(args: argparse.Namespace) -> int:
 
     # the data pipeline: a tiny rendered car set (the Debian models if installed, else procedural)
     if not args.skip_data:
-        from nvsm.data.assets import missing_requirements
-        from nvsm.data.format import Dataset
-        from nvsm.data.synth import SynthConfig, build_synth
-
         procedural = bool(missing_requirements(["car"]))
         if procedural:
             log.warning("Debian car models not installed (nvsm data install): smoke-testing the procedural fallback")
@@ -149,15 +159,10 @@ def cmd_smoke(args: argparse.Namespace) -> int:
 
 
 def cmd_data_install(args: argparse.Namespace) -> int:
-    from nvsm.data.synth import install_assets
-
     return install_assets(args.categories)
 
 
 def cmd_data_synth(args: argparse.Namespace) -> int:
-    from nvsm.data.card import dataset_card
-    from nvsm.data.synth import SynthConfig, build_synth
-
     cfg = SynthConfig(
         categories=tuple(args.categories), n_train=args.train, n_test=args.test, scale=args.scale,
         seed=args.seed, procedural=args.procedural, max_instances=args.max_instances,
@@ -172,9 +177,6 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_data_sheet(args: argparse.Namespace) -> int:
-    from nvsm.data.card import contact_sheet
-    from nvsm.data.synth import SynthConfig, load_instances
-
     cfg = SynthConfig(scale=args.scale, procedural=args.procedural, max_instances=args.max_instances)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -191,32 +193,22 @@ def cmd_data_sheet(args: argparse.Namespace) -> int:
 
 
 def cmd_data_card(args: argparse.Namespace) -> int:
-    from nvsm.data.card import dataset_card
-
     print(dataset_card(args.data))
     return 0
 
 
 def cmd_data_pascal3d(args: argparse.Namespace) -> int:
-    from nvsm.data.pascal3d import convert_pascal3d
-
     convert_pascal3d(args.root, args.out, categories=args.categories, scale=args.scale, on_error=args.on_error, overwrite=args.overwrite)
     return 0
 
 
 def cmd_data_kitti(args: argparse.Namespace) -> int:
-    from nvsm.data.kitti import convert_kitti
-
     convert_kitti(args.root, args.out, scale=args.scale, min_box_side=args.min_box_side, max_truncation=args.max_truncation, metres_per_unit=args.metres_per_unit,
                   on_error=args.on_error, overwrite=args.overwrite, seed=args.seed)
     return 0
 
 
 def cmd_data_photos(args: argparse.Namespace) -> int:
-    from nvsm.data.card import dataset_card
-    from nvsm.data.format import DatasetError
-    from nvsm.data.photos import convert_photos, parse_aspect_for
-
     try:
         out = convert_photos(
             args.index, args.root, args.out, category=args.category, scale=args.scale, fit=args.fit, fill=args.fill,
@@ -235,9 +227,6 @@ def cmd_data_photos(args: argparse.Namespace) -> int:
 
 
 def cmd_data_split(args: argparse.Namespace) -> int:
-    from nvsm.data.format import Dataset
-    from nvsm.data.splits import fewshot_split, save_split
-
     ds = Dataset(args.data)
     info = fewshot_split(ds.split(args.category, args.split), args.shots, args.seed)
     path = save_split(args.data, info)
@@ -259,16 +248,12 @@ def _shots(text: str) -> int | None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from nvsm.train import TrainConfig, train
-
     cfg = TrainConfig(
         data=args.data, category=args.category, method=args.method, shots=args.shots, split_seed=args.split_seed,
         backbone=args.backbone, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
         device=args.device, max_minutes=args.max_minutes,
     )
     if args.method == "nvsm":
-        from nvsm.nvsm import NVSMConfig, train_nvsm
-
         ncfg = NVSMConfig(
             rounds=args.rounds, steps_per_round=args.steps_per_round, tau=args.tau, per_pose=args.per_pose,
             region=args.region, start_range_deg=args.start_range, initial_features=args.initial_features,
@@ -287,8 +272,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from nvsm.demo import run_demo
-
     report = run_demo(out=args.out, data=args.data, quick=args.quick, shots=args.shots, seed=args.seed,
                       progress=not args.no_progress)
     print(Path(report).read_text())
@@ -297,11 +280,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_analyse_matching(args: argparse.Namespace) -> int:
-    from nvsm.analysis import matching_quality, plot_matching
-    from nvsm.data.format import Dataset
-    from nvsm.model import PoseModel
-    from nvsm.train import TrainConfig, model_config_for
-
     ds = Dataset(args.data)
     split = ds.split(args.category, args.split)
     mcfg = model_config_for(TrainConfig(data=args.data, category=args.category), ds, ds.split(args.category, "train"))
@@ -322,9 +300,6 @@ def cmd_analyse_matching(args: argparse.Namespace) -> int:
 
 
 def cmd_analyse_pca(args: argparse.Namespace) -> int:
-    from nvsm.analysis import pca_figure
-    from nvsm.data.format import Dataset
-
     model, _ = _load_run(args.run)
     split = Dataset(args.data).split(model.config.category, args.split)
     recs = [r for r in split.records if r.occlusion_level == 0][: args.n]
@@ -334,9 +309,6 @@ def cmd_analyse_pca(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from nvsm.bench import BenchConfig, run_bench, write_tables
-    from nvsm.io import read_json
-
     cfg = BenchConfig.load(args.config)
     if args.out:
         cfg.out = args.out
@@ -354,8 +326,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _load_run(run: str, category: str | None = None):
-    from nvsm.model import PoseModel
-
     path = Path(run)
     ck = path / "model.pt" if path.is_dir() else path
     if not ck.exists():
@@ -365,11 +335,6 @@ def _load_run(run: str, category: str | None = None):
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from nvsm.api import evaluate, load_run
-    from nvsm.data.format import Dataset
-    from nvsm.io import check_writable, write_text
-    from nvsm.train import check_device, metrics_markdown
-
     check_device(args.device, "--device")
     out = Path(args.out) if args.out else (Path(args.run) if Path(args.run).is_dir() else Path(args.run).parent)
     run = load_run(args.run)
@@ -389,10 +354,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from nvsm.api import load_run
-    from nvsm.predict import check_output, jobs_from_paths, predict_jobs, read_boxes, write_results
-    from nvsm.train import check_device
-
     try:
         if args.boxes and args.images:
             raise ValueError("give images or --boxes FILE.jsonl, not both")
@@ -642,7 +603,6 @@ def _user_error_types() -> tuple[type[BaseException], ...]:
     The project's own classes (:class:`nvsm.data.format.DatasetError`, :class:`nvsm.io.CheckpointError`,
     :class:`nvsm.io.FolderInUseError`) are ``ValueError``; :class:`nvsm.io.WriteError` is an ``OSError``.
     """
-    from nvsm.data.assets import AssetError
 
     return (ValueError, OSError, RuntimeError, AssetError)
 

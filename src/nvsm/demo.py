@@ -27,8 +27,14 @@ from typing import Any
 
 import torch
 
+from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
+from nvsm.data.format import Dataset
+from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.io import load_checkpoint, read_jsonl
+from nvsm.model import PoseModel
+from nvsm.nvsm import NVSMConfig, train_nvsm
 from nvsm.report import provenance_lines
+from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
 
 log = logging.getLogger(__name__)
 
@@ -68,9 +74,6 @@ def machine() -> dict[str, Any]:
 
 
 def _ensure_data(path: Path, prof: DemoProfile, category: str, progress: bool) -> dict[str, Any]:
-    from nvsm.data.format import Dataset
-    from nvsm.data.synth import SynthConfig, build_synth
-
     if (path / "dataset.json").exists():
         ds = Dataset(path)
         if category not in ds.categories:
@@ -88,10 +91,6 @@ def _ensure_data(path: Path, prof: DemoProfile, category: str, progress: bool) -
 
 
 def _eval(run: Path, data: Path, prof: DemoProfile, progress: bool) -> dict[str, Any]:
-    from nvsm.data.format import Dataset
-    from nvsm.model import PoseModel
-    from nvsm.train import evaluate, metrics_markdown
-
     path = run / "eval_test.json"
     if path.exists():
         return json.loads(path.read_text())
@@ -109,12 +108,6 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
     """Run the demo (see the module docstring); returns the path of ``report.md``.
 
     ``profile`` replaces the ``default``/``quick`` profiles (tests use a tiny one)."""
-    from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
-    from nvsm.data.format import Dataset
-    from nvsm.model import PoseModel
-    from nvsm.nvsm import NVSMConfig, train_nvsm
-    from nvsm.train import TrainConfig, train
-
     prof = profile or PROFILES["quick" if quick else "default"]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -205,7 +198,6 @@ def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], 
                  shots: int, times: dict[str, float], command: str = "nvsm demo") -> Path:
     """``report.md`` from the evaluations, the EM log and the matching result (nothing typed in);
     it starts with ``command``, the data and this machine (:func:`nvsm.report.provenance_lines`)."""
-
     em = read_jsonl(out / "nvsm" / "em_log.jsonl")
     levels = list(next(iter(res.values()))["by_occlusion"])
     lines = [f"# nvsm demo ({prof.name} profile)", "", *provenance_lines(command, data, [machine()]),

@@ -66,7 +66,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from nvsm._checks import check_finite, check_shape
+from nvsm.checks import check_finite, check_shape
 
 POSE_FIELDS = ("azimuth", "elevation", "theta", "distance")
 """Column order of pose tensors."""

@@ -21,7 +21,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from nvsm._checks import check_shape
+from nvsm.checks import check_shape
 
 
 def vertex_contrastive_loss(

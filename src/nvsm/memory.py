@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from nvsm._checks import check_shape
+from nvsm.checks import check_shape
 
 
 class VertexMemory(torch.nn.Module):

@@ -23,6 +23,8 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
+from nvsm.geometry import project_points
+from nvsm.render import get_rasterizer
 
 Range = tuple[float, float]
 
@@ -209,8 +211,6 @@ def vertex_visibility(
     Returns:
         ``(B, V)`` bool.
     """
-    from nvsm.geometry import project_points
-    from nvsm.render import get_rasterizer
 
     verts = mesh.vertices.to(poses.device, poses.dtype)
     faces = mesh.faces.to(poses.device)

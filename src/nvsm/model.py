@@ -16,12 +16,13 @@ from typing import Any
 
 import torch
 
-import nvsm
+from nvsm.backbones import build_backbone
 from nvsm.geometry import Camera
 from nvsm.io import CheckpointError, load_checkpoint, save_checkpoint
 from nvsm.memory import ClutterBank, VertexMemory
 from nvsm.mesh import CuboidMesh, make_cuboid
 from nvsm.pose import PoseConfig, PoseEstimator
+from nvsm.version import __version__
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +79,6 @@ class PoseModel(torch.nn.Module):
 
     def __init__(self, config: ModelConfig, pretrained: bool = True):
         super().__init__()
-        from nvsm.backbones import build_backbone
 
         self.config = config
         self.backbone = build_backbone(config.backbone, dim=config.dim, pretrained=pretrained)
@@ -113,7 +113,7 @@ class PoseModel(torch.nn.Module):
     def checkpoint(self, method: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
         return {
             "format": CHECKPOINT_FORMAT,
-            "nvsm_version": nvsm.__version__,
+            "nvsm_version": __version__,
             "method": method,
             "model_config": self.config.to_dict(),
             "state": self.state_dict(),

@@ -59,7 +59,7 @@ import logging
 import math
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -67,18 +67,52 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from nvsm._checks import check_shape
 from nvsm.backbones import PRETRAINED_STRIDES, check_strides
+from nvsm.checks import check_shape
 from nvsm.data.format import Annotation, Dataset, Split
-from nvsm.geometry import Camera, flip_poses, flip_principal, make_poses, pose_error, pose_to_rotation, project_points, rotation_error
+from nvsm.data.images import PoseImages, cache_key
+from nvsm.data.splits import select_records
+from nvsm.geometry import (
+    Camera,
+    flip_poses,
+    flip_principal,
+    make_poses,
+    pose_error,
+    pose_to_rotation,
+    project_points,
+    rotation_error,
+)
 from nvsm.io import (
-    append_jsonl, json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint, write_text,
+    append_jsonl,
+    json_default,
+    load_checkpoint,
+    read_json,
+    read_jsonl,
+    run_lock,
+    save_checkpoint,
+    write_text,
 )
 from nvsm.memory import sample_features
-from nvsm.metrics import viewpoint_bin, viewpoint_index
 from nvsm.mesh import CuboidMesh, vertex_visibility
+from nvsm.metrics import viewpoint_bin, viewpoint_index
+from nvsm.model import PoseModel
+from nvsm.pose import PoseConfig, PoseEstimator
+from nvsm.pseudo import PseudoLabels, calibrate, pseudo_record, select_pseudo_labels
 from nvsm.render import render_features
-from nvsm.train import check_device
+from nvsm.train import (
+    RUN_CHECKPOINT_KEYS,
+    build_optimizer,
+    check_crops,
+    check_device,
+    check_resumable,
+    extract,
+    finished_run,
+    model_config_for,
+    peak_rss_mb,
+    seed_everything,
+    train_pass,
+)
+from nvsm.viz import save_figure
 
 log = logging.getLogger(__name__)
 
@@ -230,62 +264,6 @@ def match_scores(views: SynthViews, fmaps: torch.Tensor, region: str = "object",
     return torch.where((views.n_cells > 0)[:, None], scores, torch.full_like(scores, float("-inf")))
 
 
-@dataclass
-class PseudoLabels:
-    """One round's pseudo-labels: ``index (N,)`` into the unlabelled pool, ``poses (N, 4)``,
-    ``score (N,)`` (calibrated), ``view (N,)`` the synthesized view each came from, and the
-    threshold actually used."""
-
-    index: torch.Tensor
-    poses: torch.Tensor
-    score: torch.Tensor
-    view: torch.Tensor
-    tau: float
-    lowered: bool = False
-
-    def __len__(self) -> int:
-        return int(self.index.numel())
-
-
-def select_pseudo_labels(scores: torch.Tensor, poses: torch.Tensor, tau: float = 0.9, per_pose: int = 20, min_pseudo: int = 1, tau_min: float = 0.5, tau_decrement: float = 0.05) -> PseudoLabels:
-    """Pseudo-labels from calibrated match scores.
-
-    Every image goes to the view it matches best (which resolves images claimed by several views);
-    per view, its ``per_pose`` best images with a score of at least ``tau`` are kept. If fewer than
-    ``min_pseudo`` images pass, ``tau`` is lowered by ``tau_decrement`` while it stays at or above
-    ``tau_min``; the result may still be empty.
-
-    Args:
-        scores: ``(S, M)`` calibrated scores (views x unlabelled images).
-        poses: ``(S, 4)`` the views' poses.
-
-    Raises:
-        ValueError: bad shapes or settings.
-    """
-    s, m = check_shape(scores, ["S", "M"], "scores").values()
-    check_shape(poses, [s, 4], "poses")
-    if per_pose < 1:
-        raise ValueError(f"per_pose: must be >= 1, got {per_pose}")
-    if tau_decrement <= 0:
-        raise ValueError(f"tau_decrement: must be positive, got {tau_decrement}")
-    best, view = scores.max(0)  # (M,)
-    t = float(tau)
-    lowered = False
-    while True:
-        keep = []
-        ok = best >= t
-        for v in torch.unique(view[ok]).tolist():
-            idx = torch.nonzero(ok & (view == v)).flatten()
-            keep.append(idx[torch.argsort(best[idx], descending=True)[:per_pose]])
-        idx = torch.cat(keep) if keep else torch.zeros(0, dtype=torch.long)
-        if idx.numel() >= min_pseudo or t - tau_decrement < tau_min - 1e-9:
-            break
-        t = round(t - tau_decrement, 6)
-        lowered = True
-    idx = idx.sort().values
-    return PseudoLabels(index=idx, poses=poses[view[idx]].clone(), score=best[idx].clone(), view=view[idx].clone(), tau=t, lowered=lowered)
-
-
 @torch.no_grad()
 def score_poses(vertices: torch.Tensor, faces: torch.Tensor, sigma: torch.Tensor, poses: torch.Tensor, grid_camera: Camera, fmaps: torch.Tensor, region: str = "object", chunk: int = 96, backend: str = "auto") -> torch.Tensor:
     """:func:`synthesize_views` then :func:`match_scores`, ``chunk`` views at a time (so thousands of
@@ -295,15 +273,6 @@ def score_poses(vertices: torch.Tensor, faces: torch.Tensor, sigma: torch.Tensor
         views = synthesize_views(vertices, faces, sigma, poses[s : s + chunk], grid_camera, backend=backend, chunk=chunk)
         out.append(match_scores(views, fmaps, region=region))
     return torch.cat(out)
-
-
-def calibrate(best: torch.Tensor, quantile: float = 0.95) -> float:
-    """The reference score of a round: the ``quantile`` of the unlabelled images' best scores
-    (scores are divided by it before ``tau`` applies; see the module docstring)."""
-    finite = best[torch.isfinite(best)]
-    if finite.numel() == 0:
-        return float("nan")
-    return float(torch.quantile(finite if finite.is_floating_point() else finite.float(), quantile))
 
 
 # --------------------------------------------------------------------------------------------
@@ -409,16 +378,6 @@ def range_schedule(cfg: NVSMConfig, cover_deg: float) -> list[float]:
     return ranges
 
 
-def pseudo_record(rec: Annotation, pose: Sequence[float], info: Any = True) -> Annotation:
-    """The unlabelled record with a pseudo-label: the ``(azimuth, elevation, theta, distance)``
-    given, the crop centre as principal point, and ``extra = {"pseudo_label": info}``; nothing of
-    its ground truth is kept (used by NVSM and by the baselines' protocol)."""
-    return replace(
-        rec, azimuth=float(pose[0]), elevation=float(pose[1]), theta=float(pose[2]), distance=float(pose[3]),
-        principal=[rec.width / 2.0, rec.height / 2.0], extra={"pseudo_label": info}, label="pose", viewpoint=None,
-    )
-
-
 def pseudo_coarse_diagnostic(pool: Sequence[Annotation], pl: PseudoLabels) -> dict[str, Any]:
     """For pseudo-labelled pool records with a coarse viewpoint: how many (``pseudo_coarse_n``) and
     the share whose pseudo-label azimuth falls in the labelled 8-bin viewpoint
@@ -434,24 +393,25 @@ def pseudo_coarse_diagnostic(pool: Sequence[Annotation], pl: PseudoLabels) -> di
     return {"pseudo_coarse_n": len(idx), "pseudo_coarse_acc_diagnostic": float((bins == want).mean())}
 
 
-def _readable(split: Split, records: Sequence[Annotation], cache: dict[str, np.ndarray]) -> tuple[list[Annotation], list[str]]:
+def _readable(split: Split, records: Sequence[Annotation], cache: dict[tuple[str, str], np.ndarray]) -> tuple[list[Annotation], list[str]]:
     """Decode every record's crop into ``cache``; return the readable records and a message per
     unreadable one."""
     ok, bad = [], []
     for r in records:
-        if r.id in cache:
+        if cache_key(split, r) in cache:
             ok.append(r)
             continue
         try:
-            cache[r.id] = np.array(split.load_image(r), dtype=np.uint8)
+            cache[cache_key(split, r)] = np.array(split.load_image(r), dtype=np.uint8)
             ok.append(r)
         except Exception as exc:  # DatasetError, truncated files, ...
             bad.append(f"{r.id}: {exc}")
     return ok, bad
 
 
-def _anchor_views(anchors: Sequence[Annotation], flip: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(poses (A', 4), principal (A', 2))`` of the labelled views (mirrored copies appended)."""
+def anchor_views(anchors: Sequence[Annotation], flip: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(poses (A', 4), principal (A', 2))`` of the labelled views, float64: the anchors' own, then
+    (with ``flip``) their mirrored copies (:func:`nvsm.geometry.flip_poses`), ``A' = 2 A``."""
     poses = torch.tensor([r.pose for r in anchors], dtype=torch.float64)
     principal = torch.tensor([r.principal for r in anchors], dtype=torch.float64)
     if flip:
@@ -471,7 +431,7 @@ def _max_spread_deg(poses: torch.Tensor) -> float:
 def plot_em(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -> Path:
     """The EM plot: pseudo-labelled images per round (bars) and, where ground truth exists, their
     accuracy within pi/6 and median error (lines)."""
-    import matplotlib
+    import matplotlib  # imported on use: about a second of start-up that only plots need
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -497,20 +457,16 @@ def plot_em(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -
     h2, l2 = ax2.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, loc="lower right", fontsize=8)
     ax.set_title(title or "NVSM pseudo-labels per EM round", fontsize=10)
-    from nvsm.viz import save_figure
-
     return save_figure(fig, path)
 
 
 def _refine(poses: torch.Tensor, fmaps: torch.Tensor, sigma: torch.Tensor, clutter: torch.Tensor | None, vertices: torch.Tensor, faces: torch.Tensor, grid: Camera, steps: int) -> torch.Tensor:
     """Render-and-compare refinement of pseudo-labels (``(N, 4)`` from their synthesized poses)."""
-    from nvsm.pose import PoseConfig, PoseEstimator
-
     est = PoseEstimator(vertices, faces, sigma, clutter, grid, PoseConfig(steps=steps, azimuths=1, elevations_deg=(0.0,), thetas_deg=(0.0,)))
     out = []
     for s in range(0, poses.shape[0], 32):
-        p, _ = est.refine(fmaps[s : s + 32], poses[s : s + 32], steps)
-        bad = ~torch.isfinite(p).all(1) | est.last_failed  # keep the synthesized pose of any that went non-finite
+        p, _, failed = est.refine(fmaps[s : s + 32], poses[s : s + 32], steps)
+        bad = ~torch.isfinite(p).all(1) | failed  # keep the synthesized pose of any that went non-finite
         out.append(torch.where(bad[:, None], poses[s : s + 32], p))
     return torch.cat(out)
 
@@ -598,12 +554,6 @@ def unlabelled_pool(cfg, split: Split, anchors: Sequence[Annotation], unlabelled
 
 def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabelled=None,
                        unlabelled_split="train") -> Path:
-    from nvsm.model import PoseModel
-    from nvsm.train import (  # at call time: tests replace train_pass
-        RUN_CHECKPOINT_KEYS, PoseImages, build_optimizer, check_crops, check_resumable, extract, finished_run,
-        model_config_for, peak_rss_mb, seed_everything, select_records, train_pass,
-    )
-
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
@@ -614,7 +564,7 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabel
     if unlabelled is None and cfg.shots >= len(split.records):
         raise ValueError(f"shots: {cfg.shots} labelled images leave no unlabelled pool in {cfg.category}/train ({len(split.records)} images)")
     anchors = select_records(split, cfg.shots, cfg.split_seed)
-    cache: dict[str, np.ndarray] = {}
+    cache: dict[tuple[str, str], np.ndarray] = {}
     anchors, bad_a = _readable(split, anchors, cache)
     if bad_a:
         raise ValueError(f"{len(bad_a)} labelled image(s) cannot be read, e.g. {bad_a[0]}; fix or remove them")
@@ -627,7 +577,7 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabel
         log.warning("%d unlabelled image(s) cannot be read and are left out (listed in %s), e.g. %s", len(bad), out / "unreadable.txt", bad[0])
     if not pool:
         raise ValueError(f"{pool_split.root}: no readable unlabelled images")
-    a_poses, a_principal = _anchor_views(anchors, ncfg.flip_anchors)
+    a_poses, a_principal = anchor_views(anchors, ncfg.flip_anchors)
     spread = _max_spread_deg(a_poses[: len(anchors)])
     cover = coverage_range_deg(a_poses[:, 0])
     ranges = range_schedule(ncfg, cover)

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from nvsm._checks import check_shape
-from nvsm.geometry import Camera, make_poses
+from nvsm.checks import check_shape
+from nvsm.geometry import Camera, make_poses, pose_to_rotation, rotation_error
 from nvsm.render import rasterize
 
 log = logging.getLogger(__name__)
@@ -158,8 +158,6 @@ class PoseEstimator:
     def select_starts(self, grid: torch.Tensor) -> torch.Tensor:
         """``(B, S)`` indices of the starting grid poses: greedily the lowest losses, each at least
         ``start_separation_deg`` (rotation error) from those already chosen."""
-        from nvsm.geometry import pose_to_rotation, rotation_error
-
         k = max(1, min(self.cfg.starts, grid.shape[1]))
         if k == 1:
             return grid.argmin(1, keepdim=True)
@@ -181,30 +179,35 @@ class PoseEstimator:
             out.append(chosen)
         return torch.tensor(out, dtype=torch.long, device=grid.device)
 
-    def refine(self, fmaps: torch.Tensor, init: torch.Tensor, steps: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Adam refinement of ``(B, 4)`` initial poses; returns ``(poses, loss)``. A pose whose
-        parameters become non-finite is reset to its initial value and frozen (``self.last_failed``)."""
+    def refine(self, fmaps: torch.Tensor, init: torch.Tensor, steps: int | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Adam refinement of ``(B, 4)`` initial poses.
+
+        Returns:
+            ``(poses (B, 4), loss (B,), failed (B,) bool)``: a pose whose parameters became
+            non-finite during the steps is reset to its initial value (and ``failed``)."""
         steps = self.cfg.steps if steps is None else steps
         s, clu = self._similarities(fmaps)
         b = s.shape[0]
         params = init.detach().clone().float().requires_grad_(True)
         img = torch.arange(b, device=s.device)
-        self.last_failed = torch.zeros(b, dtype=torch.bool, device=s.device)
+        failed = torch.zeros(b, dtype=torch.bool, device=s.device)
         if steps == 0:
             with torch.no_grad():
-                return params.detach(), self._pose_loss(params, s, clu, img)
+                return params.detach(), self._pose_loss(params, s, clu, img), failed
         opt = torch.optim.Adam([params], lr=self.cfg.lr, betas=self.cfg.betas)
         miles = sorted({max(1, int(round(m * steps))) for m in self.cfg.milestones})
         sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=miles, gamma=self.cfg.decay)
         with torch.enable_grad():
-            self._adam(params, init, s, clu, img, opt, sched, steps)
+            self._adam(params, init, s, clu, img, opt, sched, steps, failed)
         with torch.no_grad():
             final = self._pose_loss(params, s, clu, img)
         out = params.detach().clone()
         out[:, 0] = torch.remainder(out[:, 0], 2 * math.pi)
-        return out, final
+        return out, final, failed
 
-    def _adam(self, params, init, s, clu, img, opt, sched, steps: int) -> None:
+    def _adam(self, params, init, s, clu, img, opt, sched, steps: int, failed: torch.Tensor) -> None:
+        """``steps`` Adam steps on ``params`` in place; marks in ``failed`` (in place) the poses reset
+        to ``init`` because they went non-finite."""
         for _ in range(steps):
             loss = self._pose_loss(params, s, clu, img)
             opt.zero_grad()
@@ -214,7 +217,7 @@ class PoseEstimator:
             with torch.no_grad():
                 bad = ~torch.isfinite(params).all(1)
                 if bad.any():
-                    self.last_failed |= bad
+                    failed |= bad
                     params[bad] = init[bad].float()
                 params[:, 3].clamp_(min=1.5)  # keep the camera outside the object
 
@@ -231,8 +234,8 @@ class PoseEstimator:
         k = starts.shape[1]
         inits = self.init_poses.to(fmaps.device)[starts]  # (B, S, 4)
         fm_rep = fmaps.repeat_interleave(k, dim=0)
-        poses_all, loss_all = self.refine(fm_rep, inits.reshape(b * k, 4))
-        failed_all = self.last_failed.reshape(b, k)
+        poses_all, loss_all, failed_all = self.refine(fm_rep, inits.reshape(b * k, 4))
+        failed_all = failed_all.reshape(b, k)
         loss_all = torch.where(torch.isfinite(loss_all), loss_all, torch.full_like(loss_all, float("inf"))).reshape(b, k)
         pick = loss_all.argmin(1)
         ar = torch.arange(b, device=fmaps.device)

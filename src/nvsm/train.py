@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import random
+import resource
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass
@@ -30,16 +31,26 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from nvsm.data.format import Annotation, Dataset, DatasetError, Split
-from nvsm.geometry import flip_poses, flip_principal, pose_error, pose_metrics, project_points
+from nvsm.data.images import PoseImages
+from nvsm.data.splits import select_records
+from nvsm.geometry import pose_error, pose_metrics, project_points
 from nvsm.io import (
-    append_jsonl, json_default, load_checkpoint, read_json, read_jsonl, run_lock, save_checkpoint, write_text,
+    append_jsonl,
+    json_default,
+    load_checkpoint,
+    read_json,
+    read_jsonl,
+    run_lock,
+    save_checkpoint,
+    write_text,
 )
 from nvsm.losses import vertex_contrastive_loss
-from nvsm.metrics import VIEWPOINTS, coarse_markdown, coarse_viewpoint_metrics, viewpoint_bin
 from nvsm.memory import sample_features
-from nvsm.mesh import vertex_visibility
+from nvsm.mesh import CATEGORY_DIMENSIONS, vertex_visibility
+from nvsm.metrics import VIEWPOINTS, coarse_markdown, coarse_viewpoint_metrics, viewpoint_bin
 from nvsm.model import ModelConfig, PoseModel
 from nvsm.pose import PoseConfig
 from nvsm.render import rasterize
@@ -126,8 +137,6 @@ def check_device(name: str, what: str = "device") -> "torch.device":
 
 def peak_rss_mb() -> float:
     """Peak resident memory of this process so far, in MiB (Linux ``ru_maxrss``)."""
-    import resource
-
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
 
 
@@ -137,91 +146,10 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-class PoseImages(torch.utils.data.Dataset):
-    """Labelled crops of one split as tensors.
-
-    Items: ``image (3, H, W)`` float in [0, 1], ``pose (4,)``, ``principal (2,)``, ``index``.
-    With ``flip``, each item is mirrored with probability 0.5 (pose and principal point too).
-    With ``labelled=False`` records without a pose (format label ``"viewpoint"`` or ``"none"``) are
-    allowed and give a NaN pose (for feature extraction only).
-
-    With ``unreadable`` (a dict), an image that cannot be read (:class:`~nvsm.data.format.DatasetError`)
-    is recorded there (id -> message) and served as a black crop instead of raising.
-
-    Raises:
-        ValueError: no records, crops of several sizes, or (``labelled``) a record without a pose.
-    """
-
-    def __init__(self, split: Split, records: Sequence[Annotation], flip: bool = False, seed: int = 0,
-                 cache: dict[str, np.ndarray] | None = None, labelled: bool = True,
-                 unreadable: dict[str, str] | None = None):
-        self.split = split
-        self.unreadable = unreadable
-        self.records = list(records)
-        self.flip = flip
-        self.rng = np.random.default_rng(seed)
-        if not self.records:
-            raise ValueError(f"{split.root}: no images selected")
-        if labelled:
-            no_pose = [r.id for r in self.records if not r.has_pose]
-            if no_pose:
-                first = next(r for r in self.records if not r.has_pose)
-                raise ValueError(
-                    f"{split.root}: {len(no_pose)} of {len(self.records)} records carry no pose (e.g. {first.id}, "
-                    f"label {first.label!r}); training needs pose labels (an unlabelled pool goes to "
-                    "nvsm train --unlabelled)")
-        sizes = {(r.height, r.width) for r in self.records}
-        if len(sizes) != 1:
-            raise ValueError(f"{split.root}: crops of different sizes {sorted(sizes)}; one size per category is expected")
-        self._cache: dict[str, np.ndarray] = {} if cache is None else cache
-
-    def image(self, i: int) -> np.ndarray:
-        """The decoded crop ``(H, W, 3)`` uint8, cached in memory (by record id, in ``cache`` if one
-        was given, so several datasets over the same split decode each image once)."""
-        key = self.records[i].id
-        if key not in self._cache:
-            try:
-                self._cache[key] = np.array(self.split.load_image(self.records[i]), dtype=np.uint8)
-            except DatasetError as exc:
-                if self.unreadable is None:
-                    raise
-                log.error("%s (counted as a failed prediction)", exc)
-                self.unreadable[key] = str(exc)
-                r = self.records[i]
-                return np.zeros((r.height, r.width, 3), dtype=np.uint8)
-        return self._cache[key]
-
-    def __len__(self) -> int:
-        return len(self.records)
-
-    def __getitem__(self, i: int):
-        r = self.records[i]
-        img = torch.from_numpy(self.image(i)).permute(2, 0, 1).float() / 255.0
-        pose = torch.tensor(r.pose if r.has_pose else [float("nan")] * 3 + [r.distance], dtype=torch.float32)
-        principal = torch.tensor(r.principal, dtype=torch.float32)
-        if self.flip and self.rng.random() < 0.5:
-            img = img.flip(-1)
-            pose = flip_poses(pose[None])[0]
-            principal = flip_principal(torch.tensor(r.principal, dtype=torch.float64), r.width).float()
-        return img.contiguous(), pose, principal, i
-
-
-def select_records(split: Split, shots: int | None, seed: int) -> list[Annotation]:
-    """All records, or the few-shot subset of ``shots`` images (:func:`nvsm.data.splits.fewshot_split`)."""
-    if shots is None:
-        return list(split.records)
-    from nvsm.data.splits import fewshot_split
-
-    ids = set(fewshot_split(split, shots, seed)["ids"])
-    return [r for r in split.records if r.id in ids]
-
-
 def model_config_for(cfg: TrainConfig, ds: Dataset, split: Split) -> ModelConfig:
     gen = ds.meta.get("generator", {})
     ranges = gen.get("cuboid_ranges", {}).get(cfg.category)
     if ranges is None:
-        from nvsm.mesh import CATEGORY_DIMENSIONS
-
         if cfg.category not in CATEGORY_DIMENSIONS:
             raise ValueError(f"{ds.root}: no cuboid ranges for {cfg.category!r} in dataset.json and no default")
         ranges = CATEGORY_DIMENSIONS[cfg.category]
@@ -311,8 +239,6 @@ def train_step(model: PoseModel, batch, cfg: TrainConfig, scale: float, gen: tor
 def train_pass(model: PoseModel, loader, cfg: TrainConfig, scale: float, gen: torch.Generator, optimizer, scaler=None, desc: str = "training", progress: bool = True) -> dict[str, float]:
     """One pass of :func:`train_step` over ``loader`` (model in train mode, a progress bar);
     returns the mean of each statistic."""
-    from tqdm import tqdm
-
     model.train()
     sums: dict[str, float] = {}
     n = 0
@@ -482,8 +408,6 @@ def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence
 def extract(fn, images: torch.utils.data.Dataset, flip: bool = False, batch_size: int = 16, progress: bool = False, desc: str = "features") -> torch.Tensor:
     """``(N, C, h, w)`` features ``fn(batch)`` of a dataset's images (items ``(image, ...)``,
     optionally mirrored), as float32 on the CPU."""
-    from tqdm import tqdm
-
     out = []
     for s in tqdm(range(0, len(images), batch_size), desc=desc, disable=not progress, leave=False):
         x = torch.stack([images[i][0] for i in range(s, min(s + batch_size, len(images)))])
@@ -520,8 +444,6 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
         DatasetError: no records to evaluate (an empty split).
         ValueError: no record carries a pose or a viewpoint (an unlabelled pool cannot be evaluated).
     """
-    from tqdm import tqdm
-
     recs_all = list(records) if records is not None else list(split.records)
     if not recs_all:
         raise DatasetError(f"{split.root}: split {split.category}/{split.name} has no images to evaluate")

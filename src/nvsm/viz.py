@@ -43,7 +43,7 @@ def pca_rgb(features: torch.Tensor, mask: torch.Tensor | None = None, basis: tor
 
 def save_grid(images: Sequence[np.ndarray], path: str | Path, titles: Sequence[str] | None = None, cols: int = 4, scale: float = 2.0) -> Path:
     """Save images ``(H, W[, 3])`` as one titled grid PNG (matplotlib, no display needed)."""
-    import matplotlib
+    import matplotlib  # imported on use: about a second of start-up that only plots need
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

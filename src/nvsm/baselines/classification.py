@@ -13,8 +13,9 @@ each most probable bin. Training: cross-entropy on the three heads, horizontal f
 The confidence of a prediction is the product of the three heads' top probabilities (what the
 pseudo-label protocol of :mod:`nvsm.baselines.protocol` thresholds).
 
-The default trunk is ``effnet-lite0`` (offline); ``resnet50`` is the paper's and needs its
-torchvision weights (see :mod:`nvsm.backbones`).
+The trunk is any registered backbone's pooled trunk (:func:`nvsm.backbones.build_pooled_trunk`);
+the default is ``effnet-lite0`` (offline); ``resnet50`` is the paper's and needs its torchvision
+weights (see :mod:`nvsm.backbones`).
 """
 
 from __future__ import annotations
@@ -27,13 +28,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from tqdm import tqdm
 
+from nvsm.backbones import build_pooled_trunk
 from nvsm.data.format import Annotation, Split
-from nvsm.geometry import flip_poses
+from nvsm.data.images import PoseImages
 from nvsm.io import CheckpointError, load_checkpoint, save_checkpoint
 
 log = logging.getLogger(__name__)
@@ -80,34 +82,6 @@ def bins_to_pose(bins: torch.Tensor, bin_deg: float, distance: float = 5.0) -> t
     return torch.stack([c[:, 0], c[:, 1] - math.pi / 2, c[:, 2] - math.pi / 2, torch.full_like(c[:, 0], distance)], 1).float()
 
 
-class _Trunk(nn.Module):
-    """ImageNet trunk + global average pooling: ``(B, 3, H, W)`` in [0, 1] -> ``(B, C)``."""
-
-    def __init__(self, name: str, pretrained: bool):
-        super().__init__()
-        from nvsm.backbones import EFFNET_LITE0_MEAN, EFFNET_LITE0_STD, IMAGENET_MEAN, IMAGENET_STD
-
-        if name == "effnet-lite0":
-            from nvsm.backbones import efficientnet_lite0_classifier
-
-            net = efficientnet_lite0_classifier(pretrained=pretrained)
-            net.reset_classifier(0)
-            self.net, self.dim, mean, std = net, int(net.num_features), EFFNET_LITE0_MEAN, EFFNET_LITE0_STD
-        elif name == "resnet50":
-            from nvsm.backbones import _ResNet50Body
-
-            body = _ResNet50Body(pretrained=pretrained)
-            self.net = nn.Sequential(body.stem, body.layer1, body.layer2, body.layer3, body.layer4, nn.AdaptiveAvgPool2d(1), nn.Flatten())
-            self.dim, mean, std = 2048, IMAGENET_MEAN, IMAGENET_STD
-        else:
-            raise ValueError(f"backbone: 'effnet-lite0' or 'resnet50', got {name!r}")
-        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net((x - self.mean) / self.std)
-
-
 class PoseClassifier(nn.Module):
     """Trunk + one linear layer giving azimuth / elevation / theta logits.
 
@@ -118,7 +92,7 @@ class PoseClassifier(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.categories = tuple(categories)
-        self.trunk = _Trunk(cfg.backbone, cfg.pretrained)
+        self.trunk = build_pooled_trunk(cfg.backbone, cfg.pretrained)
         self.bins = n_bins(cfg.bin_deg)
         self.head = nn.Linear(self.trunk.dim, sum(self.bins))
         self.input_size: tuple[int, int] | None = None
@@ -158,36 +132,6 @@ class PoseClassifier(nn.Module):
         return m
 
 
-class _Crops(torch.utils.data.Dataset):
-    """``(image, pose)`` items from ``(split, record)`` pairs (several categories' splits at once)."""
-
-    def __init__(self, items: Sequence[tuple[Split, Annotation]], flip: bool, seed: int):
-        self.items = list(items)
-        self.flip = flip
-        self.rng = np.random.default_rng(seed)
-        self._cache: dict[tuple[str, str], np.ndarray] = {}
-        sizes = {(r.height, r.width) for _, r in self.items}
-        self.size = max(sizes)  # crops of different categories are padded to the largest
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def __getitem__(self, i: int):
-        split, r = self.items[i]
-        key = (split.category, r.id)
-        if key not in self._cache:
-            self._cache[key] = np.array(split.load_image(r), dtype=np.uint8)
-        img = torch.from_numpy(self._cache[key]).permute(2, 0, 1).float() / 255.0
-        h, w = self.size
-        if img.shape[1:] != (h, w):
-            img = F.pad(img, (0, w - img.shape[2], 0, h - img.shape[1]), value=0.5)
-        pose = torch.tensor(r.pose, dtype=torch.float32)
-        if self.flip and self.rng.random() < 0.5:
-            img = img.flip(-1)
-            pose = flip_poses(pose[None])[0]
-        return img, pose
-
-
 def train_classifier(cfg: ClassifierConfig, items: Sequence[tuple[Split, Annotation]], out: str | Path | None = None, progress: bool = True) -> PoseClassifier:
     """Train a classifier on ``(split, record)`` pairs (one category: Spec; several: Gene).
 
@@ -196,14 +140,12 @@ def train_classifier(cfg: ClassifierConfig, items: Sequence[tuple[Split, Annotat
     Raises:
         ValueError: no training images.
     """
-    from tqdm import tqdm
-
     if not items:
         raise ValueError("train_classifier: no training images")
     torch.manual_seed(cfg.seed)
     cats = sorted({s.category for s, _ in items})
     model = PoseClassifier(cfg, cats).to(cfg.device)
-    data = _Crops(items, cfg.flip, cfg.seed)
+    data = PoseImages.from_items(items, cfg.flip, cfg.seed)
     model.input_size = data.size
     gen = torch.Generator().manual_seed(cfg.seed)
     bs = min(cfg.batch_size, len(data))
@@ -214,7 +156,7 @@ def train_classifier(cfg: ClassifierConfig, items: Sequence[tuple[Split, Annotat
     t0 = time.perf_counter()
     rows = []
     bar = tqdm(loader, desc=f"classifier {'+'.join(cats)} ({len(data)} images)", disable=not progress, leave=False)
-    for step, (img, pose) in enumerate(bar):
+    for step, (img, pose, _, _) in enumerate(bar):
         target = pose_to_bins(pose.double(), cfg.bin_deg).to(cfg.device)
         logits = model(img.to(cfg.device))
         loss = sum(F.cross_entropy(lg, target[:, k]) for k, lg in enumerate(logits))
@@ -236,12 +178,9 @@ def train_classifier(cfg: ClassifierConfig, items: Sequence[tuple[Split, Annotat
 @torch.no_grad()
 def predict_records(model: PoseClassifier, split: Split, records: Sequence[Annotation], batch_size: int = 32, progress: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """``(poses (N, 4), confidence (N,))`` of the records' crops."""
-    from tqdm import tqdm
-
     model.eval()
-    data = _Crops([(split, r) for r in records], flip=False, seed=0)
-    if model.input_size is not None:
-        data.size = tuple(model.input_size)  # pad as in training (Gene: to the largest crop)
+    # pad as in training (Gene: to the largest crop)
+    data = PoseImages.from_items([(split, r) for r in records], size=tuple(model.input_size) if model.input_size is not None else None)
     out_p, out_c = [], []
     for s in tqdm(range(0, len(data), batch_size), desc="classify", disable=not progress, leave=False):
         x = torch.stack([data[i][0] for i in range(s, min(s + batch_size, len(data)))])

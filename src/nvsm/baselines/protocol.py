@@ -4,7 +4,7 @@ Train a model on the labelled images, predict the unlabelled pool, keep the pred
 confidence passes ``tau`` (0.9), and train the final model from scratch on the labelled plus the
 pseudo-labelled images. NVSM uses its own EM instead (:mod:`nvsm.nvsm`).
 
-Confidences are calibrated as NVSM's match scores are (:func:`nvsm.nvsm.calibrate`): divided by the
+Confidences are calibrated as NVSM's match scores are (:func:`nvsm.pseudo.calibrate`): divided by the
 95% quantile of the pool's confidences before ``tau`` applies, so one threshold means the same for
 softmax products, NeMo's render-and-compare score (``1 - loss``, around 0.3-0.7) and NVSM's cosine
 scores. With ``calibrated=False`` the raw confidence is thresholded (the paper's literal rule,
@@ -22,54 +22,20 @@ from typing import Any, Sequence
 
 import torch
 
-from nvsm.data.format import Annotation
-from nvsm.geometry import pose_error
+from nvsm.baselines.classification import PoseClassifier, predict_records, train_classifier
+from nvsm.data.format import Dataset
+from nvsm.data.splits import select_records
+from nvsm.model import PoseModel
+from nvsm.pseudo import pseudo_record, pseudo_records, pseudo_stats, select_confident
+from nvsm.train import evaluate, train
 
 log = logging.getLogger(__name__)
-
-
-def select_confident(conf: torch.Tensor, tau: float = 0.9, calibrated: bool = True, quantile: float = 0.95) -> torch.Tensor:
-    """Bool mask ``(N,)`` of the predictions kept as pseudo-labels."""
-    from nvsm.nvsm import calibrate
-
-    conf = conf.double()
-    ok = torch.isfinite(conf)
-    if not ok.any():
-        return torch.zeros_like(ok)
-    if calibrated:
-        ref = calibrate(conf, quantile)
-        if ref <= 0:
-            return torch.zeros_like(ok)
-        conf = conf / ref
-    return ok & (conf >= tau)
-
-
-def pseudo_records(records: Sequence[Annotation], poses: torch.Tensor, keep: torch.Tensor) -> list[Annotation]:
-    """The kept records with their predicted ``(N, 4)`` poses (:func:`nvsm.nvsm.pseudo_record`:
-    nothing of their ground truth is kept)."""
-    from nvsm.nvsm import pseudo_record
-
-    return [pseudo_record(records[i], poses[i].tolist()) for i in torch.nonzero(keep).flatten().tolist()]
-
-
-def pseudo_stats(records: Sequence[Annotation], poses: torch.Tensor, keep: torch.Tensor) -> dict[str, Any]:
-    """How many were kept and, against the ground truth the training never sees, how accurate."""
-    n = int(keep.sum())
-    if n == 0:
-        return {"n_pseudo": 0, "pool": len(records), "pseudo_acc_pi_6": None, "pseudo_median_error_deg": None}
-    gt = torch.tensor([records[i].pose for i in torch.nonzero(keep).flatten().tolist()], dtype=torch.float64)
-    err = pose_error(poses[keep].double(), gt)
-    return {"n_pseudo": n, "pool": len(records), "pseudo_acc_pi_6": float((err < math.pi / 6).double().mean()), "pseudo_median_error_deg": math.degrees(float(err.median()))}
 
 
 def nemo_with_pseudo_labels(cfg, out: str | Path, tau: float = 0.9, calibrated: bool = True, final_passes: int = 8000, progress: bool = True) -> tuple[Path, dict[str, Any]]:
     """NeMo under the protocol: ``out/stage1`` (``cfg``: labelled only), then ``out`` (final model,
     trained for about ``final_passes`` image passes: NVSM's default budget is 5 rounds x 100 steps
     x 16). Returns the final run folder and the pseudo-label statistics (also ``out/pseudo.json``)."""
-    from nvsm.data.format import Dataset
-    from nvsm.model import PoseModel
-    from nvsm.train import evaluate, select_records, train
-
     out = Path(out)
     stats_path = out / "pseudo.json"
     split = Dataset(cfg.data).split(cfg.category, "train")
@@ -89,8 +55,6 @@ def nemo_with_pseudo_labels(cfg, out: str | Path, tau: float = 0.9, calibrated: 
                  "pseudo_labels": [{"id": pool[i].id, "pose": poses[i].tolist()} for i in torch.nonzero(keep).flatten().tolist()]}
         out.mkdir(parents=True, exist_ok=True)
         stats_path.write_text(json.dumps(stats) + "\n")
-    from nvsm.nvsm import pseudo_record
-
     by_id = {r.id: r for r in pool}
     pseudo = [pseudo_record(by_id[p["id"]], p["pose"]) for p in stats["pseudo_labels"]]
     log.info("NeMo pseudo-labels: %d of %d kept (%s within pi/6)", stats["n_pseudo"], len(pool), stats["pseudo_acc_pi_6"])
@@ -106,10 +70,6 @@ def classifier_with_pseudo_labels(ccfg, data: str | Path, categories: Sequence[s
     """A classification baseline under the protocol. One category: Spec; several: Gene (one model
     for all, pseudo-labels selected per category). Writes ``out/stage1`` and ``out`` (final) and
     ``out/pseudo.json``; returns ``(final model, {category: pseudo-label statistics})``."""
-    from nvsm.baselines.classification import PoseClassifier, predict_records, train_classifier
-    from nvsm.data.format import Dataset
-    from nvsm.train import select_records
-
     out = Path(out)
     ds = Dataset(data)
     splits = {c: ds.split(c, "train") for c in categories}

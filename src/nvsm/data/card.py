@@ -10,6 +10,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from nvsm.data.format import Dataset
+from nvsm.data.synth import MeshRenderer, composite
 
 
 def contact_sheet(
@@ -24,8 +25,6 @@ def contact_sheet(
 
     Azimuth 0 must show each object's front, 90 its side (front toward the image's left), 180 its back.
     """
-    from nvsm.data.synth import MeshRenderer
-
     h, w = size
     r = MeshRenderer(size, supersample=2)
     label = 14
@@ -34,7 +33,6 @@ def contact_sheet(
     for j, az in enumerate(azimuths_deg):
         draw.text((j * w + 4, 1), f"azimuth {az:g}, elevation {elevation_deg:g}", fill="black")
     white = np.full((h, w, 3), 255, np.uint8)
-    from nvsm.data.synth import composite
 
     for i, m in enumerate(meshes):
         top = label + i * (h + label)

@@ -59,9 +59,9 @@ import logging
 import os
 import shutil
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections import Counter
 from typing import Any, Callable, Iterator
 
 from nvsm.metrics import VIEWPOINTS

@@ -60,8 +60,16 @@ from typing import Any
 import numpy as np
 
 from nvsm.data.format import (
-    CROP_SIZES, Annotation, DatasetError, DatasetWriter, ErrorPolicy, check_name, crop_size, open_image,
-    read_text_lines, write_conversion,
+    CROP_SIZES,
+    Annotation,
+    DatasetError,
+    DatasetWriter,
+    ErrorPolicy,
+    check_name,
+    crop_size,
+    open_image,
+    read_text_lines,
+    write_conversion,
 )
 from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL, normalise_crop
 from nvsm.mesh import cuboid_dimensions_from_points

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from nvsm.data.format import SPLITS_DIR, DatasetError, Split
+from nvsm.data.format import SPLITS_DIR, Annotation, DatasetError, Split
 from nvsm.geometry import pose_to_rotation, rotation_error
 
 log = logging.getLogger(__name__)
@@ -157,3 +157,12 @@ def load_split(path: str | Path) -> dict[str, Any]:
     except json.JSONDecodeError as exc:
         raise DatasetError(f"{path}: not JSON ({exc})") from exc
     return _check_info(info, str(path))
+
+
+def select_records(split: Split, shots: int | None, seed: int) -> list[Annotation]:
+    """All records of ``split`` (``shots=None``), or its few-shot labelled subset of ``shots`` images
+    drawn with ``seed`` (:func:`fewshot_split`), in the split's order."""
+    if shots is None:
+        return list(split.records)
+    ids = set(fewshot_split(split, shots, seed)["ids"])
+    return [r for r in split.records if r.id in ids]

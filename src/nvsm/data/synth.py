@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import shutil
 import subprocess
 import time
@@ -36,11 +37,16 @@ from typing import Any, Sequence
 
 import numpy as np
 from PIL import Image
+from tqdm import tqdm
 
 from nvsm.data import assets as A
-from nvsm.data.backgrounds import APT_PACKAGES as BG_PACKAGES, Background, load_backgrounds, random_crop, split_backgrounds
+from nvsm.data.backgrounds import APT_PACKAGES as BG_PACKAGES
+from nvsm.data.backgrounds import Background, load_backgrounds, random_crop, split_backgrounds
 from nvsm.data.format import Annotation, DatasetWriter
+from nvsm.data.procedural import procedural_instances
 from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL
+from nvsm.mesh import cuboid_dimensions_from_points
+from nvsm.render.raster_gl import preload_triton
 
 log = logging.getLogger(__name__)
 
@@ -152,10 +158,8 @@ class MeshRenderer:
     """
 
     def __init__(self, size: tuple[int, int], supersample: int = 2) -> None:
-        from nvsm.render.raster_gl import _preload_triton
-
-        _preload_triton()
-        import moderngl
+        preload_triton()
+        import moderngl  # optional (the GL renderer); imported on use so that the CPU paths never load it
 
         self.size = size
         self.ss = int(supersample)
@@ -360,8 +364,6 @@ def debian_package_versions(packages: Sequence[str]) -> dict[str, str | None]:
 def load_instances(category: str, cfg: SynthConfig, cache_dir: Path | None = None) -> list[A.TexturedMesh]:
     """The category's meshes: Debian models (at most ``cfg.max_instances``) or procedural ones."""
     if cfg.procedural:
-        from nvsm.data.procedural import procedural_instances
-
         return procedural_instances(category, seed=cfg.seed)
     missing = A.missing_requirements([category])
     if missing:
@@ -418,8 +420,6 @@ def build_synth(
             use the procedural fallback).
         FileExistsError: ``out`` exists and ``overwrite`` is false.
     """
-    from tqdm import tqdm
-
     cfg = cfg or SynthConfig()
     t0 = time.perf_counter()
     out = Path(out)
@@ -431,8 +431,6 @@ def build_synth(
         raise A.AssetError(f"no background photos found; install the Debian packages {BG_PACKAGES} or scikit-image")
     bg_train, bg_test = split_backgrounds(backgrounds)
     meshes = {c: load_instances(c, cfg, cache_dir) for c in cfg.categories}
-    from nvsm.mesh import cuboid_dimensions_from_points
-
     source = "procedural" if cfg.procedural else "synthetic"
     generator: dict[str, Any] = {
         "command": "nvsm data synth",
@@ -511,8 +509,6 @@ def install_assets(categories: Sequence[str] = ("car", "aeroplane", "boat")) -> 
     if shutil.which("apt-get") is None:
         log.error("apt-get not found: this is not a Debian-like system. Use `nvsm data synth --procedural` for the parametric fallback.")
         return 2
-    import os
-
     if hasattr(os, "geteuid") and os.geteuid() != 0:
         log.error("installing Debian packages needs root; run as root or: sudo %s", " ".join(install_command(categories)))
         return 2

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from nvsm._checks import check_shape
+from nvsm.checks import check_shape
 from nvsm.geometry import Camera, check_poses, project_points
 from nvsm.render.base import Fragments, Rasterizer, barycentrics, interpolate_features
 from nvsm.render.raster_torch import TorchRasterizer

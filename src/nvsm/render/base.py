@@ -21,7 +21,7 @@ from typing import Protocol
 
 import torch
 
-from nvsm._checks import check_finite, check_shape
+from nvsm.checks import check_finite, check_shape
 
 
 class Rasterizer(Protocol):

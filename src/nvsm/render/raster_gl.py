@@ -51,7 +51,7 @@ _MAX_FBO = 4096
 _GL_CLIP_DISTANCE0 = 0x3000
 
 
-def _preload_triton() -> None:
+def preload_triton() -> None:
     """Load triton's bundled LLVM before Mesa's llvmpipe loads its own.
 
     With the CUDA builds of torch, importing triton (which ``torch.optim`` and ``torch._dynamo`` do
@@ -81,7 +81,7 @@ class GLRasterizer:
     name = "gl"
 
     def __init__(self) -> None:
-        _preload_triton()
+        preload_triton()
         try:
             import moderngl
         except ImportError as exc:  # pragma: no cover - depends on the machine
