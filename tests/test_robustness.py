@@ -153,6 +153,7 @@ def test_payload_model_refused_by_every_loader(run_copy, data, tmp_path, caplog)
         with pytest.raises(CheckpointError, match="refused") as exc:
             loader()
         assert str(model_pt) in str(exc.value) and "could run code" in str(exc.value)
+        assert "add_safe_globals" not in str(exc.value)  # never the advice on how to let it run
     for argv in (
         eval_args(run_copy, data),
         ["predict", "--run", str(run_copy), str(data / "car/test/images" / os.listdir(data / "car/test/images")[0])],

@@ -21,6 +21,7 @@ import json
 import logging
 import os
 import pathlib
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -92,23 +93,24 @@ def load_checkpoint(
         )
     if not path.is_file():
         raise CheckpointError(f"{path}: {what} is not a file")
+    allow = getattr(torch.serialization, "safe_globals", None)  # torch >= 2.5; older ones rebuild no paths
     try:
-        with torch.serialization.safe_globals(list(SAFE_GLOBALS)):
+        with allow(list(SAFE_GLOBALS)) if allow else contextlib.nullcontext():
             ck = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()
-        detail = next((ln.strip() for ln in first if "GLOBAL" in ln or "Unsupported" in ln), first[0] if first else "")
+        # name what the file wanted to build, never torch's advice on how to allow it
+        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        detail = f"it asks for {found.group(1)}" if found else "an object of a kind torch does not rebuild safely"
         raise CheckpointError(
             f"{path}: refused: this {what} holds objects other than tensors and plain data, which could run code "
-            f"when loaded ({detail[:200]}); nvsm never loads such files. Use a checkpoint written by nvsm, "
-            f"or retrain"
+            f"when loaded ({detail}); nvsm never loads such files. Use a checkpoint written by nvsm, or retrain"
         ) from None
     except RuntimeError as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         if "PytorchStreamReader" in msg or "zip archive" in msg or "central directory" in msg:
             raise CheckpointError(
-                f"{path}: {what} is truncated or damaged ({msg}); copy it again, or delete it "
-                "and retrain (a run folder resumes from its last good checkpoint)"
+                f"{path}: {what} is truncated or damaged ({msg.split('. ')[0][:200]}); copy it again, or delete it "
+                "and run `nvsm train` on the folder again (it goes on from what is left)"
             ) from None
         raise CheckpointError(f"{path}: cannot load {what} ({msg}); copy it again or retrain") from None
     except (OSError, EOFError, ValueError, TypeError, AttributeError, KeyError, IndexError) as exc:
