@@ -19,7 +19,37 @@ neural cuboid), :mod:`nvsm.render` (the differentiable feature rasteriser), :mod
 :mod:`nvsm.train` and :mod:`nvsm.nvsm` (training), :mod:`nvsm.data` (datasets).
 """
 
-from nvsm.api import LoadedRun, PosePrediction, evaluate, load_run
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
 from nvsm.version import __version__
 
+if TYPE_CHECKING:  # for type checkers and IDEs; at run time the API loads on first use
+    from nvsm.api import LoadedRun, PosePrediction, evaluate, load_run
+
+_LAZY = {"LoadedRun": "nvsm.api", "PosePrediction": "nvsm.api", "evaluate": "nvsm.api", "load_run": "nvsm.api"}
+"""The API's names and the module each comes from. ``import nvsm`` stays light (no torch), so
+``nvsm --help`` and tools that only need :mod:`nvsm.version` or :mod:`nvsm.io` start fast; the first
+use of one of these names (``nvsm.load_run``, ``from nvsm import load_run``) imports :mod:`nvsm.api`."""
+
 __all__ = ["LoadedRun", "PosePrediction", "__version__", "evaluate", "load_run"]
+
+
+def __getattr__(name: str) -> Any:
+    """PEP 562: import an API name's module on first use and keep the name in this module.
+
+    Raises:
+        AttributeError: ``name`` is not part of the API.
+    """
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later look-ups do not come here again
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
