@@ -1,15 +1,18 @@
-"""End to end on a tiny procedural dataset with a randomly initialised backbone (fast, offline)."""
+"""End to end on a tiny procedural dataset with a randomly initialised backbone (fast, offline), and one
+test that training learns, with the offline ImageNet weights."""
 
 import json
 import statistics
 
+import numpy as np
 import pytest
 import torch
 
 from nvsm.cli import main
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.geometry import pose_error
+from nvsm.geometry import pose_error, project_points
+from nvsm.mesh import vertex_visibility
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig
 from nvsm.train import TrainConfig, evaluate, train
@@ -75,7 +78,8 @@ def check_metrics_follow_predictions(res, split):
     pred = torch.tensor([p["pose"] for p in res["predictions"]], dtype=torch.float64)
     gt = torch.tensor([r.pose for r in split.records], dtype=torch.float64)
     err = torch.rad2deg(pose_error(pred, gt))
-    assert torch.allclose(err, torch.tensor([p["error_deg"] for p in res["predictions"]], dtype=torch.float64), atol=1e-4)
+    logged = torch.tensor([p["error_deg"] for p in res["predictions"]], dtype=torch.float64)
+    assert torch.allclose(err, logged, atol=1e-4)
     for name, m in [("overall", res["overall"])] + [(k, v) for k, v in res["by_occlusion"].items()]:
         sel = [i for i, r in enumerate(split.records) if name == "overall" or f"L{r.occlusion_level}" == name]
         e = err[sel]
@@ -91,3 +95,54 @@ def test_bad_inputs(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="shots"):
         train(cfg(tiny_data, shots=50), tmp_path / "r2", progress=False)
     assert main(["eval", "--run", str(tmp_path / "nothing"), "--data", str(tiny_data)]) == 2
+
+
+@torch.no_grad()
+def vertex_accuracy(model: PoseModel, split, records) -> float:
+    """The fraction of visible vertices whose best-matching feature cell (the cell whose feature is most
+    similar to the vertex's learned feature, NeMo's training target) lies within one cell of the cell the
+    vertex projects to, over ``records``. Chance, for one cell of slack on an 8 x 21 grid: about 9/168."""
+    model.eval()
+    x = torch.stack([torch.from_numpy(np.asarray(split.load_image(r), dtype=np.float32) / 255.0).permute(2, 0, 1)
+                     for r in records])
+    fmap = model.features(x)
+    b, d, h, w = fmap.shape
+    poses = torch.tensor([r.pose for r in records], dtype=torch.float64)
+    cam = model.crop_camera(torch.tensor([r.principal for r in records], dtype=torch.float64))
+    uv, _ = project_points(model.vertices.double(), poses, cam)
+    visible = vertex_visibility(model.mesh, poses, cam, backend="torch")
+    best = torch.einsum("vd,bdn->bvn", model.memory.features, fmap.reshape(b, d, h * w)).argmax(-1)  # (B, V)
+    found = torch.stack([best % w, best // w], -1)
+    hit = ((found - torch.floor(uv / model.stride)).abs().amax(-1) <= 1) & visible
+    return float(hit.sum() / visible.sum())
+
+
+@pytest.mark.slow
+def test_training_learns_vertex_features(tiny_data, tmp_path):
+    """NeMo training with the offline ImageNet weights (EfficientNet-Lite0 from the PyPI package) on the
+    tiny rendered data: the trained model finds its vertices in its training images and in the test images
+    of other car instances far more often than an untrained model (random weights, or ImageNet weights with
+    an untrained head and vertex bank), which are at chance.
+
+    Budget: the trunk is frozen (``freeze_stages=7``: decoder, head and vertex bank learn) for 8 epochs of
+    2 steps (about 50 s on the shared 2-core machine under load). Measured there (training seed 0, data seed 1):
+    vertex accuracy 0.46 on the 12 training images and 0.16 on the 12 test images (all occlusion levels),
+    against 0.03 (random weights) and 0.05 (ImageNet, untrained); the loss falls from 7.5 to 3.4."""
+    ds = Dataset(tiny_data)
+    train_split, test_split = ds.split("car", "train"), ds.split("car", "test")
+    run = train(cfg(tiny_data, pretrained=True, epochs=8, dim=32, lr=3e-3, freeze_stages=7, clutter_size=256,
+                    bg_per_image=8), tmp_path / "run", progress=False)
+    losses = [json.loads(x)["loss"] for x in (run / "log.jsonl").read_text().splitlines()]
+    assert len(losses) == 8 and losses[-1] < 0.6 * losses[0]  # the contrastive loss falls
+    trained, _ = PoseModel.load(run / "model.pt")
+    assert trained.config.backbone == "effnet-lite0"
+    untrained = {"random weights": PoseModel(trained.config, pretrained=False),
+                 "ImageNet, untrained": PoseModel(trained.config, pretrained=True)}
+    chance = 9 / (trained.config.crop_size[0] // 8 * trained.config.crop_size[1] // 8)
+    for split in (train_split, test_split):
+        acc = vertex_accuracy(trained, split, split.records)
+        base = {k: vertex_accuracy(m, split, split.records) for k, m in untrained.items()}
+        assert all(b < 2 * chance for b in base.values()), (split.name, base)
+        # well above: the training images' vertices 5 times as often as untrained, held-out instances twice
+        factor = 5.0 if split.name == "train" else 2.0
+        assert acc > factor * max(base.values()) and acc > factor * chance, (split.name, acc, base)
