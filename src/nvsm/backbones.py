@@ -266,9 +266,9 @@ class FeatureExtractor(nn.Module):
         channels: effnet-lite0 has 40 / 112 / 320 at strides 8 / 16 / 32, resnet50 512 / 1024 / 2048.
 
         These are NVSM's starting features (paper section 3.2: "an ImageNet pre-trained CNN"):
-        the decoder and head of a fresh model are randomly initialised, the trunk is not. The
-        feasibility probe measured strides (8, 16) as the best offline matcher of car poses; on the
-        rendered aeroplanes and boats the deeper (16, 32) match better (README, NVSM section).
+        the decoder and head of a fresh model are randomly initialised, the trunk is not. Strides
+        (8, 16) match car poses well; on the rendered aeroplanes and boats the deeper (16, 32) match
+        better (docs/method.md, deviation 14).
 
         Raises:
             NotImplementedError: the backbone's body has no ``trunk_maps``.

@@ -1,6 +1,6 @@
 """The one on-disk dataset format that every source is converted into.
 
-Layout (documented in the README too)::
+Layout (documented in docs/data-format.md too)::
 
     <root>/
       dataset.json                  format, version, source, categories and splits with counts,

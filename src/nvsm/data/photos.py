@@ -1,6 +1,6 @@
 r"""Convert photographs listed in an index (JSON lines) into the nvsm dataset format: ``nvsm data photos``.
 
-**Index.** One JSON object a line (blank lines ignored), e.g. ``../shared/data/real_car_photos/index.jsonl``:
+**Index.** One JSON object a line (blank lines ignored), e.g. ``real_car_photos/index.jsonl``:
 
 ==============  ==============================================================================
 ``file``        required: the photo's path relative to ``root`` (no absolute path, no ``..``)
