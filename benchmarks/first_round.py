@@ -17,7 +17,6 @@ object; ``--out`` also writes it to a file.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 
@@ -27,6 +26,7 @@ from nvsm.data.format import Dataset
 from nvsm.data.images import PoseImages
 from nvsm.data.splits import select_records
 from nvsm.geometry import pose_error
+from nvsm.io import json_text, write_json
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, anchor_mesh_features, anchor_views, score_poses, synthesis_poses
 from nvsm.pseudo import calibrate, select_pseudo_labels
@@ -91,11 +91,9 @@ def main(argv=None) -> dict:
                                for k in (25, 50, 100) if k <= len(pool)},
             "seconds": round(time.perf_counter() - t0, 1),
         }
-    print(json.dumps(out, indent=1))
+    print(json_text(out, indent=1))
     if args.out:
-        with open(args.out, "w") as fh:
-            json.dump(out, fh, indent=1)
-            fh.write("\n")
+        write_json(args.out, out, "result", indent=1)
     return out
 
 

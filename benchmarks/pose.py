@@ -11,7 +11,6 @@ plus the peak resident memory.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
@@ -19,6 +18,7 @@ import torch
 
 from nvsm.data.format import Dataset
 from nvsm.geometry import pose_error, pose_metrics
+from nvsm.io import json_text
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig
 from nvsm.train import extract_features, peak_rss_mb
@@ -55,7 +55,7 @@ def main(argv=None) -> dict:
             "initial_poses": pc.initial_poses().shape[0], "steps": pc.steps, "seconds_per_image": secs, **m,
         }
     out["peak_rss_mb"] = peak_rss_mb()
-    text = json.dumps(out, indent=2)
+    text = json_text(out, indent=2)
     print(text)
     if args.out:
         with open(args.out, "w") as fh:

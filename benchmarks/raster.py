@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import math
 import os
 import platform
@@ -28,6 +27,7 @@ import time
 import torch
 
 from nvsm.geometry import Camera, make_poses, project_points
+from nvsm.io import json_text
 from nvsm.mesh import category_cuboid
 from nvsm.render import get_rasterizer, gl_available, render_features
 
@@ -200,7 +200,7 @@ def main(argv=None) -> dict:
     if "gl" in rec:
         rec["speedup_gl_over_torch"] = rec["torch"]["rasterise_only_s"] / rec["gl"]["rasterise_only_s"]
     result["sizes"]["crop_256x672_rasterise_only"] = rec
-    text = json.dumps(result, indent=2)
+    text = json_text(result, indent=2)
     print(text)
     if args.out:
         with open(args.out, "w") as fh:

@@ -53,6 +53,15 @@ def snapshot(folder: Path) -> dict[str, str]:
     }
 
 
+def strict_json(text: str):
+    """``text`` parsed as strict JSON: ``NaN``/``Infinity`` (which Python's reader accepts) fail."""
+
+    def refuse(name: str):
+        raise ValueError(f"not strict JSON: {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
 def errors_of(caplog) -> list[logging.LogRecord]:
     return [r for r in caplog.records if r.levelno >= logging.ERROR]
 
@@ -530,11 +539,12 @@ def test_bad_images_are_failed_predictions(run_copy, data_copy, caplog):
         str(run_copy / "ev"),
     ]
     assert main(args) == 0
-    res = json.loads(next((run_copy / "ev").glob("*.json")).read_text())
+    res = strict_json(next((run_copy / "ev").glob("*.json")).read_text())  # a failed pose is null, not NaN
     assert res["n_images"] == 4 and bad <= set(res["failed"]) and set(res["unreadable"]) == bad
     assert "50x40" in res["unreadable"][recs[2].id] and str(split.image_path(recs[0])) in res["unreadable"][recs[0].id]
     by_id = {p["id"]: p for p in res["predictions"]}
     assert all(by_id[i]["error_deg"] == 90.0 and by_id[i]["confidence"] == 0.0 for i in bad)
+    assert all(by_id[i]["pose"] is None for i in bad) and len(by_id[recs[3].id]["pose"]) == 4
     assert math.isfinite(by_id[recs[3].id]["error_deg"]) and recs[3].id not in res["failed"]
     assert res["overall"]["acc_pi_6"] <= 0.25  # the three count as misses
 

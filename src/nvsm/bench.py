@@ -53,7 +53,7 @@ from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo import machine
 from nvsm.geometry import pose_error, pose_metrics
-from nvsm.io import read_jsonl, run_lock
+from nvsm.io import json_text, read_jsonl, run_lock
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, train_nvsm
 from nvsm.report import provenance_lines
@@ -160,7 +160,7 @@ class Job:
 
 def run_settings(cfg: BenchConfig, method: str) -> dict[str, Any]:
     """The settings a ``method`` run depends on (:data:`SETTINGS_BY_METHOD`), as JSON values."""
-    d = json.loads(json.dumps(asdict(cfg)))
+    d = json.loads(json_text(asdict(cfg)))
     return {k: d[k] for k in SETTINGS_BY_METHOD[method]}
 
 
@@ -182,7 +182,7 @@ def _library_default(part: str, key: str) -> Any:
     cls = config_classes().get(part)
     for f in dataclasses.fields(cls) if cls else ():
         if f.name == key and f.default is not dataclasses.MISSING:
-            return json.loads(json.dumps(f.default, default=str))
+            return json.loads(json_text(f.default, default=str))
     return object()
 
 
@@ -340,7 +340,7 @@ def resolved_settings(cfg: BenchConfig, job: Job) -> dict[str, Any]:
     so that a change of a library default is seen on resuming as well as a change of the profile."""
     out = {}
     for name, obj in method_configs(cfg, job).items():
-        out[name] = {k: v for k, v in json.loads(json.dumps(asdict(obj))).items() if k not in VOLATILE}
+        out[name] = {k: v for k, v in json.loads(json_text(asdict(obj))).items() if k not in VOLATILE}
     return out
 
 
@@ -382,7 +382,7 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False, seconds_before: 
     model, _ = PoseModel.load(Path(final) / "model.pt")
     split = ds.split(job.category, "test")
     res = evaluate(model, split, device=cfg.device, progress=progress)
-    (run / "eval_test.json").write_text(json.dumps(res, indent=2) + "\n")
+    (run / "eval_test.json").write_text(json_text(res, indent=2) + "\n")
     inf = sum(res["seconds_per_image"].values())
     for lv, m in res["by_occlusion"].items():
         recs.append({**base, "category": job.category, "occlusion_level": int(lv[1:]), **{k: m[k] for k in ("n", "acc_pi_6", "acc_pi_18", "median_error_deg")},
@@ -398,7 +398,7 @@ def _load_results(path: Path) -> dict[str, Any]:
 
 def _save_results(path: Path, res: dict[str, Any]) -> None:
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(res, indent=1) + "\n")
+    tmp.write_text(json_text(res, indent=1) + "\n")
     tmp.replace(path)
 
 
@@ -432,7 +432,7 @@ class RunClock:
 
     def write(self) -> None:
         tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"seconds": round(self.seconds(), 1)}) + "\n")
+        tmp.write_text(json_text({"seconds": round(self.seconds(), 1)}) + "\n")
         tmp.replace(self.path)
 
     def _beat(self) -> None:
@@ -534,7 +534,7 @@ def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bo
             method = key.split("/", 1)[0]
             if run.get("status") == "ok" and "settings" not in run and method in SETTINGS_BY_METHOD:
                 run["settings"] = _legacy_settings(legacy, method)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    (out / "config.json").write_text(json_text(asdict(cfg), indent=2) + "\n")
     todo = [j for j in jobs if res["runs"].get(j.key, {}).get("status") != "ok"]
     log.info("%d runs, %d finished, %d to do", len(jobs), len(jobs) - len(todo), len(todo))
     t_start = time.perf_counter()

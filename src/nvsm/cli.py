@@ -22,7 +22,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import platform
@@ -45,7 +44,7 @@ from nvsm.data.splits import fewshot_split, save_split
 from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_instances
 from nvsm.demo import run_demo
 from nvsm.geometry import Camera, make_poses, pose_error
-from nvsm.io import check_writable, read_json, write_text
+from nvsm.io import check_writable, json_text, read_json, write_text
 from nvsm.mesh import category_cuboid, vertex_visibility
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, train_nvsm
@@ -74,7 +73,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         "gl_renderer": get_rasterizer("gl").renderer if gl else None,
         "gl_error": None if gl else gl_error(),
     }
-    print(json.dumps(info, indent=2))
+    print(json_text(info, indent=2))
     return 0
 
 
@@ -147,8 +146,8 @@ def cmd_smoke(args: argparse.Namespace) -> int:
     png = save_grid(imgs, out_dir / "smoke_views.png", titles, cols=4, scale=2.5)
     report["seconds"] = time.perf_counter() - t0
     report["figure"] = str(png)
-    (out_dir / "smoke.json").write_text(json.dumps(report, indent=2) + "\n")
-    print(json.dumps(report, indent=2))
+    (out_dir / "smoke.json").write_text(json_text(report, indent=2) + "\n")
+    print(json_text(report, indent=2))
     log.info("wrote %s and %s", out_dir / "smoke.json", png)
     ok = report["pose_recovery"]["final_error_deg"] < 2.0 and (
         "agreement" not in report or report["agreement"]["coverage_mismatch_fraction"] < 0.005
@@ -230,7 +229,7 @@ def cmd_data_split(args: argparse.Namespace) -> int:
     ds = Dataset(args.data)
     info = fewshot_split(ds.split(args.category, args.split), args.shots, args.seed)
     path = save_split(args.data, info)
-    print(json.dumps({"file": str(path), **info}, indent=2))
+    print(json_text({"file": str(path), **info}, indent=2))
     return 0
 
 
@@ -292,9 +291,9 @@ def cmd_analyse_matching(args: argparse.Namespace) -> int:
     res = matching_quality(feats, split, fresh.mesh, fresh.crop_camera(), records=recs, n_anchors=args.anchors, top=args.top, region=args.region, seed=args.seed, progress=not args.no_progress)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "matching.json").write_text(json.dumps(res, indent=2) + "\n")
+    (out / "matching.json").write_text(json_text(res, indent=2) + "\n")
     plot_matching(res, out / "matching.png")
-    print(json.dumps({"offsets_deg": res["offsets_deg"], "curves": {k: [round(v, 1) for v in vs] for k, vs in res["curves"].items()}}, indent=1))
+    print(json_text({"offsets_deg": res["offsets_deg"], "curves": {k: [round(v, 1) for v in vs] for k, vs in res["curves"].items()}}, indent=1))
     log.info("wrote %s/matching.json and matching.png", out)
     return 0
 
@@ -345,7 +344,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                    backend=args.backend, limit=args.limit, device=args.device, progress=not args.no_progress)
     res.update({"run": str(args.run), "data": str(args.data)})
     stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}" + (f"_starts{args.starts}" if args.starts else "")
-    write_text(out / f"{stem}.json", json.dumps(res, indent=2) + "\n", "evaluation")
+    write_text(out / f"{stem}.json", json_text(res, indent=2) + "\n", "evaluation")
     md = metrics_markdown(res, f"{res['method']} on {args.data} {res['category']}/{args.split} ({args.schedule} schedule)")
     write_text(out / f"{stem}.md", md, "evaluation")
     print(md)
@@ -374,7 +373,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     if out is not None:
         write_results(records, out)
         log.info("wrote %d records to %s", len(records), out)
-    print(json.dumps(records, indent=2))
+    print(json_text(records, indent=2))
     bad = sum("error" in r for r in records)
     if bad:
         log.error("%d of %d predictions failed (see their error entries)", bad, len(records))

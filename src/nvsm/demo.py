@@ -30,7 +30,7 @@ import torch
 from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.io import load_checkpoint, read_jsonl
+from nvsm.io import json_text, load_checkpoint, read_jsonl
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, train_nvsm
 from nvsm.report import provenance_lines
@@ -99,7 +99,7 @@ def _eval(run: Path, data: Path, prof: DemoProfile, progress: bool) -> dict[str,
     recs = [r for r in split.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
     res = evaluate(model, split, progress=progress, records=recs)
     res.update({"run": str(run), "data": str(data), "method": ck["method"]})
-    path.write_text(json.dumps(res, indent=2) + "\n")
+    path.write_text(json_text(res, indent=2) + "\n")
     (run / "eval_test.md").write_text(metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/test"))
     return res
 
@@ -116,7 +116,7 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
 
     def stage(name: str, t0: float) -> None:
         times[name] = round(times.get(name, 0.0) + time.perf_counter() - t0, 1)
-        (out / "times.json").write_text(json.dumps(times, indent=2) + "\n")
+        (out / "times.json").write_text(json_text(times, indent=2) + "\n")
 
     t = time.perf_counter()
     built = _ensure_data(data, prof, category, progress)
@@ -158,7 +158,7 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
             {"ImageNet features": fresh.backbone.pretrained_features, f"NeMo, {shots} labels": nemo_model.features, f"NVSM, {shots} labels": nvsm_model.features},
             split, nvsm_model.mesh, nvsm_model.crop_camera(), records=test0, n_anchors=prof.matching_anchors, seed=seed, progress=progress,
         )
-        (out / "matching.json").write_text(json.dumps(mq, indent=2) + "\n")
+        (out / "matching.json").write_text(json_text(mq, indent=2) + "\n")
         plot_matching(mq, out / "matching.png", f"Matching quality: {mq['n_anchors']} anchors, {mq['pool']} test L0 images")
         stage("matching", t)
     mq = json.loads((out / "matching.json").read_text())
@@ -232,7 +232,7 @@ def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], 
         lines.append(f"| {name}, median | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
     lines += ["", "## Poses and features", "", "Test crops: ground truth (white), NeMo's and NVSM's predictions (red; the front face green):", "",
               "![overlays](overlays.png)", "", "PCA of NVSM's features and of its mesh features rendered at the true pose:", "", "![pca](pca.png)", "",
-              "## Machine and time", "", "```", json.dumps({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2), "```", ""]
+              "## Machine and time", "", "```", json_text({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2), "```", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

@@ -12,6 +12,9 @@ downloaded results folder), so:
   target, then :func:`os.replace`), so a killed process or a full disk never leaves a half-written
   file where a good one was; a failed write raises :class:`WriteError` naming the file.
 * :func:`run_lock` lets one process at a time work in a folder (``nvsm train --out``, ``nvsm bench``).
+* Every JSON file nvsm writes is strict JSON (:func:`json_text`, :func:`write_json`): a missing number
+  (NaN, such as the metrics of an empty group or the pose of an image that could not be read) is written
+  as ``null``, never as the ``NaN`` that strict JSON readers (browsers, ``jq``, other languages) reject.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import pathlib
 import re
@@ -36,6 +40,9 @@ __all__ = [
     "save_checkpoint",
     "write_text",
     "append_jsonl",
+    "json_text",
+    "write_json",
+    "finite_or_none",
     "check_writable",
     "read_json",
     "read_jsonl",
@@ -184,6 +191,46 @@ def write_text(path: str | Path, text: str, what: str = "file") -> Path:
     return path
 
 
+def finite_or_none(obj: Any) -> Any:
+    """``obj`` with every float that is not finite (NaN, +-infinity) replaced by ``None``, in nested
+    dicts, lists and tuples (tuples become lists, as JSON writes them); anything else unchanged."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_none(v) for v in obj]
+    return obj
+
+
+def json_text(obj: Any, *, indent: int | None = None, sort_keys: bool = False, default: Any = None) -> str:
+    """``obj`` as strict JSON text (no trailing newline): NaN and infinities become ``null``
+    (:func:`finite_or_none`), and :func:`json.dumps` runs with ``allow_nan=False``, so the text never
+    holds ``NaN``/``Infinity``. Finite values give exactly :func:`json.dumps`'s text.
+
+    Args:
+        obj: dicts, lists, strings, numbers, booleans and ``None`` (``default`` converts the rest).
+        indent, sort_keys: as for :func:`json.dumps`.
+        default: as for :func:`json.dumps` (e.g. :func:`json_default` for settings holding paths).
+
+    Raises:
+        TypeError: a value JSON cannot hold (and ``default`` does not convert).
+    """
+    return json.dumps(finite_or_none(obj), indent=indent, sort_keys=sort_keys, default=default, allow_nan=False)
+
+
+def write_json(path: str | Path, obj: Any, what: str = "file", *, indent: int | None = 2, sort_keys: bool = False,
+               default: Any = None) -> Path:
+    """Write ``obj`` as strict JSON (:func:`json_text`, then a newline) to ``path`` atomically
+    (:func:`write_text`).
+
+    Raises:
+        TypeError: a value JSON cannot hold.
+        WriteError: the write failed; ``path`` is left as it was.
+    """
+    return write_text(path, json_text(obj, indent=indent, sort_keys=sort_keys, default=default) + "\n", what)
+
+
 def check_writable(folder: str | Path, what: str = "output folder") -> Path:
     """Make sure files can be written in ``folder`` (created if missing) before any work is done,
     by creating and removing a small file there.
@@ -226,7 +273,7 @@ def read_json(path: str | Path, what: str = "JSON file") -> Any:
 
 
 def append_jsonl(path: str | Path, row: dict[str, Any], what: str = "log") -> None:
-    """Append one JSON line to ``path`` (a run's log).
+    """Append one JSON line to ``path`` (a run's log), strict JSON (:func:`json_text`).
 
     Raises:
         WriteError: the line could not be written (naming the file).
@@ -234,7 +281,7 @@ def append_jsonl(path: str | Path, row: dict[str, Any], what: str = "log") -> No
     path = Path(path)
     try:
         with path.open("a") as fh:
-            fh.write(json.dumps(row) + "\n")
+            fh.write(json_text(row) + "\n")
     except OSError as exc:
         raise WriteError(
             f"{path}: could not write the {what} ({exc.strerror or exc}); free disk space or make the folder "

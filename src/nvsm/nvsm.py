@@ -54,7 +54,6 @@ doubles the labelled views at no cost (NVSM's public script has the same idea, d
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -85,6 +84,7 @@ from nvsm.geometry import (
 from nvsm.io import (
     append_jsonl,
     json_default,
+    json_text,
     load_checkpoint,
     read_json,
     read_jsonl,
@@ -617,8 +617,8 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabel
         torch.set_rng_state(ck["torch_rng"])
         log.info("resuming %s after round %d", out, start)
     rows = [row for row in read_jsonl(out / "em_log.jsonl") if row["round"] <= start]
-    write_text(out / "em_log.jsonl", "".join(json.dumps(row) + "\n" for row in rows), "log")
-    write_text(cfg_path, json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n",
+    write_text(out / "em_log.jsonl", "".join(json_text(row) + "\n" for row in rows), "log")
+    write_text(cfg_path, json_text({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n",
                "run configuration")
 
     pool_data = PoseImages(pool_split, pool, cache=cache, labelled=False)
@@ -689,7 +689,7 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabel
             **pseudo_coarse_diagnostic(pool, pl),
         }
         pseudo = [pseudo_record(pool[i], pl.poses[k].tolist(), {"round": rnd + 1, "score": float(pl.score[k])}) for k, i in enumerate(pl.index.tolist())]
-        (out / "rounds" / f"round_{rnd + 1:02d}.json").write_text(json.dumps({
+        (out / "rounds" / f"round_{rnd + 1:02d}.json").write_text(json_text({
             "round": rnd + 1, **{k: row[k] for k in ("range_deg", "features", "tau", "reference_score")},
             "pseudo_labels": [{"id": pool[i].id, "pose": pl.poses[k].tolist(), "score": float(pl.score[k]),
                                "error_deg": math.degrees(float(err[k])) if pool[i].has_pose else None}

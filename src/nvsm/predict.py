@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from nvsm.api import LoadedRun, PreparedCrop, as_pil
+from nvsm.io import json_text
 from nvsm.viz import draw_cuboid_in_camera
 
 log = logging.getLogger(__name__)
@@ -250,7 +251,7 @@ def write_results(records: Sequence[dict[str, Any]], path: str | Path) -> Path:
             w.writerow(row)
         text = buf.getvalue()
     else:
-        text = "".join(json.dumps(r) + "\n" for r in records)
+        text = "".join(json_text(r) + "\n" for r in records)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     tmp.replace(path)

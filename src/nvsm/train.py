@@ -40,6 +40,7 @@ from nvsm.geometry import pose_error, pose_metrics, project_points
 from nvsm.io import (
     append_jsonl,
     json_default,
+    json_text,
     load_checkpoint,
     read_json,
     read_jsonl,
@@ -287,7 +288,7 @@ def check_resumable(out: Path, old: dict[str, Any], new: dict[str, Any], parts: 
     """
     for part in parts:
         a = {k: v for k, v in old.get(part, {}).items() if k not in free}
-        b = {k: v for k, v in json.loads(json.dumps(new[part], default=json_default)).items() if k not in free}
+        b = {k: v for k, v in json.loads(json_text(new[part], default=json_default)).items() if k not in free}
         if a != b:
             diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
             raise ValueError(f"{out}: holds a run with a different configuration ({part}: {diff}); use another --out")
@@ -370,8 +371,8 @@ def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence
         log.info("resuming %s from epoch %d", out, start_epoch)
         # checkpoints can lag the per-epoch log (CHECKPOINT_SECONDS): drop the rows of epochs redone
         rows = [row for row in read_jsonl(out / "log.jsonl") if row["epoch"] <= start_epoch]
-        write_text(out / "log.jsonl", "".join(json.dumps(row) + "\n" for row in rows), "log")
-    write_text(cfg_path, json.dumps({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n",
+        write_text(out / "log.jsonl", "".join(json_text(row) + "\n" for row in rows), "log")
+    write_text(cfg_path, json_text({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n",
                "run configuration")
     data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + start_epoch)
     loader = torch.utils.data.DataLoader(data, batch_size=min(cfg.batch_size, len(data)), shuffle=True, drop_last=len(data) > cfg.batch_size, num_workers=cfg.num_workers)
@@ -439,6 +440,8 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     Images whose pose estimation fails are reported in ``failed`` and counted with error pi/2 (a
     wrong bin for coarse records); so are images that cannot be read (missing, truncated, or of
     another size than their record says), which are also listed with their message in ``unreadable``.
+    Each record's row in ``predictions`` holds its ``pose`` ``[azimuth, elevation, theta, distance]``
+    (radians), or ``None`` where none was estimated (an unreadable image, a failed estimation).
 
     Raises:
         DatasetError: no records to evaluate (an empty split).
@@ -508,7 +511,8 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
         pred_bin = {i: VIEWPOINTS[int(viewpoint_bin(a))] for i, a in zip(vp_idx, az) if math.isfinite(a)}
     predictions = []
     for i, r in enumerate(recs):
-        row = {"id": r.id, "pose": pred[i].tolist(), "confidence": float(conf[i]), "occlusion_level": r.occlusion_level,
+        pose = pred[i].tolist() if bool(torch.isfinite(pred[i]).all()) else None  # no pose: written as null
+        row = {"id": r.id, "pose": pose, "confidence": float(conf[i]), "occlusion_level": r.occlusion_level,
                "label": r.label, "error_deg": _error_deg(err[i]) if r.has_pose else None}
         if r.label == "viewpoint":
             row.update({"viewpoint": r.viewpoint, "predicted_viewpoint": pred_bin.get(i)})

@@ -20,7 +20,6 @@ weights (see :mod:`nvsm.backbones`).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -36,7 +35,7 @@ from tqdm import tqdm
 from nvsm.backbones import build_pooled_trunk
 from nvsm.data.format import Annotation, Split
 from nvsm.data.images import PoseImages
-from nvsm.io import CheckpointError, load_checkpoint, save_checkpoint
+from nvsm.io import CheckpointError, json_text, load_checkpoint, save_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +169,7 @@ def train_classifier(cfg: ClassifierConfig, items: Sequence[tuple[Split, Annotat
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        (out / "log.jsonl").write_text("".join(json_text(r) + "\n" for r in rows))
         model.save(out / "classifier.pt", {"n_images": len(data), "train_seconds": time.perf_counter() - t0})
     return model
 

@@ -25,6 +25,7 @@ import torch
 from nvsm.baselines.classification import PoseClassifier, predict_records, train_classifier
 from nvsm.data.format import Dataset
 from nvsm.data.splits import select_records
+from nvsm.io import json_text
 from nvsm.model import PoseModel
 from nvsm.pseudo import pseudo_record, pseudo_records, pseudo_stats, select_confident
 from nvsm.train import evaluate, train
@@ -48,13 +49,13 @@ def nemo_with_pseudo_labels(cfg, out: str | Path, tau: float = 0.9, calibrated: 
         s1 = train(cfg, out / "stage1", progress=progress)
         model, _ = PoseModel.load(s1 / "model.pt")
         res = evaluate(model, split, progress=progress, records=pool)
-        poses = torch.tensor([p["pose"] for p in res["predictions"]])
+        poses = torch.tensor([p["pose"] if p["pose"] is not None else [math.nan] * 4 for p in res["predictions"]])
         conf = torch.tensor([p["confidence"] for p in res["predictions"]])
         keep = select_confident(conf, tau, calibrated)
         stats = {**pseudo_stats(pool, poses, keep), "tau": tau, "calibrated": calibrated,
                  "pseudo_labels": [{"id": pool[i].id, "pose": poses[i].tolist()} for i in torch.nonzero(keep).flatten().tolist()]}
         out.mkdir(parents=True, exist_ok=True)
-        stats_path.write_text(json.dumps(stats) + "\n")
+        stats_path.write_text(json_text(stats) + "\n")
     by_id = {r.id: r for r in pool}
     pseudo = [pseudo_record(by_id[p["id"]], p["pose"]) for p in stats["pseudo_labels"]]
     log.info("NeMo pseudo-labels: %d of %d kept (%s within pi/6)", stats["n_pseudo"], len(pool), stats["pseudo_acc_pi_6"])
@@ -89,5 +90,5 @@ def classifier_with_pseudo_labels(ccfg, data: str | Path, categories: Sequence[s
         items += [(splits[c], r) for r in pseudo_records(pools[c], poses, keep)]
         log.info("%s pseudo-labels: %d of %d kept (%s within pi/6)", c, stats[c]["n_pseudo"], len(pools[c]), stats[c]["pseudo_acc_pi_6"])
     final = train_classifier(ccfg, items, out, progress=progress)
-    (out / "pseudo.json").write_text(json.dumps(stats) + "\n")
+    (out / "pseudo.json").write_text(json_text(stats) + "\n")
     return final, stats

@@ -69,6 +69,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image
 
+from nvsm.io import json_text
+
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import trimesh
 
@@ -653,7 +655,7 @@ def _convert(spec: AssetSpec, work: Path, *, refresh: bool,
         raise AssetError(f"{spec.path}: assimp export failed (exit {result.returncode}): "
                          + " | ".join(tail))
     timings["assimp"] = time.perf_counter() - t1
-    table_file.write_text(json.dumps(
+    table_file.write_text(json_text(
         {"stamp": stamp, "materials": [dataclasses.asdict(m) for m in table]}, indent=1))
     return table
 
@@ -1239,7 +1241,7 @@ def _read_cached_mesh(work: Path, spec: AssetSpec, settings: dict[str, Any]) -> 
 def _write_cached_mesh(work: Path, mesh: TexturedMesh, settings: dict[str, Any]) -> None:
     np.savez(work / "mesh.npz", vertices=mesh.vertices, faces=mesh.faces, uv=mesh.uv)
     mesh.texture.save(work / "atlas.png", compress_level=1)
-    (work / "mesh.json").write_text(json.dumps({
+    (work / "mesh.json").write_text(json_text({
         "settings": settings, "native_scale": mesh.native_scale,
         "native_center": mesh.native_center.tolist(), "faces": len(mesh.faces)}, indent=1))
 

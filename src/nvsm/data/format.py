@@ -64,6 +64,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+from nvsm.io import json_text
 from nvsm.metrics import VIEWPOINTS
 
 log = logging.getLogger(__name__)
@@ -259,7 +260,7 @@ class Annotation:
             del d["label"]  # version-1 records, byte for byte
         if d["viewpoint"] is None:
             del d["viewpoint"]
-        return json.dumps(d, sort_keys=True)
+        return json_text(d, sort_keys=True)
 
     @staticmethod
     def from_dict(d: dict[str, Any], where: str = "") -> "Annotation":
@@ -567,7 +568,7 @@ class DatasetWriter:
             "generator": self.generator,
             "content_sha256": hash_tree(self.tmp),
         }
-        (self.tmp / "dataset.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        (self.tmp / "dataset.json").write_text(json_text(meta, indent=2, sort_keys=True) + "\n")
         if self.out.exists():
             old = self.out.parent / f".{self.out.name}.old-{os.getpid()}"
             self.out.rename(old)

@@ -32,6 +32,7 @@ import torch
 
 from nvsm.data.format import SPLITS_DIR, Annotation, DatasetError, Split
 from nvsm.geometry import pose_to_rotation, rotation_error
+from nvsm.io import json_text
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +138,7 @@ def save_split(dataset_root: str | Path, info: dict[str, Any]) -> Path:
     path = split_path(root, info["category"], info["split"], info["shots"], info["seed"])
     path.parent.mkdir(exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps({**info, "ids": sorted(info["ids"])}, indent=2, sort_keys=True) + "\n")
+    tmp.write_text(json_text({**info, "ids": sorted(info["ids"])}, indent=2, sort_keys=True) + "\n")
     tmp.replace(path)
     log.info("wrote few-shot split %s", path)
     return path
