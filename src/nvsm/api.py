@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from nvsm.data.format import CROP_SIZES, Dataset, crop_size, open_image
+from nvsm.data.format import CROP_SIZES, Dataset, crop_size, open_photo
 from nvsm.data.photos import clip_box, default_focal, photo_crop, reference_box
 from nvsm.geometry import (
     CANONICAL_DISTANCE,
@@ -164,7 +164,7 @@ def as_pil(image) -> Any:
     if isinstance(image, Image.Image):
         return image if image.mode == "RGB" else image.convert("RGB")
     if isinstance(image, (str, Path)):
-        return open_image(Path(image), exif_orientation=True)
+        return open_photo(Path(image))
     if isinstance(image, np.ndarray):
         if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
             raise ValueError(f"image: expected an (H, W, 3) uint8 array, got {image.dtype} {image.shape}")

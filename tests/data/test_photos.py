@@ -148,6 +148,27 @@ def test_fit_crop_aspect_and_options(photos, tmp_path):
         convert_photos(index, root, out, progress=False)
 
 
+def test_sideways_phone_photo_converts_upright(tmp_path):
+    """A photo stored sideways with EXIF Orientation 6 (turn 90 degrees clockwise to view) converts as a
+    viewer shows it, as ``nvsm predict`` reads it: its index size and box refer to the upright photo, and
+    its crop is the crop of the upright photo."""
+    root = tmp_path / "photos"
+    photo(root / "upright.png", size=(200, 120))
+    upright = np.asarray(Image.open(root / "upright.png"))
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    Image.fromarray(np.rot90(upright, 1).copy()).save(root / "phone.jpg", exif=exif, quality=95)  # stored 120x200
+    box = [20, 20, 60, 40]
+    rows = [{"file": f, "bbox": box, "width": 200, "height": 120} for f in ("upright.png", "phone.jpg")]
+    index = write_index(root, rows)
+    split = Dataset(convert_photos(index, root, tmp_path / "ds", scale=SCALE, split_name="all", progress=False)).split(
+        "car", "all")
+    got, want = split.by_id()["phone"], split.by_id()["upright"]
+    assert got.extra["source_size"] == [200, 120] and got.bbox == want.bbox
+    diff = np.abs(np.asarray(split.load_image(got), dtype=int) - np.asarray(split.load_image(want), dtype=int))
+    assert diff.mean() < 3  # JPEG noise only; the sideways pixels would differ everywhere
+
+
 def test_fit_ratios_known_answers():
     from nvsm.data.photos import fit_ratios
 

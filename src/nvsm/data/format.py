@@ -201,6 +201,21 @@ def open_image(path: Path, exif_orientation: bool = False):
         raise DatasetError(f"{path}: cannot read image ({exc})") from exc
 
 
+def open_photo(path: Path):
+    """Open a photograph upright, as viewers show it: :func:`open_image` turned as the file's EXIF
+    ``Orientation`` tag says (a phone photo stored sideways with tag 6 comes out upright; a photo
+    without the tag as stored). The one way ``nvsm predict`` (:func:`nvsm.api.as_pil`) and ``nvsm data
+    photos`` (:mod:`nvsm.data.photos`) read photo files, so boxes and sizes mean the same in both.
+
+    Returns:
+        An RGB ``PIL.Image`` of the upright photo (``width x height`` as viewers show it).
+
+    Raises:
+        DatasetError: a missing or unreadable image, naming the file.
+    """
+    return open_image(path, exif_orientation=True)
+
+
 def read_text_lines(path: Path, what: str) -> list[str]:
     """The lines of a text file; a missing or unreadable file raises :class:`DatasetError`
     naming the file and ``what`` it is (e.g. ``"label file"``)."""

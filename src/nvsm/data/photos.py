@@ -15,11 +15,15 @@ r"""Convert photographs listed in an index (JSON lines) into the nvsm dataset fo
                 relative to the ray through the box centre; not together with ``viewpoint``
 ``dataset``     optional name of the photo's source (default ``"photos"``); ``--datasets``
                 selects by it and ``--split-by dataset`` splits by it
-``width``, ``height``  optional: the photo's size; checked against the decoded file
+``width``, ``height``  optional: the photo's size as viewers show it; checked against the decoded file
 ``id``          optional record id (default: the file's stem); unique per split
 ==============  ==============================================================================
 
 Other fields (``source_repo``, ``sha256``, ...) are kept in the record's ``extra["index"]``.
+
+**Upright.** Photos are read as viewers show them (:func:`nvsm.data.format.open_photo`, as ``nvsm
+predict`` reads them): a file stored sideways with an EXIF ``Orientation`` tag (phone photos) is turned
+upright first, so ``bbox``, ``width`` and ``height`` refer to the upright photo.
 
 **Label kinds** (the format's ``label``, :mod:`nvsm.data.format`): a pose gives ``"pose"``, a
 viewpoint ``"viewpoint"``, neither ``"none"``.
@@ -92,7 +96,7 @@ from nvsm.data.format import (
     DatasetWriter,
     ErrorPolicy,
     crop_size,
-    open_image,
+    open_photo,
     read_text_lines,
     write_conversion,
 )
@@ -492,7 +496,7 @@ def convert_photos(
 
     def convert(writer: DatasetWriter, e: PhotoEntry) -> None:
         where = f"{index}:{e.line}"
-        image = open_image(root / e.file)
+        image = open_photo(root / e.file)  # upright, as nvsm predict reads photos
         if (e.width is not None and e.width != image.width) or (e.height is not None and e.height != image.height):
             raise DatasetError(
                 f"{where}: {e.file} is {image.width}x{image.height}, the index says {e.width}x{e.height}"
