@@ -208,6 +208,7 @@ def test_bench_rerun_named_runs(tiny_data, tmp_path):
     assert (tmp_path / "o" / "runs" / "spec" / "car" / "shots3_seed0" / "classifier.pt").exists()
 
 
+@pytest.mark.slow
 def test_bench_in_pieces(tiny_data, tmp_path):
     # seed-major order: one (seed, budget) block, every category and method, before the next
     from nvsm.bench import plan_jobs
