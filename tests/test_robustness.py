@@ -694,7 +694,7 @@ def test_finished_run_with_other_epochs(run_copy, data, caplog):
     # more epochs: it continues to the new count, and every record says so
     train(TrainConfig(data=str(data), epochs=3, **TINY), run_copy, progress=False)
     _, ck = PoseModel.load(run_copy / "model.pt")
-    assert ck["train_config"]["epochs"] == 3 and load_checkpoint(run_copy / "checkpoint.pt")["epoch"] == 3
+    assert ck["train_config"]["epochs"] == 3 and load_checkpoint(run_copy / "checkpoint.pt")["done"] == 3
     assert json.loads((run_copy / "config.json").read_text())["train"]["epochs"] == 3
     assert [json.loads(x)["epoch"] for x in (run_copy / "log.jsonl").read_text().splitlines()] == [1, 2, 3]
 

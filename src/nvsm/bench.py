@@ -38,7 +38,7 @@ import threading
 import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -47,32 +47,27 @@ import yaml
 from tqdm import tqdm
 
 from nvsm import backbones
-from nvsm.baselines.classification import ClassifierConfig, predict_records
-from nvsm.baselines.protocol import classifier_with_pseudo_labels, nemo_with_pseudo_labels
+from nvsm.baselines.classification import ClassifierConfig
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo import machine
-from nvsm.geometry import pose_error, pose_metrics
-from nvsm.io import json_text, read_jsonl, run_lock
-from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig, train_nvsm
+from nvsm.io import json_text, run_lock
+from nvsm.methods import Task, get_method, list_methods
+from nvsm.nvsm import NVSMConfig
 from nvsm.report import provenance_lines
-from nvsm.train import TrainConfig, evaluate
+from nvsm.train import TrainConfig
 from nvsm.version import __version__
 from nvsm.viz import save_figure
 
 log = logging.getLogger(__name__)
 
-METHODS = ("spec", "gene", "nemo", "nvsm")
-SETTINGS_BY_METHOD = {
-    "spec": ("data", "tau", "backbone", "classifier"),
-    "gene": ("data", "tau", "backbone", "classifier"),
-    "nemo": ("data", "tau", "backbone", "train", "nemo"),
-    "nvsm": ("data", "tau", "backbone", "train", "nvsm"),
-}
-"""The profile settings each method's results depend on. Every finished run records its own; a
-profile resumed into a results folder must keep them for the runs it keeps (methods, categories,
-budgets and seeds may grow; ``parallel`` and ``device`` may change)."""
+def settings_by_method() -> dict[str, tuple[str, ...]]:
+    """The profile settings each registered method's results depend on (:attr:`nvsm.methods.Method.sections`).
+    Every finished run records its own; a profile resumed into a results folder must keep them for the
+    runs it keeps (methods, categories, budgets and seeds may grow; ``parallel`` and ``device`` may change)."""
+    return {m: get_method(m).sections for m in list_methods()}
+
+
 RESULTS_FORMAT = 1
 PROFILE_DIR = Path(__file__).parent / "configs" / "bench"
 
@@ -97,15 +92,48 @@ class BenchConfig:
     train: dict[str, Any] = field(default_factory=dict)
     """:class:`nvsm.train.TrainConfig` fields for NeMo and NVSM (batch size, lr, ...)."""
     nemo: dict[str, Any] = field(default_factory=dict)
-    """:class:`nvsm.train.TrainConfig` fields for NeMo's stage 1 (e.g. ``epochs``), plus
-    ``final_passes`` (image passes of its final training)."""
+    """:class:`nvsm.train.TrainConfig` fields for NeMo's stage 1 (e.g. ``epochs``)."""
     nvsm: dict[str, Any] = field(default_factory=dict)
     """:class:`nvsm.nvsm.NVSMConfig` fields."""
     classifier: dict[str, Any] = field(default_factory=dict)
     """:class:`nvsm.baselines.classification.ClassifierConfig` fields; ``steps`` are per category
     (Gene trains ``steps`` times the number of categories, see :func:`method_configs`)."""
+    final_passes: int = 8000
+    """Image passes of NeMo's final training under the pseudo-label protocol
+    (:func:`nvsm.baselines.protocol.nemo_with_pseudo_labels`). Profiles from before it had a field of
+    its own give it inside ``nemo``; :meth:`__post_init__` moves it here."""
     out: str | None = None
     """Output folder (default ``runs/bench/<name>``)."""
+
+    def __post_init__(self) -> None:
+        """Check every section's settings against its typed configuration class (names, types and
+        ranges, :mod:`nvsm.settings`), so a wrong profile fails when it is read.
+
+        Raises:
+            ValueError: naming the section and the setting.
+        """
+        if "final_passes" in self.nemo:  # the old place: nemo: {final_passes: N}
+            nemo = dict(self.nemo)
+            moved = nemo.pop("final_passes")
+            if self.final_passes not in (8000, moved):
+                raise ValueError(f"final_passes: given twice ({self.final_passes} and nemo.final_passes {moved})")
+            self.nemo, self.final_passes = nemo, moved
+        if isinstance(self.final_passes, bool) or not isinstance(self.final_passes, int) or self.final_passes < 1:
+            raise ValueError(f"final_passes: must be a whole number >= 1, got {self.final_passes!r}")
+        job_owned = {"data", "category", "method", "shots", "split_seed", "seed"}  # set per run by the bench
+        sections = (("train", self.train, TrainConfig, job_owned), ("nemo", self.nemo, TrainConfig, job_owned),
+                    ("nvsm", self.nvsm, NVSMConfig, set()), ("classifier", self.classifier, ClassifierConfig, {"seed"}))
+        for name, kw, cls, owned in sections:
+            if not isinstance(kw, dict):
+                raise ValueError(f"{name}: expected a mapping of {cls.__name__} settings, got {kw!r}")
+            known = {f.name for f in fields(cls)} - owned
+            unknown = sorted(set(kw) - known)
+            if unknown:
+                raise ValueError(f"{name}: unknown settings {unknown} (known: {sorted(known)})")
+            try:
+                cls(**({"data": self.data, "category": "car", **kw} if cls is TrainConfig else kw))
+            except ValueError as exc:
+                raise ValueError(f"{name}: {exc}") from None
 
     @staticmethod
     def load(spec: str) -> "BenchConfig":
@@ -159,21 +187,24 @@ class Job:
 
 
 def run_settings(cfg: BenchConfig, method: str) -> dict[str, Any]:
-    """The settings a ``method`` run depends on (:data:`SETTINGS_BY_METHOD`), as JSON values."""
-    d = json.loads(json_text(asdict(cfg)))
-    return {k: d[k] for k in SETTINGS_BY_METHOD[method]}
+    """The settings a ``method`` run depends on (:meth:`nvsm.methods.Method.settings`), as JSON values."""
+    return get_method(method).settings(cfg)
 
 
 def _legacy_settings(profile: dict[str, Any], method: str) -> dict[str, Any]:
     """A ``method`` run's settings as the profile saved beside it (``config.json``) held them."""
-    return {k: profile.get(k) for k in SETTINGS_BY_METHOD[method]}
+    return {k: profile.get(k) for k in get_method(method).sections}
 
 
 def config_classes() -> dict[str, type]:
-    """The configuration class of each part a run records: ``train`` (NeMo's and NVSM's
-    :class:`~nvsm.train.TrainConfig`), ``nvsm`` (:class:`~nvsm.nvsm.NVSMConfig`) and
-    ``classifier`` (:class:`~nvsm.baselines.classification.ClassifierConfig`)."""
-    return {"train": TrainConfig, "nvsm": NVSMConfig, "classifier": ClassifierConfig}
+    """The configuration class of each part a run records, over the registered methods
+    (:attr:`nvsm.methods.Method.config_classes`): ``train`` (NeMo's and NVSM's
+    :class:`~nvsm.train.TrainConfig`), ``nvsm`` (:class:`~nvsm.nvsm.NVSMConfig`) and ``classifier``
+    (:class:`~nvsm.baselines.classification.ClassifierConfig`) for the built-in ones."""
+    out: dict[str, type] = {}
+    for m in list_methods():
+        out.update(get_method(m).config_classes)
+    return out
 
 
 def _library_default(part: str, key: str) -> Any:
@@ -197,7 +228,7 @@ def stale_runs(cfg: BenchConfig, res: dict[str, Any]) -> dict[str, str]:
     out = {}
     for key, run in res.get("runs", {}).items():
         method = key.split("/", 1)[0]
-        if run.get("status") != "ok" or method not in SETTINGS_BY_METHOD:
+        if run.get("status") != "ok" or method not in list_methods():
             continue
         then = run.get("settings") or (_legacy_settings(legacy, method) if legacy else None)
         if then is None:
@@ -227,10 +258,9 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
             file from another version, or finished runs made with other settings
             (:func:`stale_runs`) unless ``rerun_stale``.
     """
-    classes = config_classes()
-    bad = sorted(set(cfg.methods) - set(METHODS))
+    bad = sorted(set(cfg.methods) - set(list_methods()))
     if bad:
-        raise ValueError(f"methods: unknown {bad} (known: {list(METHODS)})")
+        raise ValueError(f"methods: unknown {bad} (known: {list_methods()})")
     if not cfg.methods or not cfg.categories or not cfg.shots or not cfg.seeds:
         raise ValueError("methods, categories, shots and seeds must each name at least one value")
     for s in cfg.shots:
@@ -238,17 +268,8 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
             raise ValueError(f"shots: label budgets must be positive integers, got {s!r}")
     if isinstance(cfg.parallel, bool) or not isinstance(cfg.parallel, int) or cfg.parallel < 1:
         raise ValueError(f"parallel: must be a positive integer (runs at once), got {cfg.parallel!r}")
-    for name, kw in (("nvsm", cfg.nvsm), ("classifier", cfg.classifier)):
-        try:
-            classes[name](**kw)
-        except TypeError as exc:
-            raise ValueError(f"{name}: {exc}") from exc
-    nemo_kw = {k: v for k, v in cfg.nemo.items() if k != "final_passes"}
-    try:
-        classes["train"](data=cfg.data, category=cfg.categories[0], **{**cfg.train, **nemo_kw})
-    except TypeError as exc:
-        raise ValueError(f"nemo: {exc}") from exc
-    one_per_method = [Job(m, "all" if m == "gene" else cfg.categories[0], cfg.shots[0], cfg.seeds[0]) for m in cfg.methods]
+    # each section's settings were checked against its class when the profile was built (BenchConfig.__post_init__)
+    one_per_method = [Job(m, "all" if get_method(m).pools_categories else cfg.categories[0], cfg.shots[0], cfg.seeds[0]) for m in cfg.methods]
     if any(getattr(c, "pretrained", False) for j in one_per_method for c in method_configs(cfg, j).values()):
         try:
             backbones.build_backbone(cfg.backbone, pretrained=True)
@@ -294,18 +315,9 @@ def plan_jobs(cfg: BenchConfig) -> list[Job]:
     for seed in cfg.seeds:
         for s in cfg.shots:
             for c in cfg.categories:
-                jobs += [Job(m, c, s, seed) for m in cfg.methods if m != "gene"]
-            if "gene" in cfg.methods:
-                jobs.append(Job("gene", "all", s, seed))
+                jobs += [Job(m, c, s, seed) for m in cfg.methods if not get_method(m).pools_categories]
+            jobs += [Job(m, "all", s, seed) for m in cfg.methods if get_method(m).pools_categories]
     return jobs
-
-
-def _metrics_by_level(records, errors: torch.Tensor) -> dict[int, dict[str, Any]]:
-    out = {}
-    for lv in sorted({r.occlusion_level for r in records}):
-        m = torch.tensor([r.occlusion_level == lv for r in records])
-        out[lv] = pose_metrics(errors[m]).to_dict()
-    return out
 
 
 VOLATILE = ("device", "num_workers", "max_minutes")
@@ -313,26 +325,13 @@ VOLATILE = ("device", "num_workers", "max_minutes")
 
 
 def method_configs(cfg: BenchConfig, job: Job) -> dict[str, Any]:
-    """The configuration objects a job trains with: ``{"classifier": ClassifierConfig}`` for Spec
-    and Gene, ``{"train": TrainConfig}`` for NeMo (its stage 1), plus ``"nvsm": NVSMConfig`` for
-    NVSM: the profile's settings over the library's defaults.
-
-    The profile's ``classifier.steps`` are per category: Gene, one classifier over the profile's k
-    categories (k times the images), trains ``k * steps`` steps in each stage, the steps of the k Spec
-    classifiers together, so that both see each labelled image about as often (with Spec's steps
-    Gene underfitted: at 50 labels its training loss ended at 1.7 against Spec's 0.35-0.55)."""
-    classes = config_classes()
-    if job.method in ("spec", "gene"):
-        ccfg = classes["classifier"](**{"backbone": cfg.backbone, "device": cfg.device, **cfg.classifier, "seed": job.seed})
-        if job.method == "gene":  # one model for k categories: as many steps as the k Spec classifiers together
-            ccfg = replace(ccfg, steps=ccfg.steps * len(cfg.categories))
-        return {"classifier": ccfg}
-    tcfg = classes["train"](data=cfg.data, category=job.category, method=job.method, shots=job.shots, split_seed=job.seed, seed=job.seed,
-                            **{"backbone": cfg.backbone, "device": cfg.device, **cfg.train,
-                               **({k: v for k, v in cfg.nemo.items() if k != "final_passes"} if job.method == "nemo" else {})})
-    if job.method == "nemo":
-        return {"train": tcfg}
-    return {"train": tcfg, "nvsm": classes["nvsm"](**{"tau": cfg.tau, **cfg.nvsm})}
+    """The configuration objects a job trains with (:meth:`nvsm.methods.Method.configs`): the
+    profile's settings over the library's defaults. For the built-in methods:
+    ``{"classifier": ClassifierConfig}`` for Spec and Gene (Gene trains the steps of the Spec
+    classifiers together, :class:`nvsm.methods.classifiers.Gene`), ``{"train": TrainConfig,
+    "final_passes": int}`` for NeMo (its stage 1, and the image passes of its final training), and
+    ``{"train": TrainConfig, "nvsm": NVSMConfig}`` for NVSM."""
+    return get_method(job.method).configs(cfg, job.category, job.shots, job.seed)
 
 
 def resolved_settings(cfg: BenchConfig, job: Job) -> dict[str, Any]:
@@ -340,7 +339,8 @@ def resolved_settings(cfg: BenchConfig, job: Job) -> dict[str, Any]:
     so that a change of a library default is seen on resuming as well as a change of the profile."""
     out = {}
     for name, obj in method_configs(cfg, job).items():
-        out[name] = {k: v for k, v in json.loads(json_text(asdict(obj))).items() if k not in VOLATILE}
+        if dataclasses.is_dataclass(obj):  # plain values (NeMo's final_passes) are profile settings, recorded as such
+            out[name] = {k: v for k, v in json.loads(json_text(asdict(obj))).items() if k not in VOLATILE}
     return out
 
 
@@ -353,40 +353,19 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False, seconds_before: 
     run.mkdir(parents=True, exist_ok=True)
     ds = Dataset(cfg.data)
     t0 = time.perf_counter()
+    method = get_method(job.method)
+    cats = tuple(cfg.categories) if method.pools_categories else (job.category,)
+    configs = method_configs(cfg, job)
+    stats = method.fit(Task(cfg.data, cats, job.shots, job.seed, cfg.tau), configs, run, progress=progress)
+    train_s = seconds_before + time.perf_counter() - t0
+    predictor = method.load(run, configs)
     recs: list[dict[str, Any]] = []
     base = dict(method=job.method, shots=job.shots, seed=job.seed)
-    if job.method in ("spec", "gene"):
-        cats = list(cfg.categories) if job.method == "gene" else [job.category]
-        ccfg = method_configs(cfg, job)["classifier"]
-        model, stats = classifier_with_pseudo_labels(ccfg, cfg.data, cats, job.shots, job.seed, run, tau=cfg.tau, progress=progress)
-        train_s = seconds_before + time.perf_counter() - t0
-        for c in cats:
-            split = ds.split(c, "test")
-            t1 = time.perf_counter()
-            poses, _ = predict_records(model, split, split.records)
-            inf = (time.perf_counter() - t1) / max(1, len(split.records))
-            err = pose_error(poses.double(), torch.tensor([r.pose for r in split.records], dtype=torch.float64))
-            for lv, m in _metrics_by_level(split.records, err).items():
-                recs.append({**base, "category": c, "occlusion_level": lv, **m, "train_seconds": train_s, "inference_seconds_per_image": inf, "pseudo": stats.get(c)})
-        return recs
-    configs = method_configs(cfg, job)
-    tcfg = configs["train"]
-    if job.method == "nemo":
-        final, stats = nemo_with_pseudo_labels(tcfg, run, tau=cfg.tau, final_passes=int(cfg.nemo.get("final_passes", 8000)), progress=progress)
-    else:
-        final = train_nvsm(tcfg, configs["nvsm"], run, progress=progress)
-        rows = read_jsonl(run / "em_log.jsonl")
-        stats = {"rounds": len(rows), "n_pseudo": rows[-1]["n_pseudo"] if rows else 0, "pool": rows[-1]["pool"] if rows else None,
-                 "pseudo_acc_pi_6": rows[-1]["pseudo_acc_pi_6"] if rows else None, "pseudo_median_error_deg": rows[-1]["pseudo_median_error_deg"] if rows else None}
-    train_s = seconds_before + time.perf_counter() - t0
-    model, _ = PoseModel.load(Path(final) / "model.pt")
-    split = ds.split(job.category, "test")
-    res = evaluate(model, split, device=cfg.device, progress=progress)
-    (run / "eval_test.json").write_text(json_text(res, indent=2) + "\n")
-    inf = sum(res["seconds_per_image"].values())
-    for lv, m in res["by_occlusion"].items():
-        recs.append({**base, "category": job.category, "occlusion_level": int(lv[1:]), **{k: m[k] for k in ("n", "acc_pi_6", "acc_pi_18", "median_error_deg")},
-                     "train_seconds": train_s, "inference_seconds_per_image": inf, "pseudo": stats})
+    for c in cats:
+        ev = predictor.evaluate(ds.split(c, "test"), device=cfg.device, progress=progress)
+        for lv, m in ev.levels.items():
+            recs.append({**base, "category": c, "occlusion_level": lv, **m, "train_seconds": train_s,
+                         "inference_seconds_per_image": ev.seconds_per_image, "pseudo": stats.get(c)})
     return recs
 
 
@@ -532,7 +511,7 @@ def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bo
         legacy = json.loads((out / "config.json").read_text())
         for key, run in res["runs"].items():
             method = key.split("/", 1)[0]
-            if run.get("status") == "ok" and "settings" not in run and method in SETTINGS_BY_METHOD:
+            if run.get("status") == "ok" and "settings" not in run and method in list_methods():
                 run["settings"] = _legacy_settings(legacy, method)
     (out / "config.json").write_text(json_text(asdict(cfg), indent=2) + "\n")
     todo = [j for j in jobs if res["runs"].get(j.key, {}).get("status") != "ok"]
@@ -593,7 +572,6 @@ def flat_records(res: dict[str, Any]) -> list[dict[str, Any]]:
     return [r for run in res["runs"].values() if run["status"] == "ok" for r in run["records"]]
 
 
-NAMES = {"spec": "Spec (+PL)", "gene": "Gene (+PL)", "nemo": "NeMo (+PL)", "nvsm": "NVSM"}
 
 
 def _mean(xs):
@@ -620,7 +598,7 @@ def bench_command(cfg: BenchConfig) -> str:
 def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     """``tables.md`` and the plots from ``results.json`` (nothing typed in)."""
     recs = flat_records(res)
-    methods = [m for m in METHODS if any(r["method"] == m for r in recs)]
+    methods = [m for m in list_methods() if any(r["method"] == m for r in recs)]
     shots = sorted({r["shots"] for r in recs})
     cats = sorted({r["category"] for r in recs})
     levels = sorted({r["occlusion_level"] for r in recs})
@@ -649,13 +627,13 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
         for s in shots:
             rs = _pick(recs, m, s)
             cells += [f"{100 * _category_mean(rs, 'acc_pi_6'):.1f}{star(rs)}", f"{100 * _category_mean(rs, 'acc_pi_18'):.1f}{star(rs)}", f"{_category_mean(rs, 'median_error_deg'):.1f}{star(rs)}"] if rs else ["-"] * 3
-        lines.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
+        lines.append(f"| {get_method(m).title} | " + " | ".join(cells) + " |")
     lines += ["", "## Per category: Acc@pi/6 (%) at L0", "", "| method | labels | " + " | ".join(cats) + " | mean |", "|---|---|" + "---|" * (len(cats) + 1)]
     for m in methods:
         for s in shots:
             vals = [_mean([r["acc_pi_6"] for r in _pick(recs, m, s, c)]) for c in cats]
             rs = _pick(recs, m, s)
-            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + (f" | {100 * _mean(vals):.1f}{star(rs)} |" if rs else " | - |"))
+            lines.append(f"| {get_method(m).title} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + (f" | {100 * _mean(vals):.1f}{star(rs)} |" if rs else " | - |"))
     lines += _against_nvsm(recs, methods, shots)
     top = levels[-1]
     lines += ["", "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories", "",
@@ -668,7 +646,7 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
             cells = [f"{a:.1f}{star(rs)}" if rs else "-" for a, rs in zip(accs, per_level)]
             if top:
                 cells.append(f"{100 * accs[-1] / accs[0]:.0f}{star(_pick(recs, m, s))}" if accs[0] > 0 and not math.isnan(accs[-1]) else "-")
-            lines.append(f"| {NAMES[m]} | {s} | " + " | ".join(cells) + " |")
+            lines.append(f"| {get_method(m).title} | {s} | " + " | ".join(cells) + " |")
     order = {j.key: i for i, j in enumerate(plan_jobs(cfg))}
     pl = sorted(((k, run) for k, run in res["runs"].items() if run["status"] == "ok" and run["records"] and run["records"][0].get("pseudo")),
                 key=lambda kv: order.get(kv[0], len(order)))  # in the order the runs are planned, re-runs included
@@ -735,7 +713,7 @@ def _against_nvsm(recs, methods, shots) -> list[str]:
         for s in shots:
             got = nvsm_lead(recs, m, s)
             cells.append("-" if got is None else f"{100 * got[0]:+.1f} +- {100 * got[1]:.1f} ({got[2]})")
-        lines.append(f"| {NAMES[m]} | " + " | ".join(cells) + " |")
+        lines.append(f"| {get_method(m).title} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -746,14 +724,13 @@ def _plots(recs, methods, shots, levels, out: Path) -> None:
     import matplotlib.pyplot as plt
 
 
-    colours = {"spec": "#ff7f0e", "gene": "#9467bd", "nemo": "#1f77b4", "nvsm": "#2ca02c"}
 
     def mean(m, s, lv):
         return 100 * _category_mean(_pick(recs, m, s, None, lv), "acc_pi_6")
 
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for m in methods:
-        ax.plot(shots, [mean(m, s, 0) for s in shots], "o-", color=colours[m], label=NAMES[m])
+        ax.plot(shots, [mean(m, s, 0) for s in shots], "o-", color=get_method(m).colour, label=get_method(m).title)
     ax.set_xlabel("labelled images")
     ax.set_ylabel("Acc@pi/6 at L0 (%)")
     ax.set_xticks(shots)
@@ -764,7 +741,7 @@ def _plots(recs, methods, shots, levels, out: Path) -> None:
     fig, axes = plt.subplots(1, len(shots), figsize=(4 * len(shots), 3.4), sharey=True, squeeze=False)
     for ax, s in zip(axes[0], shots):
         for m in methods:
-            ax.plot(levels, [mean(m, s, lv) for lv in levels], "o-", color=colours[m], label=NAMES[m])
+            ax.plot(levels, [mean(m, s, lv) for lv in levels], "o-", color=get_method(m).colour, label=get_method(m).title)
         ax.set_title(f"{s} labels", fontsize=9)
         ax.set_xlabel("occlusion level")
         ax.set_xticks(levels, [f"L{lv}" for lv in levels])

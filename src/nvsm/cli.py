@@ -34,6 +34,7 @@ import torch
 from nvsm.analysis import matching_quality, pca_figure, plot_matching
 from nvsm.api import evaluate, load_run
 from nvsm.bench import BenchConfig, run_bench, write_tables
+from nvsm.config import RunConfig, preset_path
 from nvsm.data.assets import AssetError, missing_requirements
 from nvsm.data.card import contact_sheet, dataset_card
 from nvsm.data.format import Dataset, DatasetError
@@ -46,11 +47,13 @@ from nvsm.demo import run_demo
 from nvsm.geometry import Camera, make_poses, pose_error
 from nvsm.io import check_writable, json_text, read_json, write_text
 from nvsm.mesh import category_cuboid, vertex_visibility
+from nvsm.methods import get_method, trainable_methods
 from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig, train_nvsm
+from nvsm.nvsm import NVSMConfig
 from nvsm.predict import check_output, jobs_from_paths, predict_jobs, read_boxes, write_results
 from nvsm.render import get_rasterizer, gl_available, gl_error, render_features
-from nvsm.train import TrainConfig, check_device, metrics_markdown, model_config_for, train
+from nvsm.settings import add_arguments, given_options, merge, read_yaml
+from nvsm.train import TrainConfig, check_device, metrics_markdown, model_config_for
 from nvsm.version import __version__
 from nvsm.viz import pca_rgb, save_grid
 
@@ -246,27 +249,35 @@ def _shots(text: str) -> int | None:
     return v
 
 
+def train_config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The run configuration of ``nvsm train``: library defaults < ``--preset`` < ``--config`` <
+    the options given.
+
+    Raises:
+        ValueError: an unreadable file, an unknown section or setting, a wrong value (naming it).
+    """
+    raw: dict = {}
+    if args.preset:
+        raw = merge(raw, read_yaml(preset_path(args.preset)))
+    if args.config:
+        raw = merge(raw, read_yaml(args.config))
+    over = given_options(args)
+    if hasattr(args, "method"):
+        over["method"] = args.method
+    raw = merge(raw, over)
+    if raw.get("method", "nemo") != "nvsm":
+        if "nvsm" in over:
+            raise ValueError(f"--{next(iter(over['nvsm'])).replace('_', '-')}: an NVSM option; add --method nvsm")
+        if "pool" in over:
+            raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
+    return RunConfig.from_dict(raw, args.config or args.preset or "nvsm train")
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    cfg = TrainConfig(
-        data=args.data, category=args.category, method=args.method, shots=args.shots, split_seed=args.split_seed,
-        backbone=args.backbone, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-        device=args.device, max_minutes=args.max_minutes,
-    )
-    if args.method == "nvsm":
-        ncfg = NVSMConfig(
-            rounds=args.rounds, steps_per_round=args.steps_per_round, tau=args.tau, per_pose=args.per_pose,
-            region=args.region, start_range_deg=args.start_range, initial_features=args.initial_features,
-            warmup_steps=args.warmup_steps, imagenet_strides=tuple(args.imagenet_strides),
-            refine_steps=args.refine_steps,
-        )
-        run = train_nvsm(cfg, ncfg, args.out, progress=not args.no_progress, unlabelled=args.unlabelled,
-                         unlabelled_split=args.unlabelled_split)
-    else:
-        if args.unlabelled is not None:
-            log.error("--unlabelled: an unlabelled pool is for --method nvsm only")
-            return 2
-        run = train(cfg, args.out, progress=not args.no_progress)
-    log.info("trained run %s", run)
+    cfg = train_config_from_args(args)
+    run = get_method(cfg.method).train(cfg, args.out, progress=not args.no_progress)
+    write_text(Path(run) / "config.yaml", cfg.to_yaml(), "run configuration")
+    log.info("trained run %s (settings in %s)", run, Path(run) / "config.yaml")
     return 0
 
 
@@ -472,37 +483,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_data_photos)
-    p = sub.add_parser("train", help="train a pose model")
-    p.add_argument("--method", default="nemo", choices=["nemo", "nvsm"])
-    p.add_argument("--data", required=True)
-    p.add_argument("--category", required=True)
-    p.add_argument("--shots", type=_shots, default=None,
-                   help="train on this many labelled images only; 'all' (the default): every labelled training image")
-    p.add_argument("--split-seed", type=int, default=0)
+    p = sub.add_parser("train", help="train a pose model",
+                       description="Train one run. Settings come from the library defaults, then --preset, then "
+                                   "--config, then the options given here (each overriding the one before).")
+    p.add_argument("--method", default=argparse.SUPPRESS, choices=trainable_methods(),
+                   help="the method that trains (default: the --config file's, else nemo)")
+    p.add_argument("--config", default=None, metavar="FILE.yaml",
+                   help="a run file: method, data/model/loss/optimisation sections and the method's section "
+                        "(nvsm.config.RunConfig; a run folder's config.yaml is one)")
+    p.add_argument("--preset", default=None, metavar="NAME",
+                   help="a shipped preset (recommended: the settings behind the benchmark's best numbers) or a YAML file, "
+                        "read before --config")
     p.add_argument("--out", required=True, help="the run folder (resumed if it holds a checkpoint)")
-    p.add_argument("--backbone", default="effnet-lite0")
-    p.add_argument("--epochs", type=_at_least_1, default=40)
-    p.add_argument("--batch-size", type=_at_least_1, default=16)
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--max-minutes", type=float, default=None)
     p.add_argument("--no-progress", action="store_true")
-    g = p.add_argument_group("nvsm", "NVSM's EM training (--method nvsm; see nvsm.nvsm.NVSMConfig)")
-    g.add_argument("--rounds", type=int, default=None, help="EM rounds (default: until the pose space is covered, then 2 more)")
-    g.add_argument("--steps-per-round", type=int, default=100, help="training steps (batches) per round")
-    g.add_argument("--tau", type=float, default=0.9, help="threshold on calibrated match scores")
-    g.add_argument("--per-pose", type=int, default=20, help="at most this many pseudo-labels per synthesized view")
-    g.add_argument("--region", choices=["object", "full"], default="object", help="cells averaged by the matching score")
-    g.add_argument("--start-range", type=float, default=10.0, help="azimuth half-range of the first round, degrees")
-    g.add_argument("--initial-features", choices=["imagenet", "model"], default="imagenet")
-    g.add_argument("--warmup-steps", type=int, default=0, help="training steps on the labelled images alone before round 1 (0: the paper)")
-    g.add_argument("--imagenet-strides", type=int, nargs="+", default=[8, 16], choices=[8, 16, 32], help="trunk strides of the first round's ImageNet features")
-    g.add_argument("--unlabelled", default=None, metavar="DATA",
+    add_arguments(p, TrainConfig)
+    add_arguments(p, NVSMConfig, {"nvsm": "NVSM's EM training (--method nvsm; nvsm.nvsm.NVSMConfig)"})
+    g = p.add_argument_group("pool", "NVSM's unlabelled pool (--method nvsm)")
+    g.add_argument("--unlabelled", dest="cfg:pool:unlabelled", default=argparse.SUPPRESS, metavar="DATA",
                    help="the unlabelled pool from this dataset (e.g. photos from nvsm data photos) instead of the rest "
                         "of --data's training split; its crops must match --data's")
-    g.add_argument("--unlabelled-split", default="train", help="the split of --unlabelled that is the pool")
-    g.add_argument("--refine-steps", type=int, default=30, help="render-and-compare steps refining each pseudo-label (0: the paper's synthesized pose)")
+    g.add_argument("--unlabelled-split", dest="cfg:pool:unlabelled_split", default=argparse.SUPPRESS, metavar="SPLIT",
+                   help="the split of --unlabelled that is the pool (default: train)")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("eval", help="evaluate a run")
     p.add_argument("--run", required=True)

@@ -28,13 +28,15 @@ from typing import Any
 import torch
 
 from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
+from nvsm.config import RunConfig
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.io import json_text, load_checkpoint, read_jsonl
+from nvsm.methods import get_method
 from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig, train_nvsm
+from nvsm.nvsm import NVSMConfig
 from nvsm.report import provenance_lines
-from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
+from nvsm.train import TrainConfig, evaluate, metrics_markdown
 
 log = logging.getLogger(__name__)
 
@@ -129,14 +131,15 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
         t = time.perf_counter()
         log.info("training NeMo on %d labelled images (%d steps)", shots, prof.nemo_steps)
         # with `shots` <= batch size, one epoch is one step
-        train(TrainConfig(method="nemo", epochs=prof.nemo_steps, **base), nemo_dir, progress=progress)
+        get_method("nemo").train(RunConfig("nemo", TrainConfig(method="nemo", epochs=prof.nemo_steps, **base)), nemo_dir, progress=progress)
         stage("nemo_train", t)
     nvsm_done = (nvsm_dir / "model.pt").exists() and not load_checkpoint(nvsm_dir / "model.pt", "model").get(
         "stopped_early", False)
     if not nvsm_done:
         t = time.perf_counter()
         log.info("training NVSM on %d labelled + the unlabelled rest of the split", shots)
-        train_nvsm(TrainConfig(method="nvsm", **base), NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs), nvsm_dir, progress=progress)
+        ncfg = NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs)
+        get_method("nvsm").train(RunConfig("nvsm", TrainConfig(method="nvsm", **base), ncfg), nvsm_dir, progress=progress)
         stage("nvsm_train", t)
     t = time.perf_counter()
     fresh_eval = not ((nemo_dir / "eval_test.json").exists() and (nvsm_dir / "eval_test.json").exists())

@@ -82,15 +82,7 @@ from nvsm.geometry import (
     rotation_error,
 )
 from nvsm.io import (
-    append_jsonl,
-    json_default,
     json_text,
-    load_checkpoint,
-    read_json,
-    read_jsonl,
-    run_lock,
-    save_checkpoint,
-    write_text,
 )
 from nvsm.memory import sample_features
 from nvsm.mesh import CuboidMesh, vertex_visibility
@@ -99,17 +91,15 @@ from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.pseudo import PseudoLabels, calibrate, pseudo_record, select_pseudo_labels
 from nvsm.render import render_features
+from nvsm.run import RunDir
+from nvsm.settings import setting, validate
 from nvsm.train import (
-    RUN_CHECKPOINT_KEYS,
     build_optimizer,
     check_crops,
     check_device,
-    check_resumable,
     extract,
-    finished_run,
     model_config_for,
     peak_rss_mb,
-    seed_everything,
     train_pass,
 )
 from nvsm.viz import save_figure
@@ -307,38 +297,51 @@ class NVSMConfig:
             their natural share).
     """
 
-    rounds: int | None = None
-    extra_rounds: int = 2
-    start_range_deg: float = 10.0
-    range_step_deg: float = 10.0
-    sample_step_deg: float = 10.0
-    elevation_offsets_deg: tuple[float, ...] = (-20.0, -10.0, 0.0, 10.0, 20.0)
-    tau: float = 0.9
-    reference_quantile: float = 0.95
-    tau_min: float = 0.5
-    tau_decrement: float = 0.05
-    min_pseudo: int = 7
-    per_pose: int = 20
-    region: str = "object"
-    flip_anchors: bool = True
-    initial_features: str = "imagenet"
-    imagenet_strides: tuple[int, ...] = PRETRAINED_STRIDES
+    rounds: int | None = setting(None, help="EM rounds (none: until the pose space is covered, then extra_rounds more)",
+                                 section="nvsm", low=1)
+    extra_rounds: int = setting(2, help="rounds at full coverage when rounds is none", section="nvsm", low=0)
+    start_range_deg: float = setting(10.0, help="azimuth half-range of the first round, degrees", section="nvsm", low=0,
+                                     flag="--start-range")
+    range_step_deg: float = setting(10.0, help="the half-range grows by this after each round, degrees", section="nvsm",
+                                    low=0, low_open=True)
+    sample_step_deg: float = setting(10.0, help="spacing of the synthesized azimuths, degrees", section="nvsm", low=0,
+                                     low_open=True)
+    elevation_offsets_deg: tuple[float, ...] = setting((-20.0, -10.0, 0.0, 10.0, 20.0), section="nvsm",
+                                                       help="elevation offsets around each anchor's elevation, degrees")
+    tau: float = setting(0.9, help="threshold on calibrated match scores", section="nvsm", low=0, low_open=True)
+    reference_quantile: float = setting(0.95, help="the calibration reference: this quantile of the pool's best scores",
+                                        section="nvsm", low=0, high=1)
+    tau_min: float = setting(0.5, help="tau is lowered down to this when fewer than min_pseudo images pass",
+                             section="nvsm", low=0, low_open=True)
+    tau_decrement: float = setting(0.05, help="step by which tau is lowered", section="nvsm", low=0, low_open=True)
+    min_pseudo: int = setting(7, help="fewest pseudo-labels a round aims for", section="nvsm", low=0)
+    per_pose: int = setting(20, help="at most this many pseudo-labels per synthesized view", section="nvsm", low=1)
+    region: str = setting("object", help="cells averaged by the matching score", section="nvsm", choices=REGIONS)
+    flip_anchors: bool = setting(True, help="add the mirrored anchors as labelled views", section="nvsm")
+    initial_features: str = setting("imagenet", help="features of the first round's matching: the trunk's ImageNet "
+                                    "features or the model's own", section="nvsm", choices=("imagenet", "model"))
+    imagenet_strides: tuple[int, ...] = setting(PRETRAINED_STRIDES, section="nvsm", choices=(8, 16, 32),
+                                                help="trunk strides of the first round's ImageNet features")
     """The trunk strides whose ImageNet maps the first round matches with
     (:meth:`nvsm.backbones.FeatureExtractor.pretrained_features`)."""
-    steps_per_round: int = 100
-    anchor_fraction: float = 0.1
-    warmup_steps: int = 0
+    steps_per_round: int = setting(100, help="training steps (batches) per round", section="nvsm", low=1)
+    anchor_fraction: float = setting(0.1, help="the labelled images' share of each round's training samples",
+                                     section="nvsm", low=0, high=1)
+    warmup_steps: int = setting(0, help="training steps on the labelled images alone before round 1 (0: the paper)",
+                                section="nvsm", low=0)
     """Train this many steps on the labelled images alone before the first round (as NeMo's
     training on the labels). 0 is the paper: the first round matches with ImageNet features and
     the first training already mixes in its pseudo-labels. With ``initial_features="model"`` the
     first round then matches with the warmed-up model's features."""
-    refine_steps: int = 30
+    refine_steps: int = setting(30, help="render-and-compare steps refining each pseudo-label (0: the paper's "
+                                "synthesized pose)", section="nvsm", low=0)
     """Refine each pseudo-label by this many render-and-compare steps (:mod:`nvsm.pose`) from its
     synthesized pose, with the round's features and mesh features. 0 gives the paper's
     pseudo-label, the synthesized pose itself (quantised to the 10-degree synthesis grid); on the
     rendered cars refinement raised the final L0 accuracy from 61.5% to 75.0% (README)."""
 
     def __post_init__(self) -> None:
+        validate(self)  # every field's type and range, naming the field (nvsm.settings)
         if self.region not in REGIONS:
             raise ValueError(f"region: must be one of {REGIONS}, got {self.region!r}")
         if self.initial_features not in ("imagenet", "model"):
@@ -509,9 +512,11 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
+    if cfg.method != "nvsm":
+        raise ValueError(f"method: train_nvsm() trains NVSM, but TrainConfig.method is {cfg.method!r}")
     check_device(cfg.device)
-    with run_lock(out, "nvsm train"):
-        return _train_nvsm_locked(cfg, ncfg or NVSMConfig(), out, progress, unlabelled, unlabelled_split)
+    with RunDir.open(out, "nvsm train", log_name="em_log.jsonl", unit="round") as run:
+        return _train_nvsm_in(run, cfg, ncfg or NVSMConfig(), progress, unlabelled, unlabelled_split)
 
 
 def unlabelled_pool(cfg, split: Split, anchors: Sequence[Annotation], unlabelled: str | Path | None,
@@ -552,8 +557,8 @@ def unlabelled_pool(cfg, split: Split, anchors: Sequence[Annotation], unlabelled
     return psplit, recs, {"data": str(unlabelled), "split": unlabelled_split, "labels": kinds}
 
 
-def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabelled=None,
-                       unlabelled_split="train") -> Path:
+def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelled=None, unlabelled_split="train") -> Path:
+    out = run.path
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
@@ -592,43 +597,27 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabel
         "pool_size": len(pool), "unreadable": len(bad), "coverage_range_deg": cover, "ranges_deg": ranges,
         "unlabelled": pool_settings,  # {} : the rest of the training split
     }
-    cfg_path, ck_path = out / "config.json", out / "checkpoint.pt"
-    if cfg_path.exists() and ck_path.exists():
-        check_resumable(out, read_json(cfg_path, "run configuration"), resolved, ("train", "nvsm", "unlabelled"),
-                        RESUME_FREE)
     dev = torch.device(cfg.device)
-    keys = tuple(k for k in RUN_CHECKPOINT_KEYS if k != "epoch") + ("round",)
-    ck = load_checkpoint(ck_path, "run checkpoint", map_location=dev, keys=keys) if ck_path.exists() else None
-    if ck is not None and finished_run(out, int(ck["round"]), len(ranges), "rounds"):
+    ck = run.resume(resolved, ("train", "nvsm", "unlabelled"), RESUME_FREE, len(ranges), dev)
+    if run.finished:
         return out
     (out / "rounds").mkdir(parents=True, exist_ok=True)
     if bad:
         (out / "unreadable.txt").write_text("\n".join(bad) + "\n")
-    seed_everything(cfg.seed)
+    run.seed(cfg.seed)
     scale = mcfg.focal / 3000.0
     model = PoseModel(mcfg, pretrained=cfg.pretrained)
     opt, scaler = build_optimizer(model, cfg)
-    start, secs_before, warmed = 0, 0.0, False
-    if ck is not None:
-        model.load_state_dict(ck["state"])
-        opt.load_state_dict(ck["optimizer"])
-        start, secs_before = int(ck["round"]), float(ck.get("seconds", 0.0))
-        warmed = start > 0 or bool(ck.get("warmed_up", False))
-        torch.set_rng_state(ck["torch_rng"])
-        log.info("resuming %s after round %d", out, start)
-    rows = [row for row in read_jsonl(out / "em_log.jsonl") if row["round"] <= start]
-    write_text(out / "em_log.jsonl", "".join(json_text(row) + "\n" for row in rows), "log")
-    write_text(cfg_path, json_text({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n",
-               "run configuration")
+    start, secs_before = run.restore(ck, model, opt)  # the log is cut back to the checkpoint
+    warmed = start > 0 or bool(ck is not None and ck.get("warmed_up", False))
+    rows = run.read_log()
+    run.write_config({**resolved, "model": mcfg.to_dict()})
 
     pool_data = PoseImages(pool_split, pool, cache=cache, labelled=False)
     anchor_data = PoseImages(split, anchors, cache=cache)
     # ground truth of the pool, only to report (NaN where a record has none)
     gt = torch.tensor([r.pose if r.has_pose else [math.nan] * 4 for r in pool], dtype=torch.float64)
     has_gt = torch.tensor([r.has_pose for r in pool])
-    def save_round(rounds_done: int, seconds: float, **extra: Any) -> None:
-        save_checkpoint({"state": model.state_dict(), "optimizer": opt.state_dict(), "round": rounds_done,
-                         "torch_rng": torch.get_rng_state(), "seconds": seconds, **extra}, ck_path, "run checkpoint")
 
     t0 = time.perf_counter()
     verts, faces = model.vertices.cpu(), model.faces.cpu()
@@ -642,7 +631,7 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabel
         log.info("warm-up: %d steps on the %d labelled images (loss %.3f, vertex accuracy %.2f)", ncfg.warmup_steps, len(anchors), means["loss"], means["vertex_accuracy"])
         secs_before += time.perf_counter() - t0
         t0 = time.perf_counter()
-        save_round(0, secs_before, warmed_up=True)  # a run stopped in round 1 resumes after the warm-up
+        run.save_checkpoint(model, opt, 0, secs_before, warmed_up=True)  # a run stopped in round 1 resumes after the warm-up
     for rnd in range(start, len(ranges)):
         tr = time.perf_counter()
         model.eval()
@@ -719,8 +708,8 @@ def _train_nvsm_locked(cfg, ncfg: NVSMConfig, out: Path, progress: bool, unlabel
         row.update({f"train_{k}": v for k, v in means.items()})
         row.update({"round_seconds": round(time.perf_counter() - tr, 1), "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb()})
         rows.append(row)
-        append_jsonl(out / "em_log.jsonl", row)
-        save_round(rnd + 1, secs)
+        run.log_row(row)
+        run.save_checkpoint(model, opt, rnd + 1, secs)
         plot_em(rows, out / "em.png", f"NVSM {cfg.category}, {len(anchors)} labels: pseudo-labels per round")
         if cfg.max_minutes is not None and secs > 60 * cfg.max_minutes and rnd + 1 < len(ranges):
             log.warning("stopping after round %d: %.1f minutes (max_minutes=%s); run again to resume", rnd + 1, secs / 60, cfg.max_minutes)

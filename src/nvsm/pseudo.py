@@ -19,8 +19,9 @@ confidences of a model's predictions). The idea is the same in both:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
@@ -28,7 +29,15 @@ from nvsm.checks import check_shape
 from nvsm.data.format import Annotation
 from nvsm.geometry import pose_error
 
-__all__ = ["PseudoLabels", "calibrate", "pseudo_record", "pseudo_records", "pseudo_stats", "select_confident", "select_pseudo_labels"]
+__all__ = [
+    "PseudoLabels",
+    "calibrate",
+    "pseudo_record",
+    "pseudo_records",
+    "pseudo_stats",
+    "select_confident",
+    "select_pseudo_labels",
+]
 
 
 def calibrate(best: torch.Tensor, quantile: float = 0.95) -> float:
@@ -57,7 +66,15 @@ class PseudoLabels:
         return int(self.index.numel())
 
 
-def select_pseudo_labels(scores: torch.Tensor, poses: torch.Tensor, tau: float = 0.9, per_pose: int = 20, min_pseudo: int = 1, tau_min: float = 0.5, tau_decrement: float = 0.05) -> PseudoLabels:
+def select_pseudo_labels(
+    scores: torch.Tensor,
+    poses: torch.Tensor,
+    tau: float = 0.9,
+    per_pose: int = 20,
+    min_pseudo: int = 1,
+    tau_min: float = 0.5,
+    tau_decrement: float = 0.05,
+) -> PseudoLabels:
     """Pseudo-labels from calibrated match scores.
 
     Every image goes to the view it matches best (which resolves images claimed by several views);
@@ -93,10 +110,19 @@ def select_pseudo_labels(scores: torch.Tensor, poses: torch.Tensor, tau: float =
         t = round(t - tau_decrement, 6)
         lowered = True
     idx = idx.sort().values
-    return PseudoLabels(index=idx, poses=poses[view[idx]].clone(), score=best[idx].clone(), view=view[idx].clone(), tau=t, lowered=lowered)
+    return PseudoLabels(
+        index=idx,
+        poses=poses[view[idx]].clone(),
+        score=best[idx].clone(),
+        view=view[idx].clone(),
+        tau=t,
+        lowered=lowered,
+    )
 
 
-def select_confident(conf: torch.Tensor, tau: float = 0.9, calibrated: bool = True, quantile: float = 0.95) -> torch.Tensor:
+def select_confident(
+    conf: torch.Tensor, tau: float = 0.9, calibrated: bool = True, quantile: float = 0.95
+) -> torch.Tensor:
     """Bool mask ``(N,)`` of the predictions whose confidence ``conf (N,)`` passes ``tau``: divided by
     :func:`calibrate`'s reference first when ``calibrated`` (none kept when that reference is not
     positive), raw otherwise (the paper's literal rule). Non-finite confidences are never kept."""
@@ -117,8 +143,15 @@ def pseudo_record(rec: Annotation, pose: Sequence[float], info: Any = True) -> A
     given, the crop centre as principal point, and ``extra = {"pseudo_label": info}``; nothing of
     its ground truth is kept (used by NVSM and by the baselines' protocol)."""
     return replace(
-        rec, azimuth=float(pose[0]), elevation=float(pose[1]), theta=float(pose[2]), distance=float(pose[3]),
-        principal=[rec.width / 2.0, rec.height / 2.0], extra={"pseudo_label": info}, label="pose", viewpoint=None,
+        rec,
+        azimuth=float(pose[0]),
+        elevation=float(pose[1]),
+        theta=float(pose[2]),
+        distance=float(pose[3]),
+        principal=[rec.width / 2.0, rec.height / 2.0],
+        extra={"pseudo_label": info},
+        label="pose",
+        viewpoint=None,
     )
 
 
@@ -135,4 +168,9 @@ def pseudo_stats(records: Sequence[Annotation], poses: torch.Tensor, keep: torch
         return {"n_pseudo": 0, "pool": len(records), "pseudo_acc_pi_6": None, "pseudo_median_error_deg": None}
     gt = torch.tensor([records[i].pose for i in torch.nonzero(keep).flatten().tolist()], dtype=torch.float64)
     err = pose_error(poses[keep].double(), gt)
-    return {"n_pseudo": n, "pool": len(records), "pseudo_acc_pi_6": float((err < math.pi / 6).double().mean()), "pseudo_median_error_deg": math.degrees(float(err.median()))}
+    return {
+        "n_pseudo": n,
+        "pool": len(records),
+        "pseudo_acc_pi_6": float((err < math.pi / 6).double().mean()),
+        "pseudo_median_error_deg": math.degrees(float(err.median())),
+    }

@@ -18,10 +18,8 @@ principal point mirrored. Every run folder holds ``config.json`` (the resolved c
 
 from __future__ import annotations
 
-import json
 import logging
 import math
-import random
 import resource
 import time
 from collections import Counter
@@ -29,7 +27,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -37,17 +34,6 @@ from nvsm.data.format import Annotation, Dataset, DatasetError, Split
 from nvsm.data.images import PoseImages
 from nvsm.data.splits import select_records
 from nvsm.geometry import pose_error, pose_metrics, project_points
-from nvsm.io import (
-    append_jsonl,
-    json_default,
-    json_text,
-    load_checkpoint,
-    read_json,
-    read_jsonl,
-    run_lock,
-    save_checkpoint,
-    write_text,
-)
 from nvsm.losses import vertex_contrastive_loss
 from nvsm.memory import sample_features
 from nvsm.mesh import CATEGORY_DIMENSIONS, vertex_visibility
@@ -55,50 +41,57 @@ from nvsm.metrics import VIEWPOINTS, coarse_markdown, coarse_viewpoint_metrics, 
 from nvsm.model import ModelConfig, PoseModel
 from nvsm.pose import PoseConfig
 from nvsm.render import rasterize
+from nvsm.run import RunDir
+from nvsm.settings import setting, validate
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class TrainConfig:
-    """Training settings (all saved in the run's ``config.json``)."""
+    """Training settings (all saved in the run's ``config.json``), validated when built
+    (:func:`nvsm.settings.validate`: a wrong type or range raises naming the field). The sections
+    (``data``, ``model``, ``loss``, ``optimisation``) group them in run files and ``nvsm train --help``."""
 
-    data: str
-    category: str
-    method: str = "nemo"
-    shots: int | None = None
-    """Train on this many labelled images only (a few-shot split drawn with ``split_seed``)."""
-    split_seed: int = 0
-    backbone: str = "effnet-lite0"
-    dim: int = 128
-    n_vertices: int = 1000
-    epochs: int = 40
-    batch_size: int = 16
-    lr: float = 3e-4
-    weight_decay: float = 1e-4
-    momentum: float = 0.9
-    temperature: float = 0.07
-    radius: float = 48.0
-    """Neighbour-exclusion radius in pixels at full crop scale (scaled with the crops)."""
-    clutter_weight: float = 5e-3
-    bg_weight: float = 0.1
-    bg_per_image: int = 20
-    clutter_size: int = 2560
-    flip: bool = True
-    freeze_stages: int = 2
-    """Freeze the backbone's stem and first stages (stride 2 and 4 for effnet-lite0)."""
-    channels_last: bool = True
-    """Channels-last memory format (about 1.7x faster convolutions on the CPU)."""
-    seed: int = 0
-    device: str = "cpu"
-    amp: bool = True
-    """Mixed precision on CUDA (ignored on the CPU)."""
-    max_minutes: float | None = None
-    """Stop (and save) after this many minutes of training."""
-    pretrained: bool = True
-    num_workers: int = 0
+    data: str | Path = setting(help="the dataset folder", section="data")
+    category: str = setting(help="the category to train", section="data")
+    method: str = setting("nemo", help="the method (nvsm.methods) these settings are for", cli=False)
+    shots: int | None = setting(None, help="train on this many labelled images only (a few-shot split drawn with "
+                                "split_seed); 'all': every labelled training image", section="data", low=1)
+    split_seed: int = setting(0, help="seed of the few-shot split", section="data")
+    backbone: str = setting("effnet-lite0", help="the feature extractor (nvsm.backbones registry)", section="model")
+    dim: int = setting(128, help="feature channels", section="model", low=1)
+    n_vertices: int = setting(1000, help="vertices of the neural cuboid", section="model", low=1)
+    epochs: int = setting(40, help="passes over the labelled images (one step each when shots <= batch_size)",
+                          section="optimisation", low=1)
+    batch_size: int = setting(16, help="images per step", section="optimisation", low=1)
+    lr: float = setting(3e-4, help="Adam learning rate", section="optimisation", low=0, low_open=True)
+    weight_decay: float = setting(1e-4, help="Adam weight decay", section="optimisation", low=0)
+    momentum: float = setting(0.9, help="moving-average momentum of the vertex features (eq. 8)", section="model",
+                              low=0, high=1)
+    temperature: float = setting(0.07, help="contrastive temperature", section="loss", low=0, low_open=True)
+    radius: float = setting(48.0, help="neighbour-exclusion radius in pixels at full crop scale (scaled with the crops)",
+                            section="loss", low=0)
+    clutter_weight: float = setting(5e-3, help="weight of the clutter term", section="loss", low=0)
+    bg_weight: float = setting(0.1, help="weight of the background term", section="loss", low=0)
+    bg_per_image: int = setting(20, help="background features sampled per image", section="loss", low=1)
+    clutter_size: int = setting(2560, help="size of the clutter bank", section="model", low=1)
+    flip: bool = setting(True, help="mirror training images with probability 0.5 (pose mirrored too)",
+                         section="optimisation")
+    freeze_stages: int = setting(2, help="freeze the backbone's stem and first stages (stride 2 and 4 for effnet-lite0)",
+                                 section="optimisation", low=0)
+    channels_last: bool = setting(True, help="channels-last memory format (about 1.7x faster convolutions on the CPU)",
+                                  section="optimisation")
+    seed: int = setting(0, help="seed of the model's initialisation and of training", section="optimisation")
+    device: str = setting("cpu", help="where to train (cpu, cuda, cuda:0, ...)", section="optimisation")
+    amp: bool = setting(True, help="mixed precision on CUDA (ignored on the CPU)", section="optimisation")
+    max_minutes: float | None = setting(None, help="stop (and save) after this many minutes of training",
+                                        section="optimisation", low=0, low_open=True)
+    pretrained: bool = setting(True, help="ImageNet weights for the backbone's trunk (off: tests only)", section="model")
+    num_workers: int = setting(0, help="data-loading processes", section="optimisation", low=0)
 
     def __post_init__(self) -> None:
+        validate(self)  # every field's type and range, naming the field (nvsm.settings)
         for name in ("epochs", "batch_size", "dim", "n_vertices", "clutter_size", "bg_per_image"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -139,12 +132,6 @@ def check_device(name: str, what: str = "device") -> "torch.device":
 def peak_rss_mb() -> float:
     """Peak resident memory of this process so far, in MiB (Linux ``ru_maxrss``)."""
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
 
 
 def model_config_for(cfg: TrainConfig, ds: Dataset, split: Split) -> ModelConfig:
@@ -272,108 +259,52 @@ def build_optimizer(model: PoseModel, cfg: TrainConfig):
 CHECKPOINT_SECONDS = 30.0
 """Least time between two checkpoints of :func:`train` (the last epoch is always saved)."""
 
-RUN_CHECKPOINT_KEYS = ("state", "optimizer", "epoch", "torch_rng")
-"""What a training checkpoint (``checkpoint.pt``) holds."""
-
 RESUME_FREE = ("epochs", "max_minutes", "device", "num_workers")
 """Settings a resumed run may change (how long and where it trains, not what it learns)."""
 
 
-def check_resumable(out: Path, old: dict[str, Any], new: dict[str, Any], parts: Sequence[str], free: Sequence[str]) -> None:
-    """Refuse to resume ``out`` when a part of its saved configuration (``old``, from
-    ``config.json``) differs from ``new`` in any setting outside ``free``.
-
-    Raises:
-        ValueError: naming the part and the settings that differ.
-    """
-    for part in parts:
-        a = {k: v for k, v in old.get(part, {}).items() if k not in free}
-        b = {k: v for k, v in json.loads(json_text(new[part], default=json_default)).items() if k not in free}
-        if a != b:
-            diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-            raise ValueError(f"{out}: holds a run with a different configuration ({part}: {diff}); use another --out")
-
-
 def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Sequence[Annotation] | None = None, model: PoseModel | None = None) -> Path:
-    """Train (or resume) a run in ``out``; returns the run folder.
+    """Train (or resume) a run in ``out``; returns the run folder (:class:`nvsm.run.RunDir`).
 
     One process at a time trains in a folder (:func:`nvsm.io.run_lock`). A run killed before its
     first checkpoint starts over with a fresh ``log.jsonl``; a finished run asked for no more epochs
     than it has is left as it is (a log line says so).
 
     Raises:
-        ValueError: a resumed run folder whose config differs, an unknown category, bad data.
+        ValueError: ``cfg.method`` is not ``"nemo"``, a resumed run folder whose config differs, an
+            unknown category, bad data.
         nvsm.io.FolderInUseError: another process trains in ``out``.
         nvsm.io.CheckpointError: ``out/checkpoint.pt`` is damaged or unsafe.
     """
-    out = Path(out)
-    if out.exists() and not out.is_dir():
+    if cfg.method != "nemo":
+        raise ValueError(f"method: train() trains NeMo, but TrainConfig.method is {cfg.method!r}; train that method with "
+                         f"nvsm.methods.get_method({cfg.method!r}).train (or `nvsm train --method {cfg.method}`)")
+    if Path(out).exists() and not Path(out).is_dir():
         raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
     check_device(cfg.device)
-    with run_lock(out, "nvsm train"):
-        return _train_locked(cfg, out, progress, records, model)
+    with RunDir.open(out, "nvsm train", log_name="log.jsonl", unit="epoch") as run:
+        return _train_in(run, cfg, progress, records, model)
 
 
-def finished_run(out: Path, done: int, target: int, unit: str) -> bool:
-    """Whether the run in ``out`` (``done`` epochs or rounds in its checkpoint) is finished for a call
-    asking for ``target``: it has ``model.pt`` and ``done >= target``; nothing is changed then.
-
-    Raises:
-        ValueError: ``done > target`` without a ``model.pt`` (saving it would record a count the
-            model does not have).
-    """
-    if done < target:
-        return False
-    if (out / "model.pt").exists():
-        log.info("%s: already trained for %d %s (asked for %d); nothing to do (ask for more %s to continue)",
-                 out, done, unit, target, unit)
-        return True
-    if done > target:
-        raise ValueError(f"{out}: holds a run of {done} {unit}, more than the {target} asked for; "
-                         f"ask for at least {done} or use another --out")
-    return False
-
-
-def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence[Annotation] | None,
-                  model: PoseModel | None) -> Path:
+def _train_in(run: RunDir, cfg: TrainConfig, progress: bool, records: Sequence[Annotation] | None, model: PoseModel | None) -> Path:
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
     split = ds.split(cfg.category, "train")
     recs = list(records) if records is not None else select_records(split, cfg.shots, cfg.split_seed)
-    cfg_path = out / "config.json"
     resolved = {"train": asdict(cfg), "n_images": len(recs), "image_ids": sorted(r.id for r in recs)}
-    ck_path = out / "checkpoint.pt"
-    if cfg_path.exists() and ck_path.exists():
-        check_resumable(out, read_json(cfg_path, "run configuration"), resolved, ("train",), RESUME_FREE)
     dev = torch.device(cfg.device)
-    ck = None
-    if ck_path.exists():
-        ck = load_checkpoint(ck_path, "run checkpoint", map_location=dev, keys=RUN_CHECKPOINT_KEYS)
-    if ck is not None and finished_run(out, int(ck["epoch"]), cfg.epochs, "epochs"):
-        return out
-    seed_everything(cfg.seed)
+    ck = run.resume(resolved, ("train",), RESUME_FREE, cfg.epochs, dev)
+    if run.finished:
+        return run.path
+    run.seed(cfg.seed)
     mcfg = model_config_for(cfg, ds, split)
     scale = mcfg.focal / 3000.0
     if model is None:
         model = PoseModel(mcfg, pretrained=cfg.pretrained)
     opt, scaler = build_optimizer(model, cfg)
-    start_epoch = 0
-    elapsed_before = 0.0
-    if ck is None:
-        (out / "log.jsonl").unlink(missing_ok=True)  # a run killed before its first checkpoint starts over
-    else:
-        model.load_state_dict(ck["state"])
-        opt.load_state_dict(ck["optimizer"])
-        start_epoch = int(ck["epoch"])
-        elapsed_before = float(ck.get("train_seconds", 0.0))
-        torch.set_rng_state(ck["torch_rng"])
-        log.info("resuming %s from epoch %d", out, start_epoch)
-        # checkpoints can lag the per-epoch log (CHECKPOINT_SECONDS): drop the rows of epochs redone
-        rows = [row for row in read_jsonl(out / "log.jsonl") if row["epoch"] <= start_epoch]
-        write_text(out / "log.jsonl", "".join(json_text(row) + "\n" for row in rows), "log")
-    write_text(cfg_path, json_text({**resolved, "model": mcfg.to_dict()}, indent=2, default=json_default) + "\n",
-               "run configuration")
+    start_epoch, elapsed_before = run.restore(ck, model, opt)  # checkpoints can lag the log: its later rows go
+    run.write_config({**resolved, "model": mcfg.to_dict()})
     data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + start_epoch)
     loader = torch.utils.data.DataLoader(data, batch_size=min(cfg.batch_size, len(data)), shuffle=True, drop_last=len(data) > cfg.batch_size, num_workers=cfg.num_workers)
     gen = torch.Generator().manual_seed(cfg.seed + 1000 * start_epoch)
@@ -383,7 +314,7 @@ def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence
         means = train_pass(model, loader, cfg, scale, gen, opt, scaler, f"{cfg.method} {cfg.category} epoch {epoch + 1}/{cfg.epochs}", progress)
         secs = elapsed_before + time.perf_counter() - t0
         row = {"epoch": epoch + 1, "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb(), **means}
-        append_jsonl(out / "log.jsonl", row)
+        run.log_row(row)
         every = max(1, cfg.epochs // 20)  # at most ~20 INFO lines (7 labels x 300 one-step epochs otherwise flood the log)
         log.log(logging.INFO if (epoch + 1) % every == 0 or epoch + 1 == cfg.epochs else logging.DEBUG,
                 "epoch %d: %s", epoch + 1, {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
@@ -391,15 +322,14 @@ def _train_locked(cfg: TrainConfig, out: Path, progress: bool, records: Sequence
         # a checkpoint at most every CHECKPOINT_SECONDS (few-shot runs have hundreds of one-step
         # epochs), and always after the last epoch
         if stop or epoch + 1 == cfg.epochs or time.perf_counter() - last_save >= CHECKPOINT_SECONDS:
-            save_checkpoint({"state": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
-                             "torch_rng": torch.get_rng_state(), "train_seconds": secs}, ck_path, "run checkpoint")
+            run.save_checkpoint(model, opt, epoch + 1, secs)
             last_save = time.perf_counter()
         if stop:
             log.warning("stopping after %.1f minutes (max_minutes=%s)", secs / 60, cfg.max_minutes)
             stopped = True
             break
-    model.save(out / "model.pt", cfg.method, {"train_config": asdict(cfg), "train_seconds": elapsed_before + time.perf_counter() - t0, "stopped_early": stopped})
-    return out
+    model.save(run.path / "model.pt", cfg.method, {"train_config": asdict(cfg), "train_seconds": elapsed_before + time.perf_counter() - t0, "stopped_early": stopped})
+    return run.path
 
 
 # ------------------------------------------------------------------------------------ evaluation

@@ -36,6 +36,7 @@ from nvsm.backbones import build_pooled_trunk
 from nvsm.data.format import Annotation, Split
 from nvsm.data.images import PoseImages
 from nvsm.io import CheckpointError, json_text, load_checkpoint, save_checkpoint
+from nvsm.settings import setting, validate
 
 log = logging.getLogger(__name__)
 
@@ -44,16 +45,21 @@ log = logging.getLogger(__name__)
 class ClassifierConfig:
     """Settings of a classification baseline (saved in its run folder)."""
 
-    backbone: str = "effnet-lite0"
-    bin_deg: float = 15.0
-    steps: int = 300
-    batch_size: int = 16
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    flip: bool = True
-    seed: int = 0
-    device: str = "cpu"
-    pretrained: bool = True
+    backbone: str = setting("effnet-lite0", help="the trunk (any registered backbone, nvsm.backbones)", section="classifier")
+    bin_deg: float = setting(15.0, help="bin width of azimuth, elevation and theta, degrees (divides 180)",
+                             section="classifier", low=0, low_open=True)
+    steps: int = setting(300, help="training steps", section="classifier", low=1)
+    batch_size: int = setting(16, help="images per step", section="classifier", low=1)
+    lr: float = setting(1e-4, help="Adam learning rate", section="classifier", low=0, low_open=True)
+    weight_decay: float = setting(1e-4, help="Adam weight decay", section="classifier", low=0)
+    flip: bool = setting(True, help="mirror training images with probability 0.5", section="classifier")
+    seed: int = setting(0, help="seed of initialisation and training", section="classifier")
+    device: str = setting("cpu", help="where to train", section="classifier")
+    pretrained: bool = setting(True, help="ImageNet weights for the trunk (off: tests only)", section="classifier")
+
+    def __post_init__(self) -> None:
+        validate(self)
+        n_bins(self.bin_deg)  # ValueError unless it divides 180
 
 
 def n_bins(bin_deg: float) -> tuple[int, int, int]:

@@ -8,7 +8,7 @@ categories' splits at once, crops padded to the largest).
 from __future__ import annotations
 
 import logging
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -55,15 +55,30 @@ class PoseImages(torch.utils.data.Dataset):
             record without a pose.
     """
 
-    def __init__(self, split: Split, records: Sequence[Annotation], flip: bool = False, seed: int = 0,
-                 cache: dict[tuple[str, str], np.ndarray] | None = None, size: tuple[int, int] | None = None,
-                 labelled: bool = True, unreadable: dict[str, str] | None = None):
+    def __init__(
+        self,
+        split: Split,
+        records: Sequence[Annotation],
+        flip: bool = False,
+        seed: int = 0,
+        cache: dict[tuple[str, str], np.ndarray] | None = None,
+        size: tuple[int, int] | None = None,
+        labelled: bool = True,
+        unreadable: dict[str, str] | None = None,
+    ):
         self._init([(split, r) for r in records], flip, seed, cache, size, split.root, labelled, unreadable)
 
     @classmethod
-    def from_items(cls, items: Sequence[tuple[Split, Annotation]], flip: bool = False, seed: int = 0,
-                   cache: dict[tuple[str, str], np.ndarray] | None = None, size: tuple[int, int] | None = None,
-                   labelled: bool = True, unreadable: dict[str, str] | None = None) -> "PoseImages":
+    def from_items(
+        cls,
+        items: Sequence[tuple[Split, Annotation]],
+        flip: bool = False,
+        seed: int = 0,
+        cache: dict[tuple[str, str], np.ndarray] | None = None,
+        size: tuple[int, int] | None = None,
+        labelled: bool = True,
+        unreadable: dict[str, str] | None = None,
+    ) -> PoseImages:
         """The crops of ``(split, record)`` pairs from several splits (e.g. every category's), padded
         to ``size`` or, when ``None``, to the largest ``(H, W)`` among them.
 
@@ -91,11 +106,14 @@ class PoseImages(torch.utils.data.Dataset):
                 raise ValueError(
                     f"{where}: {len(no_pose)} of {len(self.records)} records carry no pose (e.g. {no_pose[0].id}, "
                     f"label {no_pose[0].label!r}); training needs pose labels (an unlabelled pool goes to "
-                    "nvsm train --unlabelled)")
+                    "nvsm train --unlabelled)"
+                )
         sizes = {(r.height, r.width) for r in self.records}
         if size is None:
             if len(sizes) != 1:
-                raise ValueError(f"{where}: crops of different sizes {sorted(sizes)}; one size per category is expected")
+                raise ValueError(
+                    f"{where}: crops of different sizes {sorted(sizes)}; one size per category is expected"
+                )
             size = next(iter(sizes))
         self.size: tuple[int, int] = tuple(size)
         self._cache: dict[tuple[str, str], np.ndarray] = {} if cache is None else cache

@@ -9,6 +9,7 @@ seeds: [0]
 tau: 0.9
 device: cuda
 backbone: resnet50
-nemo: {epochs: 800, final_passes: 60000, batch_size: 32}
+nemo: {epochs: 800, batch_size: 32}
+final_passes: 60000  # image passes of NeMo's final training under the pseudo-label protocol
 nvsm: {steps_per_round: 400}
 classifier: {steps: 2000, batch_size: 32}

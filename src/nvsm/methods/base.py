@@ -1,0 +1,176 @@
+"""The method interface and its registry (see ``docs/adding-a-method.md``).
+
+A *method* turns a few labelled images of a category (plus, for the semi-supervised ones, the
+rest of the training split without labels) into a pose predictor. The benchmark (:mod:`nvsm.bench`)
+and ``nvsm train`` know methods only through this interface, so a new method is one module with a
+:class:`Method` subclass registered with :func:`register_method`.
+
+A method declares
+
+* ``name`` (the key in profiles, run folders and results), ``title`` (its row in the tables) and
+  ``colour`` (its line in the plots);
+* ``config_classes``: the configuration sections it reads (``{"train": TrainConfig, ...}``), and
+  ``sections``: the profile settings its results depend on (a finished run made with other values
+  is stale, :func:`nvsm.bench.stale_runs`);
+* ``pools_categories``: ``True`` when one model serves every category of a profile (Gene);
+
+and implements
+
+* :meth:`Method.configs` -- the configuration objects of one run from a bench profile;
+* :meth:`Method.fit` -- train into a run folder (resuming what a previous call left), returning
+  pseudo-label statistics per category;
+* :meth:`Method.load` -- the trained predictor of a run folder, whose :meth:`Predictor.evaluate`
+  gives the metrics per occlusion level of a test split;
+
+and, when ``nvsm train`` can train it on its own (``options_class``: its own settings section, or
+``None``), :meth:`Method.train` -- one run from a :class:`nvsm.config.RunConfig`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
+
+from nvsm.data.format import Split
+from nvsm.io import json_text
+
+__all__ = [
+    "Evaluation",
+    "Method",
+    "Predictor",
+    "Task",
+    "get_method",
+    "list_methods",
+    "register_method",
+    "trainable_methods",
+]
+
+
+@dataclass(frozen=True)
+class Task:
+    """What one run learns from: ``data`` (a dataset folder), its ``categories`` (one, or all of a
+    profile's for a method that pools them), ``shots`` labelled images per category (drawn with
+    ``seed``, :func:`nvsm.data.splits.select_records`; the rest of each training split is the
+    unlabelled pool), and ``tau``, the pseudo-label threshold."""
+
+    data: str
+    categories: tuple[str, ...]
+    shots: int
+    seed: int
+    tau: float = 0.9
+
+
+@dataclass
+class Evaluation:
+    """A predictor's test metrics: ``levels`` maps each occlusion level to ``{"n", "acc_pi_6",
+    "acc_pi_18", "median_error_deg"}``; ``seconds_per_image`` is the inference time."""
+
+    levels: dict[int, dict[str, Any]]
+    seconds_per_image: float
+
+
+class Predictor(Protocol):
+    """A trained model as the benchmark uses it."""
+
+    def evaluate(self, split: Split, device: str = "cpu", progress: bool = False) -> Evaluation:
+        """Predict every record of ``split`` and score the predictions against its poses."""
+        ...
+
+
+class Method:
+    """Base class of a pose-estimation method (see the module docstring)."""
+
+    name: ClassVar[str] = ""
+    title: ClassVar[str] = ""
+    colour: ClassVar[str] = "#7f7f7f"
+    config_classes: ClassVar[dict[str, type]] = {}
+    sections: ClassVar[tuple[str, ...]] = ()
+    pools_categories: ClassVar[bool] = False
+    options_class: ClassVar[type | None] = None
+    """The method's own settings (a section of a run file named after the method), or ``None``."""
+
+    def configs(self, profile: Any, category: str, shots: int, seed: int) -> dict[str, Any]:
+        """The configuration objects (one per section of :attr:`config_classes`) of the run for
+        ``category`` (``"all"`` when :attr:`pools_categories`), ``shots`` and ``seed`` of the bench
+        profile ``profile`` (a :class:`nvsm.bench.BenchConfig`): its settings over the defaults."""
+        raise NotImplementedError
+
+    def settings(self, profile: Any) -> dict[str, Any]:
+        """The profile settings this method's results depend on (its :attr:`sections`), as JSON
+        values: what every finished run records (:func:`nvsm.bench.stale_runs` compares them)."""
+        d = json.loads(json_text(dataclasses.asdict(profile)))
+        return {k: d[k] for k in self.sections}
+
+    def fit(
+        self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True
+    ) -> dict[str, dict[str, Any] | None]:
+        """Train into the run folder ``run`` (resuming what an earlier call left there).
+
+        Returns:
+            Pseudo-label statistics per category (``None`` for a category without any).
+        """
+        raise NotImplementedError
+
+    def load(self, run: Path, configs: dict[str, Any]) -> Predictor:
+        """The trained predictor in ``run``."""
+        raise NotImplementedError
+
+    def train(self, config: Any, out: str | Path, progress: bool = True) -> Path:
+        """Train one run (``nvsm train``) from ``config`` (a :class:`nvsm.config.RunConfig`) into
+        the run folder ``out``; returns the folder.
+
+        Raises:
+            ValueError: the method is not trained on its own (a benchmark baseline).
+        """
+        raise ValueError(
+            f"method: {self.name!r} is not trained with `nvsm train` (it runs in `nvsm bench`); "
+            f"`nvsm train` trains {trainable_methods()}"
+        )
+
+
+_REGISTRY: dict[str, Method] = {}
+
+
+def register_method(name: str) -> Callable[[type[Method]], type[Method]]:
+    """Class decorator registering a :class:`Method` subclass under ``name`` (its ``name`` is set).
+
+    Raises:
+        ValueError: ``name`` empty or already registered.
+    """
+    if not isinstance(name, str) or not name or "/" in name:
+        raise ValueError(f"method name must be a non-empty string without '/', got {name!r}")
+
+    def decorator(cls: type[Method]) -> type[Method]:
+        if name in _REGISTRY:
+            raise ValueError(f"method {name!r} is already registered")
+        cls.name = name
+        cls.title = cls.title or name
+        _REGISTRY[name] = cls()
+        return cls
+
+    return decorator
+
+
+def list_methods() -> list[str]:
+    """The registered methods' names, in registration order (the tables' row order)."""
+    return list(_REGISTRY)
+
+
+def trainable_methods() -> list[str]:
+    """The registered methods that ``nvsm train`` trains (those implementing :meth:`Method.train`)."""
+    return [m for m, obj in _REGISTRY.items() if type(obj).train is not Method.train]
+
+
+def get_method(name: str) -> Method:
+    """The registered method ``name``.
+
+    Raises:
+        ValueError: unknown ``name`` (the message lists the known ones).
+    """
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown method {name!r} (known: {list_methods()})")
+    return _REGISTRY[name]

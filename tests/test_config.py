@@ -1,0 +1,149 @@
+"""Typed configurations: validation naming the field, nested run files (nvsm.config.RunConfig), the
+recommended preset, and `nvsm train` built from the config classes (--config, --preset, flags)."""
+
+import dataclasses
+import json
+
+import pytest
+import yaml
+
+from nvsm.baselines.classification import ClassifierConfig
+from nvsm.cli import build_parser, main
+from nvsm.config import RunConfig, preset_path
+from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.nvsm import NVSMConfig
+from nvsm.settings import read_yaml
+from nvsm.train import TrainConfig, train
+
+BENCH_DEFAULT = preset_path("recommended").parents[1] / "bench" / "default.yaml"
+
+
+@pytest.mark.parametrize(
+    "cls, kw, msg",
+    [
+        (TrainConfig, dict(lr="fast"), r"TrainConfig\.lr: expected a number, got 'fast'"),
+        (TrainConfig, dict(momentum=1.5), r"TrainConfig\.momentum: must be <= 1"),
+        (TrainConfig, dict(flip="yes"), r"TrainConfig\.flip: expected true or false"),
+        (TrainConfig, dict(temperature=0.0), r"TrainConfig\.temperature: must be > 0"),
+        (TrainConfig, dict(num_workers="2"), r"TrainConfig\.num_workers: expected a whole number"),
+        (NVSMConfig, dict(tau="high"), r"NVSMConfig\.tau: expected a number"),
+        (NVSMConfig, dict(region="all"), r"NVSMConfig\.region: must be one of \['object', 'full'\]"),
+        (NVSMConfig, dict(imagenet_strides=[4]), r"NVSMConfig\.imagenet_strides\[0\]: must be one of \[8, 16, 32\]"),
+        (ClassifierConfig, dict(steps=0), r"ClassifierConfig\.steps: must be >= 1"),
+    ],
+)
+def test_wrong_types_and_ranges_name_the_field(cls, kw, msg):
+    base = dict(data="d", category="car") if cls is TrainConfig else {}
+    with pytest.raises(ValueError, match=msg):
+        cls(**base, **kw)
+
+
+def test_run_file_round_trip_and_refusals(tmp_path):
+    cfg = RunConfig.from_dict(
+        {
+            "method": "nvsm",
+            "data": {"data": "d", "category": "car", "shots": 7},
+            "optimisation": {"lr": 1e-3},
+            "nvsm": {"warmup_steps": 5, "imagenet_strides": [16, 32]},
+        }
+    )
+    assert cfg.train.lr == 1e-3 and cfg.train.method == "nvsm" and cfg.options.imagenet_strides == (16, 32)
+    again = RunConfig.from_dict(yaml.safe_load(cfg.to_yaml()))
+    assert again == cfg
+    d = cfg.to_dict()  # every setting, nested
+    assert {f.name for f in dataclasses.fields(TrainConfig)} - {"method"} == {
+        k for sec in ("data", "model", "loss", "optimisation") for k in d[sec]
+    }
+    for bad, msg in [
+        (
+            {"data": {"data": "d", "category": "c"}, "optimisation": {"learning_rate": 1}},
+            r"optimisation: unknown settings \['learning_rate'\]",
+        ),
+        (
+            {"data": {"data": "d", "category": "c"}, "nvsm": {"tau": 0.8}},
+            r"unknown sections \['nvsm'\] for method 'nemo'",
+        ),
+        ({"method": "bogus", "data": {"data": "d", "category": "c"}}, "unknown method 'bogus'"),
+        ({"data": {"category": "c"}}, "'data' is required"),
+        (
+            {"data": {"data": "d", "category": "c"}, "optimisation": {"epochs": "many"}},
+            r"TrainConfig\.epochs: expected a whole number",
+        ),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            RunConfig.from_dict(bad, "run.yaml")
+
+
+def test_recommended_preset_is_the_benchmark_default_profiles_nvsm_settings():
+    preset = read_yaml(preset_path("recommended"))
+    assert preset["method"] == "nvsm"
+    assert preset["nvsm"] == yaml.safe_load(BENCH_DEFAULT.read_text())["nvsm"]
+    with pytest.raises(ValueError, match="neither a file nor a shipped preset"):
+        preset_path("fastest")
+
+
+def test_cli_defaults_and_help_come_from_the_config_classes(capsys):
+    ap = build_parser()
+    with pytest.raises(SystemExit):
+        ap.parse_args(["train", "--help"])
+    help_text = capsys.readouterr().out
+    for cls in (TrainConfig, NVSMConfig):
+        for f in dataclasses.fields(cls):
+            if f.metadata.get("section") and f.metadata.get("cli", True):
+                flag = f.metadata.get("flag") or "--" + f.name.replace("_", "-")
+                assert flag in help_text, flag
+    assert f"(default: {TrainConfig.__dataclass_fields__['lr'].default})" in help_text
+    with pytest.raises(SystemExit):  # a range of the class, refused by the parser
+        ap.parse_args(["train", "--out", "o", "--momentum", "2"])
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cfg") / "ds"
+    build_synth(
+        out, SynthConfig(categories=("car",), n_train=8, n_test=2, scale=0.25, seed=4, procedural=True), progress=False
+    )
+    return out
+
+
+TINY = {
+    "model": {"pretrained": False, "dim": 16, "n_vertices": 300, "clutter_size": 64},
+    "loss": {"bg_per_image": 4},
+    "optimisation": {"batch_size": 4, "epochs": 1},
+}
+
+
+def test_train_from_a_run_file_with_flags_over_it(tiny_data, tmp_path):
+    f = tmp_path / "run.yaml"
+    f.write_text(
+        yaml.safe_dump(
+            {
+                "method": "nvsm",
+                "data": {"data": str(tiny_data), "category": "car", "shots": 3},
+                **TINY,
+                "nvsm": {"rounds": 1, "steps_per_round": 1, "elevation_offsets_deg": [0.0], "refine_steps": 0},
+            }
+        )
+    )
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(f), "--out", str(out), "--lr", "0.001", "--no-progress"]) == 0
+    assert (out / "em_log.jsonl").exists()  # the file's method trained
+    saved = read_yaml(out / "config.yaml")
+    assert (
+        saved["optimisation"]["lr"] == 0.001
+        and saved["optimisation"]["batch_size"] == 4
+        and saved["nvsm"]["rounds"] == 1
+    )
+    assert json.loads((out / "config.json").read_text())["train"]["lr"] == 0.001
+    assert RunConfig.load(out / "config.yaml").to_dict() == saved  # the saved file is a run file
+    # an NVSM option without --method nvsm is refused, not ignored
+    assert (
+        main(["train", "--data", str(tiny_data), "--category", "car", "--out", str(tmp_path / "x"), "--tau", "0.5"])
+        == 2
+    )
+
+
+def test_the_method_named_is_the_one_that_trains(tiny_data, tmp_path):
+    with pytest.raises(ValueError, match="train\\(\\) trains NeMo, but TrainConfig.method is 'nvsm'"):
+        train(TrainConfig(data=str(tiny_data), category="car", method="nvsm"), tmp_path / "r", progress=False)
+    assert not (tmp_path / "r").exists()
