@@ -26,7 +26,6 @@ import logging
 import math
 import platform
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -35,7 +34,7 @@ from nvsm.analysis import matching_quality, pca_figure, plot_matching
 from nvsm.api import evaluate, load_run
 from nvsm.bench import BenchConfig, run_bench, write_tables
 from nvsm.config import RunConfig, preset_path
-from nvsm.data.assets import AssetError, missing_requirements
+from nvsm.data.assets import AssetError
 from nvsm.data.card import contact_sheet, dataset_card
 from nvsm.data.format import Dataset, DatasetError
 from nvsm.data.kitti import convert_kitti
@@ -44,18 +43,16 @@ from nvsm.data.photos import convert_photos, parse_aspect_for
 from nvsm.data.splits import fewshot_split, save_split
 from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_instances
 from nvsm.demo import run_demo
-from nvsm.geometry import Camera, make_poses, pose_error
 from nvsm.io import check_writable, json_text, read_json, write_text
-from nvsm.mesh import category_cuboid, vertex_visibility
 from nvsm.methods import get_method, trainable_methods
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
 from nvsm.predict import check_output, jobs_from_paths, predict_jobs, read_boxes, write_results
-from nvsm.render import get_rasterizer, gl_available, gl_error, render_features
+from nvsm.render import get_rasterizer, gl_available, gl_error
 from nvsm.settings import add_arguments, given_options, merge, read_yaml
+from nvsm.smoke import run_smoke, smoke_ok
 from nvsm.train import TrainConfig, check_device, metrics_markdown, model_config_for
 from nvsm.version import __version__
-from nvsm.viz import pca_rgb, save_grid
 
 log = logging.getLogger("nvsm")
 
@@ -81,83 +78,12 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_smoke(args: argparse.Namespace) -> int:
-    """Render the car cuboid's features from several views with every backend, check that the
-    backends agree, and recover a pose by render-and-compare on the rendered features."""
-
-    t0 = time.perf_counter()
-    torch.manual_seed(args.seed)
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    mesh = category_cuboid("car")
-    crop = Camera.canonical((256, 672))  # NeMo's car crop: focal 3000, distance 5
-    grid = crop.for_stride(8)  # its stride-8 feature grid, 32 x 84
-    w = torch.randn(3, 64) * 3.0
-    feats = torch.nn.functional.normalize(torch.cat([torch.sin(mesh.vertices @ w), torch.cos(mesh.vertices @ w)], 1), dim=1)
-    az = torch.arange(8) * (2 * math.pi / 8)
-    poses = make_poses(az, math.radians(15), 0.0, 5.0)
-    backends = ["torch"] + (["gl"] if gl_available() else [])
-    renders = {}
-    for b in backends:
-        renders[b] = render_features(mesh.vertices, mesh.faces, feats, poses, grid, backend=b)
-    report: dict = {"mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces}, "backends": backends}
-    if "gl" in renders:
-        a, g = renders["torch"], renders["gl"]
-        same = a.face_idx == g.face_idx
-        report["agreement"] = {
-            "coverage_mismatch_fraction": float((a.mask != g.mask).float().mean()),
-            "max_feature_diff_where_faces_agree": float((a.features - g.features).abs()[same].max()),
-        }
-    vis = vertex_visibility(mesh, poses, crop)
-    report["visible_vertices_per_view"] = vis.sum(1).tolist()
-
-    # render-and-compare: recover a known pose from its rendered feature map
-    backend = backends[-1]
-    gt = make_poses(math.radians(40), math.radians(15), math.radians(5), 5.0)
-    target = render_features(mesh.vertices, mesh.faces, feats, gt, grid, backend=backend).features.detach()
-    init = make_poses(torch.arange(12) * (2 * math.pi / 12), math.radians(10), 0.0, 5.0)
-    with torch.no_grad():
-        cand = render_features(mesh.vertices, mesh.faces, feats, init, grid, backend=backend).features
-        score = (cand * target).sum(-1).mean((1, 2))
-    start = init[score.argmax()].clone()
-    angles = start[:3].clone().requires_grad_(True)
-    opt = torch.optim.Adam([angles], lr=0.02)
-    for _ in range(args.steps):
-        p = torch.cat([angles, start[3:]])[None]
-        out = render_features(mesh.vertices, mesh.faces, feats, p, grid, backend=backend).features
-        loss = 1.0 - (out * target).sum(-1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    pred = torch.cat([angles.detach(), start[3:]])[None]
-
-    # the data pipeline: a tiny rendered car set (the Debian models if installed, else procedural)
-    if not args.skip_data:
-        procedural = bool(missing_requirements(["car"]))
-        if procedural:
-            log.warning("Debian car models not installed (nvsm data install): smoke-testing the procedural fallback")
-        cfg = SynthConfig(categories=("car",), n_train=8, n_test=2, scale=0.25, seed=args.seed, procedural=procedural)
-        ds = Dataset(build_synth(out_dir / "data", cfg, overwrite=True, progress=False))
-        report["data"] = {"source": ds.meta["source"], "splits": ds.meta["categories"]["car"]["splits"], "path": str(ds.root)}
-    report["pose_recovery"] = {
-        "backend": backend,
-        "initial_error_deg": math.degrees(pose_error(start[None], gt).item()),
-        "final_error_deg": math.degrees(pose_error(pred, gt).item()),
-        "steps": args.steps,
-    }
-    imgs = list(pca_rgb(renders[backend].features, renders[backend].mask))
-    titles = [f"az {math.degrees(a):.0f}" for a in az.tolist()]
-    png = save_grid(imgs, out_dir / "smoke_views.png", titles, cols=4, scale=2.5)
-    report["seconds"] = time.perf_counter() - t0
-    report["figure"] = str(png)
-    (out_dir / "smoke.json").write_text(json_text(report, indent=2) + "\n")
+    report = run_smoke(args.out, steps=args.steps, seed=args.seed, skip_data=args.skip_data)
     print(json_text(report, indent=2))
-    log.info("wrote %s and %s", out_dir / "smoke.json", png)
-    ok = report["pose_recovery"]["final_error_deg"] < 2.0 and (
-        "agreement" not in report or report["agreement"]["coverage_mismatch_fraction"] < 0.005
-    )
-    if not ok:
+    if not smoke_ok(report):
         log.error("smoke run failed its checks")
-    return 0 if ok else 1
+        return 1
+    return 0
 
 
 def cmd_data_install(args: argparse.Namespace) -> int:
@@ -402,10 +328,8 @@ def _at_least_1(text: str) -> int:
     return v
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="nvsm", description="Neural View Synthesis and Matching (NeurIPS 2021)")
-    ap.add_argument("-v", "--verbose", action="store_true")
-    sub = ap.add_subparsers(dest="command", required=True)
+def _add_basic_commands(sub) -> None:
+    """``nvsm info`` and ``nvsm smoke``."""
     p = sub.add_parser("info", help="versions and available backends")
     p.set_defaults(func=cmd_info)
     p = sub.add_parser("smoke", help="small end-to-end run of what exists")
@@ -415,6 +339,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_smoke)
 
+
+def _add_data_commands(sub) -> None:
+    """``nvsm data ...``: build, convert, inspect and split datasets."""
     data = sub.add_parser("data", help="datasets: build, convert, inspect, split").add_subparsers(dest="data_command", required=True)
     cats = ["car", "aeroplane", "boat"]
     p = data.add_parser("install", help="install the Debian 3D models and backgrounds (root)")
@@ -483,6 +410,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_data_photos)
+    p = data.add_parser("split", help="few-shot labelled subset (7: spread over pose space; more: random)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--category", required=True)
+    p.add_argument("--split", default="train")
+    p.add_argument("--shots", type=int, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_data_split)
+
+
+def _add_training_commands(sub) -> None:
+    """``nvsm train``, ``nvsm eval`` and ``nvsm demo``."""
     p = sub.add_parser("train", help="train a pose model",
                        description="Train one run. Settings come from the library defaults, then --preset, then "
                                    "--config, then the options given here (each overriding the one before).")
@@ -527,6 +465,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_demo)
 
+
+def _add_analysis_commands(sub) -> None:
+    """``nvsm analyse matching|pca``."""
     an = sub.add_parser("analyse", help="the paper's analyses").add_subparsers(dest="analyse_command", required=True)
     p = an.add_parser("matching", help="matching quality vs azimuth offset (paper section 4.3)")
     p.add_argument("--data", required=True)
@@ -549,6 +490,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/analysis/pca.png")
     p.set_defaults(func=cmd_analyse_pca)
 
+
+def _add_bench_command(sub) -> None:
+    """``nvsm bench``."""
     p = sub.add_parser("bench", help="the paper's experiments as one command (results.json, tables, plots)")
     p.add_argument("--config", required=True, help="a shipped profile (small, default, paper-pascal3d, paper-kitti) or a YAML file")
     p.add_argument("--out", default=None, help="output folder (default runs/bench/<name>)")
@@ -560,6 +504,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)
 
+
+def _add_predict_command(sub) -> None:
+    """``nvsm predict``."""
     p = sub.add_parser(
         "predict", help="pose of the object in photos (a box each, or the whole image)",
         description="Crop each photo around its box (the whole image without one) as the converters do, estimate "
@@ -583,13 +530,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_predict)
 
-    p = data.add_parser("split", help="few-shot labelled subset (7: spread over pose space; more: random)")
-    p.add_argument("--data", required=True)
-    p.add_argument("--category", required=True)
-    p.add_argument("--split", default="train")
-    p.add_argument("--shots", type=int, required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=cmd_data_split)
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="nvsm", description="Neural View Synthesis and Matching (NeurIPS 2021)")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="command", required=True)
+    _add_basic_commands(sub)
+    _add_data_commands(sub)
+    _add_training_commands(sub)
+    _add_analysis_commands(sub)
+    _add_bench_command(sub)
+    _add_predict_command(sub)
     return ap
 
 
