@@ -10,14 +10,20 @@ Sources (all offline once installed):
 
 Images are loaded once, shrunk to at most ``max_side`` pixels, and split deterministically into a
 train pool and a test pool (so test images are composited on photos never seen in training).
+Decoding and shrinking the ~70 photos takes 10-30 s on a laptop-class CPU, so :func:`load_backgrounds`
+keeps the last result in memory (about 130 MB at ``max_side=1024``) and serves it again while the files
+(paths, sizes, modification times), ``max_side`` and the scikit-image version are the same: a process
+that builds several datasets (the test suite) decodes them once. The arrays are read-only.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
+import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -58,10 +64,69 @@ def find_background_files() -> list[Path]:
     return files
 
 
-def load_backgrounds(max_side: int = 1024) -> list[Background]:
-    """All available backgrounds (Debian photos and scikit-image samples), shrunk to ``max_side``."""
+_CACHE: dict[tuple[Any, ...], list[Background]] = {}
+_CACHE_LOCK = threading.Lock()
+
+
+def _skimage_version() -> str | None:
+    try:
+        import skimage  # optional
+    except ImportError:
+        return None
+    return str(getattr(skimage, "__version__", "unknown"))
+
+
+def _cache_key(files: list[Path], max_side: int) -> tuple[Any, ...]:
+    """What the backgrounds depend on: every file's path, size and modification time, ``max_side``
+    and the scikit-image samples (their list and scikit-image's version)."""
+    stats = []
+    for p in files:
+        try:
+            st = p.stat()
+            stats.append((str(p), st.st_size, st.st_mtime_ns))
+        except OSError:
+            stats.append((str(p), None, None))
+    return (tuple(stats), int(max_side), SKIMAGE_PHOTOS, _skimage_version())
+
+
+def load_backgrounds(max_side: int = 1024, cache: bool = True) -> list[Background]:
+    """All available backgrounds (Debian photos and scikit-image samples), shrunk to ``max_side``.
+
+    Args:
+        max_side: the longest side of each image after shrinking (LANCZOS); smaller ones are kept.
+        cache: serve the last result again (a new list of the same read-only arrays) while the
+            files, their sizes and modification times, ``max_side`` and scikit-image are unchanged;
+            ``False`` decodes everything again (and does not touch the cache).
+
+    Returns:
+        One :class:`Background` per photo (``image``: ``(H, W, 3)`` uint8, read-only), Debian photos
+        first (sorted), then scikit-image's samples; a photo that cannot be read is skipped (logged).
+    """
+    files = find_background_files()
+    if not cache:
+        return _decode_backgrounds(files, max_side)
+    key = _cache_key(files, max_side)
+    with _CACHE_LOCK:
+        hit = _CACHE.get(key)
+        if hit is None:
+            hit = _decode_backgrounds(files, max_side)
+            _CACHE.clear()  # keep one result: the memory of one set of photos
+            _CACHE[key] = hit
+        else:
+            log.debug("backgrounds: %d photos from the in-memory cache", len(hit))
+    return [Background(b.name, b.image) for b in hit]
+
+
+def clear_background_cache() -> None:
+    """Forget the backgrounds :func:`load_backgrounds` keeps (frees their memory)."""
+    with _CACHE_LOCK:
+        _CACHE.clear()
+
+
+def _decode_backgrounds(files: list[Path], max_side: int) -> list[Background]:
+    """Decode and shrink ``files`` and the scikit-image samples (see :func:`load_backgrounds`)."""
     out = []
-    for p in find_background_files():
+    for p in files:
         try:
             with Image.open(p) as im:
                 out.append(Background(f"{p.parent.parent.parent.name if p.parent.name == 'images' else p.stem}", _shrink(im, max_side)))
@@ -85,6 +150,8 @@ def load_backgrounds(max_side: int = 1024) -> list[Background]:
             out.append(Background(f"skimage/{name}", _shrink(Image.fromarray(a[..., :3]), max_side)))
     except ImportError:
         log.info("scikit-image not installed: using only the Debian backgrounds")
+    for b in out:
+        b.image.setflags(write=False)  # shared by every caller of the cache
     return out
 
 
