@@ -25,4 +25,5 @@ def test_info(capsys):
     assert info["nvsm"] == nvsm.__version__ and info["torch_threads"] == torch.get_num_threads()
     assert info["cuda_available"] == torch.cuda.is_available()
     # exactly one of a renderer name and the reason there is none
-    assert (info["gl_renderer"] is None) == (not info["gl_backend"]) and (info["gl_error"] is None) == info["gl_backend"]
+    assert (info["gl_renderer"] is None) == (not info["gl_backend"])
+    assert (info["gl_error"] is None) == info["gl_backend"]

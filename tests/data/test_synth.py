@@ -63,7 +63,6 @@ def test_images_match_their_poses(tiny):
         assert r.bbox == [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
 
 
-@pytest.mark.slow
 def test_deterministic_from_seed(tiny, tmp_path):
     out, cfg = tiny
     again = build_synth(tmp_path / "again", cfg, progress=False)
@@ -72,7 +71,6 @@ def test_deterministic_from_seed(tiny, tmp_path):
     assert Dataset(build_synth(tmp_path / "other", other, progress=False)).meta["content_sha256"] != Dataset(out).meta["content_sha256"]
 
 
-@pytest.mark.slow
 def test_existing_output_is_kept_and_failures_leave_nothing(tiny, tmp_path):
     out, cfg = tiny
     with pytest.raises(FileExistsError):
