@@ -254,7 +254,7 @@ def test_bench_parallel_in_pieces(tiny_data, tmp_path):
 
 
 def test_run_time_counts_interrupted_calls(tiny_data, tmp_path):
-    from nvsm.bench import Job, RunClock, _run_safely
+    from nvsm.bench import Job, RunClock, run_safely
 
     # the clock's file is rewritten while a run goes on, so a killed call leaves its time behind
     with RunClock(tmp_path / "c" / "elapsed.json", every=0.02) as clock:
@@ -268,7 +268,7 @@ def test_run_time_counts_interrupted_calls(tiny_data, tmp_path):
     folder = cfg.out_dir / "runs" / job.key
     folder.mkdir(parents=True)
     (folder / "elapsed.json").write_text('{"seconds": 100.0}')
-    out = _run_safely(cfg, job, False)
+    out = run_safely(cfg, job, False)
     assert out["status"] == "ok" and 100.0 < out["seconds"] < 700.0
     assert out["records"] and all(100.0 < r["train_seconds"] <= out["seconds"] for r in out["records"])
     assert json.loads((folder / "elapsed.json").read_text())["seconds"] == pytest.approx(out["seconds"], abs=0.2)
@@ -276,7 +276,7 @@ def test_run_time_counts_interrupted_calls(tiny_data, tmp_path):
     bad = Job("spec", "zeppelin", 3, 0)
     (cfg.out_dir / "runs" / bad.key).mkdir(parents=True)
     (cfg.out_dir / "runs" / bad.key / "elapsed.json").write_text('{"seconds": 100.0}')
-    out = _run_safely(cfg, bad, False)
+    out = run_safely(cfg, bad, False)
     assert out["status"] == "failed" and out["seconds"] < 100.0
     assert not (cfg.out_dir / "runs" / bad.key / "elapsed.json").exists()
 
