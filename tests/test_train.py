@@ -146,3 +146,37 @@ def test_training_learns_vertex_features(tiny_data, tmp_path):
         # well above: the training images' vertices 5 times as often as untrained, held-out instances twice
         factor = 5.0 if split.name == "train" else 2.0
         assert acc > factor * max(base.values()) and acc > factor * chance, (split.name, acc, base)
+
+
+def test_freeze_whole_trunk_keeps_imagenet_features(tiny_data, tmp_path):
+    """freeze_stages=-1: the trunk's weights and BatchNorm statistics stay as built (so its features
+    stay the ImageNet ones); the decoder and head train. The default (2) trains the later stages."""
+    from nvsm.model import PoseModel as PM
+    from nvsm.train import build_optimizer, model_config_for
+
+    ds = Dataset(tiny_data)
+    split = ds.split("car", "train")
+    for stages, trunk_moves in ((-1, False), (2, True)):
+        c = cfg(tiny_data, freeze_stages=stages, epochs=2)
+        torch.manual_seed(0)
+        model = PM(model_config_for(c, ds, split), pretrained=False)
+        before = {k: v.clone() for k, v in model.backbone.state_dict().items()}
+        run = train(c, tmp_path / f"run{stages}", progress=False, model=model)
+        after, _ = PoseModel.load(run / "model.pt")
+        st = after.backbone.state_dict()
+        trunk = [k for k in before if k.startswith("body.trunk.")]
+        rest = [k for k in before if not k.startswith("body.trunk.") and before[k].is_floating_point()]
+        assert trunk and rest
+        moved = [k for k in trunk if not torch.equal(before[k], st[k])]
+        assert bool(moved) == trunk_moves, (stages, moved[:3])
+        assert any(not torch.equal(before[k], st[k]) for k in rest)
+    # trunk_lr_scale: a second parameter group for the trainable trunk stages at lr * scale
+    model = PM(model_config_for(cfg(tiny_data), ds, split), pretrained=False)
+    opt, _ = build_optimizer(model, cfg(tiny_data, trunk_lr_scale=0.1, lr=1e-3))
+    assert sorted(g["lr"] for g in opt.param_groups) == pytest.approx([1e-4, 1e-3])
+    n_trunk = sum(p.numel() for p in model.backbone.trunk_parameters() if p.requires_grad)
+    assert sum(p.numel() for g in opt.param_groups if g["lr"] < 1e-3 for p in g["params"]) == n_trunk > 0
+    with pytest.raises(ValueError, match="trunk_lr_scale"):
+        cfg(tiny_data, trunk_lr_scale=0.0)
+    with pytest.raises(SystemExit):
+        main(["train", "--data", str(tiny_data), "--category", "car", "--out", str(tmp_path / "bad"), "--freeze-stages", "x"])

@@ -287,7 +287,12 @@ class FeatureExtractor(nn.Module):
         """Freeze the trunk's stem and its first ``stages`` stages (generic low-level filters):
         their parameters stop receiving gradients and their BatchNorms stay in eval mode (ImageNet
         statistics). Cuts the CPU training step by about a fifth for 2 effnet-lite0 stages.
+        ``stages < 0`` (or at least the trunk's number of stages: 7 for effnet-lite0, 4 for
+        resnet50) freezes the whole trunk, so that only the decoder and the head train and the
+        ImageNet features that the decoder reads stay as they are.
         Returns the number of frozen parameters."""
+        if stages < 0:
+            stages = 1 << 30
         mods = self.body.early_modules(stages) if hasattr(self.body, "early_modules") else []
         self._frozen = list(mods)
         n = 0
@@ -299,6 +304,12 @@ class FeatureExtractor(nn.Module):
             for m in self._frozen:
                 m.eval()
         return n
+
+    def trunk_parameters(self) -> list[nn.Parameter]:
+        """The parameters of the ImageNet trunk (everything but ``body.decoder`` and ``head``)."""
+        dec = getattr(self.body, "decoder", None)
+        skip = {id(p) for p in self.head.parameters()} | ({id(p) for p in dec.parameters()} if dec is not None else set())
+        return [p for p in self.parameters() if id(p) not in skip]
 
     def train(self, mode: bool = True) -> "FeatureExtractor":
         super().train(mode)

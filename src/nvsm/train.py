@@ -78,8 +78,12 @@ class TrainConfig:
     clutter_size: int = setting(2560, help="size of the clutter bank", section="model", low=1)
     flip: bool = setting(True, help="mirror training images with probability 0.5 (pose mirrored too)",
                          section="optimisation")
-    freeze_stages: int = setting(2, help="freeze the backbone's stem and first stages (stride 2 and 4 for effnet-lite0)",
-                                 section="optimisation", low=0)
+    freeze_stages: int = setting(2, help="freeze the backbone's stem and first stages (stride 2 and 4 for effnet-lite0); "
+                                 "-1: the whole ImageNet trunk (only the decoder and head train)",
+                                 section="optimisation", low=-1)
+    trunk_lr_scale: float = setting(1.0, help="learning rate of the trainable trunk stages relative to lr (the decoder "
+                                    "and head train at lr); below 1 the ImageNet features move less", section="optimisation",
+                                    low=0, low_open=True)
     channels_last: bool = setting(True, help="channels-last memory format (about 1.7x faster convolutions on the CPU)",
                                   section="optimisation")
     seed: int = setting(0, help="seed of the model's initialisation and of training", section="optimisation")
@@ -105,6 +109,10 @@ class TrainConfig:
             raise ValueError(f"max_minutes: must be positive, got {self.max_minutes!r}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers: must be >= 0, got {self.num_workers!r}")
+        if not (isinstance(self.trunk_lr_scale, (int, float)) and math.isfinite(self.trunk_lr_scale) and self.trunk_lr_scale > 0):
+            raise ValueError(f"trunk_lr_scale: must be a positive number, got {self.trunk_lr_scale!r}")
+        if isinstance(self.freeze_stages, bool) or not isinstance(self.freeze_stages, int) or self.freeze_stages < -1:
+            raise ValueError(f"freeze_stages: a number of stages >= 0, or -1 (the whole trunk), got {self.freeze_stages!r}")
 
 
 def check_device(name: str, what: str = "device") -> "torch.device":
@@ -247,10 +255,15 @@ def build_optimizer(model: PoseModel, cfg: TrainConfig):
     model.to(dev)
     if cfg.channels_last:
         model.backbone.to(memory_format=torch.channels_last)
-    if cfg.freeze_stages > 0:
+    if cfg.freeze_stages != 0:
         n_frozen = model.backbone.freeze_early(cfg.freeze_stages)
-        log.debug("froze %d backbone parameters (stem + %d stages)", n_frozen, cfg.freeze_stages)
-    params = [p for p in model.backbone.parameters() if p.requires_grad]
+        log.debug("froze %d backbone parameters (stem + %s stages)", n_frozen, "all" if cfg.freeze_stages < 0 else cfg.freeze_stages)
+    params: list = [p for p in model.backbone.parameters() if p.requires_grad]
+    if cfg.trunk_lr_scale != 1.0:  # two groups (one group otherwise: checkpoints of earlier runs still resume)
+        trunk = {id(p) for p in model.backbone.trunk_parameters()}
+        groups = [{"params": [p for p in params if id(p) not in trunk], "lr": cfg.lr},
+                  {"params": [p for p in params if id(p) in trunk], "lr": cfg.lr * cfg.trunk_lr_scale}]
+        params = [g for g in groups if g["params"]]
     opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     scaler = torch.amp.GradScaler("cuda") if (cfg.amp and dev.type == "cuda") else None
     return opt, scaler
