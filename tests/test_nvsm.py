@@ -253,3 +253,25 @@ def test_demo_pipeline_tiny(tiny_data, tmp_path):
     assert set(mq["curves"]) == {"ImageNet features", "NeMo, 3 labels", "NVSM, 3 labels"} and len(mq["curves"]["ImageNet features"]) == 13
     # a second call reuses everything and rewrites the same report
     assert run_demo(tmp_path / "demo", data=tiny_data, shots=3, progress=False, profile=tiny).read_text().split("## Machine")[0] == text.split("## Machine")[0]
+
+
+def test_round_views_grid_for_many_anchors():
+    """Few anchors: the anchor-centred views (the paper); very many at full range: the fixed grid."""
+    from nvsm.nvsm import NVSMConfig, grid_poses, round_views, synthesis_poses
+
+    g = grid_poses(10.0, (0.0, 10.0, 20.0, 30.0))
+    assert g.shape == (144, 4)
+    assert torch.allclose(g[:4, 1], torch.tensor([0.0, 10.0, 20.0, 30.0]).deg2rad())
+    assert sorted({round(math.degrees(a)) % 360 for a in g[:, 0].tolist()}) == list(range(0, 360, 10))
+    assert torch.all(g[:, 2] == 0) and torch.all(g[:, 3] == 5)
+    ncfg = NVSMConfig()
+    few = torch.tensor([[0.3, 0.2, 0.0, 5.0]] * 14)
+    views, grid = round_views(few, 180.0, ncfg)
+    assert not grid and torch.equal(views, synthesis_poses(few, 180.0, 10.0, ncfg.elevation_offsets_deg)[0])
+    many = few.repeat(100, 1)  # 1400 anchor views x 36 x 5 > 20000
+    views, grid = round_views(many, 180.0, ncfg)
+    assert grid and views.shape == (144, 4)
+    views, grid = round_views(many, 20.0, ncfg)  # not yet the whole circle: anchor-centred
+    assert not grid and views.shape[0] == 1400 * 5 * 5
+    with pytest.raises(ValueError, match="grid_elevations_deg"):
+        NVSMConfig(grid_elevations_deg=())

@@ -185,6 +185,26 @@ def synthesis_poses(anchor_poses: torch.Tensor, half_range_deg: float, step_deg:
     return make_poses(az, el, p[:, 2], distance, dtype=torch.float32), a_idx
 
 
+def grid_poses(step_deg: float = 10.0, elevations_deg: Sequence[float] = (0.0, 10.0, 20.0, 30.0), distance: float = 5.0) -> torch.Tensor:
+    """``(360 / step * E, 4)`` views on a fixed grid: azimuths ``0, step, ...`` (radians) x the
+    elevations, in-plane rotation 0, at ``distance`` (the feasibility probe's 144 views for the
+    defaults). Used instead of anchor-centred views when those would be too many (many anchors)."""
+    az = azimuth_offsets(180.0, step_deg) + math.pi
+    el = torch.tensor([math.radians(x) for x in elevations_deg], dtype=torch.float64)
+    a, e = torch.meshgrid(az, el, indexing="ij")
+    return make_poses(a.reshape(-1), e.reshape(-1), torch.zeros(a.numel(), dtype=torch.float64), distance, dtype=torch.float32)
+
+
+def round_views(anchor_poses: torch.Tensor, half_range_deg: float, ncfg: "NVSMConfig") -> tuple[torch.Tensor, bool]:
+    """One round's synthesized poses: the anchor-centred views of :func:`synthesis_poses`, or the
+    grid of :func:`grid_poses` when the range is the whole circle and the anchor views would number
+    more than ``ncfg.max_views``. Returns ``(poses (S, 4), grid used)``."""
+    n = anchor_poses.shape[0] * len(ncfg.elevation_offsets_deg) * azimuth_offsets(half_range_deg, ncfg.sample_step_deg).numel()
+    if half_range_deg >= 180.0 and n > ncfg.max_views:
+        return grid_poses(ncfg.sample_step_deg, ncfg.grid_elevations_deg), True
+    return synthesis_poses(anchor_poses, half_range_deg, ncfg.sample_step_deg, ncfg.elevation_offsets_deg)[0], False
+
+
 @dataclass
 class SynthViews:
     """Synthesized feature maps: ``features (S, h, w, C)`` unit per covered cell (zero elsewhere),
@@ -333,6 +353,11 @@ class NVSMConfig:
     training on the labels). 0 is the paper: the first round matches with ImageNet features and
     the first training already mixes in its pseudo-labels. With ``initial_features="model"`` the
     first round then matches with the warmed-up model's features."""
+    max_views: int = setting(20000, help="a round at full range whose anchor-centred views would number more than this "
+                             "(e.g. --shots all: 1200 views x 36 x 5) matches against the fixed grid instead", section="nvsm",
+                             low=1)
+    grid_elevations_deg: tuple[float, ...] = setting((0.0, 10.0, 20.0, 30.0), help="elevations of that grid (azimuths "
+                                                     "every sample_step_deg, in-plane rotation 0)", section="nvsm")
     refine_steps: int = setting(30, help="render-and-compare steps refining each pseudo-label (0: the paper's "
                                 "synthesized pose)", section="nvsm", low=0)
     """Refine each pseudo-label by this many render-and-compare steps (:mod:`nvsm.pose`) from its
@@ -353,6 +378,9 @@ class NVSMConfig:
         if not 0 < self.tau_min <= self.tau:
             raise ValueError(f"tau_min: must lie in (0, tau], got {self.tau_min}")
         self.elevation_offsets_deg = tuple(float(x) for x in self.elevation_offsets_deg)
+        self.grid_elevations_deg = tuple(float(x) for x in self.grid_elevations_deg)
+        if not self.grid_elevations_deg or self.max_views < 1:
+            raise ValueError("grid_elevations_deg: needs at least one elevation, and max_views at least 1")
         self.imagenet_strides = check_strides(self.imagenet_strides, "imagenet_strides")
 
 
@@ -650,7 +678,9 @@ def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelle
             seen = model.memory.count.cpu()
             sigma = torch.where((seen > 0)[:, None], model.memory.features.cpu(), torch.zeros_like(model.memory.features.cpu()))
         fp = feats(pool_data, desc=f"round {rnd + 1}: unlabelled features")
-        syn, _ = synthesis_poses(a_poses, ranges[rnd], ncfg.sample_step_deg, ncfg.elevation_offsets_deg)
+        syn, on_grid = round_views(a_poses, ranges[rnd], ncfg)
+        if on_grid:
+            log.info("round %d: %d anchor views: matching against the %d-view grid", rnd + 1, a_poses.shape[0], syn.shape[0])
         scores = score_poses(verts, faces, sigma, syn, model.grid_camera(), fp, region=ncfg.region)
         best = scores.max(0).values
         ref = calibrate(best, ncfg.reference_quantile)
