@@ -23,14 +23,11 @@ import time
 import torch
 
 from nvsm.data.format import Dataset
-from nvsm.data.images import PoseImages
-from nvsm.data.splits import select_records
 from nvsm.geometry import pose_error
 from nvsm.io import json_text, write_json
 from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig, anchor_mesh_features, anchor_views, score_poses, synthesis_poses
-from nvsm.pseudo import calibrate, select_pseudo_labels
-from nvsm.train import TrainConfig, extract, model_config_for
+from nvsm.nvsm import NVSMConfig, anchor_views, anchor_mesh_features, calibrate, score_poses, select_pseudo_labels, synthesis_poses
+from nvsm.train import PoseImages, TrainConfig, extract, model_config_for, select_records
 
 
 def main(argv=None) -> dict:

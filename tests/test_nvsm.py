@@ -275,3 +275,32 @@ def test_round_views_grid_for_many_anchors():
     assert not grid and views.shape[0] == 1400 * 5 * 5
     with pytest.raises(ValueError, match="grid_elevations_deg"):
         NVSMConfig(grid_elevations_deg=())
+
+
+def test_fit_anchors_is_eq7_on_imagenet_features(tiny_data, tmp_path):
+    """The anchors method: features are the trunk's ImageNet maps (152 channels at strides 8+16), the
+    vertex bank is eq. 7's mean over the labelled views (mirrored ones included), the clutter bank
+    holds background cells, and the run evaluates like any other."""
+    from nvsm.model import PoseModel
+    from nvsm.nvsm import anchor_mesh_features, anchor_views, fit_anchors
+    from nvsm.pose import PoseConfig
+    from nvsm.train import PoseImages, evaluate, extract, select_records
+
+    cfg = tcfg(tiny_data, shots=None, method="anchors")
+    run = fit_anchors(cfg, tmp_path / "anch", progress=False)
+    model, ck = PoseModel.load(run / "model.pt")
+    assert ck["method"] == "anchors" and model.config.feature_source == "imagenet"
+    assert model.config.feature_dim == 152 and model.memory.features.shape == (model.mesh.n_vertices, 152)
+    split = Dataset(tiny_data).split("car", "train")
+    recs = select_records(split, None, 0)
+    x = torch.stack([PoseImages(split, recs)[i][0] for i in range(3)])
+    assert torch.allclose(model.features(x), model.backbone.pretrained_features(x, (8, 16)), atol=1e-6)
+    data = PoseImages(split, recs)
+    fa = torch.cat([extract(model.features, data), extract(model.features, data, flip=True)])
+    poses, principal = anchor_views(recs, True)
+    sigma, seen = anchor_mesh_features(fa, poses, principal, model.mesh, model.crop_camera(), model.stride)
+    assert torch.equal(model.memory.count, seen) and (seen > 0).any()
+    assert torch.allclose(model.memory.features[seen > 0], sigma[seen > 0], atol=1e-5)
+    assert 0 < int(model.clutter.filled) <= model.config.clutter_size
+    res = evaluate(model, Dataset(tiny_data).split("car", "test"), PoseConfig(steps=2), progress=False)
+    assert res["n_images"] == 5 and not res["failed"]

@@ -70,6 +70,8 @@ __all__ = [
     "PooledTrunk",
     "build_pooled_trunk",
     "register_pooled_trunk",
+    "trunk_channels",
+    "TRUNK_CHANNELS",
 ]
 
 logger = logging.getLogger(__name__)
@@ -79,6 +81,24 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 PRETRAINED_STRIDES = (8, 16)
 """The trunk strides :meth:`FeatureExtractor.pretrained_features` concatenates by default."""
+
+
+TRUNK_CHANNELS: dict[str, dict[int, int]] = {
+    "effnet-lite0": {8: 40, 16: 112, 32: 320},
+    "resnet50": {8: 512, 16: 1024, 32: 2048},
+}
+"""Channels of each registered trunk's maps at strides 8, 16 and 32."""
+
+
+def trunk_channels(name: str) -> dict[int, int]:
+    """``{stride: channels}`` of a backbone's trunk maps (:data:`TRUNK_CHANNELS`).
+
+    Raises:
+        ValueError: a backbone whose trunk channels are not known.
+    """
+    if name not in TRUNK_CHANNELS:
+        raise ValueError(f"backbone {name!r}: trunk channels unknown (known: {sorted(TRUNK_CHANNELS)})")
+    return TRUNK_CHANNELS[name]
 
 
 def check_strides(strides: Sequence[int], name: str = "strides") -> tuple[int, ...]:

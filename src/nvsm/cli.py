@@ -43,6 +43,7 @@ from nvsm.data.photos import convert_photos, parse_aspect_for
 from nvsm.data.splits import fewshot_split, save_split
 from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_instances
 from nvsm.demo import run_demo
+from nvsm.demo_real import run_demo_real
 from nvsm.io import check_writable, json_text, read_json, write_text
 from nvsm.methods import get_method, trainable_methods
 from nvsm.model import PoseModel
@@ -94,6 +95,9 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
     cfg = SynthConfig(
         categories=tuple(args.categories), n_train=args.train, n_test=args.test, scale=args.scale,
         seed=args.seed, procedural=args.procedural, max_instances=args.max_instances,
+        elevation_mean_deg=args.elevation[0], elevation_std_deg=args.elevation[1],
+        elevation_range_deg=tuple(args.elevation_range), body_colour_jitter=args.colour_jitter,
+        blur_max=args.blur, noise_max=args.noise, jpeg_quality_min=args.jpeg_quality,
     )
     if args.procedural:
         log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
@@ -208,7 +212,19 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    report = run_demo(out=args.out, data=args.data, quick=args.quick, shots=args.shots, seed=args.seed,
+    if args.real:
+        out = args.out if args.out is not None else "runs/demo-real"
+        cmd = "nvsm demo --real" + (" --quick" if args.quick else "") + (f" --real-pool {args.real_pool}" if args.real_pool else "")
+        report = run_demo_real(out=out, data=args.data, real_pool=args.real_pool, quick=args.quick, seed=args.seed,
+                               progress=not args.no_progress, command=cmd,
+                               write_docs=None if args.quick or args.no_docs else Path("docs/results-real.md"))
+        print(Path(report).read_text())
+        print(f"report: {report}")
+        return 0
+    if args.real_pool is not None:
+        log.error("--real-pool: for nvsm demo --real only")
+        return 2
+    report = run_demo(out=args.out or "runs/demo", data=args.data, quick=args.quick, shots=args.shots, seed=args.seed,
                       progress=not args.no_progress)
     print(Path(report).read_text())
     print(f"report: {report}")
@@ -356,6 +372,15 @@ def _add_data_commands(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-instances", type=int, default=48)
     p.add_argument("--procedural", action="store_true", help="parametric vehicles instead of the Debian models (fallback; never the benchmark)")
+    g = p.add_argument_group("realism", "options toward real photographs (defaults: the benchmark as it was)")
+    g.add_argument("--elevation", type=float, nargs=2, default=[12.0, 12.0], metavar=("MEAN", "STD"),
+                   help="camera elevation prior, normal(MEAN, STD) degrees (street photos: e.g. 7 5)")
+    g.add_argument("--elevation-range", type=float, nargs=2, default=[-15.0, 60.0], metavar=("LO", "HI"),
+                   help="elevations are clipped to this range, degrees (street photos: e.g. 0 15)")
+    g.add_argument("--colour-jitter", type=float, default=0.0, help="body hue/saturation randomisation, 0-0.5 (0: off)")
+    g.add_argument("--blur", type=float, default=0.0, help="Gaussian blur sigma up to this many pixels (0: off)")
+    g.add_argument("--noise", type=float, default=0.0, help="sensor noise std up to this, 0-255 units (0: off)")
+    g.add_argument("--jpeg-quality", type=int, default=None, help="re-encode as JPEG at quality between this and 95")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_data_synth)
@@ -457,7 +482,12 @@ def _add_training_commands(sub) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("demo", help="NVSM vs NeMo from 7 labels on the rendered cars, with a report")
-    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--out", default=None, help="output folder (default runs/demo, or runs/demo-real with --real)")
+    p.add_argument("--real", action="store_true",
+                   help="the real-photo demo: models from rendered labels (and real unlabelled photos) measured on real photos")
+    p.add_argument("--real-pool", default=None, metavar="DIR",
+                   help="with --real: photos with an index.jsonl, or a converted dataset (default: ../shared/data/real_car_photos)")
+    p.add_argument("--no-docs", action="store_true", help="with --real: do not write docs/results-real.md")
     p.add_argument("--data", default=None, help="dataset (default: data/synth, or data/synth-quick with --quick; built if missing)")
     p.add_argument("--quick", action="store_true", help="a smoke run of a few minutes (small data, short training)")
     p.add_argument("--shots", type=int, default=7)

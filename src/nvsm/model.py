@@ -43,6 +43,11 @@ class ModelConfig:
         n_vertices: target vertex count of the cuboid.
         momentum: vertex-bank momentum.
         clutter_size: clutter-bank capacity.
+        feature_source: ``"trained"`` (the backbone's decoder and head: NeMo's and NVSM's trained
+            features, ``dim`` channels) or ``"imagenet"`` (the trunk's own ImageNet maps at
+            ``imagenet_strides``, :meth:`nvsm.backbones.FeatureExtractor.pretrained_features`, whose
+            channel count replaces ``dim``; the ``anchors`` method: no training of the features).
+        imagenet_strides: the trunk strides of ``feature_source="imagenet"``.
     """
 
     category: str
@@ -54,6 +59,22 @@ class ModelConfig:
     n_vertices: int = 1000
     momentum: float = 0.9
     clutter_size: int = 2560
+    feature_source: str = "trained"
+    imagenet_strides: tuple[int, ...] = (8, 16)
+
+    def __post_init__(self) -> None:
+        if self.feature_source not in ("trained", "imagenet"):
+            raise ValueError(f"feature_source: 'trained' or 'imagenet', got {self.feature_source!r}")
+        self.imagenet_strides = tuple(int(x) for x in self.imagenet_strides)
+
+    @property
+    def feature_dim(self) -> int:
+        """Channels of the model's features: ``dim``, or the trunk's channels at ``imagenet_strides``."""
+        if self.feature_source == "trained":
+            return self.dim
+        from nvsm.backbones import trunk_channels
+
+        return sum(trunk_channels(self.backbone)[s] for s in self.imagenet_strides)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -66,6 +87,8 @@ class ModelConfig:
         d = dict(d)
         d["cuboid_ranges"] = tuple(tuple(r) for r in d["cuboid_ranges"])
         d["crop_size"] = tuple(d["crop_size"])
+        if "imagenet_strides" in d:
+            d["imagenet_strides"] = tuple(d["imagenet_strides"])
         return ModelConfig(**d)
 
 
@@ -85,8 +108,8 @@ class PoseModel(torch.nn.Module):
         self.mesh: CuboidMesh = make_cuboid(*config.cuboid_ranges, n_vertices=config.n_vertices)
         self.register_buffer("vertices", self.mesh.vertices.clone())
         self.register_buffer("faces", self.mesh.faces.clone())
-        self.memory = VertexMemory(self.mesh.n_vertices, config.dim, momentum=config.momentum)
-        self.clutter = ClutterBank(config.clutter_size, config.dim)
+        self.memory = VertexMemory(self.mesh.n_vertices, config.feature_dim, momentum=config.momentum)
+        self.clutter = ClutterBank(config.clutter_size, config.feature_dim)
 
     @property
     def stride(self) -> int:
@@ -101,7 +124,10 @@ class PoseModel(torch.nn.Module):
         return self.crop_camera().for_stride(self.stride)
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
-        """``(B, 3, H, W)`` RGB in [0, 1] -> ``(B, D, H/8, W/8)`` unit features."""
+        """``(B, 3, H, W)`` RGB in [0, 1] -> ``(B, D, H/8, W/8)`` unit features (``D`` =
+        ``config.feature_dim``; the trunk's ImageNet maps with ``feature_source="imagenet"``)."""
+        if self.config.feature_source == "imagenet":
+            return self.backbone.pretrained_features(images, self.config.imagenet_strides)
         return self.backbone(images)
 
     def estimator(self, config: PoseConfig | None = None) -> PoseEstimator:

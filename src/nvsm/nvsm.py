@@ -87,10 +87,10 @@ from nvsm.io import (
 from nvsm.memory import sample_features
 from nvsm.mesh import CuboidMesh, vertex_visibility
 from nvsm.metrics import viewpoint_bin, viewpoint_index
-from nvsm.model import PoseModel
+from nvsm.model import ModelConfig, PoseModel
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.pseudo import PseudoLabels, calibrate, pseudo_record, select_pseudo_labels
-from nvsm.render import render_features
+from nvsm.render import rasterize, render_features
 from nvsm.run import RunDir
 from nvsm.settings import setting, validate
 from nvsm.train import (
@@ -747,4 +747,73 @@ def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelle
     done = bool(rows) and rows[-1]["round"] >= len(ranges)
     model.save(out / "model.pt", "nvsm", {"train_config": asdict(cfg), "nvsm_config": asdict(ncfg), "rounds_done": rows[-1]["round"] if rows else 0,
                                           "rounds": len(ranges), "train_seconds": rows[-1]["seconds"] if rows else 0.0, "stopped_early": not done})
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# 5. a model without feature training: ImageNet features + mesh features from the anchors
+# --------------------------------------------------------------------------------------------
+
+
+def fit_anchors(cfg, out: str | Path = "runs/anchors", progress: bool = True, strides: Sequence[int] = PRETRAINED_STRIDES,
+                clutter_per_image: int = 20) -> Path:
+    """The ``anchors`` method: a pose model whose features are the ImageNet trunk's own maps
+    (``feature_source="imagenet"``, never trained) and whose vertex features are eq. 7's mean over
+    the labelled images (:func:`anchor_mesh_features`, mirrored copies included when ``cfg.flip``);
+    its clutter bank holds up to ``clutter_per_image`` feature cells per labelled view outside the
+    rendered cuboid (NeMo's loss needs it: ImageNet features are non-negative, so every cell would
+    otherwise favour poses that cover more cells). Pose is then render-and-compare as for NeMo.
+
+    Rendered labels are free, so ``cfg.shots=None`` (all of them) is the intended use: the
+    feasibility probe (``../shared/reference/feasibility-probe-real.md``) found these features carry
+    pose from renders to real KITTI cars where features trained on renders do not.
+
+    Writes ``config.json`` and ``model.pt`` (method ``"anchors"``) in ``out``; returns ``out``.
+
+    Raises:
+        ValueError: an unknown category, an unreadable labelled image, no labelled image.
+    """
+    out = Path(out)
+    ds = Dataset(cfg.data)
+    if cfg.category not in ds.categories:
+        raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
+    split = ds.split(cfg.category, "train")
+    cache: dict = {}
+    anchors, bad = _readable(split, select_records(split, cfg.shots, cfg.split_seed), cache)
+    if bad:
+        raise ValueError(f"{len(bad)} labelled image(s) cannot be read, e.g. {bad[0]}; fix or remove them")
+    if not anchors:
+        raise ValueError(f"{cfg.data}: no labelled images in {cfg.category}/train")
+    seed_everything(cfg.seed)
+    base = model_config_for(cfg, ds, split)
+    mcfg = ModelConfig(**{**asdict(base), "feature_source": "imagenet", "imagenet_strides": check_strides(strides)})
+    model = PoseModel(mcfg, pretrained=cfg.pretrained).eval()
+    data = PoseImages(split, anchors, cache=cache)
+    with torch.no_grad():
+        fa = extract(model.features, data, batch_size=cfg.batch_size, progress=progress, desc="anchor features")
+        if cfg.flip:
+            fa = torch.cat([fa, extract(model.features, data, flip=True, batch_size=cfg.batch_size, progress=progress, desc="mirrored")])
+    poses, principal = anchor_views(anchors, cfg.flip)
+    sigma, seen = anchor_mesh_features(fa, poses, principal, model.mesh, model.crop_camera(), model.stride)
+    model.memory.features.copy_(torch.where((seen > 0)[:, None], sigma, model.memory.features))
+    model.memory.count.copy_(seen)
+    grid = Camera(mcfg.focal, mcfg.crop_size, principal.double()).for_stride(model.stride)
+    frags, _, _ = rasterize(model.vertices.cpu(), model.faces.cpu(), poses.float(), grid, "auto")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    cells = fa.permute(0, 2, 3, 1)  # (A, h, w, C)
+    picked = []
+    for i in range(cells.shape[0]):
+        free = torch.nonzero(~frags.mask[i].reshape(-1)).squeeze(1)
+        if free.numel():
+            picked.append(cells[i].reshape(-1, cells.shape[-1])[free[torch.randperm(free.numel(), generator=gen)[:clutter_per_image]]])
+    if picked:
+        bg = torch.cat(picked)
+        model.clutter.push(bg[torch.randperm(bg.shape[0], generator=gen)[: mcfg.clutter_size]])
+    out.mkdir(parents=True, exist_ok=True)
+    resolved = {"train": asdict(cfg), "method": "anchors", "n_labelled": len(anchors), "anchors": sorted(r.id for r in anchors),
+                "imagenet_strides": list(mcfg.imagenet_strides), "vertices_seen": int((seen > 0).sum()), "model": mcfg.to_dict()}
+    write_text(out / "config.json", json.dumps(resolved, indent=2, default=json_default) + "\n", "run configuration")
+    model.save(out / "model.pt", "anchors", {"train_config": asdict(cfg), "train_seconds": 0.0, "stopped_early": False})
+    log.info("anchors: %d labelled images (%d views), %d of %d vertices seen, %d clutter cells", len(anchors), poses.shape[0],
+             int((seen > 0).sum()), model.mesh.n_vertices, int(model.clutter.filled))
     return out

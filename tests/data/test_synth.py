@@ -100,3 +100,25 @@ def test_dataset_reader_errors(tiny, tmp_path):
     rec2 = type(rec)(**{**rec.__dict__, "image": str(broken)})
     with pytest.raises(DatasetError, match="broken.jpg"):
         split.load_image(rec2)
+
+
+def test_realism_options_colour_blur_noise_jpeg():
+    """The photometric options: off by default (images unchanged); the colour jitter keeps the
+    coverage (alpha) and changes the hue; blur, noise and JPEG each change the image."""
+    import numpy as np
+
+    from nvsm.data.synth import SynthConfig, degrade, jitter_body_colour
+
+    rng = np.random.default_rng(0)
+    rgba = np.zeros((16, 24, 4), np.uint8)
+    rgba[4:12, 6:18] = (200, 40, 40, 255)  # a red body
+    rgba[3, 6:18] = (100, 20, 20, 128)  # a half-covered edge (premultiplied)
+    assert jitter_body_colour(rgba, 0.0, rng) is rgba
+    out = jitter_body_colour(rgba, 0.5, np.random.default_rng(3))
+    assert np.array_equal(out[..., 3], rgba[..., 3]) and not np.array_equal(out[4:12, 6:18, :3], rgba[4:12, 6:18, :3])
+    assert np.all(out[rgba[..., 3] == 0, :3] == 0)  # nothing appears outside the object
+    img = np.random.default_rng(1).integers(0, 256, (16, 24, 3)).astype(np.uint8)
+    assert np.array_equal(degrade(img, SynthConfig(), rng), img)
+    for kw in (dict(blur_max=2.0), dict(noise_max=10.0), dict(jpeg_quality_min=20)):
+        d = degrade(img, SynthConfig(**kw), np.random.default_rng(2))
+        assert d.shape == img.shape and d.dtype == np.uint8 and not np.array_equal(d, img), kw

@@ -85,6 +85,16 @@ class SynthConfig:
     procedural: bool = False
     """Use parametric vehicles instead of the Debian models (a fallback, never the benchmark)."""
     image_format: str = "jpg"
+    body_colour_jitter: float = 0.0
+    """Photometric realism options (ours; 0 = off, the benchmark as before): rotate the hue of the
+    rendered vehicle by up to this fraction of the colour circle (uniform in ``[-j, j]``) and scale
+    its saturation by ``U(1 - j, 1 + j)``, so body colours are not only the models' own liveries."""
+    blur_max: float = 0.0
+    """Gaussian blur of the whole image with sigma ``U(0, blur_max)`` pixels (defocus, motion)."""
+    noise_max: float = 0.0
+    """Gaussian sensor noise with a standard deviation ``U(0, noise_max)`` (in 0-255 units)."""
+    jpeg_quality_min: int | None = None
+    """Re-encode each image as JPEG at a quality ``U(jpeg_quality_min, 95)`` before it is stored."""
 
     def crop(self, category: str) -> tuple[int, int]:
         h, w = SYNTH_CROPS[category]
@@ -230,6 +240,40 @@ class MeshRenderer:
             px = px.reshape(h, ss, w, ss, 4).astype(np.float32).mean((1, 3))
             return np.clip(np.rint(px), 0, 255).astype(np.uint8)
         return np.ascontiguousarray(px)
+
+
+def jitter_body_colour(rgba: np.ndarray, amount: float, rng: np.random.Generator) -> np.ndarray:
+    """Premultiplied ``(H, W, 4)`` render with its hue rotated by ``U(-amount, amount)`` of the circle
+    and its saturation scaled by ``U(1 - amount, 1 + amount)`` (alpha and brightness kept)."""
+    if amount <= 0:
+        return rgba
+    a = rgba[..., 3:4].astype(np.float32) / 255.0
+    rgb = np.where(a > 0, rgba[..., :3].astype(np.float32) / np.maximum(a, 1e-6), 0.0)
+    hsv = np.asarray(Image.fromarray(np.clip(np.rint(rgb), 0, 255).astype(np.uint8)).convert("HSV"), dtype=np.float32)
+    hsv[..., 0] = np.mod(hsv[..., 0] + 255.0 * rng.uniform(-amount, amount), 255.0)
+    hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(1 - amount, 1 + amount), 0, 255)
+    out = np.asarray(Image.fromarray(np.rint(hsv).astype(np.uint8), "HSV").convert("RGB"), dtype=np.float32) * a
+    return np.concatenate([np.clip(np.rint(out), 0, 255).astype(np.uint8), rgba[..., 3:4]], axis=-1)
+
+
+def degrade(image: np.ndarray, cfg: SynthConfig, rng: np.random.Generator) -> np.ndarray:
+    """Blur, sensor noise and JPEG re-encoding of an ``(H, W, 3)`` uint8 image as ``cfg`` asks
+    (:class:`SynthConfig`'s ``blur_max``, ``noise_max``, ``jpeg_quality_min``; all off by default)."""
+    import io
+
+    from PIL import ImageFilter
+
+    img = image
+    if cfg.blur_max > 0:
+        img = np.asarray(Image.fromarray(img).filter(ImageFilter.GaussianBlur(float(rng.uniform(0, cfg.blur_max)))))
+    if cfg.noise_max > 0:
+        noisy = img.astype(np.float32) + rng.normal(0.0, float(rng.uniform(0, cfg.noise_max)), img.shape)
+        img = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    if cfg.jpeg_quality_min is not None:
+        buf = io.BytesIO()
+        Image.fromarray(img).save(buf, format="JPEG", quality=int(rng.integers(cfg.jpeg_quality_min, 96)))
+        img = np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
+    return img
 
 
 def composite(rgba: np.ndarray, background: np.ndarray) -> np.ndarray:
@@ -470,7 +514,8 @@ def build_synth(
                     light = sample_light(rng)
                     rgba = renderer.render(mesh, pose, focal, pr, **light)
                     bg = random_crop(bgs[int(rng.integers(len(bgs)))], size, rng)
-                    img = composite(rgba, bg)
+                    prng = _rng(cfg.seed, cat, split, i, "photometric")  # its own stream: the defaults stay as they were
+                    img = composite(jitter_body_colour(rgba, cfg.body_colour_jitter, prng), bg)
                     mask = rgba[..., 3] >= 128
                     if mask.sum() < 16:
                         raise RuntimeError(f"{cat}/{split}/{i}: the object is not visible (pose {pose.tolist()})")
@@ -482,6 +527,8 @@ def build_synth(
                             im, frac = img, 0.0
                         else:
                             im, frac, _ = occlude(img, mask, level, rng, cutouts, bg_test if split == "test" else bg_train)
+                        if cfg.blur_max > 0 or cfg.noise_max > 0 or cfg.jpeg_quality_min is not None:
+                            im = degrade(im, cfg, _rng(cfg.seed, cat, split, i, level, "degrade"))
                         rid = f"{i:05d}" if split == "train" else f"{i:05d}_L{level}"
                         rec = Annotation(
                             id=rid, image="", category=cat,

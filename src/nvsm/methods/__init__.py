@@ -7,6 +7,7 @@ and ``nvsm`` (:mod:`nvsm.methods.nvsm`). A new method is one module with a regis
 """
 
 from nvsm.methods import classifiers, nemo, nvsm  # noqa: F401  (registers the built-in methods)
+from nvsm.methods import anchors  # noqa: F401,I001  (after them: the tables list the paper's methods first)
 from nvsm.methods.base import (
     Evaluation,
     Method,

@@ -1,0 +1,386 @@
+"""``nvsm demo --real``: pose models from rendered labels (and unlabelled real photos) measured on real photos.
+
+The real-photo demo on cars (issue "Real photographs"), end to end, offline. Stages, each skipped
+when its output exists (an interrupted demo resumes):
+
+1. data: the rendered benchmark (``--data``, default ``data/synth``; built if missing, as ``nvsm
+   demo``), and, when the shared data are present (:func:`shared_root`), the real photos converted
+   by ``nvsm data photos`` into ``data/real_car_photos`` (``car/train``: the unlabelled Stanford Cars
+   pool; ``car/test``: the web photos with coarse viewpoints, used **only to measure**) and the KITTI
+   sample's cars converted by ``nvsm data kitti`` into ``data/kitti_sample_cars`` (every car of the
+   six frames, whatever its size or truncation, all in its ``train`` split: a smoke check of 5 cars
+   with exact poses);
+2. four models, all with the ImageNet trunk frozen (``freeze_stages``) unless the profile says
+   otherwise:
+
+   * ``anchors``: no training at all: ImageNet trunk features and mesh features averaged over all
+     rendered training labels (:func:`nvsm.nvsm.fit_anchors`; the feasibility probe's model);
+   * ``nemo``: NeMo trained on all rendered training labels;
+   * ``nvsm``: NVSM from ``nvsm_shots`` rendered labels plus the rest of the rendered training split
+     unlabelled (the rendered demo's NVSM);
+   * ``nvsm-real`` (the model of this demo, ``runs/demo-real/nvsm``): NVSM with every rendered
+     training label as an anchor and the real photos' unlabelled pool (``--real-pool``); skipped, and
+     said so in the report, when no pool is found;
+3. every model evaluated on the rendered test split, on the web photos (8-bin coarse viewpoint
+   accuracy) and on the KITTI cars (Acc@pi/6), each a JSON file in the model's folder;
+4. ``report.md``: the models side by side, with the machine, the command, the data and the settings;
+   with ``write_docs`` the same page goes to ``docs/results-real.md``.
+
+No real pose or viewpoint label is used for training or for choosing anything: the web photos'
+labels only score the finished models.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nvsm.data.format import Dataset
+from nvsm.data.kitti import convert_kitti
+from nvsm.data.photos import convert_photos
+from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.demo import machine
+from nvsm.io import load_checkpoint
+from nvsm.model import PoseModel
+from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
+from nvsm.report import provenance_lines
+from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
+
+log = logging.getLogger(__name__)
+
+MODELS = ("anchors", "nemo", "nvsm", "nvsm-real")
+"""The demo's models, in the report's order (folder names under ``--out``)."""
+
+LABELS = {
+    "anchors": "ImageNet features + rendered anchors (no training)",
+    "nemo": "NeMo, all rendered labels",
+    "nvsm": "NVSM, {shots} rendered labels + rendered pool",
+    "nvsm-real": "NVSM, all rendered labels + real pool",
+}
+
+
+@dataclass
+class RealDemoProfile:
+    """What ``nvsm demo --real`` trains and measures (``default`` and ``quick``)."""
+
+    name: str
+    data_train: int
+    """Rendered training images when the demo builds the rendered data (``quick``: a small set)."""
+    data_test: int
+    nemo_steps: int
+    """NeMo's training steps (batches) on all rendered labels."""
+    nvsm_shots: int
+    nvsm_rounds: int | None
+    nvsm_steps_per_round: int
+    real_rounds: int
+    real_steps_per_round: int
+    freeze_stages: int = -1
+    """:attr:`nvsm.train.TrainConfig.freeze_stages` of every trained model (-1: the whole trunk)."""
+    eval_levels: tuple[int, ...] | None = None
+    """Rendered test occlusion levels evaluated (``None``: all)."""
+    photo_limit: int | None = None
+    """Convert (and evaluate on) at most this many labelled photos (``None``: all; a seeded choice
+    spread over the views); only when the demo converts the photos itself."""
+    pool_limit: int | None = None
+    """Convert at most this many unlabelled photos for the pool (``None``: all)."""
+    train_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra :class:`nvsm.train.TrainConfig` fields (tests: tiny random models)."""
+    nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra :class:`nvsm.nvsm.NVSMConfig` fields."""
+
+
+PROFILES = {
+    "default": RealDemoProfile("default", 600, 200, nemo_steps=300, nvsm_shots=7, nvsm_rounds=None, nvsm_steps_per_round=100,
+                               real_rounds=3, real_steps_per_round=100),
+    "quick": RealDemoProfile("quick", 48, 8, nemo_steps=4, nvsm_shots=3, nvsm_rounds=1, nvsm_steps_per_round=3,
+                             real_rounds=1, real_steps_per_round=3, eval_levels=(0,), photo_limit=24, pool_limit=24,
+                             train_kwargs=dict(batch_size=8, dim=32, n_vertices=300, clutter_size=128, bg_per_image=4),
+                             nvsm_kwargs=dict(elevation_offsets_deg=(0.0,))),
+}
+
+
+def shared_root() -> Path | None:
+    """The shared data folder: ``$NVSM_SHARED`` if set, else ``../shared`` beside the repository
+    (the folder above ``src/``), else ``../shared`` beside the working folder; ``None`` when none
+    of them exists."""
+    env = os.environ.get("NVSM_SHARED")
+    if env:
+        return Path(env) if Path(env).is_dir() else None
+    for cand in (Path(__file__).resolve().parents[2].parent / "shared", Path.cwd().parent / "shared"):
+        if cand.is_dir():
+            return cand
+    return None
+
+
+def default_pool() -> Path | None:
+    """``<shared>/data/real_car_photos`` when it holds an ``index.jsonl``, else ``None``."""
+    root = shared_root()
+    if root is not None and (root / "data" / "real_car_photos" / "index.jsonl").is_file():
+        return root / "data" / "real_car_photos"
+    return None
+
+
+def ensure_rendered(path: Path, prof: RealDemoProfile, category: str, progress: bool) -> bool:
+    """Reuse the rendered dataset at ``path`` or build it (``default``: ``nvsm data synth``'s default
+    benchmark; other profiles: a small one of the category only). Returns whether it was built.
+
+    Raises:
+        ValueError: ``path`` holds a dataset without the category.
+    """
+    if (path / "dataset.json").exists():
+        if category not in Dataset(path).categories:
+            raise ValueError(f"{path}: holds a dataset without {category!r}; pass another --data")
+        return False
+    cfg = SynthConfig() if prof.name == "default" else SynthConfig(categories=(category,), n_train=prof.data_train, n_test=prof.data_test)
+    log.info("building the rendered benchmark in %s", path)
+    build_synth(path, cfg, progress=progress)
+    return True
+
+
+def crop_scale(data: Path, category: str) -> float:
+    """The crop scale of a dataset (its crops' focal over 3000)."""
+    return float(Dataset(data).split(category, "train").records[0].focal) / 3000.0
+
+
+def prepare_photos(pool: Path, out: Path, category: str, scale: float, progress: bool,
+                   pool_limit: int | None = None, photo_limit: int | None = None, seed: int = 0) -> Path:
+    """``out`` holding the real photos as a dataset: ``pool`` itself if it is one (a ``dataset.json``),
+    else the conversion of ``pool/index.jsonl`` by :func:`nvsm.data.photos.convert_photos` (unlabelled
+    photos to ``train``, labelled ones to ``test``), made once. With limits, only that many unlabelled
+    and labelled photos are converted (a seeded choice, the labelled ones spread over the views).
+
+    Raises:
+        ValueError: ``pool`` is neither a dataset nor a folder with an ``index.jsonl``.
+    """
+    if (pool / "dataset.json").is_file():
+        return pool
+    if not (pool / "index.jsonl").is_file():
+        raise ValueError(f"--real-pool: {pool} holds neither a dataset (dataset.json) nor photos with an index.jsonl")
+    if (out / "dataset.json").exists():
+        return out
+    index = pool / "index.jsonl"
+    if pool_limit is not None or photo_limit is not None:
+        lines = [ln for ln in index.read_text().splitlines() if ln.strip()]
+        rows = [json.loads(ln) for ln in lines]
+        unl = [i for i, r in enumerate(rows) if not r.get("viewpoint") and r.get("azimuth_deg") is None]
+        lab = [i for i, r in enumerate(rows) if i not in set(unl)]
+        keep = sorted(_pick(unl, pool_limit, None, seed) + _pick(lab, photo_limit, [rows[i].get("viewpoint") for i in lab], seed))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        index = out.parent / f"{out.name}-index.jsonl"
+        index.write_text("".join(lines[i] + "\n" for i in keep))
+    log.info("converting the photos of %s into %s", pool, out)
+    convert_photos(index, pool, out, category=category, scale=scale, on_error="skip", progress=progress)
+    return out
+
+
+def _pick(items: list[int], limit: int | None, groups: list | None, seed: int) -> list[int]:
+    """At most ``limit`` of ``items`` (all with ``None``), a seeded choice spread over ``groups``."""
+    if limit is None or len(items) <= limit:
+        return list(items)
+    rng = np.random.default_rng(seed)
+    if groups is None:
+        return sorted(items[i] for i in rng.permutation(len(items))[:limit].tolist())
+    keys = sorted({str(g) for g in groups})
+    per = max(1, limit // len(keys))
+    out = []
+    for k in keys:
+        idx = [items[i] for i, g in enumerate(groups) if str(g) == k]
+        out += [idx[i] for i in rng.permutation(len(idx))[:per].tolist()]
+    return sorted(out)[:limit]
+
+
+def prepare_kitti(root: Path, out: Path, scale: float, progress: bool) -> Path:
+    """Every car of a KITTI folder (``image_2``, ``label_2``, ``calib``), any size or truncation,
+    all in split ``train`` (``test_fraction=0``: no frame held out, since nothing trains on them),
+    converted once into ``out`` (:func:`nvsm.data.kitti.convert_kitti`)."""
+    if not (out / "dataset.json").exists():
+        convert_kitti(root, out, scale=scale, min_box_side=0, max_truncation=1.0, test_fraction=0.0, on_error="skip", progress=progress)
+    return out
+
+
+def evaluate_on(run: Path, name: str, data: Path, split: str, records: list | None, progress: bool) -> dict[str, Any]:
+    """Evaluate ``run`` on ``data``'s ``split`` (the given records), cached in ``run/eval_<name>.json``."""
+    path = run / f"eval_{name}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    model, ck = PoseModel.load(run / "model.pt")
+    sp = Dataset(data).split(model.config.category, split)
+    res = evaluate(model, sp, progress=progress, records=records)
+    res.update({"run": str(run), "data": str(data), "split": split, "method": ck["method"]})
+    path.write_text(json.dumps(res, indent=2) + "\n")
+    (run / f"eval_{name}.md").write_text(metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/{split}"))
+    return res
+
+
+def run_demo_real(out: str | Path = "runs/demo-real", data: str | Path | None = None, real_pool: str | Path | None = None,
+                  quick: bool = False, category: str = "car", seed: int = 0, progress: bool = True,
+                  profile: RealDemoProfile | None = None, write_docs: str | Path | None = None,
+                  command: str = "nvsm demo --real") -> Path:
+    """Run the real-photo demo (see the module docstring); returns the path of ``report.md``.
+
+    Args:
+        out: the demo folder (one subfolder per model).
+        data: the rendered dataset (default ``data/synth``, ``data/synth-quick`` with ``quick``;
+            built if missing).
+        real_pool: photos with an ``index.jsonl`` (converted here) or a converted dataset whose
+            ``<category>/train`` is the unlabelled pool and whose ``<category>/test`` holds the
+            coarse-labelled photos; default :func:`default_pool`.
+        profile: replaces the ``default``/``quick`` profiles (tests use a tiny one).
+        write_docs: also write the report there (``docs/results-real.md``).
+
+    Raises:
+        ValueError: a ``real_pool`` that is neither photos with an index nor a dataset.
+    """
+    prof = profile or PROFILES["quick" if quick else "default"]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = Path(data) if data is not None else Path("data/synth-quick" if quick else "data/synth")
+    times: dict[str, float] = json.loads((out / "times.json").read_text()) if (out / "times.json").exists() else {}
+
+    def stage(name: str, t0: float) -> None:
+        times[name] = round(times.get(name, 0.0) + time.perf_counter() - t0, 1)
+        (out / "times.json").write_text(json.dumps(times, indent=2) + "\n")
+
+    t = time.perf_counter()
+    if ensure_rendered(data, prof, category, progress):
+        stage("data", t)
+    scale = crop_scale(data, category)
+    shared = shared_root()
+    pool_src = Path(real_pool) if real_pool is not None else default_pool()
+    photos = kitti = None
+    t = time.perf_counter()
+    if pool_src is not None:
+        photos = prepare_photos(pool_src, data.parent / ("real_car_photos" if prof.name == "default" else f"real_car_photos-{prof.name}"),
+                                category, scale, progress, prof.pool_limit, prof.photo_limit, seed)
+    else:
+        log.warning("no real photos (no --real-pool, and no real_car_photos under the shared folder %s): "
+                    "the real-pool model and the photo evaluation are skipped", shared)
+    kroot = shared / "data" / "kitti_sample" if shared is not None else None
+    if kroot is not None and (kroot / "label_2").is_dir():
+        kitti = prepare_kitti(kroot, data.parent / ("kitti_sample_cars" if prof.name == "default" else f"kitti_sample_cars-{prof.name}"), scale, progress)
+    else:
+        log.warning("no KITTI sample under the shared folder (%s): the KITTI evaluation is skipped", shared)
+    stage("real_data", t)
+
+    base = dict(data=str(data), category=category, seed=seed, split_seed=seed, freeze_stages=prof.freeze_stages, **prof.train_kwargs)
+    dirs = {m: out / ("nvsm" if m == "nvsm-real" else m) for m in MODELS}
+    dirs["nvsm"] = out / "nvsm-rendered"
+    pool_split = None
+    if photos is not None:
+        ds = Dataset(photos)
+        pool_split = "train" if category in ds.categories and "train" in ds.splits(category) else None
+
+    def done(d: Path) -> bool:
+        return (d / "model.pt").exists() and not load_checkpoint(d / "model.pt", "model").get("stopped_early", False)
+
+    t = time.perf_counter()
+    if not done(dirs["anchors"]):
+        fit_anchors(TrainConfig(method="anchors", shots=None, **base), dirs["anchors"], progress=progress)
+        stage("anchors", t)
+    n_train = len(Dataset(data).split(category, "train").records)
+    bs = base.get("batch_size", TrainConfig.batch_size)
+    if not done(dirs["nemo"]):
+        t = time.perf_counter()
+        epochs = max(1, -(-prof.nemo_steps * bs // n_train))  # ceil(steps * batch / images)
+        log.info("training NeMo on all %d rendered labels (%d epochs)", n_train, epochs)
+        train(TrainConfig(method="nemo", shots=None, epochs=epochs, **base), dirs["nemo"], progress=progress)
+        stage("nemo_train", t)
+    if not done(dirs["nvsm"]):
+        t = time.perf_counter()
+        log.info("training NVSM on %d rendered labels + the rendered pool", prof.nvsm_shots)
+        train_nvsm(TrainConfig(method="nvsm", shots=prof.nvsm_shots, **base),
+                   NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs), dirs["nvsm"], progress=progress)
+        stage("nvsm_train", t)
+    if pool_split is not None and not done(dirs["nvsm-real"]):
+        t = time.perf_counter()
+        pool_data = photos
+        log.info("training NVSM on all rendered labels + the real pool of %s", pool_data)
+        train_nvsm(TrainConfig(method="nvsm", shots=None, **base),
+                   NVSMConfig(rounds=prof.real_rounds, steps_per_round=prof.real_steps_per_round, **prof.nvsm_kwargs),
+                   dirs["nvsm-real"], progress=progress, unlabelled=pool_data, unlabelled_split="train")
+        stage("nvsm_real_train", t)
+
+    t = time.perf_counter()
+    res: dict[str, dict[str, Any]] = {}
+    test = Dataset(data).split(category, "test")
+    syn_recs = [r for r in test.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
+    photo_recs = None
+    if photos is not None and "test" in Dataset(photos).splits(category):
+        photo_recs = [r for r in Dataset(photos).split(category, "test").records if r.label == "viewpoint"]
+    for m in MODELS:
+        if not (dirs[m] / "model.pt").exists():
+            continue
+        res[m] = {"rendered": evaluate_on(dirs[m], "rendered_test", data, "test", syn_recs, progress)}
+        if photo_recs:
+            res[m]["photos"] = evaluate_on(dirs[m], "photos_test", photos, "test", photo_recs, progress)
+        if kitti is not None:
+            res[m]["kitti"] = evaluate_on(dirs[m], "kitti_cars", kitti, "train", None, progress)
+    stage("eval", t)
+    report = write_report_real(out, res, prof, data, photos, kitti, pool_src, times, command)
+    if write_docs is not None:
+        Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
+        text = "\n".join(line for line in report.read_text().splitlines() if not line.startswith("!["))  # the run's figures stay in the run
+        Path(write_docs).write_text(text + "\n")
+    log.info("report: %s", report)
+    return report
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def write_report_real(out: Path, res: dict[str, dict[str, Any]], prof: RealDemoProfile, data: Path, photos: Path | None, kitti: Path | None,
+                      pool: Path | None, times: dict[str, float], command: str) -> Path:
+    """``report.md`` from the evaluations (nothing typed in): the models side by side."""
+    shots = prof.nvsm_shots
+    lines = [f"# nvsm demo --real ({prof.name} profile)", ""]
+    lines += provenance_lines(command, data, [machine()])
+    lines += ["", "Pose models of cars trained from **rendered labels only** (and, for the last one, unlabelled real photos), "
+              "measured on real photographs. No real pose or viewpoint label is used for training or for choosing anything.", ""]
+    lines += [f"- Real photos: {'`' + str(photos) + '`' if photos else 'not found (skipped)'}"
+              + (f", converted from `{pool}`" if pool and photos and Path(pool) != Path(photos) else ""),
+              f"- KITTI cars: {'`' + str(kitti) + '`' if kitti else 'not found (skipped)'}", ""]
+    lv0 = None
+    head = "| model | rendered test Acc@pi/6 L0 (%) | rendered test, all levels (%) | web photos, 8-bin viewpoint (%) | KITTI cars Acc@pi/6 (%) |"
+    lines += [head, "|---|---|---|---|---|"]
+    for m, r in res.items():
+        b = r["rendered"]["by_occlusion"]
+        lv0 = next(iter(b))
+        ph = r.get("photos", {}).get("coarse_viewpoint")
+        k = r.get("kitti")
+        ph_cell = f"{_pct(ph['accuracy'])} (n={ph['n']})" if ph else "-"
+        k_cell = f"{_pct(k['overall']['acc_pi_6'])} (n={k['overall']['n']})" if k else "-"
+        lines.append(f"| {LABELS[m].format(shots=shots)} | {_pct(b[lv0]['acc_pi_6'])} | {_pct(r['rendered']['overall']['acc_pi_6'])} | "
+                     f"{ph_cell} | {k_cell} |")
+    if "nvsm-real" not in res:
+        lines += ["", "The real-pool model was not trained: no real photos were found (pass `--real-pool DIR`)."]
+    if any("photos" in r for r in res.values()):
+        lines += ["", "## Web photos per view", "", "8-bin viewpoint accuracy per labelled view (%), and the share of all photos "
+                  "whose prediction is the front/back or left/right mirror of the label:", ""]
+        views = list(next(r["photos"]["coarse_viewpoint"]["per_view"] for r in res.values() if "photos" in r))
+        lines += ["| model | " + " | ".join(f"{v} (n={next(r['photos']['coarse_viewpoint']['per_view'][v]['n'] for r in res.values() if 'photos' in r)})" for v in views)
+                  + " | front/back | left/right |", "|---|" + "---|" * (len(views) + 2)]
+        for m, r in res.items():
+            if "photos" in r:
+                cv = r["photos"]["coarse_viewpoint"]
+                lines.append(f"| {LABELS[m].format(shots=shots)} | " + " | ".join(_pct(cv["per_view"][v]["accuracy"]) for v in views)
+                             + f" | {_pct(cv['front_back'])} | {_pct(cv['left_right'])} |")
+    if any("kitti" in r for r in res.values()):
+        lines += ["", "## KITTI cars", "", "Rotation error (degrees) of each car:", ""]
+        for m, r in res.items():
+            if "kitti" in r:
+                errs = ", ".join(f"{p['error_deg']:.0f}" for p in r["kitti"]["predictions"])
+                lines.append(f"- {LABELS[m].format(shots=shots)}: {errs}")
+    if lv0 is not None and "nvsm-real" in res:
+        lines += ["", "## The real-pool model's EM rounds", "", "![EM](nvsm/em.png)"]
+    lines += ["", "## Settings and time", "", "```", json.dumps({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2), "```", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path

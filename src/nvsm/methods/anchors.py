@@ -1,0 +1,46 @@
+"""The ``anchors`` method: no training; ImageNet trunk features and mesh features averaged over the
+labelled images (NVSM's eq. 7, :func:`nvsm.nvsm.fit_anchors`), then render-and-compare as NeMo."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from nvsm.methods.base import Method, Task, register_method
+from nvsm.methods.nemo import PoseModelPredictor, train_config
+from nvsm.model import PoseModel
+from nvsm.nvsm import fit_anchors
+from nvsm.train import TrainConfig
+
+
+@register_method("anchors")
+class Anchors(Method):
+    """ImageNet features + mesh features from the labelled images, without any training."""
+
+    title = "ImageNet + anchors"
+    colour = "#8c564b"
+    config_classes = {"train": TrainConfig}
+    sections = ("data", "backbone", "train")
+
+    def configs(self, profile, category: str, shots: int, seed: int) -> dict[str, Any]:
+        return {"train": train_config(profile, "anchors", category, shots, seed)}
+
+    def fit(self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True) -> dict[str, dict[str, Any] | None]:
+        """:func:`nvsm.nvsm.fit_anchors` (no pseudo-labels: ``None``)."""
+        if not (run / "model.pt").exists():
+            fit_anchors(configs["train"], run, progress=progress)
+        return {task.categories[0]: None}
+
+    def load(self, run: Path, configs: dict[str, Any]) -> PoseModelPredictor:
+        model, _ = PoseModel.load(run / "model.pt")
+        return PoseModelPredictor(model, run)
+
+    def train(self, config, out: str | Path, progress: bool = True) -> Path:
+        """:func:`nvsm.nvsm.fit_anchors` on ``config.train``'s labelled images (``--shots all``: every one).
+
+        Raises:
+            ValueError: ``config`` names an unlabelled pool (NVSM's only).
+        """
+        if config.pool.get("unlabelled") is not None:
+            raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
+        return fit_anchors(config.train, out, progress=progress)
