@@ -26,7 +26,9 @@ from nvsm.data.format import Dataset
 from nvsm.geometry import pose_error
 from nvsm.io import json_text, write_json
 from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig, anchor_views, anchor_mesh_features, calibrate, score_poses, select_pseudo_labels, synthesis_poses
+from nvsm.nvsm import (
+    NVSMConfig, anchor_mesh_features, anchor_views, calibrate, score_poses, select_pseudo_labels, synthesis_poses,
+)
 from nvsm.train import PoseImages, TrainConfig, extract, model_config_for, select_records
 
 

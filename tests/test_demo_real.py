@@ -11,16 +11,27 @@ import pytest
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo_real import RealDemoProfile, run_demo_real, shared_root
 
-TINY = dict(nemo_steps=2, nvsm_shots=3, nvsm_rounds=1, nvsm_steps_per_round=2, real_rounds=1, real_steps_per_round=2,
-            eval_levels=(0,), photo_limit=12, pool_limit=8,
-            train_kwargs=dict(batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4),
-            nvsm_kwargs=dict(elevation_offsets_deg=(0.0,), refine_steps=2))
+TINY = dict(
+    nemo_steps=2,
+    nvsm_shots=3,
+    nvsm_rounds=1,
+    nvsm_steps_per_round=2,
+    real_rounds=1,
+    real_steps_per_round=2,
+    eval_levels=(0,),
+    photo_limit=12,
+    pool_limit=8,
+    train_kwargs=dict(batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4),
+    nvsm_kwargs=dict(elevation_offsets_deg=(0.0,), refine_steps=2),
+)
 
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("dr") / "synth"
-    build_synth(out, SynthConfig(categories=("car",), n_train=12, n_test=3, scale=0.25, seed=3, procedural=True), progress=False)
+    build_synth(
+        out, SynthConfig(categories=("car",), n_train=12, n_test=3, scale=0.25, seed=3, procedural=True), progress=False
+    )
     return out
 
 
@@ -28,8 +39,13 @@ def test_demo_real_without_shared_skips_real_pieces(tiny_data, tmp_path, monkeyp
     monkeypatch.setenv("NVSM_SHARED", str(tmp_path / "nowhere"))
     assert shared_root() is None
     docs = tmp_path / "docs" / "results-real.md"
-    report = run_demo_real(tmp_path / "demo", data=tiny_data, progress=False, profile=RealDemoProfile("tiny", 12, 3, **TINY),
-                           write_docs=docs)
+    report = run_demo_real(
+        tmp_path / "demo",
+        data=tiny_data,
+        progress=False,
+        profile=RealDemoProfile("tiny", 12, 3, **TINY),
+        write_docs=docs,
+    )
     text = report.read_text()
     assert "| ImageNet features + rendered anchors (no training) |" in text and "| NeMo, all rendered labels |" in text
     assert "| NVSM, 3 rendered labels + rendered pool |" in text
@@ -41,18 +57,30 @@ def test_demo_real_without_shared_skips_real_pieces(tiny_data, tmp_path, monkeyp
     assert not (tmp_path / "demo" / "nvsm").exists()
     assert docs.read_text().startswith("# nvsm demo --real") and "![" not in docs.read_text()
     # a second call reuses every model and evaluation and writes the same table
-    again = run_demo_real(tmp_path / "demo", data=tiny_data, progress=False, profile=RealDemoProfile("tiny", 12, 3, **TINY))
+    again = run_demo_real(
+        tmp_path / "demo", data=tiny_data, progress=False, profile=RealDemoProfile("tiny", 12, 3, **TINY)
+    )
     assert again.read_text().split("## Settings")[0] == text.split("## Settings")[0]
 
 
 @pytest.mark.slow
 def test_demo_real_with_shared_photos_and_kitti(tiny_data, tmp_path):
     root = shared_root()
-    if root is None or not (root / "data" / "real_car_photos" / "index.jsonl").exists() or not (root / "data" / "kitti_sample").exists():
+    if (
+        root is None
+        or not (root / "data" / "real_car_photos" / "index.jsonl").exists()
+        or not (root / "data" / "kitti_sample").exists()
+    ):
         pytest.skip("the shared real photos / KITTI sample are not here (set NVSM_SHARED)")
-    report = run_demo_real(tmp_path / "demo", data=tiny_data, progress=False, profile=RealDemoProfile("tiny", 12, 3, **TINY))
+    report = run_demo_real(
+        tmp_path / "demo", data=tiny_data, progress=False, profile=RealDemoProfile("tiny", 12, 3, **TINY)
+    )
     text = report.read_text()
-    assert "| NVSM, all rendered labels + real pool |" in text and "## Web photos per view" in text and "## KITTI cars" in text
+    assert (
+        "| NVSM, all rendered labels + real pool |" in text
+        and "## Web photos per view" in text
+        and "## KITTI cars" in text
+    )
     cfg = json.loads((tmp_path / "demo" / "nvsm" / "config.json").read_text())
     assert cfg["pool_size"] == 8 and cfg["n_labelled"] == 12 and cfg["unlabelled"]["labels"] == {"none": 8}
     from nvsm.data.format import Dataset

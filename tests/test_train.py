@@ -179,4 +179,5 @@ def test_freeze_whole_trunk_keeps_imagenet_features(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="trunk_lr_scale"):
         cfg(tiny_data, trunk_lr_scale=0.0)
     with pytest.raises(SystemExit):
-        main(["train", "--data", str(tiny_data), "--category", "car", "--out", str(tmp_path / "bad"), "--freeze-stages", "x"])
+        main(["train", "--data", str(tiny_data), "--category", "car", "--out", str(tmp_path / "bad"),
+              "--freeze-stages", "x"])

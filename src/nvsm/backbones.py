@@ -328,7 +328,9 @@ class FeatureExtractor(nn.Module):
     def trunk_parameters(self) -> list[nn.Parameter]:
         """The parameters of the ImageNet trunk (everything but ``body.decoder`` and ``head``)."""
         dec = getattr(self.body, "decoder", None)
-        skip = {id(p) for p in self.head.parameters()} | ({id(p) for p in dec.parameters()} if dec is not None else set())
+        skip = {id(p) for p in self.head.parameters()}
+        if dec is not None:
+            skip |= {id(p) for p in dec.parameters()}
         return [p for p in self.parameters() if id(p) not in skip]
 
     def train(self, mode: bool = True) -> "FeatureExtractor":

@@ -214,7 +214,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     if args.real:
         out = args.out if args.out is not None else "runs/demo-real"
-        cmd = "nvsm demo --real" + (" --quick" if args.quick else "") + (f" --real-pool {args.real_pool}" if args.real_pool else "")
+        cmd = "nvsm demo --real" + (" --quick" if args.quick else "")
+        cmd += f" --real-pool {args.real_pool}" if args.real_pool else ""
         report = run_demo_real(out=out, data=args.data, real_pool=args.real_pool, quick=args.quick, seed=args.seed,
                                progress=not args.no_progress, command=cmd,
                                write_docs=None if args.quick or args.no_docs else Path("docs/results-real.md"))
@@ -484,9 +485,10 @@ def _add_training_commands(sub) -> None:
     p = sub.add_parser("demo", help="NVSM vs NeMo from 7 labels on the rendered cars, with a report")
     p.add_argument("--out", default=None, help="output folder (default runs/demo, or runs/demo-real with --real)")
     p.add_argument("--real", action="store_true",
-                   help="the real-photo demo: models from rendered labels (and real unlabelled photos) measured on real photos")
+                   help="the real-photo demo: models from rendered labels (and real unlabelled photos) on real photos")
     p.add_argument("--real-pool", default=None, metavar="DIR",
-                   help="with --real: photos with an index.jsonl, or a converted dataset (default: ../shared/data/real_car_photos)")
+                   help="with --real: photos with an index.jsonl or a converted dataset "
+                        "(default: ../shared/data/real_car_photos)")
     p.add_argument("--no-docs", action="store_true", help="with --real: do not write docs/results-real.md")
     p.add_argument("--data", default=None, help="dataset (default: data/synth, or data/synth-quick with --quick; built if missing)")
     p.add_argument("--quick", action="store_true", help="a smoke run of a few minutes (small data, short training)")

@@ -97,12 +97,33 @@ class RealDemoProfile:
 
 
 PROFILES = {
-    "default": RealDemoProfile("default", 600, 200, nemo_steps=300, nvsm_shots=7, nvsm_rounds=None, nvsm_steps_per_round=100,
-                               real_rounds=3, real_steps_per_round=100),
-    "quick": RealDemoProfile("quick", 48, 8, nemo_steps=4, nvsm_shots=3, nvsm_rounds=1, nvsm_steps_per_round=3,
-                             real_rounds=1, real_steps_per_round=3, eval_levels=(0,), photo_limit=24, pool_limit=24,
-                             train_kwargs=dict(batch_size=8, dim=32, n_vertices=300, clutter_size=128, bg_per_image=4),
-                             nvsm_kwargs=dict(elevation_offsets_deg=(0.0,))),
+    "default": RealDemoProfile(
+        "default",
+        600,
+        200,
+        nemo_steps=300,
+        nvsm_shots=7,
+        nvsm_rounds=None,
+        nvsm_steps_per_round=100,
+        real_rounds=3,
+        real_steps_per_round=100,
+    ),
+    "quick": RealDemoProfile(
+        "quick",
+        48,
+        8,
+        nemo_steps=4,
+        nvsm_shots=3,
+        nvsm_rounds=1,
+        nvsm_steps_per_round=3,
+        real_rounds=1,
+        real_steps_per_round=3,
+        eval_levels=(0,),
+        photo_limit=24,
+        pool_limit=24,
+        train_kwargs=dict(batch_size=8, dim=32, n_vertices=300, clutter_size=128, bg_per_image=4),
+        nvsm_kwargs=dict(elevation_offsets_deg=(0.0,)),
+    ),
 }
 
 
@@ -138,7 +159,11 @@ def ensure_rendered(path: Path, prof: RealDemoProfile, category: str, progress: 
         if category not in Dataset(path).categories:
             raise ValueError(f"{path}: holds a dataset without {category!r}; pass another --data")
         return False
-    cfg = SynthConfig() if prof.name == "default" else SynthConfig(categories=(category,), n_train=prof.data_train, n_test=prof.data_test)
+    cfg = (
+        SynthConfig()
+        if prof.name == "default"
+        else SynthConfig(categories=(category,), n_train=prof.data_train, n_test=prof.data_test)
+    )
     log.info("building the rendered benchmark in %s", path)
     build_synth(path, cfg, progress=progress)
     return True
@@ -149,8 +174,16 @@ def crop_scale(data: Path, category: str) -> float:
     return float(Dataset(data).split(category, "train").records[0].focal) / 3000.0
 
 
-def prepare_photos(pool: Path, out: Path, category: str, scale: float, progress: bool,
-                   pool_limit: int | None = None, photo_limit: int | None = None, seed: int = 0) -> Path:
+def prepare_photos(
+    pool: Path,
+    out: Path,
+    category: str,
+    scale: float,
+    progress: bool,
+    pool_limit: int | None = None,
+    photo_limit: int | None = None,
+    seed: int = 0,
+) -> Path:
     """``out`` holding the real photos as a dataset: ``pool`` itself if it is one (a ``dataset.json``),
     else the conversion of ``pool/index.jsonl`` by :func:`nvsm.data.photos.convert_photos` (unlabelled
     photos to ``train``, labelled ones to ``test``), made once. With limits, only that many unlabelled
@@ -171,7 +204,9 @@ def prepare_photos(pool: Path, out: Path, category: str, scale: float, progress:
         rows = [json.loads(ln) for ln in lines]
         unl = [i for i, r in enumerate(rows) if not r.get("viewpoint") and r.get("azimuth_deg") is None]
         lab = [i for i, r in enumerate(rows) if i not in set(unl)]
-        keep = sorted(_pick(unl, pool_limit, None, seed) + _pick(lab, photo_limit, [rows[i].get("viewpoint") for i in lab], seed))
+        keep = sorted(
+            _pick(unl, pool_limit, None, seed) + _pick(lab, photo_limit, [rows[i].get("viewpoint") for i in lab], seed)
+        )
         out.parent.mkdir(parents=True, exist_ok=True)
         index = out.parent / f"{out.name}-index.jsonl"
         index.write_text("".join(lines[i] + "\n" for i in keep))
@@ -201,7 +236,16 @@ def prepare_kitti(root: Path, out: Path, scale: float, progress: bool) -> Path:
     all in split ``train`` (``test_fraction=0``: no frame held out, since nothing trains on them),
     converted once into ``out`` (:func:`nvsm.data.kitti.convert_kitti`)."""
     if not (out / "dataset.json").exists():
-        convert_kitti(root, out, scale=scale, min_box_side=0, max_truncation=1.0, test_fraction=0.0, on_error="skip", progress=progress)
+        convert_kitti(
+            root,
+            out,
+            scale=scale,
+            min_box_side=0,
+            max_truncation=1.0,
+            test_fraction=0.0,
+            on_error="skip",
+            progress=progress,
+        )
     return out
 
 
@@ -215,14 +259,24 @@ def evaluate_on(run: Path, name: str, data: Path, split: str, records: list | No
     res = evaluate(model, sp, progress=progress, records=records)
     res.update({"run": str(run), "data": str(data), "split": split, "method": ck["method"]})
     path.write_text(json.dumps(res, indent=2) + "\n")
-    (run / f"eval_{name}.md").write_text(metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/{split}"))
+    (run / f"eval_{name}.md").write_text(
+        metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/{split}")
+    )
     return res
 
 
-def run_demo_real(out: str | Path = "runs/demo-real", data: str | Path | None = None, real_pool: str | Path | None = None,
-                  quick: bool = False, category: str = "car", seed: int = 0, progress: bool = True,
-                  profile: RealDemoProfile | None = None, write_docs: str | Path | None = None,
-                  command: str = "nvsm demo --real") -> Path:
+def run_demo_real(
+    out: str | Path = "runs/demo-real",
+    data: str | Path | None = None,
+    real_pool: str | Path | None = None,
+    quick: bool = False,
+    category: str = "car",
+    seed: int = 0,
+    progress: bool = True,
+    profile: RealDemoProfile | None = None,
+    write_docs: str | Path | None = None,
+    command: str = "nvsm demo --real",
+) -> Path:
     """Run the real-photo demo (see the module docstring); returns the path of ``report.md``.
 
     Args:
@@ -257,19 +311,42 @@ def run_demo_real(out: str | Path = "runs/demo-real", data: str | Path | None = 
     photos = kitti = None
     t = time.perf_counter()
     if pool_src is not None:
-        photos = prepare_photos(pool_src, data.parent / ("real_car_photos" if prof.name == "default" else f"real_car_photos-{prof.name}"),
-                                category, scale, progress, prof.pool_limit, prof.photo_limit, seed)
+        photos = prepare_photos(
+            pool_src,
+            data.parent / ("real_car_photos" if prof.name == "default" else f"real_car_photos-{prof.name}"),
+            category,
+            scale,
+            progress,
+            prof.pool_limit,
+            prof.photo_limit,
+            seed,
+        )
     else:
-        log.warning("no real photos (no --real-pool, and no real_car_photos under the shared folder %s): "
-                    "the real-pool model and the photo evaluation are skipped", shared)
+        log.warning(
+            "no real photos (no --real-pool, and no real_car_photos under the shared folder %s): "
+            "the real-pool model and the photo evaluation are skipped",
+            shared,
+        )
     kroot = shared / "data" / "kitti_sample" if shared is not None else None
     if kroot is not None and (kroot / "label_2").is_dir():
-        kitti = prepare_kitti(kroot, data.parent / ("kitti_sample_cars" if prof.name == "default" else f"kitti_sample_cars-{prof.name}"), scale, progress)
+        kitti = prepare_kitti(
+            kroot,
+            data.parent / ("kitti_sample_cars" if prof.name == "default" else f"kitti_sample_cars-{prof.name}"),
+            scale,
+            progress,
+        )
     else:
         log.warning("no KITTI sample under the shared folder (%s): the KITTI evaluation is skipped", shared)
     stage("real_data", t)
 
-    base = dict(data=str(data), category=category, seed=seed, split_seed=seed, freeze_stages=prof.freeze_stages, **prof.train_kwargs)
+    base = dict(
+        data=str(data),
+        category=category,
+        seed=seed,
+        split_seed=seed,
+        freeze_stages=prof.freeze_stages,
+        **prof.train_kwargs,
+    )
     dirs = {m: out / ("nvsm" if m == "nvsm-real" else m) for m in MODELS}
     dirs["nvsm"] = out / "nvsm-rendered"
     pool_split = None
@@ -295,16 +372,25 @@ def run_demo_real(out: str | Path = "runs/demo-real", data: str | Path | None = 
     if not done(dirs["nvsm"]):
         t = time.perf_counter()
         log.info("training NVSM on %d rendered labels + the rendered pool", prof.nvsm_shots)
-        train_nvsm(TrainConfig(method="nvsm", shots=prof.nvsm_shots, **base),
-                   NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs), dirs["nvsm"], progress=progress)
+        train_nvsm(
+            TrainConfig(method="nvsm", shots=prof.nvsm_shots, **base),
+            NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs),
+            dirs["nvsm"],
+            progress=progress,
+        )
         stage("nvsm_train", t)
     if pool_split is not None and not done(dirs["nvsm-real"]):
         t = time.perf_counter()
         pool_data = photos
         log.info("training NVSM on all rendered labels + the real pool of %s", pool_data)
-        train_nvsm(TrainConfig(method="nvsm", shots=None, **base),
-                   NVSMConfig(rounds=prof.real_rounds, steps_per_round=prof.real_steps_per_round, **prof.nvsm_kwargs),
-                   dirs["nvsm-real"], progress=progress, unlabelled=pool_data, unlabelled_split="train")
+        train_nvsm(
+            TrainConfig(method="nvsm", shots=None, **base),
+            NVSMConfig(rounds=prof.real_rounds, steps_per_round=prof.real_steps_per_round, **prof.nvsm_kwargs),
+            dirs["nvsm-real"],
+            progress=progress,
+            unlabelled=pool_data,
+            unlabelled_split="train",
+        )
         stage("nvsm_real_train", t)
 
     t = time.perf_counter()
@@ -326,7 +412,9 @@ def run_demo_real(out: str | Path = "runs/demo-real", data: str | Path | None = 
     report = write_report_real(out, res, prof, data, photos, kitti, pool_src, times, command)
     if write_docs is not None:
         Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
-        text = "\n".join(line for line in report.read_text().splitlines() if not line.startswith("!["))  # the run's figures stay in the run
+        text = "\n".join(
+            line for line in report.read_text().splitlines() if not line.startswith("![")
+        )  # the run's figures stay in the run
         Path(write_docs).write_text(text + "\n")
     log.info("report: %s", report)
     return report
@@ -336,19 +424,36 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
 
-def write_report_real(out: Path, res: dict[str, dict[str, Any]], prof: RealDemoProfile, data: Path, photos: Path | None, kitti: Path | None,
-                      pool: Path | None, times: dict[str, float], command: str) -> Path:
+def write_report_real(
+    out: Path,
+    res: dict[str, dict[str, Any]],
+    prof: RealDemoProfile,
+    data: Path,
+    photos: Path | None,
+    kitti: Path | None,
+    pool: Path | None,
+    times: dict[str, float],
+    command: str,
+) -> Path:
     """``report.md`` from the evaluations (nothing typed in): the models side by side."""
     shots = prof.nvsm_shots
     lines = [f"# nvsm demo --real ({prof.name} profile)", ""]
     lines += provenance_lines(command, data, [machine()])
-    lines += ["", "Pose models of cars trained from **rendered labels only** (and, for the last one, unlabelled real photos), "
-              "measured on real photographs. No real pose or viewpoint label is used for training or for choosing anything.", ""]
-    lines += [f"- Real photos: {'`' + str(photos) + '`' if photos else 'not found (skipped)'}"
-              + (f", converted from `{pool}`" if pool and photos and Path(pool) != Path(photos) else ""),
-              f"- KITTI cars: {'`' + str(kitti) + '`' if kitti else 'not found (skipped)'}", ""]
+    lines += [
+        "",
+        "Pose models of cars trained from **rendered labels only** (and, for the last one, unlabelled real photos), "
+        "measured on real photographs. No real pose or viewpoint label is used for training or for choosing anything.",
+        "",
+    ]
+    lines += [
+        f"- Real photos: {'`' + str(photos) + '`' if photos else 'not found (skipped)'}"
+        + (f", converted from `{pool}`" if pool and photos and Path(pool) != Path(photos) else ""),
+        f"- KITTI cars: {'`' + str(kitti) + '`' if kitti else 'not found (skipped)'}",
+        "",
+    ]
     lv0 = None
-    head = "| model | rendered test Acc@pi/6 L0 (%) | rendered test, all levels (%) | web photos, 8-bin viewpoint (%) | KITTI cars Acc@pi/6 (%) |"
+    head = ("| model | rendered test Acc@pi/6 L0 (%) | rendered test, all levels (%) | web photos, 8-bin viewpoint (%) "
+            "| KITTI cars Acc@pi/6 (%) |")
     lines += [head, "|---|---|---|---|---|"]
     for m, r in res.items():
         b = r["rendered"]["by_occlusion"]
@@ -357,21 +462,34 @@ def write_report_real(out: Path, res: dict[str, dict[str, Any]], prof: RealDemoP
         k = r.get("kitti")
         ph_cell = f"{_pct(ph['accuracy'])} (n={ph['n']})" if ph else "-"
         k_cell = f"{_pct(k['overall']['acc_pi_6'])} (n={k['overall']['n']})" if k else "-"
-        lines.append(f"| {LABELS[m].format(shots=shots)} | {_pct(b[lv0]['acc_pi_6'])} | {_pct(r['rendered']['overall']['acc_pi_6'])} | "
-                     f"{ph_cell} | {k_cell} |")
+        cells = [LABELS[m].format(shots=shots), _pct(b[lv0]["acc_pi_6"]), _pct(r["rendered"]["overall"]["acc_pi_6"])]
+        cells += [ph_cell, k_cell]
+        lines.append("| " + " | ".join(cells) + " |")
     if "nvsm-real" not in res:
         lines += ["", "The real-pool model was not trained: no real photos were found (pass `--real-pool DIR`)."]
     if any("photos" in r for r in res.values()):
-        lines += ["", "## Web photos per view", "", "8-bin viewpoint accuracy per labelled view (%), and the share of all photos "
-                  "whose prediction is the front/back or left/right mirror of the label:", ""]
-        views = list(next(r["photos"]["coarse_viewpoint"]["per_view"] for r in res.values() if "photos" in r))
-        lines += ["| model | " + " | ".join(f"{v} (n={next(r['photos']['coarse_viewpoint']['per_view'][v]['n'] for r in res.values() if 'photos' in r)})" for v in views)
-                  + " | front/back | left/right |", "|---|" + "---|" * (len(views) + 2)]
+        lines += [
+            "",
+            "## Web photos per view",
+            "",
+            "8-bin viewpoint accuracy per labelled view (%), and the share of all photos "
+            "whose prediction is the front/back or left/right mirror of the label:",
+            "",
+        ]
+        first = next(r["photos"]["coarse_viewpoint"]["per_view"] for r in res.values() if "photos" in r)
+        views = list(first)
+        lines += [
+            "| model | " + " | ".join(f"{v} (n={first[v]['n']})" for v in views) + " | front/back | left/right |",
+            "|---|" + "---|" * (len(views) + 2),
+        ]
         for m, r in res.items():
             if "photos" in r:
                 cv = r["photos"]["coarse_viewpoint"]
-                lines.append(f"| {LABELS[m].format(shots=shots)} | " + " | ".join(_pct(cv["per_view"][v]["accuracy"]) for v in views)
-                             + f" | {_pct(cv['front_back'])} | {_pct(cv['left_right'])} |")
+                lines.append(
+                    f"| {LABELS[m].format(shots=shots)} | "
+                    + " | ".join(_pct(cv["per_view"][v]["accuracy"]) for v in views)
+                    + f" | {_pct(cv['front_back'])} | {_pct(cv['left_right'])} |"
+                )
     if any("kitti" in r for r in res.values()):
         lines += ["", "## KITTI cars", "", "Rotation error (degrees) of each car:", ""]
         for m, r in res.items():
@@ -380,7 +498,15 @@ def write_report_real(out: Path, res: dict[str, dict[str, Any]], prof: RealDemoP
                 lines.append(f"- {LABELS[m].format(shots=shots)}: {errs}")
     if lv0 is not None and "nvsm-real" in res:
         lines += ["", "## The real-pool model's EM rounds", "", "![EM](nvsm/em.png)"]
-    lines += ["", "## Settings and time", "", "```", json.dumps({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2), "```", ""]
+    lines += [
+        "",
+        "## Settings and time",
+        "",
+        "```",
+        json.dumps({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2),
+        "```",
+        "",
+    ]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

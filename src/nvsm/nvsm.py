@@ -185,21 +185,24 @@ def synthesis_poses(anchor_poses: torch.Tensor, half_range_deg: float, step_deg:
     return make_poses(az, el, p[:, 2], distance, dtype=torch.float32), a_idx
 
 
-def grid_poses(step_deg: float = 10.0, elevations_deg: Sequence[float] = (0.0, 10.0, 20.0, 30.0), distance: float = 5.0) -> torch.Tensor:
+def grid_poses(step_deg: float = 10.0, elevations_deg: Sequence[float] = (0.0, 10.0, 20.0, 30.0),
+               distance: float = 5.0) -> torch.Tensor:
     """``(360 / step * E, 4)`` views on a fixed grid: azimuths ``0, step, ...`` (radians) x the
     elevations, in-plane rotation 0, at ``distance`` (the feasibility probe's 144 views for the
     defaults). Used instead of anchor-centred views when those would be too many (many anchors)."""
     az = azimuth_offsets(180.0, step_deg) + math.pi
     el = torch.tensor([math.radians(x) for x in elevations_deg], dtype=torch.float64)
     a, e = torch.meshgrid(az, el, indexing="ij")
-    return make_poses(a.reshape(-1), e.reshape(-1), torch.zeros(a.numel(), dtype=torch.float64), distance, dtype=torch.float32)
+    zero = torch.zeros(a.numel(), dtype=torch.float64)
+    return make_poses(a.reshape(-1), e.reshape(-1), zero, distance, dtype=torch.float32)
 
 
 def round_views(anchor_poses: torch.Tensor, half_range_deg: float, ncfg: "NVSMConfig") -> tuple[torch.Tensor, bool]:
     """One round's synthesized poses: the anchor-centred views of :func:`synthesis_poses`, or the
     grid of :func:`grid_poses` when the range is the whole circle and the anchor views would number
     more than ``ncfg.max_views``. Returns ``(poses (S, 4), grid used)``."""
-    n = anchor_poses.shape[0] * len(ncfg.elevation_offsets_deg) * azimuth_offsets(half_range_deg, ncfg.sample_step_deg).numel()
+    n_offsets = azimuth_offsets(half_range_deg, ncfg.sample_step_deg).numel()
+    n = anchor_poses.shape[0] * len(ncfg.elevation_offsets_deg) * n_offsets
     if half_range_deg >= 180.0 and n > ncfg.max_views:
         return grid_poses(ncfg.sample_step_deg, ncfg.grid_elevations_deg), True
     return synthesis_poses(anchor_poses, half_range_deg, ncfg.sample_step_deg, ncfg.elevation_offsets_deg)[0], False
@@ -680,7 +683,8 @@ def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelle
         fp = feats(pool_data, desc=f"round {rnd + 1}: unlabelled features")
         syn, on_grid = round_views(a_poses, ranges[rnd], ncfg)
         if on_grid:
-            log.info("round %d: %d anchor views: matching against the %d-view grid", rnd + 1, a_poses.shape[0], syn.shape[0])
+            log.info("round %d: %d anchor views: matching against the %d-view grid", rnd + 1, a_poses.shape[0],
+                     syn.shape[0])
         scores = score_poses(verts, faces, sigma, syn, model.grid_camera(), fp, region=ncfg.region)
         best = scores.max(0).values
         ref = calibrate(best, ncfg.reference_quantile)
@@ -755,8 +759,8 @@ def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelle
 # --------------------------------------------------------------------------------------------
 
 
-def fit_anchors(cfg, out: str | Path = "runs/anchors", progress: bool = True, strides: Sequence[int] = PRETRAINED_STRIDES,
-                clutter_per_image: int = 20) -> Path:
+def fit_anchors(cfg, out: str | Path = "runs/anchors", progress: bool = True,
+                strides: Sequence[int] = PRETRAINED_STRIDES, clutter_per_image: int = 20) -> Path:
     """The ``anchors`` method: a pose model whose features are the ImageNet trunk's own maps
     (``feature_source="imagenet"``, never trained) and whose vertex features are eq. 7's mean over
     the labelled images (:func:`anchor_mesh_features`, mirrored copies included when ``cfg.flip``);
@@ -792,7 +796,8 @@ def fit_anchors(cfg, out: str | Path = "runs/anchors", progress: bool = True, st
     with torch.no_grad():
         fa = extract(model.features, data, batch_size=cfg.batch_size, progress=progress, desc="anchor features")
         if cfg.flip:
-            fa = torch.cat([fa, extract(model.features, data, flip=True, batch_size=cfg.batch_size, progress=progress, desc="mirrored")])
+            fm = extract(model.features, data, flip=True, batch_size=cfg.batch_size, progress=progress, desc="mirrored")
+            fa = torch.cat([fa, fm])
     poses, principal = anchor_views(anchors, cfg.flip)
     sigma, seen = anchor_mesh_features(fa, poses, principal, model.mesh, model.crop_camera(), model.stride)
     model.memory.features.copy_(torch.where((seen > 0)[:, None], sigma, model.memory.features))
@@ -805,15 +810,18 @@ def fit_anchors(cfg, out: str | Path = "runs/anchors", progress: bool = True, st
     for i in range(cells.shape[0]):
         free = torch.nonzero(~frags.mask[i].reshape(-1)).squeeze(1)
         if free.numel():
-            picked.append(cells[i].reshape(-1, cells.shape[-1])[free[torch.randperm(free.numel(), generator=gen)[:clutter_per_image]]])
+            pick = free[torch.randperm(free.numel(), generator=gen)[:clutter_per_image]]
+            picked.append(cells[i].reshape(-1, cells.shape[-1])[pick])
     if picked:
         bg = torch.cat(picked)
         model.clutter.push(bg[torch.randperm(bg.shape[0], generator=gen)[: mcfg.clutter_size]])
     out.mkdir(parents=True, exist_ok=True)
-    resolved = {"train": asdict(cfg), "method": "anchors", "n_labelled": len(anchors), "anchors": sorted(r.id for r in anchors),
-                "imagenet_strides": list(mcfg.imagenet_strides), "vertices_seen": int((seen > 0).sum()), "model": mcfg.to_dict()}
+    resolved = {"train": asdict(cfg), "method": "anchors", "n_labelled": len(anchors),
+                "anchors": sorted(r.id for r in anchors), "imagenet_strides": list(mcfg.imagenet_strides),
+                "vertices_seen": int((seen > 0).sum()), "model": mcfg.to_dict()}
     write_text(out / "config.json", json.dumps(resolved, indent=2, default=json_default) + "\n", "run configuration")
     model.save(out / "model.pt", "anchors", {"train_config": asdict(cfg), "train_seconds": 0.0, "stopped_early": False})
-    log.info("anchors: %d labelled images (%d views), %d of %d vertices seen, %d clutter cells", len(anchors), poses.shape[0],
+    log.info("anchors: %d labelled images (%d views), %d of %d vertices seen, %d clutter cells",
+             len(anchors), poses.shape[0],
              int((seen > 0).sum()), model.mesh.n_vertices, int(model.clutter.filled))
     return out

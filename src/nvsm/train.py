@@ -109,10 +109,12 @@ class TrainConfig:
             raise ValueError(f"max_minutes: must be positive, got {self.max_minutes!r}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers: must be >= 0, got {self.num_workers!r}")
-        if not (isinstance(self.trunk_lr_scale, (int, float)) and math.isfinite(self.trunk_lr_scale) and self.trunk_lr_scale > 0):
+        s = self.trunk_lr_scale
+        if isinstance(s, bool) or not (isinstance(s, (int, float)) and math.isfinite(s) and s > 0):
             raise ValueError(f"trunk_lr_scale: must be a positive number, got {self.trunk_lr_scale!r}")
         if isinstance(self.freeze_stages, bool) or not isinstance(self.freeze_stages, int) or self.freeze_stages < -1:
-            raise ValueError(f"freeze_stages: a number of stages >= 0, or -1 (the whole trunk), got {self.freeze_stages!r}")
+            raise ValueError(f"freeze_stages: a number of stages >= 0, or -1 (the whole trunk), got "
+                             f"{self.freeze_stages!r}")
 
 
 def check_device(name: str, what: str = "device") -> "torch.device":
@@ -257,7 +259,8 @@ def build_optimizer(model: PoseModel, cfg: TrainConfig):
         model.backbone.to(memory_format=torch.channels_last)
     if cfg.freeze_stages != 0:
         n_frozen = model.backbone.freeze_early(cfg.freeze_stages)
-        log.debug("froze %d backbone parameters (stem + %s stages)", n_frozen, "all" if cfg.freeze_stages < 0 else cfg.freeze_stages)
+        log.debug("froze %d backbone parameters (stem + %s stages)", n_frozen,
+                  "all" if cfg.freeze_stages < 0 else cfg.freeze_stages)
     params: list = [p for p in model.backbone.parameters() if p.requires_grad]
     if cfg.trunk_lr_scale != 1.0:  # two groups (one group otherwise: checkpoints of earlier runs still resume)
         trunk = {id(p) for p in model.backbone.trunk_parameters()}

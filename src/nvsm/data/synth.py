@@ -514,7 +514,7 @@ def build_synth(
                     light = sample_light(rng)
                     rgba = renderer.render(mesh, pose, focal, pr, **light)
                     bg = random_crop(bgs[int(rng.integers(len(bgs)))], size, rng)
-                    prng = _rng(cfg.seed, cat, split, i, "photometric")  # its own stream: the defaults stay as they were
+                    prng = _rng(cfg.seed, cat, split, i, "photometric")  # own stream: the defaults stay as they were
                     img = composite(jitter_body_colour(rgba, cfg.body_colour_jitter, prng), bg)
                     mask = rgba[..., 3] >= 128
                     if mask.sum() < 16:
