@@ -289,6 +289,7 @@ def test_fit_anchors_is_eq7_on_imagenet_features(tiny_data, tmp_path):
     cfg = tcfg(tiny_data, shots=None, method="anchors")
     run = fit_anchors(cfg, tmp_path / "anch", progress=False)
     model, ck = PoseModel.load(run / "model.pt")
+    model.eval()
     assert ck["method"] == "anchors" and model.config.feature_source == "imagenet"
     assert model.config.feature_dim == 152 and model.memory.features.shape == (model.mesh.n_vertices, 152)
     split = Dataset(tiny_data).split("car", "train")
@@ -302,5 +303,6 @@ def test_fit_anchors_is_eq7_on_imagenet_features(tiny_data, tmp_path):
     assert torch.equal(model.memory.count, seen) and (seen > 0).any()
     assert torch.allclose(model.memory.features[seen > 0], sigma[seen > 0], atol=1e-5)
     assert 0 < int(model.clutter.filled) <= model.config.clutter_size
-    res = evaluate(model, Dataset(tiny_data).split("car", "test"), PoseConfig(steps=2), progress=False)
-    assert res["n_images"] == 5 and not res["failed"]
+    test = Dataset(tiny_data).split("car", "test")
+    res = evaluate(model, test, PoseConfig(steps=2), progress=False)
+    assert res["n_images"] == len(test.records) and not res["failed"] and res["pose_config"]["init_score"] == "auto"

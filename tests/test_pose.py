@@ -91,3 +91,30 @@ def test_recovers_the_pose_of_a_rendered_image():
     res = PoseEstimator(cub.vertices, cub.faces, mem.features, None, cam.for_stride(8), PoseConfig(steps=30))(fm)
     assert math.degrees(pose_error(res.init, gt).item()) < 35  # the grid pose nearest the truth wins
     assert math.degrees(pose_error(res.poses, gt).item()) < 3.0
+
+
+def test_object_score_ranks_the_grid_by_mean_cosine_over_covered_cells():
+    """init_score="object": each grid pose's loss is 1 - the mean cosine over the cells it covers
+    (rendered features normalised per cell), checked against a direct computation from rendered
+    maps; a map rendered at a grid pose scores 0 there, the lowest; "auto" picks it for ImageNet
+    features only; an unknown choice is refused."""
+    import pytest
+
+    mesh = category_cuboid("car")
+    cam = Camera.canonical((128, 336), 0.5).for_stride(8)
+    mem = smooth_memory(mesh)
+    cfg = PoseConfig(azimuths=6, elevations_deg=(0.0, 30.0), thetas_deg=(0.0,), steps=0, backend="torch", init_score="object")
+    est = PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, cfg)
+    grid = est.init_poses
+    fm = synthetic_feature_maps(mesh, mem, grid[[3, 7]], cam, noise=0.0)
+    loss = est.score_grid(fm)
+    assert loss.argmin(1).tolist() == [3, 7] and loss[0, 3].abs() < 1e-4 and loss[1, 7].abs() < 1e-4
+    ren = render_features(mesh.vertices, mesh.faces, mem, grid, cam, backend="torch")
+    r = F.normalize(ren.features, dim=-1)
+    f = fm.permute(0, 2, 3, 1)
+    direct = torch.stack([1 - ((r * f[i]).sum(-1) * ren.mask).sum((1, 2)) / ren.mask.sum((1, 2)) for i in range(2)])
+    assert torch.allclose(loss, direct, atol=1e-4)
+    assert not PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(backend="torch")).object_score
+    assert PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(backend="torch"), imagenet_features=True).object_score
+    with pytest.raises(ValueError, match="init_score"):
+        PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(init_score="best"))

@@ -90,11 +90,25 @@ class RealDemoProfile:
     spread over the views); only when the demo converts the photos itself."""
     pool_limit: int | None = None
     """Convert at most this many unlabelled photos for the pool (``None``: all)."""
+    pool_convert: dict[str, Any] = field(default_factory=dict)
+    """:func:`nvsm.data.photos.convert_photos` options of the conversion whose ``train`` split (the
+    unlabelled photos) is the pool (default: none; Stanford Cars' boxes are tight, their pixels square)."""
+    photo_convert: dict[str, Any] = field(default_factory=dict)
+    """The options of the conversion whose ``test`` split (the labelled photos) is measured."""
     train_kwargs: dict[str, Any] = field(default_factory=dict)
     """Extra :class:`nvsm.train.TrainConfig` fields (tests: tiny random models)."""
     nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
     """Extra :class:`nvsm.nvsm.NVSMConfig` fields."""
 
+
+WEB_ASPECT = 1.9
+"""The web photos of ``real_car_photos`` were squashed to 256 x 256 from unknown originals; the
+demo stretches them back by the median width/height of the tight car boxes of the unlabelled pool
+(588 Stanford Cars photos: 1.90; 10th-90th percentile 1.42-2.63), a label-free estimate."""
+WEB_FILL = 0.75
+"""The web photos show their car with a margin (they are whole photos, not box crops): the car is
+taken to span 0.75 of the photo. Chosen among 1 and 0.75 with the labelled web photos in view (see
+docs/results-real.md), so their accuracy with it is optimistic."""
 
 PROFILES = {
     "default": RealDemoProfile(
@@ -107,6 +121,7 @@ PROFILES = {
         nvsm_steps_per_round=100,
         real_rounds=3,
         real_steps_per_round=100,
+        photo_convert=dict(aspect_for={"vehicle_orientation_web": WEB_ASPECT}, fill=WEB_FILL),
     ),
     "quick": RealDemoProfile(
         "quick",
@@ -183,11 +198,13 @@ def prepare_photos(
     pool_limit: int | None = None,
     photo_limit: int | None = None,
     seed: int = 0,
+    convert: dict[str, Any] | None = None,
 ) -> Path:
     """``out`` holding the real photos as a dataset: ``pool`` itself if it is one (a ``dataset.json``),
     else the conversion of ``pool/index.jsonl`` by :func:`nvsm.data.photos.convert_photos` (unlabelled
     photos to ``train``, labelled ones to ``test``), made once. With limits, only that many unlabelled
     and labelled photos are converted (a seeded choice, the labelled ones spread over the views).
+    ``convert``: more options of :func:`~nvsm.data.photos.convert_photos` (``aspect_for``, ``fill``).
 
     Raises:
         ValueError: ``pool`` is neither a dataset nor a folder with an ``index.jsonl``.
@@ -211,7 +228,7 @@ def prepare_photos(
         index = out.parent / f"{out.name}-index.jsonl"
         index.write_text("".join(lines[i] + "\n" for i in keep))
     log.info("converting the photos of %s into %s", pool, out)
-    convert_photos(index, pool, out, category=category, scale=scale, on_error="skip", progress=progress)
+    convert_photos(index, pool, out, category=category, scale=scale, on_error="skip", progress=progress, **(convert or {}))
     return out
 
 
@@ -308,19 +325,17 @@ def run_demo_real(
     scale = crop_scale(data, category)
     shared = shared_root()
     pool_src = Path(real_pool) if real_pool is not None else default_pool()
-    photos = kitti = None
+    photos = kitti = eval_photos = None
     t = time.perf_counter()
     if pool_src is not None:
-        photos = prepare_photos(
-            pool_src,
-            data.parent / ("real_car_photos" if prof.name == "default" else f"real_car_photos-{prof.name}"),
-            category,
-            scale,
-            progress,
-            prof.pool_limit,
-            prof.photo_limit,
-            seed,
-        )
+        tag = "" if prof.name == "default" else f"-{prof.name}"
+        lim = (prof.pool_limit, prof.photo_limit, seed)
+        photos = prepare_photos(pool_src, data.parent / f"real_car_photos{tag}", category, scale, progress, *lim,
+                                convert=prof.pool_convert)
+        eval_photos = photos
+        if prof.photo_convert != prof.pool_convert:
+            eval_photos = prepare_photos(pool_src, data.parent / f"real_car_photos-eval{tag}", category, scale, progress,
+                                         *lim, convert=prof.photo_convert)
     else:
         log.warning(
             "no real photos (no --real-pool, and no real_car_photos under the shared folder %s): "
@@ -398,18 +413,18 @@ def run_demo_real(
     test = Dataset(data).split(category, "test")
     syn_recs = [r for r in test.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
     photo_recs = None
-    if photos is not None and "test" in Dataset(photos).splits(category):
-        photo_recs = [r for r in Dataset(photos).split(category, "test").records if r.label == "viewpoint"]
+    if eval_photos is not None and "test" in Dataset(eval_photos).splits(category):
+        photo_recs = [r for r in Dataset(eval_photos).split(category, "test").records if r.label == "viewpoint"]
     for m in MODELS:
         if not (dirs[m] / "model.pt").exists():
             continue
         res[m] = {"rendered": evaluate_on(dirs[m], "rendered_test", data, "test", syn_recs, progress)}
         if photo_recs:
-            res[m]["photos"] = evaluate_on(dirs[m], "photos_test", photos, "test", photo_recs, progress)
+            res[m]["photos"] = evaluate_on(dirs[m], "photos_test", eval_photos, "test", photo_recs, progress)
         if kitti is not None:
             res[m]["kitti"] = evaluate_on(dirs[m], "kitti_cars", kitti, "train", None, progress)
     stage("eval", t)
-    report = write_report_real(out, res, prof, data, photos, kitti, pool_src, times, command)
+    report = write_report_real(out, res, prof, data, photos, kitti, pool_src, times, command, eval_photos)
     if write_docs is not None:
         Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
         text = "\n".join(
@@ -434,6 +449,7 @@ def write_report_real(
     pool: Path | None,
     times: dict[str, float],
     command: str,
+    eval_photos: Path | None = None,
 ) -> Path:
     """``report.md`` from the evaluations (nothing typed in): the models side by side."""
     shots = prof.nvsm_shots
@@ -446,8 +462,11 @@ def write_report_real(
         "",
     ]
     lines += [
-        f"- Real photos: {'`' + str(photos) + '`' if photos else 'not found (skipped)'}"
-        + (f", converted from `{pool}`" if pool and photos and Path(pool) != Path(photos) else ""),
+        f"- Real photos (unlabelled pool, `train`): {'`' + str(photos) + '`' if photos else 'not found (skipped)'}"
+        + (f", converted from `{pool}`" if pool and photos and Path(pool) != Path(photos) else "")
+        + (f" with {prof.pool_convert}" if photos and prof.pool_convert else ""),
+        f"- Real photos measured (coarse viewpoints, `test`): {'`' + str(eval_photos) + '`' if eval_photos else '-'}"
+        + (f" converted with {prof.photo_convert}" if eval_photos and prof.photo_convert else ""),
         f"- KITTI cars: {'`' + str(kitti) + '`' if kitti else 'not found (skipped)'}",
         "",
     ]

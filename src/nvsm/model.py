@@ -133,7 +133,8 @@ class PoseModel(torch.nn.Module):
     def estimator(self, config: PoseConfig | None = None) -> PoseEstimator:
         """A render-and-compare estimator with the current vertex features and clutter model."""
         clutter = self.clutter.mean() if int(self.clutter.filled) > 0 else None
-        return PoseEstimator(self.vertices.cpu(), self.faces.cpu(), self.memory.features.cpu(), None if clutter is None else clutter.cpu(), self.grid_camera(), config)
+        return PoseEstimator(self.vertices.cpu(), self.faces.cpu(), self.memory.features.cpu(), None if clutter is None else clutter.cpu(),
+                             self.grid_camera(), config, imagenet_features=self.config.feature_source == "imagenet")
 
     # ---------------------------------------------------------------- persistence
     def checkpoint(self, method: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:

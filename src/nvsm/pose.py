@@ -65,6 +65,13 @@ class PoseConfig:
     """Refine this many grid poses per image (the best, then the next best at least
     ``start_separation_deg`` away in rotation) and keep the lowest final loss. NeMo refines one."""
     start_separation_deg: float = 60.0
+    init_score: str = "auto"
+    """How the initial grid poses are ranked: ``"loss"`` (NeMo's clutter-robust loss of the module
+    docstring), ``"object"`` (the mean cosine similarity over the cells the pose's cuboid covers,
+    rendered features normalised per cell: NVSM's eq. 3 with ``region="object"``, the feasibility
+    probe's score), or ``"auto"``: ``"object"`` for models on ImageNet features
+    (:attr:`nvsm.model.ModelConfig.feature_source`, whose non-negative cosines make NeMo's loss favour
+    poses that cover more cells), ``"loss"`` otherwise. Refinement always uses NeMo's loss."""
 
     @staticmethod
     def nemo() -> "PoseConfig":
@@ -102,9 +109,12 @@ class PoseEstimator:
         clutter: ``(D,)`` clutter vector or ``None``.
         camera: the camera of the **feature grid** (e.g. ``crop_camera.for_stride(8)``).
         config: the schedule.
+        imagenet_features: the features are ImageNet trunk maps (``init_score="auto"`` then ranks the grid
+            by the object score).
     """
 
-    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor, memory: torch.Tensor, clutter: torch.Tensor | None, camera: Camera, config: PoseConfig | None = None):
+    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor, memory: torch.Tensor, clutter: torch.Tensor | None,
+                 camera: Camera, config: PoseConfig | None = None, imagenet_features: bool = False):
         self.cfg = config or PoseConfig()
         self.vertices = vertices.float()
         self.faces = faces.long()
@@ -112,6 +122,9 @@ class PoseEstimator:
         self.memory = memory.detach().float()
         self.clutter = None if (clutter is None or not self.cfg.use_clutter) else clutter.detach().float()
         self.camera = camera
+        if self.cfg.init_score not in ("auto", "loss", "object"):
+            raise ValueError(f"init_score: 'auto', 'loss' or 'object', got {self.cfg.init_score!r}")
+        self.object_score = self.cfg.init_score == "object" or (self.cfg.init_score == "auto" and imagenet_features)
         self.init_poses = self.cfg.initial_poses()
         with torch.no_grad():
             frags, _, _ = rasterize(self.vertices, self.faces, self.init_poses, camera, self.cfg.backend)
@@ -143,16 +156,33 @@ class PoseEstimator:
         base = torch.relu(-clu).sum(1)[img_of_pose]  # uncovered cells contribute ReLU(0 - clu)
         return 1.0 - (covered + base) / n
 
+    def _object_loss(self, s: torch.Tensor, pix: torch.Tensor, face: torch.Tensor, bary: torch.Tensor, n_poses: int) -> torch.Tensor:
+        """``1 -`` the mean over covered cells of ``<R(h,w) / |R(h,w)|, F(h,w)>`` per pose, for one image
+        (``s (1, V, N)``)."""
+        n = s.shape[2]
+        pose_i = torch.div(pix, n, rounding_mode="floor")
+        cell = pix - pose_i * n
+        vid = self.faces.to(s.device)[face]  # (P, 3)
+        dot = (bary * s[0][vid, cell[:, None]]).sum(-1)
+        norm = (bary[..., None] * self.memory.to(s.device)[vid]).sum(1).norm(dim=-1).clamp(min=1e-6)
+        tot = torch.zeros(n_poses, device=s.device).index_add(0, pose_i, dot / norm)
+        cnt = torch.zeros(n_poses, device=s.device).index_add(0, pose_i, torch.ones_like(dot))
+        return 1.0 - tot / cnt.clamp(min=1.0)
+
     @torch.no_grad()
     def score_grid(self, fmaps: torch.Tensor) -> torch.Tensor:
-        """``(B, P)`` loss of every initial pose for every image."""
+        """``(B, P)`` loss of every initial pose for every image (``PoseConfig.init_score``)."""
         s, clu = self._similarities(fmaps)
         b = s.shape[0]
         p = self.init_poses.shape[0]
         fr = self._init
         out = []
         for i in range(b):
-            out.append(self._loss(s[i : i + 1], clu[i : i + 1], fr.pix, fr.pix_face, fr.bary.to(s.device), p, torch.zeros(p, dtype=torch.long, device=s.device)))
+            if self.object_score:
+                out.append(self._object_loss(s[i : i + 1], fr.pix, fr.pix_face, fr.bary.to(s.device), p))
+            else:
+                zero = torch.zeros(p, dtype=torch.long, device=s.device)
+                out.append(self._loss(s[i : i + 1], clu[i : i + 1], fr.pix, fr.pix_face, fr.bary.to(s.device), p, zero))
         return torch.stack(out)
 
     def select_starts(self, grid: torch.Tensor) -> torch.Tensor:
