@@ -18,6 +18,7 @@ TINY = dict(
     nvsm_steps_per_round=2,
     real_rounds=1,
     real_steps_per_round=2,
+    real_warmup_steps=1,
     eval_levels=(0,),
     photo_limit=12,
     pool_limit=8,

@@ -47,7 +47,7 @@ from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo import machine
-from nvsm.io import load_checkpoint
+from nvsm.io import json_text, load_checkpoint, write_json
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
 from nvsm.report import provenance_lines
@@ -81,6 +81,10 @@ class RealDemoProfile:
     nvsm_steps_per_round: int
     real_rounds: int
     real_steps_per_round: int
+    real_warmup_steps: int = 0
+    """The real-pool NVSM's steps on the rendered labels alone before its first round, which then
+    matches with the warmed-up model's features (``initial_features="model"``); 0: the paper's start
+    from ImageNet features."""
     freeze_stages: int = -1
     """:attr:`nvsm.train.TrainConfig.freeze_stages` of every trained model (-1: the whole trunk)."""
     eval_levels: tuple[int, ...] | None = None
@@ -121,6 +125,7 @@ PROFILES = {
         nvsm_steps_per_round=100,
         real_rounds=3,
         real_steps_per_round=100,
+        real_warmup_steps=300,
         photo_convert=dict(aspect_for={"vehicle_orientation_web": WEB_ASPECT}, fill=WEB_FILL),
     ),
     "quick": RealDemoProfile(
@@ -228,7 +233,8 @@ def prepare_photos(
         index = out.parent / f"{out.name}-index.jsonl"
         index.write_text("".join(lines[i] + "\n" for i in keep))
     log.info("converting the photos of %s into %s", pool, out)
-    convert_photos(index, pool, out, category=category, scale=scale, on_error="skip", progress=progress, **(convert or {}))
+    convert_photos(index, pool, out, category=category, scale=scale, on_error="skip", progress=progress,
+                   **(convert or {}))
     return out
 
 
@@ -275,7 +281,7 @@ def evaluate_on(run: Path, name: str, data: Path, split: str, records: list | No
     sp = Dataset(data).split(model.config.category, split)
     res = evaluate(model, sp, progress=progress, records=records)
     res.update({"run": str(run), "data": str(data), "split": split, "method": ck["method"]})
-    path.write_text(json.dumps(res, indent=2) + "\n")
+    write_json(path, res, "evaluation")
     (run / f"eval_{name}.md").write_text(
         metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/{split}")
     )
@@ -317,7 +323,7 @@ def run_demo_real(
 
     def stage(name: str, t0: float) -> None:
         times[name] = round(times.get(name, 0.0) + time.perf_counter() - t0, 1)
-        (out / "times.json").write_text(json.dumps(times, indent=2) + "\n")
+        write_json(out / "times.json", times, "stage times")
 
     t = time.perf_counter()
     if ensure_rendered(data, prof, category, progress):
@@ -334,8 +340,8 @@ def run_demo_real(
                                 convert=prof.pool_convert)
         eval_photos = photos
         if prof.photo_convert != prof.pool_convert:
-            eval_photos = prepare_photos(pool_src, data.parent / f"real_car_photos-eval{tag}", category, scale, progress,
-                                         *lim, convert=prof.photo_convert)
+            eval_photos = prepare_photos(pool_src, data.parent / f"real_car_photos-eval{tag}", category, scale,
+                                         progress, *lim, convert=prof.photo_convert)
     else:
         log.warning(
             "no real photos (no --real-pool, and no real_car_photos under the shared folder %s): "
@@ -400,7 +406,9 @@ def run_demo_real(
         log.info("training NVSM on all rendered labels + the real pool of %s", pool_data)
         train_nvsm(
             TrainConfig(method="nvsm", shots=None, **base),
-            NVSMConfig(rounds=prof.real_rounds, steps_per_round=prof.real_steps_per_round, **prof.nvsm_kwargs),
+            NVSMConfig(rounds=prof.real_rounds, steps_per_round=prof.real_steps_per_round,
+                       warmup_steps=prof.real_warmup_steps,
+                       initial_features="model" if prof.real_warmup_steps > 0 else "imagenet", **prof.nvsm_kwargs),
             dirs["nvsm-real"],
             progress=progress,
             unlabelled=pool_data,
@@ -522,7 +530,7 @@ def write_report_real(
         "## Settings and time",
         "",
         "```",
-        json.dumps({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2),
+        json_text({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2),
         "```",
         "",
     ]

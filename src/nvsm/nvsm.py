@@ -819,7 +819,7 @@ def fit_anchors(cfg, out: str | Path = "runs/anchors", progress: bool = True,
     resolved = {"train": asdict(cfg), "method": "anchors", "n_labelled": len(anchors),
                 "anchors": sorted(r.id for r in anchors), "imagenet_strides": list(mcfg.imagenet_strides),
                 "vertices_seen": int((seen > 0).sum()), "model": mcfg.to_dict()}
-    write_text(out / "config.json", json.dumps(resolved, indent=2, default=json_default) + "\n", "run configuration")
+    write_text(out / "config.json", json_text(resolved, indent=2, default=json_default) + "\n", "run configuration")
     model.save(out / "model.pt", "anchors", {"train_config": asdict(cfg), "train_seconds": 0.0, "stopped_early": False})
     log.info("anchors: %d labelled images (%d views), %d of %d vertices seen, %d clutter cells",
              len(anchors), poses.shape[0],
