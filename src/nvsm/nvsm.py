@@ -81,9 +81,7 @@ from nvsm.geometry import (
     project_points,
     rotation_error,
 )
-from nvsm.io import (
-    json_text,
-)
+from nvsm.io import json_default, json_text, write_text
 from nvsm.memory import sample_features
 from nvsm.mesh import CuboidMesh, vertex_visibility
 from nvsm.metrics import viewpoint_bin, viewpoint_index
@@ -91,7 +89,7 @@ from nvsm.model import ModelConfig, PoseModel
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.pseudo import PseudoLabels, calibrate, pseudo_record, select_pseudo_labels
 from nvsm.render import rasterize, render_features
-from nvsm.run import RunDir
+from nvsm.run import RunDir, seed_everything
 from nvsm.settings import setting, validate
 from nvsm.train import (
     build_optimizer,
