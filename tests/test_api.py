@@ -331,6 +331,10 @@ def test_evaluate_returns_what_nvsm_eval_writes(run_dir, tiny_data, tmp_path):
         nvsm.evaluate(run_dir, tiny_data, limit=0)
     with pytest.raises(ValueError, match="schedule"):
         nvsm.evaluate(run_dir, tiny_data, schedule="fast")
+    with pytest.raises(ValueError, match="steps: must be at least 0"):
+        nvsm.evaluate(run_dir, tiny_data, steps=-1)
+    with pytest.raises(ValueError, match="starts: must be at least 1"):
+        nvsm.evaluate(run_dir, tiny_data, starts=0)
 
 
 # ------------------------------------------------------------------------------------ nvsm predict

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from nvsm.baselines.classification import ClassifierConfig
-from nvsm.cli import build_parser, main
+from nvsm.cli import build_parser, main, train_config_from_args
 from nvsm.config import RunConfig, preset_path
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.nvsm import NVSMConfig
@@ -95,6 +95,36 @@ def test_cli_defaults_and_help_come_from_the_config_classes(capsys):
     assert f"(default: {TrainConfig.__dataclass_fields__['lr'].default})" in help_text
     with pytest.raises(SystemExit):  # a range of the class, refused by the parser
         ap.parse_args(["train", "--out", "o", "--momentum", "2"])
+
+
+def test_run_file_errors_name_the_file_and_the_setting(tmp_path):
+    f = tmp_path / "run.yaml"
+    for body, msg in [
+        ({"optimisation": {"lr": "fast"}}, r"run\.yaml: TrainConfig\.lr: expected a number, got 'fast'"),
+        ({"method": "nvsm", "nvsm": {"tau": "high"}}, r"run\.yaml: NVSMConfig\.tau: expected a number"),
+        ({"method": "nvsm", "nvsm": {"taux": 1}}, r"run\.yaml: nvsm: unknown settings \['taux'\] \(known: \["),
+        ({"method": "nvsm", "nvsm": [1]}, r"run\.yaml: nvsm: expected a mapping of settings"),
+    ]:
+        f.write_text(yaml.safe_dump({"data": {"data": "d", "category": "car"}, **body}))
+        with pytest.raises(ValueError, match=msg):
+            RunConfig.load(f)
+
+
+def test_method_flag_over_a_file_of_another_method(tmp_path, caplog):
+    """`--method nemo` over an NVSM run file (a run folder's config.yaml, the recommended preset)
+    trains NeMo with the file's shared settings, leaving out (and saying so) the NVSM section."""
+    f = tmp_path / "config.yaml"
+    f.write_text(yaml.safe_dump({"method": "nvsm", "data": {"data": "d", "category": "car"},
+                                 "optimisation": {"lr": 0.002}, "nvsm": {"tau": 0.7}}))
+    ap = build_parser()
+    cfg = train_config_from_args(ap.parse_args(["train", "--config", str(f), "--method", "nemo", "--out", "o"]))
+    assert cfg.method == "nemo" and cfg.train.method == "nemo" and cfg.options is None and cfg.train.lr == 0.002
+    assert "leaving out the 'nvsm' section" in caplog.text
+    cfg = train_config_from_args(ap.parse_args(["train", "--preset", "recommended", "--method", "nemo", "--out", "o",
+                                                "--data", "d", "--category", "car"]))
+    assert cfg.method == "nemo" and cfg.options is None
+    cfg = train_config_from_args(ap.parse_args(["train", "--config", str(f), "--out", "o"]))  # the file's method
+    assert cfg.method == "nvsm" and cfg.options.tau == 0.7
 
 
 @pytest.fixture(scope="module")

@@ -429,6 +429,8 @@ def test_run_lock_between_processes(tmp_path):
         ["train", "--shots", "0"],
         ["eval", "--limit", "0"],
         ["eval", "--limit", "-5"],
+        ["eval", "--starts", "0"],
+        ["eval", "--steps", "-1"],
     ],
 )
 def test_nonsense_numbers_are_refused_before_work(argv, data, tmp_path, capsys):
@@ -441,7 +443,7 @@ def test_nonsense_numbers_are_refused_before_work(argv, data, tmp_path, capsys):
         main([argv[0], *base, *argv[1:]])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert argv[1] in err and "must be >= 1" in err
+    assert argv[1] in err and ("must be >= 0" if argv[1] == "--steps" else "must be >= 1") in err
     assert not out.exists()
     with pytest.raises(ValueError, match="epochs"):
         TrainConfig(data=str(data), category="car", epochs=0)

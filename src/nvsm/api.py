@@ -457,7 +457,8 @@ def evaluate(
         ``run``, ``data``, ``split``, ``method``, ``category`` and ``schedule``.
 
     Raises:
-        ValueError: a bad run, dataset, split, schedule, ``limit < 1`` or device.
+        ValueError: a bad run, dataset, split, schedule, ``limit < 1``, ``steps < 0``, ``starts < 1`` or
+            device.
     """
     loaded = run if isinstance(run, LoadedRun) else load_run(run)
     ds = data if isinstance(data, Dataset) else Dataset(data)
@@ -465,6 +466,10 @@ def evaluate(
         raise ValueError(f"schedule: 'default' or 'nemo', got {schedule!r}")
     if limit is not None and limit < 1:
         raise ValueError(f"limit: must be at least 1, got {limit}")
+    if steps is not None and steps < 0:
+        raise ValueError(f"steps: must be at least 0, got {steps}")
+    if starts is not None and starts < 1:
+        raise ValueError(f"starts: must be at least 1, got {starts}")
     check_device(device)
     sp = ds.split(loaded.category, split)
     if not sp.records:

@@ -194,6 +194,11 @@ def train_config_from_args(args: argparse.Namespace) -> RunConfig:
     over = given_options(args)
     if hasattr(args, "method"):
         over["method"] = args.method
+        read = raw.get("method", "nemo")
+        if read != args.method and read in raw:  # --method over a file of another method: not its settings
+            log.warning("--method %s: leaving out the %r section of %s (method %s's settings)", args.method, read,
+                        args.config or args.preset, read)
+            raw = {k: v for k, v in raw.items() if k != read}
     raw = merge(raw, over)
     if raw.get("method", "nemo") != "nvsm":
         if "nvsm" in over:
@@ -334,15 +339,25 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-def _at_least_1(text: str) -> int:
-    """argparse type: a whole number >= 1."""
+def _whole_number(text: str, low: int) -> int:
+    """argparse type: a whole number >= ``low``."""
     try:
         v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    if v < low:
+        raise argparse.ArgumentTypeError(f"must be >= {low}, got {v}")
     return v
+
+
+def _at_least_1(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    return _whole_number(text, 1)
+
+
+def _at_least_0(text: str) -> int:
+    """argparse type: a whole number >= 0."""
+    return _whole_number(text, 0)
 
 
 def _add_basic_commands(sub) -> None:
@@ -474,12 +489,14 @@ def _add_training_commands(sub) -> None:
     p.add_argument("--data", required=True)
     p.add_argument("--split", default="test")
     p.add_argument("--schedule", choices=["default", "nemo"], default="default", help="default: 144 initial poses + 30 steps; nemo: 300 steps")
-    p.add_argument("--steps", type=int, default=None)
-    p.add_argument("--starts", type=int, default=None, help="grid poses refined per image (default 1, as NeMo)")
+    p.add_argument("--steps", type=_at_least_0, default=None,
+                   help="refinement steps (default: the schedule's; 0: the best initial pose)")
+    p.add_argument("--starts", type=_at_least_1, default=None, help="grid poses refined per image (default 1, as NeMo)")
     p.add_argument("--backend", default="auto")
     p.add_argument("--limit", type=_at_least_1, default=None, help="evaluate only the first N images")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--out", default=None)
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="folder for eval_<data>_<split>_<schedule>.json and .md (default: the run folder)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("demo", help="NVSM vs NeMo from 7 labels on the rendered cars, with a report")

@@ -102,10 +102,17 @@ class RunConfig:
         for req in ("data", "category"):
             if flat.get(req) is None:
                 raise ValueError(f"{where}: data: {req!r} is required (in the file or as --{req})")
+        own = (d.get(method.name) or {}) if opt_cls else {}
+        if not isinstance(own, dict):
+            raise ValueError(f"{where}: {method.name}: expected a mapping of settings, got {own!r}")
+        names = {f.name for f in dataclasses.fields(opt_cls)} if opt_cls else set()
+        bad = sorted(set(own) - names)
+        if bad:
+            raise ValueError(f"{where}: {method.name}: unknown settings {bad} (known: {sorted(names)})")
         try:
             train = TrainConfig(method=name, **flat)
-            options = opt_cls(**(d.get(method.name) or {})) if opt_cls else None
-        except TypeError as exc:
+            options = opt_cls(**own) if opt_cls else None
+        except (TypeError, ValueError) as exc:  # a wrong type or range: the message names the field
             raise ValueError(f"{where}: {exc}") from None
         return RunConfig(name, train, options, pool)
 
