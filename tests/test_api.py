@@ -321,7 +321,7 @@ def test_evaluate_returns_what_nvsm_eval_writes(run_dir, tiny_data, tmp_path):
     assert [p["id"] for p in res["predictions"]] == ["r0", "r1", "r2"]
     assert main(["eval", "--run", str(run_dir), "--data", str(tiny_data), "--steps", "3", "--no-progress",
                  "--out", str(tmp_path)]) == 0
-    written = json.loads((tmp_path / "eval_ds_test_default.json").read_text())
+    written = json.loads((tmp_path / "eval_ds_test_default_steps3.json").read_text())
     res = json.loads(json.dumps(res))
     for k in ("overall", "by_occlusion", "failed", "n_images", "method", "category", "split", "pose_config"):
         assert written[k] == res[k], k
@@ -335,6 +335,22 @@ def test_evaluate_returns_what_nvsm_eval_writes(run_dir, tiny_data, tmp_path):
         nvsm.evaluate(run_dir, tiny_data, steps=-1)
     with pytest.raises(ValueError, match="starts: must be at least 1"):
         nvsm.evaluate(run_dir, tiny_data, starts=0)
+    with pytest.raises(ValueError, match="'nemo' schedule has its own 300 steps"):  # not silently ignored
+        nvsm.evaluate(run_dir, tiny_data, schedule="nemo", steps=3)
+
+
+def test_a_shorter_or_partial_evaluation_keeps_the_full_one(run_dir, tiny_data, tmp_path):
+    """`nvsm eval --steps/--starts/--limit` write files of their own: a quick check never replaces
+    the full evaluation's files."""
+    full = tmp_path / "eval_ds_test_default.json"
+    full.write_text("{}")  # stands for a full evaluation
+    base = ["eval", "--run", str(run_dir), "--data", str(tiny_data), "--no-progress", "--out", str(tmp_path)]
+    assert main([*base, "--steps", "1", "--limit", "2"]) == 0
+    assert main([*base, "--steps", "0", "--starts", "2"]) == 0
+    assert full.read_text() == "{}"
+    assert json.loads((tmp_path / "eval_ds_test_default_steps1_limit2.json").read_text())["n_images"] == 2
+    res = json.loads((tmp_path / "eval_ds_test_default_steps0_starts2.json").read_text())
+    assert res["n_images"] == 3 and res["pose_config"]["steps"] == 0 and res["pose_config"]["starts"] == 2
 
 
 # ------------------------------------------------------------------------------------ nvsm predict

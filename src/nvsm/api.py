@@ -457,8 +457,8 @@ def evaluate(
         ``run``, ``data``, ``split``, ``method``, ``category`` and ``schedule``.
 
     Raises:
-        ValueError: a bad run, dataset, split, schedule, ``limit < 1``, ``steps < 0``, ``starts < 1`` or
-            device.
+        ValueError: a bad run, dataset, split, schedule, ``limit < 1``, ``steps < 0`` (or ``steps`` with the
+            ``nemo`` schedule), ``starts < 1`` or device.
     """
     loaded = run if isinstance(run, LoadedRun) else load_run(run)
     ds = data if isinstance(data, Dataset) else Dataset(data)
@@ -468,6 +468,8 @@ def evaluate(
         raise ValueError(f"limit: must be at least 1, got {limit}")
     if steps is not None and steps < 0:
         raise ValueError(f"steps: must be at least 0, got {steps}")
+    if steps is not None and schedule == "nemo":
+        raise ValueError(f"steps: the 'nemo' schedule has its own 300 steps; give steps={steps} with the default one")
     if starts is not None and starts < 1:
         raise ValueError(f"starts: must be at least 1, got {starts}")
     check_device(device)
@@ -475,7 +477,7 @@ def evaluate(
     if not sp.records:
         raise ValueError(f"{sp.root}: split {loaded.category}/{split} has no images to evaluate")
     pc = PoseConfig.nemo() if schedule == "nemo" else PoseConfig()
-    if steps is not None and schedule != "nemo":
+    if steps is not None:
         pc.steps = steps
     pc.backend = backend
     if starts is not None:

@@ -302,7 +302,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     res = evaluate(run, ds, args.split, schedule=args.schedule, steps=args.steps, starts=args.starts,
                    backend=args.backend, limit=args.limit, device=args.device, progress=not args.no_progress)
     res.update({"run": str(args.run), "data": str(args.data)})
-    stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}" + (f"_starts{args.starts}" if args.starts else "")
+    stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}"  # a partial or shorter one keeps the full one
+    stem += "".join(f"_{k}{v}" for k, v in (("steps", args.steps), ("starts", args.starts), ("limit", args.limit))
+                    if v is not None)
     write_text(out / f"{stem}.json", json_text(res, indent=2) + "\n", "evaluation")
     md = metrics_markdown(res, f"{res['method']} on {args.data} {res['category']}/{args.split} ({args.schedule} schedule)")
     write_text(out / f"{stem}.md", md, "evaluation")
@@ -490,13 +492,14 @@ def _add_training_commands(sub) -> None:
     p.add_argument("--split", default="test")
     p.add_argument("--schedule", choices=["default", "nemo"], default="default", help="default: 144 initial poses + 30 steps; nemo: 300 steps")
     p.add_argument("--steps", type=_at_least_0, default=None,
-                   help="refinement steps (default: the schedule's; 0: the best initial pose)")
+                   help="refinement steps of the default schedule (default: 30; 0: the best initial pose)")
     p.add_argument("--starts", type=_at_least_1, default=None, help="grid poses refined per image (default 1, as NeMo)")
     p.add_argument("--backend", default="auto")
     p.add_argument("--limit", type=_at_least_1, default=None, help="evaluate only the first N images")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default=None, metavar="DIR",
-                   help="folder for eval_<data>_<split>_<schedule>.json and .md (default: the run folder)")
+                   help="folder for eval_<data>_<split>_<schedule>[_steps<N>][_starts<N>][_limit<N>].json and .md "
+                        "(default: the run folder)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("demo", help="NVSM vs NeMo from 7 labels on the rendered cars, with a report")
