@@ -280,6 +280,16 @@ def test_load_run_refusals(tmp_path):
         load_run(tmp_path / "other")
 
 
+def test_anchors_runs_load_and_predict(tmp_path):
+    """`nvsm train --method anchors` writes a PoseModel's model.pt: load_run (so nvsm eval and
+    nvsm predict) takes it as it takes NeMo's and NVSM's."""
+    run = load_run(make_run(tmp_path / "anchors", method="anchors"))
+    run.pose_config.steps = 1
+    assert run.method == "anchors"
+    pose = run.predict(np.zeros((40, 60, 3), np.uint8))
+    assert math.isfinite(pose.azimuth) and pose.rotation.shape == (3, 3)
+
+
 @pytest.mark.slow  # 13 s on 2 shared cores (a fresh interpreter imports torch)
 def test_python_c_predict(run_dir, tmp_path):
     """The issue's one-liner, in a fresh interpreter."""

@@ -8,7 +8,7 @@ The Python API (:mod:`nvsm.api`)::
     pose = run.predict(image, box=(x0, y0, x1, y1))       # PIL image / HxWx3 uint8 array / path
     metrics = nvsm.evaluate(run, "data/synth", "test")    # the dict `nvsm eval` writes
 
-* :func:`load_run` -- a NeMo or NVSM run, as a :class:`LoadedRun`;
+* :func:`load_run` -- a NeMo, NVSM or anchors run, as a :class:`LoadedRun`;
 * :meth:`LoadedRun.predict` -- a :class:`PosePrediction` per image: azimuth, elevation, theta
   (radians, PASCAL3D+'s viewpoint relative to the ray through the box centre), distance, confidence,
   failed and the 3x3 rotation in the photo's camera frame;

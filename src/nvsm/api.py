@@ -71,8 +71,9 @@ log = logging.getLogger(__name__)
 MIN_BOX_SIDE = 8.0
 """Boxes (or whole images) whose shorter side is below this many pixels are refused."""
 
-METHODS = ("nemo", "nvsm")
-"""Methods whose runs :func:`load_run` loads (their ``model.pt`` holds a :class:`~nvsm.model.PoseModel`)."""
+METHODS = ("nemo", "nvsm", "anchors")
+"""Methods whose runs :func:`load_run` loads (their ``model.pt`` holds a :class:`~nvsm.model.PoseModel`;
+``anchors``: ImageNet features and eq. 7's mesh features, :func:`nvsm.nvsm.fit_anchors`)."""
 
 Box = tuple[float, float, float, float]
 
@@ -408,7 +409,7 @@ def load_run(path: str | Path) -> LoadedRun:
 
     Raises:
         ValueError: no ``model.pt`` (an unfinished run), a classification-baseline (Spec/Gene) run, a
-            file that is not an nvsm checkpoint (naming it), or a method other than NeMo or NVSM.
+            file that is not an nvsm checkpoint (naming it), or a method other than NeMo, NVSM or anchors.
     """
     p = Path(path)
     ck_path = p / "model.pt" if p.is_dir() else p

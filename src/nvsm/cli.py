@@ -565,7 +565,7 @@ def _add_predict_command(sub) -> None:
                     "the pose and print one JSON record per box: the viewpoint relative to the ray through the box "
                     "centre (degrees), the 3x3 rotation in the photo's camera frame, distance, confidence, or an "
                     "error. Exit 1 if any failed.")
-    p.add_argument("--run", required=True, help="a NeMo or NVSM run folder, or its model.pt")
+    p.add_argument("--run", required=True, help="a NeMo, NVSM or anchors run folder, or its model.pt")
     p.add_argument("images", nargs="*", metavar="IMAGE|FOLDER",
                    help="image files, or folders (their images, sorted by name)")
     p.add_argument("--box", type=float, nargs=4, default=None, metavar=("X0", "Y0", "X1", "Y1"),
