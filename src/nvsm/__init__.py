@@ -7,12 +7,16 @@ The Python API (:mod:`nvsm.api`)::
     run = nvsm.load_run("runs/demo/nvsm")                 # a run folder or its model.pt
     pose = run.predict(image, box=(x0, y0, x1, y1))       # PIL image / HxWx3 uint8 array / path
     metrics = nvsm.evaluate(run, "data/synth", "test")    # the dict `nvsm eval` writes
+    run = nvsm.fit("run.yaml", out="runs/car")            # train as `nvsm train --config run.yaml`, load
 
 * :func:`load_run` -- a NeMo, NVSM or anchors run, as a :class:`LoadedRun`;
 * :meth:`LoadedRun.predict` -- a :class:`PosePrediction` per image: azimuth, elevation, theta
   (radians, PASCAL3D+'s viewpoint relative to the ray through the box centre), distance, confidence,
   failed and the 3x3 rotation in the photo's camera frame;
-* :func:`evaluate` -- pose metrics of a run on a dataset split.
+* :func:`evaluate` -- pose metrics of a run on a dataset split;
+* :func:`fit` -- train a run from a :class:`nvsm.config.RunConfig`, a dict of run-file sections or a
+  YAML run file (one code path with ``nvsm train``) and return it loaded (named ``fit`` because
+  :mod:`nvsm.train` is a module).
 
 Modules: :mod:`nvsm.geometry` (pose conventions, projection, crops, metrics), :mod:`nvsm.mesh` (the
 neural cuboid), :mod:`nvsm.render` (the differentiable feature rasteriser), :mod:`nvsm.model`,
@@ -27,14 +31,20 @@ from typing import TYPE_CHECKING, Any
 from nvsm.version import __version__
 
 if TYPE_CHECKING:  # for type checkers and IDEs; at run time the API loads on first use
-    from nvsm.api import LoadedRun, PosePrediction, evaluate, load_run
+    from nvsm.api import LoadedRun, PosePrediction, evaluate, fit, load_run
 
-_LAZY = {"LoadedRun": "nvsm.api", "PosePrediction": "nvsm.api", "evaluate": "nvsm.api", "load_run": "nvsm.api"}
+_LAZY = {
+    "LoadedRun": "nvsm.api",
+    "PosePrediction": "nvsm.api",
+    "evaluate": "nvsm.api",
+    "fit": "nvsm.api",
+    "load_run": "nvsm.api",
+}
 """The API's names and the module each comes from. ``import nvsm`` stays light (no torch), so
 ``nvsm --help`` and tools that only need :mod:`nvsm.version` or :mod:`nvsm.io` start fast; the first
 use of one of these names (``nvsm.load_run``, ``from nvsm import load_run``) imports :mod:`nvsm.api`."""
 
-__all__ = ["LoadedRun", "PosePrediction", "__version__", "evaluate", "load_run"]
+__all__ = ["LoadedRun", "PosePrediction", "__version__", "evaluate", "fit", "load_run"]
 
 
 def __getattr__(name: str) -> Any:

@@ -10,6 +10,7 @@ r"""The Python API: load a trained run, predict the pose of objects in photograp
     pose.azimuth, pose.elevation, pose.theta          # radians, relative to the ray through the box centre
     pose.rotation                                     # 3x3, object -> the photo's camera (PASCAL3D+ axes)
     metrics = nvsm.evaluate(run, "data/synth", "test")  # the dict `nvsm eval` writes
+    run = nvsm.fit("run.yaml", out="runs/car")        # train (as `nvsm train --config run.yaml`), then load
 
 **From a photo to the model's crop.** The box ``(x0, y0, x1, y1)`` (photo pixels, continuous
 coordinates of :mod:`nvsm.geometry`, clipped to the photo; the whole image when no box is given) is
@@ -51,6 +52,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from nvsm.config import RunConfig
 from nvsm.data.format import CROP_SIZES, Dataset, crop_size, open_photo
 from nvsm.data.photos import clip_box, default_focal, photo_crop, reference_box
 from nvsm.geometry import (
@@ -61,6 +63,8 @@ from nvsm.geometry import (
     pixel_ray,
     viewpoint_to_camera_rotation,
 )
+from nvsm.io import write_text
+from nvsm.methods import get_method, pose_model_methods
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.train import check_device as train_check_device
@@ -70,10 +74,6 @@ log = logging.getLogger(__name__)
 
 MIN_BOX_SIDE = 8.0
 """Boxes (or whole images) whose shorter side is below this many pixels are refused."""
-
-METHODS = ("nemo", "nvsm", "anchors")
-"""Methods whose runs :func:`load_run` loads (their ``model.pt`` holds a :class:`~nvsm.model.PoseModel`;
-``anchors``: ImageNet features and eq. 7's mesh features, :func:`nvsm.nvsm.fit_anchors`)."""
 
 Box = tuple[float, float, float, float]
 
@@ -422,8 +422,9 @@ def load_run(path: str | Path) -> LoadedRun:
     if not ck_path.exists():
         raise ValueError(f"{path}: no such run folder or model.pt")
     model, ck = PoseModel.load(ck_path)
-    if ck.get("method") not in METHODS:
-        raise ValueError(f"{ck_path}: a {ck.get('method')!r} run; load_run loads {', '.join(METHODS)} runs")
+    loadable = pose_model_methods()  # the registry's methods with a PoseModel model.pt
+    if ck.get("method") not in loadable:
+        raise ValueError(f"{ck_path}: a {ck.get('method')!r} run; load_run loads {', '.join(loadable)} runs")
     return LoadedRun(model, ck, ck_path)
 
 
@@ -494,3 +495,82 @@ def evaluate(
     res.update({"run": run_name, "data": str(ds.root if isinstance(data, Dataset) else data), "split": split,
                 "method": loaded.method, "category": loaded.category, "schedule": schedule})
     return res
+
+
+def as_run_config(config: RunConfig | dict[str, Any] | str | Path) -> RunConfig:
+    """``config`` as a :class:`~nvsm.config.RunConfig`: itself, :meth:`RunConfig.from_dict
+    <nvsm.config.RunConfig.from_dict>` of a dict of run-file sections, or :meth:`RunConfig.load
+    <nvsm.config.RunConfig.load>` of a YAML run file's path.
+
+    Raises:
+        TypeError: another type.
+        ValueError: as ``RunConfig.from_dict`` / ``RunConfig.load`` (naming the file and the setting).
+    """
+    if isinstance(config, RunConfig):
+        return config
+    if isinstance(config, dict):
+        return RunConfig.from_dict(config, "config")
+    if isinstance(config, (str, Path)):
+        return RunConfig.load(config)
+    raise TypeError(f"config: a RunConfig, a dict of run-file sections or a YAML path, got {type(config).__name__}")
+
+
+def train_run(config: RunConfig | dict[str, Any] | str | Path, out: str | Path, *, progress: bool = True) -> Path:
+    """Train one run into the folder ``out`` exactly as ``nvsm train`` does (the command calls this).
+
+    The method named in the configuration trains (:func:`nvsm.methods.get_method`, its
+    :meth:`~nvsm.methods.Method.train`); a run folder holding a checkpoint of the same settings is
+    resumed, one of other settings refused. The resolved settings are written as ``out/config.yaml``
+    (a run file: ``nvsm train --config out/config.yaml`` or ``train_run("out/config.yaml", ...)``
+    reruns it).
+
+    Args:
+        config: a :class:`~nvsm.config.RunConfig`, a nested dict of run-file sections
+            (:meth:`RunConfig.from_dict <nvsm.config.RunConfig.from_dict>`), or the path of a YAML run
+            file (what ``nvsm train --config`` reads).
+        out: the run folder.
+        progress: tqdm progress bars.
+
+    Returns:
+        The run folder.
+
+    Raises:
+        ValueError: an unreadable run file, an unknown method/section/setting or a wrong value (naming
+            it), a method ``nvsm train`` does not train (``spec``/``gene`` run in ``nvsm bench``), a
+            changed configuration over an existing checkpoint.
+    """
+    cfg = as_run_config(config)
+    run = Path(get_method(cfg.method).train(cfg, out, progress=progress))
+    write_text(run / "config.yaml", cfg.to_yaml(), "run configuration")
+    log.info("trained run %s (settings in %s)", run, run / "config.yaml")
+    return run
+
+
+def fit(config: RunConfig | dict[str, Any] | str | Path, out: str | Path, *,
+        progress: bool = True) -> LoadedRun | Path:
+    """Train one run (:func:`train_run`, what ``nvsm train`` does) and return it loaded.
+
+    ::
+
+        import nvsm
+
+        run = nvsm.fit({"method": "nvsm", "data": {"data": "data/synth", "category": "car", "shots": 7}},
+                       out="runs/nvsm_car7")
+        pose = run.predict("car.jpg", box=(120, 80, 610, 330))
+
+    Named ``fit``, not ``train``: ``nvsm.train`` is the NeMo training module (:mod:`nvsm.train`).
+
+    Args:
+        config, out, progress: as :func:`train_run`.
+
+    Returns:
+        :func:`load_run` of the run folder (a :class:`LoadedRun`) for the methods whose runs hold a
+        pose model (:func:`nvsm.methods.pose_model_methods`: nemo, nvsm, anchors); for a registered
+        method whose run folder holds another kind of model, the run folder (a :class:`~pathlib.Path`).
+
+    Raises:
+        ValueError: as :func:`train_run`.
+    """
+    cfg = as_run_config(config)
+    run = train_run(cfg, out, progress=progress)
+    return load_run(run) if cfg.method in pose_model_methods() else run

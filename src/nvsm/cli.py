@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 from nvsm.analysis import matching_quality, pca_figure, plot_matching
-from nvsm.api import evaluate, load_run
+from nvsm.api import evaluate, load_run, train_run
 from nvsm.bench import BenchConfig, run_bench, write_tables
 from nvsm.config import RunConfig, preset_path
 from nvsm.data.assets import AssetError
@@ -45,7 +45,7 @@ from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_insta
 from nvsm.demo import run_demo
 from nvsm.demo_real import run_demo_real
 from nvsm.io import check_writable, json_text, read_json, write_text
-from nvsm.methods import get_method, trainable_methods
+from nvsm.methods import trainable_methods
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
 from nvsm.predict import check_output, jobs_from_paths, predict_jobs, read_boxes, write_results
@@ -209,10 +209,7 @@ def train_config_from_args(args: argparse.Namespace) -> RunConfig:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    cfg = train_config_from_args(args)
-    run = get_method(cfg.method).train(cfg, args.out, progress=not args.no_progress)
-    write_text(Path(run) / "config.yaml", cfg.to_yaml(), "run configuration")
-    log.info("trained run %s (settings in %s)", run, Path(run) / "config.yaml")
+    train_run(train_config_from_args(args), args.out, progress=not args.no_progress)  # = nvsm.fit without the load
     return 0
 
 

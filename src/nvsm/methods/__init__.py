@@ -15,6 +15,7 @@ from nvsm.methods.base import (
     Task,
     get_method,
     list_methods,
+    pose_model_methods,
     register_method,
     trainable_methods,
 )
@@ -26,6 +27,7 @@ __all__ = [
     "Task",
     "get_method",
     "list_methods",
+    "pose_model_methods",
     "register_method",
     "trainable_methods",
 ]

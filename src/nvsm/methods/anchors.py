@@ -21,6 +21,7 @@ class Anchors(Method):
     colour = "#8c564b"
     config_classes = {"train": TrainConfig}
     sections = ("data", "backbone", "train")
+    pose_model = True
 
     def configs(self, profile, category: str, shots: int, seed: int) -> dict[str, Any]:
         return {"train": train_config(profile, "anchors", category, shots, seed)}

@@ -13,6 +13,8 @@ A method declares
   ``sections``: the profile settings its results depend on (a finished run made with other values
   is stale, :func:`nvsm.bench.stale_runs`);
 * ``pools_categories``: ``True`` when one model serves every category of a profile (Gene);
+* ``pose_model``: ``True`` when a run folder's ``model.pt`` holds a :class:`~nvsm.model.PoseModel`,
+  so :func:`nvsm.load_run` (``nvsm eval``, ``nvsm predict``) loads it (:func:`pose_model_methods`);
 
 and implements
 
@@ -45,6 +47,7 @@ __all__ = [
     "Task",
     "get_method",
     "list_methods",
+    "pose_model_methods",
     "register_method",
     "trainable_methods",
 ]
@@ -90,6 +93,8 @@ class Method:
     config_classes: ClassVar[dict[str, type]] = {}
     sections: ClassVar[tuple[str, ...]] = ()
     pools_categories: ClassVar[bool] = False
+    pose_model: ClassVar[bool] = False
+    """``True`` when a run's ``model.pt`` is a :class:`~nvsm.model.PoseModel` (:func:`nvsm.load_run` loads it)."""
     options_class: ClassVar[type | None] = None
     """The method's own settings (a section of a run file named after the method), or ``None``."""
 
@@ -163,6 +168,11 @@ def list_methods() -> list[str]:
 def trainable_methods() -> list[str]:
     """The registered methods that ``nvsm train`` trains (those implementing :meth:`Method.train`)."""
     return [m for m, obj in _REGISTRY.items() if type(obj).train is not Method.train]
+
+
+def pose_model_methods() -> list[str]:
+    """The registered methods whose runs :func:`nvsm.load_run` loads (:attr:`Method.pose_model`)."""
+    return [m for m, obj in _REGISTRY.items() if obj.pose_model]
 
 
 def get_method(name: str) -> Method:

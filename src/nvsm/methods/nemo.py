@@ -55,6 +55,7 @@ class NeMo(Method):
     colour = "#1f77b4"
     config_classes = {"train": TrainConfig}
     sections = ("data", "tau", "backbone", "train", "nemo")
+    pose_model = True
 
     def configs(self, profile, category: str, shots: int, seed: int) -> dict[str, Any]:
         """``{"train": TrainConfig}`` of stage 1 (the profile's ``nemo`` section over its ``train``),

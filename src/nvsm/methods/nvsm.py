@@ -23,6 +23,7 @@ class NVSM(Method):
     config_classes = {"train": TrainConfig, "nvsm": NVSMConfig}
     sections = ("data", "tau", "backbone", "train", "nvsm")
     options_class = NVSMConfig
+    pose_model = True
 
     def configs(self, profile, category: str, shots: int, seed: int) -> dict[str, Any]:
         return {
