@@ -195,10 +195,12 @@ def train_config_from_args(args: argparse.Namespace) -> RunConfig:
     if hasattr(args, "method"):
         over["method"] = args.method
         read = raw.get("method", "nemo")
-        if read != args.method and read in raw:  # --method over a file of another method: not its settings
-            log.warning("--method %s: leaving out the %r section of %s (method %s's settings)", args.method, read,
-                        args.config or args.preset, read)
-            raw = {k: v for k, v in raw.items() if k != read}
+        # --method over a file of another method: not that method's settings (nor NVSM's pool)
+        drop = [k for k in (read, "pool" if args.method != "nvsm" else None) if read != args.method and k in raw]
+        if drop:
+            log.warning("--method %s: leaving out the %s section(s) of %s (method %s's settings)", args.method,
+                        ", ".join(map(repr, drop)), args.config or args.preset, read)
+            raw = {k: v for k, v in raw.items() if k not in drop}
     raw = merge(raw, over)
     if raw.get("method", "nemo") != "nvsm":
         if "nvsm" in over:
