@@ -21,9 +21,11 @@ when its output exists (an interrupted demo resumes):
    * ``nvsm-real`` (the model of this demo, ``runs/demo-real/nvsm``): NVSM with every rendered
      training label as an anchor and the real photos' unlabelled pool (``--real-pool``); skipped, and
      said so in the report, when no pool is found;
-3. every model evaluated on the rendered test split, on the web photos (8-bin coarse viewpoint
+3. every model (in the order anchors, NeMo, the real-pool NVSM, the rendered NVSM: the real-photo
+   models first), as soon as it is trained, evaluated on the rendered test split, on the web photos (8-bin coarse viewpoint
    accuracy) and on the KITTI cars (Acc@pi/6), each a JSON file in the model's folder;
-4. ``report.md``: the models side by side, with the machine, the command, the data and the settings;
+4. ``report.md``, rewritten after each model: the models side by side, with the machine, the
+   command, the data and the settings;
    with ``write_docs`` the same page goes to ``docs/results-real.md``.
 
 No real pose or viewpoint label is used for training or for choosing anything: the web photos'
@@ -378,67 +380,56 @@ def run_demo_real(
     def done(d: Path) -> bool:
         return (d / "model.pt").exists() and not load_checkpoint(d / "model.pt", "model").get("stopped_early", False)
 
-    t = time.perf_counter()
-    if not done(dirs["anchors"]):
-        fit_anchors(TrainConfig(method="anchors", shots=None, **base), dirs["anchors"], progress=progress)
-        stage("anchors", t)
     n_train = len(Dataset(data).split(category, "train").records)
     bs = base.get("batch_size", TrainConfig.batch_size)
-    if not done(dirs["nemo"]):
-        t = time.perf_counter()
-        epochs = max(1, -(-prof.nemo_steps * bs // n_train))  # ceil(steps * batch / images)
-        log.info("training NeMo on all %d rendered labels (%d epochs)", n_train, epochs)
-        train(TrainConfig(method="nemo", shots=None, epochs=epochs, **base), dirs["nemo"], progress=progress)
-        stage("nemo_train", t)
-    if not done(dirs["nvsm"]):
-        t = time.perf_counter()
-        log.info("training NVSM on %d rendered labels + the rendered pool", prof.nvsm_shots)
-        train_nvsm(
-            TrainConfig(method="nvsm", shots=prof.nvsm_shots, **base),
-            NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs),
-            dirs["nvsm"],
-            progress=progress,
-        )
-        stage("nvsm_train", t)
-    if pool_split is not None and not done(dirs["nvsm-real"]):
-        t = time.perf_counter()
-        pool_data = photos
-        log.info("training NVSM on all rendered labels + the real pool of %s", pool_data)
-        train_nvsm(
-            TrainConfig(method="nvsm", shots=None, **base),
-            NVSMConfig(rounds=prof.real_rounds, steps_per_round=prof.real_steps_per_round,
-                       warmup_steps=prof.real_warmup_steps,
-                       initial_features="model" if prof.real_warmup_steps > 0 else "imagenet", **prof.nvsm_kwargs),
-            dirs["nvsm-real"],
-            progress=progress,
-            unlabelled=pool_data,
-            unlabelled_split="train",
-        )
-        stage("nvsm_real_train", t)
 
-    t = time.perf_counter()
-    res: dict[str, dict[str, Any]] = {}
+    def fit(m: str) -> None:
+        if m == "anchors":
+            fit_anchors(TrainConfig(method="anchors", shots=None, **base), dirs[m], progress=progress)
+        elif m == "nemo":
+            epochs = max(1, -(-prof.nemo_steps * bs // n_train))  # ceil(steps * batch / images)
+            log.info("training NeMo on all %d rendered labels (%d epochs)", n_train, epochs)
+            train(TrainConfig(method="nemo", shots=None, epochs=epochs, **base), dirs[m], progress=progress)
+        elif m == "nvsm-real":
+            log.info("training NVSM on all rendered labels + the real pool of %s", photos)
+            ncfg = NVSMConfig(rounds=prof.real_rounds, steps_per_round=prof.real_steps_per_round,
+                              warmup_steps=prof.real_warmup_steps,
+                              initial_features="model" if prof.real_warmup_steps > 0 else "imagenet",
+                              **prof.nvsm_kwargs)
+            train_nvsm(TrainConfig(method="nvsm", shots=None, **base), ncfg, dirs[m], progress=progress,
+                       unlabelled=photos, unlabelled_split="train")
+        else:
+            log.info("training NVSM on %d rendered labels + the rendered pool", prof.nvsm_shots)
+            ncfg = NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs)
+            train_nvsm(TrainConfig(method="nvsm", shots=prof.nvsm_shots, **base), ncfg, dirs[m], progress=progress)
+
     test = Dataset(data).split(category, "test")
     syn_recs = [r for r in test.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
     photo_recs = None
     if eval_photos is not None and "test" in Dataset(eval_photos).splits(category):
         photo_recs = [r for r in Dataset(eval_photos).split(category, "test").records if r.label == "viewpoint"]
-    for m in MODELS:
-        if not (dirs[m] / "model.pt").exists():
-            continue
-        res[m] = {"rendered": evaluate_on(dirs[m], "rendered_test", data, "test", syn_recs, progress)}
+    res: dict[str, dict[str, Any]] = {}
+    # the real-photo models first; each is evaluated, and the report rewritten, as soon as it is trained
+    order = [m for m in ("anchors", "nemo", "nvsm-real", "nvsm") if m != "nvsm-real" or pool_split is not None]
+    for m in order:
+        if not done(dirs[m]):
+            t = time.perf_counter()
+            fit(m)
+            stage(f"{m}_train", t)
+        t = time.perf_counter()
+        r = {"rendered": evaluate_on(dirs[m], "rendered_test", data, "test", syn_recs, progress)}
         if photo_recs:
-            res[m]["photos"] = evaluate_on(dirs[m], "photos_test", eval_photos, "test", photo_recs, progress)
+            r["photos"] = evaluate_on(dirs[m], "photos_test", eval_photos, "test", photo_recs, progress)
         if kitti is not None:
-            res[m]["kitti"] = evaluate_on(dirs[m], "kitti_cars", kitti, "train", None, progress)
-    stage("eval", t)
-    report = write_report_real(out, res, prof, data, photos, kitti, pool_src, times, command, eval_photos)
+            r["kitti"] = evaluate_on(dirs[m], "kitti_cars", kitti, "train", None, progress)
+        res[m] = r
+        stage(f"{m}_eval", t)
+        report = write_report_real(out, {k: res[k] for k in MODELS if k in res}, prof, data, photos, kitti, pool_src,
+                                   times, command, eval_photos, pending=[k for k in order if k not in res])
     if write_docs is not None:
         Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
-        text = "\n".join(
-            line for line in report.read_text().splitlines() if not line.startswith("![")
-        )  # the run's figures stay in the run
-        Path(write_docs).write_text(text + "\n")
+        text = "\n".join(line for line in report.read_text().splitlines() if not line.startswith("!["))
+        Path(write_docs).write_text(text + "\n")  # the run's figures stay in the run
     log.info("report: %s", report)
     return report
 
@@ -458,6 +449,7 @@ def write_report_real(
     times: dict[str, float],
     command: str,
     eval_photos: Path | None = None,
+    pending: list[str] | None = None,
 ) -> Path:
     """``report.md`` from the evaluations (nothing typed in): the models side by side."""
     shots = prof.nvsm_shots
@@ -492,8 +484,10 @@ def write_report_real(
         cells = [LABELS[m].format(shots=shots), _pct(b[lv0]["acc_pi_6"]), _pct(r["rendered"]["overall"]["acc_pi_6"])]
         cells += [ph_cell, k_cell]
         lines.append("| " + " | ".join(cells) + " |")
-    if "nvsm-real" not in res:
+    if "nvsm-real" not in res and not pending:
         lines += ["", "The real-pool model was not trained: no real photos were found (pass `--real-pool DIR`)."]
+    if pending:
+        lines += ["", f"Still to come (the demo writes this page after each model): {', '.join(pending)}."]
     if any("photos" in r for r in res.values()):
         lines += [
             "",
