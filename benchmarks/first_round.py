@@ -27,7 +27,13 @@ from nvsm.geometry import pose_error
 from nvsm.io import json_text, write_json
 from nvsm.model import PoseModel
 from nvsm.nvsm import (
-    NVSMConfig, anchor_mesh_features, anchor_views, calibrate, score_poses, select_pseudo_labels, synthesis_poses,
+    NVSMConfig,
+    anchor_mesh_features,
+    anchor_views,
+    calibrate,
+    score_poses,
+    select_pseudo_labels,
+    synthesis_poses,
 )
 from nvsm.train import PoseImages, TrainConfig, extract, model_config_for, select_records
 
@@ -38,10 +44,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--category", required=True)
     ap.add_argument("--shots", type=int, default=7)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--strides", nargs="+", default=["8,16", "16,32"],
-                    help="stride sets, each comma-separated (8, 16, 32)")
-    ap.add_argument("--range", type=float, default=10.0,
-                    help="azimuth half-range of the synthesized views, degrees (round 1: 10)")
+    ap.add_argument(
+        "--strides", nargs="+", default=["8,16", "16,32"], help="stride sets, each comma-separated (8, 16, 32)"
+    )
+    ap.add_argument(
+        "--range", type=float, default=10.0, help="azimuth half-range of the synthesized views, degrees (round 1: 10)"
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     ncfg = NVSMConfig()
@@ -56,9 +64,17 @@ def main(argv=None) -> dict:
     syn, _ = synthesis_poses(poses, args.range, ncfg.sample_step_deg, ncfg.elevation_offsets_deg)
     gt = torch.tensor([r.pose for r in pool], dtype=torch.float64)
     a_data, p_data = PoseImages(split, anchors), PoseImages(split, pool)
-    out = {"data": args.data, "category": args.category, "shots": args.shots, "seed": args.seed,
-           "range_deg": args.range, "pool": len(pool), "views": int(syn.shape[0]), "backbone": cfg.backbone,
-           "variants": {}}
+    out = {
+        "data": args.data,
+        "category": args.category,
+        "shots": args.shots,
+        "seed": args.seed,
+        "range_deg": args.range,
+        "pool": len(pool),
+        "views": int(syn.shape[0]),
+        "backbone": cfg.backbone,
+        "variants": {},
+    }
     for spec in args.strides:
         strides = tuple(int(x) for x in spec.split(","))
         t0 = time.perf_counter()
@@ -74,9 +90,15 @@ def main(argv=None) -> dict:
         sigma, _ = anchor_mesh_features(fa, poses, principal, model.mesh, model.crop_camera(), model.stride)
         scores = score_poses(model.vertices, model.faces, sigma, syn, model.grid_camera(), fp, region=ncfg.region)
         best = scores.max(0).values
-        pl = select_pseudo_labels(scores / calibrate(best, ncfg.reference_quantile), syn, tau=ncfg.tau,
-                                  per_pose=ncfg.per_pose, min_pseudo=ncfg.min_pseudo, tau_min=ncfg.tau_min,
-                                  tau_decrement=ncfg.tau_decrement)
+        pl = select_pseudo_labels(
+            scores / calibrate(best, ncfg.reference_quantile),
+            syn,
+            tau=ncfg.tau,
+            per_pose=ncfg.per_pose,
+            min_pseudo=ncfg.min_pseudo,
+            tau_min=ncfg.tau_min,
+            tau_decrement=ncfg.tau_decrement,
+        )
         err = pose_error(syn[scores.argmax(0)].double(), gt)
         ok = err < math.pi / 6
         order = torch.argsort(best, descending=True)
@@ -86,8 +108,9 @@ def main(argv=None) -> dict:
             "pool_best_match_front_back": round(float((err > math.radians(150)).double().mean()), 4),
             "n_pseudo": len(pl),
             "pseudo_acc_pi_6": round(float(ok[pl.index].double().mean()), 4) if len(pl) else None,
-            "top_k_acc_pi_6": {k: round(float(ok[order[:k]].double().mean()), 4)
-                               for k in (25, 50, 100) if k <= len(pool)},
+            "top_k_acc_pi_6": {
+                k: round(float(ok[order[:k]].double().mean()), 4) for k in (25, 50, 100) if k <= len(pool)
+            },
             "seconds": round(time.perf_counter() - t0, 1),
         }
     print(json_text(out, indent=1))

@@ -57,10 +57,17 @@ def main() -> None:
     with ctx.Pool(threads) as pool:
         each = pool.starmap(_steps, [(a.backbone, a.batch, a.size, a.steps, 1)] * threads)
     rel = sum(1.0 / s for s in each) / (1.0 / one)
-    print(json_text({
-        "threads": threads, "one_process_s_per_step": round(one, 3), "processes": threads,
-        "per_process_s_per_step": [round(s, 3) for s in each], "throughput_processes_over_one": round(rel, 2),
-    }))
+    print(
+        json_text(
+            {
+                "threads": threads,
+                "one_process_s_per_step": round(one, 3),
+                "processes": threads,
+                "per_process_s_per_step": [round(s, 3) for s in each],
+                "throughput_processes_over_one": round(rel, 2),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

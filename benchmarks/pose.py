@@ -40,8 +40,16 @@ def main(argv=None) -> dict:
     feats = extract_features(model, split, recs, progress=False)
     t_feat = (time.perf_counter() - t) / len(recs)
     gt = torch.tensor([r.pose for r in recs])
-    out = {"benchmark": "pose", "run": args.run, "data": args.data, "images": len(recs), "occlusion_level": args.level,
-           "backbone_seconds_per_image": t_feat, "threads": torch.get_num_threads(), "schedules": {}}
+    out = {
+        "benchmark": "pose",
+        "run": args.run,
+        "data": args.data,
+        "images": len(recs),
+        "occlusion_level": args.level,
+        "backbone_seconds_per_image": t_feat,
+        "threads": torch.get_num_threads(),
+        "schedules": {},
+    }
     for name, pc in (("default", PoseConfig()), ("nemo", PoseConfig.nemo())):
         est = model.estimator(pc)
         preds = []
@@ -52,7 +60,10 @@ def main(argv=None) -> dict:
         err = pose_error(torch.cat(preds), gt)
         m = pose_metrics(err).to_dict()
         out["schedules"][name] = {
-            "initial_poses": pc.initial_poses().shape[0], "steps": pc.steps, "seconds_per_image": secs, **m,
+            "initial_poses": pc.initial_poses().shape[0],
+            "steps": pc.steps,
+            "seconds_per_image": secs,
+            **m,
         }
     out["peak_rss_mb"] = peak_rss_mb()
     text = json_text(out, indent=2)

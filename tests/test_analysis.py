@@ -45,9 +45,22 @@ def pool(tmp_path_factory):
         for i in range(N):
             img = rng.integers(30, 200, (H, W, 3), dtype=np.uint8)
             img[0, 0] = i
-            rec = Annotation(id=f"v{i:02d}", image="", category="car", azimuth=float(az[i]), elevation=ELEVATION,
-                             theta=0.0, distance=5.0, focal=FOCAL, principal=[W / 2, H / 2], bbox=[0.0, 0.0, W, H],
-                             height=H, width=W, instance="a", source="synthetic")
+            rec = Annotation(
+                id=f"v{i:02d}",
+                image="",
+                category="car",
+                azimuth=float(az[i]),
+                elevation=ELEVATION,
+                theta=0.0,
+                distance=5.0,
+                focal=FOCAL,
+                principal=[W / 2, H / 2],
+                bbox=[0.0, 0.0, W, H],
+                height=H,
+                width=W,
+                instance="a",
+                source="synthetic",
+            )
             wr.add(rec, Image.fromarray(img), split="train")
     return Dataset(out).split("car", "train"), mesh, crop, sigma, oracle
 
@@ -64,8 +77,16 @@ def test_matching_quality_known_answers(pool):
         return F.normalize(torch.randn(x.shape[0], 32, H // 8, W // 8, generator=g), dim=1)
 
     offsets = (-40, -20, -10, 0, 10, 20, 40)
-    res = matching_quality({"oracle": lambda x: oracle[index_of(x)], "noise": noise}, split, mesh, crop,
-                           n_anchors=4, offsets_deg=offsets, top=1, progress=False)
+    res = matching_quality(
+        {"oracle": lambda x: oracle[index_of(x)], "noise": noise},
+        split,
+        mesh,
+        crop,
+        n_anchors=4,
+        offsets_deg=offsets,
+        top=1,
+        progress=False,
+    )
     assert res["offsets_deg"] == list(map(float, offsets)) and res["n_anchors"] == 4
     assert res["pool"] == N and res["top"] == 1
     # the view at the offset is in the pool and is found: error 0; at offset 0 the anchor itself is left
@@ -79,13 +100,25 @@ def test_matching_quality_known_answers(pool):
     assert min(res["curves"]["noise"]) > 30.0
     # top-2 at offset +-10: the exact view (0) and the next best, the anchor's other neighbour or the anchor
     # itself excluded, 10 or 20 degrees away: a mean of at least 5
-    top2 = matching_quality({"oracle": lambda x: oracle[index_of(x)]}, split, mesh, crop, n_anchors=4,
-                            offsets_deg=(10,), top=2, progress=False)
+    top2 = matching_quality(
+        {"oracle": lambda x: oracle[index_of(x)]},
+        split,
+        mesh,
+        crop,
+        n_anchors=4,
+        offsets_deg=(10,),
+        top=2,
+        progress=False,
+    )
     assert 5.0 - 1e-3 <= top2["curves"]["oracle"][0] <= 10.0 + 1e-3
     # anchors: seeded, distinct ids of the pool
     assert len(set(res["anchors"])) == 4 and set(res["anchors"]) <= {r.id for r in split.records}
-    assert matching_quality({"o": lambda x: oracle[index_of(x)]}, split, mesh, crop, n_anchors=4, offsets_deg=(0,),
-                            progress=False)["anchors"] == res["anchors"]
+    assert (
+        matching_quality(
+            {"o": lambda x: oracle[index_of(x)]}, split, mesh, crop, n_anchors=4, offsets_deg=(0,), progress=False
+        )["anchors"]
+        == res["anchors"]
+    )
     # a pool too small for the retrieval is refused
     with pytest.raises(ValueError, match="too small for top-3"):
         matching_quality({"o": noise}, split, mesh, crop, records=split.records[:3], top=3, progress=False)
@@ -135,10 +168,10 @@ def test_pca_figure_colours_image_and_mesh_features_alike(pool, grids, tmp_path)
     model.memory.count.fill_(1)
     recs = [split.records[3], split.records[20]]
     pca_figure(model, split, recs, tmp_path / "pca.png")
-    (tiles, titles, cols), = grids
+    ((tiles, titles, cols),) = grids
     assert cols == 3 and len(tiles) == 6 and titles[0] == "v03" and titles[3] == "v20"
     for k, r in enumerate(recs):
-        crop, feat, mesh_tile = tiles[3 * k: 3 * k + 3]
+        crop, feat, mesh_tile = tiles[3 * k : 3 * k + 3]
         assert np.array_equal(crop, np.asarray(split.load_image(r)))
         assert feat.shape == mesh_tile.shape == (H, W, 3)  # 8 x 8 pixels a cell
         assert np.array_equal(feat[::8, ::8].repeat(8, 0).repeat(8, 1), feat)
@@ -167,7 +200,7 @@ def test_overlay_figure(pool, grids, tmp_path):
         return Camera(FOCAL, (H, W), principal)
 
     overlay_figure(split, recs, preds, RANGES, camera_fn, tmp_path / "o.png", cols=3)
-    (tiles, titles, cols), = grids
+    ((tiles, titles, cols),) = grids
     assert cols == 3
     assert titles == ["v00 ground truth", "exact: 0 deg", "flipped: 180 deg", "v09 ground truth", "exact: 0 deg"]
     img0 = split.load_image(r0)

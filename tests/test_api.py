@@ -79,6 +79,7 @@ def run(run_dir) -> LoadedRun:
 
 def png_header_only(path: Path, width: int, height: int) -> Path:
     """A valid 1-bit greyscale PNG of ``width x height`` (all black) written row by row (a few kB)."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
@@ -114,8 +115,10 @@ def test_a_crop_pasted_into_a_photo_gives_the_same_pose(run):
     assert np.allclose(pa.rotation, pose_to_rotation(angles).numpy())
     assert np.allclose(pa.ray, [0, 0, -1])
     # the canvas box is off-axis: the same viewpoint, turned by the ray
-    assert np.allclose(pb.rotation, viewpoint_to_camera_rotation(torch.tensor([pb.azimuth, pb.elevation, pb.theta]),
-                                                                 torch.tensor(pb.ray)).numpy())
+    assert np.allclose(
+        pb.rotation,
+        viewpoint_to_camera_rotation(torch.tensor([pb.azimuth, pb.elevation, pb.theta]), torch.tensor(pb.ray)).numpy(),
+    )
 
 
 def test_box_is_centred_and_scaled_like_the_photos_converter(run):
@@ -149,8 +152,18 @@ KITTI_P2 = np.array([[721.5377, 0.0, 609.5, 44.85728], [0.0, 721.5377, 172.5, 0.
 
 
 def kitti_label(x: float, z: float, ry: float, y: float = 1.65) -> KittiLabel:
-    return KittiLabel(frame="f", line=0, type="Car", truncated=0.0, occluded=0, alpha=0.0, bbox=(0, 0, 1, 1),
-                      dimensions=(1.52, 1.63, 3.9), location=(x, y, z), rotation_y=ry)
+    return KittiLabel(
+        frame="f",
+        line=0,
+        type="Car",
+        truncated=0.0,
+        occluded=0,
+        alpha=0.0,
+        bbox=(0, 0, 1, 1),
+        dimensions=(1.52, 1.63, 3.9),
+        location=(x, y, z),
+        rotation_y=ry,
+    )
 
 
 @pytest.mark.parametrize("x, z, ry", [(-4.2, 14.0, 1.2), (5.1, 9.0, -2.9), (0.4, 30.0, 0.1), (-8.0, 11.0, -1.6)])
@@ -216,15 +229,18 @@ def test_load_run_and_predict_inputs(run_dir, run, tmp_path):
     json.dumps(d)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"box": (10, 10, 5, 50)}, "x1 > x0"),
-    ({"box": (10, 10, 50)}, "4 finite numbers"),
-    ({"box": (10, 10, float("nan"), 50)}, "4 finite numbers"),
-    ({"box": (400, 10, 500, 50)}, "outside"),
-    ({"box": (10, 10, 10 + MIN_BOX_SIDE / 2, 50)}, "too small"),
-    ({"focal": -3.0}, "focal"),
-    ({"device": "cuda:0"}, "CUDA"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"box": (10, 10, 5, 50)}, "x1 > x0"),
+        ({"box": (10, 10, 50)}, "4 finite numbers"),
+        ({"box": (10, 10, float("nan"), 50)}, "4 finite numbers"),
+        ({"box": (400, 10, 500, 50)}, "outside"),
+        ({"box": (10, 10, 10 + MIN_BOX_SIDE / 2, 50)}, "too small"),
+        ({"focal": -3.0}, "focal"),
+        ({"device": "cuda:0"}, "CUDA"),
+    ],
+)
 def test_predict_refuses_bad_input(run, kwargs, match):
     if kwargs.get("device") and torch.cuda.is_available():
         pytest.skip("CUDA is available here")
@@ -295,10 +311,15 @@ def test_python_c_predict(run_dir, tmp_path):
     """The issue's one-liner, in a fresh interpreter."""
     photo = tmp_path / "car.png"
     Image.new("RGB", (400, 300), (90, 120, 200)).save(photo)
-    code = (f"import nvsm; from PIL import Image; r = nvsm.load_run({str(run_dir)!r}); "
-            f"print(r.predict(Image.open({str(photo)!r}), box=(50, 60, 350, 220)))")
-    env = {**os.environ, "OMP_NUM_THREADS": "1",
-           "PYTHONPATH": os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")])}
+    code = (
+        f"import nvsm; from PIL import Image; r = nvsm.load_run({str(run_dir)!r}); "
+        f"print(r.predict(Image.open({str(photo)!r}), box=(50, 60, 350, 220)))"
+    )
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "PYTHONPATH": os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")]),
+    }
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "PosePrediction(azimuth=" in out.stdout and "box=(50.0, 60.0, 350.0, 220.0)" in out.stdout
@@ -312,10 +333,23 @@ def write_tiny_dataset(run: LoadedRun, out: Path) -> Path:
     with DatasetWriter(out, source="synthetic", generator={"cuboid_ranges": {"car": CATEGORY_DIMENSIONS["car"]}}) as w:
         for k, az in enumerate((30.0, 150.0, 260.0)):
             img = render_photo(run, CROP, FOCAL, az)
-            rec = Annotation(id=f"r{k}", image="", category="car", azimuth=math.radians(az), elevation=math.radians(10),
-                             theta=0.1, distance=5.0, focal=FOCAL, principal=[CROP[1] / 2, CROP[0] / 2],
-                             bbox=[0.0, 0.0, float(CROP[1]), float(CROP[0])], height=CROP[0], width=CROP[1],
-                             instance=f"i{k}", source="synthetic", occlusion_level=k % 2)
+            rec = Annotation(
+                id=f"r{k}",
+                image="",
+                category="car",
+                azimuth=math.radians(az),
+                elevation=math.radians(10),
+                theta=0.1,
+                distance=5.0,
+                focal=FOCAL,
+                principal=[CROP[1] / 2, CROP[0] / 2],
+                bbox=[0.0, 0.0, float(CROP[1]), float(CROP[0])],
+                height=CROP[0],
+                width=CROP[1],
+                instance=f"i{k}",
+                source="synthetic",
+                occlusion_level=k % 2,
+            )
             w.add(rec, Image.fromarray(img), split="test")
     return out
 
@@ -329,8 +363,23 @@ def test_evaluate_returns_what_nvsm_eval_writes(run_dir, tiny_data, tmp_path):
     res = nvsm.evaluate(run_dir, tiny_data, "test", steps=3, progress=False)
     assert res["n_images"] == 3 and res["method"] == "nemo" and res["category"] == "car" and res["split"] == "test"
     assert [p["id"] for p in res["predictions"]] == ["r0", "r1", "r2"]
-    assert main(["eval", "--run", str(run_dir), "--data", str(tiny_data), "--steps", "3", "--no-progress",
-                 "--out", str(tmp_path)]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--run",
+                str(run_dir),
+                "--data",
+                str(tiny_data),
+                "--steps",
+                "3",
+                "--no-progress",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     written = json.loads((tmp_path / "eval_ds_test_default_steps3.json").read_text())
     res = json.loads(json.dumps(res))
     for k in ("overall", "by_occlusion", "failed", "n_images", "method", "category", "split", "pose_config"):
@@ -382,8 +431,13 @@ def test_predict_command_survives_bad_images(run, run_dir, tmp_path, capsys):
     rc = main(["predict", "--run", str(run_dir), str(folder), "--out", str(out), "--no-progress"])
     assert rc == 1
     printed = json.loads(capsys.readouterr().out)
-    assert [Path(r["image"]).name for r in printed] == ["a_good.png", "b_bomb.png", "c_tiny.png", "d_broken.jpg",
-                                                       "e_truncated.png"]
+    assert [Path(r["image"]).name for r in printed] == [
+        "a_good.png",
+        "b_bomb.png",
+        "c_tiny.png",
+        "d_broken.jpg",
+        "e_truncated.png",
+    ]
     good, bomb, tiny, broken, trunc = printed
     assert "error" not in good and 0 <= good["azimuth_deg"] < 360
     assert "b_bomb.png" in bomb["error"] and "decompression bomb" in bomb["error"]
@@ -401,15 +455,36 @@ def test_predict_command_boxes_file_csv_and_overlays(run, run_dir, tmp_path, cap
     Image.fromarray(photo).save(tmp_path / "img" / "street.png")
     Image.fromarray(photo[:, ::-1].copy()).save(tmp_path / "img" / "other.jpg")
     boxes = tmp_path / "boxes.jsonl"
-    boxes.write_text("\n".join(json.dumps(x) for x in [
-        {"image": "img/street.png", "box": [150, 100, 380, 190]},
-        {"image": "img/street.png", "box": [10, 10, 120, 80], "focal": 400.0},
-        {"image": str(tmp_path / "img" / "other.jpg"), "box": [120, 100, 350, 190]},
-    ]) + "\n\n")
+    boxes.write_text(
+        "\n".join(
+            json.dumps(x)
+            for x in [
+                {"image": "img/street.png", "box": [150, 100, 380, 190]},
+                {"image": "img/street.png", "box": [10, 10, 120, 80], "focal": 400.0},
+                {"image": str(tmp_path / "img" / "other.jpg"), "box": [120, 100, 350, 190]},
+            ]
+        )
+        + "\n\n"
+    )
     viz = tmp_path / "viz"
     for name in ("out.jsonl", "out.csv"):
-        assert main(["predict", "--run", str(run_dir), "--boxes", str(boxes), "--viz", str(viz), "--out",
-                     str(tmp_path / name), "--no-progress"]) == 0
+        assert (
+            main(
+                [
+                    "predict",
+                    "--run",
+                    str(run_dir),
+                    "--boxes",
+                    str(boxes),
+                    "--viz",
+                    str(viz),
+                    "--out",
+                    str(tmp_path / name),
+                    "--no-progress",
+                ]
+            )
+            == 0
+        )
         printed = json.loads(capsys.readouterr().out)
     rows = [json.loads(x) for x in (tmp_path / "out.jsonl").read_text().splitlines()]
     table = list(csv.DictReader((tmp_path / "out.csv").open()))
@@ -434,21 +509,29 @@ def test_predict_command_boxes_file_csv_and_overlays(run, run_dir, tmp_path, cap
     assert red.sum() > 100 and green.sum() > 20  # the cuboids, with their green front faces
 
 
-@pytest.mark.parametrize("argv, match", [
-    (["IMG", "--boxes", "BOXES"], "not both"),
-    (["--box", "0", "0", "10", "10", "--boxes", "BOXES"], "give one"),
-    ([], "no images"),
-    (["IMG", "--out", "OUT.txt"], ".jsonl or .csv"),
-    (["IMG", "--focal", "0"], "--focal"),
-    (["MISSING"], "no such file"),
-    (["--boxes", "BADBOXES"], "line 2"),
-])
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["IMG", "--boxes", "BOXES"], "not both"),
+        (["--box", "0", "0", "10", "10", "--boxes", "BOXES"], "give one"),
+        ([], "no images"),
+        (["IMG", "--out", "OUT.txt"], ".jsonl or .csv"),
+        (["IMG", "--focal", "0"], "--focal"),
+        (["MISSING"], "no such file"),
+        (["--boxes", "BADBOXES"], "line 2"),
+    ],
+)
 def test_predict_command_refuses_bad_arguments(run_dir, tmp_path, caplog, argv, match):
     img = tmp_path / "x.png"
     Image.new("RGB", (64, 64)).save(img)
     (tmp_path / "boxes.jsonl").write_text(json.dumps({"image": "x.png"}) + "\n")
     (tmp_path / "bad.jsonl").write_text(json.dumps({"image": "x.png"}) + "\n" + '{"box": [1, 2, 3, 4]}\n')
-    subs = {"IMG": str(img), "BOXES": str(tmp_path / "boxes.jsonl"), "BADBOXES": str(tmp_path / "bad.jsonl"),
-            "OUT.txt": str(tmp_path / "out.txt"), "MISSING": str(tmp_path / "missing.png")}
+    subs = {
+        "IMG": str(img),
+        "BOXES": str(tmp_path / "boxes.jsonl"),
+        "BADBOXES": str(tmp_path / "bad.jsonl"),
+        "OUT.txt": str(tmp_path / "out.txt"),
+        "MISSING": str(tmp_path / "missing.png"),
+    }
     assert main(["predict", "--run", str(run_dir), *[subs.get(a, a) for a in argv]]) == 2
     assert match in caplog.text

@@ -88,7 +88,6 @@ def test_output_contract(random_nets, name):
         assert net(torch.rand(1, 3, 72, 40)).shape == (1, 32, 9, 5)
 
 
-
 TRUNK_CHANNELS = {"effnet-lite0": (40, 112, 320), "resnet50": (512, 1024, 2048)}
 
 
@@ -109,7 +108,7 @@ def test_pretrained_features_strides(random_nets, name):
     # each part is normalised before concatenation: a single stride is the unit stride-8 map itself
     torch.testing.assert_close(only8, F.normalize(maps[0], dim=1), atol=1e-6, rtol=0)
     # (8, 16): both halves carry equal weight (norm 1/sqrt 2 each)
-    torch.testing.assert_close(default[:, :c8].norm(dim=1), torch.full((1, 8, 12), 2 ** -0.5), atol=1e-5, rtol=0)
+    torch.testing.assert_close(default[:, :c8].norm(dim=1), torch.full((1, 8, 12), 2**-0.5), atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("strides", [(), (4,), (8, 8), (8, 64)])
@@ -117,17 +116,12 @@ def test_pretrained_features_bad_strides(random_nets, strides):
     with pytest.raises(ValueError, match="strides"):
         random_nets["effnet-lite0"].pretrained_features(torch.rand(1, 3, 64, 96), strides)
 
+
 def test_input_normalisation_constants(random_nets):
-    torch.testing.assert_close(
-        random_nets["effnet-lite0"].input_mean.flatten(), torch.full((3,), 0.5)
-    )
+    torch.testing.assert_close(random_nets["effnet-lite0"].input_mean.flatten(), torch.full((3,), 0.5))
     torch.testing.assert_close(random_nets["effnet-lite0"].input_std.flatten(), torch.full((3,), 0.5))
-    torch.testing.assert_close(
-        random_nets["resnet50"].input_mean.flatten(), torch.tensor(bb.IMAGENET_MEAN)
-    )
-    torch.testing.assert_close(
-        random_nets["resnet50"].input_std.flatten(), torch.tensor(bb.IMAGENET_STD)
-    )
+    torch.testing.assert_close(random_nets["resnet50"].input_mean.flatten(), torch.tensor(bb.IMAGENET_MEAN))
+    torch.testing.assert_close(random_nets["resnet50"].input_std.flatten(), torch.tensor(bb.IMAGENET_STD))
     assert random_nets["resnet50"].body_channels == 256  # NeMo's decoder width
 
 

@@ -19,7 +19,11 @@ from nvsm.pseudo import select_confident
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "ds"
-    build_synth(out, SynthConfig(categories=("car", "boat"), n_train=10, n_test=3, scale=0.25, seed=3, procedural=True), progress=False)
+    build_synth(
+        out,
+        SynthConfig(categories=("car", "boat"), n_train=10, n_test=3, scale=0.25, seed=3, procedural=True),
+        progress=False,
+    )
     return out
 
 
@@ -27,9 +31,19 @@ TINY_TRAIN = dict(batch_size=4, pretrained=False, dim=16, n_vertices=300, clutte
 
 
 def tiny_profile(data, out, **kw):
-    d = dict(name="tiny", data=str(data), out=str(out), methods=["spec", "gene", "nemo", "nvsm"], categories=["car", "boat"], shots=[3], seeds=[0],
-             train=TINY_TRAIN, nemo={"epochs": 1, "final_passes": 8}, nvsm={"rounds": 1, "steps_per_round": 1, "elevation_offsets_deg": [0.0]},
-             classifier={"steps": 2, "batch_size": 4, "pretrained": False})
+    d = dict(
+        name="tiny",
+        data=str(data),
+        out=str(out),
+        methods=["spec", "gene", "nemo", "nvsm"],
+        categories=["car", "boat"],
+        shots=[3],
+        seeds=[0],
+        train=TINY_TRAIN,
+        nemo={"epochs": 1, "final_passes": 8},
+        nvsm={"rounds": 1, "steps_per_round": 1, "elevation_offsets_deg": [0.0]},
+        classifier={"steps": 2, "batch_size": 4, "pretrained": False},
+    )
     d.update(kw)
     return d
 
@@ -41,7 +55,9 @@ def write(tmp_path, d):
 
 
 def test_bins_roundtrip_and_confidence():
-    poses = make_poses(torch.tensor([0.05, 3.0, 6.2]), torch.tensor([0.1, -0.4, 1.2]), torch.tensor([0.0, 0.2, -0.3]), 5.0)
+    poses = make_poses(
+        torch.tensor([0.05, 3.0, 6.2]), torch.tensor([0.1, -0.4, 1.2]), torch.tensor([0.0, 0.2, -0.3]), 5.0
+    )
     back = bins_to_pose(pose_to_bins(poses.double(), 15.0), 15.0)
     assert torch.all((back[:, :3] - poses[:, :3]).abs() <= torch.tensor(7.5).deg2rad() + 1e-6)
     keep = select_confident(torch.tensor([0.1, 0.5, 0.95, 1.0]), tau=0.9)
@@ -55,8 +71,15 @@ def test_bench_end_to_end(tiny_data, tmp_path):
     cfg = BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, out))))
     res_path = run_bench(cfg, progress=False)
     res = json.loads(res_path.read_text())
-    assert set(res["runs"]) == {"spec/car/shots3_seed0", "spec/boat/shots3_seed0", "gene/all/shots3_seed0", "nemo/car/shots3_seed0",
-                                "nemo/boat/shots3_seed0", "nvsm/car/shots3_seed0", "nvsm/boat/shots3_seed0"}
+    assert set(res["runs"]) == {
+        "spec/car/shots3_seed0",
+        "spec/boat/shots3_seed0",
+        "gene/all/shots3_seed0",
+        "nemo/car/shots3_seed0",
+        "nemo/boat/shots3_seed0",
+        "nvsm/car/shots3_seed0",
+        "nvsm/boat/shots3_seed0",
+    }
     assert all(r["status"] == "ok" for r in res["runs"].values()), {k: r["error"] for k, r in res["runs"].items()}
     recs = [r for run in res["runs"].values() for r in run["records"]]
     assert {r["occlusion_level"] for r in recs} == {0, 1, 2, 3}
@@ -77,13 +100,18 @@ def test_bench_end_to_end(tiny_data, tmp_path):
             assert r["median_error_deg"] == pytest.approx(sorted(err)[1])
     tables = (out / "tables.md").read_text()
     assert "Table 1" in tables and "| NVSM |" in tables and "Table 2" in tables
-    assert "## NVSM minus each baseline" in tables and "| NeMo (+PL) | " in tables.split("## NVSM minus")[1].split("## Table 2")[0]
+    assert (
+        "## NVSM minus each baseline" in tables
+        and "| NeMo (+PL) | " in tables.split("## NVSM minus")[1].split("## Table 2")[0]
+    )
     assert (out / "accuracy_vs_labels.png").exists() and (out / "accuracy_vs_occlusion.png").exists()
     # Gene, one classifier over the two categories, trains the steps of the two Spec classifiers together
     assert res["runs"]["spec/car/shots3_seed0"]["resolved"]["classifier"]["steps"] == 2
     assert res["runs"]["gene/all/shots3_seed0"]["resolved"]["classifier"]["steps"] == 4
     for stage in ("stage1/", ""):
-        last = json.loads((out / "runs" / "gene" / "all" / "shots3_seed0" / f"{stage}log.jsonl").read_text().splitlines()[-1])
+        last = json.loads(
+            (out / "runs" / "gene" / "all" / "shots3_seed0" / f"{stage}log.jsonl").read_text().splitlines()[-1]
+        )
         assert last["step"] == 4
     # a re-run skips what is finished
     before = res_path.read_text()
@@ -93,7 +121,13 @@ def test_bench_end_to_end(tiny_data, tmp_path):
 
 def test_bench_failed_run_is_recorded(tiny_data, tmp_path):
     # NVSM cannot run with a bad round count: that run fails, the classifier run goes on
-    d = tiny_profile(tiny_data, tmp_path / "o", methods=["spec", "nvsm"], categories=["car"], nvsm={"rounds": 1, "steps_per_round": 1, "tau_min": 5.0})
+    d = tiny_profile(
+        tiny_data,
+        tmp_path / "o",
+        methods=["spec", "nvsm"],
+        categories=["car"],
+        nvsm={"rounds": 1, "steps_per_round": 1, "tau_min": 5.0},
+    )
     with pytest.raises(ValueError, match="tau_min"):  # caught by the validation, before training
         validate(BenchConfig.load(str(write(tmp_path, d))))
     d["nvsm"] = {"rounds": 1, "steps_per_round": 1, "elevation_offsets_deg": [0.0], "region": "object"}
@@ -105,8 +139,13 @@ def test_bench_failed_run_is_recorded(tiny_data, tmp_path):
 
 
 def test_bench_bad_config(tiny_data, tmp_path, monkeypatch):
-    for kw, msg in ((dict(methods=["spec", "magic"]), "unknown"), (dict(categories=["car", "zeppelin"]), "zeppelin"), (dict(shots=[50]), "no unlabelled pool"),
-                    (dict(shots=[0]), "positive"), (dict(classifier={"stepz": 1}), "classifier")):
+    for kw, msg in (
+        (dict(methods=["spec", "magic"]), "unknown"),
+        (dict(categories=["car", "zeppelin"]), "zeppelin"),
+        (dict(shots=[50]), "no unlabelled pool"),
+        (dict(shots=[0]), "positive"),
+        (dict(classifier={"stepz": 1}), "classifier"),
+    ):
         d = tiny_profile(tiny_data, tmp_path / "x", name="bad", **kw)
         with pytest.raises(ValueError, match=msg):
             validate(BenchConfig.load(str(write(tmp_path, d))))
@@ -122,9 +161,18 @@ def test_bench_bad_config(tiny_data, tmp_path, monkeypatch):
         raise RuntimeError(f"could not load the ImageNet weights of the {name!r} backbone")
 
     monkeypatch.setattr(nvsm.backbones, "build_backbone", no_weights)
-    validate(BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "x", name="w")))))  # pretrained: false
+    validate(
+        BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "x", name="w"))))
+    )  # pretrained: false
     assert built == []
-    d = tiny_profile(tiny_data, tmp_path / "x", name="w", backbone="resnet50", methods=["spec"], classifier={"steps": 2, "pretrained": True})
+    d = tiny_profile(
+        tiny_data,
+        tmp_path / "x",
+        name="w",
+        backbone="resnet50",
+        methods=["spec"],
+        classifier={"steps": 2, "pretrained": True},
+    )
     with pytest.raises(ValueError, match="backbone: could not load the ImageNet weights of the 'resnet50'"):
         validate(BenchConfig.load(str(write(tmp_path, d))))
     assert built == ["resnet50"]
@@ -146,13 +194,23 @@ def test_bench_bad_config(tiny_data, tmp_path, monkeypatch):
 
     out = tmp_path / "changed"
     out.mkdir()
-    old = {"format": RESULTS_FORMAT, "runs": {k: {"status": "ok", "records": []} for k in ("spec/car/shots3_seed0", "nvsm/car/shots3_seed0")}}
+    old = {
+        "format": RESULTS_FORMAT,
+        "runs": {k: {"status": "ok", "records": []} for k in ("spec/car/shots3_seed0", "nvsm/car/shots3_seed0")},
+    }
     (out / "results.json").write_text(json.dumps(old))
     d = tiny_profile(tiny_data, out, name="changed")
     (out / "config.json").write_text(json.dumps(asdict(BenchConfig.load(str(write(tmp_path, d))))))
-    validate(BenchConfig.load(str(write(tmp_path, {**d, "seeds": [0, 1], "parallel": 2}))))  # more runs, other processes: fine
-    validate(BenchConfig.load(str(write(tmp_path, {**d, "nemo": {"epochs": 2, "final_passes": 8}}))))  # no finished NeMo run
-    for change, run in ((dict(nvsm={**d["nvsm"], "imagenet_strides": [16, 32]}), "nvsm/car"), (dict(classifier={**d["classifier"], "steps": 3}), "spec/car")):
+    validate(
+        BenchConfig.load(str(write(tmp_path, {**d, "seeds": [0, 1], "parallel": 2})))
+    )  # more runs, other processes: fine
+    validate(
+        BenchConfig.load(str(write(tmp_path, {**d, "nemo": {"epochs": 2, "final_passes": 8}})))
+    )  # no finished NeMo run
+    for change, run in (
+        (dict(nvsm={**d["nvsm"], "imagenet_strides": [16, 32]}), "nvsm/car"),
+        (dict(classifier={**d["classifier"], "steps": 3}), "spec/car"),
+    ):
         with pytest.raises(ValueError, match=f"{run}.*other settings"):
             validate(BenchConfig.load(str(write(tmp_path, {**d, **change}))))
     assert main(["bench", "--config", str(write(tmp_path, {**d, "tau": 0.8})), "--no-progress"]) == 2
@@ -169,10 +227,20 @@ def test_bench_rerun_stale(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="--rerun-stale"):
         run_bench(cfg, progress=False)
     res = json.loads(run_bench(cfg, progress=False, rerun_stale=True).read_text())
-    assert res["runs"]["nvsm/car/shots3_seed0"]["status"] == "ok" and res["runs"]["nvsm/car/shots3_seed0"]["settings"]["nvsm"]["steps_per_round"] == 2
-    assert [s["key"] for s in res["superseded"]] == ["nvsm/car/shots3_seed0"] and res["superseded"][0]["records"] == first["records"]
+    assert (
+        res["runs"]["nvsm/car/shots3_seed0"]["status"] == "ok"
+        and res["runs"]["nvsm/car/shots3_seed0"]["settings"]["nvsm"]["steps_per_round"] == 2
+    )
+    assert [s["key"] for s in res["superseded"]] == ["nvsm/car/shots3_seed0"] and res["superseded"][0][
+        "records"
+    ] == first["records"]
     assert (tmp_path / "o" / "runs" / "nvsm" / "car" / "shots3_seed0.superseded-1" / "config.json").exists()
-    assert json.loads((tmp_path / "o" / "runs" / "nvsm" / "car" / "shots3_seed0" / "config.json").read_text())["nvsm"]["steps_per_round"] == 2
+    assert (
+        json.loads((tmp_path / "o" / "runs" / "nvsm" / "car" / "shots3_seed0" / "config.json").read_text())["nvsm"][
+            "steps_per_round"
+        ]
+        == 2
+    )
     run_bench(cfg, progress=False)  # now consistent: nothing to re-run, no error
     # the same profile over another library default (as if NVSMConfig's had changed since): stale too
     path = tmp_path / "o" / "results.json"
@@ -192,19 +260,24 @@ def test_bench_rerun_stale(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="'warmup_steps': 5"):
         validate(BenchConfig.load(str(write(tmp_path, d))))
 
+
 def test_bench_rerun_named_runs(tiny_data, tmp_path):
     d = tiny_profile(tiny_data, tmp_path / "o", methods=["spec"], categories=["car"])
     p = str(write(tmp_path, d))
     with pytest.raises(ValueError, match="--rerun.*not finished"):  # nothing has run yet
         run_bench(BenchConfig.load(p), progress=False, rerun=("spec/car/shots3_seed0",))
     first = json.loads(run_bench(BenchConfig.load(p), progress=False).read_text())["runs"]["spec/car/shots3_seed0"]
-    assert main(["bench", "--config", p, "--no-progress", "--rerun", "spec/boat/shots3_seed0"]) == 2  # not in the profile
+    assert (
+        main(["bench", "--config", p, "--no-progress", "--rerun", "spec/boat/shots3_seed0"]) == 2
+    )  # not in the profile
     assert main(["bench", "--config", p, "--no-progress", "--rerun", "spec/car/shots3_seed0"]) == 0
     res = json.loads((tmp_path / "o" / "results.json").read_text())
     assert res["runs"]["spec/car/shots3_seed0"]["status"] == "ok"
     assert [(x["key"], x["why"]) for x in res["superseded"]] == [("spec/car/shots3_seed0", "asked to re-run (--rerun)")]
     assert res["superseded"][0]["records"] == first["records"]
-    assert (tmp_path / "o" / "runs" / "spec" / "car" / "shots3_seed0.superseded-1" / "stage1" / "classifier.pt").exists()
+    assert (
+        tmp_path / "o" / "runs" / "spec" / "car" / "shots3_seed0.superseded-1" / "stage1" / "classifier.pt"
+    ).exists()
     assert (tmp_path / "o" / "runs" / "spec" / "car" / "shots3_seed0" / "classifier.pt").exists()
 
 
@@ -213,15 +286,33 @@ def test_bench_in_pieces(tiny_data, tmp_path):
     # seed-major order: one (seed, budget) block, every category and method, before the next
     from nvsm.bench import plan_jobs
 
-    d = tiny_profile(tiny_data, tmp_path / "p", name="pieces", methods=["spec", "gene"], categories=["car", "boat"], shots=[3, 4], seeds=[0])
+    d = tiny_profile(
+        tiny_data,
+        tmp_path / "p",
+        name="pieces",
+        methods=["spec", "gene"],
+        categories=["car", "boat"],
+        shots=[3, 4],
+        seeds=[0],
+    )
     cfg = BenchConfig.load(str(write(tmp_path, d)))
-    assert [j.key for j in plan_jobs(cfg)] == ["spec/car/shots3_seed0", "spec/boat/shots3_seed0", "gene/all/shots3_seed0",
-                                               "spec/car/shots4_seed0", "spec/boat/shots4_seed0", "gene/all/shots4_seed0"]
+    assert [j.key for j in plan_jobs(cfg)] == [
+        "spec/car/shots3_seed0",
+        "spec/boat/shots3_seed0",
+        "gene/all/shots3_seed0",
+        "spec/car/shots4_seed0",
+        "spec/boat/shots4_seed0",
+        "gene/all/shots4_seed0",
+    ]
     # a tiny time limit: one run per call, the tables say they are partial and star the incomplete means
     res = json.loads(run_bench(cfg, progress=False, max_hours=1e-9).read_text())
     assert list(res["runs"]) == ["spec/car/shots3_seed0"]
     tables = (tmp_path / "p" / "tables.md").read_text()
-    assert "Partial: 1 of 6 runs" in tables and "spec/boat/shots3_seed0" in tables and "*" in tables.split("## Table 1")[1].split("## Per")[0]
+    assert (
+        "Partial: 1 of 6 runs" in tables
+        and "spec/boat/shots3_seed0" in tables
+        and "*" in tables.split("## Table 1")[1].split("## Per")[0]
+    )
     assert main(["bench", "--config", str(write(tmp_path, d)), "--max-hours", "0", "--no-progress"]) == 2
     with pytest.raises(ValueError, match="max_hours"):
         run_bench(cfg, progress=False, max_hours=-1.0)
@@ -237,12 +328,23 @@ def test_bench_in_pieces(tiny_data, tmp_path):
 @pytest.mark.slow
 def test_bench_parallel_in_pieces(tiny_data, tmp_path):
     # two runs at once, each in its own process: results saved as they come, the time limit holds
-    d = tiny_profile(tiny_data, tmp_path / "par", name="par", methods=["spec"], categories=["car", "boat"], shots=[3, 4], seeds=[0], parallel=2)
+    d = tiny_profile(
+        tiny_data,
+        tmp_path / "par",
+        name="par",
+        methods=["spec"],
+        categories=["car", "boat"],
+        shots=[3, 4],
+        seeds=[0],
+        parallel=2,
+    )
     cfg = BenchConfig.load(str(write(tmp_path, d)))
     res = json.loads(run_bench(cfg, progress=False, max_hours=1e-9).read_text())
     assert list(res["runs"]) == ["spec/car/shots3_seed0"]  # the limit passed once the first run started
     res = json.loads(run_bench(cfg, progress=False).read_text())
-    assert sorted(res["runs"]) == sorted(["spec/car/shots3_seed0", "spec/boat/shots3_seed0", "spec/car/shots4_seed0", "spec/boat/shots4_seed0"])
+    assert sorted(res["runs"]) == sorted(
+        ["spec/car/shots3_seed0", "spec/boat/shots3_seed0", "spec/car/shots4_seed0", "spec/boat/shots4_seed0"]
+    )
     assert all(r["status"] == "ok" for r in res["runs"].values())
     # every run ran in a worker process with its share of this process's threads
     assert {r["machine"]["torch_threads"] for r in res["runs"].values()} == {max(1, torch.get_num_threads() // 2)}
@@ -263,7 +365,9 @@ def test_run_time_counts_interrupted_calls(tiny_data, tmp_path):
     assert 0.0 < mid <= clock.seconds()
     assert RunClock(clock.path).before == pytest.approx(clock.seconds(), abs=0.1)
     # a call that finds 100 s of an earlier, interrupted call counts them in the run's times
-    cfg = BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "o", methods=["spec"], categories=["car"]))))
+    cfg = BenchConfig.load(
+        str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "o", methods=["spec"], categories=["car"])))
+    )
     job = Job("spec", "car", 3, 0)
     folder = cfg.out_dir / "runs" / job.key
     folder.mkdir(parents=True)
@@ -286,7 +390,9 @@ def test_bench_one_call_per_folder(tiny_data, tmp_path):
     import subprocess
     import sys
 
-    cfg = BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "lk", methods=["spec"], categories=["car"]))))
+    cfg = BenchConfig.load(
+        str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "lk", methods=["spec"], categories=["car"])))
+    )
     (tmp_path / "lk").mkdir()
     other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
@@ -308,7 +414,12 @@ def test_nvsm_lead_over_shared_runs_only():
     def rec(m, c, acc, seed=0, n=100):
         return dict(method=m, category=c, seed=seed, shots=7, occlusion_level=0, acc_pi_6=acc, n=n)
 
-    recs = [rec("nvsm", "car", 0.8), rec("nvsm", "boat", 0.5), rec("nemo", "car", 0.6), rec("spec", "boat", 0.5, seed=1)]
+    recs = [
+        rec("nvsm", "car", 0.8),
+        rec("nvsm", "boat", 0.5),
+        rec("nemo", "car", 0.6),
+        rec("spec", "boat", 0.5, seed=1),
+    ]
     diff, se, pairs = nvsm_lead(recs, "nemo", 7)
     # boat has no NeMo run: the lead is car's alone, not NVSM's two-category mean minus NeMo's car
     assert pairs == 1 and diff == pytest.approx(0.2)

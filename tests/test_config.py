@@ -114,15 +114,27 @@ def test_method_flag_over_a_file_of_another_method(tmp_path, caplog):
     """`--method nemo` over an NVSM run file (a run folder's config.yaml, the recommended preset)
     trains NeMo with the file's shared settings, leaving out (and saying so) the NVSM section."""
     f = tmp_path / "config.yaml"
-    f.write_text(yaml.safe_dump({"method": "nvsm", "data": {"data": "d", "category": "car"},
-                                 "optimisation": {"lr": 0.002}, "nvsm": {"tau": 0.7}, "pool": {"unlabelled": "p"}}))
+    f.write_text(
+        yaml.safe_dump(
+            {
+                "method": "nvsm",
+                "data": {"data": "d", "category": "car"},
+                "optimisation": {"lr": 0.002},
+                "nvsm": {"tau": 0.7},
+                "pool": {"unlabelled": "p"},
+            }
+        )
+    )
     ap = build_parser()
     cfg = train_config_from_args(ap.parse_args(["train", "--config", str(f), "--method", "nemo", "--out", "o"]))
     assert cfg.method == "nemo" and cfg.train.method == "nemo" and cfg.options is None and cfg.train.lr == 0.002
     assert cfg.pool["unlabelled"] is None
     assert "leaving out the 'nvsm', 'pool' section(s)" in caplog.text
-    cfg = train_config_from_args(ap.parse_args(["train", "--preset", "recommended", "--method", "nemo", "--out", "o",
-                                                "--data", "d", "--category", "car"]))
+    cfg = train_config_from_args(
+        ap.parse_args(
+            ["train", "--preset", "recommended", "--method", "nemo", "--out", "o", "--data", "d", "--category", "car"]
+        )
+    )
     assert cfg.method == "nemo" and cfg.options is None
     cfg = train_config_from_args(ap.parse_args(["train", "--config", str(f), "--out", "o"]))  # the file's method
     assert cfg.method == "nvsm" and cfg.options.tau == 0.7 and cfg.pool["unlabelled"] == "p"

@@ -67,8 +67,9 @@ def test_fit_returns_the_loaded_run_and_writes_what_nvsm_train_writes(tiny_data,
 
 
 def test_fit_trains_the_method_the_config_names(tiny_data, tmp_path):
-    nv = run_file(tiny_data, "nvsm", nvsm={"rounds": 1, "steps_per_round": 1, "elevation_offsets_deg": [0.0],
-                                           "refine_steps": 0})
+    nv = run_file(
+        tiny_data, "nvsm", nvsm={"rounds": 1, "steps_per_round": 1, "elevation_offsets_deg": [0.0], "refine_steps": 0}
+    )
     run = nvsm.fit(nv, out=tmp_path / "nvsm", progress=False)
     assert isinstance(run, LoadedRun) and run.method == "nvsm" and (tmp_path / "nvsm" / "em_log.jsonl").exists()
     anchors = nvsm.fit(run_file(tiny_data, "anchors"), out=tmp_path / "anchors", progress=False)

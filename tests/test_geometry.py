@@ -68,15 +68,21 @@ def test_azimuth_zero_sees_front_and_elevation_looks_down():
     assert depth[0, 0] < depth[0, 1]
     assert uv[0, 2, 1] < 128  # rows grow downward
     # +x appears on the right at azimuth 0
-    uvx, _ = G.project_points(torch.tensor([[0.3, 0, 0]], dtype=torch.float64), G.make_poses(0.0, dtype=torch.float64), cam)
+    uvx, _ = G.project_points(
+        torch.tensor([[0.3, 0, 0]], dtype=torch.float64), G.make_poses(0.0, dtype=torch.float64), cam
+    )
     assert uvx[0, 0, 0] > 336
     # elevation > 0: the camera is above, so the top of the object is closer
-    _, dz = G.project_points(torch.tensor([[0, 0, 0.3], [0, 0, -0.3]], dtype=torch.float64), G.make_poses(0.0, 0.5, dtype=torch.float64), cam)
+    _, dz = G.project_points(
+        torch.tensor([[0, 0, 0.3], [0, 0, -0.3]], dtype=torch.float64), G.make_poses(0.0, 0.5, dtype=torch.float64), cam
+    )
     assert dz[0, 0] < dz[0, 1]
 
 
 def test_camera_center_is_where_the_camera_is():
-    poses = G.make_poses(torch.rand(5) * 6, torch.rand(5) - 0.5, torch.rand(5) - 0.5, 4.0 + torch.rand(5), dtype=torch.float64)
+    poses = G.make_poses(
+        torch.rand(5) * 6, torch.rand(5) - 0.5, torch.rand(5) - 0.5, 4.0 + torch.rand(5), dtype=torch.float64
+    )
     c = G.camera_center(poses[:, 0], poses[:, 1], poses[:, 3])
     xc = G.transform_points(c[:, None, :].clone(), poses)
     assert xc.abs().max() < 1e-9
@@ -97,7 +103,11 @@ def test_rotation_angle_round_trip():
     assert torch.allclose(back[:, 1], e, atol=1e-9)
     assert torch.allclose(back[:, 2], t, atol=1e-9)
     # the pole: only the rotation matters
-    Rp = G.camera_rotation(torch.tensor(1.0, dtype=torch.float64), torch.tensor(math.pi / 2, dtype=torch.float64), torch.tensor(0.3, dtype=torch.float64))
+    Rp = G.camera_rotation(
+        torch.tensor(1.0, dtype=torch.float64),
+        torch.tensor(math.pi / 2, dtype=torch.float64),
+        torch.tensor(0.3, dtype=torch.float64),
+    )
     bp = G.rotation_to_angles(Rp)
     assert torch.allclose(G.camera_rotation(bp[0], bp[1], bp[2]), Rp, atol=1e-9)
 
@@ -146,7 +156,9 @@ def test_flip_mirrors_projection_of_symmetric_points():
     Xm[:, 0] = -Xm[:, 0]
     W, H = 672.0, 256.0
     for _ in range(10):
-        p = G.make_poses(rng.uniform(0, 6.28), rng.uniform(-0.3, 1.0), rng.uniform(-0.5, 0.5), rng.uniform(4, 7), dtype=torch.float64)
+        p = G.make_poses(
+            rng.uniform(0, 6.28), rng.uniform(-0.3, 1.0), rng.uniform(-0.5, 0.5), rng.uniform(4, 7), dtype=torch.float64
+        )
         pr = torch.tensor([rng.uniform(300, 370), rng.uniform(100, 150)], dtype=torch.float64)
         uv, _ = G.project_points(X, p, G.Camera(3000.0, (256, 672), pr))
         uvf, _ = G.project_points(Xm, G.flip_poses(p), G.Camera(3000.0, (256, 672), G.flip_principal(pr, W)))
@@ -174,7 +186,9 @@ def test_normalise_crop_places_content_exactly():
     img[r0, c0] = 255
     pil = Image.fromarray(img)
     principal = (217.3, 151.8)
-    crop, info = G.normalise_crop(pil, principal, distance=12.5, focal=3000.0, out_size=(64, 96), bbox=(200, 120, 260, 170))
+    crop, info = G.normalise_crop(
+        pil, principal, distance=12.5, focal=3000.0, out_size=(64, 96), bbox=(200, 120, 260, 170)
+    )
     assert info.scale == pytest.approx(2.5)
     a = np.asarray(crop, dtype=np.float64)
     rows, cols = np.mgrid[0 : a.shape[0], 0 : a.shape[1]]

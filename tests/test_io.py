@@ -19,10 +19,24 @@ def strict_loads(text: str):
     return json.loads(text, parse_constant=refuse)
 
 
-MISSING = {"pose": [math.nan, 0.5, -math.inf, 2.0], "median": np.float64("nan"), "inf": math.inf,
-           "nested": {"t": (1.0, math.nan)}, "n": 0, "ok": 1.25, "s": "NaN"}
-NULLED = {"pose": [None, 0.5, None, 2.0], "median": None, "inf": None, "nested": {"t": [1.0, None]}, "n": 0,
-          "ok": 1.25, "s": "NaN"}
+MISSING = {
+    "pose": [math.nan, 0.5, -math.inf, 2.0],
+    "median": np.float64("nan"),
+    "inf": math.inf,
+    "nested": {"t": (1.0, math.nan)},
+    "n": 0,
+    "ok": 1.25,
+    "s": "NaN",
+}
+NULLED = {
+    "pose": [None, 0.5, None, 2.0],
+    "median": None,
+    "inf": None,
+    "nested": {"t": [1.0, None]},
+    "n": 0,
+    "ok": 1.25,
+    "s": "NaN",
+}
 
 
 def test_json_text_writes_missing_numbers_as_null():

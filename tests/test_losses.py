@@ -29,7 +29,9 @@ def test_neighbours_are_excluded_and_clutter_is_down_weighted():
     assert loss.item() == pytest.approx(0.0, abs=1e-6)
     t, w = 0.5, 5e-3
     clutter = mem[:1].clone()  # a clutter feature identical to vertex 0's
-    loss, _ = vertex_contrastive_loss(feats, vis, mem, uv, clutter=clutter, radius=1000.0, temperature=t, clutter_weight=w)
+    loss, _ = vertex_contrastive_loss(
+        feats, vis, mem, uv, clutter=clutter, radius=1000.0, temperature=t, clutter_weight=w
+    )
     # vertex 0: -log(e^{1/T} / (e^{1/T} + w e^{1/T})); others: -log(e^{1/T} / (e^{1/T} + w))
     want = (math.log(1 + w) + 3 * math.log(1 + w * math.exp(-1 / t))) / 4
     assert loss.item() == pytest.approx(want, rel=1e-4)

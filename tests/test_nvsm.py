@@ -39,7 +39,9 @@ def scene():
     grid = crop.for_stride(8)
     g = torch.Generator().manual_seed(0)
     w = torch.randn(3, 16, generator=g) * 3.0
-    sigma = F.normalize(torch.cat([torch.sin(mesh.vertices @ w), torch.cos(mesh.vertices @ w)], 1), dim=1)  # smooth, distinct
+    sigma = F.normalize(
+        torch.cat([torch.sin(mesh.vertices @ w), torch.cos(mesh.vertices @ w)], 1), dim=1
+    )  # smooth, distinct
     return mesh, crop, grid, sigma
 
 
@@ -106,7 +108,9 @@ def test_matching_known_best_match(scene):
     assert s.shape == (2, 5) and s.argmax(1).tolist() == [3, 1]
     full = match_scores(views, pool, region="full")
     assert torch.all(full.abs() <= s.abs() + 1e-6)  # the same sums over more cells
-    assert torch.allclose(score_poses(mesh.vertices, mesh.faces, sigma, poses[[3, 1]], grid, pool, chunk=1, backend="torch"), s, atol=1e-5)
+    assert torch.allclose(
+        score_poses(mesh.vertices, mesh.faces, sigma, poses[[3, 1]], grid, pool, chunk=1, backend="torch"), s, atol=1e-5
+    )
     with pytest.raises(ValueError, match="region"):
         match_scores(views, pool, region="all")
     with pytest.raises(ValueError, match="fmaps"):
@@ -115,11 +119,13 @@ def test_matching_known_best_match(scene):
 
 def test_select_pseudo_labels():
     poses = make_poses(torch.tensor([0.0, 1.0, 2.0]), torch.zeros(3), torch.zeros(3), 5.0)
-    scores = torch.tensor([
-        [0.95, 0.97, 0.20, 0.99, 0.50],
-        [0.10, 0.98, 0.93, 0.30, 0.40],
-        [0.00, 0.00, 0.91, 0.00, 0.60],
-    ])
+    scores = torch.tensor(
+        [
+            [0.95, 0.97, 0.20, 0.99, 0.50],
+            [0.10, 0.98, 0.93, 0.30, 0.40],
+            [0.00, 0.00, 0.91, 0.00, 0.60],
+        ]
+    )
     pl = select_pseudo_labels(scores, poses, tau=0.9, per_pose=20, min_pseudo=1)
     assert pl.index.tolist() == [0, 1, 2, 3]
     assert pl.view.tolist() == [0, 1, 1, 0]  # image 1 is claimed by views 0 and 1: it goes to view 1
@@ -135,12 +141,25 @@ def test_select_pseudo_labels():
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("nv") / "ds"
-    build_synth(out, SynthConfig(categories=("car",), n_train=12, n_test=5, scale=0.25, seed=2, procedural=True), progress=False)
+    build_synth(
+        out, SynthConfig(categories=("car",), n_train=12, n_test=5, scale=0.25, seed=2, procedural=True), progress=False
+    )
     return out
 
 
 def tcfg(data, **kw):
-    base = dict(data=str(data), category="car", method="nvsm", shots=3, batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4)
+    base = dict(
+        data=str(data),
+        category="car",
+        method="nvsm",
+        shots=3,
+        batch_size=4,
+        pretrained=False,
+        dim=16,
+        n_vertices=300,
+        clutter_size=64,
+        bg_per_image=4,
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -158,7 +177,9 @@ def test_em_rounds_resume_and_eval(tiny_data, tmp_path):
     assert len(pl) == rows[0]["n_pseudo"] and all(len(p["pose"]) == 4 for p in pl)
     # the round's pseudo-label accuracy is that of its pseudo-labels against the pool's ground truth
     truth = Dataset(tiny_data).split("car", "train").by_id()
-    err = torch.rad2deg(pose_error(torch.tensor([p["pose"] for p in pl]), torch.tensor([truth[p["id"]].pose for p in pl])))
+    err = torch.rad2deg(
+        pose_error(torch.tensor([p["pose"] for p in pl]), torch.tensor([truth[p["id"]].pose for p in pl]))
+    )
     assert torch.allclose(err, torch.tensor([p["error_deg"] for p in pl], dtype=torch.float64), atol=1e-4)
     assert rows[0]["pseudo_acc_pi_6"] == pytest.approx(float((err < 30.0).double().mean()))
     anchors = set(json.loads((run / "config.json").read_text())["anchors"])
@@ -166,7 +187,9 @@ def test_em_rounds_resume_and_eval(tiny_data, tmp_path):
     model, ck = PoseModel.load(run / "model.pt", method="nvsm")
     assert ck["rounds_done"] == 1 and model.memory.count.sum() > 0
     # resume with more rounds: round 2 uses the trained features and the learned vertex bank
-    train_nvsm(tcfg(tiny_data), NVSMConfig(rounds=2, steps_per_round=2, elevation_offsets_deg=(0.0,)), run, progress=False)
+    train_nvsm(
+        tcfg(tiny_data), NVSMConfig(rounds=2, steps_per_round=2, elevation_offsets_deg=(0.0,)), run, progress=False
+    )
     rows = [json.loads(x) for x in (run / "em_log.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2] and rows[1]["features"] == "trained"
     with pytest.raises(ValueError, match="different configuration"):
@@ -180,7 +203,9 @@ def test_em_warmup_on_labels(tiny_data, tmp_path):
         NVSMConfig(warmup_steps=-1)
     base = dict(rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,))
     plain = train_nvsm(tcfg(tiny_data), NVSMConfig(**base), tmp_path / "plain", progress=False)
-    warm = train_nvsm(tcfg(tiny_data), NVSMConfig(**base, warmup_steps=3, initial_features="model"), tmp_path / "warm", progress=False)
+    warm = train_nvsm(
+        tcfg(tiny_data), NVSMConfig(**base, warmup_steps=3, initial_features="model"), tmp_path / "warm", progress=False
+    )
     # the warm-up trained (the vertex bank saw 3 more batches) and round 1 matched with the model's features
     n_plain = PoseModel.load(plain / "model.pt")[0].memory.count.sum()
     n_warm = PoseModel.load(warm / "model.pt")[0].memory.count.sum()
@@ -202,7 +227,9 @@ def test_em_warmup_is_not_redone_on_resume(tiny_data, tmp_path, monkeypatch):
         return real(*a, **kw)
 
     monkeypatch.setattr(nvsm.nvsm, "train_pass", stop_in_round_1)
-    ncfg = NVSMConfig(rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,), warmup_steps=2, initial_features="model")
+    ncfg = NVSMConfig(
+        rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,), warmup_steps=2, initial_features="model"
+    )
     with pytest.raises(RuntimeError, match="stopped"):
         train_nvsm(tcfg(tiny_data), ncfg, tmp_path / "run", progress=False)
     assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["warmed_up"]
@@ -228,11 +255,32 @@ def test_em_bad_input(tiny_data, tmp_path, caplog):
     victim = next(r for r in split.records if r.id not in anchors)
     split.image_path(victim).write_bytes(b"not a jpeg")
     with caplog.at_level(logging.WARNING, logger="nvsm.nvsm"):
-        run = train_nvsm(tcfg(broken), NVSMConfig(rounds=1, steps_per_round=1, elevation_offsets_deg=(0.0,)), tmp_path / "c", progress=False)
+        run = train_nvsm(
+            tcfg(broken),
+            NVSMConfig(rounds=1, steps_per_round=1, elevation_offsets_deg=(0.0,)),
+            tmp_path / "c",
+            progress=False,
+        )
     assert "cannot be read" in caplog.text and victim.id in (run / "unreadable.txt").read_text()
     assert json.loads((run / "config.json").read_text())["pool_size"] == 8
     # the command reports errors instead of raising
-    assert main(["train", "--method", "nvsm", "--data", str(tiny_data), "--category", "car", "--out", str(tmp_path / "d"), "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--method",
+                "nvsm",
+                "--data",
+                str(tiny_data),
+                "--category",
+                "car",
+                "--out",
+                str(tmp_path / "d"),
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
 
 
 @pytest.mark.slow
@@ -240,19 +288,42 @@ def test_demo_pipeline_tiny(tiny_data, tmp_path):
     from nvsm.demo import DemoProfile, run_demo
 
     tiny = DemoProfile(
-        "tiny", 12, 2, nemo_steps=2, nvsm_rounds=1, nvsm_steps_per_round=2, eval_levels=(0,), matching_anchors=2,
+        "tiny",
+        12,
+        2,
+        nemo_steps=2,
+        nvsm_rounds=1,
+        nvsm_steps_per_round=2,
+        eval_levels=(0,),
+        matching_anchors=2,
         train_kwargs=dict(batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4),
         nvsm_kwargs=dict(elevation_offsets_deg=(0.0,)),
     )
     report = run_demo(tmp_path / "demo", data=tiny_data, shots=3, progress=False, profile=tiny)
     text = report.read_text()
     assert "| NVSM |" in text and "| NeMo |" in text and "NVSM - NeMo at L0" in text
-    for f in ("matching.png", "overlays.png", "pca.png", "nvsm/em.png", "nemo/eval_test.json", "nvsm/eval_test.json", "times.json"):
+    for f in (
+        "matching.png",
+        "overlays.png",
+        "pca.png",
+        "nvsm/em.png",
+        "nemo/eval_test.json",
+        "nvsm/eval_test.json",
+        "times.json",
+    ):
         assert (tmp_path / "demo" / f).exists(), f
     mq = json.loads((tmp_path / "demo" / "matching.json").read_text())
-    assert set(mq["curves"]) == {"ImageNet features", "NeMo, 3 labels", "NVSM, 3 labels"} and len(mq["curves"]["ImageNet features"]) == 13
+    assert (
+        set(mq["curves"]) == {"ImageNet features", "NeMo, 3 labels", "NVSM, 3 labels"}
+        and len(mq["curves"]["ImageNet features"]) == 13
+    )
     # a second call reuses everything and rewrites the same report
-    assert run_demo(tmp_path / "demo", data=tiny_data, shots=3, progress=False, profile=tiny).read_text().split("## Machine")[0] == text.split("## Machine")[0]
+    assert (
+        run_demo(tmp_path / "demo", data=tiny_data, shots=3, progress=False, profile=tiny)
+        .read_text()
+        .split("## Machine")[0]
+        == text.split("## Machine")[0]
+    )
 
 
 def test_round_views_grid_for_many_anchors():

@@ -13,8 +13,13 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 
 def run_python(code: str) -> subprocess.CompletedProcess:
     """``code`` in a fresh interpreter (nothing imported yet) with this checkout's ``src`` first on the path."""
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
-                          env={**os.environ, "PYTHONPATH": str(SRC)}, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(SRC)},
+        timeout=300,
+    )
 
 
 def test_import_nvsm_loads_neither_torch_nor_the_api():

@@ -31,9 +31,16 @@ def test_recovers_known_poses_from_rendered_features():
     mem = smooth_memory(mesh)
     g = torch.Generator().manual_seed(1)
     b = 6
-    gt = make_poses(torch.rand(b, generator=g) * 2 * math.pi, torch.rand(b, generator=g) * 0.6 - 0.1, torch.randn(b, generator=g) * 0.08, 4.7 + 0.6 * torch.rand(b, generator=g))
+    gt = make_poses(
+        torch.rand(b, generator=g) * 2 * math.pi,
+        torch.rand(b, generator=g) * 0.6 - 0.1,
+        torch.randn(b, generator=g) * 0.08,
+        4.7 + 0.6 * torch.rand(b, generator=g),
+    )
     fm = synthetic_feature_maps(mesh, mem, gt, cam)
-    est = PoseEstimator(mesh.vertices, mesh.faces, mem, F.normalize(torch.randn(32), dim=0), cam, PoseConfig(steps=30, backend="torch"))
+    est = PoseEstimator(
+        mesh.vertices, mesh.faces, mem, F.normalize(torch.randn(32), dim=0), cam, PoseConfig(steps=30, backend="torch")
+    )
     res = est(fm)
     err = pose_error(res.poses, gt)
     assert math.degrees(err.max()) < 3.0, [math.degrees(e) for e in err]
@@ -103,7 +110,9 @@ def test_object_score_ranks_the_grid_by_mean_cosine_over_covered_cells():
     mesh = category_cuboid("car")
     cam = Camera.canonical((128, 336), 0.5).for_stride(8)
     mem = smooth_memory(mesh)
-    cfg = PoseConfig(azimuths=6, elevations_deg=(0.0, 30.0), thetas_deg=(0.0,), steps=0, backend="torch", init_score="object")
+    cfg = PoseConfig(
+        azimuths=6, elevations_deg=(0.0, 30.0), thetas_deg=(0.0,), steps=0, backend="torch", init_score="object"
+    )
     est = PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, cfg)
     grid = est.init_poses
     fm = synthetic_feature_maps(mesh, mem, grid[[3, 7]], cam, noise=0.0)
@@ -115,6 +124,8 @@ def test_object_score_ranks_the_grid_by_mean_cosine_over_covered_cells():
     direct = torch.stack([1 - ((r * f[i]).sum(-1) * ren.mask).sum((1, 2)) / ren.mask.sum((1, 2)) for i in range(2)])
     assert torch.allclose(loss, direct, atol=1e-4)
     assert not PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(backend="torch")).object_score
-    assert PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(backend="torch"), imagenet_features=True).object_score
+    assert PoseEstimator(
+        mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(backend="torch"), imagenet_features=True
+    ).object_score
     with pytest.raises(ValueError, match="init_score"):
         PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(init_score="best"))

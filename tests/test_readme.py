@@ -82,10 +82,23 @@ def test_adding_a_method_skeleton_runs_in_the_bench(tmp_path):
     data = tmp_path / "data"
     with DatasetWriter(data, source="synthetic", generator={"cuboid_ranges": {"car": CATEGORY_DIMENSIONS["car"]}}) as w:
         for k, (az, split) in enumerate([(30.0, "train"), (150.0, "train"), (260.0, "train"), (90.0, "test")]):
-            rec = Annotation(id=f"r{k}", image="", category="car", azimuth=math.radians(az), elevation=0.2, theta=0.0,
-                             distance=5.0, focal=FOCAL, principal=[CROP[1] / 2, CROP[0] / 2],
-                             bbox=[0.0, 0.0, float(CROP[1]), float(CROP[0])], height=CROP[0], width=CROP[1],
-                             instance=f"{split}{k}", source="synthetic", occlusion_level=0)
+            rec = Annotation(
+                id=f"r{k}",
+                image="",
+                category="car",
+                azimuth=math.radians(az),
+                elevation=0.2,
+                theta=0.0,
+                distance=5.0,
+                focal=FOCAL,
+                principal=[CROP[1] / 2, CROP[0] / 2],
+                bbox=[0.0, 0.0, float(CROP[1]), float(CROP[0])],
+                height=CROP[0],
+                width=CROP[1],
+                instance=f"{split}{k}",
+                source="synthetic",
+                occlusion_level=0,
+            )
             w.add(rec, Image.fromarray(render_photo(run, CROP, FOCAL, az)), split=split)
     script = (
         "import json, sys\n"

@@ -113,7 +113,9 @@ def test_interpolated_positions_lie_on_pixel_rays():
             frag_depth = out.fragments.dense_depth()[i][out.mask[i]]
             assert (depth[0] - frag_depth).abs().max() < 1e-6
         # screen-space interpolation is not exact under perspective
-        flat = R.render_features(m.vertices.double(), m.faces, m.vertices.double(), poses, cam, backend=backend, perspective_correct=False)
+        flat = R.render_features(
+            m.vertices.double(), m.faces, m.vertices.double(), poses, cam, backend=backend, perspective_correct=False
+        )
         uv, _ = project_points(flat.features[0][flat.mask[0]], poses[:1], cam)
         rows, cols = torch.nonzero(flat.mask[0], as_tuple=True)
         assert (uv[0] - (torch.stack([cols, rows], -1).double() + 0.5)).abs().max() > 1e-4
@@ -177,7 +179,9 @@ def test_bad_inputs(backend):
     with pytest.raises(ValueError, match="poses"):
         R.render_features(m.vertices, m.faces, f, make_poses(float("nan"), 0.0), cam, backend=backend)
     with pytest.raises(ValueError, match="behind"):
-        R.render_features(m.vertices, m.faces, f, make_poses(0.0, 0.0, 0.0, 0.3), cam, backend=backend)  # camera inside the cube
+        R.render_features(
+            m.vertices, m.faces, f, make_poses(0.0, 0.0, 0.0, 0.3), cam, backend=backend
+        )  # camera inside the cube
     with pytest.raises(ValueError, match="features"):
         R.render_features(m.vertices, m.faces, f[:-1], good, cam, backend=backend)
     with pytest.raises(ValueError, match="backend"):

@@ -30,8 +30,9 @@ def test_provenance_lines_list_each_machine_once(tmp_path):
     lines = provenance_lines("nvsm bench --config small", tmp_path, [a, b, c])
     assert lines[0] == "- Command: `nvsm bench --config small`"
     assert lines[1].startswith(f"- Data: `{tmp_path}`")
-    assert lines[2] == ("- Machine: 2 CPUs (x86_64), no GPU, torch 2.14.1; "
-                        "16 CPUs (x86_64), GPU NVIDIA H100, torch 2.14.1")
+    assert lines[2] == (
+        "- Machine: 2 CPUs (x86_64), no GPU, torch 2.14.1; 16 CPUs (x86_64), GPU NVIDIA H100, torch 2.14.1"
+    )
     assert lines[-1] == ""
     assert provenance_lines("x", tmp_path, [])[2] == "- Machine: not recorded"
 
@@ -42,8 +43,10 @@ def test_demo_command():
     assert demo_command(Path("runs/demo"), Path("data/synth"), False, "car", 7, 0) == "nvsm demo"
     quick = demo_command(Path("runs/q"), Path("data/synth-quick"), True, "car", 7, 1)
     assert quick == "nvsm demo --quick --out runs/q --seed 1"
-    assert demo_command(Path("runs/demo"), Path("d"), False, "boat", 3, 0) == \
-        "nvsm demo --data d --shots 3 (category 'boat' from Python)"
+    assert (
+        demo_command(Path("runs/demo"), Path("d"), False, "boat", 3, 0)
+        == "nvsm demo --data d --shots 3 (category 'boat' from Python)"
+    )
 
 
 def test_bench_tables_start_with_command_data_and_machine(tmp_path):
@@ -51,13 +54,28 @@ def test_bench_tables_start_with_command_data_and_machine(tmp_path):
 
     data = tmp_path / "synth"
     data.mkdir()
-    (data / "dataset.json").write_text(json.dumps({"format": "nvsm-dataset", "version": 1, "source": "synthetic",
-                                                   "content_sha256": "0123456789abcdef" * 4}))
+    (data / "dataset.json").write_text(
+        json.dumps(
+            {"format": "nvsm-dataset", "version": 1, "source": "synthetic", "content_sha256": "0123456789abcdef" * 4}
+        )
+    )
     mach = {"cpus": 2, "processor": "x86_64", "cuda": None, "torch": "2.14.1", "torch_threads": 2}
 
     def run(method, acc):
-        recs = [{"method": method, "category": "car", "shots": 7, "seed": 0, "occlusion_level": lv,
-                 "acc_pi_6": acc - 0.1 * lv, "acc_pi_18": 0.2, "median_error_deg": 12.0, "n": 200} for lv in range(4)]
+        recs = [
+            {
+                "method": method,
+                "category": "car",
+                "shots": 7,
+                "seed": 0,
+                "occlusion_level": lv,
+                "acc_pi_6": acc - 0.1 * lv,
+                "acc_pi_18": 0.2,
+                "median_error_deg": 12.0,
+                "n": 200,
+            }
+            for lv in range(4)
+        ]
         return {"status": "ok", "records": recs, "machine": mach, "seconds": 60.0}
 
     res = {"runs": {"nemo/car/shots7_seed0": run("nemo", 0.65), "nvsm/car/shots7_seed0": run("nvsm", 0.75)}}
@@ -77,8 +95,16 @@ def test_demo_report_starts_with_command_data_and_machine(tmp_path):
 
     out = tmp_path / "demo"
     (out / "nvsm").mkdir(parents=True)
-    row = {"round": 1, "range_deg": 10.0, "features": "imagenet", "n_pseudo": 124, "pool": 593,
-           "pseudo_acc_pi_6": 0.871, "pseudo_median_error_deg": 8.6, "tau": 0.9}
+    row = {
+        "round": 1,
+        "range_deg": 10.0,
+        "features": "imagenet",
+        "n_pseudo": 124,
+        "pool": 593,
+        "pseudo_acc_pi_6": 0.871,
+        "pseudo_median_error_deg": 8.6,
+        "tau": 0.9,
+    }
     (out / "nvsm" / "em_log.jsonl").write_text(json.dumps(row) + "\n")
 
     def result(acc):

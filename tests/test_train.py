@@ -21,12 +21,24 @@ from nvsm.train import TrainConfig, evaluate, train
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("tr") / "ds"
-    build_synth(out, SynthConfig(categories=("car",), n_train=12, n_test=3, scale=0.25, seed=1, procedural=True), progress=False)
+    build_synth(
+        out, SynthConfig(categories=("car",), n_train=12, n_test=3, scale=0.25, seed=1, procedural=True), progress=False
+    )
     return out
 
 
 def cfg(data, **kw):
-    base = dict(data=str(data), category="car", epochs=1, batch_size=6, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4)
+    base = dict(
+        data=str(data),
+        category="car",
+        epochs=1,
+        batch_size=6,
+        pretrained=False,
+        dim=16,
+        n_vertices=300,
+        clutter_size=64,
+        bg_per_image=4,
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -44,7 +56,9 @@ def test_train_resume_eval_predict(tiny_data, tmp_path):
     assert [r["epoch"] for r in rows] == [1, 2]
     # checkpoints may lag the per-epoch log: a resume drops the log rows of the epochs it redoes
     with (run / "log.jsonl").open("a") as fh:
-        fh.write(json.dumps({"epoch": 3, "loss": 0.0}) + "\n")  # as if stopped after logging epoch 3, before its checkpoint
+        fh.write(
+            json.dumps({"epoch": 3, "loss": 0.0}) + "\n"
+        )  # as if stopped after logging epoch 3, before its checkpoint
     train(cfg(tiny_data, epochs=3), run, progress=False)
     rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [1, 2, 3] and rows[-1]["loss"] != 0.0
@@ -67,7 +81,9 @@ def test_train_resume_eval_predict(tiny_data, tmp_path):
     img = split.image_path(split.records[0])
     bad = tmp_path / "bad.jpg"
     bad.write_text("not an image")
-    assert main(["predict", "--run", str(run), str(img), str(bad), "--viz", str(tmp_path / "viz")]) == 1  # one bad image reported
+    assert (
+        main(["predict", "--run", str(run), str(img), str(bad), "--viz", str(tmp_path / "viz")]) == 1
+    )  # one bad image reported
     assert (tmp_path / "viz" / f"{img.stem}_pose.png").exists()
 
 
@@ -103,8 +119,9 @@ def vertex_accuracy(model: PoseModel, split, records) -> float:
     similar to the vertex's learned feature, NeMo's training target) lies within one cell of the cell the
     vertex projects to, over ``records``. Chance, for one cell of slack on an 8 x 21 grid: about 9/168."""
     model.eval()
-    x = torch.stack([torch.from_numpy(np.asarray(split.load_image(r), dtype=np.float32) / 255.0).permute(2, 0, 1)
-                     for r in records])
+    x = torch.stack(
+        [torch.from_numpy(np.asarray(split.load_image(r), dtype=np.float32) / 255.0).permute(2, 0, 1) for r in records]
+    )
     fmap = model.features(x)
     b, d, h, w = fmap.shape
     poses = torch.tensor([r.pose for r in records], dtype=torch.float64)
@@ -130,14 +147,19 @@ def test_training_learns_vertex_features(tiny_data, tmp_path):
     against 0.03 (random weights) and 0.05 (ImageNet, untrained); the loss falls from 7.5 to 3.4."""
     ds = Dataset(tiny_data)
     train_split, test_split = ds.split("car", "train"), ds.split("car", "test")
-    run = train(cfg(tiny_data, pretrained=True, epochs=8, dim=32, lr=3e-3, freeze_stages=7, clutter_size=256,
-                    bg_per_image=8), tmp_path / "run", progress=False)
+    run = train(
+        cfg(tiny_data, pretrained=True, epochs=8, dim=32, lr=3e-3, freeze_stages=7, clutter_size=256, bg_per_image=8),
+        tmp_path / "run",
+        progress=False,
+    )
     losses = [json.loads(x)["loss"] for x in (run / "log.jsonl").read_text().splitlines()]
     assert len(losses) == 8 and losses[-1] < 0.6 * losses[0]  # the contrastive loss falls
     trained, _ = PoseModel.load(run / "model.pt")
     assert trained.config.backbone == "effnet-lite0"
-    untrained = {"random weights": PoseModel(trained.config, pretrained=False),
-                 "ImageNet, untrained": PoseModel(trained.config, pretrained=True)}
+    untrained = {
+        "random weights": PoseModel(trained.config, pretrained=False),
+        "ImageNet, untrained": PoseModel(trained.config, pretrained=True),
+    }
     chance = 9 / (trained.config.crop_size[0] // 8 * trained.config.crop_size[1] // 8)
     for split in (train_split, test_split):
         acc = vertex_accuracy(trained, split, split.records)
@@ -179,5 +201,16 @@ def test_freeze_whole_trunk_keeps_imagenet_features(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="trunk_lr_scale"):
         cfg(tiny_data, trunk_lr_scale=0.0)
     with pytest.raises(SystemExit):
-        main(["train", "--data", str(tiny_data), "--category", "car", "--out", str(tmp_path / "bad"),
-              "--freeze-stages", "x"])
+        main(
+            [
+                "train",
+                "--data",
+                str(tiny_data),
+                "--category",
+                "car",
+                "--out",
+                str(tmp_path / "bad"),
+                "--freeze-stages",
+                "x",
+            ]
+        )

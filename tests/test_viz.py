@@ -87,7 +87,7 @@ def near(img: np.ndarray, uv, colour=None, r: int = 1) -> bool:
     """A drawn pixel (of ``colour`` if given) within ``r`` pixels of ``uv`` (PIL draws at pixel indices,
     nvsm's continuous coordinates put pixel centres at +0.5: one pixel of slack)."""
     c, rw = int(math.floor(uv[0])), int(math.floor(uv[1]))
-    patch = img[max(0, rw - r): rw + r + 1, max(0, c - r): c + r + 1].reshape(-1, 3)
+    patch = img[max(0, rw - r) : rw + r + 1, max(0, c - r) : c + r + 1].reshape(-1, 3)
     if colour is None:
         return bool((patch.sum(1) > 0).any())
     return bool((patch == np.array(colour)).all(1).any())
@@ -118,8 +118,8 @@ def test_draw_cuboid_draws_the_projected_corners_and_edges():
     # nothing is drawn away from the box: the pixels beyond the corners' extent stay black
     lo, hi = np.floor(uv.min(0)).astype(int) - 2, np.ceil(uv.max(0)).astype(int) + 2
     drawn = img.sum(2) > 0
-    assert not drawn[:, : lo[0]].any() and not drawn[:, hi[0]:].any()
-    assert not drawn[: lo[1]].any() and not drawn[hi[1]:].any()
+    assert not drawn[:, : lo[0]].any() and not drawn[:, hi[0] :].any()
+    assert not drawn[: lo[1]].any() and not drawn[hi[1] :].any()
     # the pixels drawn are few: 12 one-pixel lines, not a filled area
     assert drawn.sum() < 12 * np.linalg.norm(uv.max(0) - uv.min(0)) * 1.5
 

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -82,21 +83,38 @@ def matching_quality(
         fm = extract(fn, data, progress=progress, desc=f"matching: {name} features")
         errs = []
         for a in anchors:
-            sigma, _ = anchor_mesh_features(fm[a : a + 1], gt[a : a + 1], torch.tensor([recs[a].principal], dtype=torch.float64), mesh, crop_camera)
+            sigma, _ = anchor_mesh_features(
+                fm[a : a + 1], gt[a : a + 1], torch.tensor([recs[a].principal], dtype=torch.float64), mesh, crop_camera
+            )
             p = gt[a]
-            poses = make_poses(torch.remainder(p[0] + offs, 2 * math.pi), p[1].expand_as(offs), p[2].expand_as(offs), 5.0, dtype=torch.float32)
+            poses = make_poses(
+                torch.remainder(p[0] + offs, 2 * math.pi),
+                p[1].expand_as(offs),
+                p[2].expand_as(offs),
+                5.0,
+                dtype=torch.float32,
+            )
             sc = score_poses(mesh.vertices, mesh.faces, sigma, poses, grid, fm, region=region)
             sc[:, a] = float("-inf")
             idx = sc.topk(top, dim=1).indices  # (O, top)
-            e = pose_error(poses.double()[:, None].expand(-1, top, -1).reshape(-1, 4), gt[idx.reshape(-1)]).reshape(len(offs), top)
+            e = pose_error(poses.double()[:, None].expand(-1, top, -1).reshape(-1, 4), gt[idx.reshape(-1)]).reshape(
+                len(offs), top
+            )
             errs.append(np.degrees(e.numpy()))  # (O, top)
         errs = np.stack(errs)  # (anchors, O, top)
         per_anchor[name] = errs.mean(2).tolist()
         curves[name] = errs.mean((0, 2)).tolist()
         medians[name] = np.median(errs.transpose(1, 0, 2).reshape(len(offs), -1), axis=1).tolist()
     return {
-        "offsets_deg": list(map(float, offsets_deg)), "n_anchors": len(anchors), "pool": len(recs), "top": top, "region": region,
-        "anchors": [recs[a].id for a in anchors], "curves": curves, "median_curves": medians, "per_anchor": per_anchor,
+        "offsets_deg": list(map(float, offsets_deg)),
+        "n_anchors": len(anchors),
+        "pool": len(recs),
+        "top": top,
+        "region": region,
+        "anchors": [recs[a].id for a in anchors],
+        "curves": curves,
+        "median_curves": medians,
+        "per_anchor": per_anchor,
     }
 
 
@@ -148,7 +166,15 @@ def pca_figure(model, split: Split, records: Sequence[Annotation], path: str | P
     return save_grid(tiles, path, titles, cols=3)
 
 
-def overlay_figure(split: Split, records: Sequence[Annotation], predictions: Mapping[str, Mapping[str, Sequence[float]]], ranges, camera_fn, path: str | Path, cols: int = 4) -> Path:
+def overlay_figure(
+    split: Split,
+    records: Sequence[Annotation],
+    predictions: Mapping[str, Mapping[str, Sequence[float]]],
+    ranges,
+    camera_fn,
+    path: str | Path,
+    cols: int = 4,
+) -> Path:
     """Crops with the cuboid at each method's predicted pose (one tile per record and method; the
     ground truth in the first tile of each record). ``predictions``: method -> record id -> pose."""
     tiles, titles = [], []
@@ -161,7 +187,11 @@ def overlay_figure(split: Split, records: Sequence[Annotation], predictions: Map
             p = preds.get(r.id)
             if p is None:
                 continue
-            err = math.degrees(float(pose_error(torch.tensor([p], dtype=torch.float64), torch.tensor([r.pose], dtype=torch.float64))[0]))
+            err = math.degrees(
+                float(
+                    pose_error(torch.tensor([p], dtype=torch.float64), torch.tensor([r.pose], dtype=torch.float64))[0]
+                )
+            )
             tiles.append(np.asarray(draw_cuboid(img, ranges, p, camera_fn(None))))
             titles.append(f"{name}: {err:.0f} deg")
     return save_grid(tiles, path, titles, cols=cols)

@@ -256,10 +256,18 @@ class PreparedCrop:
         x0, y0, x1, y1 = self.box
         ray = pixel_ray([(x0 + x1) / 2, (y0 + y1) / 2], Camera(self.focal, self.image_size))
         return PosePrediction(
-            azimuth=float(p[0]), elevation=float(p[1]), theta=float(p[2]),
-            distance=float(p[3]) * self.distance / CANONICAL_DISTANCE, confidence=confidence, failed=failed,
-            rotation=viewpoint_to_camera_rotation(p[:3], ray).numpy(), box=self.box, focal=self.focal,
-            image_size=self.image_size, crop_distance=float(p[3]), crop_scale=float(self.info.scale),
+            azimuth=float(p[0]),
+            elevation=float(p[1]),
+            theta=float(p[2]),
+            distance=float(p[3]) * self.distance / CANONICAL_DISTANCE,
+            confidence=confidence,
+            failed=failed,
+            rotation=viewpoint_to_camera_rotation(p[:3], ray).numpy(),
+            box=self.box,
+            focal=self.focal,
+            image_size=self.image_size,
+            crop_distance=float(p[3]),
+            crop_scale=float(self.info.scale),
         )
 
 
@@ -286,8 +294,10 @@ class LoadedRun:
         self._reference: tuple[float, float] | None = None
         want = crop_size(self.category, self.crop_scale) if self.category in CROP_SIZES else None
         if want is not None and tuple(want) != self.crop_size:
-            raise ValueError(f"{path}: the model's crops are {self.crop_size}, not {tuple(want)} (the size "
-                             f"photo crops of {self.category!r} at scale {self.crop_scale:g} get)")
+            raise ValueError(
+                f"{path}: the model's crops are {self.crop_size}, not {tuple(want)} (the size "
+                f"photo crops of {self.category!r} at scale {self.crop_scale:g} get)"
+            )
 
     def __repr__(self) -> str:
         return f"LoadedRun({str(self.path)!r}, method={self.method!r}, category={self.category!r})"
@@ -328,16 +338,22 @@ class LoadedRun:
         """
         img = as_pil(image)
         b = check_box(box, img.size)
-        if focal is not None and (isinstance(focal, bool) or not isinstance(focal, (int, float))
-                                  or not (math.isfinite(focal) and focal > 0)):
+        if focal is not None and (
+            isinstance(focal, bool) or not isinstance(focal, (int, float)) or not (math.isfinite(focal) and focal > 0)
+        ):
             raise ValueError(f"focal: must be a positive number of pixels, got {focal!r}")
         f = default_focal(*img.size) if focal is None else float(focal)
         pc = photo_crop(img, b, self.category, self.crop_scale, focal=f, reference=self.reference_box)
         return PreparedCrop(pc.crop, pc.info, pc.box, f, pc.distance_est, (img.height, img.width))
 
     @torch.no_grad()
-    def predict(self, image, box: Sequence[float] | None = None, focal: float | None = None,
-                device: str | torch.device | None = None):
+    def predict(
+        self,
+        image,
+        box: Sequence[float] | None = None,
+        focal: float | None = None,
+        device: str | torch.device | None = None,
+    ):
         """Estimate the pose of the object in a photo (or in each of a list of photos).
 
         Args:
@@ -393,8 +409,9 @@ class LoadedRun:
             part = prepared[s : s + bs]
             x = torch.stack([c.tensor() for c in part]).to(dev)
             res = est(self.model.features(x).float().cpu())
-            out += [c.prediction(res.poses[j], float(res.confidence[j]), bool(res.failed[j]))
-                    for j, c in enumerate(part)]
+            out += [
+                c.prediction(res.poses[j], float(res.confidence[j]), bool(res.failed[j])) for j, c in enumerate(part)
+            ]
         return out
 
 
@@ -415,8 +432,10 @@ def load_run(path: str | Path) -> LoadedRun:
     ck_path = p / "model.pt" if p.is_dir() else p
     if p.is_dir() and not ck_path.exists():
         if (p / "classifier.pt").exists():
-            raise ValueError(f"{p}: a classification-baseline run (Spec/Gene, classifier.pt); "
-                             "load_run loads NeMo and NVSM runs (model.pt)")
+            raise ValueError(
+                f"{p}: a classification-baseline run (Spec/Gene, classifier.pt); "
+                "load_run loads NeMo and NVSM runs (model.pt)"
+            )
         hint = " (is the run finished? nvsm train writes it at the end)" if (p / "checkpoint.pt").exists() else ""
         raise ValueError(f"{p}: no model.pt{hint}")
     if not ck_path.exists():
@@ -492,8 +511,16 @@ def evaluate(
         run_name = str(loaded.path.parent if loaded.path.name == "model.pt" else loaded.path)
     else:
         run_name = str(run)
-    res.update({"run": run_name, "data": str(ds.root if isinstance(data, Dataset) else data), "split": split,
-                "method": loaded.method, "category": loaded.category, "schedule": schedule})
+    res.update(
+        {
+            "run": run_name,
+            "data": str(ds.root if isinstance(data, Dataset) else data),
+            "split": split,
+            "method": loaded.method,
+            "category": loaded.category,
+            "schedule": schedule,
+        }
+    )
     return res
 
 
@@ -546,8 +573,7 @@ def train_run(config: RunConfig | dict[str, Any] | str | Path, out: str | Path, 
     return run
 
 
-def fit(config: RunConfig | dict[str, Any] | str | Path, out: str | Path, *,
-        progress: bool = True) -> LoadedRun | Path:
+def fit(config: RunConfig | dict[str, Any] | str | Path, out: str | Path, *, progress: bool = True) -> LoadedRun | Path:
     """Train one run (:func:`train_run`, what ``nvsm train`` does) and return it loaded.
 
     ::

@@ -43,7 +43,7 @@ Example::
 from __future__ import annotations
 
 import logging
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -112,6 +112,7 @@ def check_strides(strides: Sequence[int], name: str = "strides") -> tuple[int, .
         raise ValueError(f"{name}: distinct values among (8, 16, 32), got {out}")
     return out
 
+
 #: Normalisation of the TF-ported EfficientNet-Lite0 weights (maps [0, 1] to [-1, 1]).
 EFFNET_LITE0_MEAN = (0.5, 0.5, 0.5)
 EFFNET_LITE0_STD = (0.5, 0.5, 0.5)
@@ -155,7 +156,7 @@ def list_backbones() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def build_backbone(name: str, dim: int = 128, pretrained: bool = True) -> "FeatureExtractor":
+def build_backbone(name: str, dim: int = 128, pretrained: bool = True) -> FeatureExtractor:
     """Build the registered backbone ``name`` as a :class:`FeatureExtractor`.
 
     Args:
@@ -186,10 +187,7 @@ def build_backbone(name: str, dim: int = 128, pretrained: bool = True) -> "Featu
         )
     model = _REGISTRY[name](dim=dim, pretrained=bool(pretrained))
     if not isinstance(model, FeatureExtractor):
-        raise TypeError(
-            f"constructor of backbone {name!r} returned {type(model).__name__}, "
-            "expected FeatureExtractor"
-        )
+        raise TypeError(f"constructor of backbone {name!r} returned {type(model).__name__}, expected FeatureExtractor")
     return model
 
 
@@ -235,19 +233,13 @@ class FeatureExtractor(nn.Module):
         self.dim = int(dim)
         self.name = str(name)
         self.pretrained = bool(pretrained)
-        self.register_buffer(
-            "input_mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False
-        )
-        self.register_buffer(
-            "input_std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False
-        )
+        self.register_buffer("input_mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("input_std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
 
     def _check_images(self, images: torch.Tensor) -> tuple[int, int]:
         dims = check_shape(images, ("B", 3, "H", "W"), "images")
         if not images.is_floating_point():
-            raise ValueError(
-                f"images: expected a float tensor with values in [0, 1], got dtype {images.dtype}"
-            )
+            raise ValueError(f"images: expected a float tensor with values in [0, 1], got dtype {images.dtype}")
         h, w = dims["H"], dims["W"]
         if h % self.stride or w % self.stride or h == 0 or w == 0:
             raise ValueError(
@@ -300,7 +292,9 @@ class FeatureExtractor(nn.Module):
             raise NotImplementedError(f"backbone {self.name!r} does not expose its trunk's maps")
         maps = dict(zip((8, 16, 32), self.body.trunk_maps(self.normalize_input(images))))
         ref = maps[8]
-        parts = [F.normalize(maps[x] if x == 8 else _upsample_to(maps[x], ref, align_corners=False), dim=1) for x in strides]
+        parts = [
+            F.normalize(maps[x] if x == 8 else _upsample_to(maps[x], ref, align_corners=False), dim=1) for x in strides
+        ]
         return F.normalize(torch.cat(parts, 1), dim=1)
 
     def freeze_early(self, stages: int) -> int:
@@ -333,17 +327,14 @@ class FeatureExtractor(nn.Module):
             skip |= {id(p) for p in dec.parameters()}
         return [p for p in self.parameters() if id(p) not in skip]
 
-    def train(self, mode: bool = True) -> "FeatureExtractor":
+    def train(self, mode: bool = True) -> FeatureExtractor:
         super().train(mode)
         for m in getattr(self, "_frozen", []):
             m.eval()
         return self
 
     def extra_repr(self) -> str:
-        return (
-            f"name={self.name!r}, dim={self.dim}, stride={self.stride}, "
-            f"pretrained={self.pretrained}"
-        )
+        return f"name={self.name!r}, dim={self.dim}, stride={self.stride}, pretrained={self.pretrained}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -451,15 +442,11 @@ def _import_timm():
     try:
         import timm
     except ImportError as exc:  # pragma: no cover - timm is a declared dependency
-        raise ImportError(
-            "the 'effnet-lite0' backbone needs timm: pip install 'timm>=1.0'"
-        ) from exc
+        raise ImportError("the 'effnet-lite0' backbone needs timm: pip install 'timm>=1.0'") from exc
     return timm
 
 
-def _map_by_position(
-    source: dict[str, torch.Tensor], template: dict[str, torch.Tensor]
-) -> dict[str, torch.Tensor]:
+def _map_by_position(source: dict[str, torch.Tensor], template: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Rename ``source`` tensors to ``template``'s keys by position, checking every pair.
 
     Raises ``RuntimeError`` if the counts, shapes or tensor kinds (last name component, e.g.
@@ -539,17 +526,13 @@ class _EffNetLite0Body(nn.Module):
             EFFNET_LITE0_TIMM_NAME, pretrained=False, features_only=True, out_indices=(2, 3, 4)
         )
         if list(self.trunk.feature_info.reduction()) != [8, 16, 32]:
-            raise RuntimeError(
-                f"unexpected timm feature strides {self.trunk.feature_info.reduction()}"
-            )
+            raise RuntimeError(f"unexpected timm feature strides {self.trunk.feature_info.reduction()}")
         if pretrained:
             full = efficientnet_lite0_imagenet_state_dict()
             wanted = self.trunk.state_dict().keys()
             missing = [k for k in wanted if k not in full]
             if missing:
-                raise RuntimeError(
-                    f"EfficientNet-Lite0 weights lack {len(missing)} trunk tensors, e.g. {missing[:3]}"
-                )
+                raise RuntimeError(f"EfficientNet-Lite0 weights lack {len(missing)} trunk tensors, e.g. {missing[:3]}")
             self.trunk.load_state_dict({k: full[k] for k in wanted}, strict=True)
         self.decoder = LiteDecoder(self.trunk.feature_info.channels(), width=width)
         self.out_channels = self.decoder.width
@@ -565,7 +548,9 @@ class _EffNetLite0Body(nn.Module):
 
     def early_modules(self, stages: int) -> list[nn.Module]:
         """The stem and the first ``stages`` stages (stride 2 and 4 for ``stages = 2``)."""
-        return [self.trunk.conv_stem, self.trunk.bn1] + [self.trunk.blocks[i] for i in range(min(stages, len(self.trunk.blocks)))]
+        return [self.trunk.conv_stem, self.trunk.bn1] + [
+            self.trunk.blocks[i] for i in range(min(stages, len(self.trunk.blocks)))
+        ]
 
 
 #: Decoder width of ``effnet-lite0`` (see :class:`LiteDecoder`).
@@ -577,9 +562,7 @@ def _build_effnet_lite0(dim: int = 128, pretrained: bool = True) -> FeatureExtra
     """EfficientNet-Lite0 (ImageNet, offline) + :class:`LiteDecoder` -> ``dim`` at stride 8."""
     body = _EffNetLite0Body(pretrained=pretrained, width=EFFNET_LITE0_DECODER_WIDTH)
     if pretrained:
-        logger.info(
-            "effnet-lite0: loaded ImageNet weights from the %s package", EFFNET_LITE0_PACKAGE
-        )
+        logger.info("effnet-lite0: loaded ImageNet weights from the %s package", EFFNET_LITE0_PACKAGE)
     return FeatureExtractor(
         body, body.out_channels, dim, "effnet-lite0", pretrained, EFFNET_LITE0_MEAN, EFFNET_LITE0_STD
     )
@@ -617,7 +600,10 @@ class _ResNet50Body(nn.Module):
             net.load_state_dict(state, strict=True)
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool)
         self.layer1, self.layer2, self.layer3, self.layer4 = (
-            net.layer1, net.layer2, net.layer3, net.layer4,
+            net.layer1,
+            net.layer2,
+            net.layer3,
+            net.layer4,
         )
         self.decoder = NeMoResNetDecoder()
         self.out_channels = NeMoResNetDecoder.out_channels
@@ -640,9 +626,7 @@ class _ResNet50Body(nn.Module):
 def _build_resnet50(dim: int = 128, pretrained: bool = True) -> FeatureExtractor:
     """ResNet-50 (ImageNet, needs download) + NeMo decoder (256 ch) -> ``dim`` at stride 8."""
     body = _ResNet50Body(pretrained=pretrained)
-    return FeatureExtractor(
-        body, body.out_channels, dim, "resnet50", pretrained, IMAGENET_MEAN, IMAGENET_STD
-    )
+    return FeatureExtractor(body, body.out_channels, dim, "resnet50", pretrained, IMAGENET_MEAN, IMAGENET_STD)
 
 
 # --------------------------------------------------------------------------------------------
@@ -719,5 +703,7 @@ def _pooled_effnet_lite0(pretrained: bool) -> PooledTrunk:
 def _pooled_resnet50(pretrained: bool) -> PooledTrunk:
     """ResNet-50 up to layer4, average-pooled: 2048 features."""
     body = _ResNet50Body(pretrained=pretrained)
-    net = nn.Sequential(body.stem, body.layer1, body.layer2, body.layer3, body.layer4, nn.AdaptiveAvgPool2d(1), nn.Flatten())
+    net = nn.Sequential(
+        body.stem, body.layer1, body.layer2, body.layer3, body.layer4, nn.AdaptiveAvgPool2d(1), nn.Flatten()
+    )
     return PooledTrunk(net, 2048, IMAGENET_MEAN, IMAGENET_STD)

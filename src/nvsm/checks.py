@@ -7,7 +7,7 @@ obscure broadcasting error deep inside a renderer.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
@@ -31,23 +31,17 @@ def check_shape(x: torch.Tensor, shape: Sequence[str | int], name: str) -> dict[
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
     if x.dim() != len(shape):
-        raise ValueError(
-            f"{name}: expected {len(shape)} dimensions {tuple(shape)}, got shape {tuple(x.shape)}"
-        )
+        raise ValueError(f"{name}: expected {len(shape)} dimensions {tuple(shape)}, got shape {tuple(x.shape)}")
     bound: dict[str, int] = {}
     for i, (want, got) in enumerate(zip(shape, x.shape)):
         if want == "*":
             continue
         if isinstance(want, int):
             if got != want:
-                raise ValueError(
-                    f"{name}: dimension {i} must be {want}, got shape {tuple(x.shape)}"
-                )
+                raise ValueError(f"{name}: dimension {i} must be {want}, got shape {tuple(x.shape)}")
         else:
             if want in bound and bound[want] != got:
-                raise ValueError(
-                    f"{name}: dimension {i} ({want}) must equal {bound[want]}, got shape {tuple(x.shape)}"
-                )
+                raise ValueError(f"{name}: dimension {i} ({want}) must equal {bound[want]}, got shape {tuple(x.shape)}")
             bound[want] = got
     return bound
 

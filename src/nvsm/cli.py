@@ -1,22 +1,22 @@
 """The ``nvsm`` console script: one command with subcommands.
 
-    nvsm info                 versions, threads, and which rasteriser backends work here
-    nvsm smoke [--out DIR]    a small end-to-end run of what exists (render, agree, recover a pose)
-    nvsm data install         install the Debian 3D models and backgrounds (root, apt-get)
-    nvsm data synth           build the rendered benchmark
-    nvsm data sheet           contact sheets of the 3D models at azimuth 0/90/180/270
-    nvsm data card            a dataset's card: counts per category, split and occlusion level
-    nvsm data pascal3d        convert a PASCAL3D+ release into the nvsm format
-    nvsm data kitti           convert KITTI object data into the nvsm format
-    nvsm data photos          photos listed in an index (box, coarse viewpoint or nothing) into the nvsm format
-    nvsm data split           draw a few-shot labelled subset, reproducible from its seed
-    nvsm train                train a pose model (--method nemo|nvsm) into a run folder (resumable)
-    nvsm eval                 evaluate a run on a dataset split (JSON + markdown)
-    nvsm predict              pose of objects in photos (a box each), as JSON/CSV, drawn on the photos
-    nvsm demo [--quick]       NVSM vs NeMo from 7 labels on the rendered cars, with a report
-    nvsm analyse matching     matching quality vs azimuth offset (ImageNet vs trained features)
-    nvsm analyse pca          PCA of a run's features and mesh features
-    nvsm bench --config P     the paper's experiments: methods x categories x budgets x seeds
+nvsm info                 versions, threads, and which rasteriser backends work here
+nvsm smoke [--out DIR]    a small end-to-end run of what exists (render, agree, recover a pose)
+nvsm data install         install the Debian 3D models and backgrounds (root, apt-get)
+nvsm data synth           build the rendered benchmark
+nvsm data sheet           contact sheets of the 3D models at azimuth 0/90/180/270
+nvsm data card            a dataset's card: counts per category, split and occlusion level
+nvsm data pascal3d        convert a PASCAL3D+ release into the nvsm format
+nvsm data kitti           convert KITTI object data into the nvsm format
+nvsm data photos          photos listed in an index (box, coarse viewpoint or nothing) into the nvsm format
+nvsm data split           draw a few-shot labelled subset, reproducible from its seed
+nvsm train                train a pose model (--method nemo|nvsm) into a run folder (resumable)
+nvsm eval                 evaluate a run on a dataset split (JSON + markdown)
+nvsm predict              pose of objects in photos (a box each), as JSON/CSV, drawn on the photos
+nvsm demo [--quick]       NVSM vs NeMo from 7 labels on the rendered cars, with a report
+nvsm analyse matching     matching quality vs azimuth offset (ImageNet vs trained features)
+nvsm analyse pca          PCA of a run's features and mesh features
+nvsm bench --config P     the paper's experiments: methods x categories x budgets x seeds
 """
 
 from __future__ import annotations
@@ -93,11 +93,20 @@ def cmd_data_install(args: argparse.Namespace) -> int:
 
 def cmd_data_synth(args: argparse.Namespace) -> int:
     cfg = SynthConfig(
-        categories=tuple(args.categories), n_train=args.train, n_test=args.test, scale=args.scale,
-        seed=args.seed, procedural=args.procedural, max_instances=args.max_instances,
-        elevation_mean_deg=args.elevation[0], elevation_std_deg=args.elevation[1],
-        elevation_range_deg=tuple(args.elevation_range), body_colour_jitter=args.colour_jitter,
-        blur_max=args.blur, noise_max=args.noise, jpeg_quality_min=args.jpeg_quality,
+        categories=tuple(args.categories),
+        n_train=args.train,
+        n_test=args.test,
+        scale=args.scale,
+        seed=args.seed,
+        procedural=args.procedural,
+        max_instances=args.max_instances,
+        elevation_mean_deg=args.elevation[0],
+        elevation_std_deg=args.elevation[1],
+        elevation_range_deg=tuple(args.elevation_range),
+        body_colour_jitter=args.colour_jitter,
+        blur_max=args.blur,
+        noise_max=args.noise,
+        jpeg_quality_min=args.jpeg_quality,
     )
     if args.procedural:
         log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
@@ -130,23 +139,50 @@ def cmd_data_card(args: argparse.Namespace) -> int:
 
 
 def cmd_data_pascal3d(args: argparse.Namespace) -> int:
-    convert_pascal3d(args.root, args.out, categories=args.categories, scale=args.scale, on_error=args.on_error, overwrite=args.overwrite)
+    convert_pascal3d(
+        args.root,
+        args.out,
+        categories=args.categories,
+        scale=args.scale,
+        on_error=args.on_error,
+        overwrite=args.overwrite,
+    )
     return 0
 
 
 def cmd_data_kitti(args: argparse.Namespace) -> int:
-    convert_kitti(args.root, args.out, scale=args.scale, min_box_side=args.min_box_side, max_truncation=args.max_truncation, metres_per_unit=args.metres_per_unit,
-                  on_error=args.on_error, overwrite=args.overwrite, seed=args.seed)
+    convert_kitti(
+        args.root,
+        args.out,
+        scale=args.scale,
+        min_box_side=args.min_box_side,
+        max_truncation=args.max_truncation,
+        metres_per_unit=args.metres_per_unit,
+        on_error=args.on_error,
+        overwrite=args.overwrite,
+        seed=args.seed,
+    )
     return 0
 
 
 def cmd_data_photos(args: argparse.Namespace) -> int:
     try:
         out = convert_photos(
-            args.index, args.root, args.out, category=args.category, scale=args.scale, fit=args.fit, fill=args.fill,
-            aspect=args.aspect, aspect_for=parse_aspect_for(args.aspect_for), datasets=args.datasets,
-            split_by=args.split_by, split_name=args.split_name, reference_elevation_deg=args.reference_elevation,
-            on_error=args.on_error, overwrite=args.overwrite,
+            args.index,
+            args.root,
+            args.out,
+            category=args.category,
+            scale=args.scale,
+            fit=args.fit,
+            fill=args.fill,
+            aspect=args.aspect,
+            aspect_for=parse_aspect_for(args.aspect_for),
+            datasets=args.datasets,
+            split_by=args.split_by,
+            split_name=args.split_name,
+            reference_elevation_deg=args.reference_elevation,
+            on_error=args.on_error,
+            overwrite=args.overwrite,
             progress=not args.no_progress,
         )
     except (DatasetError, FileExistsError, ValueError) as exc:
@@ -198,8 +234,13 @@ def train_config_from_args(args: argparse.Namespace) -> RunConfig:
         # --method over a file of another method: not that method's settings (nor NVSM's pool)
         drop = [k for k in (read, "pool" if args.method != "nvsm" else None) if read != args.method and k in raw]
         if drop:
-            log.warning("--method %s: leaving out the %s section(s) of %s (method %s's settings)", args.method,
-                        ", ".join(map(repr, drop)), args.config or args.preset, read)
+            log.warning(
+                "--method %s: leaving out the %s section(s) of %s (method %s's settings)",
+                args.method,
+                ", ".join(map(repr, drop)),
+                args.config or args.preset,
+                read,
+            )
             raw = {k: v for k, v in raw.items() if k not in drop}
     raw = merge(raw, over)
     if raw.get("method", "nemo") != "nvsm":
@@ -220,17 +261,30 @@ def cmd_demo(args: argparse.Namespace) -> int:
         out = args.out if args.out is not None else "runs/demo-real"
         cmd = "nvsm demo --real" + (" --quick" if args.quick else "")
         cmd += f" --real-pool {args.real_pool}" if args.real_pool else ""
-        report = run_demo_real(out=out, data=args.data, real_pool=args.real_pool, quick=args.quick, seed=args.seed,
-                               progress=not args.no_progress, command=cmd,
-                               write_docs=None if args.quick or args.no_docs else Path("docs/results-real.md"))
+        report = run_demo_real(
+            out=out,
+            data=args.data,
+            real_pool=args.real_pool,
+            quick=args.quick,
+            seed=args.seed,
+            progress=not args.no_progress,
+            command=cmd,
+            write_docs=None if args.quick or args.no_docs else Path("docs/results-real.md"),
+        )
         print(Path(report).read_text())
         print(f"report: {report}")
         return 0
     if args.real_pool is not None:
         log.error("--real-pool: for nvsm demo --real only")
         return 2
-    report = run_demo(out=args.out or "runs/demo", data=args.data, quick=args.quick, shots=args.shots, seed=args.seed,
-                      progress=not args.no_progress)
+    report = run_demo(
+        out=args.out or "runs/demo",
+        data=args.data,
+        quick=args.quick,
+        shots=args.shots,
+        seed=args.seed,
+        progress=not args.no_progress,
+    )
     print(Path(report).read_text())
     print(f"report: {report}")
     return 0
@@ -246,12 +300,31 @@ def cmd_analyse_matching(args: argparse.Namespace) -> int:
         m, ck = _load_run(run, category=args.category)
         feats[f"{ck['method']} ({Path(run).name})"] = m.eval().features
     recs = [r for r in split.records if r.occlusion_level == args.level]
-    res = matching_quality(feats, split, fresh.mesh, fresh.crop_camera(), records=recs, n_anchors=args.anchors, top=args.top, region=args.region, seed=args.seed, progress=not args.no_progress)
+    res = matching_quality(
+        feats,
+        split,
+        fresh.mesh,
+        fresh.crop_camera(),
+        records=recs,
+        n_anchors=args.anchors,
+        top=args.top,
+        region=args.region,
+        seed=args.seed,
+        progress=not args.no_progress,
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "matching.json").write_text(json_text(res, indent=2) + "\n")
     plot_matching(res, out / "matching.png")
-    print(json_text({"offsets_deg": res["offsets_deg"], "curves": {k: [round(v, 1) for v in vs] for k, vs in res["curves"].items()}}, indent=1))
+    print(
+        json_text(
+            {
+                "offsets_deg": res["offsets_deg"],
+                "curves": {k: [round(v, 1) for v in vs] for k, vs in res["curves"].items()},
+            },
+            indent=1,
+        )
+    )
     log.info("wrote %s/matching.json and matching.png", out)
     return 0
 
@@ -275,8 +348,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         res = read_json(cfg.out_dir / "results.json", "bench results")
         print(write_tables(res, cfg.out_dir, cfg).read_text())
         return 0
-    path = run_bench(cfg, progress=not args.no_progress, max_hours=args.max_hours, rerun_stale=args.rerun_stale,
-                     rerun=tuple(args.rerun))
+    path = run_bench(
+        cfg,
+        progress=not args.no_progress,
+        max_hours=args.max_hours,
+        rerun_stale=args.rerun_stale,
+        rerun=tuple(args.rerun),
+    )
     print((path.parent / "tables.md").read_text())
     log.info("wrote %s and %s", path, path.parent / "tables.md")
     return 0
@@ -286,8 +364,11 @@ def _load_run(run: str, category: str | None = None):
     path = Path(run)
     ck = path / "model.pt" if path.is_dir() else path
     if not ck.exists():
-        raise ValueError(f"{run}: no model.pt (is the run finished? nvsm train writes it at the end)" if path.is_dir()
-                         else f"{run}: not found; give a run folder or its model.pt")
+        raise ValueError(
+            f"{run}: no model.pt (is the run finished? nvsm train writes it at the end)"
+            if path.is_dir()
+            else f"{run}: not found; give a run folder or its model.pt"
+        )
     return PoseModel.load(ck, category=category)
 
 
@@ -298,14 +379,27 @@ def cmd_eval(args: argparse.Namespace) -> int:
     ds = Dataset(args.data)
     ds.split(run.category, args.split)  # a missing split is refused before anything is written
     check_writable(out, "--out" if args.out else "the run folder (choose another with --out)")
-    res = evaluate(run, ds, args.split, schedule=args.schedule, steps=args.steps, starts=args.starts,
-                   backend=args.backend, limit=args.limit, device=args.device, progress=not args.no_progress)
+    res = evaluate(
+        run,
+        ds,
+        args.split,
+        schedule=args.schedule,
+        steps=args.steps,
+        starts=args.starts,
+        backend=args.backend,
+        limit=args.limit,
+        device=args.device,
+        progress=not args.no_progress,
+    )
     res.update({"run": str(args.run), "data": str(args.data)})
     stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}"  # a partial or shorter one keeps the full one
-    stem += "".join(f"_{k}{v}" for k, v in (("steps", args.steps), ("starts", args.starts), ("limit", args.limit))
-                    if v is not None)
+    stem += "".join(
+        f"_{k}{v}" for k, v in (("steps", args.steps), ("starts", args.starts), ("limit", args.limit)) if v is not None
+    )
     write_text(out / f"{stem}.json", json_text(res, indent=2) + "\n", "evaluation")
-    md = metrics_markdown(res, f"{res['method']} on {args.data} {res['category']}/{args.split} ({args.schedule} schedule)")
+    md = metrics_markdown(
+        res, f"{res['method']} on {args.data} {res['category']}/{args.split} ({args.schedule} schedule)"
+    )
     write_text(out / f"{stem}.md", md, "evaluation")
     print(md)
     log.info("wrote %s.json and .md in %s", stem, out)
@@ -375,7 +469,9 @@ def _add_basic_commands(sub) -> None:
 
 def _add_data_commands(sub) -> None:
     """``nvsm data ...``: build, convert, inspect and split datasets."""
-    data = sub.add_parser("data", help="datasets: build, convert, inspect, split").add_subparsers(dest="data_command", required=True)
+    data = sub.add_parser("data", help="datasets: build, convert, inspect, split").add_subparsers(
+        dest="data_command", required=True
+    )
     cats = ["car", "aeroplane", "boat"]
     p = data.add_parser("install", help="install the Debian 3D models and backgrounds (root)")
     p.add_argument("--categories", nargs="+", default=cats, choices=cats)
@@ -388,12 +484,28 @@ def _add_data_commands(sub) -> None:
     p.add_argument("--scale", type=float, default=0.5, help="crop scale (1 = NeMo's crops, focal 3000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-instances", type=int, default=48)
-    p.add_argument("--procedural", action="store_true", help="parametric vehicles instead of the Debian models (fallback; never the benchmark)")
+    p.add_argument(
+        "--procedural",
+        action="store_true",
+        help="parametric vehicles instead of the Debian models (fallback; never the benchmark)",
+    )
     g = p.add_argument_group("realism", "options toward real photographs (defaults: the benchmark as it was)")
-    g.add_argument("--elevation", type=float, nargs=2, default=[12.0, 12.0], metavar=("MEAN", "STD"),
-                   help="camera elevation prior, normal(MEAN, STD) degrees (street photos: e.g. 7 5)")
-    g.add_argument("--elevation-range", type=float, nargs=2, default=[-15.0, 60.0], metavar=("LO", "HI"),
-                   help="elevations are clipped to this range, degrees (street photos: e.g. 0 15)")
+    g.add_argument(
+        "--elevation",
+        type=float,
+        nargs=2,
+        default=[12.0, 12.0],
+        metavar=("MEAN", "STD"),
+        help="camera elevation prior, normal(MEAN, STD) degrees (street photos: e.g. 7 5)",
+    )
+    g.add_argument(
+        "--elevation-range",
+        type=float,
+        nargs=2,
+        default=[-15.0, 60.0],
+        metavar=("LO", "HI"),
+        help="elevations are clipped to this range, degrees (street photos: e.g. 0 15)",
+    )
     g.add_argument("--colour-jitter", type=float, default=0.0, help="body hue/saturation randomisation, 0-0.5 (0: off)")
     g.add_argument("--blur", type=float, default=0.0, help="Gaussian blur sigma up to this many pixels (0: off)")
     g.add_argument("--noise", type=float, default=0.0, help="sensor noise std up to this, 0-255 units (0: off)")
@@ -412,7 +524,10 @@ def _add_data_commands(sub) -> None:
     p = data.add_parser("card", help="a dataset's card (markdown)")
     p.add_argument("--data", required=True)
     p.set_defaults(func=cmd_data_card)
-    for name, fn, help_ in (("pascal3d", cmd_data_pascal3d, "convert PASCAL3D+ release1.1"), ("kitti", cmd_data_kitti, "convert KITTI object data")):
+    for name, fn, help_ in (
+        ("pascal3d", cmd_data_pascal3d, "convert PASCAL3D+ release1.1"),
+        ("kitti", cmd_data_kitti, "convert KITTI object data"),
+    ):
         p = data.add_parser(name, help=help_)
         p.add_argument("--root", required=True)
         p.add_argument("--out", required=True)
@@ -432,21 +547,38 @@ def _add_data_commands(sub) -> None:
     p.add_argument("--root", required=True, help="folder the index's file paths are relative to")
     p.add_argument("--out", required=True)
     p.add_argument("--category", default="car")
-    p.add_argument("--scale", type=float, default=0.5,
-                   help="crop scale; must match the models' data (nvsm data synth's default 0.5: car 128x336)")
-    p.add_argument("--fit", choices=["object", "crop"], default="object",
-                   help="object: the box as the category's cuboid at distance 5; crop: the box fitted into the crop")
-    p.add_argument("--reference-elevation", type=float, default=0.0,
-                   help="camera elevation (degrees) of the cuboid box that --fit object matches boxes to")
-    p.add_argument("--fill", type=float, default=1.0,
-                   help="the object covers this share of its box (<1: boxes with a margin)")
-    p.add_argument("--aspect", type=float, default=1.0,
-                   help="stretch photos horizontally by this factor first (undo a squash)")
+    p.add_argument(
+        "--scale",
+        type=float,
+        default=0.5,
+        help="crop scale; must match the models' data (nvsm data synth's default 0.5: car 128x336)",
+    )
+    p.add_argument(
+        "--fit",
+        choices=["object", "crop"],
+        default="object",
+        help="object: the box as the category's cuboid at distance 5; crop: the box fitted into the crop",
+    )
+    p.add_argument(
+        "--reference-elevation",
+        type=float,
+        default=0.0,
+        help="camera elevation (degrees) of the cuboid box that --fit object matches boxes to",
+    )
+    p.add_argument(
+        "--fill", type=float, default=1.0, help="the object covers this share of its box (<1: boxes with a margin)"
+    )
+    p.add_argument(
+        "--aspect", type=float, default=1.0, help="stretch photos horizontally by this factor first (undo a squash)"
+    )
     p.add_argument("--aspect-for", nargs="+", default=[], metavar="DATASET=FACTOR", help="--aspect per index dataset")
     p.add_argument("--datasets", nargs="+", default=None, help="keep only photos of these index datasets")
-    p.add_argument("--split-by", choices=["label", "dataset"], default="label",
-                   help="label: unlabelled photos -> train, viewpoint/pose -> test; "
-                        "dataset: one split per index dataset")
+    p.add_argument(
+        "--split-by",
+        choices=["label", "dataset"],
+        default="label",
+        help="label: unlabelled photos -> train, viewpoint/pose -> test; dataset: one split per index dataset",
+    )
     p.add_argument("--split-name", default=None, help="put every photo into this one split")
     p.add_argument("--on-error", choices=["stop", "skip"], default="stop")
     p.add_argument("--overwrite", action="store_true")
@@ -463,53 +595,99 @@ def _add_data_commands(sub) -> None:
 
 def _add_training_commands(sub) -> None:
     """``nvsm train``, ``nvsm eval`` and ``nvsm demo``."""
-    p = sub.add_parser("train", help="train a pose model",
-                       description="Train one run. Settings come from the library defaults, then --preset, then "
-                                   "--config, then the options given here (each overriding the one before).")
-    p.add_argument("--method", default=argparse.SUPPRESS, choices=trainable_methods(),
-                   help="the method that trains (default: the --config file's, else nemo)")
-    p.add_argument("--config", default=None, metavar="FILE.yaml",
-                   help="a run file: method, data/model/loss/optimisation sections and the method's section "
-                        "(nvsm.config.RunConfig; a run folder's config.yaml is one)")
-    p.add_argument("--preset", default=None, metavar="NAME",
-                   help="a shipped preset (recommended: the settings behind the benchmark's best numbers) or a YAML file, "
-                        "read before --config")
+    p = sub.add_parser(
+        "train",
+        help="train a pose model",
+        description="Train one run. Settings come from the library defaults, then --preset, then "
+        "--config, then the options given here (each overriding the one before).",
+    )
+    p.add_argument(
+        "--method",
+        default=argparse.SUPPRESS,
+        choices=trainable_methods(),
+        help="the method that trains (default: the --config file's, else nemo)",
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE.yaml",
+        help="a run file: method, data/model/loss/optimisation sections and the method's section "
+        "(nvsm.config.RunConfig; a run folder's config.yaml is one)",
+    )
+    p.add_argument(
+        "--preset",
+        default=None,
+        metavar="NAME",
+        help="a shipped preset (recommended: the settings behind the benchmark's best numbers) or a YAML file, "
+        "read before --config",
+    )
     p.add_argument("--out", required=True, help="the run folder (resumed if it holds a checkpoint)")
     p.add_argument("--no-progress", action="store_true")
     add_arguments(p, TrainConfig)
     add_arguments(p, NVSMConfig, {"nvsm": "NVSM's EM training (--method nvsm; nvsm.nvsm.NVSMConfig)"})
     g = p.add_argument_group("pool", "NVSM's unlabelled pool (--method nvsm)")
-    g.add_argument("--unlabelled", dest="cfg:pool:unlabelled", default=argparse.SUPPRESS, metavar="DATA",
-                   help="the unlabelled pool from this dataset (e.g. photos from nvsm data photos) instead of the rest "
-                        "of --data's training split; its crops must match --data's")
-    g.add_argument("--unlabelled-split", dest="cfg:pool:unlabelled_split", default=argparse.SUPPRESS, metavar="SPLIT",
-                   help="the split of --unlabelled that is the pool (default: train)")
+    g.add_argument(
+        "--unlabelled",
+        dest="cfg:pool:unlabelled",
+        default=argparse.SUPPRESS,
+        metavar="DATA",
+        help="the unlabelled pool from this dataset (e.g. photos from nvsm data photos) instead of the rest "
+        "of --data's training split; its crops must match --data's",
+    )
+    g.add_argument(
+        "--unlabelled-split",
+        dest="cfg:pool:unlabelled_split",
+        default=argparse.SUPPRESS,
+        metavar="SPLIT",
+        help="the split of --unlabelled that is the pool (default: train)",
+    )
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("eval", help="evaluate a run")
     p.add_argument("--run", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--split", default="test")
-    p.add_argument("--schedule", choices=["default", "nemo"], default="default", help="default: 144 initial poses + 30 steps; nemo: 300 steps")
-    p.add_argument("--steps", type=_at_least_0, default=None,
-                   help="refinement steps of the default schedule (default: 30; 0: the best initial pose)")
+    p.add_argument(
+        "--schedule",
+        choices=["default", "nemo"],
+        default="default",
+        help="default: 144 initial poses + 30 steps; nemo: 300 steps",
+    )
+    p.add_argument(
+        "--steps",
+        type=_at_least_0,
+        default=None,
+        help="refinement steps of the default schedule (default: 30; 0: the best initial pose)",
+    )
     p.add_argument("--starts", type=_at_least_1, default=None, help="grid poses refined per image (default 1, as NeMo)")
     p.add_argument("--backend", default="auto")
     p.add_argument("--limit", type=_at_least_1, default=None, help="evaluate only the first N images")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="folder for eval_<data>_<split>_<schedule>[_steps<N>][_starts<N>][_limit<N>].json and .md "
-                        "(default: the run folder)")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="folder for eval_<data>_<split>_<schedule>[_steps<N>][_starts<N>][_limit<N>].json and .md "
+        "(default: the run folder)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("demo", help="NVSM vs NeMo from 7 labels on the rendered cars, with a report")
     p.add_argument("--out", default=None, help="output folder (default runs/demo, or runs/demo-real with --real)")
-    p.add_argument("--real", action="store_true",
-                   help="the real-photo demo: models from rendered labels (and real unlabelled photos) on real photos")
-    p.add_argument("--real-pool", default=None, metavar="DIR",
-                   help="with --real: photos with an index.jsonl or a converted dataset "
-                        "(default: ../shared/data/real_car_photos)")
+    p.add_argument(
+        "--real",
+        action="store_true",
+        help="the real-photo demo: models from rendered labels (and real unlabelled photos) on real photos",
+    )
+    p.add_argument(
+        "--real-pool",
+        default=None,
+        metavar="DIR",
+        help="with --real: photos with an index.jsonl or a converted dataset (default: ../shared/data/real_car_photos)",
+    )
     p.add_argument("--no-docs", action="store_true", help="with --real: do not write docs/results-real.md")
-    p.add_argument("--data", default=None, help="dataset (default: data/synth, or data/synth-quick with --quick; built if missing)")
+    p.add_argument(
+        "--data", default=None, help="dataset (default: data/synth, or data/synth-quick with --quick; built if missing)"
+    )
     p.add_argument("--quick", action="store_true", help="a smoke run of a few minutes (small data, short training)")
     p.add_argument("--shots", type=int, default=7)
     p.add_argument("--seed", type=int, default=0)
@@ -545,13 +723,35 @@ def _add_analysis_commands(sub) -> None:
 def _add_bench_command(sub) -> None:
     """``nvsm bench``."""
     p = sub.add_parser("bench", help="the paper's experiments as one command (results.json, tables, plots)")
-    p.add_argument("--config", required=True, help="a shipped profile (small, default, paper-pascal3d, paper-kitti) or a YAML file")
+    p.add_argument(
+        "--config", required=True, help="a shipped profile (small, default, paper-pascal3d, paper-kitti) or a YAML file"
+    )
     p.add_argument("--out", default=None, help="output folder (default runs/bench/<name>)")
     p.add_argument("--tables-only", action="store_true", help="rewrite tables and plots from results.json")
-    p.add_argument("--max-hours", type=float, default=None, help="start no run after this many hours (re-run to continue; tables mark partial results)")
-    p.add_argument("--rerun-stale", action="store_true", help="re-run finished runs whose settings changed (the old ones are kept as superseded)")
-    p.add_argument("--rerun", nargs="+", default=[], metavar="KEY", help="re-run these finished runs (e.g. gene/all/shots7_seed0; the old ones are kept as superseded)")
-    p.add_argument("--parallel", type=int, default=None, help="runs at once, each in its own process with its share of the threads (default: the profile's)")
+    p.add_argument(
+        "--max-hours",
+        type=float,
+        default=None,
+        help="start no run after this many hours (re-run to continue; tables mark partial results)",
+    )
+    p.add_argument(
+        "--rerun-stale",
+        action="store_true",
+        help="re-run finished runs whose settings changed (the old ones are kept as superseded)",
+    )
+    p.add_argument(
+        "--rerun",
+        nargs="+",
+        default=[],
+        metavar="KEY",
+        help="re-run these finished runs (e.g. gene/all/shots7_seed0; the old ones are kept as superseded)",
+    )
+    p.add_argument(
+        "--parallel",
+        type=int,
+        default=None,
+        help="runs at once, each in its own process with its share of the threads (default: the profile's)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)
 
@@ -559,23 +759,45 @@ def _add_bench_command(sub) -> None:
 def _add_predict_command(sub) -> None:
     """``nvsm predict``."""
     p = sub.add_parser(
-        "predict", help="pose of the object in photos (a box each, or the whole image)",
+        "predict",
+        help="pose of the object in photos (a box each, or the whole image)",
         description="Crop each photo around its box (the whole image without one) as the converters do, estimate "
-                    "the pose and print one JSON record per box: the viewpoint relative to the ray through the box "
-                    "centre (degrees), the 3x3 rotation in the photo's camera frame, distance, confidence, or an "
-                    "error. Exit 1 if any failed.")
+        "the pose and print one JSON record per box: the viewpoint relative to the ray through the box "
+        "centre (degrees), the 3x3 rotation in the photo's camera frame, distance, confidence, or an "
+        "error. Exit 1 if any failed.",
+    )
     p.add_argument("--run", required=True, help="a NeMo, NVSM or anchors run folder, or its model.pt")
-    p.add_argument("images", nargs="*", metavar="IMAGE|FOLDER",
-                   help="image files, or folders (their images, sorted by name)")
-    p.add_argument("--box", type=float, nargs=4, default=None, metavar=("X0", "Y0", "X1", "Y1"),
-                   help="the object's box in image pixels (every image)")
-    p.add_argument("--boxes", default=None, metavar="FILE.jsonl",
-                   help='JSON lines {"image": PATH, "box": [x0, y0, x1, y1], "focal": PX (optional)}; several per '
-                        "image allowed; paths relative to the file")
-    p.add_argument("--focal", type=float, default=None, metavar="PX",
-                   help="focal length in pixels (default: a 55-degree field of view across the longer side)")
-    p.add_argument("--viz", default=None, metavar="DIR",
-                   help="draw each fitted cuboid and its box over the original photo into DIR/<stem>_pose.png")
+    p.add_argument(
+        "images", nargs="*", metavar="IMAGE|FOLDER", help="image files, or folders (their images, sorted by name)"
+    )
+    p.add_argument(
+        "--box",
+        type=float,
+        nargs=4,
+        default=None,
+        metavar=("X0", "Y0", "X1", "Y1"),
+        help="the object's box in image pixels (every image)",
+    )
+    p.add_argument(
+        "--boxes",
+        default=None,
+        metavar="FILE.jsonl",
+        help='JSON lines {"image": PATH, "box": [x0, y0, x1, y1], "focal": PX (optional)}; several per '
+        "image allowed; paths relative to the file",
+    )
+    p.add_argument(
+        "--focal",
+        type=float,
+        default=None,
+        metavar="PX",
+        help="focal length in pixels (default: a 55-degree field of view across the longer side)",
+    )
+    p.add_argument(
+        "--viz",
+        default=None,
+        metavar="DIR",
+        help="draw each fitted cuboid and its box over the original photo into DIR/<stem>_pose.png",
+    )
     p.add_argument("--out", default=None, metavar="FILE.jsonl|.csv", help="also write the records here")
     p.add_argument("--device", default="cpu", help="where the backbone runs (pose fitting runs on the CPU)")
     p.add_argument("--no-progress", action="store_true")

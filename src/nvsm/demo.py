@@ -61,16 +61,30 @@ class DemoProfile:
 
 
 PROFILES = {
-    "default": DemoProfile("default", 600, 200, nemo_steps=300, nvsm_rounds=None, nvsm_steps_per_round=100, eval_levels=None, matching_anchors=20),
-    "quick": DemoProfile("quick", 160, 40, nemo_steps=40, nvsm_rounds=2, nvsm_steps_per_round=25, eval_levels=(0,), matching_anchors=8),
+    "default": DemoProfile(
+        "default",
+        600,
+        200,
+        nemo_steps=300,
+        nvsm_rounds=None,
+        nvsm_steps_per_round=100,
+        eval_levels=None,
+        matching_anchors=20,
+    ),
+    "quick": DemoProfile(
+        "quick", 160, 40, nemo_steps=40, nvsm_rounds=2, nvsm_steps_per_round=25, eval_levels=(0,), matching_anchors=8
+    ),
 }
 
 
 def machine() -> dict[str, Any]:
     """A short description of the machine (for reports)."""
     return {
-        "platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
     }
 
@@ -106,7 +120,16 @@ def _eval(run: Path, data: Path, prof: DemoProfile, progress: bool) -> dict[str,
     return res
 
 
-def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quick: bool = False, category: str = "car", shots: int = 7, seed: int = 0, progress: bool = True, profile: DemoProfile | None = None) -> Path:
+def run_demo(
+    out: str | Path = "runs/demo",
+    data: str | Path | None = None,
+    quick: bool = False,
+    category: str = "car",
+    shots: int = 7,
+    seed: int = 0,
+    progress: bool = True,
+    profile: DemoProfile | None = None,
+) -> Path:
     """Run the demo (see the module docstring); returns the path of ``report.md``.
 
     ``profile`` replaces the ``default``/``quick`` profiles (tests use a tiny one)."""
@@ -131,15 +154,20 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
         t = time.perf_counter()
         log.info("training NeMo on %d labelled images (%d steps)", shots, prof.nemo_steps)
         # with `shots` <= batch size, one epoch is one step
-        get_method("nemo").train(RunConfig("nemo", TrainConfig(method="nemo", epochs=prof.nemo_steps, **base)), nemo_dir, progress=progress)
+        get_method("nemo").train(
+            RunConfig("nemo", TrainConfig(method="nemo", epochs=prof.nemo_steps, **base)), nemo_dir, progress=progress
+        )
         stage("nemo_train", t)
     nvsm_done = (nvsm_dir / "model.pt").exists() and not load_checkpoint(nvsm_dir / "model.pt", "model").get(
-        "stopped_early", False)
+        "stopped_early", False
+    )
     if not nvsm_done:
         t = time.perf_counter()
         log.info("training NVSM on %d labelled + the unlabelled rest of the split", shots)
         ncfg = NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs)
-        get_method("nvsm").train(RunConfig("nvsm", TrainConfig(method="nvsm", **base), ncfg), nvsm_dir, progress=progress)
+        get_method("nvsm").train(
+            RunConfig("nvsm", TrainConfig(method="nvsm", **base), ncfg), nvsm_dir, progress=progress
+        )
         stage("nvsm_train", t)
     t = time.perf_counter()
     fresh_eval = not ((nemo_dir / "eval_test.json").exists() and (nvsm_dir / "eval_test.json").exists())
@@ -158,11 +186,23 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
         nemo_model, _ = PoseModel.load(nemo_dir / "model.pt")
         nemo_model.eval()
         mq = matching_quality(
-            {"ImageNet features": fresh.backbone.pretrained_features, f"NeMo, {shots} labels": nemo_model.features, f"NVSM, {shots} labels": nvsm_model.features},
-            split, nvsm_model.mesh, nvsm_model.crop_camera(), records=test0, n_anchors=prof.matching_anchors, seed=seed, progress=progress,
+            {
+                "ImageNet features": fresh.backbone.pretrained_features,
+                f"NeMo, {shots} labels": nemo_model.features,
+                f"NVSM, {shots} labels": nvsm_model.features,
+            },
+            split,
+            nvsm_model.mesh,
+            nvsm_model.crop_camera(),
+            records=test0,
+            n_anchors=prof.matching_anchors,
+            seed=seed,
+            progress=progress,
         )
         (out / "matching.json").write_text(json_text(mq, indent=2) + "\n")
-        plot_matching(mq, out / "matching.png", f"Matching quality: {mq['n_anchors']} anchors, {mq['pool']} test L0 images")
+        plot_matching(
+            mq, out / "matching.png", f"Matching quality: {mq['n_anchors']} anchors, {mq['pool']} test L0 images"
+        )
         stage("matching", t)
     mq = json.loads((out / "matching.json").read_text())
     show = test0[:: max(1, len(test0) // 6)][:6]
@@ -175,8 +215,9 @@ def run_demo(out: str | Path = "runs/demo", data: str | Path | None = None, quic
     return report
 
 
-def demo_command(out: Path, data: Path, quick: bool, category: str, shots: int, seed: int,
-                 profile: DemoProfile | None = None) -> str:
+def demo_command(
+    out: Path, data: Path, quick: bool, category: str, shots: int, seed: int, profile: DemoProfile | None = None
+) -> str:
     """The ``nvsm demo`` command line with these settings (defaults left out); what only Python can
     pass (another category, a ``profile``) is named after it."""
     cmd = "nvsm demo" + (" --quick" if quick else "")
@@ -197,45 +238,107 @@ def _acc(m: dict[str, Any]) -> str:
     return f"{100 * m['acc_pi_6']:.1f}"
 
 
-def write_report(out: Path, res: dict[str, dict[str, Any]], mq: dict[str, Any], prof: DemoProfile, data: Path,
-                 shots: int, times: dict[str, float], command: str = "nvsm demo") -> Path:
+def write_report(
+    out: Path,
+    res: dict[str, dict[str, Any]],
+    mq: dict[str, Any],
+    prof: DemoProfile,
+    data: Path,
+    shots: int,
+    times: dict[str, float],
+    command: str = "nvsm demo",
+) -> Path:
     """``report.md`` from the evaluations, the EM log and the matching result (nothing typed in);
     it starts with ``command``, the data and this machine (:func:`nvsm.report.provenance_lines`)."""
     em = read_jsonl(out / "nvsm" / "em_log.jsonl")
     levels = list(next(iter(res.values()))["by_occlusion"])
-    lines = [f"# nvsm demo ({prof.name} profile)", "", *provenance_lines(command, data, [machine()]),
-             f"NVSM and NeMo trained from the same {shots} labelled car images of `{data}`; NVSM also uses the rest of the "
-             "training split without labels. Evaluated on the test split (unseen car instances and backgrounds).", "",
-             "| method | " + " | ".join(f"Acc@pi/6 {lv} (%)" for lv in levels) + " | Acc@pi/18 L0 (%) | median error L0 (deg) |",
-             "|---|" + "---|" * (len(levels) + 2)]
+    lines = [
+        f"# nvsm demo ({prof.name} profile)",
+        "",
+        *provenance_lines(command, data, [machine()]),
+        f"NVSM and NeMo trained from the same {shots} labelled car images of `{data}`; NVSM also uses the rest of the "
+        "training split without labels. Evaluated on the test split (unseen car instances and backgrounds).",
+        "",
+        "| method | "
+        + " | ".join(f"Acc@pi/6 {lv} (%)" for lv in levels)
+        + " | Acc@pi/18 L0 (%) | median error L0 (deg) |",
+        "|---|" + "---|" * (len(levels) + 2),
+    ]
     for name, r in res.items():
         b = r["by_occlusion"]
-        lines.append(f"| {name} | " + " | ".join(_acc(b[lv]) for lv in levels) + f" | {100 * b[levels[0]]['acc_pi_18']:.1f} | {b[levels[0]]['median_error_deg']:.1f} |")
-    gap = 100 * (res["NVSM"]["by_occlusion"][levels[0]]["acc_pi_6"] - res["NeMo"]["by_occlusion"][levels[0]]["acc_pi_6"])
+        lines.append(
+            f"| {name} | "
+            + " | ".join(_acc(b[lv]) for lv in levels)
+            + f" | {100 * b[levels[0]]['acc_pi_18']:.1f} | {b[levels[0]]['median_error_deg']:.1f} |"
+        )
+    gap = 100 * (
+        res["NVSM"]["by_occlusion"][levels[0]]["acc_pi_6"] - res["NeMo"]["by_occlusion"][levels[0]]["acc_pi_6"]
+    )
     lines += ["", f"NVSM - NeMo at {levels[0]}: **{gap:+.1f} points** of Acc@pi/6.", ""]
     accs = [row["pseudo_acc_pi_6"] for row in em if row.get("pseudo_acc_pi_6") is not None]
-    lines += ["## EM rounds", "", "![EM](nvsm/em.png)", "",
-              "| round | half-range (deg) | features | pseudo-labelled | within pi/6 (%) | median error (deg) | tau used |", "|---|---|---|---|---|---|---|"]
+    lines += [
+        "## EM rounds",
+        "",
+        "![EM](nvsm/em.png)",
+        "",
+        "| round | half-range (deg) | features | pseudo-labelled | within pi/6 (%) | median error (deg) | tau used |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for row in em:
         acc = f"{100 * row['pseudo_acc_pi_6']:.1f}" if row.get("pseudo_acc_pi_6") is not None else "-"
         med = f"{row['pseudo_median_error_deg']:.1f}" if row.get("pseudo_median_error_deg") is not None else "-"
-        lines.append(f"| {row['round']} | {row['range_deg']:.0f} | {row['features']} | {row['n_pseudo']} / {row['pool']} | {acc} | {med} | {row['tau']:.2f} |")
+        lines.append(
+            f"| {row['round']} | {row['range_deg']:.0f} | {row['features']} | {row['n_pseudo']} / {row['pool']} | "
+            f"{acc} | {med} | {row['tau']:.2f} |"
+        )
     if accs:
         n = sum(row["n_pseudo"] for row in em if row.get("pseudo_acc_pi_6") is not None)
-        pooled = sum(row["pseudo_acc_pi_6"] * row["n_pseudo"] for row in em if row.get("pseudo_acc_pi_6") is not None) / max(n, 1)
-        lines += ["", f"Pseudo-label accuracy over the rounds: {100 * min(accs):.1f}% (worst round) to {100 * max(accs):.1f}% (best), "
-                  f"{100 * pooled:.1f}% over all pseudo-labels."]
-    lines += ["", "## Matching quality", "", "![matching](matching.png)", "",
-              f"Rotation error (deg) of the top-{mq['top']} retrieved images against the azimuth offset of the synthesized view, mean and median over "
-              f"{mq['n_anchors']} anchors and their retrievals, pool {mq['pool']} test L0 images (the mean is dominated by front/back confusions):", "",
-              "| features | " + " | ".join(f"{o:+.0f}" for o in mq["offsets_deg"]) + " |", "|---|" + "---|" * len(mq["offsets_deg"])]
+        pooled = sum(
+            row["pseudo_acc_pi_6"] * row["n_pseudo"] for row in em if row.get("pseudo_acc_pi_6") is not None
+        ) / max(n, 1)
+        lines += [
+            "",
+            f"Pseudo-label accuracy over the rounds: {100 * min(accs):.1f}% (worst round) to {100 * max(accs):.1f}% "
+            "(best), "
+            f"{100 * pooled:.1f}% over all pseudo-labels.",
+        ]
+    lines += [
+        "",
+        "## Matching quality",
+        "",
+        "![matching](matching.png)",
+        "",
+        f"Rotation error (deg) of the top-{mq['top']} retrieved images against the azimuth offset of the "
+        "synthesized view, mean and median over "
+        f"{mq['n_anchors']} anchors and their retrievals, pool {mq['pool']} test L0 images (the mean is dominated "
+        "by front/back confusions):",
+        "",
+        "| features | " + " | ".join(f"{o:+.0f}" for o in mq["offsets_deg"]) + " |",
+        "|---|" + "---|" * len(mq["offsets_deg"]),
+    ]
     for name, ys in mq["curves"].items():
         lines.append(f"| {name}, mean | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
     for name, ys in mq.get("median_curves", {}).items():
         lines.append(f"| {name}, median | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
-    lines += ["", "## Poses and features", "", "Test crops: ground truth (white), NeMo's and NVSM's predictions (red; the front face green):", "",
-              "![overlays](overlays.png)", "", "PCA of NVSM's features and of its mesh features rendered at the true pose:", "", "![pca](pca.png)", "",
-              "## Machine and time", "", "```", json_text({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2), "```", ""]
+    lines += [
+        "",
+        "## Poses and features",
+        "",
+        "Test crops: ground truth (white), NeMo's and NVSM's predictions (red; the front face green):",
+        "",
+        "![overlays](overlays.png)",
+        "",
+        "PCA of NVSM's features and of its mesh features rendered at the true pose:",
+        "",
+        "![pca](pca.png)",
+        "",
+        "## Machine and time",
+        "",
+        "```",
+        json_text({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2),
+        "```",
+        "",
+    ]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

@@ -22,7 +22,8 @@ when its output exists (an interrupted demo resumes):
      training label as an anchor and the real photos' unlabelled pool (``--real-pool``); skipped, and
      said so in the report, when no pool is found;
 3. every model (in the order anchors, NeMo, the real-pool NVSM, the rendered NVSM: the real-photo
-   models first), as soon as it is trained, evaluated on the rendered test split, on the web photos (8-bin coarse viewpoint
+   models first), as soon as it is trained, evaluated on the rendered test split, on the web photos (8-bin coarse
+   viewpoint
    accuracy) and on the KITTI cars (Acc@pi/6), each a JSON file in the model's folder;
 4. ``report.md``, rewritten after each model: the models side by side, with the machine, the
    command, the data and the settings;
@@ -235,8 +236,9 @@ def prepare_photos(
         index = out.parent / f"{out.name}-index.jsonl"
         index.write_text("".join(lines[i] + "\n" for i in keep))
     log.info("converting the photos of %s into %s", pool, out)
-    convert_photos(index, pool, out, category=category, scale=scale, on_error="skip", progress=progress,
-                   **(convert or {}))
+    convert_photos(
+        index, pool, out, category=category, scale=scale, on_error="skip", progress=progress, **(convert or {})
+    )
     return out
 
 
@@ -338,12 +340,20 @@ def run_demo_real(
     if pool_src is not None:
         tag = "" if prof.name == "default" else f"-{prof.name}"
         lim = (prof.pool_limit, prof.photo_limit, seed)
-        photos = prepare_photos(pool_src, data.parent / f"real_car_photos{tag}", category, scale, progress, *lim,
-                                convert=prof.pool_convert)
+        photos = prepare_photos(
+            pool_src, data.parent / f"real_car_photos{tag}", category, scale, progress, *lim, convert=prof.pool_convert
+        )
         eval_photos = photos
         if prof.photo_convert != prof.pool_convert:
-            eval_photos = prepare_photos(pool_src, data.parent / f"real_car_photos-eval{tag}", category, scale,
-                                         progress, *lim, convert=prof.photo_convert)
+            eval_photos = prepare_photos(
+                pool_src,
+                data.parent / f"real_car_photos-eval{tag}",
+                category,
+                scale,
+                progress,
+                *lim,
+                convert=prof.photo_convert,
+            )
     else:
         log.warning(
             "no real photos (no --real-pool, and no real_car_photos under the shared folder %s): "
@@ -392,12 +402,21 @@ def run_demo_real(
             train(TrainConfig(method="nemo", shots=None, epochs=epochs, **base), dirs[m], progress=progress)
         elif m == "nvsm-real":
             log.info("training NVSM on all rendered labels + the real pool of %s", photos)
-            ncfg = NVSMConfig(rounds=prof.real_rounds, steps_per_round=prof.real_steps_per_round,
-                              warmup_steps=prof.real_warmup_steps,
-                              initial_features="model" if prof.real_warmup_steps > 0 else "imagenet",
-                              **prof.nvsm_kwargs)
-            train_nvsm(TrainConfig(method="nvsm", shots=None, **base), ncfg, dirs[m], progress=progress,
-                       unlabelled=photos, unlabelled_split="train")
+            ncfg = NVSMConfig(
+                rounds=prof.real_rounds,
+                steps_per_round=prof.real_steps_per_round,
+                warmup_steps=prof.real_warmup_steps,
+                initial_features="model" if prof.real_warmup_steps > 0 else "imagenet",
+                **prof.nvsm_kwargs,
+            )
+            train_nvsm(
+                TrainConfig(method="nvsm", shots=None, **base),
+                ncfg,
+                dirs[m],
+                progress=progress,
+                unlabelled=photos,
+                unlabelled_split="train",
+            )
         else:
             log.info("training NVSM on %d rendered labels + the rendered pool", prof.nvsm_shots)
             ncfg = NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs)
@@ -424,8 +443,19 @@ def run_demo_real(
             r["kitti"] = evaluate_on(dirs[m], "kitti_cars", kitti, "train", None, progress)
         res[m] = r
         stage(f"{m}_eval", t)
-        report = write_report_real(out, {k: res[k] for k in MODELS if k in res}, prof, data, photos, kitti, pool_src,
-                                   times, command, eval_photos, pending=[k for k in order if k not in res])
+        report = write_report_real(
+            out,
+            {k: res[k] for k in MODELS if k in res},
+            prof,
+            data,
+            photos,
+            kitti,
+            pool_src,
+            times,
+            command,
+            eval_photos,
+            pending=[k for k in order if k not in res],
+        )
     if write_docs is not None:
         Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
         text = "\n".join(line for line in report.read_text().splitlines() if not line.startswith("!["))
@@ -471,8 +501,10 @@ def write_report_real(
         "",
     ]
     lv0 = None
-    head = ("| model | rendered test Acc@pi/6 L0 (%) | rendered test, all levels (%) | web photos, 8-bin viewpoint (%) "
-            "| KITTI cars Acc@pi/6 (%) |")
+    head = (
+        "| model | rendered test Acc@pi/6 L0 (%) | rendered test, all levels (%) | web photos, 8-bin viewpoint (%) "
+        "| KITTI cars Acc@pi/6 (%) |"
+    )
     lines += [head, "|---|---|---|---|---|"]
     for m, r in res.items():
         b = r["rendered"]["by_occlusion"]

@@ -60,8 +60,8 @@ as ``arccos((tr(R1^T R2) - 1) / 2)`` through ``atan2`` (exact near 0 and pi) -- 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -364,19 +364,19 @@ class Camera:
     def width(self) -> int:
         return self.image_size[1]
 
-    def scaled(self, factor: float, image_size: tuple[int, int] | None = None) -> "Camera":
+    def scaled(self, factor: float, image_size: tuple[int, int] | None = None) -> Camera:
         """The same camera for an image resized by ``factor`` (focal and principal scale by it)."""
         h, w = self.image_size
         size = image_size or (max(1, round(h * factor)), max(1, round(w * factor)))
         return Camera(self.focal * factor, size, torch.as_tensor(self.principal) * factor)
 
-    def for_stride(self, stride: int) -> "Camera":
+    def for_stride(self, stride: int) -> Camera:
         """The camera of a stride-``stride`` feature grid of size ``(H // stride, W // stride)``."""
         h, w = self.image_size
         return self.scaled(1.0 / stride, (h // stride, w // stride))
 
     @staticmethod
-    def canonical(image_size: tuple[int, int], scale: float = 1.0) -> "Camera":
+    def canonical(image_size: tuple[int, int], scale: float = 1.0) -> Camera:
         """The camera of a NeMo-normalised crop: focal ``3000 * scale``, principal at the centre."""
         return Camera(CANONICAL_FOCAL * scale, image_size)
 
@@ -532,12 +532,16 @@ class CropInfo:
     def to_crop(self, uv: np.ndarray) -> np.ndarray:
         """Map source-image pixel coordinates ``(..., 2)`` into the crop."""
         h, w = self.out_size
-        return (np.asarray(uv, dtype=np.float64) - np.asarray(self.principal_src)) * self.scale + np.array([w / 2, h / 2])
+        return (np.asarray(uv, dtype=np.float64) - np.asarray(self.principal_src)) * self.scale + np.array(
+            [w / 2, h / 2]
+        )
 
     def to_source(self, uv: np.ndarray) -> np.ndarray:
         """Map crop pixel coordinates ``(..., 2)`` back into the source image."""
         h, w = self.out_size
-        return (np.asarray(uv, dtype=np.float64) - np.array([w / 2, h / 2])) / self.scale + np.asarray(self.principal_src)
+        return (np.asarray(uv, dtype=np.float64) - np.array([w / 2, h / 2])) / self.scale + np.asarray(
+            self.principal_src
+        )
 
 
 def normalise_crop(
@@ -596,8 +600,9 @@ def normalise_crop(
     c = (px - x_lo) - hw
     f = (py - y_lo) - hh
     # PIL samples the source at (a*(x+0.5) + c) for output pixel x (pixel-centre convention)
-    crop = window.transform((w_out, h_out), Image.Transform.AFFINE, (a, 0.0, c, 0.0, a, f),
-                            resample=Image.Resampling.BILINEAR, fillcolor=0)
+    crop = window.transform(
+        (w_out, h_out), Image.Transform.AFFINE, (a, 0.0, c, 0.0, a, f), resample=Image.Resampling.BILINEAR, fillcolor=0
+    )
     info = CropInfo(scale=r, principal_src=(float(principal[0]), float(principal[1])), out_size=(h_out, w_out))
     if bbox is not None:
         lo = info.to_crop(np.array(bbox[:2]))
@@ -635,8 +640,10 @@ def rotation_error(rot_pred: torch.Tensor, rot_gt: torch.Tensor) -> torch.Tensor
 
 def pose_error(poses_pred: torch.Tensor, poses_gt: torch.Tensor) -> torch.Tensor:
     """Rotation error (radians) between ``(..., 3+)`` poses (azimuth, elevation, theta[, distance])."""
-    return rotation_error(pose_to_rotation(torch.as_tensor(poses_pred, dtype=torch.float64)),
-                          pose_to_rotation(torch.as_tensor(poses_gt, dtype=torch.float64)))
+    return rotation_error(
+        pose_to_rotation(torch.as_tensor(poses_pred, dtype=torch.float64)),
+        pose_to_rotation(torch.as_tensor(poses_gt, dtype=torch.float64)),
+    )
 
 
 @dataclass
@@ -656,7 +663,12 @@ class PoseMetrics:
     median_error_deg: float
 
     def to_dict(self) -> dict:
-        return {"n": self.n, "acc_pi_6": self.acc_pi_6, "acc_pi_18": self.acc_pi_18, "median_error_deg": self.median_error_deg}
+        return {
+            "n": self.n,
+            "acc_pi_6": self.acc_pi_6,
+            "acc_pi_18": self.acc_pi_18,
+            "median_error_deg": self.median_error_deg,
+        }
 
 
 def pose_metrics(errors: torch.Tensor | np.ndarray | Sequence[float]) -> PoseMetrics:

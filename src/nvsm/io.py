@@ -219,8 +219,15 @@ def json_text(obj: Any, *, indent: int | None = None, sort_keys: bool = False, d
     return json.dumps(finite_or_none(obj), indent=indent, sort_keys=sort_keys, default=default, allow_nan=False)
 
 
-def write_json(path: str | Path, obj: Any, what: str = "file", *, indent: int | None = 2, sort_keys: bool = False,
-               default: Any = None) -> Path:
+def write_json(
+    path: str | Path,
+    obj: Any,
+    what: str = "file",
+    *,
+    indent: int | None = 2,
+    sort_keys: bool = False,
+    default: Any = None,
+) -> Path:
     """Write ``obj`` as strict JSON (:func:`json_text`, then a newline) to ``path`` atomically
     (:func:`write_text`).
 

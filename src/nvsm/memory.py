@@ -148,5 +148,7 @@ def sample_features(fmap: torch.Tensor, uv: torch.Tensor, stride: int) -> torch.
     b, d, h, w = fmap.shape
     check_shape(uv, [b, "N", 2], "uv")
     g = torch.stack([2.0 * uv[..., 0] / (stride * w) - 1.0, 2.0 * uv[..., 1] / (stride * h) - 1.0], dim=-1)
-    out = F.grid_sample(fmap, g[:, :, None, :].to(fmap.dtype), mode="bilinear", padding_mode="border", align_corners=False)
+    out = F.grid_sample(
+        fmap, g[:, :, None, :].to(fmap.dtype), mode="bilinear", padding_mode="border", align_corners=False
+    )
     return F.normalize(out[..., 0].transpose(1, 2), dim=-1)

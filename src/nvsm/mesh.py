@@ -17,8 +17,8 @@ A unit cube with ``R = 1000`` gives 13 samples per axis, 1014 vertices and 1728 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 import numpy as np
 import torch
@@ -68,15 +68,17 @@ class CuboidMesh:
     def n_faces(self) -> int:
         return int(self.faces.shape[0])
 
-    def to(self, device: torch.device | str) -> "CuboidMesh":
-        return CuboidMesh(self.vertices.to(device), self.faces.to(device), self.ranges, self.sheet.to(device), self.n_target)
+    def to(self, device: torch.device | str) -> CuboidMesh:
+        return CuboidMesh(
+            self.vertices.to(device), self.faces.to(device), self.ranges, self.sheet.to(device), self.n_target
+        )
 
     def to_dict(self) -> dict:
         """A JSON-friendly description from which :func:`make_cuboid` rebuilds the same mesh."""
         return {"ranges": [list(r) for r in self.ranges], "n_target": self.n_target}
 
     @staticmethod
-    def from_dict(d: dict) -> "CuboidMesh":
+    def from_dict(d: dict) -> CuboidMesh:
         return make_cuboid(*[tuple(r) for r in d["ranges"]], n_vertices=int(d["n_target"]))
 
 
@@ -182,9 +184,7 @@ def category_cuboid(
     """The cuboid of a category: ``ranges`` if given, else :data:`CATEGORY_DIMENSIONS`."""
     if ranges is None:
         if category not in CATEGORY_DIMENSIONS:
-            raise ValueError(
-                f"category: unknown {category!r}; known: {sorted(CATEGORY_DIMENSIONS)} (or pass ranges=)"
-            )
+            raise ValueError(f"category: unknown {category!r}; known: {sorted(CATEGORY_DIMENSIONS)} (or pass ranges=)")
         ranges = CATEGORY_DIMENSIONS[category]
     return make_cuboid(*ranges, n_vertices=n_vertices)
 

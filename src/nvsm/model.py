@@ -83,7 +83,7 @@ class ModelConfig:
         return d
 
     @staticmethod
-    def from_dict(d: dict[str, Any]) -> "ModelConfig":
+    def from_dict(d: dict[str, Any]) -> ModelConfig:
         d = dict(d)
         d["cuboid_ranges"] = tuple(tuple(r) for r in d["cuboid_ranges"])
         d["crop_size"] = tuple(d["crop_size"])
@@ -133,8 +133,15 @@ class PoseModel(torch.nn.Module):
     def estimator(self, config: PoseConfig | None = None) -> PoseEstimator:
         """A render-and-compare estimator with the current vertex features and clutter model."""
         clutter = self.clutter.mean() if int(self.clutter.filled) > 0 else None
-        return PoseEstimator(self.vertices.cpu(), self.faces.cpu(), self.memory.features.cpu(), None if clutter is None else clutter.cpu(),
-                             self.grid_camera(), config, imagenet_features=self.config.feature_source == "imagenet")
+        return PoseEstimator(
+            self.vertices.cpu(),
+            self.faces.cpu(),
+            self.memory.features.cpu(),
+            None if clutter is None else clutter.cpu(),
+            self.grid_camera(),
+            config,
+            imagenet_features=self.config.feature_source == "imagenet",
+        )
 
     # ---------------------------------------------------------------- persistence
     def checkpoint(self, method: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -153,7 +160,9 @@ class PoseModel(torch.nn.Module):
         save_checkpoint(self.checkpoint(method, extra), path, what="model")
 
     @staticmethod
-    def load(path: str | Path, method: str | None = None, category: str | None = None, map_location: str = "cpu") -> tuple["PoseModel", dict[str, Any]]:
+    def load(
+        path: str | Path, method: str | None = None, category: str | None = None, map_location: str = "cpu"
+    ) -> tuple[PoseModel, dict[str, Any]]:
         """Load a checkpoint; check its format, method and category.
 
         The file is loaded without running any code from it (:func:`nvsm.io.load_checkpoint`).
@@ -166,8 +175,10 @@ class PoseModel(torch.nn.Module):
         path = Path(path)
         ck = load_checkpoint(path, what="model", map_location=map_location)
         if ck.get("format") != CHECKPOINT_FORMAT or "model_config" not in ck or "state" not in ck:
-            raise CheckpointError(f"{path}: checkpoint format {ck.get('format')} is not {CHECKPOINT_FORMAT} "
-                                  "(not an nvsm model, or made by another nvsm version); retrain")
+            raise CheckpointError(
+                f"{path}: checkpoint format {ck.get('format')} is not {CHECKPOINT_FORMAT} "
+                "(not an nvsm model, or made by another nvsm version); retrain"
+            )
         if method is not None and ck["method"] != method:
             raise ValueError(f"{path}: a {ck['method']!r} run, not {method!r}")
         cfg = ModelConfig.from_dict(ck["model_config"])

@@ -36,7 +36,8 @@ which nothing passes even then trains on the labelled images only and says so in
 **EM-type training** (:func:`train_nvsm`, section 3.3): round ``r`` pseudo-labels the unlabelled
 pool with half-range ``R_r = start_range + r * range_step`` until the anchors' ranges cover every
 azimuth (:func:`coverage_range_deg`), from then on with every azimuth around every anchor view
-(180 degrees: the whole pose space; :func:`range_schedule`), then trains the feature extractor with NeMo's contrastive loss (eqs. 4-5, :mod:`nvsm.losses`) on the
+(180 degrees: the whole pose space; :func:`range_schedule`), then trains the feature extractor with NeMo's
+contrastive loss (eqs. 4-5, :mod:`nvsm.losses`) on the
 labelled plus the pseudo-labelled images (each round re-labels the whole pool with the improved
 features), updating the vertex features by moving average (eq. 8).
 The unlabelled pool is the rest of the training split, or another dataset's split
@@ -58,9 +59,10 @@ import logging
 import math
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -111,7 +113,15 @@ log = logging.getLogger(__name__)
 
 
 @torch.no_grad()
-def anchor_mesh_features(fmaps: torch.Tensor, poses: torch.Tensor, principal: torch.Tensor, mesh: CuboidMesh, crop_camera: Camera, stride: int = 8, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+def anchor_mesh_features(
+    fmaps: torch.Tensor,
+    poses: torch.Tensor,
+    principal: torch.Tensor,
+    mesh: CuboidMesh,
+    crop_camera: Camera,
+    stride: int = 8,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Mesh features from labelled images (paper eqs. 1 and 7).
 
     Args:
@@ -158,7 +168,13 @@ def azimuth_offsets(half_range_deg: float, step_deg: float = 10.0) -> torch.Tens
     return torch.arange(-k, k + 1, dtype=torch.float64) * math.radians(step_deg)
 
 
-def synthesis_poses(anchor_poses: torch.Tensor, half_range_deg: float, step_deg: float = 10.0, elevation_offsets_deg: Sequence[float] = (0.0,), distance: float = 5.0) -> tuple[torch.Tensor, torch.Tensor]:
+def synthesis_poses(
+    anchor_poses: torch.Tensor,
+    half_range_deg: float,
+    step_deg: float = 10.0,
+    elevation_offsets_deg: Sequence[float] = (0.0,),
+    distance: float = 5.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The poses of one round's synthesized views.
 
     Args:
@@ -175,7 +191,9 @@ def synthesis_poses(anchor_poses: torch.Tensor, half_range_deg: float, step_deg:
     check_shape(anchor_poses, ["A", 4], "anchor_poses")
     d = azimuth_offsets(half_range_deg, step_deg)
     de = torch.tensor([math.radians(x) for x in elevation_offsets_deg], dtype=torch.float64)
-    a_idx, e_idx, d_idx = torch.meshgrid(torch.arange(anchor_poses.shape[0]), torch.arange(de.numel()), torch.arange(d.numel()), indexing="ij")
+    a_idx, e_idx, d_idx = torch.meshgrid(
+        torch.arange(anchor_poses.shape[0]), torch.arange(de.numel()), torch.arange(d.numel()), indexing="ij"
+    )
     a_idx, e_idx, d_idx = a_idx.reshape(-1), e_idx.reshape(-1), d_idx.reshape(-1)
     p = anchor_poses.double()[a_idx]
     az = torch.remainder(p[:, 0] + d[d_idx], 2 * math.pi)
@@ -183,8 +201,9 @@ def synthesis_poses(anchor_poses: torch.Tensor, half_range_deg: float, step_deg:
     return make_poses(az, el, p[:, 2], distance, dtype=torch.float32), a_idx
 
 
-def grid_poses(step_deg: float = 10.0, elevations_deg: Sequence[float] = (0.0, 10.0, 20.0, 30.0),
-               distance: float = 5.0) -> torch.Tensor:
+def grid_poses(
+    step_deg: float = 10.0, elevations_deg: Sequence[float] = (0.0, 10.0, 20.0, 30.0), distance: float = 5.0
+) -> torch.Tensor:
     """``(360 / step * E, 4)`` views on a fixed grid: azimuths ``0, step, ...`` (radians) x the
     elevations, in-plane rotation 0, at ``distance`` (the feasibility probe's 144 views for the
     defaults). Used instead of anchor-centred views when those would be too many (many anchors)."""
@@ -195,7 +214,7 @@ def grid_poses(step_deg: float = 10.0, elevations_deg: Sequence[float] = (0.0, 1
     return make_poses(a.reshape(-1), e.reshape(-1), zero, distance, dtype=torch.float32)
 
 
-def round_views(anchor_poses: torch.Tensor, half_range_deg: float, ncfg: "NVSMConfig") -> tuple[torch.Tensor, bool]:
+def round_views(anchor_poses: torch.Tensor, half_range_deg: float, ncfg: NVSMConfig) -> tuple[torch.Tensor, bool]:
     """One round's synthesized poses: the anchor-centred views of :func:`synthesis_poses`, or the
     grid of :func:`grid_poses` when the range is the whole circle and the anchor views would number
     more than ``ncfg.max_views``. Returns ``(poses (S, 4), grid used)``."""
@@ -222,7 +241,15 @@ class SynthViews:
 
 
 @torch.no_grad()
-def synthesize_views(vertices: torch.Tensor, faces: torch.Tensor, sigma: torch.Tensor, poses: torch.Tensor, grid_camera: Camera, backend: str = "auto", chunk: int = 64) -> SynthViews:
+def synthesize_views(
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    sigma: torch.Tensor,
+    poses: torch.Tensor,
+    grid_camera: Camera,
+    backend: str = "auto",
+    chunk: int = 64,
+) -> SynthViews:
     """Rasterise the cuboid with vertex features ``sigma (V, C)`` at ``poses (S, 4)`` on the feature
     grid (paper eq. 2). Rendered features are renormalised per cell; cells whose interpolated
     feature is (near) zero, i.e. drawn only from unseen vertices, are left out of the mask."""
@@ -233,7 +260,9 @@ def synthesize_views(vertices: torch.Tensor, faces: torch.Tensor, sigma: torch.T
         out = render_features(vertices, faces, sigma.float(), poses[s : s + chunk], grid_camera, backend=backend)
         norm = out.features.norm(dim=-1)
         m = out.mask & (norm > 1e-4)
-        feats.append(torch.where(m[..., None], out.features / norm.clamp_min(1e-4)[..., None], torch.zeros_like(out.features)))
+        feats.append(
+            torch.where(m[..., None], out.features / norm.clamp_min(1e-4)[..., None], torch.zeros_like(out.features))
+        )
         masks.append(m)
     return SynthViews(torch.cat(feats), torch.cat(masks), poses)
 
@@ -266,7 +295,9 @@ def match_scores(views: SynthViews, fmaps: torch.Tensor, region: str = "object",
     s, h, w, c = views.features.shape
     check_shape(fmaps, ["M", c, h, w], "fmaps")
     r = views.features.reshape(s, h * w * c)
-    denom = views.n_cells.float().clamp_min(1) if region == "object" else torch.full((s,), float(h * w), device=r.device)
+    denom = (
+        views.n_cells.float().clamp_min(1) if region == "object" else torch.full((s,), float(h * w), device=r.device)
+    )
     out = []
     for m in range(0, fmaps.shape[0], chunk):
         f = fmaps[m : m + chunk].float().permute(0, 2, 3, 1).reshape(-1, h * w * c)
@@ -276,12 +307,24 @@ def match_scores(views: SynthViews, fmaps: torch.Tensor, region: str = "object",
 
 
 @torch.no_grad()
-def score_poses(vertices: torch.Tensor, faces: torch.Tensor, sigma: torch.Tensor, poses: torch.Tensor, grid_camera: Camera, fmaps: torch.Tensor, region: str = "object", chunk: int = 96, backend: str = "auto") -> torch.Tensor:
+def score_poses(
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    sigma: torch.Tensor,
+    poses: torch.Tensor,
+    grid_camera: Camera,
+    fmaps: torch.Tensor,
+    region: str = "object",
+    chunk: int = 96,
+    backend: str = "auto",
+) -> torch.Tensor:
     """:func:`synthesize_views` then :func:`match_scores`, ``chunk`` views at a time (so thousands of
     views never sit in memory at once). Returns ``(S, M)`` scores."""
     out = []
     for s in range(0, poses.shape[0], chunk):
-        views = synthesize_views(vertices, faces, sigma, poses[s : s + chunk], grid_camera, backend=backend, chunk=chunk)
+        views = synthesize_views(
+            vertices, faces, sigma, poses[s : s + chunk], grid_camera, backend=backend, chunk=chunk
+        )
         out.append(match_scores(views, fmaps, region=region))
     return torch.cat(out)
 
@@ -318,49 +361,83 @@ class NVSMConfig:
             their natural share).
     """
 
-    rounds: int | None = setting(None, help="EM rounds (none: until the pose space is covered, then extra_rounds more)",
-                                 section="nvsm", low=1)
+    rounds: int | None = setting(
+        None, help="EM rounds (none: until the pose space is covered, then extra_rounds more)", section="nvsm", low=1
+    )
     extra_rounds: int = setting(2, help="rounds at full coverage when rounds is none", section="nvsm", low=0)
-    start_range_deg: float = setting(10.0, help="azimuth half-range of the first round, degrees", section="nvsm", low=0,
-                                     flag="--start-range")
-    range_step_deg: float = setting(10.0, help="the half-range grows by this after each round, degrees", section="nvsm",
-                                    low=0, low_open=True)
-    sample_step_deg: float = setting(10.0, help="spacing of the synthesized azimuths, degrees", section="nvsm", low=0,
-                                     low_open=True)
-    elevation_offsets_deg: tuple[float, ...] = setting((-20.0, -10.0, 0.0, 10.0, 20.0), section="nvsm",
-                                                       help="elevation offsets around each anchor's elevation, degrees")
+    start_range_deg: float = setting(
+        10.0, help="azimuth half-range of the first round, degrees", section="nvsm", low=0, flag="--start-range"
+    )
+    range_step_deg: float = setting(
+        10.0, help="the half-range grows by this after each round, degrees", section="nvsm", low=0, low_open=True
+    )
+    sample_step_deg: float = setting(
+        10.0, help="spacing of the synthesized azimuths, degrees", section="nvsm", low=0, low_open=True
+    )
+    elevation_offsets_deg: tuple[float, ...] = setting(
+        (-20.0, -10.0, 0.0, 10.0, 20.0),
+        section="nvsm",
+        help="elevation offsets around each anchor's elevation, degrees",
+    )
     tau: float = setting(0.9, help="threshold on calibrated match scores", section="nvsm", low=0, low_open=True)
-    reference_quantile: float = setting(0.95, help="the calibration reference: this quantile of the pool's best scores",
-                                        section="nvsm", low=0, high=1)
-    tau_min: float = setting(0.5, help="tau is lowered down to this when fewer than min_pseudo images pass",
-                             section="nvsm", low=0, low_open=True)
+    reference_quantile: float = setting(
+        0.95, help="the calibration reference: this quantile of the pool's best scores", section="nvsm", low=0, high=1
+    )
+    tau_min: float = setting(
+        0.5,
+        help="tau is lowered down to this when fewer than min_pseudo images pass",
+        section="nvsm",
+        low=0,
+        low_open=True,
+    )
     tau_decrement: float = setting(0.05, help="step by which tau is lowered", section="nvsm", low=0, low_open=True)
     min_pseudo: int = setting(7, help="fewest pseudo-labels a round aims for", section="nvsm", low=0)
     per_pose: int = setting(20, help="at most this many pseudo-labels per synthesized view", section="nvsm", low=1)
     region: str = setting("object", help="cells averaged by the matching score", section="nvsm", choices=REGIONS)
     flip_anchors: bool = setting(True, help="add the mirrored anchors as labelled views", section="nvsm")
-    initial_features: str = setting("imagenet", help="features of the first round's matching: the trunk's ImageNet "
-                                    "features or the model's own", section="nvsm", choices=("imagenet", "model"))
-    imagenet_strides: tuple[int, ...] = setting(PRETRAINED_STRIDES, section="nvsm", choices=(8, 16, 32),
-                                                help="trunk strides of the first round's ImageNet features")
+    initial_features: str = setting(
+        "imagenet",
+        help="features of the first round's matching: the trunk's ImageNet features or the model's own",
+        section="nvsm",
+        choices=("imagenet", "model"),
+    )
+    imagenet_strides: tuple[int, ...] = setting(
+        PRETRAINED_STRIDES,
+        section="nvsm",
+        choices=(8, 16, 32),
+        help="trunk strides of the first round's ImageNet features",
+    )
     """The trunk strides whose ImageNet maps the first round matches with
     (:meth:`nvsm.backbones.FeatureExtractor.pretrained_features`)."""
     steps_per_round: int = setting(100, help="training steps (batches) per round", section="nvsm", low=1)
-    anchor_fraction: float = setting(0.1, help="the labelled images' share of each round's training samples",
-                                     section="nvsm", low=0, high=1)
-    warmup_steps: int = setting(0, help="training steps on the labelled images alone before round 1 (0: the paper)",
-                                section="nvsm", low=0)
+    anchor_fraction: float = setting(
+        0.1, help="the labelled images' share of each round's training samples", section="nvsm", low=0, high=1
+    )
+    warmup_steps: int = setting(
+        0, help="training steps on the labelled images alone before round 1 (0: the paper)", section="nvsm", low=0
+    )
     """Train this many steps on the labelled images alone before the first round (as NeMo's
     training on the labels). 0 is the paper: the first round matches with ImageNet features and
     the first training already mixes in its pseudo-labels. With ``initial_features="model"`` the
     first round then matches with the warmed-up model's features."""
-    max_views: int = setting(20000, help="a round at full range whose anchor-centred views would number more than this "
-                             "(e.g. --shots all: 1200 views x 36 x 5) matches against the fixed grid instead", section="nvsm",
-                             low=1)
-    grid_elevations_deg: tuple[float, ...] = setting((0.0, 10.0, 20.0, 30.0), help="elevations of that grid (azimuths "
-                                                     "every sample_step_deg, in-plane rotation 0)", section="nvsm")
-    refine_steps: int = setting(30, help="render-and-compare steps refining each pseudo-label (0: the paper's "
-                                "synthesized pose)", section="nvsm", low=0)
+    max_views: int = setting(
+        20000,
+        help="a round at full range whose anchor-centred views would number more than this "
+        "(e.g. --shots all: 1200 views x 36 x 5) matches against the fixed grid instead",
+        section="nvsm",
+        low=1,
+    )
+    grid_elevations_deg: tuple[float, ...] = setting(
+        (0.0, 10.0, 20.0, 30.0),
+        help="elevations of that grid (azimuths every sample_step_deg, in-plane rotation 0)",
+        section="nvsm",
+    )
+    refine_steps: int = setting(
+        30,
+        help="render-and-compare steps refining each pseudo-label (0: the paper's synthesized pose)",
+        section="nvsm",
+        low=0,
+    )
     """Refine each pseudo-label by this many render-and-compare steps (:mod:`nvsm.pose`) from its
     synthesized pose, with the round's features and mesh features. 0 gives the paper's
     pseudo-label, the synthesized pose itself (quantised to the 10-degree synthesis grid); on the
@@ -425,7 +502,9 @@ def pseudo_coarse_diagnostic(pool: Sequence[Annotation], pl: PseudoLabels) -> di
     return {"pseudo_coarse_n": len(idx), "pseudo_coarse_acc_diagnostic": float((bins == want).mean())}
 
 
-def _readable(split: Split, records: Sequence[Annotation], cache: dict[tuple[str, str], np.ndarray]) -> tuple[list[Annotation], list[str]]:
+def _readable(
+    split: Split, records: Sequence[Annotation], cache: dict[tuple[str, str], np.ndarray]
+) -> tuple[list[Annotation], list[str]]:
     """Decode every record's crop into ``cache``; return the readable records and a message per
     unreadable one."""
     ok, bad = [], []
@@ -479,7 +558,10 @@ def plot_em(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -
     ax2 = ax.twinx()
     if any(row.get("pseudo_acc_pi_6") is not None for row in rows):
         acc = [100 * row["pseudo_acc_pi_6"] if row.get("pseudo_acc_pi_6") is not None else float("nan") for row in rows]
-        med = [row.get("pseudo_median_error_deg") if row.get("pseudo_median_error_deg") is not None else float("nan") for row in rows]
+        med = [
+            row.get("pseudo_median_error_deg") if row.get("pseudo_median_error_deg") is not None else float("nan")
+            for row in rows
+        ]
         ax2.plot(r, acc, "o-", color="#d62728", label="accuracy within pi/6 (%)")
         ax2.plot(r, med, "s--", color="#555555", label="median error (deg)")
         ax2.axhline(80, color="#d62728", lw=0.6, ls=":")
@@ -492,9 +574,25 @@ def plot_em(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -
     return save_figure(fig, path)
 
 
-def _refine(poses: torch.Tensor, fmaps: torch.Tensor, sigma: torch.Tensor, clutter: torch.Tensor | None, vertices: torch.Tensor, faces: torch.Tensor, grid: Camera, steps: int) -> torch.Tensor:
+def _refine(
+    poses: torch.Tensor,
+    fmaps: torch.Tensor,
+    sigma: torch.Tensor,
+    clutter: torch.Tensor | None,
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    grid: Camera,
+    steps: int,
+) -> torch.Tensor:
     """Render-and-compare refinement of pseudo-labels (``(N, 4)`` from their synthesized poses)."""
-    est = PoseEstimator(vertices, faces, sigma, clutter, grid, PoseConfig(steps=steps, azimuths=1, elevations_deg=(0.0,), thetas_deg=(0.0,)))
+    est = PoseEstimator(
+        vertices,
+        faces,
+        sigma,
+        clutter,
+        grid,
+        PoseConfig(steps=steps, azimuths=1, elevations_deg=(0.0,), thetas_deg=(0.0,)),
+    )
     out = []
     for s in range(0, poses.shape[0], 32):
         p, _, failed = est.refine(fmaps[s : s + 32], poses[s : s + 32], steps)
@@ -507,8 +605,14 @@ RESUME_FREE = ("rounds", "extra_rounds", "max_minutes", "device", "num_workers",
 """Settings a resumed NVSM run may change (how many rounds and where it trains)."""
 
 
-def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm", progress: bool = True,
-               unlabelled: str | Path | None = None, unlabelled_split: str = "train") -> Path:
+def train_nvsm(
+    cfg,
+    ncfg: NVSMConfig | None = None,
+    out: str | Path = "runs/nvsm",
+    progress: bool = True,
+    unlabelled: str | Path | None = None,
+    unlabelled_split: str = "train",
+) -> Path:
     """Train NVSM (section 3.3) into the run folder ``out``; resumes from its last finished round.
 
     Args:
@@ -548,8 +652,9 @@ def train_nvsm(cfg, ncfg: NVSMConfig | None = None, out: str | Path = "runs/nvsm
         return _train_nvsm_in(run, cfg, ncfg or NVSMConfig(), progress, unlabelled, unlabelled_split)
 
 
-def unlabelled_pool(cfg, split: Split, anchors: Sequence[Annotation], unlabelled: str | Path | None,
-                    unlabelled_split: str = "train") -> tuple[Split, list[Annotation], dict[str, Any]]:
+def unlabelled_pool(
+    cfg, split: Split, anchors: Sequence[Annotation], unlabelled: str | Path | None, unlabelled_split: str = "train"
+) -> tuple[Split, list[Annotation], dict[str, Any]]:
     """The unlabelled pool of an NVSM run: ``(its split, its records, its settings for config.json)``.
 
     Without ``unlabelled``: the training split less the anchors. With it: the records of
@@ -567,36 +672,51 @@ def unlabelled_pool(cfg, split: Split, anchors: Sequence[Annotation], unlabelled
     if cfg.category not in uds.categories:
         raise ValueError(f"--unlabelled: {unlabelled} has no category {cfg.category!r} (it has {uds.categories})")
     if unlabelled_split not in uds.splits(cfg.category):
-        raise ValueError(f"--unlabelled-split: {unlabelled} has no split {cfg.category}/{unlabelled_split!r} "
-                         f"(it has {uds.splits(cfg.category)})")
+        raise ValueError(
+            f"--unlabelled-split: {unlabelled} has no split {cfg.category}/{unlabelled_split!r} "
+            f"(it has {uds.splits(cfg.category)})"
+        )
     psplit = uds.split(cfg.category, unlabelled_split)
     if psplit.root.resolve() == split.root.resolve():
         recs = [r for r in psplit.records if r.id not in aid]
     else:
         clash = sorted(aid & {r.id for r in psplit.records})
         if clash:
-            raise ValueError(f"--unlabelled: {len(clash)} record ids of {psplit.root} are also labelled ids of "
-                             f"{split.root} (e.g. {clash[0]}); give the pool unique ids")
+            raise ValueError(
+                f"--unlabelled: {len(clash)} record ids of {psplit.root} are also labelled ids of "
+                f"{split.root} (e.g. {clash[0]}); give the pool unique ids"
+            )
         recs = list(psplit.records)
     if not recs:
         raise ValueError(f"--unlabelled: {psplit.root} holds no unlabelled record")
     kinds = dict(sorted(Counter(r.label for r in recs).items()))
-    log.info("unlabelled pool: %d records of %s (%s)", len(recs), psplit.root,
-             ", ".join(f"{k} {v}" for k, v in kinds.items()))
+    log.info(
+        "unlabelled pool: %d records of %s (%s)",
+        len(recs),
+        psplit.root,
+        ", ".join(f"{k} {v}" for k, v in kinds.items()),
+    )
     return psplit, recs, {"data": str(unlabelled), "split": unlabelled_split, "labels": kinds}
 
 
-def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelled=None, unlabelled_split="train") -> Path:
+def _train_nvsm_in(
+    run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelled=None, unlabelled_split="train"
+) -> Path:
     out = run.path
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
     if cfg.shots is None and unlabelled is None:
-        raise ValueError("NVSM needs --shots: the number of labelled images (the rest of the split is the "
-                         "unlabelled pool), or --shots all with an --unlabelled pool")
+        raise ValueError(
+            "NVSM needs --shots: the number of labelled images (the rest of the split is the "
+            "unlabelled pool), or --shots all with an --unlabelled pool"
+        )
     split = ds.split(cfg.category, "train")
     if unlabelled is None and cfg.shots >= len(split.records):
-        raise ValueError(f"shots: {cfg.shots} labelled images leave no unlabelled pool in {cfg.category}/train ({len(split.records)} images)")
+        raise ValueError(
+            f"shots: {cfg.shots} labelled images leave no unlabelled pool in {cfg.category}/train "
+            f"({len(split.records)} images)"
+        )
     anchors = select_records(split, cfg.shots, cfg.split_seed)
     cache: dict[tuple[str, str], np.ndarray] = {}
     anchors, bad_a = _readable(split, anchors, cache)
@@ -608,7 +728,12 @@ def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelle
     check_crops(mcfg, pool_split, pool, "unlabelled pool")
     pool, bad = _readable(pool_split, pool, cache)
     if bad:
-        log.warning("%d unlabelled image(s) cannot be read and are left out (listed in %s), e.g. %s", len(bad), out / "unreadable.txt", bad[0])
+        log.warning(
+            "%d unlabelled image(s) cannot be read and are left out (listed in %s), e.g. %s",
+            len(bad),
+            out / "unreadable.txt",
+            bad[0],
+        )
     if not pool:
         raise ValueError(f"{pool_split.root}: no readable unlabelled images")
     a_poses, a_principal = anchor_views(anchors, ncfg.flip_anchors)
@@ -616,14 +741,33 @@ def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelle
     cover = coverage_range_deg(a_poses[:, 0])
     ranges = range_schedule(ncfg, cover)
     if len(anchors) > 1 and spread < 20.0:
-        log.warning("the %d labelled poses are all alike (at most %.0f degrees apart): matching must reach %.0f degrees from them; "
-                    "the schedule has %d rounds (%s degrees). Label more varied poses if you can.", len(anchors), spread, cover, len(ranges), ranges)
+        log.warning(
+            "the %d labelled poses are all alike (at most %.0f degrees apart): matching must reach %.0f degrees "
+            "from them; "
+            "the schedule has %d rounds (%s degrees). Label more varied poses if you can.",
+            len(anchors),
+            spread,
+            cover,
+            len(ranges),
+            ranges,
+        )
     if ranges[-1] < 180.0:
-        log.warning("with %d rounds the synthesis range reaches %.0f degrees only; %.0f are needed to cover the pose space", len(ranges), ranges[-1], cover)
+        log.warning(
+            "with %d rounds the synthesis range reaches %.0f degrees only; %.0f are needed to cover the pose space",
+            len(ranges),
+            ranges[-1],
+            cover,
+        )
 
     resolved = {
-        "train": asdict(cfg), "nvsm": asdict(ncfg), "anchors": sorted(aid), "n_labelled": len(anchors),
-        "pool_size": len(pool), "unreadable": len(bad), "coverage_range_deg": cover, "ranges_deg": ranges,
+        "train": asdict(cfg),
+        "nvsm": asdict(ncfg),
+        "anchors": sorted(aid),
+        "n_labelled": len(anchors),
+        "pool_size": len(pool),
+        "unreadable": len(bad),
+        "coverage_range_deg": cover,
+        "ranges_deg": ranges,
         "unlabelled": pool_settings,  # {} : the rest of the training split
     }
     dev = torch.device(cfg.device)
@@ -654,21 +798,45 @@ def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelle
         data = PoseImages(split, list(anchors), flip=cfg.flip, seed=cfg.seed + 104729, cache=cache)
         gen = torch.Generator().manual_seed(cfg.seed + 104729)
         bs = min(cfg.batch_size, len(anchors)) if len(anchors) > 1 else 1
-        sampler = torch.utils.data.RandomSampler(data, replacement=True, num_samples=ncfg.warmup_steps * bs, generator=gen)
-        loader = torch.utils.data.DataLoader(data, batch_size=bs, sampler=sampler, num_workers=cfg.num_workers, drop_last=True)
-        means = train_pass(model, loader, cfg, scale, gen, opt, scaler, f"warm-up: training on the {len(anchors)} labelled images", progress)
-        log.info("warm-up: %d steps on the %d labelled images (loss %.3f, vertex accuracy %.2f)", ncfg.warmup_steps, len(anchors), means["loss"], means["vertex_accuracy"])
+        sampler = torch.utils.data.RandomSampler(
+            data, replacement=True, num_samples=ncfg.warmup_steps * bs, generator=gen
+        )
+        loader = torch.utils.data.DataLoader(
+            data, batch_size=bs, sampler=sampler, num_workers=cfg.num_workers, drop_last=True
+        )
+        means = train_pass(
+            model,
+            loader,
+            cfg,
+            scale,
+            gen,
+            opt,
+            scaler,
+            f"warm-up: training on the {len(anchors)} labelled images",
+            progress,
+        )
+        log.info(
+            "warm-up: %d steps on the %d labelled images (loss %.3f, vertex accuracy %.2f)",
+            ncfg.warmup_steps,
+            len(anchors),
+            means["loss"],
+            means["vertex_accuracy"],
+        )
         secs_before += time.perf_counter() - t0
         t0 = time.perf_counter()
-        run.save_checkpoint(model, opt, 0, secs_before, warmed_up=True)  # a run stopped in round 1 resumes after the warm-up
+        run.save_checkpoint(
+            model, opt, 0, secs_before, warmed_up=True
+        )  # a run stopped in round 1 resumes after the warm-up
     for rnd in range(start, len(ranges)):
         tr = time.perf_counter()
         model.eval()
         imagenet = rnd == 0 and ncfg.initial_features == "imagenet"
         fn = (lambda x: model.backbone.pretrained_features(x, ncfg.imagenet_strides)) if imagenet else model.features
 
-        def feats(data, flip=False, desc="features"):
-            return extract(lambda x: fn(x.to(dev)).cpu(), data, flip=flip, batch_size=cfg.batch_size, progress=progress, desc=desc)
+        def feats(data, flip=False, desc="features", fn=fn):
+            return extract(
+                lambda x: fn(x.to(dev)).cpu(), data, flip=flip, batch_size=cfg.batch_size, progress=progress, desc=desc
+            )
 
         if rnd == 0:  # eq. 7: mesh features from the labelled (and mirrored) images
             fa = feats(anchor_data)
@@ -677,53 +845,125 @@ def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelle
             sigma, seen = anchor_mesh_features(fa, a_poses, a_principal, model.mesh, model.crop_camera(), model.stride)
         else:  # eq. 8: the vertex bank learned by moving average
             seen = model.memory.count.cpu()
-            sigma = torch.where((seen > 0)[:, None], model.memory.features.cpu(), torch.zeros_like(model.memory.features.cpu()))
+            sigma = torch.where(
+                (seen > 0)[:, None], model.memory.features.cpu(), torch.zeros_like(model.memory.features.cpu())
+            )
         fp = feats(pool_data, desc=f"round {rnd + 1}: unlabelled features")
         syn, on_grid = round_views(a_poses, ranges[rnd], ncfg)
         if on_grid:
-            log.info("round %d: %d anchor views: matching against the %d-view grid", rnd + 1, a_poses.shape[0],
-                     syn.shape[0])
+            log.info(
+                "round %d: %d anchor views: matching against the %d-view grid", rnd + 1, a_poses.shape[0], syn.shape[0]
+            )
         scores = score_poses(verts, faces, sigma, syn, model.grid_camera(), fp, region=ncfg.region)
         best = scores.max(0).values
         ref = calibrate(best, ncfg.reference_quantile)
         if not math.isfinite(ref) or ref <= 0:
             log.warning("round %d: match scores are not positive (reference %.3g); no pseudo-labels", rnd + 1, ref)
-            pl = select_pseudo_labels(torch.full_like(scores, -1.0), syn, tau=ncfg.tau, per_pose=ncfg.per_pose, min_pseudo=ncfg.min_pseudo, tau_min=ncfg.tau_min, tau_decrement=ncfg.tau_decrement)
+            pl = select_pseudo_labels(
+                torch.full_like(scores, -1.0),
+                syn,
+                tau=ncfg.tau,
+                per_pose=ncfg.per_pose,
+                min_pseudo=ncfg.min_pseudo,
+                tau_min=ncfg.tau_min,
+                tau_decrement=ncfg.tau_decrement,
+            )
         else:
-            pl = select_pseudo_labels(scores / ref, syn, tau=ncfg.tau, per_pose=ncfg.per_pose, min_pseudo=ncfg.min_pseudo, tau_min=ncfg.tau_min, tau_decrement=ncfg.tau_decrement)
+            pl = select_pseudo_labels(
+                scores / ref,
+                syn,
+                tau=ncfg.tau,
+                per_pose=ncfg.per_pose,
+                min_pseudo=ncfg.min_pseudo,
+                tau_min=ncfg.tau_min,
+                tau_decrement=ncfg.tau_decrement,
+            )
         if ncfg.refine_steps > 0 and len(pl):
-            pl.poses = _refine(pl.poses, fp[pl.index], sigma, None if imagenet or int(model.clutter.filled) == 0 else model.clutter.mean().cpu(),
-                               verts, faces, model.grid_camera(), ncfg.refine_steps)
+            pl.poses = _refine(
+                pl.poses,
+                fp[pl.index],
+                sigma,
+                None if imagenet or int(model.clutter.filled) == 0 else model.clutter.mean().cpu(),
+                verts,
+                faces,
+                model.grid_camera(),
+                ncfg.refine_steps,
+            )
         del fp
         if pl.lowered:
-            log.warning("round %d: fewer than %d images passed tau=%.2f; lowered it to %.2f", rnd + 1, ncfg.min_pseudo, ncfg.tau, pl.tau)
+            log.warning(
+                "round %d: fewer than %d images passed tau=%.2f; lowered it to %.2f",
+                rnd + 1,
+                ncfg.min_pseudo,
+                ncfg.tau,
+                pl.tau,
+            )
         err = pose_error(pl.poses.double(), gt[pl.index]) if len(pl) else torch.zeros(0)  # NaN without ground truth
         all_err = pose_error(syn[scores.argmax(0)].double(), gt)
         known = has_gt[pl.index] if len(pl) else torch.zeros(0, dtype=torch.bool)
         row: dict[str, Any] = {
-            "round": rnd + 1, "range_deg": ranges[rnd], "features": "imagenet" if imagenet else "trained", "warmup_steps": ncfg.warmup_steps if rnd == 0 else 0,
-            "views": int(syn.shape[0]), "vertices_seen": int((seen > 0).sum()), "reference_score": ref, "tau": pl.tau,
-            "tau_lowered": pl.lowered, "pool": len(pool), "n_pseudo": len(pl),
+            "round": rnd + 1,
+            "range_deg": ranges[rnd],
+            "features": "imagenet" if imagenet else "trained",
+            "warmup_steps": ncfg.warmup_steps if rnd == 0 else 0,
+            "views": int(syn.shape[0]),
+            "vertices_seen": int((seen > 0).sum()),
+            "reference_score": ref,
+            "tau": pl.tau,
+            "tau_lowered": pl.lowered,
+            "pool": len(pool),
+            "n_pseudo": len(pl),
             "pseudo_acc_pi_6": float((err[known] < math.pi / 6).double().mean()) if known.any() else None,
             "pseudo_median_error_deg": math.degrees(float(err[known].median())) if known.any() else None,
             "best_match_acc_pi_6_all": float((all_err[has_gt] < math.pi / 6).double().mean()) if has_gt.any() else None,
             **pseudo_coarse_diagnostic(pool, pl),
         }
-        pseudo = [pseudo_record(pool[i], pl.poses[k].tolist(), {"round": rnd + 1, "score": float(pl.score[k])}) for k, i in enumerate(pl.index.tolist())]
-        (out / "rounds" / f"round_{rnd + 1:02d}.json").write_text(json_text({
-            "round": rnd + 1, **{k: row[k] for k in ("range_deg", "features", "tau", "reference_score")},
-            "pseudo_labels": [{"id": pool[i].id, "pose": pl.poses[k].tolist(), "score": float(pl.score[k]),
-                               "error_deg": math.degrees(float(err[k])) if pool[i].has_pose else None}
-                              for k, i in enumerate(pl.index.tolist())],
-        }) + "\n")
+        pseudo = [
+            pseudo_record(pool[i], pl.poses[k].tolist(), {"round": rnd + 1, "score": float(pl.score[k])})
+            for k, i in enumerate(pl.index.tolist())
+        ]
+        (out / "rounds" / f"round_{rnd + 1:02d}.json").write_text(
+            json_text(
+                {
+                    "round": rnd + 1,
+                    **{k: row[k] for k in ("range_deg", "features", "tau", "reference_score")},
+                    "pseudo_labels": [
+                        {
+                            "id": pool[i].id,
+                            "pose": pl.poses[k].tolist(),
+                            "score": float(pl.score[k]),
+                            "error_deg": math.degrees(float(err[k])) if pool[i].has_pose else None,
+                        }
+                        for k, i in enumerate(pl.index.tolist())
+                    ],
+                }
+            )
+            + "\n"
+        )
         if not pseudo:
-            log.warning("round %d: no unlabelled image passed the threshold (tau down to %.2f); training on the %d labelled images only", rnd + 1, pl.tau, len(anchors))
-        log.info("round %d (range %.0f deg, %s features): %d of %d unlabelled images pseudo-labelled, tau %.2f%s%s",
-                 rnd + 1, ranges[rnd], row["features"], len(pl), len(pool), pl.tau,
-                 f", {100 * row['pseudo_acc_pi_6']:.1f}% within pi/6, median {row['pseudo_median_error_deg']:.1f} deg"
-                 if row["pseudo_acc_pi_6"] is not None else "",
-                 f"; diagnostic only: {100 * row['pseudo_coarse_acc_diagnostic']:.1f}% of {row['pseudo_coarse_n']} "
-                 "in their coarse viewpoint bin" if row.get("pseudo_coarse_acc_diagnostic") is not None else "")
+            log.warning(
+                "round %d: no unlabelled image passed the threshold (tau down to %.2f); training on the %d labelled "
+                "images only",
+                rnd + 1,
+                pl.tau,
+                len(anchors),
+            )
+        log.info(
+            "round %d (range %.0f deg, %s features): %d of %d unlabelled images pseudo-labelled, tau %.2f%s%s",
+            rnd + 1,
+            ranges[rnd],
+            row["features"],
+            len(pl),
+            len(pool),
+            pl.tau,
+            f", {100 * row['pseudo_acc_pi_6']:.1f}% within pi/6, median {row['pseudo_median_error_deg']:.1f} deg"
+            if row["pseudo_acc_pi_6"] is not None
+            else "",
+            f"; diagnostic only: {100 * row['pseudo_coarse_acc_diagnostic']:.1f}% of {row['pseudo_coarse_n']} "
+            "in their coarse viewpoint bin"
+            if row.get("pseudo_coarse_acc_diagnostic") is not None
+            else "",
+        )
 
         # M-step: contrastive training on labelled + pseudo-labelled images (eqs. 4-5, 8)
         recs = list(anchors) + pseudo
@@ -733,22 +973,57 @@ def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelle
         weights = torch.tensor([w_a] * n_a + [1.0] * n_p, dtype=torch.double)
         gen = torch.Generator().manual_seed(cfg.seed + 1000 * (rnd + 1))
         bs = min(cfg.batch_size, len(recs)) if len(recs) > 1 else 1
-        sampler = torch.utils.data.WeightedRandomSampler(weights, num_samples=ncfg.steps_per_round * bs, replacement=True, generator=gen)
-        loader = torch.utils.data.DataLoader(data, batch_size=bs, sampler=sampler, num_workers=cfg.num_workers, drop_last=True)
-        means = train_pass(model, loader, cfg, scale, gen, opt, scaler, f"round {rnd + 1}/{len(ranges)}: training on {n_a} + {n_p}", progress)
+        sampler = torch.utils.data.WeightedRandomSampler(
+            weights, num_samples=ncfg.steps_per_round * bs, replacement=True, generator=gen
+        )
+        loader = torch.utils.data.DataLoader(
+            data, batch_size=bs, sampler=sampler, num_workers=cfg.num_workers, drop_last=True
+        )
+        means = train_pass(
+            model,
+            loader,
+            cfg,
+            scale,
+            gen,
+            opt,
+            scaler,
+            f"round {rnd + 1}/{len(ranges)}: training on {n_a} + {n_p}",
+            progress,
+        )
         secs = secs_before + time.perf_counter() - t0
         row.update({f"train_{k}": v for k, v in means.items()})
-        row.update({"round_seconds": round(time.perf_counter() - tr, 1), "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb()})
+        row.update(
+            {
+                "round_seconds": round(time.perf_counter() - tr, 1),
+                "seconds": round(secs, 1),
+                "peak_rss_mb": peak_rss_mb(),
+            }
+        )
         rows.append(row)
         run.log_row(row)
         run.save_checkpoint(model, opt, rnd + 1, secs)
         plot_em(rows, out / "em.png", f"NVSM {cfg.category}, {len(anchors)} labels: pseudo-labels per round")
         if cfg.max_minutes is not None and secs > 60 * cfg.max_minutes and rnd + 1 < len(ranges):
-            log.warning("stopping after round %d: %.1f minutes (max_minutes=%s); run again to resume", rnd + 1, secs / 60, cfg.max_minutes)
+            log.warning(
+                "stopping after round %d: %.1f minutes (max_minutes=%s); run again to resume",
+                rnd + 1,
+                secs / 60,
+                cfg.max_minutes,
+            )
             break
     done = bool(rows) and rows[-1]["round"] >= len(ranges)
-    model.save(out / "model.pt", "nvsm", {"train_config": asdict(cfg), "nvsm_config": asdict(ncfg), "rounds_done": rows[-1]["round"] if rows else 0,
-                                          "rounds": len(ranges), "train_seconds": rows[-1]["seconds"] if rows else 0.0, "stopped_early": not done})
+    model.save(
+        out / "model.pt",
+        "nvsm",
+        {
+            "train_config": asdict(cfg),
+            "nvsm_config": asdict(ncfg),
+            "rounds_done": rows[-1]["round"] if rows else 0,
+            "rounds": len(ranges),
+            "train_seconds": rows[-1]["seconds"] if rows else 0.0,
+            "stopped_early": not done,
+        },
+    )
     return out
 
 
@@ -757,8 +1032,13 @@ def _train_nvsm_in(run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelle
 # --------------------------------------------------------------------------------------------
 
 
-def fit_anchors(cfg, out: str | Path = "runs/anchors", progress: bool = True,
-                strides: Sequence[int] = PRETRAINED_STRIDES, clutter_per_image: int = 20) -> Path:
+def fit_anchors(
+    cfg,
+    out: str | Path = "runs/anchors",
+    progress: bool = True,
+    strides: Sequence[int] = PRETRAINED_STRIDES,
+    clutter_per_image: int = 20,
+) -> Path:
     """The ``anchors`` method: a pose model whose features are the ImageNet trunk's own maps
     (``feature_source="imagenet"``, never trained) and whose vertex features are eq. 7's mean over
     the labelled images (:func:`anchor_mesh_features`, mirrored copies included when ``cfg.flip``);
@@ -814,12 +1094,23 @@ def fit_anchors(cfg, out: str | Path = "runs/anchors", progress: bool = True,
         bg = torch.cat(picked)
         model.clutter.push(bg[torch.randperm(bg.shape[0], generator=gen)[: mcfg.clutter_size]])
     out.mkdir(parents=True, exist_ok=True)
-    resolved = {"train": asdict(cfg), "method": "anchors", "n_labelled": len(anchors),
-                "anchors": sorted(r.id for r in anchors), "imagenet_strides": list(mcfg.imagenet_strides),
-                "vertices_seen": int((seen > 0).sum()), "model": mcfg.to_dict()}
+    resolved = {
+        "train": asdict(cfg),
+        "method": "anchors",
+        "n_labelled": len(anchors),
+        "anchors": sorted(r.id for r in anchors),
+        "imagenet_strides": list(mcfg.imagenet_strides),
+        "vertices_seen": int((seen > 0).sum()),
+        "model": mcfg.to_dict(),
+    }
     write_text(out / "config.json", json_text(resolved, indent=2, default=json_default) + "\n", "run configuration")
     model.save(out / "model.pt", "anchors", {"train_config": asdict(cfg), "train_seconds": 0.0, "stopped_early": False})
-    log.info("anchors: %d labelled images (%d views), %d of %d vertices seen, %d clutter cells",
-             len(anchors), poses.shape[0],
-             int((seen > 0).sum()), model.mesh.n_vertices, int(model.clutter.filled))
+    log.info(
+        "anchors: %d labelled images (%d views), %d of %d vertices seen, %d clutter cells",
+        len(anchors),
+        poses.shape[0],
+        int((seen > 0).sum()),
+        model.mesh.n_vertices,
+        int(model.clutter.filled),
+    )
     return out

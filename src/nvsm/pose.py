@@ -74,7 +74,7 @@ class PoseConfig:
     poses that cover more cells), ``"loss"`` otherwise. Refinement always uses NeMo's loss."""
 
     @staticmethod
-    def nemo() -> "PoseConfig":
+    def nemo() -> PoseConfig:
         """NeMo's own schedule: 144 initial poses, the best one refined by 300 Adam steps with
         decays at 100 and 200."""
         return PoseConfig(steps=300, starts=1)
@@ -113,8 +113,16 @@ class PoseEstimator:
             by the object score).
     """
 
-    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor, memory: torch.Tensor, clutter: torch.Tensor | None,
-                 camera: Camera, config: PoseConfig | None = None, imagenet_features: bool = False):
+    def __init__(
+        self,
+        vertices: torch.Tensor,
+        faces: torch.Tensor,
+        memory: torch.Tensor,
+        clutter: torch.Tensor | None,
+        camera: Camera,
+        config: PoseConfig | None = None,
+        imagenet_features: bool = False,
+    ):
         self.cfg = config or PoseConfig()
         self.vertices = vertices.float()
         self.faces = faces.long()
@@ -143,7 +151,16 @@ class PoseEstimator:
             clu = torch.zeros(b, h * w, device=flat.device)
         return s, clu
 
-    def _loss(self, s: torch.Tensor, clu: torch.Tensor, pix: torch.Tensor, face: torch.Tensor, bary: torch.Tensor, n_poses: int, img_of_pose: torch.Tensor) -> torch.Tensor:
+    def _loss(
+        self,
+        s: torch.Tensor,
+        clu: torch.Tensor,
+        pix: torch.Tensor,
+        face: torch.Tensor,
+        bary: torch.Tensor,
+        n_poses: int,
+        img_of_pose: torch.Tensor,
+    ) -> torch.Tensor:
         """Loss per pose. ``pix`` flat indices into ``n_poses * N``; ``img_of_pose`` (n_poses,) image index."""
         n = s.shape[2]
         pose_i = torch.div(pix, n, rounding_mode="floor")
@@ -156,7 +173,9 @@ class PoseEstimator:
         base = torch.relu(-clu).sum(1)[img_of_pose]  # uncovered cells contribute ReLU(0 - clu)
         return 1.0 - (covered + base) / n
 
-    def _object_loss(self, s: torch.Tensor, pix: torch.Tensor, face: torch.Tensor, bary: torch.Tensor, n_poses: int) -> torch.Tensor:
+    def _object_loss(
+        self, s: torch.Tensor, pix: torch.Tensor, face: torch.Tensor, bary: torch.Tensor, n_poses: int
+    ) -> torch.Tensor:
         """``1 -`` the mean over covered cells of ``<R(h,w) / |R(h,w)|, F(h,w)>`` per pose, for one image
         (``s (1, V, N)``)."""
         n = s.shape[2]
@@ -209,7 +228,9 @@ class PoseEstimator:
             out.append(chosen)
         return torch.tensor(out, dtype=torch.long, device=grid.device)
 
-    def refine(self, fmaps: torch.Tensor, init: torch.Tensor, steps: int | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def refine(
+        self, fmaps: torch.Tensor, init: torch.Tensor, steps: int | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Adam refinement of ``(B, 4)`` initial poses.
 
         Returns:
@@ -252,7 +273,9 @@ class PoseEstimator:
                 params[:, 3].clamp_(min=1.5)  # keep the camera outside the object
 
     def _pose_loss(self, poses: torch.Tensor, s: torch.Tensor, clu: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
-        frags, _, _ = rasterize(self.vertices.to(poses.device), self.faces.to(poses.device), poses, self.camera, self.cfg.backend)
+        frags, _, _ = rasterize(
+            self.vertices.to(poses.device), self.faces.to(poses.device), poses, self.camera, self.cfg.backend
+        )
         return self._loss(s, clu, frags.pix, frags.pix_face, frags.bary, poses.shape[0], img)
 
     def __call__(self, fmaps: torch.Tensor) -> PoseResult:
@@ -266,7 +289,9 @@ class PoseEstimator:
         fm_rep = fmaps.repeat_interleave(k, dim=0)
         poses_all, loss_all, failed_all = self.refine(fm_rep, inits.reshape(b * k, 4))
         failed_all = failed_all.reshape(b, k)
-        loss_all = torch.where(torch.isfinite(loss_all), loss_all, torch.full_like(loss_all, float("inf"))).reshape(b, k)
+        loss_all = torch.where(torch.isfinite(loss_all), loss_all, torch.full_like(loss_all, float("inf"))).reshape(
+            b, k
+        )
         pick = loss_all.argmin(1)
         ar = torch.arange(b, device=fmaps.device)
         poses = poses_all.reshape(b, k, 4)[ar, pick]

@@ -36,8 +36,22 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".gif", ".tif", ".tiff", ".we
 """File suffixes (any case) taken from a folder."""
 
 CSV_FIELDS = (
-    "image", "x0", "y0", "x1", "y1", "azimuth_deg", "elevation_deg", "theta_deg", "distance", "confidence", "failed",
-    "focal", "crop_distance", *(f"r{i}{j}" for i in range(3) for j in range(3)), "viz", "error",
+    "image",
+    "x0",
+    "y0",
+    "x1",
+    "y1",
+    "azimuth_deg",
+    "elevation_deg",
+    "theta_deg",
+    "distance",
+    "confidence",
+    "failed",
+    "focal",
+    "crop_distance",
+    *(f"r{i}{j}" for i in range(3) for j in range(3)),
+    "viz",
+    "error",
 )
 """Columns of a CSV output (``rIJ``: the camera-frame rotation, PASCAL3D+ camera axes)."""
 
@@ -144,8 +158,13 @@ def check_output(path: str | Path | None) -> Path | None:
     return p
 
 
-def predict_jobs(run: LoadedRun, jobs: Sequence[PhotoJob], device: str | None = None, viz: str | Path | None = None,
-                 progress: bool = True) -> list[dict[str, Any]]:
+def predict_jobs(
+    run: LoadedRun,
+    jobs: Sequence[PhotoJob],
+    device: str | None = None,
+    viz: str | Path | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
     """Predict every job; one record per job, in order.
 
     A record holds ``image``, ``box`` (the box used; ``null`` in an error record without one) and
@@ -160,8 +179,9 @@ def predict_jobs(run: LoadedRun, jobs: Sequence[PhotoJob], device: str | None = 
     """
     from tqdm import tqdm
 
-    records: list[dict[str, Any]] = [{"image": str(j.image), "box": None if j.box is None else list(j.box)}
-                                     for j in jobs]
+    records: list[dict[str, Any]] = [
+        {"image": str(j.image), "box": None if j.box is None else list(j.box)} for j in jobs
+    ]
     prepared: dict[int, PreparedCrop] = {}
     cache: tuple[Path, Any] | None = None  # the last image read (jobs of one image are usually adjacent)
     for i, job in enumerate(tqdm(jobs, desc="crops", disable=not progress, leave=False)):

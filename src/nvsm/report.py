@@ -65,5 +65,9 @@ def provenance_lines(command: str, data: str | Path, machines: Iterable[Mapping[
         d = machine_description(m)
         if d not in seen:
             seen.append(d)
-    return [f"- Command: `{command}`", f"- Data: {data_description(data)}",
-            f"- Machine: {'; '.join(seen) if seen else 'not recorded'}", ""]
+    return [
+        f"- Command: `{command}`",
+        f"- Data: {data_description(data)}",
+        f"- Machine: {'; '.join(seen) if seen else 'not recorded'}",
+        "",
+    ]

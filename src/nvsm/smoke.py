@@ -25,7 +25,9 @@ log = logging.getLogger(__name__)
 __all__ = ["run_smoke", "smoke_ok"]
 
 
-def run_smoke(out: str | Path = "runs/smoke", steps: int = 100, seed: int = 0, skip_data: bool = False) -> dict[str, Any]:
+def run_smoke(
+    out: str | Path = "runs/smoke", steps: int = 100, seed: int = 0, skip_data: bool = False
+) -> dict[str, Any]:
     """Render the car cuboid's features from several views with every backend, check that the
     backends agree, recover a pose by render-and-compare on the rendered features and (unless
     ``skip_data``) build a tiny rendered car set; writes ``smoke.json`` and ``smoke_views.png`` into
@@ -38,7 +40,9 @@ def run_smoke(out: str | Path = "runs/smoke", steps: int = 100, seed: int = 0, s
     crop = Camera.canonical((256, 672))  # NeMo's car crop: focal 3000, distance 5
     grid = crop.for_stride(8)  # its stride-8 feature grid, 32 x 84
     w = torch.randn(3, 64) * 3.0
-    feats = torch.nn.functional.normalize(torch.cat([torch.sin(mesh.vertices @ w), torch.cos(mesh.vertices @ w)], 1), dim=1)
+    feats = torch.nn.functional.normalize(
+        torch.cat([torch.sin(mesh.vertices @ w), torch.cos(mesh.vertices @ w)], 1), dim=1
+    )
     az = torch.arange(8) * (2 * math.pi / 8)
     poses = make_poses(az, math.radians(15), 0.0, 5.0)
     backends = ["torch"] + (["gl"] if gl_available() else [])
@@ -83,7 +87,11 @@ def run_smoke(out: str | Path = "runs/smoke", steps: int = 100, seed: int = 0, s
             log.warning("Debian car models not installed (nvsm data install): smoke-testing the procedural fallback")
         cfg = SynthConfig(categories=("car",), n_train=8, n_test=2, scale=0.25, seed=seed, procedural=procedural)
         ds = Dataset(build_synth(out_dir / "data", cfg, overwrite=True, progress=False))
-        report["data"] = {"source": ds.meta["source"], "splits": ds.meta["categories"]["car"]["splits"], "path": str(ds.root)}
+        report["data"] = {
+            "source": ds.meta["source"],
+            "splits": ds.meta["categories"]["car"]["splits"],
+            "path": str(ds.root),
+        }
     report["pose_recovery"] = {
         "backend": backend,
         "initial_error_deg": math.degrees(pose_error(start[None], gt).item()),

@@ -23,9 +23,10 @@ import math
 import resource
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from tqdm import tqdm
@@ -56,42 +57,70 @@ class TrainConfig:
     data: str | Path = setting(help="the dataset folder", section="data")
     category: str = setting(help="the category to train", section="data")
     method: str = setting("nemo", help="the method (nvsm.methods) these settings are for", cli=False)
-    shots: int | None = setting(None, help="train on this many labelled images only (a few-shot split drawn with "
-                                "split_seed); 'all': every labelled training image", section="data", low=1)
+    shots: int | None = setting(
+        None,
+        help="train on this many labelled images only (a few-shot split drawn with "
+        "split_seed); 'all': every labelled training image",
+        section="data",
+        low=1,
+    )
     split_seed: int = setting(0, help="seed of the few-shot split", section="data")
     backbone: str = setting("effnet-lite0", help="the feature extractor (nvsm.backbones registry)", section="model")
     dim: int = setting(128, help="feature channels", section="model", low=1)
     n_vertices: int = setting(1000, help="vertices of the neural cuboid", section="model", low=1)
-    epochs: int = setting(40, help="passes over the labelled images (one step each when shots <= batch_size)",
-                          section="optimisation", low=1)
+    epochs: int = setting(
+        40,
+        help="passes over the labelled images (one step each when shots <= batch_size)",
+        section="optimisation",
+        low=1,
+    )
     batch_size: int = setting(16, help="images per step", section="optimisation", low=1)
     lr: float = setting(3e-4, help="Adam learning rate", section="optimisation", low=0, low_open=True)
     weight_decay: float = setting(1e-4, help="Adam weight decay", section="optimisation", low=0)
-    momentum: float = setting(0.9, help="moving-average momentum of the vertex features (eq. 8)", section="model",
-                              low=0, high=1)
+    momentum: float = setting(
+        0.9, help="moving-average momentum of the vertex features (eq. 8)", section="model", low=0, high=1
+    )
     temperature: float = setting(0.07, help="contrastive temperature", section="loss", low=0, low_open=True)
-    radius: float = setting(48.0, help="neighbour-exclusion radius in pixels at full crop scale (scaled with the crops)",
-                            section="loss", low=0)
+    radius: float = setting(
+        48.0,
+        help="neighbour-exclusion radius in pixels at full crop scale (scaled with the crops)",
+        section="loss",
+        low=0,
+    )
     clutter_weight: float = setting(5e-3, help="weight of the clutter term", section="loss", low=0)
     bg_weight: float = setting(0.1, help="weight of the background term", section="loss", low=0)
     bg_per_image: int = setting(20, help="background features sampled per image", section="loss", low=1)
     clutter_size: int = setting(2560, help="size of the clutter bank", section="model", low=1)
-    flip: bool = setting(True, help="mirror training images with probability 0.5 (pose mirrored too)",
-                         section="optimisation")
-    freeze_stages: int = setting(2, help="freeze the backbone's stem and first stages (stride 2 and 4 for effnet-lite0); "
-                                 "-1: the whole ImageNet trunk (only the decoder and head train)",
-                                 section="optimisation", low=-1)
-    trunk_lr_scale: float = setting(1.0, help="learning rate of the trainable trunk stages relative to lr (the decoder "
-                                    "and head train at lr); below 1 the ImageNet features move less", section="optimisation",
-                                    low=0, low_open=True)
-    channels_last: bool = setting(True, help="channels-last memory format (about 1.7x faster convolutions on the CPU)",
-                                  section="optimisation")
+    flip: bool = setting(
+        True, help="mirror training images with probability 0.5 (pose mirrored too)", section="optimisation"
+    )
+    freeze_stages: int = setting(
+        2,
+        help="freeze the backbone's stem and first stages (stride 2 and 4 for effnet-lite0); "
+        "-1: the whole ImageNet trunk (only the decoder and head train)",
+        section="optimisation",
+        low=-1,
+    )
+    trunk_lr_scale: float = setting(
+        1.0,
+        help="learning rate of the trainable trunk stages relative to lr (the decoder "
+        "and head train at lr); below 1 the ImageNet features move less",
+        section="optimisation",
+        low=0,
+        low_open=True,
+    )
+    channels_last: bool = setting(
+        True, help="channels-last memory format (about 1.7x faster convolutions on the CPU)", section="optimisation"
+    )
     seed: int = setting(0, help="seed of the model's initialisation and of training", section="optimisation")
     device: str = setting("cpu", help="where to train (cpu, cuda, cuda:0, ...)", section="optimisation")
     amp: bool = setting(True, help="mixed precision on CUDA (ignored on the CPU)", section="optimisation")
-    max_minutes: float | None = setting(None, help="stop (and save) after this many minutes of training",
-                                        section="optimisation", low=0, low_open=True)
-    pretrained: bool = setting(True, help="ImageNet weights for the backbone's trunk (off: tests only)", section="model")
+    max_minutes: float | None = setting(
+        None, help="stop (and save) after this many minutes of training", section="optimisation", low=0, low_open=True
+    )
+    pretrained: bool = setting(
+        True, help="ImageNet weights for the backbone's trunk (off: tests only)", section="model"
+    )
     num_workers: int = setting(0, help="data-loading processes", section="optimisation", low=0)
 
     def __post_init__(self) -> None:
@@ -113,11 +142,12 @@ class TrainConfig:
         if isinstance(s, bool) or not (isinstance(s, (int, float)) and math.isfinite(s) and s > 0):
             raise ValueError(f"trunk_lr_scale: must be a positive number, got {self.trunk_lr_scale!r}")
         if isinstance(self.freeze_stages, bool) or not isinstance(self.freeze_stages, int) or self.freeze_stages < -1:
-            raise ValueError(f"freeze_stages: a number of stages >= 0, or -1 (the whole trunk), got "
-                             f"{self.freeze_stages!r}")
+            raise ValueError(
+                f"freeze_stages: a number of stages >= 0, or -1 (the whole trunk), got {self.freeze_stages!r}"
+            )
 
 
-def check_device(name: str, what: str = "device") -> "torch.device":
+def check_device(name: str, what: str = "device") -> torch.device:
     """The :class:`torch.device` ``name``, if this machine has it.
 
     Raises:
@@ -129,11 +159,14 @@ def check_device(name: str, what: str = "device") -> "torch.device":
         raise ValueError(f"{what}: {name!r} is not a device (cpu, cuda, cuda:0, ...): {exc}") from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError(f"{what}: {name!r} asked for, but CUDA is not available on this machine "
-                             f"(torch {torch.__version__}); use --device cpu")
+            raise ValueError(
+                f"{what}: {name!r} asked for, but CUDA is not available on this machine "
+                f"(torch {torch.__version__}); use --device cpu"
+            )
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ValueError(f"{what}: {name!r} asked for, but this machine has "
-                             f"{torch.cuda.device_count()} CUDA device(s)")
+            raise ValueError(
+                f"{what}: {name!r} asked for, but this machine has {torch.cuda.device_count()} CUDA device(s)"
+            )
     if dev.type == "mps" and not torch.backends.mps.is_available():
         raise ValueError(f"{what}: {name!r} asked for, but MPS is not available on this machine; use --device cpu")
     return dev
@@ -154,9 +187,15 @@ def model_config_for(cfg: TrainConfig, ds: Dataset, split: Split) -> ModelConfig
         log.warning("dataset has no cuboid for %s: using the default box %s", cfg.category, ranges)
     r0 = split.records[0]
     return ModelConfig(
-        category=cfg.category, cuboid_ranges=tuple(tuple(x) for x in ranges), crop_size=(r0.height, r0.width),
-        focal=float(r0.focal), backbone=cfg.backbone, dim=cfg.dim, n_vertices=cfg.n_vertices,
-        momentum=cfg.momentum, clutter_size=cfg.clutter_size,
+        category=cfg.category,
+        cuboid_ranges=tuple(tuple(x) for x in ranges),
+        crop_size=(r0.height, r0.width),
+        focal=float(r0.focal),
+        backbone=cfg.backbone,
+        dim=cfg.dim,
+        n_vertices=cfg.n_vertices,
+        momentum=cfg.momentum,
+        clutter_size=cfg.clutter_size,
     )
 
 
@@ -173,10 +212,13 @@ def check_crops(mcfg: ModelConfig, split: Split, records: Sequence[Annotation], 
         raise ValueError(
             f"{split.root}: the {what}'s crops are {r.height}x{r.width} with focal {r.focal:g} ({len(bad)} of "
             f"{len(records)} records, e.g. {r.id}); the model's are {h}x{w} with focal {mcfg.focal:g}: "
-            f"convert the data at crop scale {mcfg.focal / 3000.0:g} (--scale)")
+            f"convert the data at crop scale {mcfg.focal / 3000.0:g} (--scale)"
+        )
 
 
-def vertex_targets(model: PoseModel, poses: torch.Tensor, principal: torch.Tensor, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def vertex_targets(
+    model: PoseModel, poses: torch.Tensor, principal: torch.Tensor, backend: str = "auto"
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Vertex projections ``uv (B, V, 2)`` (crop pixels), visibility ``(B, V)`` and the rendered
     cuboid's coverage on the feature grid ``(B, h, w)`` for a batch of labelled crops."""
     verts = model.vertices.cpu()
@@ -203,7 +245,9 @@ def sample_background(fmap: torch.Tensor, covered: torch.Tensor, n: int, gen: to
     return torch.stack(out)
 
 
-def train_step(model: PoseModel, batch, cfg: TrainConfig, scale: float, gen: torch.Generator, optimizer, scaler=None) -> dict[str, float]:
+def train_step(
+    model: PoseModel, batch, cfg: TrainConfig, scale: float, gen: torch.Generator, optimizer, scaler=None
+) -> dict[str, float]:
     images, poses, principal, _ = batch
     dev = torch.device(cfg.device)
     uv, vis, covered = vertex_targets(model, poses, principal)
@@ -217,8 +261,16 @@ def train_step(model: PoseModel, batch, cfg: TrainConfig, scale: float, gen: tor
     vf = sample_features(fmap, uv.to(dev), model.stride)
     bg = sample_background(fmap, covered, cfg.bg_per_image, gen)
     loss, stats = vertex_contrastive_loss(
-        vf, vis.to(dev), model.memory.features, uv.to(dev), clutter=model.clutter.features(), background=bg,
-        temperature=cfg.temperature, radius=cfg.radius * scale, clutter_weight=cfg.clutter_weight, bg_weight=cfg.bg_weight,
+        vf,
+        vis.to(dev),
+        model.memory.features,
+        uv.to(dev),
+        clutter=model.clutter.features(),
+        background=bg,
+        temperature=cfg.temperature,
+        radius=cfg.radius * scale,
+        clutter_weight=cfg.clutter_weight,
+        bg_weight=cfg.bg_weight,
     )
     optimizer.zero_grad(set_to_none=True)
     if scaler is not None:
@@ -234,7 +286,17 @@ def train_step(model: PoseModel, batch, cfg: TrainConfig, scale: float, gen: tor
     return stats
 
 
-def train_pass(model: PoseModel, loader, cfg: TrainConfig, scale: float, gen: torch.Generator, optimizer, scaler=None, desc: str = "training", progress: bool = True) -> dict[str, float]:
+def train_pass(
+    model: PoseModel,
+    loader,
+    cfg: TrainConfig,
+    scale: float,
+    gen: torch.Generator,
+    optimizer,
+    scaler=None,
+    desc: str = "training",
+    progress: bool = True,
+) -> dict[str, float]:
     """One pass of :func:`train_step` over ``loader`` (model in train mode, a progress bar);
     returns the mean of each statistic."""
     model.train()
@@ -259,13 +321,18 @@ def build_optimizer(model: PoseModel, cfg: TrainConfig):
         model.backbone.to(memory_format=torch.channels_last)
     if cfg.freeze_stages != 0:
         n_frozen = model.backbone.freeze_early(cfg.freeze_stages)
-        log.debug("froze %d backbone parameters (stem + %s stages)", n_frozen,
-                  "all" if cfg.freeze_stages < 0 else cfg.freeze_stages)
+        log.debug(
+            "froze %d backbone parameters (stem + %s stages)",
+            n_frozen,
+            "all" if cfg.freeze_stages < 0 else cfg.freeze_stages,
+        )
     params: list = [p for p in model.backbone.parameters() if p.requires_grad]
     if cfg.trunk_lr_scale != 1.0:  # two groups (one group otherwise: checkpoints of earlier runs still resume)
         trunk = {id(p) for p in model.backbone.trunk_parameters()}
-        groups = [{"params": [p for p in params if id(p) not in trunk], "lr": cfg.lr},
-                  {"params": [p for p in params if id(p) in trunk], "lr": cfg.lr * cfg.trunk_lr_scale}]
+        groups = [
+            {"params": [p for p in params if id(p) not in trunk], "lr": cfg.lr},
+            {"params": [p for p in params if id(p) in trunk], "lr": cfg.lr * cfg.trunk_lr_scale},
+        ]
         params = [g for g in groups if g["params"]]
     opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     scaler = torch.amp.GradScaler("cuda") if (cfg.amp and dev.type == "cuda") else None
@@ -279,7 +346,13 @@ RESUME_FREE = ("epochs", "max_minutes", "device", "num_workers")
 """Settings a resumed run may change (how long and where it trains, not what it learns)."""
 
 
-def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Sequence[Annotation] | None = None, model: PoseModel | None = None) -> Path:
+def train(
+    cfg: TrainConfig,
+    out: str | Path,
+    progress: bool = True,
+    records: Sequence[Annotation] | None = None,
+    model: PoseModel | None = None,
+) -> Path:
     """Train (or resume) a run in ``out``; returns the run folder (:class:`nvsm.run.RunDir`).
 
     One process at a time trains in a folder (:func:`nvsm.io.run_lock`). A run killed before its
@@ -293,8 +366,10 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
         nvsm.io.CheckpointError: ``out/checkpoint.pt`` is damaged or unsafe.
     """
     if cfg.method != "nemo":
-        raise ValueError(f"method: train() trains NeMo, but TrainConfig.method is {cfg.method!r}; train that method with "
-                         f"nvsm.methods.get_method({cfg.method!r}).train (or `nvsm train --method {cfg.method}`)")
+        raise ValueError(
+            f"method: train() trains NeMo, but TrainConfig.method is {cfg.method!r}; train that method with "
+            f"nvsm.methods.get_method({cfg.method!r}).train (or `nvsm train --method {cfg.method}`)"
+        )
     if Path(out).exists() and not Path(out).is_dir():
         raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
     check_device(cfg.device)
@@ -302,7 +377,9 @@ def train(cfg: TrainConfig, out: str | Path, progress: bool = True, records: Seq
         return _train_in(run, cfg, progress, records, model)
 
 
-def _train_in(run: RunDir, cfg: TrainConfig, progress: bool, records: Sequence[Annotation] | None, model: PoseModel | None) -> Path:
+def _train_in(
+    run: RunDir, cfg: TrainConfig, progress: bool, records: Sequence[Annotation] | None, model: PoseModel | None
+) -> Path:
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
@@ -322,18 +399,40 @@ def _train_in(run: RunDir, cfg: TrainConfig, progress: bool, records: Sequence[A
     start_epoch, elapsed_before = run.restore(ck, model, opt)  # checkpoints can lag the log: its later rows go
     run.write_config({**resolved, "model": mcfg.to_dict()})
     data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + start_epoch)
-    loader = torch.utils.data.DataLoader(data, batch_size=min(cfg.batch_size, len(data)), shuffle=True, drop_last=len(data) > cfg.batch_size, num_workers=cfg.num_workers)
+    loader = torch.utils.data.DataLoader(
+        data,
+        batch_size=min(cfg.batch_size, len(data)),
+        shuffle=True,
+        drop_last=len(data) > cfg.batch_size,
+        num_workers=cfg.num_workers,
+    )
     gen = torch.Generator().manual_seed(cfg.seed + 1000 * start_epoch)
     t0 = last_save = time.perf_counter()
     stopped = False
     for epoch in range(start_epoch, cfg.epochs):
-        means = train_pass(model, loader, cfg, scale, gen, opt, scaler, f"{cfg.method} {cfg.category} epoch {epoch + 1}/{cfg.epochs}", progress)
+        means = train_pass(
+            model,
+            loader,
+            cfg,
+            scale,
+            gen,
+            opt,
+            scaler,
+            f"{cfg.method} {cfg.category} epoch {epoch + 1}/{cfg.epochs}",
+            progress,
+        )
         secs = elapsed_before + time.perf_counter() - t0
         row = {"epoch": epoch + 1, "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb(), **means}
         run.log_row(row)
-        every = max(1, cfg.epochs // 20)  # at most ~20 INFO lines (7 labels x 300 one-step epochs otherwise flood the log)
-        log.log(logging.INFO if (epoch + 1) % every == 0 or epoch + 1 == cfg.epochs else logging.DEBUG,
-                "epoch %d: %s", epoch + 1, {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
+        every = max(
+            1, cfg.epochs // 20
+        )  # at most ~20 INFO lines (7 labels x 300 one-step epochs otherwise flood the log)
+        log.log(
+            logging.INFO if (epoch + 1) % every == 0 or epoch + 1 == cfg.epochs else logging.DEBUG,
+            "epoch %d: %s",
+            epoch + 1,
+            {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()},
+        )
         stop = cfg.max_minutes is not None and secs > 60 * cfg.max_minutes
         # a checkpoint at most every CHECKPOINT_SECONDS (few-shot runs have hundreds of one-step
         # epochs), and always after the last epoch
@@ -344,7 +443,15 @@ def _train_in(run: RunDir, cfg: TrainConfig, progress: bool, records: Sequence[A
             log.warning("stopping after %.1f minutes (max_minutes=%s)", secs / 60, cfg.max_minutes)
             stopped = True
             break
-    model.save(run.path / "model.pt", cfg.method, {"train_config": asdict(cfg), "train_seconds": elapsed_before + time.perf_counter() - t0, "stopped_early": stopped})
+    model.save(
+        run.path / "model.pt",
+        cfg.method,
+        {
+            "train_config": asdict(cfg),
+            "train_seconds": elapsed_before + time.perf_counter() - t0,
+            "stopped_early": stopped,
+        },
+    )
     return run.path
 
 
@@ -352,7 +459,14 @@ def _train_in(run: RunDir, cfg: TrainConfig, progress: bool, records: Sequence[A
 
 
 @torch.no_grad()
-def extract(fn, images: torch.utils.data.Dataset, flip: bool = False, batch_size: int = 16, progress: bool = False, desc: str = "features") -> torch.Tensor:
+def extract(
+    fn,
+    images: torch.utils.data.Dataset,
+    flip: bool = False,
+    batch_size: int = 16,
+    progress: bool = False,
+    desc: str = "features",
+) -> torch.Tensor:
     """``(N, C, h, w)`` features ``fn(batch)`` of a dataset's images (items ``(image, ...)``,
     optionally mirrored), as float32 on the CPU."""
     out = []
@@ -364,9 +478,15 @@ def extract(fn, images: torch.utils.data.Dataset, flip: bool = False, batch_size
     return torch.cat(out) if out else torch.zeros(0)
 
 
-def extract_features(model: PoseModel, split: Split, records: Sequence[Annotation], device: str = "cpu",
-                     batch_size: int = 16, progress: bool = True,
-                     unreadable: dict[str, str] | None = None) -> torch.Tensor:
+def extract_features(
+    model: PoseModel,
+    split: Split,
+    records: Sequence[Annotation],
+    device: str = "cpu",
+    batch_size: int = 16,
+    progress: bool = True,
+    unreadable: dict[str, str] | None = None,
+) -> torch.Tensor:
     """``(N, D, h, w)`` feature maps of the records' crops (eval mode); with ``unreadable`` (a dict),
     images that cannot be read are listed there instead of raising (see :class:`PoseImages`)."""
     model.eval().to(device)
@@ -374,7 +494,14 @@ def extract_features(model: PoseModel, split: Split, records: Sequence[Annotatio
     return extract(lambda x: model.features(x.to(device)), data, batch_size=batch_size, progress=progress)
 
 
-def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = None, device: str = "cpu", progress: bool = True, records: Sequence[Annotation] | None = None) -> dict[str, Any]:
+def evaluate(
+    model: PoseModel,
+    split: Split,
+    pose_config: PoseConfig | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+    records: Sequence[Annotation] | None = None,
+) -> dict[str, Any]:
     """Estimate every labelled record's pose; return metrics by label kind, with timings.
 
     Records with a full pose (format label ``"pose"``) give today's metrics: ``overall``,
@@ -401,7 +528,8 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     if not recs:
         raise ValueError(
             f"{split.root}: none of its {len(recs_all)} records carries a pose or a viewpoint (label 'none'): "
-            "an unlabelled split cannot be evaluated; evaluate a split with labels")
+            "an unlabelled split cannot be evaluated; evaluate a split with labels"
+        )
     if skipped:
         log.warning("%s: %d of %d records carry no label and are skipped", split.root, skipped, len(recs_all))
     check_crops(model.config, split, recs, "evaluation data")
@@ -458,8 +586,14 @@ def evaluate(model: PoseModel, split: Split, pose_config: PoseConfig | None = No
     predictions = []
     for i, r in enumerate(recs):
         pose = pred[i].tolist() if bool(torch.isfinite(pred[i]).all()) else None  # no pose: written as null
-        row = {"id": r.id, "pose": pose, "confidence": float(conf[i]), "occlusion_level": r.occlusion_level,
-               "label": r.label, "error_deg": _error_deg(err[i]) if r.has_pose else None}
+        row = {
+            "id": r.id,
+            "pose": pose,
+            "confidence": float(conf[i]),
+            "occlusion_level": r.occlusion_level,
+            "label": r.label,
+            "error_deg": _error_deg(err[i]) if r.has_pose else None,
+        }
         if r.label == "viewpoint":
             row.update({"viewpoint": r.viewpoint, "predicted_viewpoint": pred_bin.get(i)})
         predictions.append(row)
@@ -494,7 +628,10 @@ def _pose_report(recs: Sequence[Annotation], pred: torch.Tensor, err: torch.Tens
     by_level = {}
     for lv, m in level_mask.items():
         miss = (err[m] > math.pi / 6).sum().item()
-        by_level[f"L{lv}"] = {**pose_metrics(err[m]).to_dict(), "misses_front_back": (flip[m].sum().item() / miss) if miss else 0.0}
+        by_level[f"L{lv}"] = {
+            **pose_metrics(err[m]).to_dict(),
+            "misses_front_back": (flip[m].sum().item() / miss) if miss else 0.0,
+        }
     by_instance = {}
     for inst in sorted({r.instance for r in recs}):
         m = torch.tensor([r.instance == inst for r in recs])
@@ -522,12 +659,22 @@ def metrics_markdown(result: dict[str, Any], title: str = "") -> str:
     lines.append("| median error (deg) | " + " | ".join(f"{m['median_error_deg']:.1f}" for _, m in cols) + " |")
     lines.append("| images | " + " | ".join(str(m["n"]) for _, m in cols) + " |")
     if all("misses_front_back" in m for _, m in cols[:-1]):
-        lines.append("| misses that are front/back flips (%) | " + " | ".join(f"{100 * m['misses_front_back']:.0f}" for _, m in cols[:-1]) + " | |")
+        lines.append(
+            "| misses that are front/back flips (%) | "
+            + " | ".join(f"{100 * m['misses_front_back']:.0f}" for _, m in cols[:-1])
+            + " | |"
+        )
     if result.get("by_instance"):
         lv0 = next(iter(result["by_occlusion"]))
         lines.append("")
-        lines.append(f"Acc@pi/6 at {lv0} per instance: " + ", ".join(
-            f"{k} {100 * v[lv0]['acc_pi_6']:.0f}% ({v[lv0]['n']})" for k, v in result["by_instance"].items() if v[lv0]["n"]))
+        lines.append(
+            f"Acc@pi/6 at {lv0} per instance: "
+            + ", ".join(
+                f"{k} {100 * v[lv0]['acc_pi_6']:.0f}% ({v[lv0]['n']})"
+                for k, v in result["by_instance"].items()
+                if v[lv0]["n"]
+            )
+        )
     if "coarse_viewpoint" in result:
         lines += ["", coarse_markdown(result["coarse_viewpoint"], COARSE_TITLE)]
     return "\n".join(lines) + "\n"

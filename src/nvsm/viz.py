@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -41,7 +41,13 @@ def pca_rgb(features: torch.Tensor, mask: torch.Tensor | None = None, basis: tor
     return (rgb.numpy() * 255).astype(np.uint8)
 
 
-def save_grid(images: Sequence[np.ndarray], path: str | Path, titles: Sequence[str] | None = None, cols: int = 4, scale: float = 2.0) -> Path:
+def save_grid(
+    images: Sequence[np.ndarray],
+    path: str | Path,
+    titles: Sequence[str] | None = None,
+    cols: int = 4,
+    scale: float = 2.0,
+) -> Path:
     """Save images ``(H, W[, 3])`` as one titled grid PNG (matplotlib, no display needed)."""
     import matplotlib  # imported on use: about a second of start-up that only plots need
 
@@ -52,7 +58,12 @@ def save_grid(images: Sequence[np.ndarray], path: str | Path, titles: Sequence[s
     cols = min(cols, n)
     rows = (n + cols - 1) // cols
     h, w = images[0].shape[:2]
-    fig, axes = plt.subplots(rows, cols, figsize=(cols * scale * w / max(h, w) * 1.6, rows * scale * h / max(h, w) * 1.6 + 0.3), squeeze=False)
+    fig, axes = plt.subplots(
+        rows,
+        cols,
+        figsize=(cols * scale * w / max(h, w) * 1.6, rows * scale * h / max(h, w) * 1.6 + 0.3),
+        squeeze=False,
+    )
     for i, ax in enumerate(axes.flat):
         ax.axis("off")
         if i < n:

@@ -19,7 +19,12 @@ def box(x0, x1, y0, y1, z0, z1):
 
 
 def write_ac(path, parts):
-    lines = ["AC3Db", 'MATERIAL "m" rgb 1 1 1 amb 1 1 1 emis 0 0 0 spec 0 0 0 shi 10 trans 0', "OBJECT world", f"kids {len(parts)}"]
+    lines = [
+        "AC3Db",
+        'MATERIAL "m" rgb 1 1 1 amb 1 1 1 emis 0 0 0 spec 0 0 0 shi 10 trans 0',
+        "OBJECT world",
+        f"kids {len(parts)}",
+    ]
     for name, (verts, tris) in parts:
         lines += ["OBJECT poly", f'name "{name}"', 'texture "mini.png"', f"numvert {len(verts)}"]
         lines += [f"{x} {y} {z}" for x, y, z in verts]

@@ -51,7 +51,8 @@ def opens_counted(monkeypatch) -> list[str]:
 
 def same(a: list[bgs.Background], b: list[bgs.Background]) -> bool:
     return [x.name for x in a] == [x.name for x in b] and all(
-        x.image.dtype == y.image.dtype and np.array_equal(x.image, y.image) for x, y in zip(a, b))
+        x.image.dtype == y.image.dtype and np.array_equal(x.image, y.image) for x, y in zip(a, b)
+    )
 
 
 def test_cache_serves_the_same_images(photo_dirs, monkeypatch):

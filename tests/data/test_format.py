@@ -29,10 +29,23 @@ from nvsm.data.format import (
 
 def record(i: int, category="car", level=0, instance=None, **kw) -> Annotation:
     base = dict(
-        id=f"r{i:02d}", image="", category=category, azimuth=0.1 * i, elevation=0.2, theta=-0.05, distance=5.0,
-        focal=750.0, principal=[21.0, 8.0], bbox=[2.0, 1.0, 40.0, 15.5], height=16, width=42,
-        instance=instance or f"inst{i % 2}", source="synthetic", occlusion_level=level,
-        occlusion=None if level == 0 else 0.3, extra={"k": [i, "x"]},
+        id=f"r{i:02d}",
+        image="",
+        category=category,
+        azimuth=0.1 * i,
+        elevation=0.2,
+        theta=-0.05,
+        distance=5.0,
+        focal=750.0,
+        principal=[21.0, 8.0],
+        bbox=[2.0, 1.0, 40.0, 15.5],
+        height=16,
+        width=42,
+        instance=instance or f"inst{i % 2}",
+        source="synthetic",
+        occlusion_level=level,
+        occlusion=None if level == 0 else 0.3,
+        extra={"k": [i, "x"]},
     )
     base.update(kw)
     return Annotation(**base)
@@ -58,8 +71,11 @@ def test_crop_size():
 
 def test_round_trip(tmp_path):
     out = tmp_path / "ds"
-    recs = {("car", "train"): [record(3), record(1), record(2, level=2)], ("car", "test"): [record(4, level=1)],
-            ("boat", "train"): [record(5, category="boat")]}
+    recs = {
+        ("car", "train"): [record(3), record(1), record(2, level=2)],
+        ("car", "test"): [record(4, level=1)],
+        ("boat", "train"): [record(5, category="boat")],
+    }
     masks = {}
     half = Image.fromarray(((np.arange(42)[None] > 20) * np.ones((16, 1)) * 255).astype(np.uint8))
     with DatasetWriter(out, source="synthetic", generator={"seed": 7}) as w:
@@ -96,7 +112,9 @@ def test_round_trip(tmp_path):
     assert [json.loads(x)["id"] for x in lines] == ["r01", "r02", "r03"]
     assert lines[0] == train.records[0].to_json()
     # pose records are written as in version 1: without the default label "pose" and viewpoint null
-    assert json.loads(lines[0]) == {k: v for k, v in asdict(train.records[0]).items() if k not in ("label", "viewpoint")}
+    assert json.loads(lines[0]) == {
+        k: v for k, v in asdict(train.records[0]).items() if k not in ("label", "viewpoint")
+    }
 
 
 def test_jpeg_images(tmp_path):
@@ -168,15 +186,18 @@ def test_writer_refusals(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("change, message", [
-    (dict(azimuth=float("inf")), "azimuth must be a finite number"),
-    (dict(elevation="0.3"), "elevation must be a finite number"),
-    (dict(distance=0.0), "distance and focal must be positive"),
-    (dict(focal=-3.0), "distance and focal must be positive"),
-    (dict(principal=[1.0]), "principal needs 2 values and bbox 4"),
-    (dict(bbox=[0, 0, 1]), "principal needs 2 values and bbox 4"),
-    (dict(source="web"), "source must be one of"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(azimuth=float("inf")), "azimuth must be a finite number"),
+        (dict(elevation="0.3"), "elevation must be a finite number"),
+        (dict(distance=0.0), "distance and focal must be positive"),
+        (dict(focal=-3.0), "distance and focal must be positive"),
+        (dict(principal=[1.0]), "principal needs 2 values and bbox 4"),
+        (dict(bbox=[0, 0, 1]), "principal needs 2 values and bbox 4"),
+        (dict(source="web"), "source must be one of"),
+    ],
+)
 def test_record_refusals(change, message):
     d = asdict(record(1))
     d.update(change)
@@ -290,21 +311,54 @@ def test_write_conversion(tmp_path):
 
     counts = Counter()
     gen = {"converter": "test"}
-    out = write_conversion(tmp_path / "c", "synthetic", gen, [1, 2, 3], convert, ErrorPolicy("skip"), counts,
-                           nothing_kept="nothing", overwrite=False, progress=False, unit="item")
+    out = write_conversion(
+        tmp_path / "c",
+        "synthetic",
+        gen,
+        [1, 2, 3],
+        convert,
+        ErrorPolicy("skip"),
+        counts,
+        nothing_kept="nothing",
+        overwrite=False,
+        progress=False,
+        unit="item",
+    )
     ds = Dataset(out)
     assert [r.id for r in ds.split("car", "train")] == ["r01", "r03"]
     assert ds.meta["generator"] == {"converter": "test", "counts": {"kept": 2, "skipped_errors": 1}}
     # stop: the first bad item ends it and nothing is written
     counts = Counter()
     with pytest.raises(DatasetError, match="item 2: unreadable"):
-        write_conversion(tmp_path / "s", "synthetic", {}, [1, 2, 3], convert, ErrorPolicy("stop"), counts,
-                         nothing_kept="nothing", overwrite=False, progress=False, unit="item")
+        write_conversion(
+            tmp_path / "s",
+            "synthetic",
+            {},
+            [1, 2, 3],
+            convert,
+            ErrorPolicy("stop"),
+            counts,
+            nothing_kept="nothing",
+            overwrite=False,
+            progress=False,
+            unit="item",
+        )
     assert not (tmp_path / "s").exists()
     # nothing kept: refused with the caller's message, nothing written
     counts = Counter()
     with pytest.raises(DatasetError, match="no item passed"):
-        write_conversion(tmp_path / "n", "synthetic", {}, [2], convert, ErrorPolicy("skip"), counts,
-                         nothing_kept="no item passed", overwrite=False, progress=False, unit="item")
+        write_conversion(
+            tmp_path / "n",
+            "synthetic",
+            {},
+            [2],
+            convert,
+            ErrorPolicy("skip"),
+            counts,
+            nothing_kept="no item passed",
+            overwrite=False,
+            progress=False,
+            unit="item",
+        )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c"]
     assert math.isclose(ds.split("car", "train").records[1].azimuth, 0.3)

@@ -90,14 +90,18 @@ BACKGROUND = (90, 90, 90)
 DIMS = (1.5, 1.6, 3.9)  # h, w, l metres
 # frame -> objects: (type, truncated, occluded, box centre c in camera 2's frame, rotation_y, colour)
 FRAMES = {
-    "000000": [("Pedestrian", 0.0, 0, (2.0, 0.2, 9.0), 0.0, None),
-               ("Car", 0.0, 0, (0.0, 0.0, 15.0), -math.pi / 2, (220, 30, 30)),  # ahead, facing away
-               ("DontCare", -1, -1, None, -10, None)],
+    "000000": [
+        ("Pedestrian", 0.0, 0, (2.0, 0.2, 9.0), 0.0, None),
+        ("Car", 0.0, 0, (0.0, 0.0, 15.0), -math.pi / 2, (220, 30, 30)),  # ahead, facing away
+        ("DontCare", -1, -1, None, -10, None),
+    ],
     "000001": [("Car", 0.0, 1, (0.0, 1.5, 15.0), math.pi / 2, (30, 200, 30))],  # below the axis, facing us
-    "000002": [("Car", 0.0, 2, (4.0, 0.8, 15.0), -0.7, (30, 30, 220)),  # to the right, facing right and away
-               ("Car", 0.5, 0, (-3.0, 0.5, 12.0), 0.3, None),  # truncated
-               ("Car", 0.0, 3, (-1.0, 0.5, 15.0), 0.0, None),  # occlusion unknown
-               ("Car", 0.0, 0, (-8.0, 0.5, 80.0), 0.0, None)],  # 2D box under 15 px
+    "000002": [
+        ("Car", 0.0, 2, (4.0, 0.8, 15.0), -0.7, (30, 30, 220)),  # to the right, facing right and away
+        ("Car", 0.5, 0, (-3.0, 0.5, 12.0), 0.3, None),  # truncated
+        ("Car", 0.0, 3, (-1.0, 0.5, 15.0), 0.0, None),  # occlusion unknown
+        ("Car", 0.0, 0, (-8.0, 0.5, 80.0), 0.0, None),
+    ],  # 2D box under 15 px
     "000003": [("Cyclist", 0.0, 0, (1.0, 0.3, 7.0), 1.0, None)],  # no car
 }
 KEPT = {"000000_1": "000000", "000001_0": "000001", "000002_0": "000002"}
@@ -132,13 +136,22 @@ def write_kitti(root: Path) -> dict[str, list[float]]:
             if colour is not None:
                 boxes[f"{frame}_{k}"] = box
                 x0, y0, x1, y1 = box  # pixels whose centres (integers in KITTI's coordinates) lie in the box
-                img[math.ceil(y0): math.floor(y1) + 1, math.ceil(x0): math.floor(x1) + 1] = colour
+                img[math.ceil(y0) : math.floor(y1) + 1, math.ceil(x0) : math.floor(x1) + 1] = colour
         (root / "label_2" / f"{frame}.txt").write_text("\n".join(lines) + "\n")
         Image.fromarray(img).save(root / "image_2" / f"{frame}.png")
-        (root / "calib" / f"{frame}.txt").write_text("\n".join([
-            p_rest, p_rest.replace("P0", "P1"), "P2: " + " ".join(f"{v:.12e}" for v in P2.reshape(-1)),
-            p_rest.replace("P0", "P3"), "R0_rect: 1 0 0 0 1 0 0 0 1", "Tr_velo_to_cam: 0 -1 0 0 0 0 -1 0 1 0 0 0",
-        ]) + "\n")
+        (root / "calib" / f"{frame}.txt").write_text(
+            "\n".join(
+                [
+                    p_rest,
+                    p_rest.replace("P0", "P1"),
+                    "P2: " + " ".join(f"{v:.12e}" for v in P2.reshape(-1)),
+                    p_rest.replace("P0", "P3"),
+                    "R0_rect: 1 0 0 0 1 0 0 0 1",
+                    "Tr_velo_to_cam: 0 -1 0 0 0 0 -1 0 1 0 0 0",
+                ]
+            )
+            + "\n"
+        )
     return boxes
 
 
@@ -203,8 +216,11 @@ def test_written_known_poses(written_ds):
     assert 1e-4 < abs(right.theta) < math.radians(2.0)
     for r, front_right in ((right, True), (ahead, None)):
         cam = Camera(r.focal, (r.height, r.width), r.principal)
-        uv, _ = project_points(torch.tensor([[0.0, 0.0, 0.0], [0.0, -0.5, 0.0]], dtype=torch.float64),
-                               make_poses(*r.pose, dtype=torch.float64), cam)
+        uv, _ = project_points(
+            torch.tensor([[0.0, 0.0, 0.0], [0.0, -0.5, 0.0]], dtype=torch.float64),
+            make_poses(*r.pose, dtype=torch.float64),
+            cam,
+        )
         du = float(uv[0, 1, 0] - uv[0, 0, 0])
         if front_right:
             assert du > 20  # the car's front (-y of the object frame) is to the right of its centre
@@ -226,7 +242,7 @@ def test_written_crops_show_the_box(written_ds):
         x0, y0, x1, y1 = max(0.0, r.bbox[0]), max(0.0, r.bbox[1]), min(r.width, r.bbox[2]), min(r.height, r.bbox[3])
         assert abs(xs.min() - x0) <= 1.5 and abs(xs.max() + 1 - x1) <= 1.5, (r.id, xs.min(), xs.max(), r.bbox)
         assert abs(ys.min() - y0) <= 1.5 and abs(ys.max() + 1 - y1) <= 1.5, (r.id, ys.min(), ys.max(), r.bbox)
-        inner = car[math.ceil(y0) + 1: math.floor(y1) - 1, math.ceil(x0) + 1: math.floor(x1) - 1]
+        inner = car[math.ceil(y0) + 1 : math.floor(y1) - 1, math.ceil(x0) + 1 : math.floor(x1) - 1]
         assert inner.mean() > 0.98
 
 
@@ -369,8 +385,14 @@ def sample() -> Path:
 
 @pytest.fixture(scope="module")
 def sample_ds(sample, tmp_path_factory) -> Dataset:
-    out = convert_kitti(sample, tmp_path_factory.mktemp("kitti") / "k", scale=SCALE, min_box_side=MIN_SIDE,
-                        metres_per_unit=MPU, progress=False)
+    out = convert_kitti(
+        sample,
+        tmp_path_factory.mktemp("kitti") / "k",
+        scale=SCALE,
+        min_box_side=MIN_SIDE,
+        metres_per_unit=MPU,
+        progress=False,
+    )
     return Dataset(out)
 
 
@@ -403,8 +425,11 @@ def test_pose_is_exact_through_the_virtual_camera(converted):
         f = float(K[0, 0])
         d_true = np.linalg.norm(c) / MPU
         assert math.isclose(r.extra["source_distance"], d_true, rel_tol=1e-9)
-        uv, _ = project_points(torch.tensor(object_box(lab)), make_poses(*r.pose[:3], d_true, dtype=torch.float64),
-                               Camera(f, (10, 10), (0.0, 0.0)))
+        uv, _ = project_points(
+            torch.tensor(object_box(lab)),
+            make_poses(*r.pose[:3], d_true, dtype=torch.float64),
+            Camera(f, (10, 10), (0.0, 0.0)),
+        )
         rays = np.c_[uv[0].numpy() / f, np.ones(8)]  # virtual camera, KITTI axes (x right, y down, z forward)
         real = (K @ (V.T @ rays.T)).T
         got = real[:, :2] / real[:, 2:] + 0.5

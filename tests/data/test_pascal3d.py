@@ -42,26 +42,104 @@ def camera_axes_point(a, e, theta, xy):
     """A world point in the plane through the origin parallel to the image plane (camera x/y axes)."""
     from nvsm.geometry import camera_rotation
 
-    R = camera_rotation(torch.tensor(math.radians(a), dtype=torch.float64), torch.tensor(math.radians(e), dtype=torch.float64),
-                        torch.tensor(math.radians(theta), dtype=torch.float64)).numpy()
+    R = camera_rotation(
+        torch.tensor(math.radians(a), dtype=torch.float64),
+        torch.tensor(math.radians(e), dtype=torch.float64),
+        torch.tensor(math.radians(theta), dtype=torch.float64),
+    ).numpy()
     return R.T @ np.array([xy[0], xy[1], 0.0])
 
 
 # Objects of the tiny release. "markers": 3D points painted into the image at their PASCAL projection.
 # Objects at distance 5 get a general 3D point (the rescaling is exact for every point there); others
 # get a point in the plane through the origin parallel to the image (exact for any distance).
-OBJ_A0 = dict(cls="car", a=-30.0, e=10.0, theta=5.0, d=5.0, focal=1.0, viewport=1500.0, px=200.3, py=150.6, cad=1,
-              bbox=[120, 100, 290, 200], markers=[(0.0, 0.0, 0.0), (0.15, -0.3, 0.1)])
-OBJ_B0 = dict(cls="car", a=200.0, e=20.0, theta=-8.0, d=8.0, focal=1.0, viewport=2000.0, px=120.2, py=110.7, cad=2,
-              bbox=[60, 70, 190, 150], markers=[(0.0, 0.0, 0.0), tuple(camera_axes_point(200.0, 20.0, -8.0, (0.2, 0.1)))])
-OBJ_B1 = dict(cls="car", a=90.0, e=5.0, theta=0.0, d=6.0, focal=1.0, viewport=1500.0, px=290.0, py=130.0, cad=1,
-              bbox=[250, 100, 340, 170], truncated=1, markers=[(0.0, 0.0, 0.0)])
-OBJ_D0 = dict(cls="car", a=120.0, e=-5.0, theta=3.0, d=4.0, focal=1.0, viewport=1200.0, px=150.0, py=100.0, cad=2,
-              bbox=[90, 60, 210, 140], markers=[(0.0, 0.0, 0.0), tuple(camera_axes_point(120.0, -5.0, 3.0, (-0.15, 0.05)))])
+OBJ_A0 = dict(
+    cls="car",
+    a=-30.0,
+    e=10.0,
+    theta=5.0,
+    d=5.0,
+    focal=1.0,
+    viewport=1500.0,
+    px=200.3,
+    py=150.6,
+    cad=1,
+    bbox=[120, 100, 290, 200],
+    markers=[(0.0, 0.0, 0.0), (0.15, -0.3, 0.1)],
+)
+OBJ_B0 = dict(
+    cls="car",
+    a=200.0,
+    e=20.0,
+    theta=-8.0,
+    d=8.0,
+    focal=1.0,
+    viewport=2000.0,
+    px=120.2,
+    py=110.7,
+    cad=2,
+    bbox=[60, 70, 190, 150],
+    markers=[(0.0, 0.0, 0.0), tuple(camera_axes_point(200.0, 20.0, -8.0, (0.2, 0.1)))],
+)
+OBJ_B1 = dict(
+    cls="car",
+    a=90.0,
+    e=5.0,
+    theta=0.0,
+    d=6.0,
+    focal=1.0,
+    viewport=1500.0,
+    px=290.0,
+    py=130.0,
+    cad=1,
+    bbox=[250, 100, 340, 170],
+    truncated=1,
+    markers=[(0.0, 0.0, 0.0)],
+)
+OBJ_D0 = dict(
+    cls="car",
+    a=120.0,
+    e=-5.0,
+    theta=3.0,
+    d=4.0,
+    focal=1.0,
+    viewport=1200.0,
+    px=150.0,
+    py=100.0,
+    cad=2,
+    bbox=[90, 60, 210, 140],
+    markers=[(0.0, 0.0, 0.0), tuple(camera_axes_point(120.0, -5.0, 3.0, (-0.15, 0.05)))],
+)
 PERSON = dict(cls="person", viewpoint=None)
-OBJ_C0 = dict(cls="car", a=10.0, e=0.0, theta=0.0, d=0.0, focal=1.0, viewport=1500.0, px=100.0, py=100.0, cad=1, bbox=[50, 50, 150, 150], markers=[])
-OBJ_D1 = dict(cls="car", a=0.0, e=0.0, theta=0.0, d=6.0, focal=1.0, viewport=1500.0, px=60.0, py=40.0, cad=1,
-              bbox=[30, 20, 90, 60], difficult=1, markers=[])
+OBJ_C0 = dict(
+    cls="car",
+    a=10.0,
+    e=0.0,
+    theta=0.0,
+    d=0.0,
+    focal=1.0,
+    viewport=1500.0,
+    px=100.0,
+    py=100.0,
+    cad=1,
+    bbox=[50, 50, 150, 150],
+    markers=[],
+)
+OBJ_D1 = dict(
+    cls="car",
+    a=0.0,
+    e=0.0,
+    theta=0.0,
+    d=6.0,
+    focal=1.0,
+    viewport=1500.0,
+    px=60.0,
+    py=40.0,
+    cad=1,
+    bbox=[30, 20, 90, 60],
+    difficult=1,
+    markers=[],
+)
 
 IMAGES = {
     # name: (split, (W, H), objects)
@@ -78,7 +156,11 @@ def box_off(ranges) -> str:
     (x0, x1), (y0, y1), (z0, z1) = ranges
     v = [(x, y, z) for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)]
     quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    lines = ["OFF", "# a box", f"{len(v)} {len(quads)} 0"] + [" ".join(f"{c:g}" for c in p) for p in v] + ["4 " + " ".join(map(str, q)) for q in quads]
+    lines = (
+        ["OFF", "# a box", f"{len(v)} {len(quads)} 0"]
+        + [" ".join(f"{c:g}" for c in p) for p in v]
+        + ["4 " + " ".join(map(str, q)) for q in quads]
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -86,14 +168,35 @@ def _object_struct(o: dict) -> dict:
     if o.get("viewpoint", "") is None:
         vp = np.zeros((0, 0))
     else:
-        vp = {"azimuth_coarse": o["a"], "azimuth": o["a"], "elevation_coarse": o["e"], "elevation": o["e"], "distance": o["d"],
-              "focal": o["focal"], "px": o["px"], "py": o["py"], "theta": o["theta"], "error": 1.2, "interval_azimuth": 7.5,
-              "interval_elevation": 7.5, "num_anchor": 6.0, "viewport": o["viewport"]}
+        vp = {
+            "azimuth_coarse": o["a"],
+            "azimuth": o["a"],
+            "elevation_coarse": o["e"],
+            "elevation": o["e"],
+            "distance": o["d"],
+            "focal": o["focal"],
+            "px": o["px"],
+            "py": o["py"],
+            "theta": o["theta"],
+            "error": 1.2,
+            "interval_azimuth": 7.5,
+            "interval_elevation": 7.5,
+            "num_anchor": 6.0,
+            "viewport": o["viewport"],
+        }
         for f in o.get("vp_drop", ()):
             del vp[f]
-    return {"class": o["cls"], "view": "Frontal", "bbox": np.array([o.get("bbox", [1, 1, 10, 10])], dtype=np.float64),
-            "truncated": float(o.get("truncated", 0)), "occluded": float(o.get("occluded", 0)), "difficult": float(o.get("difficult", 0)),
-            "viewpoint": vp, "cad_index": float(o.get("cad", 1)), "anchors": np.zeros((0, 0))}
+    return {
+        "class": o["cls"],
+        "view": "Frontal",
+        "bbox": np.array([o.get("bbox", [1, 1, 10, 10])], dtype=np.float64),
+        "truncated": float(o.get("truncated", 0)),
+        "occluded": float(o.get("occluded", 0)),
+        "difficult": float(o.get("difficult", 0)),
+        "viewpoint": vp,
+        "cad_index": float(o.get("cad", 1)),
+        "anchors": np.zeros((0, 0)),
+    }
 
 
 def write_mat(path: Path, name: str, size, objects, drop_viewpoint: bool = False) -> None:
@@ -104,8 +207,13 @@ def write_mat(path: Path, name: str, size, objects, drop_viewpoint: bool = False
     for k, o in enumerate(objects):
         s = _object_struct(o)
         arr[0, k] = tuple(s[f] for f in fields)
-    record = {"filename": f"{name}.JPEG", "folder": "car_imagenet", "database": "ImageNet",
-              "imgsize": np.array([[size[0], size[1], 3]], dtype=np.float64), "objects": arr}
+    record = {
+        "filename": f"{name}.JPEG",
+        "folder": "car_imagenet",
+        "database": "ImageNet",
+        "imgsize": np.array([[size[0], size[1], 3]], dtype=np.float64),
+        "objects": arr,
+    }
     scipy.io.savemat(str(path), {"record": record})
 
 
@@ -115,7 +223,9 @@ def paint_image(size, objects) -> Image.Image:
     cols, rows = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     for o in objects:
         for X in o.get("markers", []):
-            xm, ym = pascal_project(X, o["a"], o["e"], o["theta"], o["d"], o["focal"] * o["viewport"], o["px"], o["py"])[0]
+            xm, ym = pascal_project(
+                X, o["a"], o["e"], o["theta"], o["d"], o["focal"] * o["viewport"], o["px"], o["py"]
+            )[0]
             u, v = xm - 0.5, ym - 0.5  # MATLAB pixel centres are integers; nvsm's are at +0.5
             img += np.exp(-((cols - u) ** 2 + (rows - v) ** 2) / (2 * SIGMA**2))
     g = (np.clip(img, 0, 1) * 255).round().astype(np.uint8)
@@ -156,7 +266,9 @@ def release_copy(release, tmp_path) -> Path:
 def blob_centroid(img: np.ndarray, uv, half: int = 7) -> np.ndarray:
     u, v = uv
     c0, r0 = int(round(u)) - half, int(round(v)) - half
-    assert c0 >= 0 and r0 >= 0 and c0 + 2 * half < img.shape[1] and r0 + 2 * half < img.shape[0], f"marker {uv} too close to the border"
+    assert c0 >= 0 and r0 >= 0 and c0 + 2 * half < img.shape[1] and r0 + 2 * half < img.shape[0], (
+        f"marker {uv} too close to the border"
+    )
     win = img[r0 : r0 + 2 * half + 1, c0 : c0 + 2 * half + 1].astype(np.float64)
     win = np.clip(win - 8.0, 0, None)  # suppress JPEG noise
     rr, cc = np.mgrid[r0 : r0 + 2 * half + 1, c0 : c0 + 2 * half + 1]
@@ -223,7 +335,11 @@ def test_records_crops_and_markers(converted):
             assert math.isclose(rec.theta, math.radians(o["theta"]), abs_tol=1e-9)
             assert rec.distance == 5.0 and math.isclose(rec.focal, 3000 * SCALE)
             assert (rec.height, rec.width) == (h, w) and rec.principal == [w / 2, h / 2]
-            assert rec.extra["cad_index"] == o["cad"] and rec.extra["truncated"] is False and rec.extra["image_name"] == rec.id[:-2]
+            assert (
+                rec.extra["cad_index"] == o["cad"]
+                and rec.extra["truncated"] is False
+                and rec.extra["image_name"] == rec.id[:-2]
+            )
             # bbox: MATLAB [x1 y1 x2 y2] (1-based, inclusive) -> continuous box, mapped into the crop
             r = 600.0 * o["d"] / (o["focal"] * o["viewport"]) * SCALE
             x1, y1, x2, y2 = o["bbox"]
@@ -253,7 +369,9 @@ def test_generator_metadata_cuboid_and_counts(converted):
 
 
 def test_keep_flags(release, tmp_path):
-    out = convert_pascal3d(release, tmp_path / "all", scale=SCALE, keep_truncated=True, keep_difficult=True, progress=False)
+    out = convert_pascal3d(
+        release, tmp_path / "all", scale=SCALE, keep_truncated=True, keep_difficult=True, progress=False
+    )
     ids = [r.id for r in Dataset(out).split("car", "train")]
     assert ids == ["n0001_a_0", "n0001_b_0", "n0001_b_1"]
     rec = Dataset(out).split("car", "train").by_id()["n0001_b_1"]
@@ -305,11 +423,15 @@ def test_unknown_category(release, tmp_path, caplog):
         convert_pascal3d(release, tmp_path / "x", categories=["car", "spaceship"], scale=SCALE, progress=False)
     assert not (tmp_path / "x").exists()
     with caplog.at_level(logging.WARNING, logger="nvsm.data.pascal3d"):
-        out = convert_pascal3d(release, tmp_path / "x", categories=["car", "spaceship"], scale=SCALE, on_error="skip", progress=False)
+        out = convert_pascal3d(
+            release, tmp_path / "x", categories=["car", "spaceship"], scale=SCALE, on_error="skip", progress=False
+        )
     assert any("spaceship" in m for m in caplog.messages)
     assert Dataset(out).categories == ["car"]
     with pytest.raises(DatasetError, match="nothing to convert"):
-        convert_pascal3d(release, tmp_path / "y", categories=["spaceship"], scale=SCALE, on_error="skip", progress=False)
+        convert_pascal3d(
+            release, tmp_path / "y", categories=["spaceship"], scale=SCALE, on_error="skip", progress=False
+        )
 
 
 def test_failed_overwrite_keeps_the_old_dataset(release_copy, tmp_path, converted):

@@ -162,7 +162,8 @@ def test_sideways_phone_photo_converts_upright(tmp_path):
     rows = [{"file": f, "bbox": box, "width": 200, "height": 120} for f in ("upright.png", "phone.jpg")]
     index = write_index(root, rows)
     split = Dataset(convert_photos(index, root, tmp_path / "ds", scale=SCALE, split_name="all", progress=False)).split(
-        "car", "all")
+        "car", "all"
+    )
     got, want = split.by_id()["phone"], split.by_id()["upright"]
     assert got.extra["source_size"] == [200, 120] and got.bbox == want.bbox
     diff = np.abs(np.asarray(split.load_image(got), dtype=int) - np.asarray(split.load_image(want), dtype=int))

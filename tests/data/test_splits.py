@@ -16,9 +16,22 @@ from nvsm.geometry import pose_error
 
 
 def make_record(i: int, azimuth: float, elevation: float = 0.2, theta: float = 0.0) -> Annotation:
-    return Annotation(id=f"img{i:04d}", image=f"images/img{i:04d}.png", category="car", azimuth=azimuth, elevation=elevation,
-                      theta=theta, distance=5.0, focal=3000.0, principal=[8.0, 8.0], bbox=[0.0, 0.0, 16.0, 16.0], height=16,
-                      width=16, instance=f"m{i % 5}", source="synthetic")
+    return Annotation(
+        id=f"img{i:04d}",
+        image=f"images/img{i:04d}.png",
+        category="car",
+        azimuth=azimuth,
+        elevation=elevation,
+        theta=theta,
+        distance=5.0,
+        focal=3000.0,
+        principal=[8.0, 8.0],
+        bbox=[0.0, 0.0, 16.0, 16.0],
+        height=16,
+        width=16,
+        instance=f"m{i % 5}",
+        source="synthetic",
+    )
 
 
 def clustered_pool(n: int = 200, seed: int = 0) -> Split:
@@ -44,7 +57,12 @@ def test_reproducible_from_seed():
         a, b = fewshot_split(pool, shots, seed=1), fewshot_split(pool, shots, seed=1)
         assert a == b and len(a["ids"]) == shots and a["ids"] == sorted(a["ids"]) and len(set(a["ids"])) == shots
         assert a["method"] == ("fps" if shots <= 7 else "random")
-        assert {k: a[k] for k in ("category", "split", "shots", "seed")} == {"category": "car", "split": "train", "shots": shots, "seed": 1}
+        assert {k: a[k] for k in ("category", "split", "shots", "seed")} == {
+            "category": "car",
+            "split": "train",
+            "shots": shots,
+            "seed": 1,
+        }
         assert fewshot_split(pool, shots, seed=2)["ids"] != a["ids"]
     # independent of the records' order
     shuffled = Split(pool.root, pool.category, pool.name, list(reversed(pool.records)))
@@ -56,6 +74,7 @@ def test_fps_spreads_over_azimuth():
     fps = [azimuth_coverage(pool, fewshot_split(pool, 7, seed=s)["ids"]) for s in range(5)]
     rnd = [azimuth_coverage(pool, fewshot_split(pool, 7, seed=s, method="random")["ids"]) for s in range(20)]
     assert min(fps) >= 5 and min(fps) > np.mean(rnd) + 1.5, (fps, rnd)
+
     # FPS's picks are pairwise far apart in rotation: the smallest pairwise geodesic distance beats random's
     def min_pairwise(ids):
         by_id = pool.by_id()
@@ -63,7 +82,9 @@ def test_fps_spreads_over_azimuth():
         e = pose_error(p[:, None].expand(-1, len(ids), -1), p[None].expand(len(ids), -1, -1))
         return float(e[~torch.eye(len(ids), dtype=torch.bool)].min())
 
-    assert min_pairwise(fewshot_split(pool, 7, 0)["ids"]) > max(min_pairwise(fewshot_split(pool, 7, s, method="random")["ids"]) for s in range(10))
+    assert min_pairwise(fewshot_split(pool, 7, 0)["ids"]) > max(
+        min_pairwise(fewshot_split(pool, 7, s, method="random")["ids"]) for s in range(10)
+    )
     # explicit fps for a larger budget
     assert fewshot_split(pool, 20, 0, method="fps")["method"] == "fps"
 

@@ -39,7 +39,9 @@ def test_layout_counts_and_levels(tiny):
             for r in sp:
                 assert (r.height, r.width) == (h, w)
                 assert Image.open(sp.image_path(r)).size == (w, h)
-                assert 0 <= r.azimuth < 2 * math.pi and -math.radians(15) - 1e-9 <= r.elevation <= math.radians(60) + 1e-9
+                assert (
+                    0 <= r.azimuth < 2 * math.pi and -math.radians(15) - 1e-9 <= r.elevation <= math.radians(60) + 1e-9
+                )
 
 
 def test_images_match_their_poses(tiny):
@@ -68,7 +70,10 @@ def test_deterministic_from_seed(tiny, tmp_path):
     again = build_synth(tmp_path / "again", cfg, progress=False)
     assert Dataset(again).meta["content_sha256"] == Dataset(out).meta["content_sha256"]
     other = SynthConfig(**{**cfg.__dict__, "seed": 4, "categories": ("car",)})
-    assert Dataset(build_synth(tmp_path / "other", other, progress=False)).meta["content_sha256"] != Dataset(out).meta["content_sha256"]
+    assert (
+        Dataset(build_synth(tmp_path / "other", other, progress=False)).meta["content_sha256"]
+        != Dataset(out).meta["content_sha256"]
+    )
 
 
 def test_existing_output_is_kept_and_failures_leave_nothing(tiny, tmp_path):

@@ -23,9 +23,10 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -45,9 +46,16 @@ log = logging.getLogger(__name__)
 class ClassifierConfig:
     """Settings of a classification baseline (saved in its run folder)."""
 
-    backbone: str = setting("effnet-lite0", help="the trunk (any registered backbone, nvsm.backbones)", section="classifier")
-    bin_deg: float = setting(15.0, help="bin width of azimuth, elevation and theta, degrees (divides 180)",
-                             section="classifier", low=0, low_open=True)
+    backbone: str = setting(
+        "effnet-lite0", help="the trunk (any registered backbone, nvsm.backbones)", section="classifier"
+    )
+    bin_deg: float = setting(
+        15.0,
+        help="bin width of azimuth, elevation and theta, degrees (divides 180)",
+        section="classifier",
+        low=0,
+        low_open=True,
+    )
     steps: int = setting(300, help="training steps", section="classifier", low=1)
     batch_size: int = setting(16, help="images per step", section="classifier", low=1)
     lr: float = setting(1e-4, help="Adam learning rate", section="classifier", low=0, low_open=True)
@@ -84,7 +92,9 @@ def bins_to_pose(bins: torch.Tensor, bin_deg: float, distance: float = 5.0) -> t
     """``(B, 3)`` bin indices -> ``(B, 4)`` poses at the bin centres."""
     b = math.radians(bin_deg)
     c = (bins.double() + 0.5) * b
-    return torch.stack([c[:, 0], c[:, 1] - math.pi / 2, c[:, 2] - math.pi / 2, torch.full_like(c[:, 0], distance)], 1).float()
+    return torch.stack(
+        [c[:, 0], c[:, 1] - math.pi / 2, c[:, 2] - math.pi / 2, torch.full_like(c[:, 0], distance)], 1
+    ).float()
 
 
 class PoseClassifier(nn.Module):
@@ -116,12 +126,19 @@ class PoseClassifier(nn.Module):
         return bins_to_pose(bins, self.cfg.bin_deg), conf
 
     def save(self, path: str | Path, extra: dict[str, Any] | None = None) -> None:
-        ck = {"format": 1, "method": "classification", "config": asdict(self.cfg), "categories": list(self.categories),
-              "input_size": self.input_size, "state": self.state_dict(), **(extra or {})}
+        ck = {
+            "format": 1,
+            "method": "classification",
+            "config": asdict(self.cfg),
+            "categories": list(self.categories),
+            "input_size": self.input_size,
+            "state": self.state_dict(),
+            **(extra or {}),
+        }
         save_checkpoint(ck, path, what="model")
 
     @staticmethod
-    def load(path: str | Path) -> "PoseClassifier":
+    def load(path: str | Path) -> PoseClassifier:
         """Load a saved classifier without running code from the file.
 
         Raises:
@@ -137,7 +154,12 @@ class PoseClassifier(nn.Module):
         return m
 
 
-def train_classifier(cfg: ClassifierConfig, items: Sequence[tuple[Split, Annotation]], out: str | Path | None = None, progress: bool = True) -> PoseClassifier:
+def train_classifier(
+    cfg: ClassifierConfig,
+    items: Sequence[tuple[Split, Annotation]],
+    out: str | Path | None = None,
+    progress: bool = True,
+) -> PoseClassifier:
     """Train a classifier on ``(split, record)`` pairs (one category: Spec; several: Gene).
 
     Writes ``classifier.pt`` and ``log.jsonl`` into ``out`` when given.
@@ -181,11 +203,15 @@ def train_classifier(cfg: ClassifierConfig, items: Sequence[tuple[Split, Annotat
 
 
 @torch.no_grad()
-def predict_records(model: PoseClassifier, split: Split, records: Sequence[Annotation], batch_size: int = 32, progress: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def predict_records(
+    model: PoseClassifier, split: Split, records: Sequence[Annotation], batch_size: int = 32, progress: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(poses (N, 4), confidence (N,))`` of the records' crops."""
     model.eval()
     # pad as in training (Gene: to the largest crop)
-    data = PoseImages.from_items([(split, r) for r in records], size=tuple(model.input_size) if model.input_size is not None else None)
+    data = PoseImages.from_items(
+        [(split, r) for r in records], size=tuple(model.input_size) if model.input_size is not None else None
+    )
     out_p, out_c = [], []
     for s in tqdm(range(0, len(data), batch_size), desc="classify", disable=not progress, leave=False):
         x = torch.stack([data[i][0] for i in range(s, min(s + batch_size, len(data)))])
@@ -193,4 +219,3 @@ def predict_records(model: PoseClassifier, split: Split, records: Sequence[Annot
         out_p.append(p.cpu())
         out_c.append(c.cpu())
     return torch.cat(out_p), torch.cat(out_c)
-

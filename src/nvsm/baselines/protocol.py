@@ -16,9 +16,10 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
@@ -33,7 +34,9 @@ from nvsm.train import evaluate, train
 log = logging.getLogger(__name__)
 
 
-def nemo_with_pseudo_labels(cfg, out: str | Path, tau: float = 0.9, calibrated: bool = True, final_passes: int = 8000, progress: bool = True) -> tuple[Path, dict[str, Any]]:
+def nemo_with_pseudo_labels(
+    cfg, out: str | Path, tau: float = 0.9, calibrated: bool = True, final_passes: int = 8000, progress: bool = True
+) -> tuple[Path, dict[str, Any]]:
     """NeMo under the protocol: ``out/stage1`` (``cfg``: labelled only), then ``out`` (final model,
     trained for about ``final_passes`` image passes: NVSM's default budget is 5 rounds x 100 steps
     x 16). Returns the final run folder and the pseudo-label statistics (also ``out/pseudo.json``)."""
@@ -52,13 +55,21 @@ def nemo_with_pseudo_labels(cfg, out: str | Path, tau: float = 0.9, calibrated: 
         poses = torch.tensor([p["pose"] if p["pose"] is not None else [math.nan] * 4 for p in res["predictions"]])
         conf = torch.tensor([p["confidence"] for p in res["predictions"]])
         keep = select_confident(conf, tau, calibrated)
-        stats = {**pseudo_stats(pool, poses, keep), "tau": tau, "calibrated": calibrated,
-                 "pseudo_labels": [{"id": pool[i].id, "pose": poses[i].tolist()} for i in torch.nonzero(keep).flatten().tolist()]}
+        stats = {
+            **pseudo_stats(pool, poses, keep),
+            "tau": tau,
+            "calibrated": calibrated,
+            "pseudo_labels": [
+                {"id": pool[i].id, "pose": poses[i].tolist()} for i in torch.nonzero(keep).flatten().tolist()
+            ],
+        }
         out.mkdir(parents=True, exist_ok=True)
         stats_path.write_text(json_text(stats) + "\n")
     by_id = {r.id: r for r in pool}
     pseudo = [pseudo_record(by_id[p["id"]], p["pose"]) for p in stats["pseudo_labels"]]
-    log.info("NeMo pseudo-labels: %d of %d kept (%s within pi/6)", stats["n_pseudo"], len(pool), stats["pseudo_acc_pi_6"])
+    log.info(
+        "NeMo pseudo-labels: %d of %d kept (%s within pi/6)", stats["n_pseudo"], len(pool), stats["pseudo_acc_pi_6"]
+    )
     if not (out / "model.pt").exists():
         recs = list(labelled) + pseudo
         epochs = max(1, int(math.ceil(final_passes / len(recs)))) if pseudo else cfg.epochs
@@ -66,8 +77,17 @@ def nemo_with_pseudo_labels(cfg, out: str | Path, tau: float = 0.9, calibrated: 
     return out, {k: v for k, v in stats.items() if k != "pseudo_labels"}
 
 
-def classifier_with_pseudo_labels(ccfg, data: str | Path, categories: Sequence[str], shots: int, split_seed: int, out: str | Path, tau: float = 0.9,
-                                  calibrated: bool = True, progress: bool = True):
+def classifier_with_pseudo_labels(
+    ccfg,
+    data: str | Path,
+    categories: Sequence[str],
+    shots: int,
+    split_seed: int,
+    out: str | Path,
+    tau: float = 0.9,
+    calibrated: bool = True,
+    progress: bool = True,
+):
     """A classification baseline under the protocol. One category: Spec; several: Gene (one model
     for all, pseudo-labels selected per category). Writes ``out/stage1`` and ``out`` (final) and
     ``out/pseudo.json``; returns ``(final model, {category: pseudo-label statistics})``."""
@@ -79,8 +99,13 @@ def classifier_with_pseudo_labels(ccfg, data: str | Path, categories: Sequence[s
     if (out / "classifier.pt").exists() and (out / "pseudo.json").exists():
         return PoseClassifier.load(out / "classifier.pt").to(ccfg.device), json.loads((out / "pseudo.json").read_text())
     stage1 = out / "stage1"
-    model = PoseClassifier.load(stage1 / "classifier.pt").to(ccfg.device) if (stage1 / "classifier.pt").exists() else \
-        train_classifier(ccfg, [(splits[c], r) for c in categories for r in labelled[c]], stage1, progress=progress)
+    model = (
+        PoseClassifier.load(stage1 / "classifier.pt").to(ccfg.device)
+        if (stage1 / "classifier.pt").exists()
+        else train_classifier(
+            ccfg, [(splits[c], r) for c in categories for r in labelled[c]], stage1, progress=progress
+        )
+    )
     items = [(splits[c], r) for c in categories for r in labelled[c]]
     stats = {}
     for c in categories:
@@ -88,7 +113,13 @@ def classifier_with_pseudo_labels(ccfg, data: str | Path, categories: Sequence[s
         keep = select_confident(conf, tau, calibrated)
         stats[c] = {**pseudo_stats(pools[c], poses, keep), "tau": tau, "calibrated": calibrated}
         items += [(splits[c], r) for r in pseudo_records(pools[c], poses, keep)]
-        log.info("%s pseudo-labels: %d of %d kept (%s within pi/6)", c, stats[c]["n_pseudo"], len(pools[c]), stats[c]["pseudo_acc_pi_6"])
+        log.info(
+            "%s pseudo-labels: %d of %d kept (%s within pi/6)",
+            c,
+            stats[c]["n_pseudo"],
+            len(pools[c]),
+            stats[c]["pseudo_acc_pi_6"],
+        )
     final = train_classifier(ccfg, items, out, progress=progress)
     (out / "pseudo.json").write_text(json_text(stats) + "\n")
     return final, stats

@@ -69,8 +69,12 @@ class BenchConfig:
         if isinstance(self.final_passes, bool) or not isinstance(self.final_passes, int) or self.final_passes < 1:
             raise ValueError(f"final_passes: must be a whole number >= 1, got {self.final_passes!r}")
         job_owned = {"data", "category", "method", "shots", "split_seed", "seed"}  # set per run by the bench
-        sections = (("train", self.train, TrainConfig, job_owned), ("nemo", self.nemo, TrainConfig, job_owned),
-                    ("nvsm", self.nvsm, NVSMConfig, set()), ("classifier", self.classifier, ClassifierConfig, {"seed"}))
+        sections = (
+            ("train", self.train, TrainConfig, job_owned),
+            ("nemo", self.nemo, TrainConfig, job_owned),
+            ("nvsm", self.nvsm, NVSMConfig, set()),
+            ("classifier", self.classifier, ClassifierConfig, {"seed"}),
+        )
         for name, kw, cls, owned in sections:
             if not isinstance(kw, dict):
                 raise ValueError(f"{name}: expected a mapping of {cls.__name__} settings, got {kw!r}")
@@ -84,7 +88,7 @@ class BenchConfig:
                 raise ValueError(f"{name}: {exc}") from None
 
     @staticmethod
-    def load(spec: str) -> "BenchConfig":
+    def load(spec: str) -> BenchConfig:
         """A shipped profile name or a YAML path.
 
         Raises:
@@ -127,7 +131,7 @@ class Job:
         return f"{self.method}/{self.category}/shots{self.shots}_seed{self.seed}"
 
     @staticmethod
-    def from_key(key: str) -> "Job":
+    def from_key(key: str) -> Job:
         """The job of a run key ``method/category/shotsN_seedM``."""
         method, category, rest = key.split("/")
         shots, seed = rest.removeprefix("shots").split("_seed")

@@ -81,9 +81,13 @@ def stale_runs(cfg: BenchConfig, res: dict[str, Any]) -> dict[str, str]:
             then_r = run["resolved"]
             # a setting added to the library since the run, now at its default, is no change: a new
             # setting's default keeps the behaviour from before it existed
-            diff = [f"{name}.{k}: {then_r.get(name, {}).get(k)!r} then, {v!r} now"
-                    for name, d in res_now.items() for k, v in d.items()
-                    if then_r.get(name, {}).get(k) != v and not (k not in then_r.get(name, {}) and v == library_default(name, k))]
+            diff = [
+                f"{name}.{k}: {then_r.get(name, {}).get(k)!r} then, {v!r} now"
+                for name, d in res_now.items()
+                for k, v in d.items()
+                if then_r.get(name, {}).get(k) != v
+                and not (k not in then_r.get(name, {}) and v == library_default(name, k))
+            ]
         if diff:
             out[key] = "; ".join(diff)
     return out
@@ -110,7 +114,10 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
     if isinstance(cfg.parallel, bool) or not isinstance(cfg.parallel, int) or cfg.parallel < 1:
         raise ValueError(f"parallel: must be a positive integer (runs at once), got {cfg.parallel!r}")
     # each section's settings were checked against its class when the profile was built (BenchConfig.__post_init__)
-    one_per_method = [Job(m, "all" if get_method(m).pools_categories else cfg.categories[0], cfg.shots[0], cfg.seeds[0]) for m in cfg.methods]
+    one_per_method = [
+        Job(m, "all" if get_method(m).pools_categories else cfg.categories[0], cfg.shots[0], cfg.seeds[0])
+        for m in cfg.methods
+    ]
     if any(getattr(c, "pretrained", False) for j in one_per_method for c in method_configs(cfg, j).values()):
         try:
             backbones.build_backbone(cfg.backbone, pretrained=True)
@@ -127,9 +134,13 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
             if too_big:
                 raise ValueError(f"shots: budgets {too_big} leave no unlabelled pool in {c}/train ({n} images)")
     elif not cfg.build_data:
-        raise ValueError(f"data: {cfg.data} holds no dataset (no dataset.json): convert PASCAL3D+ or KITTI into it with `nvsm data pascal3d "
-                         f"--root ... --out {cfg.data}` or `nvsm data kitti --root ... --out {cfg.data}`, or build the rendered benchmark with "
-                         f"`nvsm data synth --out {cfg.data}` (or `build_data: true` in the profile)")
+        raise ValueError(
+            f"data: {cfg.data} holds no dataset (no dataset.json): convert PASCAL3D+ or KITTI into it with `nvsm "
+            "data pascal3d "
+            f"--root ... --out {cfg.data}` or `nvsm data kitti --root ... --out {cfg.data}`, or build the rendered "
+            "benchmark with "
+            f"`nvsm data synth --out {cfg.data}` (or `build_data: true` in the profile)"
+        )
     res = cfg.out_dir / "results.json"
     if res.exists():
         try:
@@ -137,14 +148,21 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
         except json.JSONDecodeError as exc:
             raise ValueError(f"{res}: unreadable results file ({exc}); move it away") from exc
         if not isinstance(old, dict) or old.get("format") != RESULTS_FORMAT:
-            raise ValueError(f"{res}: a results file from another nvsm version (format {old.get('format') if isinstance(old, dict) else '?'}, "
-                             f"expected {RESULTS_FORMAT}); move it away or choose another out folder; nothing was overwritten")
+            raise ValueError(
+                f"{res}: a results file from another nvsm version (format "
+                f"{old.get('format') if isinstance(old, dict) else '?'}, "
+                f"expected {RESULTS_FORMAT}); move it away or choose another out folder; nothing was overwritten"
+            )
         stale = stale_runs(cfg, old)
         if stale and not rerun_stale:
             first = next(iter(stale.values()))
-            raise ValueError(f"{res}: {len(stale)} finished run(s) ({', '.join(sorted(stale)[:3])}{', ...' if len(stale) > 3 else ''}) were made with other settings "
-                             f"({first}); continuing would mix them in one table. Re-run them with --rerun-stale (the old results and run folders are kept "
-                             "as superseded), or choose another out folder; nothing was overwritten")
+            raise ValueError(
+                f"{res}: {len(stale)} finished run(s) "
+                f"({', '.join(sorted(stale)[:3])}{', ...' if len(stale) > 3 else ''}) were made with other settings "
+                f"({first}); continuing would mix them in one table. Re-run them with --rerun-stale (the old "
+                "results and run folders are kept "
+                "as superseded), or choose another out folder; nothing was overwritten"
+            )
     return plan_jobs(cfg)
 
 

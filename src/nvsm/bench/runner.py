@@ -57,8 +57,17 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False, seconds_before: 
     for c in cats:
         ev = predictor.evaluate(ds.split(c, "test"), device=cfg.device, progress=progress)
         for lv, m in ev.levels.items():
-            recs.append({**base, "category": c, "occlusion_level": lv, **m, "train_seconds": train_s,
-                         "inference_seconds_per_image": ev.seconds_per_image, "pseudo": stats.get(c)})
+            recs.append(
+                {
+                    **base,
+                    "category": c,
+                    "occlusion_level": lv,
+                    **m,
+                    "train_seconds": train_s,
+                    "inference_seconds_per_image": ev.seconds_per_image,
+                    "pseudo": stats.get(c),
+                }
+            )
     return recs
 
 
@@ -111,7 +120,7 @@ class RunClock:
         while not self._stop.wait(self.every):
             self.write()
 
-    def __enter__(self) -> "RunClock":
+    def __enter__(self) -> RunClock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._t0 = time.perf_counter()
         self._thread.start()
@@ -139,16 +148,30 @@ def run_safely(cfg: BenchConfig, job: Job, progress: bool) -> dict[str, Any]:
         seconds -= clock.before
     if clock.before:
         log.info("run %s: %.1f s in this call, %.1f s in earlier calls", job.key, seconds - clock.before, clock.before)
-    return {"status": status, "error": err, "seconds": round(seconds, 1), "records": recs, "machine": machine(), "nvsm_version": __version__,
-            "settings": run_settings(cfg, job.method), "resolved": resolved_settings(cfg, job)}
+    return {
+        "status": status,
+        "error": err,
+        "seconds": round(seconds, 1),
+        "records": recs,
+        "machine": machine(),
+        "nvsm_version": __version__,
+        "settings": run_settings(cfg, job.method),
+        "resolved": resolved_settings(cfg, job),
+    }
 
 
-def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None = None, rerun_stale: bool = False,
-              rerun: tuple[str, ...] = ()) -> Path:
+def run_bench(
+    cfg: BenchConfig,
+    progress: bool = True,
+    max_hours: float | None = None,
+    rerun_stale: bool = False,
+    rerun: tuple[str, ...] = (),
+) -> Path:
     """Run (or resume) a profile; returns ``<out>/results.json``.
 
     With ``max_hours``, no run starts after that many hours (the one under way finishes; every call
-    runs at least one): a long profile can be run in pieces, each call continuing where the last stopped. Tables and plots are
+    runs at least one): a long profile can be run in pieces, each call continuing where the last stopped. Tables and
+    plots are
     written from whatever has finished, marked as partial. With ``rerun_stale``, finished runs made
     with other settings (:func:`stale_runs`) run again: their old records move to
     ``results.json``'s ``superseded`` list and their run folders to ``<folder>.superseded-<n>``.
@@ -170,15 +193,24 @@ def run_bench(cfg: BenchConfig, progress: bool = True, max_hours: float | None =
         planned = {j.key for j in jobs}
         bad = [k for k in rerun if k not in planned or done.get(k, {}).get("status") != "ok"]
         if bad:
-            raise ValueError(f"--rerun: {bad} are not finished runs of profile {cfg.name!r} in {out} "
-                             f"(keys look like {jobs[0].key}; see results.json); nothing was changed")
+            raise ValueError(
+                f"--rerun: {bad} are not finished runs of profile {cfg.name!r} in {out} "
+                f"(keys look like {jobs[0].key}; see results.json); nothing was changed"
+            )
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out, "nvsm bench", name="bench.lock"):
         return _run_bench_locked(cfg, jobs, out, progress, max_hours, rerun_stale, tuple(rerun))
 
 
-def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bool, max_hours: float | None, rerun_stale: bool,
-                      rerun: tuple[str, ...] = ()) -> Path:
+def _run_bench_locked(
+    cfg: BenchConfig,
+    jobs: list[Job],
+    out: Path,
+    progress: bool,
+    max_hours: float | None,
+    rerun_stale: bool,
+    rerun: tuple[str, ...] = (),
+) -> Path:
     if (rerun_stale or rerun) and (out / "results.json").exists():
         res = _load_results(out / "results.json")
         stale = stale_runs(cfg, res) if rerun_stale else {}
@@ -214,7 +246,11 @@ def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bo
     def out_of_time(n_started: int) -> bool:
         if max_hours is None or n_started == 0 or time.perf_counter() - t_start <= 3600 * max_hours:
             return False
-        log.warning("stopping after %.2f hours (max_hours=%s): re-run the same command to continue", (time.perf_counter() - t_start) / 3600, max_hours)
+        log.warning(
+            "stopping after %.2f hours (max_hours=%s): re-run the same command to continue",
+            (time.perf_counter() - t_start) / 3600,
+            max_hours,
+        )
         return True
 
     bar = tqdm(total=len(todo), desc=f"bench {cfg.name}", disable=not progress)
@@ -240,9 +276,14 @@ def _run_bench_locked(cfg: BenchConfig, jobs: list[Job], out: Path, progress: bo
                     try:
                         outcome = f.result()
                     except Exception as exc:  # the worker process itself died (e.g. out of memory)
-
-                        outcome = {"status": "failed", "error": f"worker process: {exc!r}", "seconds": round(time.perf_counter() - t_job, 1),
-                                   "records": [], "machine": machine(), "nvsm_version": __version__}
+                        outcome = {
+                            "status": "failed",
+                            "error": f"worker process: {exc!r}",
+                            "seconds": round(time.perf_counter() - t_job, 1),
+                            "records": [],
+                            "machine": machine(),
+                            "nvsm_version": __version__,
+                        }
                         log.error("run %s: worker process failed: %r", j.key, exc)
                     res["runs"][j.key] = outcome
                     _save_results(res_path, res)

@@ -22,8 +22,6 @@ def flat_records(res: dict[str, Any]) -> list[dict[str, Any]]:
     return [r for run in res["runs"].values() if run["status"] == "ok" for r in run["records"]]
 
 
-
-
 def _mean(xs):
     xs = [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
     return sum(xs) / len(xs) if xs else float("nan")
@@ -31,7 +29,14 @@ def _mean(xs):
 
 def _pick(recs, m, s=None, c=None, lv=0):
     """The records of method ``m`` (and budget ``s``, category ``c`` when given) at level ``lv``."""
-    return [r for r in recs if r["method"] == m and (s is None or r["shots"] == s) and (c is None or r["category"] == c) and r["occlusion_level"] == lv]
+    return [
+        r
+        for r in recs
+        if r["method"] == m
+        and (s is None or r["shots"] == s)
+        and (c is None or r["category"] == c)
+        and r["occlusion_level"] == lv
+    ]
 
 
 def _category_mean(rs, key):
@@ -54,54 +59,107 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     levels = sorted({r["occlusion_level"] for r in recs})
     seeds = sorted({r["seed"] for r in recs})
     machines = [run["machine"] for run in res["runs"].values() if run.get("status") == "ok" and "machine" in run]
-    lines = [f"# nvsm bench: {cfg.name}", "", *provenance_lines(bench_command(cfg), cfg.data, machines),
-             f"Categories {', '.join(cats)}, seeds {seeds}; every number is the mean over categories and seeds of "
-             "the test accuracy at L0 (no occlusion) unless a column says otherwise. The tables are computed from "
-             "`results.json` (`--tables-only` rewrites them without running anything).", ""]
+    lines = [
+        f"# nvsm bench: {cfg.name}",
+        "",
+        *provenance_lines(bench_command(cfg), cfg.data, machines),
+        f"Categories {', '.join(cats)}, seeds {seeds}; every number is the mean over categories and seeds of "
+        "the test accuracy at L0 (no occlusion) unless a column says otherwise. The tables are computed from "
+        "`results.json` (`--tables-only` rewrites them without running anything).",
+        "",
+    ]
     planned = plan_jobs(cfg)
     done = {k for k, run in res["runs"].items() if run["status"] == "ok"}
     missing = [j.key for j in planned if j.key not in done]
     if missing:
-        lines += [f"**Partial: {len(planned) - len(missing)} of {len(planned)} runs of the profile have finished** "
-                  f"(next to run: {', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}). "
-                  f"A value marked * is the mean over the finished runs only, not over the profile's {len(cfg.categories)} categories x {len(cfg.seeds)} seeds.", ""]
+        lines += [
+            f"**Partial: {len(planned) - len(missing)} of {len(planned)} runs of the profile have finished** "
+            f"(next to run: {', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}). "
+            "A value marked * is the mean over the finished runs only, not over the profile's "
+            f"{len(cfg.categories)} categories x {len(cfg.seeds)} seeds.",
+            "",
+        ]
     want = {(c, sd) for c in cfg.categories for sd in cfg.seeds}
 
     def star(rs) -> str:
         return "*" if missing and not want <= {(r["category"], r["seed"]) for r in rs} else ""
 
-    lines += ["## Table 1: mean over categories, L0", "", "| method | " + " | ".join(f"{s} labels: Acc@pi/6 | Acc@pi/18 | median (deg)" for s in shots) + " |",
-              "|---|" + "---|---|---|" * len(shots)]
+    lines += [
+        "## Table 1: mean over categories, L0",
+        "",
+        "| method | " + " | ".join(f"{s} labels: Acc@pi/6 | Acc@pi/18 | median (deg)" for s in shots) + " |",
+        "|---|" + "---|---|---|" * len(shots),
+    ]
     for m in methods:
         cells = []
         for s in shots:
             rs = _pick(recs, m, s)
-            cells += [f"{100 * _category_mean(rs, 'acc_pi_6'):.1f}{star(rs)}", f"{100 * _category_mean(rs, 'acc_pi_18'):.1f}{star(rs)}", f"{_category_mean(rs, 'median_error_deg'):.1f}{star(rs)}"] if rs else ["-"] * 3
+            cells += (
+                [
+                    f"{100 * _category_mean(rs, 'acc_pi_6'):.1f}{star(rs)}",
+                    f"{100 * _category_mean(rs, 'acc_pi_18'):.1f}{star(rs)}",
+                    f"{_category_mean(rs, 'median_error_deg'):.1f}{star(rs)}",
+                ]
+                if rs
+                else ["-"] * 3
+            )
         lines.append(f"| {get_method(m).title} | " + " | ".join(cells) + " |")
-    lines += ["", "## Per category: Acc@pi/6 (%) at L0", "", "| method | labels | " + " | ".join(cats) + " | mean |", "|---|---|" + "---|" * (len(cats) + 1)]
+    lines += [
+        "",
+        "## Per category: Acc@pi/6 (%) at L0",
+        "",
+        "| method | labels | " + " | ".join(cats) + " | mean |",
+        "|---|---|" + "---|" * (len(cats) + 1),
+    ]
     for m in methods:
         for s in shots:
             vals = [_mean([r["acc_pi_6"] for r in _pick(recs, m, s, c)]) for c in cats]
             rs = _pick(recs, m, s)
-            lines.append(f"| {get_method(m).title} | {s} | " + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals) + (f" | {100 * _mean(vals):.1f}{star(rs)} |" if rs else " | - |"))
+            lines.append(
+                f"| {get_method(m).title} | {s} | "
+                + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals)
+                + (f" | {100 * _mean(vals):.1f}{star(rs)} |" if rs else " | - |")
+            )
     lines += _against_nvsm(recs, methods, shots)
     top = levels[-1]
-    lines += ["", "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories", "",
-              "| method | labels | " + " | ".join(f"L{lv}" for lv in levels) + (f" | kept at L{top} (% of L0) |" if top else " |"),
-              "|---|---|" + "---|" * (len(levels) + bool(top))]
+    lines += [
+        "",
+        "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories",
+        "",
+        "| method | labels | "
+        + " | ".join(f"L{lv}" for lv in levels)
+        + (f" | kept at L{top} (% of L0) |" if top else " |"),
+        "|---|---|" + "---|" * (len(levels) + bool(top)),
+    ]
     for m in methods:
         for s in shots:
             per_level = [_pick(recs, m, s, None, lv) for lv in levels]
             accs = [100 * _category_mean(rs, "acc_pi_6") for rs in per_level]
             cells = [f"{a:.1f}{star(rs)}" if rs else "-" for a, rs in zip(accs, per_level)]
             if top:
-                cells.append(f"{100 * accs[-1] / accs[0]:.0f}{star(_pick(recs, m, s))}" if accs[0] > 0 and not math.isnan(accs[-1]) else "-")
+                cells.append(
+                    f"{100 * accs[-1] / accs[0]:.0f}{star(_pick(recs, m, s))}"
+                    if accs[0] > 0 and not math.isnan(accs[-1])
+                    else "-"
+                )
             lines.append(f"| {get_method(m).title} | {s} | " + " | ".join(cells) + " |")
     order = {j.key: i for i, j in enumerate(plan_jobs(cfg))}
-    pl = sorted(((k, run) for k, run in res["runs"].items() if run["status"] == "ok" and run["records"] and run["records"][0].get("pseudo")),
-                key=lambda kv: order.get(kv[0], len(order)))  # in the order the runs are planned, re-runs included
+    pl = sorted(
+        (
+            (k, run)
+            for k, run in res["runs"].items()
+            if run["status"] == "ok" and run["records"] and run["records"][0].get("pseudo")
+        ),
+        key=lambda kv: order.get(kv[0], len(order)),
+    )  # in the order the runs are planned, re-runs included
     if pl:
-        lines += ["", "## Pseudo-labels (training pool; accuracy against the ground truth the training never sees)", "", "| run | pseudo-labelled | within pi/6 (%) | median error (deg) |", "|---|---|---|---|"]
+        lines += [
+            "",
+            "## Pseudo-labels (training pool; accuracy against the ground truth the training never sees)",
+            "",
+            "| run | pseudo-labelled | within pi/6 (%) | median error (deg) |",
+            "|---|---|---|---|",
+        ]
         for k, run in pl:
             seen = set()
             for r in run["records"]:
@@ -111,16 +169,27 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
                 seen.add(r["category"])
                 acc = f"{100 * p['pseudo_acc_pi_6']:.1f}" if p.get("pseudo_acc_pi_6") is not None else "-"
                 med = f"{p['pseudo_median_error_deg']:.1f}" if p.get("pseudo_median_error_deg") is not None else "-"
-                lines.append(f"| {k}{'' if k.split('/')[1] != 'all' else ' ' + r['category']} | {p.get('n_pseudo')} / {p.get('pool')} | {acc} | {med} |")
+                lines.append(
+                    f"| {k}{'' if k.split('/')[1] != 'all' else ' ' + r['category']} | {p.get('n_pseudo')} / "
+                    f"{p.get('pool')} | {acc} | {med} |"
+                )
     failed = [k for k, run in res["runs"].items() if run["status"] != "ok"]
     if failed:
         lines += ["", f"Failed runs ({len(failed)}): " + ", ".join(failed) + " (see their error.txt)."]
     secs = sum(run.get("seconds") or 0.0 for run in res["runs"].values())
     mach = next((run["machine"] for run in res["runs"].values() if "machine" in run), {})
-    shared = any(run.get("machine", {}).get("torch_threads", 0) < (run.get("machine", {}).get("cpus") or 0) for run in res["runs"].values())
+    shared = any(
+        run.get("machine", {}).get("torch_threads", 0) < (run.get("machine", {}).get("cpus") or 0)
+        for run in res["runs"].values()
+    )
     side = " (some ran side by side, `parallel`, each on a share of the threads: their times overlap)" if shared else ""
-    lines += ["", f"Run time summed over the runs: {secs / 60:.1f} minutes{side}, on {mach.get('cpus')} CPUs ({mach.get('processor')}, GPU: {mach.get('cuda')}); "
-              f"results in `results.json`, plots `accuracy_vs_labels.png`, `accuracy_vs_occlusion.png`.", ""]
+    lines += [
+        "",
+        f"Run time summed over the runs: {secs / 60:.1f} minutes{side}, on {mach.get('cpus')} CPUs "
+        f"({mach.get('processor')}, GPU: {mach.get('cuda')}); "
+        f"results in `results.json`, plots `accuracy_vs_labels.png`, `accuracy_vs_occlusion.png`.",
+        "",
+    ]
     (out / "tables.md").write_text("\n".join(lines))
     _plots(recs, methods, shots, levels, out)
     return out / "tables.md"
@@ -136,6 +205,7 @@ def nvsm_lead(recs: list[dict[str, Any]], other: str, shots: int, level: int = 0
     the same images, so it overstates the noise of the difference, and seed-to-seed training variation
     is not in it.
     """
+
     def by_pair(m):
         return {(r["category"], r["seed"]): r for r in _pick(recs, m, shots, None, level)}
 
@@ -153,11 +223,19 @@ def _against_nvsm(recs, methods, shots) -> list[str]:
     others = [m for m in methods if m != "nvsm"]
     if "nvsm" not in methods or not others:
         return []
-    lines = ["", "## NVSM minus each baseline: Acc@pi/6 (points) at L0", "",
-             "Over the (category, seed) pairs both have finished (how many in brackets). +- is one standard error from the size of the "
-             "test set alone (binomial, unpaired: an overestimate for two methods scored on the same images; seed-to-seed variation "
-             "is not in it). A lead under two standard errors is within the noise.", "",
-             "| baseline | " + " | ".join(f"{s} labels" for s in shots) + " |", "|---|" + "---|" * len(shots)]
+    lines = [
+        "",
+        "## NVSM minus each baseline: Acc@pi/6 (points) at L0",
+        "",
+        "Over the (category, seed) pairs both have finished (how many in brackets). +- is one standard error from "
+        "the size of the "
+        "test set alone (binomial, unpaired: an overestimate for two methods scored on the same images; "
+        "seed-to-seed variation "
+        "is not in it). A lead under two standard errors is within the noise.",
+        "",
+        "| baseline | " + " | ".join(f"{s} labels" for s in shots) + " |",
+        "|---|" + "---|" * len(shots),
+    ]
     for m in others:
         cells = []
         for s in shots:
@@ -172,8 +250,6 @@ def _plots(recs, methods, shots, levels, out: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-
 
     def mean(m, s, lv):
         return 100 * _category_mean(_pick(recs, m, s, None, lv), "acc_pi_6")
@@ -191,7 +267,9 @@ def _plots(recs, methods, shots, levels, out: Path) -> None:
     fig, axes = plt.subplots(1, len(shots), figsize=(4 * len(shots), 3.4), sharey=True, squeeze=False)
     for ax, s in zip(axes[0], shots):
         for m in methods:
-            ax.plot(levels, [mean(m, s, lv) for lv in levels], "o-", color=get_method(m).colour, label=get_method(m).title)
+            ax.plot(
+                levels, [mean(m, s, lv) for lv in levels], "o-", color=get_method(m).colour, label=get_method(m).title
+            )
         ax.set_title(f"{s} labels", fontsize=9)
         ax.set_xlabel("occlusion level")
         ax.set_xticks(levels, [f"L{lv}" for lv in levels])

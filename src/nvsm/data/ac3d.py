@@ -32,8 +32,7 @@ _MATERIAL_RE = re.compile(r'^MATERIAL\s+"([^"]*)"(.*)$')
 _QUOTED_RE = re.compile(r'^\s*(\w+)\s+"(.*)"')
 
 
-def convert_ac3d(spec: AssetSpec, work: Path, *, refresh: bool,
-             timings: dict[str, float]) -> list[Material]:
+def convert_ac3d(spec: AssetSpec, work: Path, *, refresh: bool, timings: dict[str, float]) -> list[Material]:
     """Rewrite the AC3D file into ``work``, run assimp; reuse an up-to-date conversion."""
     table_file, obj = work / "materials.json", work / "model.obj"
     stamp = {"version": CACHE_VERSION, "source": file_stamp(spec.path), "spec": spec_json(spec)}
@@ -52,20 +51,18 @@ def convert_ac3d(spec: AssetSpec, work: Path, *, refresh: bool,
     for stale in (obj, work / "model.mtl"):
         stale.unlink(missing_ok=True)
     try:
-        result = subprocess.run(["assimp", "export", "model.ac", "model.obj"], cwd=work,
-                                capture_output=True, text=True, timeout=300)
+        result = subprocess.run(
+            ["assimp", "export", "model.ac", "model.obj"], cwd=work, capture_output=True, text=True, timeout=300
+        )
     except FileNotFoundError as error:
-        raise AssetError(f"{spec.path}: the 'assimp' command is missing "
-                         "(apt-get install assimp-utils)") from error
+        raise AssetError(f"{spec.path}: the 'assimp' command is missing (apt-get install assimp-utils)") from error
     except subprocess.TimeoutExpired as error:
         raise AssetError(f"{spec.path}: assimp took longer than 300 s") from error
     if result.returncode != 0 or not obj.is_file():
         tail = (result.stdout + result.stderr).strip().splitlines()[-3:]
-        raise AssetError(f"{spec.path}: assimp export failed (exit {result.returncode}): "
-                         + " | ".join(tail))
+        raise AssetError(f"{spec.path}: assimp export failed (exit {result.returncode}): " + " | ".join(tail))
     timings["assimp"] = time.perf_counter() - t1
-    table_file.write_text(json_text(
-        {"stamp": stamp, "materials": [dataclasses.asdict(m) for m in table]}, indent=1))
+    table_file.write_text(json_text({"stamp": stamp, "materials": [dataclasses.asdict(m) for m in table]}, indent=1))
     return table
 
 
@@ -124,8 +121,7 @@ def _rewrite_ac(spec: AssetSpec, work: Path) -> list[Material]:
                     match = _QUOTED_RE.match(line)
                     texture_name = match.group(2) if match else line.split()[1]
                     if texture_name not in textures:
-                        textures[texture_name] = _copy_texture(texture_name, spec, work,
-                                                               len(textures))
+                        textures[texture_name] = _copy_texture(texture_name, spec, work, len(textures))
                     local = textures[texture_name]
                     if local is not None:
                         body.append(f'texture "{local}"')
@@ -137,12 +133,12 @@ def _rewrite_ac(spec: AssetSpec, work: Path) -> list[Material]:
                     texoff = (values[0], values[1])
             elif token == "numvert":
                 count = int(line.split()[1])
-                body.extend(lines[i:i + count + 1])
+                body.extend(lines[i : i + count + 1])
                 i += count
             elif token == "refs":
                 count = int(line.split()[1])
                 body.append(line)
-                for ref in lines[i + 1:i + count + 1]:
+                for ref in lines[i + 1 : i + count + 1]:
                     body.append(_transform_ref(ref, texrep, texoff))
                 i += count
             elif token == "mat":
@@ -150,18 +146,27 @@ def _rewrite_ac(spec: AssetSpec, work: Path) -> list[Material]:
                 key = (object_id, mat, texture_name)
                 if key not in index:
                     if not 0 <= mat < len(source_materials):
-                        raise AssetError(f"{spec.path}: object {object_name!r} uses material {mat}"
-                                         f" of {len(source_materials)}")
+                        raise AssetError(
+                            f"{spec.path}: object {object_name!r} uses material {mat} of {len(source_materials)}"
+                        )
                     _, colour, transparency, _ = source_materials[mat]
                     dropped = bool(
                         (drop_obj is not None and drop_obj.search(object_name))
-                        or (drop_tex is not None and texture_name
-                            and drop_tex.search(texture_name)))
+                        or (drop_tex is not None and texture_name and drop_tex.search(texture_name))
+                    )
                     index[key] = len(table)
-                    table.append(Material(
-                        name=f"p{len(table):04d}", object=object_name, colour=colour,
-                        transparency=transparency, texture=textures.get(texture_name or ""),
-                        texture_source=texture_name, dropped=dropped, ac_material=mat))
+                    table.append(
+                        Material(
+                            name=f"p{len(table):04d}",
+                            object=object_name,
+                            colour=colour,
+                            transparency=transparency,
+                            texture=textures.get(texture_name or ""),
+                            texture_source=texture_name,
+                            dropped=dropped,
+                            ac_material=mat,
+                        )
+                    )
                 body.append(f"mat {index[key]}")
             else:
                 body.append(line)
@@ -202,7 +207,7 @@ def _parse_material(line: str, path: Path) -> tuple[str, tuple[float, float, flo
     try:
         if "rgb" in words:
             k = words.index("rgb")
-            colour = tuple(float(v) for v in words[k + 1:k + 4])  # type: ignore[assignment]
+            colour = tuple(float(v) for v in words[k + 1 : k + 4])  # type: ignore[assignment]
         if "trans" in words:
             transparency = float(words[words.index("trans") + 1])
     except (ValueError, IndexError) as error:
@@ -221,8 +226,7 @@ def _copy_texture(name: str, spec: AssetSpec, work: Path, number: int) -> str | 
         with Image.open(source) as image:
             image.convert("RGBA").save(work / local, compress_level=1)
     except (OSError, ValueError) as error:
-        logger.warning("%s: cannot read texture %s (%s); using the material colour",
-                       spec.path, source, error)
+        logger.warning("%s: cannot read texture %s (%s); using the material colour", spec.path, source, error)
         return None
     return local
 
@@ -279,8 +283,7 @@ def load_parts(work: Path, table: list[Material], spec: AssetSpec) -> list[Part]
     try:
         scene = trimesh.load(work / "model.obj", force="scene", process=False)
     except Exception as error:  # trimesh raises many types on bad files
-        raise AssetError(f"{spec.path}: trimesh cannot read the converted "
-                         f"{work / 'model.obj'}: {error}") from error
+        raise AssetError(f"{spec.path}: trimesh cannot read the converted {work / 'model.obj'}: {error}") from error
     if not isinstance(scene, trimesh.Scene):
         raise AssetError(f"{spec.path}: trimesh read {work / 'model.obj'} as {type(scene)}")
     images: dict[str, Image.Image] = {}
@@ -292,12 +295,16 @@ def load_parts(work: Path, table: list[Material], spec: AssetSpec) -> list[Part]
         material_name = getattr(getattr(visual, "material", None), "name", None) or geometry_name
         material = by_name.get(material_name) or by_name.get(geometry_name.split("_")[0])
         if material is None:
-            logger.warning("%s: geometry %r has no known material; kept as grey",
-                           spec.path, geometry_name)
+            logger.warning("%s: geometry %r has no known material; kept as grey", spec.path, geometry_name)
             material = Material(geometry_name, geometry_name, (0.6, 0.6, 0.6), 0.0)
         if material.dropped or material.transparency > 0.9:
-            logger.debug("%s: dropped object %r (texture %r, transparency %.2f)", spec.name,
-                         material.object, material.texture_source, material.transparency)
+            logger.debug(
+                "%s: dropped object %r (texture %r, transparency %.2f)",
+                spec.name,
+                material.object,
+                material.texture_source,
+                material.transparency,
+            )
             continue
         uv = getattr(visual, "uv", None)
         image = None
@@ -307,15 +314,24 @@ def load_parts(work: Path, table: list[Material], spec: AssetSpec) -> list[Part]
                     images[material.texture] = img.convert("RGBA")
             image = images[material.texture]
             if uv is None or len(uv) != len(geometry.vertices):
-                logger.info("%s: object %r has texture %r but no UVs; using its mean colour",
-                            spec.path, material.object, material.texture_source)
+                logger.info(
+                    "%s: object %r has texture %r but no UVs; using its mean colour",
+                    spec.path,
+                    material.object,
+                    material.texture_source,
+                )
                 uv = None
-        parts.append(Part(
-            vertices=np.asarray(geometry.vertices, dtype=np.float64),
-            faces=np.asarray(geometry.faces, dtype=np.int64),
-            uv=None if uv is None else np.asarray(uv, dtype=np.float64),
-            image=image, image_key=material.texture, colour=material.colour,
-            label=material.object))
+        parts.append(
+            Part(
+                vertices=np.asarray(geometry.vertices, dtype=np.float64),
+                faces=np.asarray(geometry.faces, dtype=np.int64),
+                uv=None if uv is None else np.asarray(uv, dtype=np.float64),
+                image=image,
+                image_key=material.texture,
+                colour=material.colour,
+                label=material.object,
+            )
+        )
     return parts
 
 

@@ -37,16 +37,31 @@ def read_cached_mesh(work: Path, spec: AssetSpec, settings: dict[str, Any]) -> T
     except (OSError, ValueError, KeyError) as error:
         logger.debug("%s: unreadable cache in %s (%s)", spec.name, work, error)
         return None
-    return TexturedMesh(vertices, faces, uv, atlas, spec, float(saved["native_scale"]),
-                        np.asarray(saved["native_center"], dtype=np.float32))
+    return TexturedMesh(
+        vertices,
+        faces,
+        uv,
+        atlas,
+        spec,
+        float(saved["native_scale"]),
+        np.asarray(saved["native_center"], dtype=np.float32),
+    )
 
 
 def write_cached_mesh(work: Path, mesh: TexturedMesh, settings: dict[str, Any]) -> None:
     np.savez(work / "mesh.npz", vertices=mesh.vertices, faces=mesh.faces, uv=mesh.uv)
     mesh.texture.save(work / "atlas.png", compress_level=1)
-    (work / "mesh.json").write_text(json_text({
-        "settings": settings, "native_scale": mesh.native_scale,
-        "native_center": mesh.native_center.tolist(), "faces": len(mesh.faces)}, indent=1))
+    (work / "mesh.json").write_text(
+        json_text(
+            {
+                "settings": settings,
+                "native_scale": mesh.native_scale,
+                "native_center": mesh.native_center.tolist(),
+                "faces": len(mesh.faces),
+            },
+            indent=1,
+        )
+    )
 
 
 def file_stamp(path: Path) -> list[Any]:
@@ -55,7 +70,15 @@ def file_stamp(path: Path) -> list[Any]:
 
 
 def spec_json(spec: AssetSpec) -> dict[str, Any]:
-    return {k: (str(v) if isinstance(v, Path) else
-                [str(x) for x in v] if k == "texture_dirs" else
-                [list(r) for r in v] if k == "native_to_canonical" else v)
-            for k, v in dataclasses.asdict(spec).items()}
+    return {
+        k: (
+            str(v)
+            if isinstance(v, Path)
+            else [str(x) for x in v]
+            if k == "texture_dirs"
+            else [list(r) for r in v]
+            if k == "native_to_canonical"
+            else v
+        )
+        for k, v in dataclasses.asdict(spec).items()
+    }

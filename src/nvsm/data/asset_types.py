@@ -131,21 +131,21 @@ class Material:
     object: str
     colour: tuple[float, float, float]
     transparency: float
-    texture: str | None = None          # PNG file name in the cache folder
-    texture_source: str | None = None   # the name the AC3D file used
+    texture: str | None = None  # PNG file name in the cache folder
+    texture_source: str | None = None  # the name the AC3D file used
     dropped: bool = False
-    ac_material: int = 0                # index of the AC3D material it copies
+    ac_material: int = 0  # index of the AC3D material it copies
 
 
 @dataclasses.dataclass
 class Part:
     """Geometry of one material, before baking."""
 
-    vertices: np.ndarray                # (n, 3) float64
-    faces: np.ndarray                   # (m, 3) int64
-    uv: np.ndarray | None               # (n, 2) or None
-    image: Image.Image | None           # RGBA texture or None for a flat colour
-    image_key: str | None               # identifies the texture for sharing atlas space
+    vertices: np.ndarray  # (n, 3) float64
+    faces: np.ndarray  # (m, 3) int64
+    uv: np.ndarray | None  # (n, 2) or None
+    image: Image.Image | None  # RGBA texture or None for a flat colour
+    image_key: str | None  # identifies the texture for sharing atlas space
     colour: tuple[float, float, float]
     label: str
 

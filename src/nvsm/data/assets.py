@@ -115,8 +115,7 @@ FLIGHTGEAR_DIR = Path(os.environ.get("NVSM_FLIGHTGEAR_DIR", "/usr/share/games/fl
 _FRONT_PLUS_X: tuple[tuple[float, float, float], ...] = ((0, 0, -1), (-1, 0, 0), (0, 1, 0))
 
 
-def _turned(rotation: tuple[tuple[float, float, float], ...], degrees: int
-            ) -> tuple[tuple[float, float, float], ...]:
+def _turned(rotation: tuple[tuple[float, float, float], ...], degrees: int) -> tuple[tuple[float, float, float], ...]:
     """``Rz(degrees) @ rotation``: turn a canonical frame about the up axis."""
     c, s = round(math.cos(math.radians(degrees))), round(math.sin(math.radians(degrees)))
     turn = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float64)
@@ -127,7 +126,8 @@ def _turned(rotation: tuple[tuple[float, float, float], ...], degrees: int
 #: Models whose front does not follow their package's convention, by ``AssetSpec.name``
 #: (found on the contact sheets: these ships are modelled along AC3D's z axis, bow at -z).
 _FRONT_OVERRIDES: dict[str, tuple[tuple[float, float, float], ...]] = {
-    name: _turned(FRONT_MINUS_X, 90) for name in (
+    name: _turned(FRONT_MINUS_X, 90)
+    for name in (
         "fgmodels/Civilian/LargeFerry",
         "fgmodels/Civilian/MerchantLivestockCarrier",
         "fgmodels/Military/Carrier_A01",
@@ -141,8 +141,7 @@ _FRONT_OVERRIDES: dict[str, tuple[tuple[float, float, float], ...]] = {
 #: or a near-copy of another instance.
 _SHIPS_LEFT_OUT = {
     "Civilian/barge.ac": "a rectangular barge: front and back look the same",
-    "Military/MaritimePrepositioningForceShip.ac":
-        "same ship as Civilian/Maritime-Pre-Positioning-Ship",
+    "Military/MaritimePrepositioningForceShip.ac": "same ship as Civilian/Maritime-Pre-Positioning-Ship",
     "Military/CG-57-high-detail/CG-57.ac": "180k-face version of Military/CG-57/CG57.ac",
 }
 
@@ -155,8 +154,10 @@ _LICENCES = {
 
 # Sub-geometry that is not part of the vehicle, matched on AC3D object and texture names.
 _WATER_OBJECTS = r"(?i)(wake|ground|^sea|water|ocean|bow_?wave|spray|foam|splash)"
-_AIRCRAFT_OBJECTS = (r"(?i)(prop.?(blur|disc|disk)|blur|prop\w*\.fast|shadow|flare|halo"
-                     r"|^chute\b|parachute|drogue)")
+_AIRCRAFT_OBJECTS = (
+    r"(?i)(prop.?(blur|disc|disk)|blur|prop\w*\.fast|shadow|flare|halo"
+    r"|^chute\b|parachute|drogue)"
+)
 _WATER_TEXTURES = r"(?i)(wake|foam|spray|steam)"
 _AIRCRAFT_TEXTURES = r"(?i)(blur|propdisc|prop_spin|spinning|flare|halo)"
 
@@ -175,11 +176,13 @@ def install_instructions(categories: Iterable[str] = CATEGORIES, render: bool = 
     if render:
         apt.extend(APT_RENDER_PACKAGES)
     pip = list(PIP_PACKAGES) + (list(PIP_RENDER_PACKAGES) if render else [])
-    return "\n".join([
-        "apt-get update",
-        "apt-get install -y --no-install-recommends " + " ".join(dict.fromkeys(apt)),
-        "pip install " + " ".join(pip),
-    ])
+    return "\n".join(
+        [
+            "apt-get update",
+            "apt-get install -y --no-install-recommends " + " ".join(dict.fromkeys(apt)),
+            "pip install " + " ".join(pip),
+        ]
+    )
 
 
 def missing_requirements(categories: Iterable[str] = CATEGORIES) -> list[str]:
@@ -191,8 +194,11 @@ def missing_requirements(categories: Iterable[str] = CATEGORIES) -> list[str]:
         import trimesh  # noqa: F401
     except ImportError:
         missing.append("the Python package trimesh (pip install trimesh)")
-    roots = {"car": TORCS_DIR / "cars", "aeroplane": FLIGHTGEAR_DIR / "AI" / "Aircraft",
-             "boat": FLIGHTGEAR_DIR / "Models" / "Maritime"}
+    roots = {
+        "car": TORCS_DIR / "cars",
+        "aeroplane": FLIGHTGEAR_DIR / "AI" / "Aircraft",
+        "boat": FLIGHTGEAR_DIR / "Models" / "Maritime",
+    }
     for category in categories:
         _check_category(category)
         if not roots[category].is_dir():
@@ -245,8 +251,11 @@ def list_instances(
     else:
         specs = _list_fg_ships(Path(flightgear_dir), include_military_ships)
     if not specs:
-        logger.warning("no %s models found; install: %s", category,
-                       install_instructions([category], render=False).replace("\n", "; "))
+        logger.warning(
+            "no %s models found; install: %s",
+            category,
+            install_instructions([category], render=False).replace("\n", "; "),
+        )
     return sorted(specs, key=lambda s: s.name)
 
 
@@ -263,15 +272,19 @@ def _list_torcs(root: Path) -> list[AssetSpec]:
             continue
         licence = _dep5_licence(copyright_text, f"data/cars/models/{car_dir.name}/x")
         xml = car_dir / f"{car_dir.name}.xml"
-        specs.append(AssetSpec(
-            category="car", name=f"torcs/{car_dir.name}", package="torcs-data", path=model,
-            licence=_LICENCES["torcs-data:free-art" if licence == "Free-Art-License"
-                              else "torcs-data"],
-            texture_dirs=(car_dir, root / "data" / "textures"),
-            native_to_canonical=_FRONT_OVERRIDES.get(f"torcs/{car_dir.name}", _FRONT_PLUS_X),
-            drop_objects=r"(?i)shadow",
-            wheels_xml=xml if xml.is_file() else None,
-        ))
+        specs.append(
+            AssetSpec(
+                category="car",
+                name=f"torcs/{car_dir.name}",
+                package="torcs-data",
+                path=model,
+                licence=_LICENCES["torcs-data:free-art" if licence == "Free-Art-License" else "torcs-data"],
+                texture_dirs=(car_dir, root / "data" / "textures"),
+                native_to_canonical=_FRONT_OVERRIDES.get(f"torcs/{car_dir.name}", _FRONT_PLUS_X),
+                drop_objects=r"(?i)shadow",
+                wheels_xml=xml if xml.is_file() else None,
+            )
+        )
     return specs
 
 
@@ -287,18 +300,28 @@ def _list_fg_aircraft(root: Path, all_liveries: bool) -> list[AssetSpec]:
         if found is None:
             continue
         model, liveries = found
-        chosen: Sequence[Path | None] = liveries if all_liveries and liveries else [
-            _default_livery(liveries)]
+        chosen: Sequence[Path | None] = liveries if all_liveries and liveries else [_default_livery(liveries)]
         for livery in chosen:
             name = f"fgai/{type_dir.name}" + (f"/{livery.name}" if all_liveries and livery else "")
-            dirs = tuple(d for d in (livery, type_dir / "Textures", model.parent / "Textures",
-                                     model.parent / "Liveries", type_dir) if d is not None)
-            specs.append(AssetSpec(
-                category="aeroplane", name=name, package="flightgear-data-ai", path=model,
-                licence=_LICENCES["flightgear-data-ai"], texture_dirs=dirs, texture_root=aircraft,
-                native_to_canonical=_FRONT_OVERRIDES.get(name, FRONT_MINUS_X),
-                drop_objects=_AIRCRAFT_OBJECTS, drop_textures=_AIRCRAFT_TEXTURES,
-            ))
+            dirs = tuple(
+                d
+                for d in (livery, type_dir / "Textures", model.parent / "Textures", model.parent / "Liveries", type_dir)
+                if d is not None
+            )
+            specs.append(
+                AssetSpec(
+                    category="aeroplane",
+                    name=name,
+                    package="flightgear-data-ai",
+                    path=model,
+                    licence=_LICENCES["flightgear-data-ai"],
+                    texture_dirs=dirs,
+                    texture_root=aircraft,
+                    native_to_canonical=_FRONT_OVERRIDES.get(name, FRONT_MINUS_X),
+                    drop_objects=_AIRCRAFT_OBJECTS,
+                    drop_textures=_AIRCRAFT_TEXTURES,
+                )
+            )
     return specs
 
 
@@ -321,8 +344,11 @@ def _fg_model_and_liveries(type_dir: Path) -> tuple[Path, list[Path]] | None:
         model = max(uses, key=lambda p: (len(uses[p]) + 1, p.stat().st_size))
         liveries = sorted(uses[model]) or _liveries(type_dir)
         return model, liveries
-    models = [p for p in [*type_dir.glob("*.ac"), *(type_dir / "Models").glob("*.ac")]
-              if not re.search(_AIRCRAFT_HELPERS, p.stem)]
+    models = [
+        p
+        for p in [*type_dir.glob("*.ac"), *(type_dir / "Models").glob("*.ac")]
+        if not re.search(_AIRCRAFT_HELPERS, p.stem)
+    ]
     if not models:
         return None
     return max(models, key=lambda p: (p.stat().st_size, p.name)), _liveries(type_dir)
@@ -377,15 +403,21 @@ def _list_fg_ships(root: Path, include_military: bool) -> list[AssetSpec]:
             continue
         group = relative.split("/", 1)[0] if relative else model.parent.parent.name
         name = f"fgmodels/{group}/{model.stem}"
-        specs.append(AssetSpec(
-            category="boat", name=name, package="flightgear-data-models", path=model,
-            licence=_LICENCES["flightgear-data-models"],
-            texture_dirs=(model.parent, maritime / "Civilian", maritime / "Military"),
-            texture_root=root / "Models",
-            native_to_canonical=_FRONT_OVERRIDES.get(name, FRONT_MINUS_X),
-            drop_objects=_WATER_OBJECTS, drop_textures=_WATER_TEXTURES,
-            remove_water_sheets=True,
-        ))
+        specs.append(
+            AssetSpec(
+                category="boat",
+                name=name,
+                package="flightgear-data-models",
+                path=model,
+                licence=_LICENCES["flightgear-data-models"],
+                texture_dirs=(model.parent, maritime / "Civilian", maritime / "Military"),
+                texture_root=root / "Models",
+                native_to_canonical=_FRONT_OVERRIDES.get(name, FRONT_MINUS_X),
+                drop_objects=_WATER_OBJECTS,
+                drop_textures=_WATER_TEXTURES,
+                remove_water_sheets=True,
+            )
+        )
     return specs
 
 
@@ -418,9 +450,13 @@ def load_instance(
     work = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     work = work / spec.category / spec.key
     work.mkdir(parents=True, exist_ok=True)
-    settings = {"version": CACHE_VERSION, "source": file_stamp(spec.path),
-                "spec": spec_json(spec), "max_texture_size": max_texture_size,
-                "max_atlas_size": max_atlas_size}
+    settings = {
+        "version": CACHE_VERSION,
+        "source": file_stamp(spec.path),
+        "spec": spec_json(spec),
+        "max_texture_size": max_texture_size,
+        "max_atlas_size": max_atlas_size,
+    }
     if not refresh:
         cached = read_cached_mesh(work, spec, settings)
         if cached is not None:
@@ -451,13 +487,18 @@ def load_instance(
         raise AssetError(f"{spec.path}: degenerate geometry (zero extent)")
     mesh = TexturedMesh(
         vertices=((vertices - centre) / extent).astype(np.float32),
-        faces=faces.astype(np.int64), uv=uv.astype(np.float32), texture=atlas, spec=spec,
-        native_scale=extent, native_center=centre.astype(np.float32), timings=timings)
+        faces=faces.astype(np.int64),
+        uv=uv.astype(np.float32),
+        texture=atlas,
+        spec=spec,
+        native_scale=extent,
+        native_center=centre.astype(np.float32),
+        timings=timings,
+    )
     timings["assemble"] = time.perf_counter() - t2
     write_cached_mesh(work, mesh, settings)
     timings["total"] = time.perf_counter() - t0
-    logger.debug("%s: %d faces, %s", spec.name, len(mesh.faces),
-                 ", ".join(f"{k} {v:.2f}s" for k, v in timings.items()))
+    logger.debug("%s: %d faces, %s", spec.name, len(mesh.faces), ", ".join(f"{k} {v:.2f}s" for k, v in timings.items()))
     return mesh
 
 

@@ -20,7 +20,7 @@ logger = logging.getLogger(__name__)
 class _Rect:
     """Atlas space for one texture (tiled over its UV range) or one flat colour."""
 
-    pixels: np.ndarray                  # (h, w, 4) uint8, without padding
+    pixels: np.ndarray  # (h, w, 4) uint8, without padding
     u0: int = 0
     v0: int = 0
     tiles_u: int = 1
@@ -34,8 +34,9 @@ _PAD = 2
 _MAX_TILES = 64
 
 
-def bake_atlas(parts: list[Part], max_texture_size: int, max_atlas_size: int
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Image.Image]:
+def bake_atlas(
+    parts: list[Part], max_texture_size: int, max_atlas_size: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Image.Image]:
     """Concatenate the parts into one mesh whose UVs point into one RGBA atlas.
 
     A textured part keeps its UVs; a texture repeated over a UV range of several units
@@ -58,8 +59,7 @@ def bake_atlas(parts: list[Part], max_texture_size: int, max_atlas_size: int
     scale = 1.0
     for _attempt in range(8):
         for key, members in groups.items():
-            rects[key] = _make_rect(key, [parts[i] for i in members],
-                                    max(4, int(max_texture_size * scale)))
+            rects[key] = _make_rect(key, [parts[i] for i in members], max(4, int(max_texture_size * scale)))
         width, height = _pack(list(rects.values()))
         if max(width, height) <= max_atlas_size:
             break
@@ -70,7 +70,7 @@ def bake_atlas(parts: list[Part], max_texture_size: int, max_atlas_size: int
     atlas = np.zeros((height, width, 4), dtype=np.uint8)
     for rect in rects.values():
         padded = np.pad(rect.pixels, ((_PAD, _PAD), (_PAD, _PAD), (0, 0)), mode="edge")
-        atlas[rect.y:rect.y + padded.shape[0], rect.x:rect.x + padded.shape[1]] = padded
+        atlas[rect.y : rect.y + padded.shape[0], rect.x : rect.x + padded.shape[1]] = padded
 
     vertices, faces, uvs = [], [], []
     offset = 0
@@ -93,8 +93,7 @@ def bake_atlas(parts: list[Part], max_texture_size: int, max_atlas_size: int
             vertices.append(part.vertices)
             faces.append(part.faces + offset)
             offset += n
-    return (np.concatenate(vertices), np.concatenate(faces), np.concatenate(uvs),
-            Image.fromarray(atlas, "RGBA"))
+    return (np.concatenate(vertices), np.concatenate(faces), np.concatenate(uvs), Image.fromarray(atlas, "RGBA"))
 
 
 def _make_rect(key: tuple[Any, ...], members: list[Part], max_size: int) -> _Rect:
@@ -111,13 +110,15 @@ def _make_rect(key: tuple[Any, ...], members: list[Part], max_size: int) -> _Rec
     u1, v1 = np.ceil(uv.max(axis=0) - eps).astype(int)
     tiles_u, tiles_v = max(1, int(u1 - u0)), max(1, int(v1 - v0))
     if tiles_u > _MAX_TILES or tiles_v > _MAX_TILES:
-        logger.debug("texture %s repeats %dx%d times; using its mean colour",
-                     members[0].image_key, tiles_u, tiles_v)
+        logger.debug("texture %s repeats %dx%d times; using its mean colour", members[0].image_key, tiles_u, tiles_v)
         return _Rect(_colour_patch(_mean_colour(image) * colour), flat=True)
     w, h = image.size
     shrink = min(1.0, max_size / (w * tiles_u), max_size / (h * tiles_v))
-    tile = image if shrink >= 1.0 else image.resize(
-        (max(1, round(w * shrink)), max(1, round(h * shrink))), Image.Resampling.BOX)
+    tile = (
+        image
+        if shrink >= 1.0
+        else image.resize((max(1, round(w * shrink)), max(1, round(h * shrink))), Image.Resampling.BOX)
+    )
     pixels = np.asarray(tile, dtype=np.float64)
     pixels[..., :3] *= colour
     pixels = np.tile(np.clip(pixels + 0.5, 0, 255).astype(np.uint8), (tiles_v, tiles_u, 1))
@@ -132,8 +133,7 @@ def _colour_patch(rgb: np.ndarray) -> np.ndarray:
 
 
 def _mean_colour(image: Image.Image) -> np.ndarray:
-    pixels = np.asarray(image.convert("RGBA").resize((16, 16), Image.Resampling.BOX),
-                        dtype=np.float64)
+    pixels = np.asarray(image.convert("RGBA").resize((16, 16), Image.Resampling.BOX), dtype=np.float64)
     alpha = pixels[..., 3:] / 255.0
     return (pixels[..., :3] * alpha).sum(axis=(0, 1)) / max(alpha.sum(), 1e-6) / 255.0
 

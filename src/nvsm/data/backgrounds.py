@@ -33,7 +33,22 @@ log = logging.getLogger(__name__)
 APT_PACKAGES = ("plasma-workspace-wallpapers", "mate-backgrounds")
 WALLPAPER_DIR = Path("/usr/share/wallpapers")
 MATE_DIR = Path("/usr/share/backgrounds/mate")
-SKIMAGE_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "brick", "grass", "gravel", "colorwheel", "motorcycle_left", "hubble_deep_field", "immunohistochemistry", "retina", "cat", "logo")
+SKIMAGE_PHOTOS = (
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "brick",
+    "grass",
+    "gravel",
+    "colorwheel",
+    "motorcycle_left",
+    "hubble_deep_field",
+    "immunohistochemistry",
+    "retina",
+    "cat",
+    "logo",
+)
 
 
 @dataclass
@@ -46,7 +61,10 @@ def _shrink(img: Image.Image, max_side: int) -> np.ndarray:
     img = img.convert("RGB")
     s = max(img.size)
     if s > max_side:
-        img = img.resize((max(1, round(img.width * max_side / s)), max(1, round(img.height * max_side / s))), Image.Resampling.LANCZOS)
+        img = img.resize(
+            (max(1, round(img.width * max_side / s)), max(1, round(img.height * max_side / s))),
+            Image.Resampling.LANCZOS,
+        )
     return np.asarray(img)
 
 
@@ -129,7 +147,11 @@ def _decode_backgrounds(files: list[Path], max_side: int) -> list[Background]:
     for p in files:
         try:
             with Image.open(p) as im:
-                out.append(Background(f"{p.parent.parent.parent.name if p.parent.name == 'images' else p.stem}", _shrink(im, max_side)))
+                out.append(
+                    Background(
+                        f"{p.parent.parent.parent.name if p.parent.name == 'images' else p.stem}", _shrink(im, max_side)
+                    )
+                )
         except OSError as exc:
             log.warning("skipping background %s: %s", p, exc)
     try:
@@ -155,8 +177,11 @@ def _decode_backgrounds(files: list[Path], max_side: int) -> list[Background]:
     return out
 
 
-def split_backgrounds(backgrounds: list[Background], test_fraction: float = 0.25) -> tuple[list[Background], list[Background]]:
+def split_backgrounds(
+    backgrounds: list[Background], test_fraction: float = 0.25
+) -> tuple[list[Background], list[Background]]:
     """Deterministic train/test split of the backgrounds by a hash of their names."""
+
     def h(b: Background) -> float:
         return int(hashlib.sha256(b.name.encode()).hexdigest()[:8], 16) / 0xFFFFFFFF
 

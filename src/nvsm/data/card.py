@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -50,38 +50,54 @@ def dataset_card(root: str | Path) -> str:
     ds = Dataset(root)
     meta = ds.meta
     gen = meta.get("generator", {})
-    lines = [f"Dataset `{Path(root).name}`: source **{meta['source']}**, format v{meta['version']}, created {meta['created']}, "
-             f"content sha256 `{meta['content_sha256'][:16]}...`."]
+    lines = [
+        f"Dataset `{Path(root).name}`: source **{meta['source']}**, format v{meta['version']}, created "
+        f"{meta['created']}, "
+        f"content sha256 `{meta['content_sha256'][:16]}...`."
+    ]
     if gen.get("warning"):
         lines.append(f"\n**{gen['warning']}**")
-    levels = sorted({lv for c in meta["categories"].values() for s in c["splits"].values() for lv in s["occlusion_levels"]}, key=int)
+    levels = sorted(
+        {lv for c in meta["categories"].values() for s in c["splits"].values() for lv in s["occlusion_levels"]}, key=int
+    )
     # label kinds (format version 2): shown when any split holds records without a full pose
     kinds = any(set(s.get("labels", {})) - {"pose"} for c in meta["categories"].values() for s in c["splits"].values())
-    head = ("| category | split | instances | images | " + " | ".join(f"L{lv}" for lv in levels) + " |"
-            + (" labels |" if kinds else ""))
+    head = (
+        "| category | split | instances | images | "
+        + " | ".join(f"L{lv}" for lv in levels)
+        + " |"
+        + (" labels |" if kinds else "")
+    )
     lines += ["", head, "|" + "---|" * (4 + len(levels) + kinds)]
     for cat, c in sorted(meta["categories"].items()):
         for split, s in sorted(c["splits"].items()):
             labels = ", ".join(f"{k} {v}" for k, v in sorted(s.get("labels", {"pose": s["images"]}).items()))
             lines.append(
                 f"| {cat} | {split} | {s['instances']} | {s['images']} | "
-                + " | ".join(str(s["occlusion_levels"].get(lv, 0)) for lv in levels) + " |"
+                + " | ".join(str(s["occlusion_levels"].get(lv, 0)) for lv in levels)
+                + " |"
                 + (f" {labels} |" if kinds else "")
             )
     cfg = gen.get("config")
     if cfg:
         lines.append("")
         lines.append(
-            f"Crops {', '.join(f'{k} {v[0]}x{v[1]}' for k, v in gen.get('camera', {}).get('crop', {}).items())} (HxW), focal "
+            f"Crops {', '.join(f'{k} {v[0]}x{v[1]}' for k, v in gen.get('camera', {}).get('crop', {}).items())} "
+            "(HxW), focal "
             f"{gen.get('camera', {}).get('focal')}, distance 5 (+-{cfg['distance_jitter']:.0%}), seed {cfg['seed']}, "
             f"scale {cfg['scale']}; built in {gen.get('build_seconds')} s."
         )
     if gen.get("asset_packages"):
-        lines.append("Debian packages: " + ", ".join(f"{k} {v}" for k, v in sorted(gen["asset_packages"].items())) + ".")
+        lines.append(
+            "Debian packages: " + ", ".join(f"{k} {v}" for k, v in sorted(gen["asset_packages"].items())) + "."
+        )
     if gen.get("cuboid_ranges"):
         lines.append(
             "Cuboids (99% of the instances' vertices): "
-            + "; ".join(f"{c} " + " x ".join(f"[{lo:.2f}, {hi:.2f}]" for lo, hi in r) for c, r in sorted(gen["cuboid_ranges"].items()))
+            + "; ".join(
+                f"{c} " + " x ".join(f"[{lo:.2f}, {hi:.2f}]" for lo, hi in r)
+                for c, r in sorted(gen["cuboid_ranges"].items())
+            )
             + "."
         )
     return "\n".join(lines) + "\n"

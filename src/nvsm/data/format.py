@@ -60,9 +60,10 @@ import os
 import shutil
 import time
 from collections import Counter
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from nvsm.io import json_text
 from nvsm.metrics import VIEWPOINTS
@@ -99,7 +100,10 @@ def crop_size(category: str, scale: float = 1.0, multiple: int = 8) -> tuple[int
     if not scale > 0:
         raise ValueError(f"scale: must be positive, got {scale}")
     h, w = CROP_SIZES[category]
-    return (max(multiple, int(round(h * scale / multiple)) * multiple), max(multiple, int(round(w * scale / multiple)) * multiple))
+    return (
+        max(multiple, int(round(h * scale / multiple)) * multiple),
+        max(multiple, int(round(w * scale / multiple)) * multiple),
+    )
 
 
 FORMAT_NAME = "nvsm-dataset"
@@ -125,8 +129,10 @@ def check_name(name: Any, what: str, where: str) -> str:
         DatasetError: naming ``where`` and the bad name.
     """
     if not isinstance(name, str) or not name or name in (".", "..") or any(c in name for c in "/\\\0"):
-        raise DatasetError(f"{where}: {what} {name!r} is not a plain name (no '/', '\\', '..'); refused, "
-                           "as a path made from it could reach outside the dataset")
+        raise DatasetError(
+            f"{where}: {what} {name!r} is not a plain name (no '/', '\\', '..'); refused, "
+            "as a path made from it could reach outside the dataset"
+        )
     return name
 
 
@@ -141,13 +147,16 @@ def check_relative(folder: Path, rel: Any, what: str, where: str) -> Path:
     if not isinstance(rel, str) or not rel:
         raise DatasetError(f"{where}: {what} must be a path relative to {folder}, got {rel!r}")
     if Path(rel).is_absolute() or rel.startswith(("/", "\\")) or (len(rel) > 1 and rel[1] == ":"):
-        raise DatasetError(f"{where}: {what} {rel!r} is an absolute path; records hold paths relative to their "
-                           f"split folder {folder} (refused, nothing read)")
+        raise DatasetError(
+            f"{where}: {what} {rel!r} is an absolute path; records hold paths relative to their "
+            f"split folder {folder} (refused, nothing read)"
+        )
     path = folder / rel
     base = folder.resolve()
     if not path.resolve().is_relative_to(base):
-        raise DatasetError(f"{where}: {what} {rel!r} resolves outside its split folder {folder} "
-                           "(refused, nothing read)")
+        raise DatasetError(
+            f"{where}: {what} {rel!r} resolves outside its split folder {folder} (refused, nothing read)"
+        )
     return path
 
 
@@ -266,7 +275,8 @@ class Annotation:
         """
         if self.label != "pose":
             raise DatasetError(
-                f"record {self.id}: carries no pose (label {self.label!r}); it cannot serve as a pose label")
+                f"record {self.id}: carries no pose (label {self.label!r}); it cannot serve as a pose label"
+            )
         return [self.azimuth, self.elevation, self.theta, self.distance]  # type: ignore[list-item]
 
     def to_json(self) -> str:
@@ -278,9 +288,13 @@ class Annotation:
         return json_text(d, sort_keys=True)
 
     @staticmethod
-    def from_dict(d: dict[str, Any], where: str = "") -> "Annotation":
+    def from_dict(d: dict[str, Any], where: str = "") -> Annotation:
         names = {f.name for f in dataclasses.fields(Annotation)}
-        required = {f.name for f in dataclasses.fields(Annotation) if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}  # type: ignore[misc]
+        required = {
+            f.name
+            for f in dataclasses.fields(Annotation)
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        }  # type: ignore[misc]
         missing = required - d.keys()
         if missing:
             raise DatasetError(f"{where}: record lacks {sorted(missing)}")
@@ -309,12 +323,13 @@ class Annotation:
             given = [k for k in angles if getattr(self, k) is not None]
             if given:
                 raise DatasetError(
-                    f"{where}: a record with label {self.label!r} must have null {list(angles)}, "
-                    f"got values for {given}")
+                    f"{where}: a record with label {self.label!r} must have null {list(angles)}, got values for {given}"
+                )
         if self.label == "viewpoint":
             if self.viewpoint not in VIEWPOINTS:
                 raise DatasetError(
-                    f"{where}: label 'viewpoint' needs viewpoint in {list(VIEWPOINTS)}, got {self.viewpoint!r}")
+                    f"{where}: label 'viewpoint' needs viewpoint in {list(VIEWPOINTS)}, got {self.viewpoint!r}"
+                )
         elif self.viewpoint is not None:
             raise DatasetError(f"{where}: viewpoint is only allowed with label 'viewpoint' (label is {self.label!r})")
         for k in numbers:
@@ -360,8 +375,10 @@ class Split:
         p = self.image_path(rec)
         img = open_image(p)
         if img.size != (rec.width, rec.height):
-            raise DatasetError(f"{p}: image is {img.width}x{img.height} but record {rec.id!r} says "
-                               f"{rec.width}x{rec.height}; fix the record or the image")
+            raise DatasetError(
+                f"{p}: image is {img.width}x{img.height} but record {rec.id!r} says "
+                f"{rec.width}x{rec.height}; fix the record or the image"
+            )
         return img
 
     def by_id(self) -> dict[str, Annotation]:
@@ -379,7 +396,9 @@ class Dataset:
         self.root = Path(root)
         meta_path = self.root / "dataset.json"
         if not meta_path.is_file():
-            raise DatasetError(f"{meta_path}: not found; is {self.root} an nvsm dataset (nvsm data synth/pascal3d/kitti)?")
+            raise DatasetError(
+                f"{meta_path}: not found; is {self.root} an nvsm dataset (nvsm data synth/pascal3d/kitti)?"
+            )
         try:
             self.meta = json.loads(meta_path.read_text())
         except (OSError, UnicodeDecodeError) as exc:
@@ -397,7 +416,8 @@ class Dataset:
             )
         cats = self.meta.get("categories", {})
         if not isinstance(cats, dict) or not all(
-                isinstance(v, dict) and isinstance(v.get("splits", {}), dict) for v in cats.values()):
+            isinstance(v, dict) and isinstance(v.get("splits", {}), dict) for v in cats.values()
+        ):
             raise DatasetError(f"{meta_path}: 'categories' must map each category to {{'splits': {{...}}}}")
         for cat, v in cats.items():
             check_name(cat, "category", str(meta_path))
@@ -509,7 +529,14 @@ class DatasetWriter:
         FileExistsError: ``out`` exists and ``overwrite`` is false.
     """
 
-    def __init__(self, out: str | Path, source: str, generator: dict[str, Any] | None = None, overwrite: bool = False, image_format: str = "png"):
+    def __init__(
+        self,
+        out: str | Path,
+        source: str,
+        generator: dict[str, Any] | None = None,
+        overwrite: bool = False,
+        image_format: str = "png",
+    ):
         self.out = Path(out)
         if self.out.exists() and not self.out.is_dir():
             raise DatasetError(f"{self.out}: is a file, not a dataset folder; choose another --out")
@@ -524,7 +551,7 @@ class DatasetWriter:
         self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
         self._records: dict[tuple[str, str], list[Annotation]] = {}
 
-    def __enter__(self) -> "DatasetWriter":
+    def __enter__(self) -> DatasetWriter:
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
         self.tmp.mkdir(parents=True)
@@ -592,4 +619,8 @@ class DatasetWriter:
         else:
             self.out.parent.mkdir(parents=True, exist_ok=True)
             self.tmp.rename(self.out)
-        log.info("wrote dataset %s (%s)", self.out, ", ".join(f"{c}: {sum(s['images'] for s in v['splits'].values())} images" for c, v in cats.items()))
+        log.info(
+            "wrote dataset %s (%s)",
+            self.out,
+            ", ".join(f"{c}: {sum(s['images'] for s in v['splits'].values())} images" for c, v in cats.items()),
+        )

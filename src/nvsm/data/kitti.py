@@ -34,7 +34,8 @@ all labelled frames (before filtering, so the split does not depend on the filte
 
 This gives the geometric elevation ``asin(c_y / |c|) > 0`` for a camera above the car (NeMo's
 public code uses ``-asin``, a sign error), the azimuth ``ry + pi + atan2(c_z, c_x) (mod 2 pi)`` (NeMo's
-formula, wrapped, and with camera 2's 6 cm offset: < 0.3 deg apart on the sample) and a small theta (the virtual camera's roll about its axis relative to the
+formula, wrapped, and with camera 2's 6 cm offset: < 0.3 deg apart on the sample) and a small theta (the virtual
+camera's roll about its axis relative to the
 car's up direction; NeMo sets it to 0).
 
 **Crop and its approximation.** As in NeMo the crop is cut from the real image: centred on the
@@ -145,7 +146,9 @@ def parse_label_line(text: str, frame: str, line: int, where: str) -> KittiLabel
     """
     parts = text.split()
     if len(parts) not in (LABEL_FIELDS, LABEL_FIELDS + 1):
-        raise DatasetError(f"{where}: expected {LABEL_FIELDS} fields (or {LABEL_FIELDS + 1} with a score), got {len(parts)}")
+        raise DatasetError(
+            f"{where}: expected {LABEL_FIELDS} fields (or {LABEL_FIELDS + 1} with a score), got {len(parts)}"
+        )
     try:
         v = [float(x) for x in parts[1:]]
     except ValueError as exc:
@@ -210,7 +213,12 @@ def read_p2(path: str | Path) -> np.ndarray:
                 raise DatasetError(f"{path}, line {k}: P2 needs 12 finite numbers, got {len(vals)}")
             p2 = np.array(vals).reshape(3, 4)
             k_ = p2[:, :3]
-            if abs(k_[1, 0]) + abs(k_[2, 0]) + abs(k_[2, 1]) > 1e-9 or abs(k_[2, 2] - 1) > 1e-9 or k_[0, 0] <= 0 or k_[1, 1] <= 0:
+            if (
+                abs(k_[1, 0]) + abs(k_[2, 0]) + abs(k_[2, 1]) > 1e-9
+                or abs(k_[2, 2] - 1) > 1e-9
+                or k_[0, 0] <= 0
+                or k_[1, 1] <= 0
+            ):
                 raise DatasetError(f"{path}, line {k}: P2 is not a rectified projection K [I | t]")
             return p2
     raise DatasetError(f"{path}: no P2 line")
@@ -218,8 +226,8 @@ def read_p2(path: str | Path) -> np.ndarray:
 
 def kitti_box_corners(label: KittiLabel) -> np.ndarray:
     """The 8 corners ``(8, 3)`` of a label's 3D box in the rectified camera frame (KITTI devkit)."""
-    h, w, l = label.dimensions
-    x = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * l / 2
+    h, w, length = label.dimensions
+    x = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * length / 2
     y = np.array([0, 0, 0, 0, -1, -1, -1, -1]) * h
     z = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * w / 2
     c, s = math.cos(label.rotation_y), math.sin(label.rotation_y)
@@ -394,10 +402,29 @@ def convert_kitti(
         "on_error": on_error,
     }
     return write_conversion(
-        out, "kitti", generator, frames,
-        lambda writer, frame: _convert_frame(root, frame, split_of[frame], scale, out_size, min_box_side, max_truncation, metres_per_unit, writer, counts, errors),
-        errors, counts, nothing_kept=f"{root}: no car passed the filters; nothing written to {out}",
-        overwrite=overwrite, progress=progress, unit="frame",
+        out,
+        "kitti",
+        generator,
+        frames,
+        lambda writer, frame: _convert_frame(
+            root,
+            frame,
+            split_of[frame],
+            scale,
+            out_size,
+            min_box_side,
+            max_truncation,
+            metres_per_unit,
+            writer,
+            counts,
+            errors,
+        ),
+        errors,
+        counts,
+        nothing_kept=f"{root}: no car passed the filters; nothing written to {out}",
+        overwrite=overwrite,
+        progress=progress,
+        unit="frame",
     )
 
 
@@ -443,7 +470,9 @@ def _convert_frame(
             counts["behind_camera"] += 1
             continue
         bbox_src = tuple(float(b) + 0.5 for b in lab.bbox)
-        crop, info = normalise_crop(image, view.principal, view.distance, float(p2[0, 0]), out_size, bbox_src, out_scale=scale)
+        crop, info = normalise_crop(
+            image, view.principal, view.distance, float(p2[0, 0]), out_size, bbox_src, out_scale=scale
+        )
         rid = f"{frame}_{lab.line}"
         rec = Annotation(
             id=rid,

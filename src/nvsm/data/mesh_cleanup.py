@@ -37,15 +37,20 @@ def remove_water_sheets(parts: list[Part], spec: AssetSpec) -> list[Part]:
             ohi = np.max([b[1] for b in others], axis=0)
             beyond = max(float((olo[:2] - plo[:2]).max()), float((phi[:2] - ohi[:2]).max()))
             if beyond > 0.02 * size:
-                logger.info("%s: removed water sheet %r (%.0f x %.0f, reaches %.1f beyond)",
-                            spec.path, part.label, extent[0], extent[1], beyond)
+                logger.info(
+                    "%s: removed water sheet %r (%.0f x %.0f, reaches %.1f beyond)",
+                    spec.path,
+                    part.label,
+                    extent[0],
+                    extent[1],
+                    beyond,
+                )
                 continue
         kept.append(part)
     return kept
 
 
-def remove_detached(parts: list[Part], spec: AssetSpec, gap: float = 0.05,
-                     max_share: float = 0.05) -> list[Part]:
+def remove_detached(parts: list[Part], spec: AssetSpec, gap: float = 0.05, max_share: float = 0.05) -> list[Part]:
     """Drop small groups of parts that float far away from the main body.
 
     Parts whose bounding boxes, grown by ``gap`` times the model size, touch are grouped;
@@ -66,8 +71,7 @@ def remove_detached(parts: list[Part], spec: AssetSpec, gap: float = 0.05,
             i = group[i]
         return i
 
-    touching = np.all((lo[:, None] - margin <= hi[None]) & (lo[None] <= hi[:, None] + margin),
-                      axis=2)
+    touching = np.all((lo[:, None] - margin <= hi[None]) & (lo[None] <= hi[:, None] + margin), axis=2)
     for i, j in zip(*np.nonzero(np.triu(touching, 1)), strict=True):
         group[find(int(i))] = find(int(j))
     roots = [find(i) for i in range(len(parts))]
@@ -79,8 +83,7 @@ def remove_detached(parts: list[Part], spec: AssetSpec, gap: float = 0.05,
     kept = []
     for root, part in zip(roots, parts, strict=True):
         if root != main and faces[root] < max_share * total:
-            logger.info("%s: removed detached part %r (%d faces)", spec.path, part.label,
-                        len(part.faces))
+            logger.info("%s: removed detached part %r (%d faces)", spec.path, part.label, len(part.faces))
             continue
         kept.append(part)
     return kept
@@ -118,19 +121,21 @@ def torcs_wheels(spec: AssetSpec, parts: list[Part], rotation: np.ndarray) -> li
     floor_z = min(float(p.vertices[:, 2].min()) for p in parts)
     wheel_image = open_rgba(spec.path.parent / "tex-wheel.rgb")
     wheels = []
-    for axle, sides in (("Front Axle", ("Front Right Wheel", "Front Left Wheel")),
-                        ("Rear Axle", ("Rear Right Wheel", "Rear Left Wheel"))):
+    for axle, sides in (
+        ("Front Axle", ("Front Right Wheel", "Front Left Wheel")),
+        ("Rear Axle", ("Rear Right Wheel", "Rear Left Wheel")),
+    ):
         for side in sides:
             try:
                 x = number(axle, "xpos")
                 y = number(side, "ypos")
                 radius = number(side, "rim diameter") / 2 + number(side, "tire width") * number(
-                    side, "tire height-width ratio")
+                    side, "tire height-width ratio"
+                )
                 width = number(side, "tire width")
                 ride = number(side, "ride height", 0.1)
             except (KeyError, ValueError) as error:
-                logger.warning("%s: wheel %r incomplete (%s); skipped", spec.wheels_xml, side,
-                               error)
+                logger.warning("%s: wheel %r incomplete (%s); skipped", spec.wheels_xml, side, error)
                 continue
             centre = to_canonical @ np.array([x, y, 0.0])
             centre[2] = floor_z - ride + radius
@@ -139,8 +144,15 @@ def torcs_wheels(spec: AssetSpec, parts: list[Part], rotation: np.ndarray) -> li
     return wheels
 
 
-def _cylinder(centre: np.ndarray, axis: np.ndarray, radius: float, width: float,
-              side_image: Image.Image | None, label: str, segments: int = 24) -> list[Part]:
+def _cylinder(
+    centre: np.ndarray,
+    axis: np.ndarray,
+    radius: float,
+    width: float,
+    side_image: Image.Image | None,
+    label: str,
+    segments: int = 24,
+) -> list[Part]:
     """A closed cylinder as two parts: a dark tread and two textured (or grey) sides."""
     axis = axis / np.linalg.norm(axis)
     helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
@@ -154,10 +166,10 @@ def _cylinder(centre: np.ndarray, axis: np.ndarray, radius: float, width: float,
     inner = centre - half + radius * ring
     k = np.arange(segments)
     nxt = (k + 1) % segments
-    tread_faces = np.concatenate([np.stack([k, nxt, segments + nxt], 1),
-                                  np.stack([k, segments + nxt, segments + k], 1)])
-    tread = Part(np.concatenate([outer, inner]), tread_faces, None, None, None,
-                  (0.06, 0.06, 0.06), label)
+    tread_faces = np.concatenate(
+        [np.stack([k, nxt, segments + nxt], 1), np.stack([k, segments + nxt, segments + k], 1)]
+    )
+    tread = Part(np.concatenate([outer, inner]), tread_faces, None, None, None, (0.06, 0.06, 0.06), label)
     # sides: a fan around the centre, uv in the top-left quarter of TORCS' wheel texture
     side_vertices: list[np.ndarray] = []
     side_faces: list[np.ndarray] = []
@@ -167,12 +179,18 @@ def _cylinder(centre: np.ndarray, axis: np.ndarray, radius: float, width: float,
         side_vertices.append(np.concatenate([(centre + sign * half)[None], rim]))
         fan = np.stack([np.full(segments, base), base + 1 + k, base + 1 + nxt], 1)
         side_faces.append(fan if sign > 0 else fan[:, ::-1])
-        side_uv.append(np.concatenate([[[0.25, 0.75]], np.stack(
-            [0.25 + 0.245 * np.cos(angle), 0.75 + 0.245 * np.sin(angle)], 1)]))
-    sides = Part(np.concatenate(side_vertices), np.concatenate(side_faces),
-                  np.concatenate(side_uv) if side_image is not None else None,
-                  side_image, "tex-wheel" if side_image is not None else None,
-                  (1.0, 1.0, 1.0) if side_image is not None else (0.45, 0.45, 0.45), label)
+        side_uv.append(
+            np.concatenate([[[0.25, 0.75]], np.stack([0.25 + 0.245 * np.cos(angle), 0.75 + 0.245 * np.sin(angle)], 1)])
+        )
+    sides = Part(
+        np.concatenate(side_vertices),
+        np.concatenate(side_faces),
+        np.concatenate(side_uv) if side_image is not None else None,
+        side_image,
+        "tex-wheel" if side_image is not None else None,
+        (1.0, 1.0, 1.0) if side_image is not None else (0.45, 0.45, 0.45),
+        label,
+    )
     return [tread, sides]
 
 

@@ -86,7 +86,6 @@ VIEWPOINT_FIELDS = ("azimuth", "elevation", "theta", "distance", "focal", "px", 
 """Viewpoint fields every annotated object must have."""
 
 
-
 # --------------------------------------------------------------------------------------------
 # OFF meshes
 # --------------------------------------------------------------------------------------------
@@ -127,11 +126,15 @@ def load_off(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     try:
         nv, nf = int(head[0]), int(head[1])
     except (ValueError, IndexError):
-        raise DatasetError(f"{path}:{lineno}: expected 'n_vertices n_faces [n_edges]', got {' '.join(head)!r}") from None
+        raise DatasetError(
+            f"{path}:{lineno}: expected 'n_vertices n_faces [n_edges]', got {' '.join(head)!r}"
+        ) from None
     if nv < 0 or nf < 0:
         raise DatasetError(f"{path}:{lineno}: negative counts {nv} {nf}")
     if len(body) < nv + nf:
-        raise DatasetError(f"{path}: truncated: header announces {nv} vertices and {nf} faces, file has {len(body)} data lines")
+        raise DatasetError(
+            f"{path}: truncated: header announces {nv} vertices and {nf} faces, file has {len(body)} data lines"
+        )
     verts = np.empty((nv, 3), dtype=np.float64)
     for k in range(nv):
         i, ln = body[k]
@@ -363,7 +366,9 @@ def _read_list(path: Path, errors: ErrorPolicy) -> list[str]:
     return names
 
 
-def _object_record(cat: str, name: str, obj: PascalObject, scale: float, out_size: tuple[int, int], image) -> tuple[Annotation, Any]:
+def _object_record(
+    cat: str, name: str, obj: PascalObject, scale: float, out_size: tuple[int, int], image
+) -> tuple[Annotation, Any]:
     """Crop one object and build its record (the viewpoint is known to be complete and valid)."""
     vp = obj.viewpoint
     assert vp is not None
@@ -471,7 +476,9 @@ def convert_pascal3d(
         raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
     if categories is None:
         suffix = f"_{subset}"
-        categories = sorted(p.name[: -len(suffix)] for p in (root / "Annotations").iterdir() if p.is_dir() and p.name.endswith(suffix))
+        categories = sorted(
+            p.name[: -len(suffix)] for p in (root / "Annotations").iterdir() if p.is_dir() and p.name.endswith(suffix)
+        )
     categories = list(dict.fromkeys(categories))
 
     jobs: list[tuple[str, str, str]] = []  # (category, split, image name)
@@ -521,10 +528,19 @@ def convert_pascal3d(
         "on_error": on_error,
     }
     return write_conversion(
-        out, "pascal3d", generator, jobs,
-        lambda writer, job: _convert_image(root, subset, *job, scale, keep_truncated, keep_occluded, keep_difficult, writer, counts, errors),
-        errors, counts, nothing_kept=f"{root}: no object passed the filters; nothing written to {out}",
-        overwrite=overwrite, progress=progress, unit="img",
+        out,
+        "pascal3d",
+        generator,
+        jobs,
+        lambda writer, job: _convert_image(
+            root, subset, *job, scale, keep_truncated, keep_occluded, keep_difficult, writer, counts, errors
+        ),
+        errors,
+        counts,
+        nothing_kept=f"{root}: no object passed the filters; nothing written to {out}",
+        overwrite=overwrite,
+        progress=progress,
+        unit="img",
     )
 
 
@@ -554,14 +570,23 @@ def _convert_image(
             counts["no_viewpoint"] += 1
             continue
         if obj.viewpoint["distance"] is not None and obj.viewpoint["distance"] <= 0:
-            log.info("%s: object %d has distance %g (coarse viewpoint only); skipped", ann_path, obj.index, obj.viewpoint["distance"])
+            log.info(
+                "%s: object %d has distance %g (coarse viewpoint only); skipped",
+                ann_path,
+                obj.index,
+                obj.viewpoint["distance"],
+            )
             counts["no_distance"] += 1
             continue
         problem = _check_viewpoint(ann_path, obj)
         if problem:
             errors(problem)
             continue
-        if (obj.truncated and not keep_truncated) or (obj.occluded and not keep_occluded) or (obj.difficult and not keep_difficult):
+        if (
+            (obj.truncated and not keep_truncated)
+            or (obj.occluded and not keep_occluded)
+            or (obj.difficult and not keep_difficult)
+        ):
             counts["filtered"] += 1
             continue
         keep.append(obj)
@@ -570,7 +595,10 @@ def _convert_image(
     img_path = _find_image(root / "Images" / f"{cat}_{subset}", name)
     image = open_image(img_path)
     if image.size != (record.width, record.height):
-        raise DatasetError(f"{img_path}: image is {image.size[0]}x{image.size[1]} but {ann_path} says record.imgsize {record.width}x{record.height}")
+        raise DatasetError(
+            f"{img_path}: image is {image.size[0]}x{image.size[1]} but {ann_path} says record.imgsize "
+            f"{record.width}x{record.height}"
+        )
     out_size = crop_size(cat, scale)
     for obj in keep:
         rec, crop = _object_record(cat, name, obj, scale, out_size, image)

@@ -23,7 +23,22 @@ def _box(lo, hi):
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     c = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
     v = lo + c * (hi - lo)
-    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    f = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     return v, f
 
 
@@ -53,7 +68,9 @@ def _instance_parts(category: str, rng: np.random.Generator):
         parts.append(_box([-W / 2, -L / 2, 0.08], [W / 2, L / 2, 0.08 + H]))
         cl = rng.uniform(0.4, 0.6)
         cy = rng.uniform(-0.1, 0.15)
-        parts.append(_box([-W / 2 * 0.9, cy - cl / 2, 0.08 + H], [W / 2 * 0.9, cy + cl / 2, 0.08 + H + rng.uniform(0.1, 0.16)]))
+        parts.append(
+            _box([-W / 2 * 0.9, cy - cl / 2, 0.08 + H], [W / 2 * 0.9, cy + cl / 2, 0.08 + H + rng.uniform(0.1, 0.16)])
+        )
         r = rng.uniform(0.07, 0.1)
         for x in (-W / 2, W / 2):
             for y in (-0.32, 0.32):
@@ -96,7 +113,13 @@ def procedural_instances(category: str, n: int = N_INSTANCES, seed: int = 0) -> 
         v = np.concatenate(verts)
         lo, hi = v.min(0), v.max(0)
         v = (v - (lo + hi) / 2) / (hi - lo).max()
-        spec = AssetSpec(category=category, name=f"procedural/{category}{i:02d}", package="none", path=None, licence="MIT (generated)")  # type: ignore[arg-type]
+        spec = AssetSpec(
+            category=category,
+            name=f"procedural/{category}{i:02d}",
+            package="none",
+            path=None,
+            licence="MIT (generated)",
+        )  # type: ignore[arg-type]
         out.append(
             TexturedMesh(
                 vertices=v.astype(np.float32),

@@ -121,7 +121,9 @@ def _check_info(info: Any, where: str) -> dict[str, Any]:
     if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
         raise DatasetError(f"{where}: 'ids' must be a list of strings")
     if len(ids) != info["shots"] or len(set(ids)) != len(ids):
-        raise DatasetError(f"{where}: 'ids' must hold {info['shots']} distinct ids, got {len(ids)} ({len(set(ids))} distinct)")
+        raise DatasetError(
+            f"{where}: 'ids' must hold {info['shots']} distinct ids, got {len(ids)} ({len(set(ids))} distinct)"
+        )
     return info
 
 

@@ -31,9 +31,10 @@ import shutil
 import subprocess
 import time
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -148,7 +149,9 @@ def _rot_z(p: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def gl_projection(focal: float, width: int, height: int, px: float, py: float, near: float = 0.1, far: float = 100.0) -> np.ndarray:
+def gl_projection(
+    focal: float, width: int, height: int, px: float, py: float, near: float = 0.1, far: float = 100.0
+) -> np.ndarray:
     """OpenGL clip matrix reproducing ``u = px + f X/(-Z)``, ``v = py - f Y/(-Z)`` (rows read top-down)."""
     return np.array(
         [
@@ -305,7 +308,11 @@ def sample_light(rng: np.random.Generator) -> dict[str, Any]:
     v = rng.normal(size=3)
     v[2] = abs(v[2]) + 0.3
     v[1] = abs(v[1])  # mostly from above
-    return {"light_dir": (v / np.linalg.norm(v)).tolist(), "ambient": float(rng.uniform(0.25, 0.5)), "intensity": float(rng.uniform(0.75, 1.25))}
+    return {
+        "light_dir": (v / np.linalg.norm(v)).tolist(),
+        "ambient": float(rng.uniform(0.25, 0.5)),
+        "intensity": float(rng.uniform(0.75, 1.25)),
+    }
 
 
 def _ellipse_mask(h: int, w: int, rng: np.random.Generator) -> np.ndarray:
@@ -412,7 +419,8 @@ def load_instances(category: str, cfg: SynthConfig, cache_dir: Path | None = Non
     missing = A.missing_requirements([category])
     if missing:
         raise A.AssetError(
-            "the Debian 3D models are not installed: missing " + "; ".join(missing)
+            "the Debian 3D models are not installed: missing "
+            + "; ".join(missing)
             + ".\nInstall them with `nvsm data install` (root: apt-get), or pass --procedural for the clearly"
             " labelled parametric fallback (never reported as the benchmark)."
         )
@@ -436,7 +444,9 @@ def split_instances(names: Sequence[str], cfg: SynthConfig, category: str) -> tu
     return train, test
 
 
-def render_cutouts(renderer: MeshRenderer, meshes: Sequence[A.TexturedMesh], cfg: SynthConfig, rng: np.random.Generator, n: int = 24) -> list[np.ndarray]:
+def render_cutouts(
+    renderer: MeshRenderer, meshes: Sequence[A.TexturedMesh], cfg: SynthConfig, rng: np.random.Generator, n: int = 24
+) -> list[np.ndarray]:
     """Premultiplied RGBA renders of vehicles (tightly cropped), used as occluders."""
     out = []
     h, w = renderer.size
@@ -479,18 +489,30 @@ def build_synth(
     generator: dict[str, Any] = {
         "command": "nvsm data synth",
         "config": dataclasses.asdict(cfg),
-        "asset_packages": {} if cfg.procedural else debian_package_versions(
-            sorted({p for c in cfg.categories for p in A.APT_PACKAGES[c]} | set(A.APT_PACKAGES["converter"]) | set(BG_PACKAGES))
+        "asset_packages": {}
+        if cfg.procedural
+        else debian_package_versions(
+            sorted(
+                {p for c in cfg.categories for p in A.APT_PACKAGES[c]}
+                | set(A.APT_PACKAGES["converter"])
+                | set(BG_PACKAGES)
+            )
         ),
         "backgrounds": {"train": [b.name for b in bg_train], "test": [b.name for b in bg_test]},
         "instances": {},
         "cuboid_ranges": {},
-        "camera": {"focal": CANONICAL_FOCAL * cfg.scale, "distance": CANONICAL_DISTANCE, "crop": {c: list(cfg.crop(c)) for c in cfg.categories}},
+        "camera": {
+            "focal": CANONICAL_FOCAL * cfg.scale,
+            "distance": CANONICAL_DISTANCE,
+            "crop": {c: list(cfg.crop(c)) for c in cfg.categories},
+        },
     }
     if cfg.procedural:
         generator["warning"] = "PROCEDURAL FALLBACK: parametric vehicles, not the rendered benchmark"
     total = sum(cfg.n_train + cfg.n_test for _ in cfg.categories)
-    with DatasetWriter(out, source=source, generator=generator, overwrite=overwrite, image_format=cfg.image_format) as writer:
+    with DatasetWriter(
+        out, source=source, generator=generator, overwrite=overwrite, image_format=cfg.image_format
+    ) as writer:
         bar = tqdm(total=total, desc="nvsm data synth", unit="img", disable=not progress)
         for cat in cfg.categories:
             ms = meshes[cat]
@@ -504,13 +526,19 @@ def build_synth(
             focal = CANONICAL_FOCAL * cfg.scale
             others = [m for c2 in cfg.categories for m in meshes[c2]]
             cutouts = render_cutouts(renderer, others, cfg, _rng(cfg.seed, "cutouts", cat))
-            for split, n, idxs, bgs in (("train", cfg.n_train, tr_idx, bg_train), ("test", cfg.n_test, te_idx, bg_test)):
+            for split, n, idxs, bgs in (
+                ("train", cfg.n_train, tr_idx, bg_train),
+                ("test", cfg.n_test, te_idx, bg_test),
+            ):
                 for i in range(n):
                     rng = _rng(cfg.seed, cat, split, i)
                     inst = idxs[int(rng.integers(len(idxs)))]
                     mesh = ms[inst]
                     pose = sample_pose(cfg, rng)
-                    pr = (w / 2 + rng.uniform(-1, 1) * cfg.principal_jitter * w, h / 2 + rng.uniform(-1, 1) * cfg.principal_jitter * h)
+                    pr = (
+                        w / 2 + rng.uniform(-1, 1) * cfg.principal_jitter * w,
+                        h / 2 + rng.uniform(-1, 1) * cfg.principal_jitter * h,
+                    )
                     light = sample_light(rng)
                     rgba = renderer.render(mesh, pose, focal, pr, **light)
                     bg = random_crop(bgs[int(rng.integers(len(bgs)))], size, rng)
@@ -526,18 +554,34 @@ def build_synth(
                         if level == 0:
                             im, frac = img, 0.0
                         else:
-                            im, frac, _ = occlude(img, mask, level, rng, cutouts, bg_test if split == "test" else bg_train)
+                            im, frac, _ = occlude(
+                                img, mask, level, rng, cutouts, bg_test if split == "test" else bg_train
+                            )
                         if cfg.blur_max > 0 or cfg.noise_max > 0 or cfg.jpeg_quality_min is not None:
                             im = degrade(im, cfg, _rng(cfg.seed, cat, split, i, level, "degrade"))
                         rid = f"{i:05d}" if split == "train" else f"{i:05d}_L{level}"
                         rec = Annotation(
-                            id=rid, image="", category=cat,
-                            azimuth=float(pose[0]), elevation=float(pose[1]), theta=float(pose[2]), distance=float(pose[3]),
-                            focal=focal, principal=[float(pr[0]), float(pr[1])], bbox=bbox, height=h, width=w,
-                            instance=names[inst], source=source, occlusion_level=int(level), occlusion=float(frac),
+                            id=rid,
+                            image="",
+                            category=cat,
+                            azimuth=float(pose[0]),
+                            elevation=float(pose[1]),
+                            theta=float(pose[2]),
+                            distance=float(pose[3]),
+                            focal=focal,
+                            principal=[float(pr[0]), float(pr[1])],
+                            bbox=bbox,
+                            height=h,
+                            width=w,
+                            instance=names[inst],
+                            source=source,
+                            occlusion_level=int(level),
+                            occlusion=float(frac),
                             extra={"light": light, "base_image": f"{i:05d}"},
                         )
-                        writer.add(rec, Image.fromarray(im), split=split, mask=Image.fromarray((mask * 255).astype(np.uint8)))
+                        writer.add(
+                            rec, Image.fromarray(im), split=split, mask=Image.fromarray((mask * 255).astype(np.uint8))
+                        )
                     bar.update(1)
             renderer.ctx.release()
         bar.close()
@@ -554,10 +598,15 @@ def install_command(categories: Sequence[str] = ("car", "aeroplane", "boat")) ->
 def install_assets(categories: Sequence[str] = ("car", "aeroplane", "boat")) -> int:
     """Install the Debian packages (needs root and apt-get); returns apt-get's exit code."""
     if shutil.which("apt-get") is None:
-        log.error("apt-get not found: this is not a Debian-like system. Use `nvsm data synth --procedural` for the parametric fallback.")
+        log.error(
+            "apt-get not found: this is not a Debian-like system. Use `nvsm data synth --procedural` for the "
+            "parametric fallback."
+        )
         return 2
     if hasattr(os, "geteuid") and os.geteuid() != 0:
-        log.error("installing Debian packages needs root; run as root or: sudo %s", " ".join(install_command(categories)))
+        log.error(
+            "installing Debian packages needs root; run as root or: sudo %s", " ".join(install_command(categories))
+        )
         return 2
     r = subprocess.run(["apt-get", "update"], check=False)
     if r.returncode != 0:

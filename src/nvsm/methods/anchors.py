@@ -26,7 +26,9 @@ class Anchors(Method):
     def configs(self, profile, category: str, shots: int, seed: int) -> dict[str, Any]:
         return {"train": train_config(profile, "anchors", category, shots, seed)}
 
-    def fit(self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True) -> dict[str, dict[str, Any] | None]:
+    def fit(
+        self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True
+    ) -> dict[str, dict[str, Any] | None]:
         """:func:`nvsm.nvsm.fit_anchors` (no pseudo-labels: ``None``)."""
         if not (run / "model.pt").exists():
             fit_anchors(configs["train"], run, progress=progress)

@@ -172,9 +172,7 @@ def render_features(
             raise ValueError(f"features: expected {v} rows (one per vertex), got shape {tuple(features.shape)}")
     elif features.dim() == 3:
         if features.shape[1] != v or features.shape[0] != poses.shape[0]:
-            raise ValueError(
-                f"features: expected (B={poses.shape[0]}, V={v}, D), got shape {tuple(features.shape)}"
-            )
+            raise ValueError(f"features: expected (B={poses.shape[0]}, V={v}, D), got shape {tuple(features.shape)}")
     else:
         raise ValueError(f"features: expected (V, D) or (B, V, D), got shape {tuple(features.shape)}")
     frags, uv, depth = rasterize(vertices, faces, poses, camera, backend, perspective_correct)
@@ -185,7 +183,9 @@ def render_features(
 class FeatureRenderer(torch.nn.Module):
     """A mesh and a rasteriser backend bundled: ``renderer(features, poses, camera) -> RenderOutput``."""
 
-    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor, backend: str = "auto", perspective_correct: bool = True):
+    def __init__(
+        self, vertices: torch.Tensor, faces: torch.Tensor, backend: str = "auto", perspective_correct: bool = True
+    ):
         super().__init__()
         self.register_buffer("vertices", vertices.float())
         self.register_buffer("faces", faces.long())

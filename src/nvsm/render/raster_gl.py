@@ -5,7 +5,8 @@ both backends share one projection) are uploaded as window coordinates with a de
 inverse depth (so OpenGL's screen-linear depth interpolation is the exact perspective z-buffer), and
 the fragment shader writes ``gl_PrimitiveID + 1`` into a 32-bit integer target. All poses of a batch
 are drawn as tiles of one framebuffer in a single draw call, each triangle clipped to its pose's tile
-(``gl_ClipDistance``); the primitive id then encodes pose and face. Barycentrics and features are then computed in PyTorch (:mod:`nvsm.render.base`).
+(``gl_ClipDistance``); the primitive id then encodes pose and face. Barycentrics and features are then computed in
+PyTorch (:mod:`nvsm.render.base`).
 """
 
 from __future__ import annotations
