@@ -6,12 +6,12 @@ and ``nvsm`` (:mod:`nvsm.methods.nvsm`). A new method is one module with a regis
 :class:`Method` subclass, imported here (``docs/adding-a-method.md``).
 """
 
-from nvsm.methods import (  # noqa: F401  (registers the built-in methods)
-    anchors,  # noqa: F401,I001  (after them: the tables list the paper's methods first)
-    classifiers,
-    nemo,
-    nvsm,
-)
+# Registration order is the tables' order: the paper's methods first, then anchors.
+# isort: off
+from nvsm.methods import classifiers, nemo, nvsm  # noqa: F401  (registers the built-in methods)
+from nvsm.methods import anchors  # noqa: F401
+# isort: on
+
 from nvsm.methods.base import (
     Evaluation,
     Method,
