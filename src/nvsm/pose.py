@@ -183,7 +183,10 @@ class PoseEstimator:
         cell = pix - pose_i * n
         vid = self.faces.to(s.device)[face]  # (P, 3)
         dot = (bary * s[0][vid, cell[:, None]]).sum(-1)
-        norm = (bary[..., None] * self.memory.to(s.device)[vid]).sum(1).norm(dim=-1).clamp(min=1e-6)
+        if getattr(self, "_norm_key", None) is not pix:  # |R(h, w)| depends on the poses only: once per grid
+            self._norm = (bary[..., None] * self.memory.to(s.device)[vid]).sum(1).norm(dim=-1).clamp(min=1e-6)
+            self._norm_key = pix
+        norm = self._norm
         tot = torch.zeros(n_poses, device=s.device).index_add(0, pose_i, dot / norm)
         cnt = torch.zeros(n_poses, device=s.device).index_add(0, pose_i, torch.ones_like(dot))
         return 1.0 - tot / cnt.clamp(min=1.0)
