@@ -25,8 +25,9 @@ when its output exists (an interrupted demo resumes):
    models first), as soon as it is trained, evaluated on the rendered test split, on the web photos (8-bin coarse
    viewpoint
    accuracy) and on the KITTI cars (Acc@pi/6), each a JSON file in the model's folder;
-4. ``report.md``, rewritten after each model: the models side by side, with the machine, the
-   command, the data and the settings;
+4. ``report.md``, rewritten after each model (an interrupted demo leaves the models so far, and
+   says which are still to come): the models side by side, with the machine, the command, the data
+   and the settings;
    with ``write_docs`` the same page goes to ``docs/results-real.md``.
 
 No real pose or viewpoint label is used for training or for choosing anything: the web photos'
@@ -50,7 +51,7 @@ from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo import machine
-from nvsm.io import json_text, load_checkpoint, write_json
+from nvsm.io import json_text, load_checkpoint, write_json, write_text
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
 from nvsm.report import provenance_lines
@@ -456,10 +457,10 @@ def run_demo_real(
             eval_photos,
             pending=[k for k in order if k not in res],
         )
-    if write_docs is not None:
-        Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
-        text = "\n".join(line for line in report.read_text().splitlines() if not line.startswith("!["))
-        Path(write_docs).write_text(text + "\n")  # the run's figures stay in the run
+        if write_docs is not None:  # the same page, without the run's figures (they stay in the run)
+            Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
+            text = "\n".join(line for line in report.read_text().splitlines() if not line.startswith("!["))
+            write_text(Path(write_docs), text + "\n", "results page")
     log.info("report: %s", report)
     return report
 
