@@ -14,7 +14,7 @@ when its output exists (an interrupted demo resumes):
    otherwise:
 
    * ``anchors``: no training at all: ImageNet trunk features and mesh features averaged over all
-     rendered training labels (:func:`nvsm.nvsm.fit_anchors`; the feasibility probe's model);
+     rendered training labels (:func:`nvsm.nvsm.fit_anchors`);
    * ``nemo``: NeMo trained on all rendered training labels;
    * ``nvsm``: NVSM from ``nvsm_shots`` rendered labels plus the rest of the rendered training split
      unlabelled (the rendered demo's NVSM);

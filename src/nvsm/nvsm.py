@@ -17,7 +17,7 @@ The three steps of one pseudo-labelling pass, each a small function:
        S(R, F) = 1 / |C| * sum_{(h, w) in C} <R(h, w) / |R(h, w)|, F(h, w)>
 
    where ``C`` is the set of cells the synthesized object covers (``region="object"``, the default:
-   the feasibility probe found that averaging over the whole map lets the background dominate) or
+   measured: averaging over the whole map lets the background dominate; docs/method.md) or
    all ``H W`` cells (``region="full"``, the paper's literal eq. 3; uncovered cells count as 0).
    Every unlabelled image is assigned the synthesized pose it matches best; for each pose the
    ``per_pose`` best of its images whose (calibrated) score reaches ``tau`` become pseudo-labelled
@@ -205,7 +205,7 @@ def grid_poses(
     step_deg: float = 10.0, elevations_deg: Sequence[float] = (0.0, 10.0, 20.0, 30.0), distance: float = 5.0
 ) -> torch.Tensor:
     """``(360 / step * E, 4)`` views on a fixed grid: azimuths ``0, step, ...`` (radians) x the
-    elevations, in-plane rotation 0, at ``distance`` (the feasibility probe's 144 views for the
+    elevations, in-plane rotation 0, at ``distance`` (144 views for the
     defaults). Used instead of anchor-centred views when those would be too many (many anchors)."""
     az = azimuth_offsets(180.0, step_deg) + math.pi
     el = torch.tensor([math.radians(x) for x in elevations_deg], dtype=torch.float64)
@@ -1047,7 +1047,7 @@ def fit_anchors(
     otherwise favour poses that cover more cells). Pose is then render-and-compare as for NeMo.
 
     Rendered labels are free, so ``cfg.shots=None`` (all of them) is the intended use: the
-    feasibility probe (``../shared/reference/feasibility-probe-real.md``) found these features carry
+    measurements in docs/results-real.md found these features carry
     pose from renders to real KITTI cars where features trained on renders do not.
 
     Writes ``config.json`` and ``model.pt`` (method ``"anchors"``) in ``out``; returns ``out``.
