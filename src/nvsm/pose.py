@@ -68,7 +68,8 @@ class PoseConfig:
     init_score: str = "auto"
     """How the initial grid poses are ranked: ``"loss"`` (NeMo's clutter-robust loss of the module
     docstring), ``"object"`` (the mean cosine similarity over the cells the pose's cuboid covers,
-    rendered features normalised per cell: NVSM's eq. 3 with ``region="object"``), or ``"auto"``: ``"object"`` for models on ImageNet features
+    rendered features normalised per cell: NVSM's eq. 3 with ``region="object"``), or ``"auto"``:
+    ``"object"`` for models on ImageNet features
     (:attr:`nvsm.model.ModelConfig.feature_source`, whose non-negative cosines make NeMo's loss favour
     poses that cover more cells), ``"loss"`` otherwise. Refinement always uses NeMo's loss."""
 
