@@ -18,20 +18,16 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import platform
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
 from nvsm.config import RunConfig
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.io import json_text, load_checkpoint, read_jsonl
+from nvsm.io import json_text, load_checkpoint, machine, read_jsonl
 from nvsm.methods import get_method
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
@@ -75,18 +71,6 @@ PROFILES = {
         "quick", 160, 40, nemo_steps=40, nvsm_rounds=2, nvsm_steps_per_round=25, eval_levels=(0,), matching_anchors=8
     ),
 }
-
-
-def machine() -> dict[str, Any]:
-    """A short description of the machine (for reports)."""
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-    }
 
 
 def _ensure_data(path: Path, prof: DemoProfile, category: str, progress: bool) -> dict[str, Any]:

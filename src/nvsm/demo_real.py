@@ -50,8 +50,7 @@ from nvsm.data.format import Dataset
 from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.demo import machine
-from nvsm.io import json_text, load_checkpoint, write_json, write_text
+from nvsm.io import json_text, load_checkpoint, machine, write_json, write_text
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
 from nvsm.report import provenance_lines

@@ -135,6 +135,23 @@ def load_checkpoint(
     return ck
 
 
+def machine() -> dict[str, Any]:
+    """A short description of the machine (for reports and results records): platform, processor,
+    CPU count, torch's thread count and version, and the CUDA device's name (``None`` without one)."""
+    import platform
+
+    import torch  # kept local like the checkpoint helpers: the JSON/lock helpers need no torch
+
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+
+
 def _tmp_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 

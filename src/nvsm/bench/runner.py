@@ -29,8 +29,7 @@ from nvsm.bench.plan import (
 from nvsm.bench.tables import write_tables
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.demo import machine
-from nvsm.io import json_text, run_lock
+from nvsm.io import json_text, machine, run_lock
 from nvsm.methods import Task, get_method, list_methods
 from nvsm.version import __version__
 
