@@ -31,7 +31,7 @@ from nvsm.io import json_text, load_checkpoint, machine, read_jsonl
 from nvsm.methods import get_method
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
-from nvsm.report import provenance_lines
+from nvsm.report import provenance_lines, settings_lines
 from nvsm.train import TrainConfig, evaluate, metrics_markdown
 
 log = logging.getLogger(__name__)
@@ -315,14 +315,8 @@ def write_report(
         "PCA of NVSM's features and of its mesh features rendered at the true pose:",
         "",
         "![pca](pca.png)",
-        "",
-        "## Machine and time",
-        "",
-        "```",
-        json_text({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2),
-        "```",
-        "",
     ]
+    lines += settings_lines("Machine and time", times, asdict(prof))
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

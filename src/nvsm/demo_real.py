@@ -50,10 +50,10 @@ from nvsm.data.format import Dataset
 from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.io import json_text, load_checkpoint, machine, write_json, write_text
+from nvsm.io import load_checkpoint, machine, write_json, write_text
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
-from nvsm.report import provenance_lines
+from nvsm.report import provenance_lines, settings_lines
 from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
 
 log = logging.getLogger(__name__)
@@ -551,15 +551,7 @@ def write_report_real(
                 lines.append(f"- {LABELS[m].format(shots=shots)}: {errs}")
     if lv0 is not None and "nvsm-real" in res:
         lines += ["", "## The real-pool model's EM rounds", "", "![EM](nvsm/em.png)"]
-    lines += [
-        "",
-        "## Settings and time",
-        "",
-        "```",
-        json_text({"machine": machine(), "seconds": times, "profile": asdict(prof)}, indent=2),
-        "```",
-        "",
-    ]
+    lines += settings_lines("Settings and time", times, asdict(prof))
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

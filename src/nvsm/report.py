@@ -19,6 +19,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from nvsm.io import json_text, machine
+
 __all__ = ["data_description", "machine_description", "provenance_lines"]
 
 
@@ -71,3 +73,10 @@ def provenance_lines(command: str, data: str | Path, machines: Iterable[Mapping[
         f"- Machine: {'; '.join(seen) if seen else 'not recorded'}",
         "",
     ]
+
+
+def settings_lines(heading: str, seconds: Mapping[str, float], profile: Mapping[str, Any]) -> list[str]:
+    """A report's closing section: ``## heading`` and a JSON block of this machine
+    (:func:`nvsm.io.machine`), the seconds of each stage and the profile's settings."""
+    block = json_text({"machine": machine(), "seconds": seconds, "profile": profile}, indent=2)
+    return ["", f"## {heading}", "", "```", block, "```", ""]
