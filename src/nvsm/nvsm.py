@@ -444,15 +444,7 @@ class NVSMConfig:
     rendered cars refinement raised the final L0 accuracy from 61.5% to 75.0% (README)."""
 
     def __post_init__(self) -> None:
-        validate(self)  # every field's type and range, naming the field (nvsm.settings)
-        if self.region not in REGIONS:
-            raise ValueError(f"region: must be one of {REGIONS}, got {self.region!r}")
-        if self.initial_features not in ("imagenet", "model"):
-            raise ValueError(f"initial_features: 'imagenet' or 'model', got {self.initial_features!r}")
-        if self.warmup_steps < 0:
-            raise ValueError(f"warmup_steps: must be >= 0, got {self.warmup_steps}")
-        if self.rounds is not None and self.rounds < 1:
-            raise ValueError(f"rounds: must be >= 1, got {self.rounds}")
+        validate(self)  # every field's type, range and choices, naming the field (nvsm.settings)
         if not 0 < self.tau_min <= self.tau:
             raise ValueError(f"tau_min: must lie in (0, tau], got {self.tau_min}")
         self.elevation_offsets_deg = tuple(float(x) for x in self.elevation_offsets_deg)

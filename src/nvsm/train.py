@@ -125,26 +125,6 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         validate(self)  # every field's type and range, naming the field (nvsm.settings)
-        for name in ("epochs", "batch_size", "dim", "n_vertices", "clutter_size", "bg_per_image"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: must be a whole number >= 1, got {v!r}")
-        bad_shots = isinstance(self.shots, bool) or not isinstance(self.shots, int) or self.shots < 1
-        if self.shots is not None and bad_shots:
-            raise ValueError(f"shots: must be a whole number >= 1, got {self.shots!r}")
-        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr: must be a positive number, got {self.lr!r}")
-        if self.max_minutes is not None and not self.max_minutes > 0:
-            raise ValueError(f"max_minutes: must be positive, got {self.max_minutes!r}")
-        if self.num_workers < 0:
-            raise ValueError(f"num_workers: must be >= 0, got {self.num_workers!r}")
-        s = self.trunk_lr_scale
-        if isinstance(s, bool) or not (isinstance(s, (int, float)) and math.isfinite(s) and s > 0):
-            raise ValueError(f"trunk_lr_scale: must be a positive number, got {self.trunk_lr_scale!r}")
-        if isinstance(self.freeze_stages, bool) or not isinstance(self.freeze_stages, int) or self.freeze_stages < -1:
-            raise ValueError(
-                f"freeze_stages: a number of stages >= 0, or -1 (the whole trunk), got {self.freeze_stages!r}"
-            )
 
 
 def check_device(name: str, what: str = "device") -> torch.device:
