@@ -81,3 +81,19 @@ def test_open_refuses_a_file_and_a_held_folder(tmp_path):
         with pytest.raises(FolderInUseError):
             with RunDir.open(tmp_path / "other"):
                 pass
+
+
+def test_a_setting_added_after_the_run_resumes_at_its_default_and_is_refused_otherwise(tmp_path):
+    model, opt = tiny()
+    saved = {"train": {"lr": 0.1, "epochs": 2}}  # written by a version without "freeze"
+    run = RunDir(tmp_path)
+    run.write_config(saved)
+    run.save_checkpoint(model, opt, 1, 1.0)
+    defaults = {"train": {"lr": 0.5, "freeze": (2, 3)}}
+    assert run.resume({"train": {"lr": 0.1, "epochs": 2, "freeze": (2, 3)}}, ("train",), (), 2, "cpu", defaults)
+    with pytest.raises(ValueError, match=r"different configuration \(train: \['freeze'\]\)"):
+        run.resume({"train": {"lr": 0.1, "epochs": 2, "freeze": (1,)}}, ("train",), (), 2, "cpu", defaults)
+    with pytest.raises(ValueError, match=r"different configuration \(train: \['freeze'\]\)"):
+        run.resume({"train": {"lr": 0.1, "epochs": 2, "freeze": (2, 3)}}, ("train",), (), 2)  # no defaults given
+    with pytest.raises(ValueError, match=r"different configuration \(train: \['lr'\]\)"):  # saved value still counts
+        run.resume({"train": {"lr": 0.5, "epochs": 2, "freeze": (2, 3)}}, ("train",), (), 2, "cpu", defaults)

@@ -92,7 +92,7 @@ from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.pseudo import PseudoLabels, calibrate, pseudo_record, select_pseudo_labels
 from nvsm.render import rasterize, render_features
 from nvsm.run import RunDir, seed_everything
-from nvsm.settings import setting, validate
+from nvsm.settings import defaults_of, setting, validate
 from nvsm.train import (
     build_optimizer,
     check_crops,
@@ -763,7 +763,8 @@ def _train_nvsm_in(
         "unlabelled": pool_settings,  # {} : the rest of the training split
     }
     dev = torch.device(cfg.device)
-    ck = run.resume(resolved, ("train", "nvsm", "unlabelled"), RESUME_FREE, len(ranges), dev)
+    defaults = {"train": defaults_of(type(cfg)), "nvsm": defaults_of(NVSMConfig)}
+    ck = run.resume(resolved, ("train", "nvsm", "unlabelled"), RESUME_FREE, len(ranges), dev, defaults)
     if run.finished:
         return out
     (out / "rounds").mkdir(parents=True, exist_ok=True)

@@ -42,7 +42,7 @@ import contextlib
 import json
 import logging
 import random
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -82,20 +82,37 @@ def seed_everything(seed: int) -> None:
 
 
 def check_resumable(
-    out: Path, old: dict[str, Any], new: dict[str, Any], parts: Sequence[str], free: Sequence[str]
+    out: Path,
+    old: dict[str, Any],
+    new: dict[str, Any],
+    parts: Sequence[str],
+    free: Sequence[str],
+    defaults: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> None:
     """Refuse to resume ``out`` when a part of its saved configuration (``old``, from
     ``config.json``) differs from ``new`` in any setting outside ``free``.
+
+    A setting that ``old`` lacks (the run was made by a version of nvsm before the setting existed)
+    counts as unchanged when ``new`` holds its default, ``defaults[part][name]``
+    (:func:`nvsm.settings.defaults_of`): such a run trained as the default does.
 
     Raises:
         ValueError: naming the part and the settings that differ.
     """
     for part in parts:
         a = {k: v for k, v in old.get(part, {}).items() if k not in free}
-        b = {k: v for k, v in json.loads(json_text(new[part], default=json_default)).items() if k not in free}
+        b = {k: v for k, v in _plain(new[part]).items() if k not in free}
+        if defaults and part in defaults:
+            dflt = _plain({k: v for k, v in defaults[part].items() if k in b and k not in a})
+            b = {k: v for k, v in b.items() if not (k in dflt and dflt[k] == v)}
         if a != b:
             diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
             raise ValueError(f"{out}: holds a run with a different configuration ({part}: {diff}); use another --out")
+
+
+def _plain(obj: Any) -> Any:
+    """``obj`` as it reads back from a JSON file (tuples become lists, paths strings, ...)."""
+    return json.loads(json_text(obj, default=json_default))
 
 
 class RunDir:
@@ -150,6 +167,7 @@ class RunDir:
         free: Sequence[str],
         target: int,
         device: torch.device | str = "cpu",
+        defaults: Mapping[str, Mapping[str, Any]] | None = None,
     ) -> dict[str, Any] | None:
         """Check a resumed run and load its checkpoint.
 
@@ -159,6 +177,8 @@ class RunDir:
             free: settings inside those parts that may change on resuming.
             target: the number of units this call trains to (sets :attr:`finished`).
             device: where the checkpoint's tensors go.
+            defaults: per part, the settings' defaults: a setting the saved configuration lacks
+                (added to nvsm after the run was made) is unchanged when it is at its default.
 
         Returns:
             The checkpoint in :data:`CHECKPOINT_KEYS`'s schema, or ``None`` when there is none.
@@ -169,7 +189,9 @@ class RunDir:
             nvsm.io.CheckpointError: a damaged or unsafe checkpoint.
         """
         if self.config_path.exists() and self.checkpoint_path.exists():
-            check_resumable(self.path, read_json(self.config_path, "run configuration"), resolved, parts, free)
+            check_resumable(
+                self.path, read_json(self.config_path, "run configuration"), resolved, parts, free, defaults
+            )
         ck = self.load_checkpoint(device) if self.checkpoint_path.exists() else None
         self.finished = ck is not None and self._finished(int(ck["done"]), target)
         return ck

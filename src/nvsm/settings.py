@@ -24,7 +24,7 @@ from typing import Any
 
 import yaml
 
-__all__ = ["default_of", "merge", "read_yaml", "section_fields", "setting", "validate"]
+__all__ = ["default_of", "defaults_of", "merge", "read_yaml", "section_fields", "setting", "validate"]
 
 
 def setting(
@@ -156,6 +156,11 @@ def default_of(f: dataclasses.Field) -> Any:
     if f.default_factory is not MISSING:  # type: ignore[misc]
         return f.default_factory()  # type: ignore[misc]
     return MISSING
+
+
+def defaults_of(cls: type) -> dict[str, Any]:
+    """``{name: default}`` of the configuration class ``cls``'s fields that have one."""
+    return {f.name: d for f in fields(cls) if (d := default_of(f)) is not MISSING}
 
 
 def read_yaml(path: str | Path) -> dict[str, Any]:

@@ -43,7 +43,7 @@ from nvsm.model import ModelConfig, PoseModel
 from nvsm.pose import PoseConfig
 from nvsm.render import rasterize
 from nvsm.run import RunDir
-from nvsm.settings import setting, validate
+from nvsm.settings import defaults_of, setting, validate
 
 log = logging.getLogger(__name__)
 
@@ -367,7 +367,7 @@ def _train_in(
     recs = list(records) if records is not None else select_records(split, cfg.shots, cfg.split_seed)
     resolved = {"train": asdict(cfg), "n_images": len(recs), "image_ids": sorted(r.id for r in recs)}
     dev = torch.device(cfg.device)
-    ck = run.resume(resolved, ("train",), RESUME_FREE, cfg.epochs, dev)
+    ck = run.resume(resolved, ("train",), RESUME_FREE, cfg.epochs, dev, {"train": defaults_of(TrainConfig)})
     if run.finished:
         return run.path
     run.seed(cfg.seed)
