@@ -76,10 +76,14 @@ def test_deterministic_from_seed(tiny, tmp_path):
     )
 
 
-def test_existing_output_is_kept_and_failures_leave_nothing(tiny, tmp_path):
+def test_existing_output_is_kept_and_failures_leave_nothing(tiny, tmp_path, monkeypatch):
     out, cfg = tiny
-    with pytest.raises(FileExistsError):
+    loaded = []
+    monkeypatch.setattr("nvsm.data.synth.load_backgrounds", lambda: loaded.append(1) or [])
+    with pytest.raises(FileExistsError, match="pass --overwrite"):
         build_synth(out, cfg, progress=False)
+    assert not loaded  # refused before the backgrounds are loaded
+    monkeypatch.undo()
     bad = tmp_path / "bad"
     with pytest.raises(ValueError, match="category"):
         build_synth(bad, SynthConfig(categories=("bicycle",), procedural=True), progress=False)

@@ -538,10 +538,7 @@ class DatasetWriter:
         image_format: str = "png",
     ):
         self.out = Path(out)
-        if self.out.exists() and not self.out.is_dir():
-            raise DatasetError(f"{self.out}: is a file, not a dataset folder; choose another --out")
-        if self.out.exists() and not overwrite:
-            raise FileExistsError(f"{self.out}: exists; pass --overwrite to replace it")
+        self.check_target(self.out, overwrite)
         if source not in SOURCES:
             raise ValueError(f"source: must be one of {SOURCES}, got {source!r}")
         self.source = source
@@ -550,6 +547,20 @@ class DatasetWriter:
         self.image_format = image_format
         self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
         self._records: dict[tuple[str, str], list[Annotation]] = {}
+
+    @staticmethod
+    def check_target(out: str | Path, overwrite: bool = False) -> None:
+        """Refuse ``out`` before any work when the writer would refuse it.
+
+        Raises:
+            DatasetError: ``out`` is a file.
+            FileExistsError: ``out`` exists and ``overwrite`` is false.
+        """
+        out = Path(out)
+        if out.exists() and not out.is_dir():
+            raise DatasetError(f"{out}: is a file, not a dataset folder; choose another --out")
+        if out.exists() and not overwrite:
+            raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
 
     def __enter__(self) -> DatasetWriter:
         if self.tmp.exists():

@@ -480,6 +480,7 @@ def build_synth(
     for c in cfg.categories:
         if c not in SYNTH_CROPS:
             raise ValueError(f"category: the rendered benchmark has {sorted(SYNTH_CROPS)}, not {c!r}")
+    DatasetWriter.check_target(out, overwrite)  # before the backgrounds and meshes are loaded
     backgrounds = load_backgrounds()
     if not backgrounds:
         raise A.AssetError(f"no background photos found; install the Debian packages {BG_PACKAGES} or scikit-image")
