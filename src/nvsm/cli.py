@@ -44,7 +44,7 @@ from nvsm.data.splits import fewshot_split, save_split
 from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_instances
 from nvsm.demo import run_demo
 from nvsm.demo_real import run_demo_real
-from nvsm.io import check_writable, json_text, read_json, write_text
+from nvsm.io import check_writable, json_text, read_json, write_json, write_text
 from nvsm.methods import trainable_methods
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
@@ -112,7 +112,7 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
         log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
     out = build_synth(args.out, cfg, overwrite=args.overwrite, progress=not args.no_progress)
     card = dataset_card(out)
-    (Path(out) / "CARD.md").write_text(card)
+    write_text(Path(out) / "CARD.md", card, "dataset card")
     print(card)
     return 0
 
@@ -189,7 +189,7 @@ def cmd_data_photos(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         return 2
     card = dataset_card(out)
-    (Path(out) / "CARD.md").write_text(card)
+    write_text(Path(out) / "CARD.md", card, "dataset card")
     print(card)
     return 0
 
@@ -314,7 +314,7 @@ def cmd_analyse_matching(args: argparse.Namespace) -> int:
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "matching.json").write_text(json_text(res, indent=2) + "\n")
+    write_json(out / "matching.json", res, "matching report")
     plot_matching(res, out / "matching.png")
     print(
         json_text(

@@ -27,7 +27,7 @@ from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_mat
 from nvsm.config import RunConfig
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.io import json_text, load_checkpoint, machine, read_jsonl
+from nvsm.io import load_checkpoint, machine, read_jsonl, write_json, write_text
 from nvsm.methods import get_method
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
@@ -99,8 +99,10 @@ def _eval(run: Path, data: Path, prof: DemoProfile, progress: bool) -> dict[str,
     recs = [r for r in split.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
     res = evaluate(model, split, progress=progress, records=recs)
     res.update({"run": str(run), "data": str(data), "method": ck["method"]})
-    path.write_text(json_text(res, indent=2) + "\n")
-    (run / "eval_test.md").write_text(metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/test"))
+    write_json(path, res, "evaluation")
+    write_text(
+        run / "eval_test.md", metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/test"), "report"
+    )
     return res
 
 
@@ -125,7 +127,7 @@ def run_demo(
 
     def stage(name: str, t0: float) -> None:
         times[name] = round(times.get(name, 0.0) + time.perf_counter() - t0, 1)
-        (out / "times.json").write_text(json_text(times, indent=2) + "\n")
+        write_json(out / "times.json", times, "stage times")
 
     t = time.perf_counter()
     built = _ensure_data(data, prof, category, progress)
@@ -183,7 +185,7 @@ def run_demo(
             seed=seed,
             progress=progress,
         )
-        (out / "matching.json").write_text(json_text(mq, indent=2) + "\n")
+        write_json(out / "matching.json", mq, "matching report")
         plot_matching(
             mq, out / "matching.png", f"Matching quality: {mq['n_anchors']} anchors, {mq['pool']} test L0 images"
         )
@@ -317,6 +319,5 @@ def write_report(
         "![pca](pca.png)",
     ]
     lines += settings_lines("Machine and time", times, asdict(prof))
-    path = out / "report.md"
-    path.write_text("\n".join(lines))
+    path = write_text(out / "report.md", "\n".join(lines), "demo report")
     return path

@@ -15,7 +15,7 @@ from nvsm.data.assets import missing_requirements
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.geometry import Camera, make_poses, pose_error
-from nvsm.io import json_text
+from nvsm.io import write_json
 from nvsm.mesh import category_cuboid, vertex_visibility
 from nvsm.render import gl_available, render_features
 from nvsm.viz import pca_rgb, save_grid
@@ -103,7 +103,7 @@ def run_smoke(
     png = save_grid(imgs, out_dir / "smoke_views.png", titles, cols=4, scale=2.5)
     report["seconds"] = time.perf_counter() - t0
     report["figure"] = str(png)
-    (out_dir / "smoke.json").write_text(json_text(report, indent=2) + "\n")
+    write_json(out_dir / "smoke.json", report, "smoke report")
     log.info("wrote %s and %s", out_dir / "smoke.json", png)
     return report
 

@@ -36,7 +36,7 @@ from tqdm import tqdm
 from nvsm.backbones import build_pooled_trunk
 from nvsm.data.format import Annotation, Split
 from nvsm.data.images import PoseImages
-from nvsm.io import CheckpointError, json_text, load_checkpoint, save_checkpoint
+from nvsm.io import CheckpointError, json_text, load_checkpoint, save_checkpoint, write_text
 from nvsm.settings import setting, validate
 
 log = logging.getLogger(__name__)
@@ -197,7 +197,7 @@ def train_classifier(
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "log.jsonl").write_text("".join(json_text(r) + "\n" for r in rows))
+        write_text(out / "log.jsonl", "".join(json_text(r) + "\n" for r in rows), "training log")
         model.save(out / "classifier.pt", {"n_images": len(data), "train_seconds": time.perf_counter() - t0})
     return model
 

@@ -26,7 +26,7 @@ import torch
 from nvsm.baselines.classification import PoseClassifier, predict_records, train_classifier
 from nvsm.data.format import Dataset
 from nvsm.data.splits import select_records
-from nvsm.io import json_text
+from nvsm.io import write_json
 from nvsm.model import PoseModel
 from nvsm.pseudo import pseudo_record, pseudo_records, pseudo_stats, select_confident
 from nvsm.train import evaluate, train
@@ -64,7 +64,7 @@ def nemo_with_pseudo_labels(
             ],
         }
         out.mkdir(parents=True, exist_ok=True)
-        stats_path.write_text(json_text(stats) + "\n")
+        write_json(stats_path, stats, "pseudo-label statistics", indent=None)
     by_id = {r.id: r for r in pool}
     pseudo = [pseudo_record(by_id[p["id"]], p["pose"]) for p in stats["pseudo_labels"]]
     log.info(
@@ -121,5 +121,5 @@ def classifier_with_pseudo_labels(
             stats[c]["pseudo_acc_pi_6"],
         )
     final = train_classifier(ccfg, items, out, progress=progress)
-    (out / "pseudo.json").write_text(json_text(stats) + "\n")
+    write_json(out / "pseudo.json", stats, "pseudo-label statistics", indent=None)
     return final, stats

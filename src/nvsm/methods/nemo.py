@@ -8,7 +8,7 @@ from typing import Any
 
 from nvsm.baselines.protocol import nemo_with_pseudo_labels
 from nvsm.data.format import Split
-from nvsm.io import json_text
+from nvsm.io import write_json
 from nvsm.methods.base import Evaluation, Method, Task, register_method
 from nvsm.model import PoseModel
 from nvsm.train import TrainConfig, evaluate, train
@@ -24,7 +24,7 @@ class PoseModelPredictor:
 
     def evaluate(self, split: Split, device: str = "cpu", progress: bool = False) -> Evaluation:
         res = evaluate(self.model, split, device=device, progress=progress)
-        (self.run / f"eval_{split.name}.json").write_text(json_text(res, indent=2) + "\n")
+        write_json(self.run / f"eval_{split.name}.json", res, "evaluation")
         levels = {
             int(lv[1:]): {k: m[k] for k in ("n", "acc_pi_6", "acc_pi_18", "median_error_deg")}
             for lv, m in res["by_occlusion"].items()
