@@ -29,6 +29,7 @@ __all__ = [
     "all_reduce_sum",
     "barrier",
     "broadcast_object",
+    "comm_device",
     "env_world_size",
     "init_from_env",
     "is_distributed",
@@ -131,18 +132,35 @@ def shard(n: int, r: int | None = None, world: int | None = None) -> range:
     return range(start, start + base + (1 if r < extra else 0))
 
 
+def comm_device(t: torch.Tensor) -> torch.device:
+    """Where the process group's backend can move ``t``: this rank's GPU under NCCL (which takes
+    CUDA tensors only), the CPU under gloo for a CPU tensor, else ``t``'s own device."""
+    if is_distributed() and td.get_backend() == "nccl" and t.device.type != "cuda":
+        return torch.device("cuda", torch.cuda.current_device())
+    return t.device
+
+
 def all_reduce_sum(t: torch.Tensor) -> torch.Tensor:
-    """Sum ``t`` over the ranks, in place; returns ``t``."""
+    """Sum ``t`` over the ranks, in place; returns ``t`` (on its own device: a CPU tensor goes
+    through the GPU under NCCL and comes back)."""
     if is_distributed():
-        td.all_reduce(t, op=td.ReduceOp.SUM)
+        dev = comm_device(t)
+        if dev == t.device:
+            td.all_reduce(t, op=td.ReduceOp.SUM)
+        else:
+            c = t.to(dev)
+            td.all_reduce(c, op=td.ReduceOp.SUM)
+            t.copy_(c)
     return t
 
 
 def all_gather_cat(t: torch.Tensor, dim: int = 0) -> torch.Tensor:
     """Concatenate every rank's ``t`` along ``dim`` in rank order; sizes along ``dim`` may differ
-    between ranks (the other dimensions must agree)."""
+    between ranks (the other dimensions must agree). The result is on ``t``'s device."""
     if not is_distributed():
         return t
+    home, dev = t.device, comm_device(t)
+    t = t.to(dev)
     sizes = [torch.zeros((), dtype=torch.long, device=t.device) for _ in range(world_size())]
     td.all_gather(sizes, torch.tensor(t.shape[dim], device=t.device))
     sizes_i = [int(s) for s in sizes]
@@ -152,7 +170,7 @@ def all_gather_cat(t: torch.Tensor, dim: int = 0) -> torch.Tensor:
     padded = torch.cat([t, t.new_zeros(pad_shape)], dim=dim) if pad_shape[dim] else t.contiguous()
     out = [torch.empty_like(padded) for _ in sizes_i]
     td.all_gather(out, padded)
-    return torch.cat([o.narrow(dim, 0, s) for o, s in zip(out, sizes_i)], dim=dim)
+    return torch.cat([o.narrow(dim, 0, s) for o, s in zip(out, sizes_i)], dim=dim).to(home)
 
 
 def all_gather_objects(obj: Any) -> list[Any]:

@@ -55,6 +55,7 @@ doubles the labelled views at no cost (NVSM's public script has the same idea, d
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -68,6 +69,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from nvsm import dist
 from nvsm.backbones import PRETRAINED_STRIDES, check_strides
 from nvsm.checks import check_shape
 from nvsm.data.format import Annotation, Dataset, Split
@@ -135,6 +137,25 @@ def anchor_mesh_features(
         ``(sigma (V, C), seen (V,) long)``: the unit mean feature of each vertex over the anchors
         where it is visible (zero rows where no anchor sees it) and the number of those anchors.
     """
+    return mesh_features_from_sums(
+        *anchor_feature_sums(fmaps, poses, principal, mesh, crop_camera, stride=stride, backend=backend)
+    )
+
+
+@torch.no_grad()
+def anchor_feature_sums(
+    fmaps: torch.Tensor,
+    poses: torch.Tensor,
+    principal: torch.Tensor,
+    mesh: CuboidMesh,
+    crop_camera: Camera,
+    stride: int = 8,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The sums behind eq. 7: ``(s (V, C) float32, n (V,) long)``, the sum of each vertex's unit
+    features over the anchors where it is visible and the number of those anchors (arguments as
+    :func:`anchor_mesh_features`). Sums over disjoint sets of anchors add up (ranks of a
+    data-parallel run each sum their share; :func:`mesh_features_from_sums` normalises the total)."""
     a = check_shape(fmaps, ["A", "C", "h", "w"], "fmaps")["A"]
     check_shape(poses, [a, 4], "poses")
     check_shape(principal, [a, 2], "principal")
@@ -143,10 +164,14 @@ def anchor_mesh_features(
     vis = vertex_visibility(mesh, poses.double(), cam, backend=backend)
     f = sample_features(fmaps.float(), uv.float(), stride)  # (A, V, C)
     w = vis.float()[..., None]
-    s = (f * w).sum(0)
-    n = vis.sum(0)
-    sigma = torch.where((n > 0)[:, None], F.normalize(s, dim=1), torch.zeros_like(s))
-    return sigma, n
+    return (f * w).sum(0), vis.sum(0)
+
+
+def mesh_features_from_sums(s: torch.Tensor, n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 7 from :func:`anchor_feature_sums`' ``s (V, C)`` and ``n (V,)``: ``(sigma (V, C), n)``,
+    the unit mean where ``n > 0`` and zero rows elsewhere."""
+    check_shape(n, [s.shape[0]], "n")
+    return torch.where((n > 0)[:, None], F.normalize(s, dim=1), torch.zeros_like(s)), n
 
 
 # --------------------------------------------------------------------------------------------
@@ -327,6 +352,129 @@ def score_poses(
         )
         out.append(match_scores(views, fmaps, region=region))
     return torch.cat(out)
+
+
+# --------------------------------------------------------------------------------------------
+# 3b. the same steps over the ranks of a data-parallel run (torchrun; nvsm.dist)
+# --------------------------------------------------------------------------------------------
+
+
+def rank_subset(data: torch.utils.data.Dataset, share: range) -> torch.utils.data.Dataset:
+    """The items ``share`` of ``data`` (``data`` itself when the share is all of it: one process)."""
+    if share == range(len(data)):  # type: ignore[arg-type]
+        return data
+    return torch.utils.data.Subset(data, list(share))
+
+
+@torch.no_grad()
+def anchor_mesh_features_ranks(
+    features,
+    data: torch.utils.data.Dataset,
+    poses: torch.Tensor,
+    principal: torch.Tensor,
+    mesh: CuboidMesh,
+    crop_camera: Camera,
+    stride: int = 8,
+    flip: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 7 over the ranks: each rank extracts the features of its contiguous share
+    (:func:`nvsm.dist.shard`) of the ``A`` anchors (and of their mirrored copies with ``flip``),
+    sums them (:func:`anchor_feature_sums`), and the sums and counts are summed over the ranks
+    (:func:`nvsm.dist.all_reduce_sum`), so every rank holds the same mesh features. In one process
+    this is :func:`anchor_mesh_features` on all the anchors, bit for bit.
+
+    Args:
+        features: ``features(dataset, flip) -> (N, C, h, w)`` unit feature maps of a dataset's images.
+        data: the ``A`` anchors' images.
+        poses: ``(A', 4)`` the labelled views (:func:`anchor_views` order: the anchors, then with
+            ``flip`` their mirrored copies, ``A' = 2 A``).
+        principal: ``(A', 2)`` their principal points.
+        flip: whether ``poses`` holds the mirrored copies.
+
+    Returns:
+        ``(sigma (V, C), seen (V,) long)`` as :func:`anchor_mesh_features`.
+    """
+    a = len(data)  # type: ignore[arg-type]
+    check_shape(poses, [2 * a if flip else a, 4], "poses")
+    share = dist.shard(a)
+    views = list(share) + ([a + i for i in share] if flip else [])
+    sums: tuple[torch.Tensor, torch.Tensor] | None = None
+    if views:
+        sub = rank_subset(data, share)
+        fa = features(sub, False)
+        if flip:
+            fa = torch.cat([fa, features(sub, True)])
+        sums = anchor_feature_sums(fa, poses[views], principal[views], mesh, crop_camera, stride)
+    if dist.is_distributed():
+        shapes = [x for x in dist.all_gather_objects(None if sums is None else tuple(sums[0].shape)) if x]
+        s, n = sums or (torch.zeros(shapes[0]), torch.zeros(shapes[0][0], dtype=torch.long))
+        sums = dist.all_reduce_sum(s), dist.all_reduce_sum(n)
+    if sums is None:
+        raise ValueError("anchor_mesh_features_ranks: no anchors")
+    return mesh_features_from_sums(*sums)
+
+
+@torch.no_grad()
+def pool_match_scores(
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    sigma: torch.Tensor,
+    poses: torch.Tensor,
+    grid_camera: Camera,
+    fmaps: torch.Tensor,
+    n_pool: int,
+    region: str = "object",
+) -> torch.Tensor:
+    """Eq. 3 over the ranks: :func:`score_poses` of the ``S`` views against this rank's contiguous
+    share ``fmaps (M_r, C, h, w)`` of the unlabelled pool (:func:`nvsm.dist.shard` of ``n_pool``; an
+    empty share may be ``(0,)``), gathered along the pool axis in rank order, so every rank holds
+    the ``(S, n_pool)`` scores of one process (column for column the same computation).
+
+    Raises:
+        ValueError: the shares do not add up to ``n_pool``.
+    """
+    share = dist.shard(n_pool)
+    if fmaps.shape[0] != len(share):
+        raise ValueError(f"fmaps: this rank's share of the pool has {len(share)} images, got {fmaps.shape[0]} maps")
+    if len(share):
+        local = score_poses(vertices, faces, sigma, poses, grid_camera, fmaps, region=region)
+    else:
+        local = torch.zeros(poses.shape[0], 0)
+    scores = dist.all_gather_cat(local, dim=1)
+    check_shape(scores, [poses.shape[0], n_pool], "gathered scores")
+    return scores
+
+
+def refine_owned(index: torch.Tensor, poses: torch.Tensor, fmaps: torch.Tensor, n_pool: int, refine) -> torch.Tensor:
+    """Refine pseudo-labels over the ranks: each rank refines those whose pool image lies in its
+    share (:func:`nvsm.dist.shard` of ``n_pool``, whose feature maps ``fmaps (M_r, C, h, w)`` it
+    holds), and the refined poses are gathered in rank order, which is the order of ``index``
+    (sorted) since the shares are contiguous.
+
+    Args:
+        index: ``(N,)`` sorted pool indices of the pseudo-labels (the same on every rank).
+        poses: ``(N, 4)`` their poses.
+        fmaps: this rank's share of the pool's feature maps.
+        refine: ``refine(poses (K, 4), fmaps (K, C, h, w)) -> (K, 4)``.
+
+    Returns:
+        ``(N, 4)`` refined poses, the same on every rank.
+
+    Raises:
+        ValueError: ``index`` unsorted or outside ``[0, n_pool)``, or ``poses`` not ``(N, 4)``.
+    """
+    n = check_shape(index, ["N"], "index")["N"]
+    check_shape(poses, [n, 4], "poses")
+    if n and (int(index.min()) < 0 or int(index.max()) >= n_pool or bool((index.diff() < 0).any())):
+        raise ValueError(f"index: pseudo-labels' pool indices must be sorted and lie in [0, {n_pool})")
+    share = dist.shard(n_pool)
+    mine = (index >= share.start) & (index < share.stop)
+    local = poses[mine]
+    if local.shape[0]:
+        local = refine(local, fmaps[index[mine] - share.start])
+    out = dist.all_gather_cat(local)
+    check_shape(out, [index.shape[0], 4], "gathered poses")
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -831,23 +979,30 @@ def _train_nvsm_in(
                 lambda x: fn(x.to(dev)).cpu(), data, flip=flip, batch_size=cfg.batch_size, progress=progress, desc=desc
             )
 
-        if rnd == 0:  # eq. 7: mesh features from the labelled (and mirrored) images
-            fa = feats(anchor_data)
-            if ncfg.flip_anchors:
-                fa = torch.cat([fa, feats(anchor_data, flip=True)])
-            sigma, seen = anchor_mesh_features(fa, a_poses, a_principal, model.mesh, model.crop_camera(), model.stride)
+        if rnd == 0:  # eq. 7: mesh features from the labelled (and mirrored) images, each rank its share
+            sigma, seen = anchor_mesh_features_ranks(
+                lambda d, flip: feats(d, flip=flip),
+                anchor_data,
+                a_poses,
+                a_principal,
+                model.mesh,
+                model.crop_camera(),
+                model.stride,
+                flip=ncfg.flip_anchors,
+            )
         else:  # eq. 8: the vertex bank learned by moving average
             seen = model.memory.count.cpu()
             sigma = torch.where(
                 (seen > 0)[:, None], model.memory.features.cpu(), torch.zeros_like(model.memory.features.cpu())
             )
-        fp = feats(pool_data, desc=f"round {rnd + 1}: unlabelled features")
+        # eq. 3 over this rank's contiguous share of the pool, scores gathered: every rank holds all of them
+        fp = feats(rank_subset(pool_data, dist.shard(len(pool))), desc=f"round {rnd + 1}: unlabelled features")
         syn, on_grid = round_views(a_poses, ranges[rnd], ncfg)
         if on_grid:
             log.info(
                 "round %d: %d anchor views: matching against the %d-view grid", rnd + 1, a_poses.shape[0], syn.shape[0]
             )
-        scores = score_poses(verts, faces, sigma, syn, model.grid_camera(), fp, region=ncfg.region)
+        scores = pool_match_scores(verts, faces, sigma, syn, model.grid_camera(), fp, len(pool), region=ncfg.region)
         best = scores.max(0).values
         ref = calibrate(best, ncfg.reference_quantile)
         if not math.isfinite(ref) or ref <= 0:
@@ -871,16 +1026,22 @@ def _train_nvsm_in(
                 tau_min=ncfg.tau_min,
                 tau_decrement=ncfg.tau_decrement,
             )
-        if ncfg.refine_steps > 0 and len(pl):
-            pl.poses = _refine(
+        if ncfg.refine_steps > 0 and len(pl):  # each rank refines the pseudo-labels of its share
+            clutter = None if imagenet or int(model.clutter.filled) == 0 else model.clutter.mean().cpu()
+            pl.poses = refine_owned(
+                pl.index,
                 pl.poses,
-                fp[pl.index],
-                sigma,
-                None if imagenet or int(model.clutter.filled) == 0 else model.clutter.mean().cpu(),
-                verts,
-                faces,
-                model.grid_camera(),
-                ncfg.refine_steps,
+                fp,
+                len(pool),
+                functools.partial(
+                    _refine,
+                    sigma=sigma,
+                    clutter=clutter,
+                    vertices=verts,
+                    faces=faces,
+                    grid=model.grid_camera(),
+                    steps=ncfg.refine_steps,
+                ),
             )
         del fp
         if pl.lowered:
