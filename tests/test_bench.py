@@ -2,6 +2,7 @@
 failed run recorded, and bad configurations refused before anything trains."""
 
 import json
+import os
 import time
 
 import pytest
@@ -430,3 +431,127 @@ def test_nvsm_lead_over_shared_runs_only():
     diff, se, pairs = nvsm_lead(recs, "nemo", 7)
     assert pairs == 2 and diff == pytest.approx(0.2)
     assert se == pytest.approx((0.8 * 0.2 / 100 + 0.6 * 0.4 / 100 + 0.5 * 0.5 / 100 + 0.3 * 0.7 / 400) ** 0.5 / 2)
+
+
+def _comparable(run):
+    """A run's records without the times (which differ between calls)."""
+    drop = {"train_seconds", "inference_seconds_per_image"}
+    return sorted(
+        ({k: v for k, v in r.items() if k not in drop} for r in run["records"]),
+        key=lambda r: (r["category"], r["occlusion_level"]),
+    )
+
+
+@pytest.mark.slow
+def test_bench_over_devices(tiny_data, tmp_path):
+    # two runs, one per (faked) GPU: each worker process sees only its own CUDA_VISIBLE_DEVICES, and the
+    # results are those of the same runs one after another in this process (at the workers' thread count)
+    d = tiny_profile(tiny_data, tmp_path / "dev", name="dev", methods=["spec"], categories=["car", "boat"])
+    p = str(write(tmp_path, d))
+    assert main(["bench", "--config", p, "--devices", "0,1", "--no-progress"]) == 0
+    runs = json.loads((tmp_path / "dev" / "results.json").read_text())["runs"]
+    assert sorted(runs) == ["spec/boat/shots3_seed0", "spec/car/shots3_seed0"]
+    assert all(r["status"] == "ok" for r in runs.values()), {k: r["error"] for k, r in runs.items()}
+    seen = {k: r["placement"] for k, r in runs.items()}
+    assert {s["cuda_visible_devices"] for s in seen.values()} == {"0", "1"}
+    assert all(s["cuda_visible_devices"] == str(s["device"]) and s["executor"] == "pool" for s in seen.values())
+    assert len({s["pid"] for s in seen.values()}) == 2
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, threads // 2))
+    cfg = BenchConfig.load(p)
+    cfg.out = str(tmp_path / "serial")
+    try:
+        serial = json.loads(run_bench(cfg, progress=False).read_text())["runs"]
+    finally:
+        torch.set_num_threads(threads)
+    assert all("placement" not in r for r in serial.values())  # ran in this process
+    for k in runs:
+        assert _comparable(runs[k]) == _comparable(serial[k]) and runs[k]["records"]
+
+
+@pytest.mark.slow
+def test_bench_through_submitit_local(tiny_data, tmp_path):
+    # the runs as submitit jobs (its local executor: the cluster's code path without SLURM): a job that dies
+    # without a result is the same failed-run record as a worker that died; a re-run runs it, then skips it
+    pytest.importorskip("submitit")
+    d = tiny_profile(
+        tiny_data,
+        tmp_path / "sub",
+        name="sub",
+        methods=["spec"],
+        categories=["car"],
+        executor="local",
+        slurm={"setup": ["exit 3"]},  # the job's shell stops before the run starts
+    )
+    p = str(write(tmp_path, d))
+    assert main(["bench", "--config", p, "--no-progress"]) == 0
+    run = json.loads((tmp_path / "sub" / "results.json").read_text())["runs"]["spec/car/shots3_seed0"]
+    assert run["status"] == "failed" and run["records"] == []
+    assert f"local job {run['placement']['job_id']}" in run["error"] and run["placement"]["executor"] == "local"
+    assert "Failed runs (1): spec/car/shots3_seed0" in (tmp_path / "sub" / "tables.md").read_text()
+    del d["slurm"]
+    p = str(write(tmp_path, d))
+    assert main(["bench", "--config", p, "--no-progress"]) == 0
+    res_path = tmp_path / "sub" / "results.json"
+    run = json.loads(res_path.read_text())["runs"]["spec/car/shots3_seed0"]
+    assert run["status"] == "ok", run["error"]
+    assert run["placement"]["executor"] == "local" and run["placement"]["pid"] != os.getpid()
+    assert len(run["records"]) == 4 and (tmp_path / "sub" / "runs" / "spec" / "car" / "shots3_seed0").is_dir()
+    job = run["placement"]["job_id"]
+    assert (tmp_path / "sub" / "jobs" / f"{job}_0_result.pkl").exists()
+    assert "Failed runs" not in (tmp_path / "sub" / "tables.md").read_text()
+    before = res_path.read_text()
+    jobs_before = sorted(p.name for p in (tmp_path / "sub" / "jobs").iterdir())
+    assert main(["bench", "--config", p, "--no-progress"]) == 0  # finished: nothing is submitted
+    assert res_path.read_text() == before
+    assert sorted(p.name for p in (tmp_path / "sub" / "jobs").iterdir()) == jobs_before
+
+
+def test_bench_launch_settings_refused(tiny_data, tmp_path, monkeypatch):
+    # executor, devices and SLURM settings are checked before anything trains, each message naming the setting
+    import sys
+
+    from nvsm.bench import parse_devices, slots
+    from nvsm.bench.launch import load_submitit
+
+    def cfg(**kw):
+        return BenchConfig.load(str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "l", name="l", **kw))))
+
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    for kw, msg in (
+        (dict(executor="ray"), "executor: unknown 'ray'"),
+        (dict(devices=[0, 0]), "devices: \\[0, 0\\] names a GPU twice"),
+        (dict(devices=[-1]), "devices: expected GPU numbers"),
+        (dict(devices=[0, 1], device="cuda:1"), "device must be plain 'cuda'"),
+        (dict(devices=[0], executor="submitit"), "devices: .* with executor submitit"),
+        (dict(slurm={"partiton": "gpu"}), "slurm: unknown settings \\['partiton'\\]"),
+        (dict(slurm={"time": "4h"}), "slurm.time: expected int"),
+        (dict(slurm={"max_jobs": 0}), "slurm.max_jobs: must be positive"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            validate(cfg(**kw))
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="devices: \\[0\\] asked for, but this machine has 0 visible GPU"):
+            validate(cfg(devices=[0], device="cuda"))
+    monkeypatch.setenv("PATH", str(tmp_path / "no-slurm"))
+    with pytest.raises(ValueError, match="no `sbatch` here"):
+        validate(cfg(executor="submitit"))
+    assert (
+        main(["bench", "--config", str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "l"))), "--devices", "0,x"])
+        == 2
+    )
+    with pytest.raises(ValueError, match="--devices: expected GPU numbers"):
+        parse_devices(",")
+    assert parse_devices("0, 2") == (0, 2)
+    # devices: a slot per device (parallel per device), the worker's CUDA_VISIBLE_DEVICES mapped through ours
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,6,7")
+    got = [(s.device, s.gpu) for s in slots(cfg(devices=[0, 2], device="cuda", parallel=2), 8)]
+    assert got == [(0, "4"), (2, "7"), (0, "4"), (2, "7")]
+    assert [s.gpu for s in slots(cfg(device="cuda"), 8)] == ["4", "6", "7"]  # default: every visible GPU
+    assert [s.gpu for s in slots(cfg(parallel=3), 8)] == [None] * 3  # the CPU: parallel slots, nothing pinned
+    assert len(slots(cfg(executor="submitit", slurm={"max_jobs": 2}), 8)) == 2
+    assert len(slots(cfg(executor="submitit"), 8)) == 8  # SLURM schedules: every run queued at once
+    # submitit missing: the message says how to install it
+    monkeypatch.setitem(sys.modules, "submitit", None)
+    with pytest.raises(ValueError, match="pip install 'nvsm\\[cluster\\]'"):
+        load_submitit()

@@ -32,7 +32,7 @@ import torch
 
 from nvsm.analysis import matching_quality, pca_figure, plot_matching
 from nvsm.api import evaluate, load_run, train_run
-from nvsm.bench import BenchConfig, run_bench, write_tables
+from nvsm.bench import EXECUTORS, BenchConfig, parse_devices, run_bench, write_tables
 from nvsm.config import RunConfig, preset_path
 from nvsm.data.assets import AssetError
 from nvsm.data.card import contact_sheet, dataset_card
@@ -344,6 +344,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         cfg.out = args.out
     if args.parallel is not None:
         cfg.parallel = args.parallel
+    if args.devices is not None:
+        cfg.devices = parse_devices(args.devices)
+    if args.executor is not None:
+        cfg.executor = args.executor
+    given = {k: getattr(args, f"slurm_{k}") for k in ("partition", "time", "gpus_per_node", "cpus_per_task", "mem_gb")}
+    given["max_jobs"] = args.slurm_max_jobs
+    cfg.slurm = {**cfg.slurm, **{k: v for k, v in given.items() if v is not None}}
     if args.tables_only:
         res = read_json(cfg.out_dir / "results.json", "bench results")
         print(write_tables(res, cfg.out_dir, cfg).read_text())
@@ -750,8 +757,30 @@ def _add_bench_command(sub) -> None:
         "--parallel",
         type=int,
         default=None,
-        help="runs at once, each in its own process with its share of the threads (default: the profile's)",
+        help="runs at once, each in its own process with its share of the threads; with --devices, runs per GPU "
+        "(default: the profile's)",
     )
+    p.add_argument(
+        "--devices",
+        default=None,
+        metavar="0,1,...",
+        help="GPUs to spread the runs over, one run per GPU at a time, each worker seeing only its own GPU "
+        "(default: every visible GPU when the profile's device is cuda)",
+    )
+    p.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default=None,
+        help="pool: processes of this machine; submitit: one SLURM job per run (pip install 'nvsm[cluster]'); "
+        "local: submitit's local executor (default: the profile's, else pool)",
+    )
+    g = p.add_argument_group("SLURM", "job settings for --executor submitit (override the profile's slurm section)")
+    g.add_argument("--slurm-partition", default=None)
+    g.add_argument("--slurm-time", type=int, default=None, metavar="MIN", help="minutes a job may run")
+    g.add_argument("--slurm-gpus-per-node", type=int, default=None, help="default 1 for a cuda profile, else 0")
+    g.add_argument("--slurm-cpus-per-task", type=int, default=None, help="also each job's torch threads")
+    g.add_argument("--slurm-mem-gb", type=float, default=None)
+    g.add_argument("--slurm-max-jobs", type=int, default=None, help="jobs queued at once (default: every run)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_bench)
 

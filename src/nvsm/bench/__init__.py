@@ -21,13 +21,15 @@ against occlusion level). Methods:
 * ``nemo``: NeMo with the same protocol;
 * ``nvsm``: NVSM's EM (:mod:`nvsm.nvsm`).
 
-Finished runs are skipped on a re-run; a failing run is recorded with ``status: failed`` and the
-rest go on. The configuration is checked completely (methods, categories, budgets against the
-pools, an existing results file's version) before anything trains, and nothing computed is
-overwritten.
+Runs go one after another, side by side in processes (``parallel``), one per GPU (``devices``), or
+as SLURM jobs through submitit (``executor``; :mod:`nvsm.bench.launch`). Finished runs are skipped
+on a re-run; a failing run is recorded with ``status: failed`` and the rest go on. The configuration
+is checked completely (methods, categories, budgets against the pools, an existing results file's
+version) before anything trains, and nothing computed is overwritten.
 """
 
 from nvsm.bench.config import PROFILE_DIR, RESULTS_FORMAT, BenchConfig, Job
+from nvsm.bench.launch import EXECUTORS, SLURM_SETTINGS, check_launch, parse_devices, slots
 from nvsm.bench.plan import (
     VOLATILE,
     config_classes,
@@ -46,18 +48,22 @@ from nvsm.bench.tables import bench_command, flat_records, nvsm_lead, write_tabl
 
 __all__ = [
     "BenchConfig",
+    "EXECUTORS",
+    "SLURM_SETTINGS",
     "Job",
     "PROFILE_DIR",
     "RESULTS_FORMAT",
     "RunClock",
     "VOLATILE",
     "bench_command",
+    "check_launch",
     "config_classes",
     "flat_records",
     "legacy_settings",
     "library_default",
     "method_configs",
     "nvsm_lead",
+    "parse_devices",
     "plan_jobs",
     "resolved_settings",
     "run_bench",
@@ -65,6 +71,7 @@ __all__ = [
     "run_safely",
     "run_settings",
     "settings_by_method",
+    "slots",
     "stale_runs",
     "validate",
     "write_tables",

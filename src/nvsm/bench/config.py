@@ -36,6 +36,19 @@ class BenchConfig:
     parallel: int = 1
     """Runs in this many processes at once (the CPU threads are shared out between them)."""
     device: str = "cpu"
+    devices: tuple[int, ...] | None = None
+    """GPUs (numbers among the visible ones, as in ``cuda:K``) to spread the runs over, one run per GPU
+    at a time (``parallel`` per GPU), each worker process seeing only its own GPU
+    (:mod:`nvsm.bench.launch`). Default: every visible GPU when ``device`` is ``cuda``; on the CPU
+    none (runs share the threads, ``parallel``)."""
+    executor: str = "pool"
+    """Where runs run (:data:`nvsm.bench.launch.EXECUTORS`): ``pool`` (processes of this machine),
+    ``submitit`` (one SLURM job per run, through submitit, with the ``slurm`` settings) or ``local``
+    (submitit's local executor: the same jobs as subprocesses of this machine)."""
+    slurm: dict[str, Any] = field(default_factory=dict)
+    """SLURM job settings for ``executor: submitit`` (:data:`nvsm.bench.launch.SLURM_SETTINGS`):
+    ``partition``, ``time`` (minutes), ``gpus_per_node``, ``cpus_per_task``, ``mem_gb``, ``account``,
+    ``qos``, ``constraint``, ``setup`` (shell lines before each job) and ``max_jobs`` (queued at once)."""
     backbone: str = "effnet-lite0"
     train: dict[str, Any] = field(default_factory=dict)
     """:class:`nvsm.train.TrainConfig` fields for NeMo and NVSM (batch size, lr, ...)."""
@@ -109,6 +122,8 @@ class BenchConfig:
         if unknown:
             raise ValueError(f"{path}: unknown keys {unknown} (known: {sorted(known)})")
         raw.setdefault("name", path.stem)
+        if isinstance(raw.get("devices"), (int, list)):
+            raw["devices"] = tuple(raw["devices"]) if isinstance(raw["devices"], list) else (raw["devices"],)
         for k in ("methods", "categories", "shots", "seeds"):
             if k in raw:
                 raw[k] = tuple(raw[k]) if isinstance(raw[k], (list, tuple)) else (raw[k],)

@@ -13,6 +13,7 @@ from typing import Any
 
 from nvsm import backbones
 from nvsm.bench.config import RESULTS_FORMAT, BenchConfig, Job
+from nvsm.bench.launch import check_launch
 from nvsm.data.format import Dataset
 from nvsm.io import json_text
 from nvsm.methods import get_method, list_methods
@@ -23,7 +24,8 @@ log = logging.getLogger(__name__)
 def settings_by_method() -> dict[str, tuple[str, ...]]:
     """The profile settings each registered method's results depend on (:attr:`nvsm.methods.Method.sections`).
     Every finished run records its own; a profile resumed into a results folder must keep them for the
-    runs it keeps (methods, categories, budgets and seeds may grow; ``parallel`` and ``device`` may change)."""
+    runs it keeps (methods, categories, budgets and seeds may grow; ``parallel``, ``device``, ``devices``,
+    ``executor`` and ``slurm`` may change)."""
     return {m: get_method(m).sections for m in list_methods()}
 
 
@@ -98,7 +100,8 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
 
     Raises:
         ValueError: unknown method, category or budget; a budget the pool cannot hold; ``parallel``
-            not a positive integer; the backbone's ImageNet weights do not load (e.g. ``resnet50``
+            not a positive integer; bad ``executor``, ``devices`` or ``slurm`` settings
+            (:func:`nvsm.bench.launch.check_launch`); the backbone's ImageNet weights do not load (e.g. ``resnet50``
             offline); a results
             file from another version, or finished runs made with other settings
             (:func:`stale_runs`) unless ``rerun_stale``.
@@ -113,6 +116,7 @@ def validate(cfg: BenchConfig, rerun_stale: bool = False) -> list[Job]:
             raise ValueError(f"shots: label budgets must be positive integers, got {s!r}")
     if isinstance(cfg.parallel, bool) or not isinstance(cfg.parallel, int) or cfg.parallel < 1:
         raise ValueError(f"parallel: must be a positive integer (runs at once), got {cfg.parallel!r}")
+    check_launch(cfg)  # executor, devices, slurm settings
     # each section's settings were checked against its class when the profile was built (BenchConfig.__post_init__)
     one_per_method = [
         Job(m, "all" if get_method(m).pools_categories else cfg.categories[0], cfg.shots[0], cfg.seeds[0])

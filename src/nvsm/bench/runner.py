@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
+import os
+import platform
 import threading
 import time
 import traceback
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ import torch
 from tqdm import tqdm
 
 from nvsm.bench.config import RESULTS_FORMAT, BenchConfig, Job
+from nvsm.bench.launch import make_launcher, runs_in_workers, slots, threads_per_run
 from nvsm.bench.plan import (
     legacy_settings,
     method_configs,
@@ -82,10 +84,37 @@ def _save_results(path: Path, res: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def _worker(cfg_dict: dict[str, Any], job: Job, threads: int, progress: bool) -> dict[str, Any]:
-    """Run one job in a worker process with ``threads`` threads; returns its outcome."""
-    torch.set_num_threads(max(1, threads))
-    return run_safely(BenchConfig(**cfg_dict), job, progress)
+def _worker(
+    cfg_dict: dict[str, Any], job: Job, threads: int | None, gpu: str | None = None, device: int | None = None
+) -> dict[str, Any]:
+    """Run one job in a worker process or cluster job; returns its outcome (:func:`run_safely`).
+
+    ``threads``: torch threads (``None``: torch's default). ``gpu``: this process's
+    ``CUDA_VISIBLE_DEVICES``, set before CUDA starts, so the run's ``cuda`` is that GPU alone;
+    ``device`` the profile's number for it. The outcome's ``placement`` records what the process saw
+    (``CUDA_VISIBLE_DEVICES``, host, process id, the GPU's name and UUID when the run used CUDA).
+
+    Raises:
+        RuntimeError: CUDA was started in this process before the GPU could be pinned.
+    """
+    if gpu is not None:
+        if torch.cuda.is_initialized():
+            raise RuntimeError(f"worker for {job.key}: CUDA started before CUDA_VISIBLE_DEVICES={gpu} was set")
+        os.environ["CUDA_VISIBLE_DEVICES"] = gpu
+    if threads:
+        torch.set_num_threads(max(1, int(threads)))
+    outcome = run_safely(BenchConfig(**cfg_dict), job, False)
+    placement: dict[str, Any] = {
+        "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
+        "device": device,
+        "host": platform.node(),
+        "pid": os.getpid(),
+    }
+    if torch.cuda.is_initialized():
+        props = torch.cuda.get_device_properties(0)
+        placement.update(gpu_name=props.name, gpu_uuid=str(getattr(props, "uuid", "")) or None)
+    outcome["placement"] = placement
+    return outcome
 
 
 class RunClock:
@@ -253,40 +282,8 @@ def _run_bench_locked(
         return True
 
     bar = tqdm(total=len(todo), desc=f"bench {cfg.name}", disable=not progress)
-    if cfg.parallel > 1 and len(todo) > 1:
-        # One run per task, in plan order, at most ``parallel`` at once, each in a fresh process (spawned:
-        # no OpenMP state inherited through fork); each result is saved as it arrives, so an
-        # interrupted call loses only the runs under way.
-        threads = max(1, torch.get_num_threads() // cfg.parallel)
-        queue, running = list(todo), {}
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=cfg.parallel, mp_context=ctx, max_tasks_per_child=1) as ex:
-            while queue or running:
-                while queue and len(running) < cfg.parallel:
-                    if out_of_time(len(todo) - len(queue)):
-                        queue.clear()  # start nothing more; the runs under way finish
-                        break
-                    j = queue.pop(0)
-                    log.info("run %s (%d threads)", j.key, threads)
-                    running[ex.submit(_worker, asdict(cfg), j, threads, False)] = (j, time.perf_counter())
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                for f in done:
-                    j, t_job = running.pop(f)
-                    try:
-                        outcome = f.result()
-                    except Exception as exc:  # the worker process itself died (e.g. out of memory)
-                        outcome = {
-                            "status": "failed",
-                            "error": f"worker process: {exc!r}",
-                            "seconds": round(time.perf_counter() - t_job, 1),
-                            "records": [],
-                            "machine": machine(),
-                            "nvsm_version": __version__,
-                        }
-                        log.error("run %s: worker process failed: %r", j.key, exc)
-                    res["runs"][j.key] = outcome
-                    _save_results(res_path, res)
-                    bar.update()
+    if runs_in_workers(cfg, len(todo)):
+        _run_in_workers(cfg, todo, res, res_path, out_of_time, bar)
     else:
         for n_done, j in enumerate(todo):
             if out_of_time(n_done):
@@ -298,3 +295,64 @@ def _run_bench_locked(
     bar.close()
     write_tables(res, out, cfg)
     return res_path
+
+
+def _run_in_workers(
+    cfg: BenchConfig,
+    todo: list[Job],
+    res: dict[str, Any],
+    res_path: Path,
+    out_of_time: Callable[[int], bool],
+    bar: tqdm,
+) -> None:
+    """Run ``todo`` in worker processes or jobs (:mod:`nvsm.bench.launch`), in plan order, at most one
+    per slot at a time; each outcome is saved into ``res`` as it arrives, so an interrupted call loses
+    only the runs under way. A worker or job that dies is recorded as a failed run; if this call is
+    stopped (Ctrl-C), the jobs it submitted are cancelled (they resume from their checkpoints in the
+    next call)."""
+    free = slots(cfg, len(todo))
+    threads = threads_per_run(cfg, len(free))
+    launcher = make_launcher(cfg, len(free))
+    queue, running = list(todo), {}
+    try:
+        while queue or running:
+            while queue and free:
+                if out_of_time(len(todo) - len(queue)):
+                    queue.clear()  # start nothing more; the runs under way finish
+                    break
+                j, slot = queue.pop(0), free.pop(0)
+                h = launcher.submit(_worker, asdict(cfg), j, threads, slot.gpu, slot.device)
+                where = launcher.describe(h)
+                log.info(
+                    "run %s: %s%s%s, %s threads",
+                    j.key,
+                    where["executor"],
+                    f" job {where['job_id']}" if "job_id" in where else "",
+                    f", GPU {slot.device}" if slot.device is not None else "",
+                    threads or "default",
+                )
+                running[h] = (j, slot, time.perf_counter())
+            for h in launcher.wait(running):
+                j, slot, t_job = running.pop(h)
+                free.append(slot)
+                try:
+                    outcome = launcher.result(h)
+                except Exception as exc:  # the worker process or job itself died (out of memory, time, node)
+                    outcome = {
+                        "status": "failed",
+                        "error": f"worker process: {exc!r}" if launcher.name == "pool" else str(exc),
+                        "seconds": round(time.perf_counter() - t_job, 1),
+                        "records": [],
+                        "machine": machine(),
+                        "nvsm_version": __version__,
+                    }
+                    log.error("run %s: worker failed: %s", j.key, exc)
+                outcome["placement"] = {**outcome.get("placement", {}), **launcher.describe(h)}
+                res["runs"][j.key] = outcome
+                _save_results(res_path, res)
+                bar.update()
+    except BaseException:
+        launcher.cancel(running)
+        raise
+    finally:
+        launcher.close()

@@ -51,7 +51,8 @@ def bench_command(cfg: BenchConfig) -> str:
 
 
 def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
-    """``tables.md`` and the plots from ``results.json`` (nothing typed in)."""
+    """``tables.md`` and the plots from ``results.json`` (nothing typed in; no plots while no run has
+    finished)."""
     recs = flat_records(res)
     methods = [m for m in list_methods() if any(r["method"] == m for r in recs)]
     shots = sorted({r["shots"] for r in recs})
@@ -121,7 +122,7 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
                 + (f" | {100 * _mean(vals):.1f}{star(rs)} |" if rs else " | - |")
             )
     lines += _against_nvsm(recs, methods, shots)
-    top = levels[-1]
+    top = levels[-1] if levels else 0  # no level without a finished run (every run failed)
     lines += [
         "",
         "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories",
@@ -191,7 +192,8 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
         "",
     ]
     (out / "tables.md").write_text("\n".join(lines))
-    _plots(recs, methods, shots, levels, out)
+    if recs:  # nothing to plot before a run has finished
+        _plots(recs, methods, shots, levels, out)
     return out / "tables.md"
 
 
