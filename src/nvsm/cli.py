@@ -261,6 +261,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         out = args.out if args.out is not None else "runs/demo-real"
         cmd = "nvsm demo --real" + (" --quick" if args.quick else "")
         cmd += f" --real-pool {args.real_pool}" if args.real_pool else ""
+        cmd += f" --data {args.data}" if args.data else ""
+        cmd += f" --out {args.out}" if args.out is not None else ""
         report = run_demo_real(
             out=out,
             data=args.data,

@@ -50,7 +50,8 @@ from nvsm.data.format import Dataset
 from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.io import load_checkpoint, machine, write_json, write_text
+from nvsm.io import load_checkpoint, machine, read_jsonl, write_json, write_text
+from nvsm.metrics import VIEWPOINTS, viewpoint_bin
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
 from nvsm.report import provenance_lines, settings_lines
@@ -335,6 +336,8 @@ def run_demo_real(
     scale = crop_scale(data, category)
     shared = shared_root()
     pool_src = Path(real_pool) if real_pool is not None else default_pool()
+    # how the report names the sources: as the user gave them, or relative to the shared folder
+    pool_name = str(real_pool) if real_pool is not None else "<shared>/data/real_car_photos"
     photos = kitti = eval_photos = None
     t = time.perf_counter()
     if pool_src is not None:
@@ -450,11 +453,12 @@ def run_demo_real(
             data,
             photos,
             kitti,
-            pool_src,
+            pool_name if pool_src is not None else None,
             times,
             command,
             eval_photos,
             pending=[k for k in order if k not in res],
+            kitti_source="<shared>/data/kitti_sample" if kitti is not None else None,
         )
         if write_docs is not None:  # the same page, without the run's figures (they stay in the run)
             Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
@@ -468,6 +472,40 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
 
+def convert_description(opts: dict[str, Any]) -> str:
+    """Conversion options of :func:`nvsm.data.photos.convert_photos` in words, e.g. ``"aspect 1.9
+    for vehicle_orientation_web, fill 0.75"`` (``"defaults"`` when empty)."""
+    bits = [f"aspect {a} for {d}" for d, a in (opts.get("aspect_for") or {}).items()]
+    bits += [f"{k} {v}" for k, v in opts.items() if k != "aspect_for"]
+    return ", ".join(bits) if bits else "defaults"
+
+
+def em_rounds_lines(run: Path) -> list[str]:
+    """A table of an NVSM run's EM rounds (``em_log.jsonl``, ``rounds/round_XX.json``): the pool,
+    the pseudo-labels kept, tau, and the pseudo-labels' predicted coarse views (label-free: the
+    pool carries no label). Empty when the run has no log."""
+    rows = read_jsonl(run / "em_log.jsonl")
+    if not rows:
+        return []
+    out = [
+        "| round | pool | pseudo-labelled | tau | seconds | pseudo-labels by predicted view |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        views = "-"
+        rf = run / "rounds" / f"round_{row['round']:02d}.json"
+        if rf.is_file():
+            pl = json.loads(rf.read_text()).get("pseudo_labels", [])
+            bins = viewpoint_bin([p["pose"][0] for p in pl]) if pl else np.zeros(0, dtype=np.int64)
+            counts = np.bincount(bins, minlength=len(VIEWPOINTS))
+            views = ", ".join(f"{v} {int(c)}" for v, c in zip(VIEWPOINTS, counts) if c) or "none"
+        out.append(
+            f"| {row['round']} | {row['pool']} | {row['n_pseudo']} | {row['tau']:.2f} | "
+            f"{row.get('round_seconds', 0):.0f} | {views} |"
+        )
+    return out
+
+
 def write_report_real(
     out: Path,
     res: dict[str, dict[str, Any]],
@@ -475,31 +513,40 @@ def write_report_real(
     data: Path,
     photos: Path | None,
     kitti: Path | None,
-    pool: Path | None,
+    pool: str | Path | None,
     times: dict[str, float],
     command: str,
     eval_photos: Path | None = None,
     pending: list[str] | None = None,
+    kitti_source: str | Path | None = None,
 ) -> Path:
-    """``report.md`` from the evaluations (nothing typed in): the models side by side."""
+    """``report.md`` from the evaluations (nothing typed in): the models side by side.
+
+    ``pool`` and ``kitti_source`` name where the photos and the KITTI sample were converted from, as
+    the user gave them (``--real-pool``) or relative to the shared folder (``<shared>/...``), so that
+    the page names no path of this machine; ``pending``: the models still to come (an interrupted
+    or running demo)."""
     shots = prof.nvsm_shots
     lines = [f"# nvsm demo --real ({prof.name} profile)", ""]
     lines += provenance_lines(command, data, [machine()])
     lines += [
-        "",
         "Pose models of cars trained from **rendered labels only** (and, for the last one, unlabelled real photos), "
         "measured on real photographs. No real pose or viewpoint label is used for training or for choosing anything.",
         "",
     ]
+    shared_note = any(str(x).startswith("<shared>") for x in (pool, kitti_source) if x is not None)
     lines += [
         f"- Real photos (unlabelled pool, `train`): {'`' + str(photos) + '`' if photos else 'not found (skipped)'}"
         + (f", converted from `{pool}`" if pool and photos and Path(pool) != Path(photos) else "")
-        + (f" with {prof.pool_convert}" if photos and prof.pool_convert else ""),
+        + (f" with {convert_description(prof.pool_convert)}" if photos and prof.pool_convert else ""),
         f"- Real photos measured (coarse viewpoints, `test`): {'`' + str(eval_photos) + '`' if eval_photos else '-'}"
-        + (f" converted with {prof.photo_convert}" if eval_photos and prof.photo_convert else ""),
-        f"- KITTI cars: {'`' + str(kitti) + '`' if kitti else 'not found (skipped)'}",
-        "",
+        + (f" converted with {convert_description(prof.photo_convert)}" if eval_photos and prof.photo_convert else ""),
+        f"- KITTI cars: {'`' + str(kitti) + '`' if kitti else 'not found (skipped)'}"
+        + (f", every car of `{kitti_source}`" if kitti and kitti_source else ""),
     ]
+    if shared_note:
+        lines.append("- `<shared>`: the shared data folder (`$NVSM_SHARED`, else `../shared`)")
+    lines.append("")
     lv0 = None
     head = (
         "| model | rendered test Acc@pi/6 L0 (%) | rendered test, all levels (%) | web photos, 8-bin viewpoint (%) "
@@ -549,8 +596,11 @@ def write_report_real(
             if "kitti" in r:
                 errs = ", ".join(f"{p['error_deg']:.0f}" for p in r["kitti"]["predictions"])
                 lines.append(f"- {LABELS[m].format(shots=shots)}: {errs}")
-    if lv0 is not None and "nvsm-real" in res:
-        lines += ["", "## The real-pool model's EM rounds", "", "![EM](nvsm/em.png)"]
+    if "nvsm-real" in res:
+        em = em_rounds_lines(out / "nvsm")
+        lines += ["", "## The real-pool model's EM rounds", "", "![EM](nvsm/em.png)", ""] + em
+    total = sum(times.values())
+    lines += ["", f"Time: {total / 60:.1f} minutes over all stages (the sum of the stage seconds below)."]
     lines += settings_lines("Settings and time", times, asdict(prof))
     path = out / "report.md"
     path.write_text("\n".join(lines))
