@@ -129,3 +129,37 @@ def test_object_score_ranks_the_grid_by_mean_cosine_over_covered_cells():
     ).object_score
     with pytest.raises(ValueError, match="init_score"):
         PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(init_score="best"))
+
+
+def test_flip_test_scores_the_mirrored_image_at_the_mirrored_poses():
+    """PoseConfig.flip_test: the mirrored image of a left-right symmetric object at pose p shows it
+    at flip_poses(p) = (2 pi - a, e, -theta). Features rendered at p from a mirror-symmetric memory,
+    then flipped on screen, are such a mirrored image; given as ``mirrored`` beside uninformative
+    features, the combined grid must point at p itself (not at its mirror, as scoring the mirrored
+    features without the pose mirroring does). Missing or unasked-for mirrored features are refused."""
+    import pytest
+
+    mesh = category_cuboid("car")
+    cam = Camera.canonical((128, 336), 0.5).for_stride(8)
+    sym = mesh.vertices.clone()
+    sym[:, 0] = sym[:, 0].abs()  # features that depend on |x| only: a mirror-symmetric memory
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(3, 16, generator=g) * 4
+    mem = F.normalize(torch.cat([torch.sin(sym @ w), torch.cos(sym @ w)], 1), dim=1)
+    gt = make_poses(torch.tensor([math.radians(60.0)]), 0.05, math.radians(25.0), 5.0)
+    mirrored = synthetic_feature_maps(mesh, mem, gt, cam, noise=0.0).flip(-1)
+    noise = torch.zeros_like(mirrored)  # every pose scores the same on it
+    cfg = PoseConfig(steps=0, backend="torch", flip_test=True)
+    est = PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, cfg)
+    res = est(noise, mirrored)
+    assert math.degrees(pose_error(res.init, gt)) < 10.0  # the grid pose nearest gt: (60, 0, 30) degrees
+    plain = PoseEstimator(mesh.vertices, mesh.faces, mem, None, cam, PoseConfig(steps=0, backend="torch"))
+    mirror_pose = plain(mirrored).init  # the mirrored features alone show the mirrored pose
+    assert math.degrees(pose_error(mirror_pose, gt)) > 60.0
+    assert torch.allclose(est.score_grid(noise), plain.score_grid(noise))  # the plain grid is unchanged
+    with pytest.raises(ValueError, match="mirrored"):
+        est(noise)
+    with pytest.raises(ValueError, match="mirrored"):
+        plain(noise, mirrored)
+    with pytest.raises(ValueError, match="shape"):
+        est(noise, mirrored[:, :, :, :-1])

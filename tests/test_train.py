@@ -75,6 +75,10 @@ def test_train_resume_eval_predict(tiny_data, tmp_path):
     res = evaluate(model, split, PoseConfig(steps=2, backend="torch"), progress=False)
     assert res["n_images"] == 12 and set(res["by_occlusion"]) == {"L0", "L1", "L2", "L3"} and not res["failed"]
     check_metrics_follow_predictions(res, split)
+    # test-time mirroring (PoseConfig.flip_test): the same records, recorded in the metrics' pose_config
+    res_f = evaluate(model, split, PoseConfig(steps=2, backend="torch", flip_test=True), progress=False)
+    assert res_f["pose_config"]["flip_test"] and not res["pose_config"]["flip_test"]
+    check_metrics_follow_predictions(res_f, split)
     # the commands
     assert main(["eval", "--run", str(run), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
     assert any(p.name.startswith("eval_") and p.suffix == ".json" for p in run.iterdir())

@@ -408,7 +408,8 @@ class LoadedRun:
         for s in range(0, len(prepared), bs):
             part = prepared[s : s + bs]
             x = torch.stack([c.tensor() for c in part]).to(dev)
-            res = est(self.model.features(x).float().cpu())
+            mirrored = self.model.features(x.flip(-1)).float().cpu() if self.pose_config.flip_test else None
+            res = est(self.model.features(x).float().cpu(), mirrored)
             out += [
                 c.prediction(res.poses[j], float(res.confidence[j]), bool(res.failed[j])) for j, c in enumerate(part)
             ]

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import torch
 
 from nvsm.checks import check_shape
-from nvsm.geometry import Camera, make_poses, pose_to_rotation, rotation_error
+from nvsm.geometry import Camera, flip_poses, make_poses, pose_to_rotation, rotation_error
 from nvsm.render import rasterize
 
 log = logging.getLogger(__name__)
@@ -72,6 +72,13 @@ class PoseConfig:
     ``"object"`` for models on ImageNet features
     (:attr:`nvsm.model.ModelConfig.feature_source`, whose non-negative cosines make NeMo's loss favour
     poses that cover more cells), ``"loss"`` otherwise. Refinement always uses NeMo's loss."""
+    flip_test: bool = False
+    """Test-time mirroring of the grid: each grid pose ``p`` is scored on the image and, at the mirrored
+    pose :func:`nvsm.geometry.flip_poses` ``(2 pi - a, e, -theta)``, on the horizontally mirrored image
+    (an ``x``-symmetric object's mirror image shows it at the mirrored pose), and the two losses are
+    averaged before the best starts are chosen; refinement then runs on the image alone. Callers pass
+    the mirrored image's features (:meth:`PoseEstimator.__call__`'s ``mirrored``); costs one more
+    feature pass and grid scoring per image."""
 
     @staticmethod
     def nemo() -> PoseConfig:
@@ -136,7 +143,13 @@ class PoseEstimator:
         self.init_poses = self.cfg.initial_poses()
         with torch.no_grad():
             frags, _, _ = rasterize(self.vertices, self.faces, self.init_poses, camera, self.cfg.backend)
+            self._init_flip = None
+            if self.cfg.flip_test:  # the grid's mirrored poses, scored on the mirrored image
+                self._init_flip, _, _ = rasterize(
+                    self.vertices, self.faces, flip_poses(self.init_poses), camera, self.cfg.backend
+                )
         self._init = frags
+        self._norms: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
     # ---------------------------------------------------------------- scoring
     def _similarities(self, fmaps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -183,21 +196,29 @@ class PoseEstimator:
         cell = pix - pose_i * n
         vid = self.faces.to(s.device)[face]  # (P, 3)
         dot = (bary * s[0][vid, cell[:, None]]).sum(-1)
-        if getattr(self, "_norm_key", None) is not pix:  # |R(h, w)| depends on the poses only: once per grid
-            self._norm = (bary[..., None] * self.memory.to(s.device)[vid]).sum(1).norm(dim=-1).clamp(min=1e-6)
-            self._norm_key = pix
-        norm = self._norm
+        cached = self._norms.get(id(pix))
+        if cached is None or cached[0] is not pix:  # |R(h, w)| depends on the poses only: once per grid
+            norm = (bary[..., None] * self.memory.to(s.device)[vid]).sum(1).norm(dim=-1).clamp(min=1e-6)
+            self._norms[id(pix)] = (pix, norm)
+        else:
+            norm = cached[1]
         tot = torch.zeros(n_poses, device=s.device).index_add(0, pose_i, dot / norm)
         cnt = torch.zeros(n_poses, device=s.device).index_add(0, pose_i, torch.ones_like(dot))
         return 1.0 - tot / cnt.clamp(min=1.0)
 
     @torch.no_grad()
-    def score_grid(self, fmaps: torch.Tensor) -> torch.Tensor:
-        """``(B, P)`` loss of every initial pose for every image (``PoseConfig.init_score``)."""
+    def score_grid(self, fmaps: torch.Tensor, mirrored: bool = False) -> torch.Tensor:
+        """``(B, P)`` loss of every initial pose for every image (``PoseConfig.init_score``); with
+        ``mirrored``, ``fmaps`` are the mirrored images' features and pose ``j`` is scored at its
+        mirror ``flip_poses(init_poses[j])`` (needs ``PoseConfig.flip_test``)."""
         s, clu = self._similarities(fmaps)
         b = s.shape[0]
         p = self.init_poses.shape[0]
         fr = self._init
+        if mirrored:
+            if self._init_flip is None:
+                raise ValueError("score_grid(mirrored=True) needs PoseConfig.flip_test")
+            fr = self._init_flip
         out = []
         for i in range(b):
             if self.object_score:
@@ -281,10 +302,26 @@ class PoseEstimator:
         )
         return self._loss(s, clu, frags.pix, frags.pix_face, frags.bary, poses.shape[0], img)
 
-    def __call__(self, fmaps: torch.Tensor) -> PoseResult:
-        """Estimate the pose of each image from its ``(B, D, h, w)`` feature map."""
+    def __call__(self, fmaps: torch.Tensor, mirrored: torch.Tensor | None = None) -> PoseResult:
+        """Estimate the pose of each image from its ``(B, D, h, w)`` feature map.
+
+        ``mirrored``: the ``(B, D, h, w)`` features of the horizontally mirrored images (the crop
+        flipped, not the features), required with ``PoseConfig.flip_test`` and refused without it.
+
+        Raises:
+            ValueError: ``mirrored`` missing with ``flip_test``, given without it, or of another shape.
+        """
         check_shape(fmaps, ["B", self.memory.shape[1], "h", "w"], "fmaps")
+        if self.cfg.flip_test != (mirrored is not None):
+            raise ValueError(
+                "mirrored: the mirrored images' features are needed with PoseConfig.flip_test and only then "
+                f"(flip_test={self.cfg.flip_test}, mirrored {'given' if mirrored is not None else 'missing'})"
+            )
         grid = self.score_grid(fmaps)
+        if mirrored is not None:
+            if mirrored.shape != fmaps.shape:
+                raise ValueError(f"mirrored: shape {tuple(mirrored.shape)}, not the features' {tuple(fmaps.shape)}")
+            grid = 0.5 * (grid + self.score_grid(mirrored, mirrored=True))
         b = grid.shape[0]
         starts = self.select_starts(grid)  # (B, S) grid indices
         k = starts.shape[1]

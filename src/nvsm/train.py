@@ -466,12 +466,19 @@ def extract_features(
     batch_size: int = 16,
     progress: bool = True,
     unreadable: dict[str, str] | None = None,
+    flip: bool = False,
 ) -> torch.Tensor:
-    """``(N, D, h, w)`` feature maps of the records' crops (eval mode); with ``unreadable`` (a dict),
-    images that cannot be read are listed there instead of raising (see :class:`PoseImages`)."""
+    """``(N, D, h, w)`` feature maps of the records' crops (eval mode; with ``flip``, of the crops
+    mirrored horizontally); with ``unreadable`` (a dict), images that cannot be read are listed there
+    instead of raising (see :class:`PoseImages`)."""
     model.eval().to(device)
     data = PoseImages(split, records, labelled=False, unreadable=unreadable)
-    return extract(lambda x: model.features(x.to(device)), data, batch_size=batch_size, progress=progress)
+
+    def fn(x: torch.Tensor) -> torch.Tensor:
+        return model.features(x.to(device))
+
+    desc = "mirrored" if flip else "features"
+    return extract(fn, data, flip=flip, batch_size=batch_size, progress=progress, desc=desc)
 
 
 def evaluate(
@@ -517,14 +524,18 @@ def evaluate(
     t0 = time.perf_counter()
     unreadable: dict[str, str] = {}
     feats = extract_features(model, split, recs, device, progress=progress, unreadable=unreadable)
+    mirrored = None
+    if pc.flip_test:  # test-time mirroring (PoseConfig.flip_test); unreadable images are listed by the first pass
+        mirrored = extract_features(model, split, recs, device, progress=progress, unreadable={}, flip=True)
     t_feat = time.perf_counter() - t0
     est = model.estimator(pc)
     t1 = time.perf_counter()
     preds, confs, failed = [], [], []
     for s in tqdm(range(0, len(recs), pc.batch_size), desc="pose", disable=not progress, leave=False):
         fm = feats[s : s + pc.batch_size]
+        fmm = None if mirrored is None else mirrored[s : s + pc.batch_size]
         try:
-            res = est(fm)
+            res = est(fm, fmm)
             preds.append(res.poses)
             confs.append(res.confidence)
             failed += [recs[s + i].id for i in torch.nonzero(res.failed).flatten().tolist()]
@@ -532,7 +543,7 @@ def evaluate(
             log.warning("pose batch at %d failed (%s); retrying image by image", s, exc)
             for i in range(fm.shape[0]):
                 try:
-                    r1 = est(fm[i : i + 1])
+                    r1 = est(fm[i : i + 1], None if fmm is None else fmm[i : i + 1])
                     preds.append(r1.poses)
                     confs.append(r1.confidence)
                 except Exception as exc1:
