@@ -536,10 +536,10 @@ def test_bench_launch_settings_refused(tiny_data, tmp_path, monkeypatch):
     monkeypatch.setenv("PATH", str(tmp_path / "no-slurm"))
     with pytest.raises(ValueError, match="no `sbatch` here"):
         validate(cfg(executor="submitit"))
-    assert (
-        main(["bench", "--config", str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "l"))), "--devices", "0,x"])
-        == 2
-    )
+    profile = str(write(tmp_path, tiny_profile(tiny_data, tmp_path / "l")))
+    assert main(["bench", "--config", profile, "--devices", "0,x"]) == 2
+    assert main(["bench", "--config", profile, "--slurm-partition", "gpu"]) == 2  # executor pool: not for SLURM
+    assert not (tmp_path / "l" / "results.json").exists()
     with pytest.raises(ValueError, match="--devices: expected GPU numbers"):
         parse_devices(",")
     assert parse_devices("0, 2") == (0, 2)
@@ -555,3 +555,100 @@ def test_bench_launch_settings_refused(tiny_data, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "submitit", None)
     with pytest.raises(ValueError, match="pip install 'nvsm\\[cluster\\]'"):
         load_submitit()
+
+
+FAKE_SLURM = {
+    # sbatch: keep the script, run it in the background as job N with SLURM's variables (the first job of a
+    # FAKE_SLURM_LOSE_FIRST run is "lost": it never starts and sacct reports NODE_FAIL); print SLURM's answer
+    "sbatch": """
+import os, pathlib, subprocess, sys
+state = pathlib.Path(os.environ["FAKE_SLURM"])
+n = 1000 + len(list(state.glob("*.sh")))
+script = (state / f"{n}.sh")
+script.write_text(pathlib.Path(sys.argv[-1]).read_text())
+if os.environ.get("FAKE_SLURM_LOSE_FIRST") and n == 1000:
+    (state / f"{n}.state").write_text("NODE_FAIL")
+else:
+    env = dict(os.environ, SLURM_JOB_ID=str(n), SLURM_NTASKS="1", SLURM_JOB_NUM_NODES="1", SLURM_NODEID="0",
+               SLURM_PROCID="0", SLURM_LOCALID="0", SLURM_JOB_NODELIST="fakenode")
+    done = f'bash "$0"; if [ $? = 0 ]; then echo COMPLETED; else echo FAILED; fi > {state}/{n}.state'
+    subprocess.Popen(["bash", "-c", done, str(script)], env=env, start_new_session=True,
+                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+print(f"Submitted batch job {n}")
+""",
+    # srun: run the command with its --output / --error files (%j the job, %t the task)
+    "srun": """
+import os, subprocess, sys
+args, files = sys.argv[1:], {}
+while args[0].startswith("--"):
+    opt = args.pop(0)
+    if opt in ("--output", "--error"):
+        files[opt] = args.pop(0).replace("%j", os.environ["SLURM_JOB_ID"]).replace("%t", "0")
+with open(files["--output"], "a") as out, open(files.get("--error", files["--output"]), "a") as err:
+    sys.exit(subprocess.call(args, stdout=out, stderr=err))
+""",
+    # sacct -o JobID,State,NodeList --parsable2 -j N ...: RUNNING until the job's script has ended
+    "sacct": """
+import os, pathlib, sys
+state = pathlib.Path(os.environ["FAKE_SLURM"])
+ids = [sys.argv[i + 1] for i, a in enumerate(sys.argv) if a == "-j"]
+print("JobID|State|NodeList")
+for j in ids:
+    f = state / f"{j}.state"
+    print(f"{j}|{f.read_text().strip() if f.exists() else 'RUNNING'}|fakenode")
+""",
+    "scancel": "import sys\n",
+}
+
+
+@pytest.fixture
+def fake_slurm(tmp_path, monkeypatch):
+    """A stand-in for SLURM's sbatch, srun, sacct and scancel on PATH (jobs run here, in the background);
+    returns the folder where it keeps each job's script and state."""
+    import sys
+
+    state, bin_dir = tmp_path / "slurm-state", tmp_path / "slurm-bin"
+    state.mkdir()
+    bin_dir.mkdir()
+    for name, body in FAKE_SLURM.items():
+        (bin_dir / name).write_text(f"#!{sys.executable}\n{body}")
+        (bin_dir / name).chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.setenv("FAKE_SLURM", str(state))
+    return state
+
+
+@pytest.mark.slow
+def test_bench_through_slurm(tiny_data, tmp_path, fake_slurm, monkeypatch):
+    # --executor submitit against a stand-in SLURM: the job scripts carry the profile's and the command
+    # line's settings, a run's job goes through sbatch/srun and comes back, a lost job is a failed run
+    pytest.importorskip("submitit")
+    import nvsm.bench.launch
+
+    monkeypatch.setitem(nvsm.bench.launch.POLL_SECONDS, "submitit", 0.5)
+    monkeypatch.setenv("FAKE_SLURM_LOSE_FIRST", "1")
+    d = tiny_profile(
+        tiny_data,
+        tmp_path / "sl",
+        name="sl",
+        methods=["spec"],
+        categories=["car", "boat"],
+        slurm={"cpus_per_task": 1, "mem_gb": 2, "setup": ["export NVSM_FAKE_SETUP=1"]},
+    )
+    p = str(write(tmp_path, d))
+    argv = ["bench", "--config", p, "--executor", "submitit", "--slurm-partition", "gpu-test", "--slurm-time", "240"]
+    assert main([*argv, "--no-progress"]) == 0
+    scripts = sorted(fake_slurm.glob("*.sh"))
+    assert [s.stem for s in scripts] == ["1000", "1001"]
+    for s in scripts:
+        text = s.read_text()
+        for line in ("--partition=gpu-test", "--time=240", "--cpus-per-task=1", "--mem=2GB", "--gpus-per-node=0"):
+            assert f"#SBATCH {line}\n" in text, (line, text)
+        assert "export NVSM_FAKE_SETUP=1\n" in text and "srun --unbuffered" in text
+    runs = json.loads((tmp_path / "sl" / "results.json").read_text())["runs"]
+    lost, ran = runs["spec/car/shots3_seed0"], runs["spec/boat/shots3_seed0"]  # plan order: car is job 1000
+    assert lost["status"] == "failed" and "submitit job 1000 (NODE_FAIL)" in lost["error"]
+    assert lost["placement"] == {"executor": "submitit", "job_id": "1000", "log": lost["placement"]["log"]}
+    assert ran["status"] == "ok" and len(ran["records"]) == 4, ran["error"]
+    assert ran["placement"]["job_id"] == "1001" and ran["machine"]["torch_threads"] == 1  # cpus_per_task
+    assert (tmp_path / "sl" / "runs" / "spec" / "boat" / "shots3_seed0" / "classifier.pt").exists()

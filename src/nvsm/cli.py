@@ -352,7 +352,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         cfg.executor = args.executor
     given = {k: getattr(args, f"slurm_{k}") for k in ("partition", "time", "gpus_per_node", "cpus_per_task", "mem_gb")}
     given["max_jobs"] = args.slurm_max_jobs
-    cfg.slurm = {**cfg.slurm, **{k: v for k, v in given.items() if v is not None}}
+    given = {k: v for k, v in given.items() if v is not None}
+    if given and cfg.executor == "pool":
+        raise ValueError(
+            f"--slurm-{next(iter(given)).replace('_', '-')}: SLURM settings are for --executor submitit "
+            "(or local), but the executor is pool"
+        )
+    cfg.slurm = {**cfg.slurm, **given}
     if args.tables_only:
         res = read_json(cfg.out_dir / "results.json", "bench results")
         print(write_tables(res, cfg.out_dir, cfg).read_text())

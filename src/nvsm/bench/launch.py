@@ -286,8 +286,9 @@ class SubmititLauncher:
             for k in ("partition", "cpus_per_task", "account", "qos", "constraint"):
                 if k in slurm:
                     params[k] = slurm[k]
-            if "mem_gb" in slurm:
-                params["mem"] = slurm["mem_gb"]
+            if "mem_gb" in slurm:  # sbatch reads a bare number as megabytes
+                gb = float(slurm["mem_gb"])
+                params["mem"] = f"{int(gb)}GB" if gb == int(gb) else f"{int(gb * 1024)}MB"
             if "setup" in slurm:
                 params["setup"] = [str(x) for x in slurm["setup"]]
             try:
