@@ -491,11 +491,12 @@ def test_bench_through_submitit_local(tiny_data, tmp_path):
     assert "Failed runs (1): spec/car/shots3_seed0" in (tmp_path / "sub" / "tables.md").read_text()
     del d["slurm"]
     p = str(write(tmp_path, d))
-    assert main(["bench", "--config", p, "--no-progress"]) == 0
+    assert main(["bench", "--config", p, "--devices", "3", "--no-progress"]) == 0  # the job pinned to (fake) GPU 3
     res_path = tmp_path / "sub" / "results.json"
     run = json.loads(res_path.read_text())["runs"]["spec/car/shots3_seed0"]
     assert run["status"] == "ok", run["error"]
     assert run["placement"]["executor"] == "local" and run["placement"]["pid"] != os.getpid()
+    assert run["placement"]["cuda_visible_devices"] == "3" and run["placement"]["device"] == 3
     assert len(run["records"]) == 4 and (tmp_path / "sub" / "runs" / "spec" / "car" / "shots3_seed0").is_dir()
     job = run["placement"]["job_id"]
     assert (tmp_path / "sub" / "jobs" / f"{job}_0_result.pkl").exists()
@@ -640,10 +641,11 @@ def test_bench_through_slurm(tiny_data, tmp_path, fake_slurm, monkeypatch):
     assert main([*argv, "--no-progress"]) == 0
     scripts = sorted(fake_slurm.glob("*.sh"))
     assert [s.stem for s in scripts] == ["1000", "1001"]
-    for s in scripts:
+    for s, run in zip(scripts, ("car", "boat")):
         text = s.read_text()
         for line in ("--partition=gpu-test", "--time=240", "--cpus-per-task=1", "--mem=2GB", "--gpus-per-node=0"):
             assert f"#SBATCH {line}\n" in text, (line, text)
+        assert f"#SBATCH --job-name=nvsm-spec-{run}-shots3_seed0\n" in text
         assert "export NVSM_FAKE_SETUP=1\n" in text and "srun --unbuffered" in text
     runs = json.loads((tmp_path / "sl" / "results.json").read_text())["runs"]
     lost, ran = runs["spec/car/shots3_seed0"], runs["spec/boat/shots3_seed0"]  # plan order: car is job 1000

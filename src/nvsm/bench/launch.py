@@ -234,7 +234,8 @@ class PoolLauncher:
         ctx = multiprocessing.get_context("spawn")
         self._ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, max_tasks_per_child=1)
 
-    def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
+    def submit(self, fn: Callable[..., Any], *args: Any, name: str = "run") -> Future:
+        """Start ``fn(*args)`` in a fresh worker process (``name`` is for the cluster launcher's job names)."""
         return self._ex.submit(fn, *args)
 
     def wait(self, handles: Iterable[Future]) -> set[Future]:
@@ -282,7 +283,6 @@ class SubmititLauncher:
         else:
             self._ex = submitit.SlurmExecutor(folder=str(folder))
             params = {"time": minutes, "gpus_per_node": int(slurm.get("gpus_per_node", gpus_per_node))}
-            params["job_name"] = "nvsm-bench"
             for k in ("partition", "cpus_per_task", "account", "qos", "constraint"):
                 if k in slurm:
                     params[k] = slurm[k]
@@ -296,7 +296,11 @@ class SubmititLauncher:
             except ValueError as exc:
                 raise ValueError(f"slurm: {exc}") from exc
 
-    def submit(self, fn: Callable[..., Any], *args: Any) -> Any:
+    def submit(self, fn: Callable[..., Any], *args: Any, name: str = "run") -> Any:
+        """Submit ``fn(*args)`` as one job; on SLURM its job name is ``nvsm-<name>`` (``/`` as ``-``), so
+        ``squeue`` shows which run it is."""
+        if self.name == "submitit":
+            self._ex.update_parameters(job_name="nvsm-" + name.replace("/", "-"))
         return self._ex.submit(fn, *args)
 
     def wait(self, handles: Iterable[Any]) -> list[Any]:

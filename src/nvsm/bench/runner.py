@@ -321,7 +321,7 @@ def _run_in_workers(
                     queue.clear()  # start nothing more; the runs under way finish
                     break
                 j, slot = queue.pop(0), free.pop(0)
-                h = launcher.submit(_worker, asdict(cfg), j, threads, slot.gpu, slot.device)
+                h = launcher.submit(_worker, asdict(cfg), j, threads, slot.gpu, slot.device, name=j.key)
                 where = launcher.describe(h)
                 log.info(
                     "run %s: %s%s%s, %s threads",
