@@ -55,6 +55,7 @@ import torch
 from nvsm.config import RunConfig
 from nvsm.data.format import CROP_SIZES, Dataset, crop_size, open_photo
 from nvsm.data.photos import clip_box, default_focal, photo_crop, reference_box
+from nvsm.devices import feature_autocast
 from nvsm.geometry import (
     CANONICAL_DISTANCE,
     CANONICAL_FOCAL,
@@ -281,6 +282,7 @@ class LoadedRun:
         category: the object category it was trained on.
         checkpoint: the checkpoint's metadata (everything but the weights).
         pose_config: the render-and-compare schedule of :meth:`predict` (the default of ``nvsm eval``).
+        amp: run the backbone under float16 autocast on CUDA (default ``True``; ignored on the CPU).
     """
 
     def __init__(self, model: PoseModel, checkpoint: dict[str, Any], path: Path):
@@ -290,6 +292,7 @@ class LoadedRun:
         self.category = model.config.category
         self.checkpoint = {k: v for k, v in checkpoint.items() if k != "state"}
         self.pose_config = PoseConfig()
+        self.amp = True
         self._estimators: dict[str, PoseEstimator] = {}
         self._reference: tuple[float, float] | None = None
         want = crop_size(self.category, self.crop_scale) if self.category in CROP_SIZES else None
@@ -320,9 +323,9 @@ class LoadedRun:
         return self._reference
 
     def estimator(self) -> PoseEstimator:
-        """The render-and-compare estimator for :attr:`pose_config` (built once: it rasterises the
-        initial pose grid)."""
-        key = repr(asdict(self.pose_config))
+        """The render-and-compare estimator for :attr:`pose_config` on the model's device (built once
+        per schedule and device: it rasterises the initial pose grid)."""
+        key = f"{self.model.device}|{asdict(self.pose_config)!r}"
         if key not in self._estimators:
             self._estimators = {key: self.model.estimator(self.pose_config)}
         return self._estimators[key]
@@ -363,7 +366,8 @@ class LoadedRun:
                 list of images, ``None`` or a list with one box (or ``None``) per image.
             focal: the photo's focal length in pixels; ``None``: :func:`nvsm.data.photos.default_focal`
                 (a 55-degree field of view across the longer side). A number, or a list of them.
-            device: where the backbone runs (``None``: the CPU); pose fitting runs on the CPU.
+            device: where the backbone and the pose fitting run (``None``: the CPU); the model is
+                moved there (see :meth:`predict_prepared`).
 
         Returns:
             A :class:`PosePrediction`, or a list of them for a list of images.
@@ -395,6 +399,11 @@ class LoadedRun:
     ) -> list[PosePrediction]:
         """Estimate poses from crops made by :meth:`prepare`, in batches of ``pose_config.batch_size``.
 
+        The model is moved to ``device`` (``None``: the CPU) and everything runs there: the backbone
+        (float16 autocast on CUDA, :func:`nvsm.devices.feature_autocast`) and the render-and-compare
+        fitting (float32, :meth:`estimator`); only each batch's poses come back to the CPU, to make
+        the predictions.
+
         Raises:
             ValueError: a bad device.
         """
@@ -408,11 +417,12 @@ class LoadedRun:
         for s in range(0, len(prepared), bs):
             part = prepared[s : s + bs]
             x = torch.stack([c.tensor() for c in part]).to(dev)
-            mirrored = self.model.features(x.flip(-1)).float().cpu() if self.pose_config.flip_test else None
-            res = est(self.model.features(x).float().cpu(), mirrored)
-            out += [
-                c.prediction(res.poses[j], float(res.confidence[j]), bool(res.failed[j])) for j, c in enumerate(part)
-            ]
+            with feature_autocast(dev, self.amp):
+                fmaps = self.model.features(x)
+                mirrored = self.model.features(x.flip(-1)) if self.pose_config.flip_test else None
+            res = est(fmaps.float(), None if mirrored is None else mirrored.float())
+            poses, conf, failed = res.poses.cpu(), res.confidence.cpu(), res.failed.cpu()  # cpu: the predictions
+            out += [c.prediction(poses[j], float(conf[j]), bool(failed[j])) for j, c in enumerate(part)]
         return out
 
 
@@ -460,6 +470,7 @@ def evaluate(
     limit: int | None = None,
     device: str = "cpu",
     progress: bool = True,
+    amp: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a run on a dataset split: the metrics dict ``nvsm eval`` writes as JSON.
 
@@ -471,8 +482,10 @@ def evaluate(
             ``"nemo"`` (NeMo's 300 steps).
         steps, starts, backend: :class:`~nvsm.pose.PoseConfig` overrides.
         limit: evaluate only the first ``limit`` records.
-        device: where the backbone runs.
+        device: where the backbone and the pose estimation run (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...).
         progress: tqdm progress bars.
+        amp: the backbone under float16 autocast on CUDA (ignored on the CPU); scoring and
+            refinement are float32 always.
 
     Returns:
         :func:`nvsm.train.evaluate`'s dict (``overall``, ``by_occlusion``, ``predictions``, ...) plus
@@ -506,7 +519,7 @@ def evaluate(
         pc.starts = starts
     recs = list(sp.records)[:limit] if limit else None
     t0 = time.perf_counter()
-    res = evaluate_model(loaded.model, sp, pc, device=device, progress=progress, records=recs)
+    res = evaluate_model(loaded.model, sp, pc, device=device, progress=progress, records=recs, amp=amp)
     log.debug("evaluated %s in %.1f s", loaded.path, time.perf_counter() - t0)
     if isinstance(run, LoadedRun):
         run_name = str(loaded.path.parent if loaded.path.name == "model.pt" else loaded.path)

@@ -257,6 +257,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    if args.real and args.device != "cpu":
+        log.error("--device: nvsm demo --real runs on the CPU; --device is for the rendered-car demo")
+        return 2
     if args.real:
         out = args.out if args.out is not None else "runs/demo-real"
         cmd = "nvsm demo --real" + (" --quick" if args.quick else "")
@@ -279,6 +282,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.real_pool is not None:
         log.error("--real-pool: for nvsm demo --real only")
         return 2
+    check_device(args.device, "--device")
     report = run_demo(
         out=args.out or "runs/demo",
         data=args.data,
@@ -286,6 +290,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         shots=args.shots,
         seed=args.seed,
         progress=not args.no_progress,
+        device=args.device,
     )
     print(Path(report).read_text())
     print(f"report: {report}")
@@ -405,6 +410,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         limit=args.limit,
         device=args.device,
         progress=not args.no_progress,
+        amp=not args.no_amp,
     )
     res.update({"run": str(args.run), "data": str(args.data)})
     stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}"  # a partial or shorter one keeps the full one
@@ -676,7 +682,12 @@ def _add_training_commands(sub) -> None:
     p.add_argument("--starts", type=_at_least_1, default=None, help="grid poses refined per image (default 1, as NeMo)")
     p.add_argument("--backend", default="auto")
     p.add_argument("--limit", type=_at_least_1, default=None, help="evaluate only the first N images")
-    p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--device", default="cpu", help="where the backbone and the pose estimation run (cpu, cuda, cuda:1, ...)"
+    )
+    p.add_argument(
+        "--no-amp", action="store_true", help="on CUDA: the backbone in float32 too (default: float16 autocast)"
+    )
     p.add_argument(
         "--out",
         default=None,
@@ -706,6 +717,11 @@ def _add_training_commands(sub) -> None:
     p.add_argument("--quick", action="store_true", help="a smoke run of a few minutes (small data, short training)")
     p.add_argument("--shots", type=int, default=7)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="where the models train and are evaluated (cpu, cuda, ...; not with --real, which runs on the CPU)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_demo)
 
@@ -836,7 +852,7 @@ def _add_predict_command(sub) -> None:
         help="draw each fitted cuboid and its box over the original photo into DIR/<stem>_pose.png",
     )
     p.add_argument("--out", default=None, metavar="FILE.jsonl|.csv", help="also write the records here")
-    p.add_argument("--device", default="cpu", help="where the backbone runs (pose fitting runs on the CPU)")
+    p.add_argument("--device", default="cpu", help="where the backbone and the pose fitting run (cpu, cuda, ...)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_predict)
 

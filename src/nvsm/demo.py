@@ -12,6 +12,9 @@ Stages (each skipped when its output exists, so an interrupted demo resumes wher
    features, overlays of predicted poses;
 6. ``report.md``: the table, the EM plot, the matching plot and the overlays, with the machine,
    the settings and the time of every stage.
+
+With ``device="cuda"`` (``nvsm demo --device cuda``) stages 2-4 run on the GPU (training,
+feature extraction, pose estimation: :mod:`nvsm.devices`); the analyses of stage 5 run on the CPU.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from nvsm.methods import get_method
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
 from nvsm.report import provenance_lines, settings_lines
-from nvsm.train import TrainConfig, evaluate, metrics_markdown
+from nvsm.train import TrainConfig, check_device, evaluate, metrics_markdown
 
 log = logging.getLogger(__name__)
 
@@ -90,14 +93,14 @@ def _ensure_data(path: Path, prof: DemoProfile, category: str, progress: bool) -
     return {"built": True, "seconds": time.perf_counter() - t}
 
 
-def _eval(run: Path, data: Path, prof: DemoProfile, progress: bool) -> dict[str, Any]:
+def _eval(run: Path, data: Path, prof: DemoProfile, progress: bool, device: str = "cpu") -> dict[str, Any]:
     path = run / "eval_test.json"
     if path.exists():
         return json.loads(path.read_text())
     model, ck = PoseModel.load(run / "model.pt")
     split = Dataset(data).split(model.config.category, "test")
     recs = [r for r in split.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
-    res = evaluate(model, split, progress=progress, records=recs)
+    res = evaluate(model, split, device=device, progress=progress, records=recs)
     res.update({"run": str(run), "data": str(data), "method": ck["method"]})
     write_json(path, res, "evaluation")
     write_text(
@@ -115,10 +118,17 @@ def run_demo(
     seed: int = 0,
     progress: bool = True,
     profile: DemoProfile | None = None,
+    device: str = "cpu",
 ) -> Path:
     """Run the demo (see the module docstring); returns the path of ``report.md``.
 
-    ``profile`` replaces the ``default``/``quick`` profiles (tests use a tiny one)."""
+    ``profile`` replaces the ``default``/``quick`` profiles (tests use a tiny one); ``device`` is where
+    the models train and are evaluated.
+
+    Raises:
+        ValueError: a bad ``device`` (before any work), or a ``data`` folder without the category.
+    """
+    check_device(device, "device")
     prof = profile or PROFILES["quick" if quick else "default"]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -135,6 +145,7 @@ def run_demo(
         stage("data", t)
 
     base = dict(data=str(data), category=category, shots=shots, seed=seed, split_seed=seed, **prof.train_kwargs)
+    base["device"] = device
     nemo_dir, nvsm_dir = out / "nemo", out / "nvsm"
     if not (nemo_dir / "model.pt").exists():
         t = time.perf_counter()
@@ -157,7 +168,7 @@ def run_demo(
         stage("nvsm_train", t)
     t = time.perf_counter()
     fresh_eval = not ((nemo_dir / "eval_test.json").exists() and (nvsm_dir / "eval_test.json").exists())
-    res = {"NeMo": _eval(nemo_dir, data, prof, progress), "NVSM": _eval(nvsm_dir, data, prof, progress)}
+    res = {"NeMo": _eval(nemo_dir, data, prof, progress, device), "NVSM": _eval(nvsm_dir, data, prof, progress, device)}
     if fresh_eval:
         stage("eval", t)
 
@@ -195,14 +206,21 @@ def run_demo(
     preds = {name: {p["id"]: p["pose"] for p in r["predictions"]} for name, r in res.items()}
     overlay_figure(split, show, preds, nvsm_model.mesh.ranges, nvsm_model.crop_camera, out / "overlays.png", cols=3)
     pca_figure(nvsm_model, split, show[:3], out / "pca.png")
-    command = demo_command(out, data, quick, category, shots, seed, profile)
+    command = demo_command(out, data, quick, category, shots, seed, profile, device)
     report = write_report(out, res, mq, prof, data, shots, times, command)
     log.info("report: %s", report)
     return report
 
 
 def demo_command(
-    out: Path, data: Path, quick: bool, category: str, shots: int, seed: int, profile: DemoProfile | None = None
+    out: Path,
+    data: Path,
+    quick: bool,
+    category: str,
+    shots: int,
+    seed: int,
+    profile: DemoProfile | None = None,
+    device: str = "cpu",
 ) -> str:
     """The ``nvsm demo`` command line with these settings (defaults left out); what only Python can
     pass (another category, a ``profile``) is named after it."""
@@ -211,7 +229,7 @@ def demo_command(
         cmd += f" --out {out}"
     if Path(data) != Path("data/synth-quick" if quick else "data/synth"):
         cmd += f" --data {data}"
-    for flag, value, default in (("--shots", shots, 7), ("--seed", seed, 0)):
+    for flag, value, default in (("--shots", shots, 7), ("--seed", seed, 0), ("--device", device, "cpu")):
         if value != default:
             cmd += f" {flag} {value}"
     python_only = [f"category {category!r}"] if category != "car" else []

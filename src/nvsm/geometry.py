@@ -348,13 +348,18 @@ class Camera:
             raise ValueError(f"image_size: must be positive (H, W), got {self.image_size}")
         self.image_size = (int(h), int(w))
         if self.principal is None:
-            self.principal = torch.tensor([w / 2.0, h / 2.0])
+            self.principal = torch.tensor([w / 2.0, h / 2.0])  # cpu: moved by Camera.to / project_points
         self.principal = torch.as_tensor(self.principal, dtype=torch.float64)
         if self.principal.shape[-1] != 2 or self.principal.dim() > 2:
             raise ValueError(f"principal: expected shape (2,) or (B, 2), got {tuple(self.principal.shape)}")
-        f = torch.as_tensor(self.focal)
+        f = torch.as_tensor(self.focal)  # cpu: only checked here (a float focal)
         if not torch.isfinite(f).all() or (f <= 0).any():
             raise ValueError(f"focal: must be positive and finite, got {self.focal}")
+
+    def to(self, device: torch.device | str) -> Camera:
+        """The same camera with its principal point (and a per-pose focal tensor) on ``device``."""
+        focal = self.focal.to(device) if isinstance(self.focal, torch.Tensor) else self.focal
+        return Camera(focal, self.image_size, self.principal.to(device))
 
     @property
     def height(self) -> int:
@@ -676,7 +681,7 @@ def pose_metrics(errors: torch.Tensor | np.ndarray | Sequence[float]) -> PoseMet
 
     NaN errors count as pi/2 (NeMo's convention). An empty input gives NaN metrics with ``n = 0``.
     """
-    e = np.asarray(torch.as_tensor(errors, dtype=torch.float64).cpu(), dtype=np.float64).reshape(-1)
+    e = np.asarray(torch.as_tensor(errors, dtype=torch.float64).cpu(), dtype=np.float64).reshape(-1)  # cpu: metrics
     e = np.where(np.isfinite(e), e, math.pi / 2)
     if e.size == 0:
         return PoseMetrics(0, float("nan"), float("nan"), float("nan"))

@@ -130,14 +130,26 @@ class PoseModel(torch.nn.Module):
             return self.backbone.pretrained_features(images, self.config.imagenet_strides)
         return self.backbone(images)
 
-    def estimator(self, config: PoseConfig | None = None) -> PoseEstimator:
-        """A render-and-compare estimator with the current vertex features and clutter model."""
+    @property
+    def device(self) -> torch.device:
+        """The device of the model's buffers and parameters (where :meth:`estimator` computes)."""
+        return self.vertices.device
+
+    def estimator(self, config: PoseConfig | None = None, device: torch.device | str | None = None) -> PoseEstimator:
+        """A render-and-compare estimator with the current vertex features and clutter model.
+
+        Args:
+            config: the schedule (``None``: :class:`~nvsm.pose.PoseConfig`'s defaults).
+            device: where it computes (``None``: the model's :attr:`device`, CPU or CUDA); its mesh,
+                vertex and clutter features are copied there.
+        """
+        dev = self.device if device is None else torch.device(device)
         clutter = self.clutter.mean() if int(self.clutter.filled) > 0 else None
         return PoseEstimator(
-            self.vertices.cpu(),
-            self.faces.cpu(),
-            self.memory.features.cpu(),
-            None if clutter is None else clutter.cpu(),
+            self.vertices.to(dev),
+            self.faces.to(dev),
+            self.memory.features.to(dev),
+            None if clutter is None else clutter.to(dev),
             self.grid_camera(),
             config,
             imagenet_features=self.config.feature_source == "imagenet",

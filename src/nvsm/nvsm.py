@@ -75,6 +75,7 @@ from nvsm.checks import check_shape
 from nvsm.data.format import Annotation, Dataset, Split
 from nvsm.data.images import PoseImages, cache_key
 from nvsm.data.splits import select_records
+from nvsm.devices import feature_autocast
 from nvsm.geometry import (
     Camera,
     flip_poses,
@@ -304,13 +305,15 @@ def match_scores(views: SynthViews, fmaps: torch.Tensor, region: str = "object",
     """Mean cosine similarity of every synthesized view with every feature map (paper eq. 3).
 
     Args:
-        views: ``S`` synthesized views on an ``(h, w)`` grid with ``C`` channels.
-        fmaps: ``(M, C, h, w)`` unit feature maps.
+        views: ``S`` synthesized views on an ``(h, w)`` grid with ``C`` channels (their device is
+            where the scores are computed).
+        fmaps: ``(M, C, h, w)`` unit feature maps, on any device (moved to the views' device
+            ``chunk`` maps at a time, so a large pool may wait on the CPU).
         region: ``"object"`` (mean over the cells the view covers) or ``"full"`` (mean over all
             ``h w`` cells, uncovered cells counting 0).
 
     Returns:
-        ``(S, M)`` scores in [-1, 1]; a view that covers no cell scores ``-inf``.
+        ``(S, M)`` float32 scores in [-1, 1] on the views' device; a view that covers no cell scores ``-inf``.
 
     Raises:
         ValueError: unknown region, or the maps' grid/channels differ from the views'.
@@ -325,7 +328,7 @@ def match_scores(views: SynthViews, fmaps: torch.Tensor, region: str = "object",
     )
     out = []
     for m in range(0, fmaps.shape[0], chunk):
-        f = fmaps[m : m + chunk].float().permute(0, 2, 3, 1).reshape(-1, h * w * c)
+        f = fmaps[m : m + chunk].to(r.device).float().permute(0, 2, 3, 1).reshape(-1, h * w * c)
         out.append(r @ f.T)
     scores = torch.cat(out, 1) / denom[:, None]
     return torch.where((views.n_cells > 0)[:, None], scores, torch.full_like(scores, float("-inf")))
@@ -344,7 +347,8 @@ def score_poses(
     backend: str = "auto",
 ) -> torch.Tensor:
     """:func:`synthesize_views` then :func:`match_scores`, ``chunk`` views at a time (so thousands of
-    views never sit in memory at once). Returns ``(S, M)`` scores."""
+    views never sit in memory at once). Runs on the device of ``vertices`` (``faces``, ``sigma`` and
+    ``poses`` alike; ``fmaps`` anywhere). Returns ``(S, M)`` scores on that device."""
     out = []
     for s in range(0, poses.shape[0], chunk):
         views = synthesize_views(
@@ -439,7 +443,7 @@ def pool_match_scores(
     if len(share):
         local = score_poses(vertices, faces, sigma, poses, grid_camera, fmaps, region=region)
     else:
-        local = torch.zeros(poses.shape[0], 0)
+        local = torch.zeros(poses.shape[0], 0, device=vertices.device)
     scores = dist.all_gather_cat(local, dim=1)
     check_shape(scores, [poses.shape[0], n_pool], "gathered scores")
     return scores
@@ -724,7 +728,9 @@ def _refine(
     grid: Camera,
     steps: int,
 ) -> torch.Tensor:
-    """Render-and-compare refinement of pseudo-labels (``(N, 4)`` from their synthesized poses)."""
+    """Render-and-compare refinement of pseudo-labels (``(N, 4)`` from their synthesized poses), on
+    the device of ``vertices`` (``fmaps (N, C, h, w)``, ``sigma`` and ``clutter`` anywhere); the
+    refined poses are returned on ``poses``' device."""
     est = PoseEstimator(
         vertices,
         faces,
@@ -735,9 +741,10 @@ def _refine(
     )
     out = []
     for s in range(0, poses.shape[0], 32):
-        p, _, failed = est.refine(fmaps[s : s + 32], poses[s : s + 32], steps)
+        p0 = poses[s : s + 32].to(est.device)
+        p, _, failed = est.refine(fmaps[s : s + 32], p0, steps)
         bad = ~torch.isfinite(p).all(1) | failed  # keep the synthesized pose of any that went non-finite
-        out.append(torch.where(bad[:, None], poses[s : s + 32], p))
+        out.append(torch.where(bad[:, None], p0, p).to(poses.device))
     return torch.cat(out)
 
 
@@ -934,7 +941,7 @@ def _train_nvsm_in(
     has_gt = torch.tensor([r.has_pose for r in pool])
 
     t0 = time.perf_counter()
-    verts, faces = model.vertices.cpu(), model.faces.cpu()
+    verts, faces = model.vertices, model.faces  # on dev: matching and refinement run there
     if not warmed and ncfg.warmup_steps > 0:  # training on the labels alone (redone if a run stopped in it)
         data = PoseImages(split, list(anchors), flip=cfg.flip, seed=cfg.seed + 104729, cache=cache)
         gen = torch.Generator().manual_seed(cfg.seed + 104729)
@@ -974,10 +981,12 @@ def _train_nvsm_in(
         imagenet = rnd == 0 and ncfg.initial_features == "imagenet"
         fn = (lambda x: model.backbone.pretrained_features(x, ncfg.imagenet_strides)) if imagenet else model.features
 
-        def feats(data, flip=False, desc="features", fn=fn):
-            return extract(
-                lambda x: fn(x.to(dev)).cpu(), data, flip=flip, batch_size=cfg.batch_size, progress=progress, desc=desc
-            )
+        def feats(data, flip=False, desc="features", fn=fn):  # computed on dev, stored on the CPU (a whole pool)
+            def run(x):
+                with feature_autocast(dev, cfg.amp):
+                    return fn(x.to(dev))
+
+            return extract(run, data, flip=flip, batch_size=cfg.batch_size, progress=progress, desc=desc)
 
         if rnd == 0:  # eq. 7: mesh features from the labelled (and mirrored) images, each rank its share
             sigma, seen = anchor_mesh_features_ranks(
@@ -991,10 +1000,8 @@ def _train_nvsm_in(
                 flip=ncfg.flip_anchors,
             )
         else:  # eq. 8: the vertex bank learned by moving average
-            seen = model.memory.count.cpu()
-            sigma = torch.where(
-                (seen > 0)[:, None], model.memory.features.cpu(), torch.zeros_like(model.memory.features.cpu())
-            )
+            seen = model.memory.count
+            sigma = torch.where((seen > 0)[:, None], model.memory.features, torch.zeros_like(model.memory.features))
         # eq. 3 over this rank's contiguous share of the pool, scores gathered: every rank holds all of them
         fp = feats(rank_subset(pool_data, dist.shard(len(pool))), desc=f"round {rnd + 1}: unlabelled features")
         syn, on_grid = round_views(a_poses, ranges[rnd], ncfg)
@@ -1002,7 +1009,10 @@ def _train_nvsm_in(
             log.info(
                 "round %d: %d anchor views: matching against the %d-view grid", rnd + 1, a_poses.shape[0], syn.shape[0]
             )
-        scores = pool_match_scores(verts, faces, sigma, syn, model.grid_camera(), fp, len(pool), region=ncfg.region)
+        scores = pool_match_scores(
+            verts, faces, sigma.to(dev), syn.to(dev), model.grid_camera().to(dev), fp, len(pool), region=ncfg.region
+        )
+        scores = scores.cpu()  # cpu: the selection below indexes the pool's records
         best = scores.max(0).values
         ref = calibrate(best, ncfg.reference_quantile)
         if not math.isfinite(ref) or ref <= 0:
@@ -1027,7 +1037,7 @@ def _train_nvsm_in(
                 tau_decrement=ncfg.tau_decrement,
             )
         if ncfg.refine_steps > 0 and len(pl):  # each rank refines the pseudo-labels of its share
-            clutter = None if imagenet or int(model.clutter.filled) == 0 else model.clutter.mean().cpu()
+            clutter = None if imagenet or int(model.clutter.filled) == 0 else model.clutter.mean()
             pl.poses = refine_owned(
                 pl.index,
                 pl.poses,
@@ -1235,7 +1245,7 @@ def fit_anchors(
     model.memory.features.copy_(torch.where((seen > 0)[:, None], sigma, model.memory.features))
     model.memory.count.copy_(seen)
     grid = Camera(mcfg.focal, mcfg.crop_size, principal.double()).for_stride(model.stride)
-    frags, _, _ = rasterize(model.vertices.cpu(), model.faces.cpu(), poses.float(), grid, "auto")
+    frags, _, _ = rasterize(model.vertices, model.faces, poses.float(), grid, "auto")
     gen = torch.Generator().manual_seed(cfg.seed)
     cells = fa.permute(0, 2, 3, 1)  # (A, h, w, C)
     picked = []

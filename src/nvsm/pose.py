@@ -15,6 +15,14 @@ images) and every refinement step cheap.
 
 The best grid pose is refined with Adam on (azimuth, elevation, theta, distance), all images of a
 batch at once. The confidence of a prediction is ``1 - L`` at the final pose.
+
+**Devices.** An estimator computes on the device of the vertices it is given (for
+:meth:`nvsm.model.PoseModel.estimator`, the model's device: CPU or CUDA): its mesh, vertex and
+clutter features, initial grid and rasterised grid live there, feature maps given on another
+device are moved there, and results are returned there. The scoring and the refinement run in
+float32 (never under autocast); only the backbone that makes the feature maps may run in mixed
+precision. ``backend="auto"`` rasterises with the ``gl`` backend on the CPU and the ``torch`` one
+elsewhere (:func:`nvsm.render.get_rasterizer`).
 """
 
 from __future__ import annotations
@@ -86,20 +94,21 @@ class PoseConfig:
         decays at 100 and 200."""
         return PoseConfig(steps=300, starts=1)
 
-    def initial_poses(self) -> torch.Tensor:
-        """``(P, 4)`` grid of initial poses."""
-        az = torch.arange(self.azimuths, dtype=torch.float64) * (2 * math.pi / self.azimuths)
-        el = torch.tensor(self.elevations_deg, dtype=torch.float64).deg2rad()
-        th = torch.tensor(self.thetas_deg, dtype=torch.float64).deg2rad()
+    def initial_poses(self, device: torch.device | str | None = None) -> torch.Tensor:
+        """``(P, 4)`` float32 grid of initial poses on ``device`` (``None``: the CPU)."""
+        dev = torch.device("cpu") if device is None else torch.device(device)
+        az = torch.arange(self.azimuths, dtype=torch.float64, device=dev) * (2 * math.pi / self.azimuths)
+        el = torch.tensor(self.elevations_deg, dtype=torch.float64, device=dev).deg2rad()
+        th = torch.tensor(self.thetas_deg, dtype=torch.float64, device=dev).deg2rad()
         a, e, t = torch.meshgrid(az, el, th, indexing="ij")
-        return make_poses(a.reshape(-1), e.reshape(-1), t.reshape(-1), self.distance, dtype=torch.float32)
+        return make_poses(a.reshape(-1), e.reshape(-1), t.reshape(-1), self.distance, dtype=torch.float32, device=dev)
 
 
 @dataclass
 class PoseResult:
     """Predictions for a batch: ``poses (B, 4)``, ``confidence (B,)`` (``1 - loss``), the best
     initial pose ``init (B, 4)`` and ``failed`` (bool ``(B,)``: the refinement produced NaN and the
-    initial pose was kept)."""
+    initial pose was kept), all on the estimator's device."""
 
     poses: torch.Tensor
     confidence: torch.Tensor
@@ -111,7 +120,8 @@ class PoseEstimator:
     """Render-and-compare on features (see the module docstring).
 
     Args:
-        vertices: ``(V, 3)`` cuboid vertices; faces: ``(F, 3)``.
+        vertices: ``(V, 3)`` cuboid vertices; their device is the estimator's (:attr:`device`).
+        faces: ``(F, 3)``.
         memory: ``(V, D)`` vertex features.
         clutter: ``(D,)`` clutter vector or ``None``.
         camera: the camera of the **feature grid** (e.g. ``crop_camera.for_stride(8)``).
@@ -132,15 +142,16 @@ class PoseEstimator:
     ):
         self.cfg = config or PoseConfig()
         self.vertices = vertices.float()
-        self.faces = faces.long()
+        dev = self.vertices.device
+        self.faces = faces.long().to(dev)
         check_shape(memory, [self.vertices.shape[0], "D"], "memory")
-        self.memory = memory.detach().float()
-        self.clutter = None if (clutter is None or not self.cfg.use_clutter) else clutter.detach().float()
-        self.camera = camera
+        self.memory = memory.detach().float().to(dev)
+        self.clutter = None if (clutter is None or not self.cfg.use_clutter) else clutter.detach().float().to(dev)
+        self.camera = camera.to(dev)
         if self.cfg.init_score not in ("auto", "loss", "object"):
             raise ValueError(f"init_score: 'auto', 'loss' or 'object', got {self.cfg.init_score!r}")
         self.object_score = self.cfg.init_score == "object" or (self.cfg.init_score == "auto" and imagenet_features)
-        self.init_poses = self.cfg.initial_poses()
+        self.init_poses = self.cfg.initial_poses(dev)
         with torch.no_grad():
             frags, _, _ = rasterize(self.vertices, self.faces, self.init_poses, camera, self.cfg.backend)
             self._init_flip = None
@@ -151,15 +162,21 @@ class PoseEstimator:
         self._init = frags
         self._norms: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
+    @property
+    def device(self) -> torch.device:
+        """Where the estimator computes and returns its results (its vertices' device)."""
+        return self.vertices.device
+
     # ---------------------------------------------------------------- scoring
     def _similarities(self, fmaps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(S (B, V, N), clutter similarity (B, N))`` of ``(B, D, h, w)`` maps (moved to :attr:`device`)."""
         b, d, h, w = fmaps.shape
         if (h, w) != tuple(self.camera.image_size):
             raise ValueError(f"fmaps: feature maps are {h}x{w} but the pose camera's grid is {self.camera.image_size}")
-        flat = fmaps.reshape(b, d, h * w).float()
-        s = torch.einsum("vd,bdn->bvn", self.memory.to(flat.device), flat)  # (B, V, N)
+        flat = fmaps.to(self.device).reshape(b, d, h * w).float()
+        s = torch.einsum("vd,bdn->bvn", self.memory, flat)  # (B, V, N)
         if self.clutter is not None:
-            clu = torch.einsum("d,bdn->bn", self.clutter.to(flat.device), flat)
+            clu = torch.einsum("d,bdn->bn", self.clutter, flat)
         else:
             clu = torch.zeros(b, h * w, device=flat.device)
         return s, clu
@@ -179,7 +196,7 @@ class PoseEstimator:
         pose_i = torch.div(pix, n, rounding_mode="floor")
         cell = pix - pose_i * n
         img = img_of_pose[pose_i]
-        vid = self.faces.to(s.device)[face]  # (P, 3)
+        vid = self.faces[face]  # (P, 3)
         obj = (bary * s[img[:, None], vid, cell[:, None]]).sum(-1)  # (P,)
         c = clu[img, cell]
         covered = torch.zeros(n_poses, device=s.device).index_add(0, pose_i, torch.relu(obj - c) - torch.relu(-c))
@@ -194,11 +211,11 @@ class PoseEstimator:
         n = s.shape[2]
         pose_i = torch.div(pix, n, rounding_mode="floor")
         cell = pix - pose_i * n
-        vid = self.faces.to(s.device)[face]  # (P, 3)
+        vid = self.faces[face]  # (P, 3)
         dot = (bary * s[0][vid, cell[:, None]]).sum(-1)
         cached = self._norms.get(id(pix))
         if cached is None or cached[0] is not pix:  # |R(h, w)| depends on the poses only: once per grid
-            norm = (bary[..., None] * self.memory.to(s.device)[vid]).sum(1).norm(dim=-1).clamp(min=1e-6)
+            norm = (bary[..., None] * self.memory[vid]).sum(1).norm(dim=-1).clamp(min=1e-6)
             self._norms[id(pix)] = (pix, norm)
         else:
             norm = cached[1]
@@ -222,24 +239,26 @@ class PoseEstimator:
         out = []
         for i in range(b):
             if self.object_score:
-                out.append(self._object_loss(s[i : i + 1], fr.pix, fr.pix_face, fr.bary.to(s.device), p))
+                out.append(self._object_loss(s[i : i + 1], fr.pix, fr.pix_face, fr.bary, p))
             else:
                 zero = torch.zeros(p, dtype=torch.long, device=s.device)
-                out.append(self._loss(s[i : i + 1], clu[i : i + 1], fr.pix, fr.pix_face, fr.bary.to(s.device), p, zero))
+                out.append(self._loss(s[i : i + 1], clu[i : i + 1], fr.pix, fr.pix_face, fr.bary, p, zero))
         return torch.stack(out)
 
     def select_starts(self, grid: torch.Tensor) -> torch.Tensor:
-        """``(B, S)`` indices of the starting grid poses: greedily the lowest losses, each at least
-        ``start_separation_deg`` (rotation error) from those already chosen."""
+        """``(B, S)`` indices (on ``grid``'s device) of the starting grid poses: greedily the lowest
+        losses, each at least ``start_separation_deg`` (rotation error) from those already chosen.
+        With ``starts > 1`` the greedy choice is a Python loop, made on a CPU copy of ``grid`` (no
+        device synchronisation per comparison); the choice is the same on every device."""
         k = max(1, min(self.cfg.starts, grid.shape[1]))
         if k == 1:
             return grid.argmin(1, keepdim=True)
         if not hasattr(self, "_grid_dist"):
-            rot = pose_to_rotation(self.init_poses.double())
+            rot = pose_to_rotation(self.init_poses.double().cpu())  # cpu: the greedy loop below
             self._grid_dist = rotation_error(rot[:, None], rot[None, :])  # (P, P)
         sep = math.radians(self.cfg.start_separation_deg)
         out = []
-        for row in grid:
+        for row in grid.cpu():  # cpu: a Python loop over the ranks
             order = torch.argsort(row)
             chosen = [int(order[0])]
             for j in order[1:].tolist():
@@ -257,12 +276,18 @@ class PoseEstimator:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Adam refinement of ``(B, 4)`` initial poses.
 
+        Args:
+            fmaps: ``(B, D, h, w)`` feature maps (any device: moved to :attr:`device`).
+            init: ``(B, 4)`` initial poses (any device).
+            steps: Adam steps (``None``: ``config.steps``).
+
         Returns:
-            ``(poses (B, 4), loss (B,), failed (B,) bool)``: a pose whose parameters became
-            non-finite during the steps is reset to its initial value (and ``failed``)."""
+            ``(poses (B, 4), loss (B,), failed (B,) bool)`` on :attr:`device`, float32: a pose whose
+            parameters became non-finite during the steps is reset to its initial value (and ``failed``)."""
         steps = self.cfg.steps if steps is None else steps
         s, clu = self._similarities(fmaps)
         b = s.shape[0]
+        init = init.to(self.device)
         params = init.detach().clone().float().requires_grad_(True)
         img = torch.arange(b, device=s.device)
         failed = torch.zeros(b, dtype=torch.bool, device=s.device)
@@ -297,13 +322,12 @@ class PoseEstimator:
                 params[:, 3].clamp_(min=1.5)  # keep the camera outside the object
 
     def _pose_loss(self, poses: torch.Tensor, s: torch.Tensor, clu: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
-        frags, _, _ = rasterize(
-            self.vertices.to(poses.device), self.faces.to(poses.device), poses, self.camera, self.cfg.backend
-        )
+        frags, _, _ = rasterize(self.vertices, self.faces, poses, self.camera, self.cfg.backend)
         return self._loss(s, clu, frags.pix, frags.pix_face, frags.bary, poses.shape[0], img)
 
     def __call__(self, fmaps: torch.Tensor, mirrored: torch.Tensor | None = None) -> PoseResult:
-        """Estimate the pose of each image from its ``(B, D, h, w)`` feature map.
+        """Estimate the pose of each image from its ``(B, D, h, w)`` feature map (any device: moved to
+        :attr:`device`, where the :class:`PoseResult` is returned).
 
         ``mirrored``: the ``(B, D, h, w)`` features of the horizontally mirrored images (the crop
         flipped, not the features), required with ``PoseConfig.flip_test`` and refused without it.
@@ -317,6 +341,7 @@ class PoseEstimator:
                 "mirrored: the mirrored images' features are needed with PoseConfig.flip_test and only then "
                 f"(flip_test={self.cfg.flip_test}, mirrored {'given' if mirrored is not None else 'missing'})"
             )
+        fmaps = fmaps.to(self.device)
         grid = self.score_grid(fmaps)
         if mirrored is not None:
             if mirrored.shape != fmaps.shape:
@@ -325,7 +350,7 @@ class PoseEstimator:
         b = grid.shape[0]
         starts = self.select_starts(grid)  # (B, S) grid indices
         k = starts.shape[1]
-        inits = self.init_poses.to(fmaps.device)[starts]  # (B, S, 4)
+        inits = self.init_poses[starts]  # (B, S, 4)
         fm_rep = fmaps.repeat_interleave(k, dim=0)
         poses_all, loss_all, failed_all = self.refine(fm_rep, inits.reshape(b * k, 4))
         failed_all = failed_all.reshape(b, k)

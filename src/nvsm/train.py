@@ -34,6 +34,7 @@ from tqdm import tqdm
 from nvsm.data.format import Annotation, Dataset, DatasetError, Split
 from nvsm.data.images import PoseImages
 from nvsm.data.splits import select_records
+from nvsm.devices import feature_autocast
 from nvsm.geometry import pose_error, pose_metrics, project_points
 from nvsm.losses import vertex_contrastive_loss
 from nvsm.memory import sample_features
@@ -199,15 +200,19 @@ def check_crops(mcfg: ModelConfig, split: Split, records: Sequence[Annotation], 
 def vertex_targets(
     model: PoseModel, poses: torch.Tensor, principal: torch.Tensor, backend: str = "auto"
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Vertex projections ``uv (B, V, 2)`` (crop pixels), visibility ``(B, V)`` and the rendered
-    cuboid's coverage on the feature grid ``(B, h, w)`` for a batch of labelled crops."""
-    verts = model.vertices.cpu()
-    faces = model.faces.cpu()
-    cam = model.crop_camera(principal.cpu().double())
+    """Vertex projections ``uv (B, V, 2)`` float32 (crop pixels), visibility ``(B, V)`` and the
+    rendered cuboid's coverage on the feature grid ``(B, h, w)`` for a batch of labelled crops
+    (``poses (B, 4)``, ``principal (B, 2)`` on any device), all on the model's device (``"auto"``
+    rasterises with ``gl`` on the CPU, ``torch`` on CUDA)."""
+    dev = model.device
+    verts = model.vertices
+    faces = model.faces
+    poses = poses.to(dev)
+    cam = model.crop_camera(principal.to(dev).double())
     with torch.no_grad():
-        uv, _ = project_points(verts, poses.cpu(), cam)
-        vis = vertex_visibility(model.mesh, poses.cpu(), cam, backend=backend)
-        frags, _, _ = rasterize(verts, faces, poses.cpu(), cam.for_stride(model.stride), backend)
+        uv, _ = project_points(verts, poses, cam)
+        vis = vertex_visibility(model.mesh, poses, cam, backend=backend)
+        frags, _, _ = rasterize(verts, faces, poses, cam.for_stride(model.stride), backend)
     return uv.float(), vis, frags.mask
 
 
@@ -454,7 +459,7 @@ def extract(
         x = torch.stack([images[i][0] for i in range(s, min(s + batch_size, len(images)))])
         if flip:
             x = x.flip(-1)
-        out.append(fn(x).float().cpu())
+        out.append(fn(x).float().cpu())  # cpu: stored (a whole split's maps); batches go back to the device
     return torch.cat(out) if out else torch.zeros(0)
 
 
@@ -467,15 +472,20 @@ def extract_features(
     progress: bool = True,
     unreadable: dict[str, str] | None = None,
     flip: bool = False,
+    amp: bool = True,
 ) -> torch.Tensor:
-    """``(N, D, h, w)`` feature maps of the records' crops (eval mode; with ``flip``, of the crops
-    mirrored horizontally); with ``unreadable`` (a dict), images that cannot be read are listed there
-    instead of raising (see :class:`PoseImages`)."""
+    """``(N, D, h, w)`` float32 feature maps of the records' crops (eval mode; with ``flip``, of the
+    crops mirrored horizontally), computed on ``device`` (the model is moved there; with ``amp`` on
+    CUDA the backbone runs under float16 autocast, :func:`nvsm.devices.feature_autocast`) and kept on
+    the CPU (they are many: the pose loop moves each batch back to the estimator's device). With
+    ``unreadable`` (a dict), images that cannot be read are listed there instead of raising (see
+    :class:`PoseImages`)."""
     model.eval().to(device)
     data = PoseImages(split, records, labelled=False, unreadable=unreadable)
 
     def fn(x: torch.Tensor) -> torch.Tensor:
-        return model.features(x.to(device))
+        with feature_autocast(device, amp):
+            return model.features(x.to(device))
 
     desc = "mirrored" if flip else "features"
     return extract(fn, data, flip=flip, batch_size=batch_size, progress=progress, desc=desc)
@@ -488,8 +498,16 @@ def evaluate(
     device: str = "cpu",
     progress: bool = True,
     records: Sequence[Annotation] | None = None,
+    amp: bool = True,
 ) -> dict[str, Any]:
     """Estimate every labelled record's pose; return metrics by label kind, with timings.
+
+    Everything runs on ``device`` (the model is moved there): the backbone (under float16 autocast
+    on CUDA with ``amp``; ignored on the CPU), then the render-and-compare estimator
+    (:meth:`nvsm.model.PoseModel.estimator`: scoring and refinement in float32, ``backend="auto"``
+    rasterising with ``torch`` on CUDA). Feature maps wait on the CPU between the two stages and
+    each batch's results come back to the CPU for the report. ``seconds_per_image`` times the two
+    stages (synchronised on CUDA); ``device`` and ``amp`` (whether autocast was used) are recorded.
 
     Records with a full pose (format label ``"pose"``) give today's metrics: ``overall``,
     ``by_occlusion`` (with the share of misses that are front/back flips) and ``by_instance``.
@@ -523,29 +541,30 @@ def evaluate(
     pc = pose_config or PoseConfig()
     t0 = time.perf_counter()
     unreadable: dict[str, str] = {}
-    feats = extract_features(model, split, recs, device, progress=progress, unreadable=unreadable)
+    dev = torch.device(device)
+    feats = extract_features(model, split, recs, device, progress=progress, unreadable=unreadable, amp=amp)
     mirrored = None
     if pc.flip_test:  # test-time mirroring (PoseConfig.flip_test); unreadable images are listed by the first pass
-        mirrored = extract_features(model, split, recs, device, progress=progress, unreadable={}, flip=True)
+        mirrored = extract_features(model, split, recs, device, progress=progress, unreadable={}, flip=True, amp=amp)
     t_feat = time.perf_counter() - t0
-    est = model.estimator(pc)
+    est = model.estimator(pc)  # on the model's device: extract_features moved it to `device`
     t1 = time.perf_counter()
     preds, confs, failed = [], [], []
     for s in tqdm(range(0, len(recs), pc.batch_size), desc="pose", disable=not progress, leave=False):
-        fm = feats[s : s + pc.batch_size]
-        fmm = None if mirrored is None else mirrored[s : s + pc.batch_size]
+        fm = feats[s : s + pc.batch_size].to(est.device)
+        fmm = None if mirrored is None else mirrored[s : s + pc.batch_size].to(est.device)
         try:
             res = est(fm, fmm)
-            preds.append(res.poses)
-            confs.append(res.confidence)
+            preds.append(res.poses.cpu())  # cpu: the report
+            confs.append(res.confidence.cpu())  # cpu: the report
             failed += [recs[s + i].id for i in torch.nonzero(res.failed).flatten().tolist()]
         except Exception as exc:  # a batch never lost: fall back to one image at a time
             log.warning("pose batch at %d failed (%s); retrying image by image", s, exc)
             for i in range(fm.shape[0]):
                 try:
                     r1 = est(fm[i : i + 1], None if fmm is None else fmm[i : i + 1])
-                    preds.append(r1.poses)
-                    confs.append(r1.confidence)
+                    preds.append(r1.poses.cpu())  # cpu: the report
+                    confs.append(r1.confidence.cpu())  # cpu: the report
                 except Exception as exc1:
                     log.error("pose estimation failed for %s: %s", recs[s + i].id, exc1)
                     failed.append(recs[s + i].id)
@@ -596,6 +615,8 @@ def evaluate(
         "failed": failed,
         "unreadable": dict(sorted(unreadable.items())),
         "seconds_per_image": {"features": t_feat / n, "pose": t_pose / n},
+        "device": str(dev),
+        "amp": bool(amp and dev.type == "cuda"),
         "peak_rss_mb": peak_rss_mb(),
         "pose_config": asdict(pc),
         "predictions": predictions,

@@ -15,7 +15,9 @@ Backends (:func:`get_rasterizer`):
 * ``"gl"``: OpenGL via moderngl on headless EGL, the fast CPU path (:mod:`nvsm.render.raster_gl`);
 * ``"auto"``: ``gl`` for CPU tensors when an EGL context can be made, else ``torch``.
 
-When ``gl`` is asked for but unavailable, a warning is logged once and ``torch`` is used.
+When ``gl`` is asked for but unavailable, a warning is logged once and ``torch`` is used. ``gl``
+draws CPU tensors only: asked for with tensors on another device (CUDA), the ``torch`` backend
+rasterises them on that device instead (a warning, once), so nothing is copied to the CPU.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ BACKENDS = ("auto", "torch", "gl")
 
 _GL_INSTANCE = None
 _GL_FAILED: str | None = None
+_GL_OFF_CPU_WARNED = False
 
 
 def gl_available() -> bool:
@@ -68,15 +71,20 @@ def get_rasterizer(backend: str = "auto", device: torch.device | str | None = No
 
     Args:
         backend: ``"auto"``, ``"torch"`` or ``"gl"``.
-        device: the device of the tensors to rasterise; ``"auto"`` picks ``torch`` off the CPU.
+        device: the device of the tensors to rasterise (``None``: the CPU); off the CPU, ``"auto"``
+            and ``"gl"`` give ``torch`` (``gl`` with a warning, once).
 
     Raises:
         ValueError: an unknown backend name.
     """
+    global _GL_OFF_CPU_WARNED
     if backend not in BACKENDS:
         raise ValueError(f"backend: unknown {backend!r}; choose one of {BACKENDS}")
     dev = torch.device(device) if device is not None else torch.device("cpu")
-    if backend == "torch" or (backend == "auto" and dev.type != "cpu"):
+    if backend == "gl" and dev.type != "cpu" and not _GL_OFF_CPU_WARNED:
+        _GL_OFF_CPU_WARNED = True
+        log.warning("backend: 'gl' draws CPU tensors only; rasterising the %s tensors with 'torch' there", dev.type)
+    if backend == "torch" or dev.type != "cpu":
         return TorchRasterizer()
     gl = _gl()
     return gl if gl is not None else TorchRasterizer()
