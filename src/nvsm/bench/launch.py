@@ -36,6 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from nvsm.bench.config import BenchConfig
 
 log = logging.getLogger(__name__)
@@ -88,8 +90,6 @@ def visible_gpus() -> list[str]:
     env = os.environ.get("CUDA_VISIBLE_DEVICES")
     if env is not None:
         return [x.strip() for x in env.split(",") if x.strip()]
-    import torch  # only when asked: the rest of this module needs no torch
-
     return [str(k) for k in range(torch.cuda.device_count())] if torch.cuda.is_available() else []
 
 
@@ -219,8 +219,6 @@ def threads_per_run(cfg: BenchConfig, n_slots: int) -> int | None:
     and ``local``), or ``slurm.cpus_per_task`` for a SLURM job (``None``: torch's default there)."""
     if cfg.executor == "submitit":
         return cfg.slurm.get("cpus_per_task")
-    import torch
-
     return max(1, torch.get_num_threads() // max(1, n_slots))
 
 
