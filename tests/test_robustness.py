@@ -14,6 +14,7 @@ import logging
 import math
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -415,6 +416,21 @@ def test_run_lock_between_processes(tmp_path):
     assert not (tmp_path / "f").exists()  # made for the lock and left empty: removed
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "f")], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
+
+
+def test_a_lock_from_another_host_is_respected_and_one_from_this_host_names_it(tmp_path):
+    # a cluster job on another node holds the folder: its pid cannot be checked from here
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "nvsm.lock").write_text("4242 - node-other-17\n")
+    with pytest.raises(FolderInUseError, match="process 4242 on host node-other-17"):
+        with run_lock(folder):
+            pass
+    assert (folder / "nvsm.lock").read_text() == "4242 - node-other-17\n"
+    (folder / "nvsm.lock").unlink()
+    with run_lock(folder) as lock:
+        pid, _, host = lock.read_text().split()
+        assert (pid, host) == (str(os.getpid()), socket.gethostname())
 
 
 # ------------------------------------------------------------------- 4. arguments that make no sense

@@ -26,6 +26,7 @@ import math
 import os
 import pathlib
 import re
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -352,25 +353,30 @@ def _process_start(pid: int) -> str | None:
         return None
 
 
-def _holder(lock: Path) -> int:
-    """The live process that holds ``lock``, or 0 when it is free or stale."""
+def _holder(lock: Path) -> tuple[int, str]:
+    """The live process that holds ``lock`` and its host: ``(pid, host)``, or ``(0, "")`` when it is
+    free or stale. A lock written on another host (a cluster job on another node) cannot be checked
+    from here and counts as held."""
     try:
         fields = lock.read_text().split()
         pid = int(fields[0]) if fields else 0
     except (OSError, ValueError):
-        return 0
+        return 0, ""
+    host = fields[2] if len(fields) > 2 else ""
+    if host and host != socket.gethostname():
+        return (pid, host) if pid > 0 else (0, "")
     if pid <= 0 or pid == os.getpid():
-        return 0
+        return 0, ""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
-        return 0
+        return 0, ""
     except PermissionError:
         pass  # alive, another user's
     started = _process_start(pid)
-    if len(fields) > 1 and started is not None and fields[1] != started:
-        return 0  # the id was reused by a newer process
-    return pid
+    if len(fields) > 1 and fields[1] != "-" and started is not None and fields[1] != started:
+        return 0, ""  # the id was reused by a newer process
+    return pid, host
 
 
 @contextlib.contextmanager
@@ -393,9 +399,10 @@ def _folder_mutex(folder: Path) -> Iterator[None]:
 def run_lock(folder: str | Path, what: str = "nvsm train", name: str = "nvsm.lock") -> Iterator[Path]:
     """Hold ``folder`` for this process while the block runs.
 
-    The lock is the file ``folder/name`` holding the holder's process id (and its start time); it
-    is removed when the block ends. A lock left by a process that no longer runs (killed) is taken
-    over. ``folder`` is created if missing (and removed again if the block left it empty).
+    The lock is the file ``folder/name`` holding the holder's process id, its start time and its
+    host; it is removed when the block ends. A lock left by a process of this host that no longer
+    runs (killed) is taken over; one of another host (a cluster node) is respected, since it cannot
+    be checked from here. ``folder`` is created if missing (and removed again if the block left it empty).
 
     Args:
         folder: the folder to hold (a run folder, a bench output folder).
@@ -413,16 +420,17 @@ def run_lock(folder: str | Path, what: str = "nvsm train", name: str = "nvsm.loc
     folder.mkdir(parents=True, exist_ok=True)
     lock = folder / name
     with _folder_mutex(folder):
-        pid = _holder(lock) if lock.exists() else 0
+        pid, host = _holder(lock) if lock.exists() else (0, "")
         if pid:
+            where = f"process {pid} on host {host}" if host and host != socket.gethostname() else f"process {pid}"
             raise FolderInUseError(
-                f"{folder}: in use by another `{what}` (process {pid}); wait for it to finish or "
+                f"{folder}: in use by another `{what}` ({where}); wait for it to finish or "
                 f"stop it (if it is gone, delete {lock})"
             )
         if lock.exists():
             log.info("%s: taking over a stale lock", lock)
-        started = _process_start(os.getpid())
-        write_text(lock, f"{os.getpid()} {started}\n" if started else f"{os.getpid()}\n", "lock file")
+        started = _process_start(os.getpid()) or "-"
+        write_text(lock, f"{os.getpid()} {started} {socket.gethostname()}\n", "lock file")
     try:
         yield lock
     finally:
