@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from nvsm import dist
 from nvsm.config import RunConfig
 from nvsm.data.format import CROP_SIZES, Dataset, crop_size, open_photo
 from nvsm.data.photos import clip_box, default_focal, photo_crop, reference_box
@@ -582,8 +583,9 @@ def train_run(config: RunConfig | dict[str, Any] | str | Path, out: str | Path, 
     """
     cfg = as_run_config(config)
     run = Path(get_method(cfg.method).train(cfg, out, progress=progress))
-    write_text(run / "config.yaml", cfg.to_yaml(), "run configuration")
-    log.info("trained run %s (settings in %s)", run, run / "config.yaml")
+    if dist.is_main():  # under torchrun, rank 0 alone writes in the run folder
+        write_text(run / "config.yaml", cfg.to_yaml(), "run configuration")
+        log.info("trained run %s (settings in %s)", run, run / "config.yaml")
     return run
 
 

@@ -17,6 +17,10 @@ nvsm demo [--quick]       NVSM vs NeMo from 7 labels on the rendered cars, with 
 nvsm analyse matching     matching quality vs azimuth offset (ImageNet vs trained features)
 nvsm analyse pca          PCA of a run's features and mesh features
 nvsm bench --config P     the paper's experiments: methods x categories x budgets x seeds
+
+``python -m nvsm ...`` runs the same command line; ``torchrun --nproc-per-node N -m nvsm train
+--method nemo ...`` trains data-parallel over N processes (docs/distributed.md); every other command
+runs in one process and is refused under torchrun.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from pathlib import Path
 
 import torch
 
+from nvsm import dist
 from nvsm.analysis import matching_quality, pca_figure, plot_matching
 from nvsm.api import evaluate, load_run, train_run
 from nvsm.bench import EXECUTORS, BenchConfig, parse_devices, run_bench, write_tables
@@ -59,7 +64,28 @@ log = logging.getLogger("nvsm")
 
 
 def _setup_logging(verbose: bool) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    """Log to stderr; under torchrun the ranks other than 0 log warnings and errors only, each
+    line prefixed with its rank (rank 0 logs as one process does)."""
+    r = dist.env_rank()
+    if r == 0:
+        level = logging.DEBUG if verbose else logging.INFO
+        logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    else:
+        logging.basicConfig(level=logging.WARNING, format=f"%(levelname)s [rank {r}] %(name)s: %(message)s")
+
+
+DATA_PARALLEL_COMMANDS = ("train",)
+"""The commands that run under torchrun (``WORLD_SIZE`` > 1); the others are refused there."""
+
+
+def check_launch(command: str) -> None:
+    """Refuse a command other than :data:`DATA_PARALLEL_COMMANDS` under torchrun.
+
+    Raises:
+        RuntimeError: ``WORLD_SIZE`` > 1 for such a command, naming it.
+    """
+    if command not in DATA_PARALLEL_COMMANDS:
+        dist.require_one_process(f"nvsm {command}")
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -902,12 +928,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging(args.verbose)
     try:
+        check_launch(args.command)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         log.error("interrupted")
         return 130
     except _user_error_types() as exc:
         return report_error(exc, args.verbose)
+    finally:
+        dist.shutdown()  # the process group of a torchrun launch, if one started
 
 
 if __name__ == "__main__":

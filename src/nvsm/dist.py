@@ -27,15 +27,18 @@ __all__ = [
     "all_gather_cat",
     "all_gather_objects",
     "all_reduce_sum",
+    "all_reduce_sum_autograd",
     "barrier",
     "broadcast_object",
     "comm_device",
+    "env_rank",
     "env_world_size",
     "init_from_env",
     "is_distributed",
     "is_main",
     "rank",
     "rank_seed",
+    "require_one_process",
     "shard",
     "shutdown",
     "world_size",
@@ -48,6 +51,29 @@ def env_world_size() -> int:
         return max(1, int(os.environ.get("WORLD_SIZE", "1")))
     except ValueError as e:
         raise ValueError(f"WORLD_SIZE: expected an integer, got {os.environ.get('WORLD_SIZE')!r}") from e
+
+
+def env_rank() -> int:
+    """``RANK`` from the environment (0 when not launched by torchrun); known before the process
+    group starts (e.g. to quieten the logging of the other ranks)."""
+    try:
+        return max(0, int(os.environ.get("RANK", "0")))
+    except ValueError as e:
+        raise ValueError(f"RANK: expected an integer, got {os.environ.get('RANK')!r}") from e
+
+
+def require_one_process(what: str) -> None:
+    """Refuse to run ``what`` under torchrun with more than one process.
+
+    Raises:
+        RuntimeError: ``WORLD_SIZE`` > 1, naming ``what`` and the fix.
+    """
+    n = env_world_size()
+    if n > 1:
+        raise RuntimeError(
+            f"{what} runs in one process; launch it without torchrun (WORLD_SIZE is {n}; "
+            "only `nvsm train --method nemo` trains data-parallel)"
+        )
 
 
 def is_distributed() -> bool:
@@ -152,6 +178,34 @@ def all_reduce_sum(t: torch.Tensor) -> torch.Tensor:
             td.all_reduce(c, op=td.ReduceOp.SUM)
             t.copy_(c)
     return t
+
+
+class _SumOverRanks(torch.autograd.Function):
+    """Sum over the ranks whose backward sums the gradients over the ranks too (each rank's output
+    is the same sum, so the gradient of every rank's loss flows back to every rank's input)."""
+
+    @staticmethod
+    def forward(ctx, t: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        out = t.clone(memory_format=torch.contiguous_format)
+        td.all_reduce(out, op=td.ReduceOp.SUM)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        g = grad.clone(memory_format=torch.contiguous_format)
+        td.all_reduce(g, op=td.ReduceOp.SUM)
+        return g
+
+
+def all_reduce_sum_autograd(t: torch.Tensor) -> torch.Tensor:
+    """Sum ``t`` over the ranks, differentiably (a new tensor; ``t`` itself in one process).
+
+    The backward pass sums the incoming gradients over the ranks: with every rank's loss ``L_r``
+    depending on the sum, rank ``r``'s input receives the gradient of ``sum_r L_r``. Every rank
+    must call it in the same order (it is a collective, forward and backward)."""
+    if not is_distributed():
+        return t
+    return _SumOverRanks.apply(t)
 
 
 def all_gather_cat(t: torch.Tensor, dim: int = 0) -> torch.Tensor:

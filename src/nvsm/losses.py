@@ -57,6 +57,40 @@ def vertex_contrastive_loss(
     Raises:
         ValueError: shape mismatches, or no visible vertex in the batch.
     """
+    ce, rep, stats = vertex_contrastive_terms(
+        vertex_feats, visible, memory, uv, clutter, background, temperature, radius, clutter_weight, bg_weight
+    )
+    loss = ce if rep is None else ce + bg_weight * rep
+    return loss, stats
+
+
+def vertex_contrastive_terms(
+    vertex_feats: torch.Tensor,
+    visible: torch.Tensor,
+    memory: torch.Tensor,
+    uv: torch.Tensor,
+    clutter: torch.Tensor | None = None,
+    background: torch.Tensor | None = None,
+    temperature: float = 0.07,
+    radius: float = 48.0,
+    clutter_weight: float = 5e-3,
+    bg_weight: float = 0.1,
+) -> tuple[torch.Tensor, torch.Tensor | None, dict[str, float]]:
+    """The two terms of :func:`vertex_contrastive_loss` (``loss = ce + bg_weight * rep``), apart:
+    each is a mean over its own count, which a data-parallel step needs to weight each rank's share
+    (``ce`` over the visible vertices ``visible.sum()``, ``rep`` over the ``B N V`` products).
+
+    Args:
+        as :func:`vertex_contrastive_loss`.
+
+    Returns:
+        ``(ce, rep, stats)``: ``ce`` the contrastive cross-entropy (a scalar), ``rep`` the mean
+        background-to-vertex cosine (a scalar; ``None`` without background or with
+        ``bg_weight = 0``), ``stats`` as :func:`vertex_contrastive_loss`'s.
+
+    Raises:
+        ValueError: shape mismatches, or no visible vertex in the batch.
+    """
     dims = check_shape(vertex_feats, ["B", "V", "D"], "vertex_feats")
     b, v, d = dims["B"], dims["V"], dims["D"]
     check_shape(visible, [b, v], "visible")
@@ -79,13 +113,12 @@ def vertex_contrastive_loss(
         parts.append(f @ clutter.detach().to(vertex_feats.dtype).T / temperature + math.log(clutter_weight))
     full = torch.cat(parts, dim=-1)
     ce = F.cross_entropy(full, vi)
-    loss = ce
+    rep = None
     stats = {"contrastive": float(ce.detach())}
     if background is not None and background.numel() > 0 and bg_weight > 0:
         check_shape(background, [b, "N", d], "background")
         rep = (background @ memory.T).mean()
-        loss = loss + bg_weight * rep
         stats["background"] = float(rep.detach())
     with torch.no_grad():
         stats["vertex_accuracy"] = float((logits.argmax(-1) == vi).float().mean())
-    return loss, stats
+    return ce, rep, stats

@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from nvsm import dist
 from nvsm.checks import check_shape
 
 
@@ -45,12 +46,17 @@ class VertexMemory(torch.nn.Module):
         return int(self.features.shape[1])
 
     @torch.no_grad()
-    def batch_mean(self, feats: torch.Tensor, visible: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def batch_mean(
+        self, feats: torch.Tensor, visible: torch.Tensor, across_ranks: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean feature of each vertex over the images where it is visible.
 
         Args:
             feats: ``(B, V, D)`` features sampled at the vertices' projections.
             visible: ``(B, V)`` bool.
+            across_ranks: each rank passes its shard of a global batch: the per-vertex sums and
+                counts are summed over the ranks (:func:`nvsm.dist.all_reduce_sum`), so every rank
+                gets the mean over the whole batch (no effect in one process).
 
         Returns:
             ``(mean (V, D) unit-normalised, n (V,) number of images)``; rows with ``n = 0`` are zero.
@@ -60,13 +66,17 @@ class VertexMemory(torch.nn.Module):
         w = visible.to(feats.dtype)[..., None]
         s = (feats * w).sum(0)
         n = visible.sum(0)
+        if across_ranks:
+            s, n = dist.all_reduce_sum(s), dist.all_reduce_sum(n)
         return F.normalize(s, dim=1), n
 
     @torch.no_grad()
-    def update(self, feats: torch.Tensor, visible: torch.Tensor) -> None:
+    def update(self, feats: torch.Tensor, visible: torch.Tensor, across_ranks: bool = False) -> None:
         """Moving-average update: ``m_v <- normalize(momentum m_v + (1 - momentum) mean_v)`` for every
-        vertex visible in the batch; a vertex's first update sets it to the mean."""
-        mean, n = self.batch_mean(feats.to(self.features.dtype), visible)
+        vertex visible in the batch; a vertex's first update sets it to the mean. ``feats (B, V, D)``,
+        ``visible (B, V)``; with ``across_ranks`` the batch is every rank's shard together
+        (:meth:`batch_mean`), and every rank makes the same update."""
+        mean, n = self.batch_mean(feats.to(self.features.dtype), visible, across_ranks)
         seen = n > 0
         first = seen & (self.count == 0)
         later = seen & (self.count > 0)

@@ -19,6 +19,11 @@ such as how long and where it trains), leaves a finished run alone, seeds the ra
 and writes checkpoints atomically (:func:`nvsm.io.save_checkpoint`). Checkpoints written before
 this schema (NeMo's ``epoch``/``train_seconds``, NVSM's ``round``/``seconds``) are read too.
 
+Under ``torchrun`` (:mod:`nvsm.dist`) only rank 0 holds the lock and writes: the other ranks get a
+read-only view of the folder (:attr:`RunDir.writes` false: they read the configuration and the
+checkpoint, and the writing methods do nothing), once rank 0 holds the lock (a refusal reaches every
+rank). A checkpoint holds the global state only, so a run resumes under any number of processes.
+
 Example (what a method's training does)::
 
     with RunDir.open(out, log_name="log.jsonl", unit="epoch") as run:
@@ -49,6 +54,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from nvsm import dist
 from nvsm.io import (
     CheckpointError,
     append_jsonl,
@@ -123,13 +129,15 @@ class RunDir:
         log_name: the log file's name (``log.jsonl``, NVSM's ``em_log.jsonl``).
         unit: what ``done`` counts: ``"epoch"`` or ``"round"`` (also the log rows' key).
         finished: set by :meth:`resume` when the run is already trained as far as asked.
+        writes: whether this process writes the folder (rank 0; always in one process).
     """
 
-    def __init__(self, path: str | Path, log_name: str = "log.jsonl", unit: str = "epoch") -> None:
+    def __init__(self, path: str | Path, log_name: str = "log.jsonl", unit: str = "epoch", writes: bool = True) -> None:
         self.path = Path(path)
         self.log_name = log_name
         self.unit = unit
         self.finished = False
+        self.writes = writes
 
     @classmethod
     @contextlib.contextmanager
@@ -138,14 +146,37 @@ class RunDir:
     ) -> Iterator[RunDir]:
         """Hold the run folder ``path`` (created if missing) for this process while the block runs.
 
+        Under a process group, rank 0 takes the lock and tells the other ranks whether it could
+        (a collective: every rank calls :meth:`open`); they then get a read-only view
+        (:attr:`writes` false) and never touch the folder's files.
+
         Raises:
             ValueError: ``path`` is a file.
             nvsm.io.FolderInUseError: another process holds the folder.
+            RuntimeError: (ranks other than 0) rank 0 could not open the folder.
         """
         path = Path(path)
-        if path.exists() and not path.is_dir():
-            raise ValueError(f"--out: {path} is a file, not a run folder; choose another path")
-        with run_lock(path, what):
+        if not dist.is_distributed():
+            if path.exists() and not path.is_dir():
+                raise ValueError(f"--out: {path} is a file, not a run folder; choose another path")
+            with run_lock(path, what):
+                yield cls(path, log_name, unit)
+            return
+        if not dist.is_main():
+            refused = dist.broadcast_object(None)
+            if refused is not None:
+                raise RuntimeError(f"{path}: rank 0 could not open the run folder: {refused}")
+            yield cls(path, log_name, unit, writes=False)
+            return
+        with contextlib.ExitStack() as stack:
+            try:
+                if path.exists() and not path.is_dir():
+                    raise ValueError(f"--out: {path} is a file, not a run folder; choose another path")
+                stack.enter_context(run_lock(path, what))
+            except Exception as exc:
+                dist.broadcast_object(str(exc) or type(exc).__name__)
+                raise
+            dist.broadcast_object(None)
             yield cls(path, log_name, unit)
 
     @property
@@ -268,8 +299,11 @@ class RunDir:
         return done, seconds
 
     def truncate_log(self, done: int) -> list[dict[str, Any]]:
-        """Keep the log rows of units ``<= done`` (none: the log file is removed); returns them."""
+        """Keep the log rows of units ``<= done`` (none: the log file is removed); returns them
+        (a read-only view only reads them)."""
         rows = [row for row in read_jsonl(self.log_path) if row[self.unit] <= done] if done > 0 else []
+        if not self.writes:
+            return rows
         if rows:
             write_text(self.log_path, "".join(json_text(row) + "\n" for row in rows), "log")
         else:
@@ -281,11 +315,14 @@ class RunDir:
         return read_jsonl(self.log_path)
 
     def log_row(self, row: dict[str, Any]) -> None:
-        """Append one row (it holds the :attr:`unit` key) to the log."""
-        append_jsonl(self.log_path, row)
+        """Append one row (it holds the :attr:`unit` key) to the log (nothing in a read-only view)."""
+        if self.writes:
+            append_jsonl(self.log_path, row)
 
     def write_config(self, resolved: dict[str, Any]) -> Path:
-        """Write the resolved configuration as ``config.json``."""
+        """Write the resolved configuration as ``config.json`` (nothing in a read-only view)."""
+        if not self.writes:
+            return self.config_path
         return write_text(
             self.config_path, json_text(resolved, indent=2, default=json_default) + "\n", "run configuration"
         )
@@ -294,11 +331,13 @@ class RunDir:
         self, model: torch.nn.Module, optimizer: torch.optim.Optimizer, done: int, seconds: float, **extra: Any
     ) -> Path:
         """Write ``checkpoint.pt`` atomically: the model and optimiser state, ``done`` units, the torch
-        RNG state, ``seconds`` of training so far and ``extra`` entries.
+        RNG state, ``seconds`` of training so far and ``extra`` entries (nothing in a read-only view).
 
         Raises:
             nvsm.io.WriteError: the write failed (the previous checkpoint is kept).
         """
+        if not self.writes:
+            return self.checkpoint_path
         ck = {
             "format": CHECKPOINT_FORMAT,
             "state": model.state_dict(),

@@ -24,23 +24,25 @@ import resource
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import torch
 from tqdm import tqdm
 
+from nvsm import dist
 from nvsm.data.format import Annotation, Dataset, DatasetError, Split
 from nvsm.data.images import PoseImages
 from nvsm.data.splits import select_records
 from nvsm.devices import feature_autocast
 from nvsm.geometry import pose_error, pose_metrics, project_points
-from nvsm.losses import vertex_contrastive_loss
+from nvsm.losses import vertex_contrastive_terms
 from nvsm.memory import sample_features
 from nvsm.mesh import CATEGORY_DIMENSIONS, vertex_visibility
 from nvsm.metrics import VIEWPOINTS, coarse_markdown, coarse_viewpoint_metrics, viewpoint_bin
 from nvsm.model import ModelConfig, PoseModel
+from nvsm.parallel import data_parallel
 from nvsm.pose import PoseConfig
 from nvsm.render import rasterize
 from nvsm.run import RunDir
@@ -216,36 +218,104 @@ def vertex_targets(
     return uv.float(), vis, frags.mask
 
 
-def sample_background(fmap: torch.Tensor, covered: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
-    """``(B, n, D)`` features at random cells outside the rendered object (with replacement if few)."""
-    b, d, h, w = fmap.shape
+def background_cells(covered: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+    """``(B, n)`` flat indices of random feature-grid cells outside the rendered object, drawn with
+    replacement from ``gen`` image by image (every cell where an image is covered everywhere).
+
+    Args:
+        covered: ``(B, h, w)`` bool, the rendered cuboid's coverage on the feature grid.
+        n: cells per image.
+        gen: the generator (CPU) the draws come from, ``n`` per image in batch order.
+    """
+    b, h, w = covered.shape
     out = []
-    flat = fmap.flatten(2)  # (B, D, hw)
     for i in range(b):
-        free = torch.nonzero(~covered[i].reshape(-1).to(fmap.device)).squeeze(1)
+        free = torch.nonzero(~covered[i].reshape(-1)).squeeze(1)
         if free.numel() == 0:
-            free = torch.arange(h * w, device=fmap.device)
-        pick = free[torch.randint(free.numel(), (n,), generator=gen).to(fmap.device)]
-        out.append(flat[i, :, pick].T)
-    return torch.stack(out)
+            free = torch.arange(h * w, device=covered.device)
+        out.append(free[torch.randint(free.numel(), (n,), generator=gen).to(covered.device)])
+    return torch.stack(out) if out else torch.zeros(0, n, dtype=torch.long)
+
+
+def gather_cells(fmap: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """``(B, n, D)`` the features of ``fmap (B, D, h, w)`` at the flat cell indices ``cells (B, n)``."""
+    flat = fmap.flatten(2)  # (B, D, hw)
+    cells = cells.to(fmap.device)
+    if fmap.shape[0] == 0:
+        return fmap.new_zeros(0, cells.shape[1], fmap.shape[1])
+    return torch.stack([flat[i, :, cells[i]].T for i in range(fmap.shape[0])])
+
+
+def sample_background(fmap: torch.Tensor, covered: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+    """``(B, n, D)`` features at random cells outside the rendered object (with replacement if few):
+    :func:`background_cells` of ``covered (B, h, w)`` gathered from ``fmap (B, D, h, w)``."""
+    return gather_cells(fmap, background_cells(covered, n, gen))
 
 
 def train_step(
-    model: PoseModel, batch, cfg: TrainConfig, scale: float, gen: torch.Generator, optimizer, scaler=None
+    model: PoseModel,
+    batch,
+    cfg: TrainConfig,
+    scale: float,
+    gen: torch.Generator,
+    optimizer,
+    scaler=None,
+    net: torch.nn.Module | None = None,
 ) -> dict[str, float]:
+    """One contrastive step on a batch (the module docstring's steps 1-5); returns its statistics.
+
+    Args:
+        model: the model; its banks are updated in place.
+        batch: ``(images (B, 3, H, W), poses (B, 4), principal (B, 2), index (B,))`` from
+            :class:`~nvsm.data.images.PoseImages`: the **global** batch.
+        cfg: the training settings.
+        scale: the crop scale (focal / 3000) the neighbour radius is scaled with.
+        gen: the generator of the background cells (``cfg.bg_per_image`` draws per image).
+        optimizer, scaler: from :func:`build_optimizer`.
+        net: under ``torchrun``, the data-parallel backbone (:func:`nvsm.parallel.data_parallel`);
+            ``None`` in one process.
+
+    Under a process group each rank computes the step on its contiguous shard of the global batch
+    (:func:`nvsm.dist.shard`), and the result is the one-process step on the whole batch: the
+    background cells are drawn for the whole batch (the same draws on every rank; each takes its
+    shard's), each rank's loss is weighted by its share of the batch's visible vertices and
+    background products so that DDP's gradient mean is the whole batch's gradient, the vertex bank's
+    moving average sums every rank's features, and the clutter bank receives every rank's
+    background features in rank order. The returned statistics are the whole batch's.
+
+    Raises:
+        ValueError: under a process group, a global batch with fewer images than ranks, or no
+            data-parallel ``net``.
+    """
     images, poses, principal, _ = batch
     dev = torch.device(cfg.device)
+    world = dist.world_size()
+    n_global = int(images.shape[0])
+    if world > 1:
+        if net is None:
+            raise ValueError("net: under torchrun train_step needs the data-parallel backbone (parallel.data_parallel)")
+        if n_global < world:
+            raise ValueError(
+                f"batch_size: a global batch of {n_global} images cannot be split over {world} processes; "
+                f"launch at most {n_global} (torchrun --nproc-per-node) or raise --batch-size"
+            )
+        part = dist.shard(n_global)
+        images, poses, principal = (t[part.start : part.stop] for t in (images, poses, principal))
     uv, vis, covered = vertex_targets(model, poses, principal)
     images = images.to(dev, non_blocking=True)
     if cfg.channels_last:
         images = images.contiguous(memory_format=torch.channels_last)
     use_amp = scaler is not None
     with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=use_amp):
-        fmap = model.features(images)
+        fmap = model.features(images) if net is None else net(images)
     fmap = fmap.float()
     vf = sample_features(fmap, uv.to(dev), model.stride)
-    bg = sample_background(fmap, covered, cfg.bg_per_image, gen)
-    loss, stats = vertex_contrastive_loss(
+    if world > 1:  # the whole batch's draws, every rank the same; this rank's shard of them
+        cov_all = dist.all_gather_cat(covered.to(torch.uint8)).bool()
+        bg = gather_cells(fmap, background_cells(cov_all, cfg.bg_per_image, gen)[part.start : part.stop])
+    else:
+        bg = sample_background(fmap, covered, cfg.bg_per_image, gen)
+    ce, rep, stats = vertex_contrastive_terms(
         vf,
         vis.to(dev),
         model.memory.features,
@@ -257,6 +327,11 @@ def train_step(
         clutter_weight=cfg.clutter_weight,
         bg_weight=cfg.bg_weight,
     )
+    if world > 1:
+        loss, stats = _share_weighted_loss(ce, rep, stats, int(vis.sum()), images.shape[0], n_global, cfg.bg_weight)
+    else:
+        loss = ce if rep is None else ce + cfg.bg_weight * rep
+        stats["loss"] = float(loss.detach())
     optimizer.zero_grad(set_to_none=True)
     if scaler is not None:
         scaler.scale(loss).backward()
@@ -265,10 +340,44 @@ def train_step(
     else:
         loss.backward()
         optimizer.step()
-    model.memory.update(vf.detach(), vis.to(dev))
-    model.clutter.push(bg.detach().reshape(-1, bg.shape[-1]))
-    stats["loss"] = float(loss.detach())
+    model.memory.update(vf.detach(), vis.to(dev), across_ranks=True)
+    model.clutter.push(dist.all_gather_cat(bg.detach().reshape(-1, bg.shape[-1])))
     return stats
+
+
+def _share_weighted_loss(
+    ce: torch.Tensor,
+    rep: torch.Tensor | None,
+    stats: dict[str, float],
+    n_visible: int,
+    n_local: int,
+    n_global: int,
+    bg_weight: float,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """This rank's loss, weighted so that DDP's mean of the ranks' gradients is the gradient of the
+    whole batch's loss, and the whole batch's statistics.
+
+    ``ce`` is a mean over this rank's ``n_visible`` visible vertices and ``rep`` over its
+    ``n_local`` images' products: the batch's loss is ``sum_r (P_r / P) ce_r + bg_weight sum_r
+    (B_r / B) rep_r``; DDP divides the summed gradients by the world size ``W``, so each rank
+    back-propagates ``W`` times its share.
+    """
+    world = dist.world_size()
+    r = 0.0 if rep is None else stats["background"]
+    tot = dist.all_reduce_sum(
+        torch.tensor(
+            [n_visible, n_visible * stats["contrastive"], n_local * r, n_visible * stats["vertex_accuracy"]],
+            dtype=torch.float64,
+        )
+    ).tolist()
+    p_all = tot[0]
+    loss = ce * (world * n_visible / p_all)
+    out = {"contrastive": tot[1] / p_all, "vertex_accuracy": tot[3] / p_all}
+    if rep is not None:
+        loss = loss + rep * (world * bg_weight * n_local / n_global)
+        out["background"] = tot[2] / n_global
+    out["loss"] = out["contrastive"] + bg_weight * out.get("background", 0.0)
+    return loss, {k: out[k] for k in stats} | {"loss": out["loss"]}
 
 
 def train_pass(
@@ -281,15 +390,18 @@ def train_pass(
     scaler=None,
     desc: str = "training",
     progress: bool = True,
+    net: torch.nn.Module | None = None,
 ) -> dict[str, float]:
-    """One pass of :func:`train_step` over ``loader`` (model in train mode, a progress bar);
-    returns the mean of each statistic."""
+    """One pass of :func:`train_step` over ``loader`` (model in train mode, a progress bar on rank
+    0 only); returns the mean of each statistic. Under ``torchrun`` every rank iterates the same
+    ``loader`` (the global batches, in the same order: same seeds) and passes the data-parallel
+    backbone ``net`` (:func:`nvsm.parallel.data_parallel`)."""
     model.train()
     sums: dict[str, float] = {}
     n = 0
-    bar = tqdm(loader, desc=desc, disable=not progress, leave=False)
+    bar = tqdm(loader, desc=desc, disable=not progress or not dist.is_main(), leave=False)
     for batch in bar:
-        st = train_step(model, batch, cfg, scale, gen, optimizer, scaler)
+        st = train_step(model, batch, cfg, scale, gen, optimizer, scaler, net)
         n += 1
         for k, v in st.items():
             sums[k] = sums.get(k, 0.0) + v
@@ -344,6 +456,15 @@ def train(
     first checkpoint starts over with a fresh ``log.jsonl``; a finished run asked for no more epochs
     than it has is left as it is (a log line says so).
 
+    Under ``torchrun --nproc-per-node N`` (``WORLD_SIZE`` > 1) it trains data-parallel
+    (docs/distributed.md): the process group starts here (:func:`nvsm.dist.init_from_env`; gloo on
+    the CPU, NCCL with one GPU per process on CUDA), ``cfg.batch_size`` is the global batch, every
+    rank iterates the same shuffled global batches (the same seeds on every rank) and takes its
+    shard (:func:`train_step`), so N processes train the model one process would, to float
+    rounding. Only rank 0 holds the folder and writes in it; ``config.json`` records the world size
+    and the ranks' seeds (:func:`nvsm.dist.rank_seed`). The checkpoint holds global state only: a
+    run resumes under any number of processes.
+
     Raises:
         ValueError: ``cfg.method`` is not ``"nemo"``, a resumed run folder whose config differs, an
             unknown category, bad data.
@@ -358,12 +479,30 @@ def train(
     if Path(out).exists() and not Path(out).is_dir():
         raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
     check_device(cfg.device)
+    dev = dist.init_from_env(cfg.device)
     with RunDir.open(out, "nvsm train", log_name="log.jsonl", unit="epoch") as run:
-        return _train_in(run, cfg, progress, records, model)
+        path = _train_in(run, cfg, progress, records, model, dev)
+    dist.barrier()  # every rank returns once rank 0 has written the model
+    return path
+
+
+def parallel_info(seed: int) -> dict[str, Any]:
+    """What a run's ``config.json`` records of a data-parallel launch (``{}`` in one process):
+    ``{"world_size": N, "rank_seeds": [dist.rank_seed(seed, r) for r < N]}``. Every rank draws the
+    global batch's random numbers from the run's ``seed`` (so N ranks reproduce one process); the
+    derived per-rank seeds are those of anything a rank draws for itself alone (NeMo's step draws
+    nothing of the kind)."""
+    n = dist.world_size()
+    return {} if n == 1 else {"world_size": n, "rank_seeds": [dist.rank_seed(seed, r) for r in range(n)]}
 
 
 def _train_in(
-    run: RunDir, cfg: TrainConfig, progress: bool, records: Sequence[Annotation] | None, model: PoseModel | None
+    run: RunDir,
+    cfg: TrainConfig,
+    progress: bool,
+    records: Sequence[Annotation] | None,
+    model: PoseModel | None,
+    dev: torch.device,
 ) -> Path:
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
@@ -371,18 +510,26 @@ def _train_in(
     split = ds.split(cfg.category, "train")
     recs = list(records) if records is not None else select_records(split, cfg.shots, cfg.split_seed)
     resolved = {"train": asdict(cfg), "n_images": len(recs), "image_ids": sorted(r.id for r in recs)}
-    dev = torch.device(cfg.device)
+    world = dist.world_size()
+    if min(cfg.batch_size, len(recs)) < world:
+        raise ValueError(
+            f"batch_size: a global batch of {min(cfg.batch_size, len(recs))} images cannot be split over {world} "
+            "processes; launch fewer (torchrun --nproc-per-node) or raise --batch-size"
+        )
     ck = run.resume(resolved, ("train",), RESUME_FREE, cfg.epochs, dev, {"train": defaults_of(TrainConfig)})
     if run.finished:
         return run.path
-    run.seed(cfg.seed)
+    if world > 1:  # this rank's device (cuda:LOCAL_RANK); the recorded settings keep the one asked for
+        cfg = replace(cfg, device=str(dev))
+    run.seed(cfg.seed)  # the same on every rank: the shuffle and the model's initialisation are global
     mcfg = model_config_for(cfg, ds, split)
     scale = mcfg.focal / 3000.0
     if model is None:
         model = PoseModel(mcfg, pretrained=cfg.pretrained)
     opt, scaler = build_optimizer(model, cfg)
     start_epoch, elapsed_before = run.restore(ck, model, opt)  # checkpoints can lag the log: its later rows go
-    run.write_config({**resolved, "model": mcfg.to_dict()})
+    net = data_parallel(model, dev)  # None in one process
+    run.write_config({**resolved, "model": mcfg.to_dict(), **({"parallel": parallel_info(cfg.seed)} if net else {})})
     data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + start_epoch)
     loader = torch.utils.data.DataLoader(
         data,
@@ -405,6 +552,7 @@ def _train_in(
             scaler,
             f"{cfg.method} {cfg.category} epoch {epoch + 1}/{cfg.epochs}",
             progress,
+            net,
         )
         secs = elapsed_before + time.perf_counter() - t0
         row = {"epoch": epoch + 1, "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb(), **means}
@@ -419,6 +567,7 @@ def _train_in(
             {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()},
         )
         stop = cfg.max_minutes is not None and secs > 60 * cfg.max_minutes
+        stop = bool(dist.broadcast_object(stop))  # rank 0's clock decides for every rank
         # a checkpoint at most every CHECKPOINT_SECONDS (few-shot runs have hundreds of one-step
         # epochs), and always after the last epoch
         if stop or epoch + 1 == cfg.epochs or time.perf_counter() - last_save >= CHECKPOINT_SECONDS:
@@ -428,15 +577,16 @@ def _train_in(
             log.warning("stopping after %.1f minutes (max_minutes=%s)", secs / 60, cfg.max_minutes)
             stopped = True
             break
-    model.save(
-        run.path / "model.pt",
-        cfg.method,
-        {
-            "train_config": asdict(cfg),
-            "train_seconds": elapsed_before + time.perf_counter() - t0,
-            "stopped_early": stopped,
-        },
-    )
+    if dist.is_main():
+        model.save(
+            run.path / "model.pt",
+            cfg.method,
+            {
+                "train_config": asdict(cfg),
+                "train_seconds": elapsed_before + time.perf_counter() - t0,
+                "stopped_early": stopped,
+            },
+        )
     return run.path
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from nvsm import dist
 from nvsm.methods.base import Method, Task, register_method
 from nvsm.methods.nemo import PoseModelPredictor, train_config
 from nvsm.model import PoseModel
@@ -43,7 +44,9 @@ class Anchors(Method):
 
         Raises:
             ValueError: ``config`` names an unlabelled pool (NVSM's only).
+            RuntimeError: launched by torchrun with more than one process.
         """
         if config.pool.get("unlabelled") is not None:
             raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
+        dist.require_one_process("--method anchors")  # no training to spread: one process
         return fit_anchors(config.train, out, progress=progress)

@@ -11,6 +11,7 @@ from typing import Any
 
 import torch
 
+from nvsm import dist
 from nvsm.baselines.classification import ClassifierConfig, PoseClassifier, predict_records
 from nvsm.baselines.protocol import classifier_with_pseudo_labels
 from nvsm.data.format import Split
@@ -55,6 +56,7 @@ class _Classifier(Method):
     def fit(
         self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True
     ) -> dict[str, dict[str, Any] | None]:
+        dist.require_one_process(f"the {self.name} classifier")
         _, stats = classifier_with_pseudo_labels(
             configs["classifier"],
             task.data,

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from nvsm import dist
 from nvsm.io import read_jsonl
 from nvsm.methods.base import Method, Task, register_method
 from nvsm.methods.nemo import PoseModelPredictor, train_config
@@ -52,7 +53,12 @@ class NVSM(Method):
         return PoseModelPredictor(model, run)
 
     def train(self, config, out: str | Path, progress: bool = True) -> Path:
-        """:func:`nvsm.nvsm.train_nvsm` with ``config``'s training and NVSM settings and pool."""
+        """:func:`nvsm.nvsm.train_nvsm` with ``config``'s training and NVSM settings and pool.
+
+        Raises:
+            RuntimeError: launched by torchrun with more than one process (not data-parallel yet).
+        """
+        dist.require_one_process("--method nvsm")
         return train_nvsm(
             config.train,
             config.options or NVSMConfig(),

@@ -1,0 +1,183 @@
+"""Data-parallel training (torchrun, gloo on the CPU): two processes train what one process trains.
+
+The equivalence test runs tests/ddp_steps.py in one process and under ``torchrun --nproc-per-node 2``
+and compares the parameters, the vertex and clutter banks and batch norm's statistics after two
+steps. Breaking one part of the data-parallel step (``ddp_steps.py --break bank|weights|bn``: no sum
+over the ranks in the vertex bank's average, unweighted rank losses, per-rank batch norm) makes the
+comparison fail by 1e-1 or more (tried by hand; see /work/notes/ddp.md), against a tolerance of 1e-3
+and a measured agreement of 1e-4 (the difference one process shows between 1 and 2 threads).
+"""
+
+import importlib.util
+import json
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from nvsm import dist
+from nvsm.cli import main
+from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.io import read_jsonl
+from nvsm.model import PoseModel
+from nvsm.parallel import GlobalBatchNorm, global_batch_norm
+
+HERE = Path(__file__).parent
+REPO = HERE.parent
+
+
+def _load_steps():
+    spec = importlib.util.spec_from_file_location("ddp_steps", HERE / "ddp_steps.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ddp") / "ds"
+    build_synth(
+        out, SynthConfig(categories=("car",), n_train=12, n_test=3, scale=0.25, seed=1, procedural=True), progress=False
+    )
+    return out
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_PORT")}
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO / "src"), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+def torchrun(*args: str, nproc: int = 2, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``torchrun --standalone --nproc-per-node nproc ARGS`` (a free port of its own), this checkout's code."""
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}", *args]
+    res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    if res.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-6000:]}")
+    return res
+
+
+def relative_error(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+    """``||a - b|| / ||a||`` over all tensors of ``a`` together."""
+    num = sum(float(((a[k].double() - b[k].double()) ** 2).sum()) for k in a)
+    den = sum(float((a[k].double() ** 2).sum()) for k in a)
+    return (num / den) ** 0.5
+
+
+@pytest.mark.slow
+def test_two_processes_train_the_step_of_one(tiny_data, tmp_path):
+    """Two steps with global batches of 4 (shards 2 + 2) and 5 (shards 3 + 2) on two gloo ranks give
+    the parameters, banks and batch-norm statistics of one process with the same batches."""
+    steps = _load_steps()
+    sizes = ("4", "5")
+    proc = subprocess.Popen(  # the two ranks, while this process computes the one-process reference
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2"]
+        + [str(HERE / "ddp_steps.py"), str(tiny_data), str(tmp_path / "two.pt"), *sizes],
+        env=_env(),
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = {int(b): steps.run_steps(str(tiny_data), int(b)) for b in sizes}
+    finally:
+        torch.set_num_threads(threads)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, f"torchrun failed:\n{out[-3000:]}\n{err[-6000:]}"
+    ranks = [torch.load(tmp_path / f"two.pt.rank{r}", weights_only=False) for r in (0, 1)]
+    assert [r["world_size"] for r in ranks] == [2, 2]
+    for b, ref in one.items():
+        trained = set(ref["update"])
+        buffers = [k for k in ref["state"] if k not in trained]
+        assert any(k.startswith("memory.") for k in buffers) and any(k.endswith("running_var") for k in buffers)
+        for rank in ranks:
+            got = rank["results"][b]
+            # the parameters moved as in one process (measured: 2e-5..8e-5; broken parts: 7e-2..4e-1)
+            assert relative_error(ref["update"], got["update"]) < 1e-3, b
+            for k in buffers:
+                want, have = ref["state"][k], got["state"][k]
+                if want.dtype.is_floating_point:
+                    scale = float(want.abs().max()) or 1.0
+                    assert float((want - have).abs().max()) <= 1e-4 * max(1.0, scale), (b, k)
+                else:
+                    assert torch.equal(want, have), (b, k)  # vertex counts, clutter pointer and fill, BN counters
+            assert got["stats"].keys() == ref["stats"].keys()
+            for k, v in ref["stats"].items():
+                assert got["stats"][k] == pytest.approx(v, rel=1e-4, abs=1e-6), (b, k)
+        assert int(ref["state"]["clutter.filled"]) == 2 * b * 4  # both steps' background features, every rank's
+    # the ranks hold the same model
+    for b in one:
+        s0, s1 = (r["results"][b]["state"] for r in ranks)
+        assert all(torch.equal(s0[k], s1[k]) for k in s0), b
+
+
+@pytest.mark.slow
+def test_torchrun_nvsm_train_resumes_in_one_process_and_evaluates(tiny_data, tmp_path):
+    """``torchrun --nproc-per-node 2 -m nvsm train --method nemo`` trains (rank 0 alone writes); the run
+    resumes in one process for a second epoch and evaluates."""
+    run = tmp_path / "run"
+    opts = ["--data", str(tiny_data), "--category", "car", "--batch-size", "5", "--dim", "16"]
+    opts += ["--n-vertices", "300", "--clutter-size", "64", "--bg-per-image", "4", "--no-pretrained", "--no-progress"]
+    res = torchrun("-m", "nvsm", "train", "--method", "nemo", "--out", str(run), "--epochs", "1", *opts)
+    lines = res.stderr.splitlines()  # rank 1 logs warnings only (here: its random backbone), with its rank
+    assert any(x.startswith("WARNING [rank 1] nvsm.backbones") for x in lines)
+    assert not any(x.startswith("INFO [rank 1]") for x in lines) and any(x.startswith("INFO nvsm.train") for x in lines)
+    files = ["checkpoint.pt", "config.json", "config.yaml", "log.jsonl", "model.pt"]
+    assert sorted(p.name for p in run.iterdir()) == files
+    conf = json.loads((run / "config.json").read_text())
+    assert conf["parallel"] == {"world_size": 2, "rank_seeds": [dist.rank_seed(0, 0), dist.rank_seed(0, 1)]}
+    assert [r["epoch"] for r in read_jsonl(run / "log.jsonl")] == [1]
+    # one process continues the two-process run (the checkpoint holds the global state only)
+    assert main(["train", "--method", "nemo", "--out", str(run), "--epochs", "2", *opts]) == 0
+    rows = read_jsonl(run / "log.jsonl")
+    assert [r["epoch"] for r in rows] == [1, 2] and all(r["loss"] > 0 for r in rows)
+    assert "parallel" not in json.loads((run / "config.json").read_text())
+    model, ck = PoseModel.load(run / "model.pt", method="nemo", category="car")
+    assert int(model.memory.count.sum()) > 0 and int(model.clutter.filled) == 64
+    assert main(["eval", "--run", str(run), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
+    assert any(p.name.startswith("eval_") and p.suffix == ".json" for p in run.iterdir())
+
+
+def test_other_commands_and_methods_refuse_torchrun(tiny_data, tmp_path, monkeypatch, caplog):
+    """Under WORLD_SIZE > 1 only `nvsm train --method nemo` runs; the rest says to launch without torchrun."""
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with caplog.at_level(logging.ERROR):
+        assert main(["eval", "--run", str(tmp_path / "r"), "--data", str(tiny_data)]) == 2
+    assert "nvsm eval runs in one process; launch it without torchrun" in caplog.text
+    caplog.clear()
+    for method in ("anchors", "nvsm"):
+        with caplog.at_level(logging.ERROR):
+            code = main(
+                ["train", "--method", method, "--out", str(tmp_path / method), "--data", str(tiny_data)]
+                + ["--category", "car", "--no-pretrained", "--no-progress"]
+            )
+        assert code == 2 and f"--method {method} runs in one process" in caplog.text, method
+        assert not (tmp_path / method).exists()
+        caplog.clear()
+
+
+def test_global_batch_norm_is_batch_norm_in_one_process():
+    """The converted layers keep their state-dict keys and, without a process group, compute what
+    BatchNorm computes (torch's and timm's BatchNormAct2d, whose activation follows)."""
+    from timm.layers import BatchNormAct2d
+
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4), BatchNormAct2d(4))
+    ref = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4), BatchNormAct2d(4))
+    ref.load_state_dict(net.state_dict())
+    keys = list(net.state_dict())
+    assert global_batch_norm(net) == 2 and global_batch_norm(net) == 0
+    assert isinstance(net[1], GlobalBatchNorm) and isinstance(net[2], BatchNormAct2d)
+    assert list(net.state_dict()) == keys
+    x = torch.randn(2, 3, 9, 9)
+    assert torch.equal(net.train()(x), ref.train()(x))
+    assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), ref.state_dict().values()))
+    with pytest.raises(ValueError, match="not a 2-D BatchNorm"):
+        global_batch_norm(torch.nn.BatchNorm1d(3))
