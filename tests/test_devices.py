@@ -32,6 +32,7 @@ from torch.overrides import TorchFunctionMode
 
 import nvsm
 from nvsm.api import load_run
+from nvsm.cli import main
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.devices import feature_autocast
@@ -284,3 +285,15 @@ def test_cuda_train_evaluate_predict_end_to_end(tmp_path):
         loaded = load_run(run)
         p = loaded.predict(split.load_image(split.records[0]), device="cuda")
         assert loaded.model.device.type == "cuda" and math.isfinite(p.azimuth) and 0.0 <= p.confidence <= 1.0
+
+
+@pytest.mark.skipif(HAS_CUDA, reason="this machine has CUDA")
+def test_demo_refuses_cuda_without_cuda(tmp_path, caplog):
+    out = tmp_path / "demo"
+    with caplog.at_level(logging.ERROR):
+        assert main(["demo", "--quick", "--out", str(out), "--device", "cuda", "--no-progress"]) == 2
+    assert any("--device" in r.getMessage() and "CUDA is not available" in r.getMessage() for r in caplog.records)
+    with caplog.at_level(logging.ERROR):
+        assert main(["demo", "--real", "--out", str(out), "--device", "cuda", "--no-progress"]) == 2
+    assert any("--real runs on the CPU" in r.getMessage() for r in caplog.records)
+    assert not out.exists()  # refused before any work

@@ -1,9 +1,13 @@
 """benchmarks/gpu_check.py runs end to end in its CPU tiny mode (so that the prepared GPU check
-cannot rot while no GPU runs it), and refuses a device this machine lacks. The script runs in this
-process (its pytest stage in a fresh one), so the rendered backgrounds other tests decoded are reused."""
+cannot rot while no GPU runs it), also through benchmarks/gpu_check.sh, and refuses a device this
+machine lacks. The first run is in this process (its pytest stage in a fresh one), so the rendered
+backgrounds other tests decoded are reused; the second, through the wrapper, reuses its data."""
 
 import importlib.util
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -51,9 +55,17 @@ def test_tiny_cpu_check(gpu_check, capsys, tmp_path):
     assert set(rep["seconds"]) == stages and rep["seconds"]["total"] >= rep["seconds"]["nemo_train"]
     # a second run reuses the data and trains afresh (a finished run folder is not just reloaded)
     first = {n: (tmp_path / "gc" / n / "model.pt").stat().st_mtime_ns for n in ("nemo", "nvsm")}
-    rc, out, _ = run_check(gpu_check, capsys, "--device", "cpu", "--tiny", "--no-tests", "--out", str(tmp_path / "gc"))
-    rep2 = json.loads(out)
-    assert rc == 0 and rep2["data"]["built"] is False and "tests" not in rep2
+    wrapper = subprocess.run(  # through the shell wrapper, in a fresh interpreter
+        ["bash", str(ROOT / "benchmarks" / "gpu_check.sh"), "--device", "cpu", "--tiny", "--no-tests"]
+        + ["--out", str(tmp_path / "gc")],
+        env=dict(os.environ, PYTHON=sys.executable, OMP_NUM_THREADS="1"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert wrapper.returncode == 0, wrapper.stderr[-3000:]
+    rep2 = json.loads(wrapper.stdout)
+    assert rep2["data"]["built"] is False and "tests" not in rep2
     assert all((tmp_path / "gc" / n / "model.pt").stat().st_mtime_ns != t for n, t in first.items())
     assert rep2["nemo"]["eval_l0"]["median_error_deg"] == rep["nemo"]["eval_l0"]["median_error_deg"]  # seeded
 
