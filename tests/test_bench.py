@@ -101,6 +101,8 @@ def test_bench_end_to_end(tiny_data, tmp_path):
             assert r["median_error_deg"] == pytest.approx(sorted(err)[1])
     tables = (out / "tables.md").read_text()
     assert "Table 1" in tables and "| NVSM |" in tables and "Table 2" in tables
+    assert "side by side" not in tables  # one run after the other (whatever this process's thread count)
+    assert {r["placement"]["executor"] for r in res["runs"].values()} == {"in-process"}
     assert (
         "## NVSM minus each baseline" in tables
         and "| NeMo (+PL) | " in tables.split("## NVSM minus")[1].split("## Table 2")[0]
@@ -349,8 +351,8 @@ def test_bench_parallel_in_pieces(tiny_data, tmp_path):
     assert all(r["status"] == "ok" for r in res["runs"].values())
     # every run ran in a worker process with its share of this process's threads
     assert {r["machine"]["torch_threads"] for r in res["runs"].values()} == {max(1, torch.get_num_threads() // 2)}
-    if torch.get_num_threads() > 1:  # the tables say the run times overlap
-        assert "side by side" in (tmp_path / "par" / "tables.md").read_text()
+    # the tables say the run times overlap (2 slots on this machine's CPUs), whatever the thread count
+    assert "side by side" in (tmp_path / "par" / "tables.md").read_text()
     with pytest.raises(ValueError, match="parallel"):
         validate(BenchConfig.load(str(write(tmp_path, {**d, "parallel": 0}))))
     assert main(["bench", "--config", str(write(tmp_path, d)), "--parallel", "0", "--no-progress"]) == 2

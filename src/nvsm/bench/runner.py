@@ -289,7 +289,9 @@ def _run_bench_locked(
             if out_of_time(n_done):
                 break
             log.info("run %s", j.key)
-            res["runs"][j.key] = run_safely(cfg, j, False)
+            outcome = run_safely(cfg, j, False)
+            outcome["placement"] = {"executor": "in-process", "host": platform.node(), "pid": os.getpid(), "slots": 1}
+            res["runs"][j.key] = outcome
             _save_results(res_path, res)
             bar.update()
     bar.close()
@@ -311,6 +313,7 @@ def _run_in_workers(
     stopped (Ctrl-C), the jobs it submitted are cancelled (they resume from their checkpoints in the
     next call)."""
     free = slots(cfg, len(todo))
+    n_slots = len(free)  # runs that may go on at once (per GPU: one GPU each)
     threads = threads_per_run(cfg, len(free))
     launcher = make_launcher(cfg, len(free))
     queue, running = list(todo), {}
@@ -347,7 +350,7 @@ def _run_in_workers(
                         "nvsm_version": __version__,
                     }
                     log.error("run %s: worker failed: %s", j.key, exc)
-                outcome["placement"] = {**outcome.get("placement", {}), **launcher.describe(h)}
+                outcome["placement"] = {**outcome.get("placement", {}), **launcher.describe(h), "slots": n_slots}
                 res["runs"][j.key] = outcome
                 _save_results(res_path, res)
                 bar.update()

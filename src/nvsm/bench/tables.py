@@ -179,10 +179,7 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
         lines += ["", f"Failed runs ({len(failed)}): " + ", ".join(failed) + " (see their error.txt)."]
     secs = sum(run.get("seconds") or 0.0 for run in res["runs"].values())
     mach = next((run["machine"] for run in res["runs"].values() if "machine" in run), {})
-    shared = any(
-        run.get("machine", {}).get("torch_threads", 0) < (run.get("machine", {}).get("cpus") or 0)
-        for run in res["runs"].values()
-    )
+    shared = any(ran_beside_others(run) for run in res["runs"].values())
     side = " (some ran side by side, `parallel`, each on a share of the threads: their times overlap)" if shared else ""
     lines += [
         "",
@@ -195,6 +192,18 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     if recs:  # nothing to plot before a run has finished
         _plots(recs, methods, shots, levels, out)
     return out / "tables.md"
+
+
+def ran_beside_others(run: dict[str, Any]) -> bool:
+    """Whether a run's time overlaps other runs' on the same CPUs: it ran in this machine's worker
+    pool (``pool``/``local`` executor) with more than one slot and no GPU of its own. Cluster jobs and
+    runs pinned to a GPU do not count; runs recorded before placements were (no ``placement``) count
+    when their torch threads were fewer than the machine's CPUs."""
+    place = run.get("placement")
+    if place is None:
+        mach = run.get("machine", {})
+        return mach.get("torch_threads", 0) < (mach.get("cpus") or 0)
+    return place.get("executor") in ("pool", "local") and place.get("slots", 1) > 1 and place.get("device") is None
 
 
 def nvsm_lead(recs: list[dict[str, Any]], other: str, shots: int, level: int = 0) -> tuple[float, float, int] | None:
