@@ -18,8 +18,9 @@ Stages (each timed; the whole aims at ``--budget-minutes``, 8 by default, on one
    (the default schedule: 144 initial poses, 30 Adam steps), as ``nvsm demo --quick`` does.
 
 Prints one JSON object: the machine, each stage's seconds, the tests' counts, training images per
-second (NeMo: labelled images seen over the training time; NVSM: images trained on over the whole
-EM time, matching included), pose-estimation and feature-extraction images per second, and the
+second (NeMo: labelled images seen over its training loop's time, from ``log.jsonl``; NVSM: images
+trained on over the EM rounds' time, feature extraction and matching included, from
+``em_log.jsonl``; both logs count time in 0.1 s), pose-estimation and feature-extraction images per second, and the
 accuracies (Acc@pi/6, Acc@pi/18, median error) of both models. ``--tiny`` shrinks every stage
 (8 + 2 procedural images, random 16-channel models, 2 steps) so that the whole runs in seconds on a CPU;
 its figures mean nothing. Exit status: 0 when every stage ran and no test failed, 1 otherwise, 2
@@ -45,7 +46,7 @@ from nvsm.data.assets import missing_requirements
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo import PROFILES
-from nvsm.io import json_text, machine
+from nvsm.io import json_text, machine, read_jsonl
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, train_nvsm
 from nvsm.pose import PoseConfig
@@ -197,8 +198,16 @@ def main(argv: list[str] | None = None) -> int:
     train(cfg, nemo_dir, progress=False)
     secs = time.perf_counter() - t
     stage("nemo_train", t)
-    seen = epochs * min(cfg.batch_size, cfg.shots)
-    report["nemo"] = {"train_images": seen, "train_images_per_s": seen / secs, "train_seconds": round(secs, 2)}
+    rows = read_jsonl(nemo_dir / "log.jsonl")  # per epoch; "seconds": the training loop's, cumulative
+    seen = rows[-1]["epoch"] * min(cfg.batch_size, cfg.shots)
+    loop = rows[-1]["seconds"]
+    report["nemo"] = {
+        "epochs": rows[-1]["epoch"],
+        "train_images": seen,
+        "train_images_per_s": seen / loop if loop > 0 else seen / secs,
+        "train_loop_seconds": loop,
+        "wall_seconds": round(secs, 2),
+    }
 
     t = time.perf_counter()
     rounds = 1 if args.tiny else quick.nvsm_rounds
@@ -208,12 +217,16 @@ def main(argv: list[str] | None = None) -> int:
     train_nvsm(ncfg_train, ncfg, out / "nvsm", progress=False)
     secs = time.perf_counter() - t
     stage("nvsm_train", t)
-    n_img = rounds * steps * ncfg_train.batch_size
+    em = read_jsonl(out / "nvsm" / "em_log.jsonl")  # per round; "seconds": cumulative, matching included
+    n_img = sum(steps * min(ncfg_train.batch_size, ncfg_train.shots + r["n_pseudo"]) for r in em)
+    loop = em[-1]["seconds"]
     report["nvsm"] = {
-        "rounds": rounds,
+        "rounds": len(em),
+        "pseudo_labels": [r["n_pseudo"] for r in em],
         "train_images": n_img,
-        "train_images_per_s_with_matching": n_img / secs,
-        "train_seconds": round(secs, 2),
+        "train_images_per_s_with_matching": n_img / loop if loop > 0 else n_img / secs,
+        "train_loop_seconds": loop,
+        "wall_seconds": round(secs, 2),
     }
 
     for name in ("nemo", "nvsm"):

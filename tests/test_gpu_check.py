@@ -49,8 +49,10 @@ def test_tiny_cpu_check(gpu_check, capsys, tmp_path):
         assert ev["pose_images_per_s"] > 0 and ev["feature_images_per_s"] > 0
         assert 0.0 <= ev["acc_pi_18"] <= ev["acc_pi_6"] <= 1.0 and 0.0 <= ev["median_error_deg"] <= 180.0
         assert (tmp_path / "gc" / name / "model.pt").exists()
-    assert rep["nemo"]["train_images"] == 2 * 3 and rep["nemo"]["train_images_per_s"] > 0
-    assert rep["nvsm"]["rounds"] == 1 and rep["nvsm"]["train_images"] == 1 * 2 * 4
+    assert rep["nemo"]["epochs"] == 2 and rep["nemo"]["train_images"] == 2 * 3  # 3 labels, one step per epoch
+    assert rep["nemo"]["train_images_per_s"] > 0 and rep["nemo"]["wall_seconds"] >= rep["nemo"]["train_loop_seconds"]
+    nv = rep["nvsm"]
+    assert nv["rounds"] == 1 and nv["train_images"] == 2 * min(4, 3 + nv["pseudo_labels"][0])  # 2 steps
     stages = {"tests", "data", "nemo_train", "nvsm_train", "nemo_eval", "nvsm_eval", "total"}
     assert set(rep["seconds"]) == stages and rep["seconds"]["total"] >= rep["seconds"]["nemo_train"]
     # a second run reuses the data and trains afresh (a finished run folder is not just reloaded)
