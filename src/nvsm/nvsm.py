@@ -61,7 +61,7 @@ import math
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -91,6 +91,7 @@ from nvsm.memory import sample_features
 from nvsm.mesh import CuboidMesh, vertex_visibility
 from nvsm.metrics import viewpoint_bin, viewpoint_index
 from nvsm.model import ModelConfig, PoseModel
+from nvsm.parallel import data_parallel
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.pseudo import PseudoLabels, calibrate, pseudo_record, select_pseudo_labels
 from nvsm.render import rasterize, render_features
@@ -102,6 +103,7 @@ from nvsm.train import (
     check_device,
     extract,
     model_config_for,
+    parallel_info,
     peak_rss_mb,
     train_pass,
 )
@@ -795,8 +797,11 @@ def train_nvsm(
     if cfg.method != "nvsm":
         raise ValueError(f"method: train_nvsm() trains NVSM, but TrainConfig.method is {cfg.method!r}")
     check_device(cfg.device)
+    dev = dist.init_from_env(cfg.device)
     with RunDir.open(out, "nvsm train", log_name="em_log.jsonl", unit="round") as run:
-        return _train_nvsm_in(run, cfg, ncfg or NVSMConfig(), progress, unlabelled, unlabelled_split)
+        path = _train_nvsm_in(run, cfg, ncfg or NVSMConfig(), progress, unlabelled, unlabelled_split, dev)
+    dist.barrier()  # every rank returns once rank 0 has written the model
+    return path
 
 
 def unlabelled_pool(
@@ -847,9 +852,17 @@ def unlabelled_pool(
 
 
 def _train_nvsm_in(
-    run: RunDir, cfg, ncfg: NVSMConfig, progress: bool, unlabelled=None, unlabelled_split="train"
+    run: RunDir,
+    cfg,
+    ncfg: NVSMConfig,
+    progress: bool,
+    unlabelled=None,
+    unlabelled_split="train",
+    dev: torch.device | None = None,
 ) -> Path:
     out = run.path
+    world = dist.world_size()
+    progress = progress and dist.is_main()  # one set of progress bars: rank 0's
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
@@ -869,6 +882,12 @@ def _train_nvsm_in(
     anchors, bad_a = _readable(split, anchors, cache)
     if bad_a:
         raise ValueError(f"{len(bad_a)} labelled image(s) cannot be read, e.g. {bad_a[0]}; fix or remove them")
+    if min(cfg.batch_size, len(anchors)) < world:  # a round may train on the labelled images alone
+        raise ValueError(
+            f"batch_size: NVSM over {world} processes needs global batches of at least {world} images, and a round "
+            f"may train on the {len(anchors)} labelled image(s) alone (batch {min(cfg.batch_size, len(anchors))}): "
+            "launch fewer processes (torchrun --nproc-per-node), label more images or raise --batch-size"
+        )
     aid = {r.id for r in anchors}
     mcfg = model_config_for(cfg, ds, split)
     pool_split, pool, pool_settings = unlabelled_pool(cfg, split, anchors, unlabelled, unlabelled_split)
@@ -917,22 +936,26 @@ def _train_nvsm_in(
         "ranges_deg": ranges,
         "unlabelled": pool_settings,  # {} : the rest of the training split
     }
-    dev = torch.device(cfg.device)
+    dev = torch.device(cfg.device) if dev is None else dev
     defaults = {"train": defaults_of(type(cfg)), "nvsm": defaults_of(NVSMConfig)}
     ck = run.resume(resolved, ("train", "nvsm", "unlabelled"), RESUME_FREE, len(ranges), dev, defaults)
     if run.finished:
         return out
-    (out / "rounds").mkdir(parents=True, exist_ok=True)
-    if bad:
-        (out / "unreadable.txt").write_text("\n".join(bad) + "\n")
-    run.seed(cfg.seed)
+    if run.writes:  # rank 0 alone writes in the run folder
+        (out / "rounds").mkdir(parents=True, exist_ok=True)
+        if bad:
+            (out / "unreadable.txt").write_text("\n".join(bad) + "\n")
+    if world > 1:  # this rank's device (cuda:LOCAL_RANK); the recorded settings keep the one asked for
+        cfg = replace(cfg, device=str(dev))
+    run.seed(cfg.seed)  # the same on every rank: the model's initialisation and every draw are global
     scale = mcfg.focal / 3000.0
     model = PoseModel(mcfg, pretrained=cfg.pretrained)
     opt, scaler = build_optimizer(model, cfg)
     start, secs_before = run.restore(ck, model, opt)  # the log is cut back to the checkpoint
     warmed = start > 0 or bool(ck is not None and ck.get("warmed_up", False))
     rows = run.read_log()
-    run.write_config({**resolved, "model": mcfg.to_dict()})
+    net = data_parallel(model, dev)  # the data-parallel backbone under torchrun; None in one process
+    run.write_config({**resolved, "model": mcfg.to_dict(), **({"parallel": parallel_info(cfg.seed)} if net else {})})
 
     pool_data = PoseImages(pool_split, pool, cache=cache, labelled=False)
     anchor_data = PoseImages(split, anchors, cache=cache)
@@ -962,6 +985,7 @@ def _train_nvsm_in(
             scaler,
             f"warm-up: training on the {len(anchors)} labelled images",
             progress,
+            net=net,
         )
         log.info(
             "warm-up: %d steps on the %d labelled images (loss %.3f, vertex accuracy %.2f)",
@@ -1086,24 +1110,25 @@ def _train_nvsm_in(
             pseudo_record(pool[i], pl.poses[k].tolist(), {"round": rnd + 1, "score": float(pl.score[k])})
             for k, i in enumerate(pl.index.tolist())
         ]
-        (out / "rounds" / f"round_{rnd + 1:02d}.json").write_text(
-            json_text(
-                {
-                    "round": rnd + 1,
-                    **{k: row[k] for k in ("range_deg", "features", "tau", "reference_score")},
-                    "pseudo_labels": [
-                        {
-                            "id": pool[i].id,
-                            "pose": pl.poses[k].tolist(),
-                            "score": float(pl.score[k]),
-                            "error_deg": math.degrees(float(err[k])) if pool[i].has_pose else None,
-                        }
-                        for k, i in enumerate(pl.index.tolist())
-                    ],
-                }
+        if run.writes:
+            (out / "rounds" / f"round_{rnd + 1:02d}.json").write_text(
+                json_text(
+                    {
+                        "round": rnd + 1,
+                        **{k: row[k] for k in ("range_deg", "features", "tau", "reference_score")},
+                        "pseudo_labels": [
+                            {
+                                "id": pool[i].id,
+                                "pose": pl.poses[k].tolist(),
+                                "score": float(pl.score[k]),
+                                "error_deg": math.degrees(float(err[k])) if pool[i].has_pose else None,
+                            }
+                            for k, i in enumerate(pl.index.tolist())
+                        ],
+                    }
+                )
+                + "\n"
             )
-            + "\n"
-        )
         if not pseudo:
             log.warning(
                 "round %d: no unlabelled image passed the threshold (tau down to %.2f); training on the %d labelled "
@@ -1153,6 +1178,7 @@ def _train_nvsm_in(
             scaler,
             f"round {rnd + 1}/{len(ranges)}: training on {n_a} + {n_p}",
             progress,
+            net=net,
         )
         secs = secs_before + time.perf_counter() - t0
         row.update({f"train_{k}": v for k, v in means.items()})
@@ -1161,13 +1187,16 @@ def _train_nvsm_in(
                 "round_seconds": round(time.perf_counter() - tr, 1),
                 "seconds": round(secs, 1),
                 "peak_rss_mb": peak_rss_mb(),
+                **({"processes": world} if world > 1 else {}),  # a run may resume under another number
             }
         )
         rows.append(row)
         run.log_row(row)
         run.save_checkpoint(model, opt, rnd + 1, secs)
-        plot_em(rows, out / "em.png", f"NVSM {cfg.category}, {len(anchors)} labels: pseudo-labels per round")
-        if cfg.max_minutes is not None and secs > 60 * cfg.max_minutes and rnd + 1 < len(ranges):
+        if run.writes:
+            plot_em(rows, out / "em.png", f"NVSM {cfg.category}, {len(anchors)} labels: pseudo-labels per round")
+        stop = cfg.max_minutes is not None and secs > 60 * cfg.max_minutes
+        if bool(dist.broadcast_object(stop)) and rnd + 1 < len(ranges):  # rank 0's clock decides for every rank
             log.warning(
                 "stopping after round %d: %.1f minutes (max_minutes=%s); run again to resume",
                 rnd + 1,
@@ -1176,18 +1205,19 @@ def _train_nvsm_in(
             )
             break
     done = bool(rows) and rows[-1]["round"] >= len(ranges)
-    model.save(
-        out / "model.pt",
-        "nvsm",
-        {
-            "train_config": asdict(cfg),
-            "nvsm_config": asdict(ncfg),
-            "rounds_done": rows[-1]["round"] if rows else 0,
-            "rounds": len(ranges),
-            "train_seconds": rows[-1]["seconds"] if rows else 0.0,
-            "stopped_early": not done,
-        },
-    )
+    if run.writes:
+        model.save(
+            out / "model.pt",
+            "nvsm",
+            {
+                "train_config": asdict(cfg),
+                "nvsm_config": asdict(ncfg),
+                "rounds_done": rows[-1]["round"] if rows else 0,
+                "rounds": len(ranges),
+                "train_seconds": rows[-1]["seconds"] if rows else 0.0,
+                "stopped_early": not done,
+            },
+        )
     return out
 
 
