@@ -1,16 +1,26 @@
 """NVSM over 2 gloo processes: eq. 7, the matching over the unlabelled pool and the refinement split
-over the ranks give what one process gives."""
+over the ranks give what one process gives; ``torchrun --nproc-per-node 2 -m nvsm train --method nvsm``
+picks the pseudo-labels of one process, its rank 1 writes nothing in the run folder, the run
+resumes in one process and evaluates."""
 
+import json
 import math
 import os
 import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import pytest
 import torch
 import torch.multiprocessing as mp
 import torch.nn.functional as F
 
+import nvsm
 from nvsm import dist
+from nvsm.cli import main
+from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.geometry import Camera, make_poses
 from nvsm.mesh import make_cuboid
 from nvsm.nvsm import (
@@ -157,3 +167,113 @@ def test_sharded_steps_refuse_bad_shares():
             refine_owned(torch.tensor(index), a_poses[:2], p_maps, 5, fake_refine)
     with pytest.raises(ValueError, match="poses"):
         refine_owned(torch.tensor([0, 1]), a_poses[:1], p_maps, 5, fake_refine)
+
+
+# ------------------------------------------------------------------- torchrun -m nvsm train --method nvsm
+
+AUDIT = textwrap.dedent(
+    """
+    # sitecustomize of the test's torchrun launch: every process records each write it makes under
+    # NVSM_TEST_WATCH (opening for writing, renaming, removing, making folders) in NVSM_TEST_WRITES
+    import os, sys
+
+    _root = os.path.realpath(os.environ["NVSM_TEST_WATCH"])
+    _fd = os.open(os.environ["NVSM_TEST_WRITES"], os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+    _who = os.environ.get("RANK", "launcher")
+    _WRITE = os.O_WRONLY | os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_TRUNC
+
+    def _inside(p):
+        try:
+            p = os.path.realpath(os.fsdecode(p))
+        except TypeError:
+            return False
+        return p == _root or p.startswith(_root + os.sep)
+
+    def _hook(event, args):
+        if event == "open":
+            path, mode, flags = args
+            writing = any(c in (mode or "") for c in "wax+") if isinstance(mode, str) else bool((flags or 0) & _WRITE)
+            paths = [path] if writing else []
+        elif event in ("os.rename", "os.remove", "os.mkdir", "os.rmdir", "os.truncate", "os.link", "os.symlink"):
+            paths = [a for a in args[:2] if isinstance(a, (str, bytes, os.PathLike))]
+        else:
+            return
+        for p in paths:
+            if _inside(p):
+                os.write(_fd, f"{_who} {event} {os.fsdecode(p)}\\n".encode())
+
+    sys.addaudithook(_hook)
+    """
+)
+
+TINY = [
+    "--category", "car", "--shots", "3", "--batch-size", "4", "--no-pretrained", "--dim", "16",
+    "--n-vertices", "300", "--clutter-size", "64", "--bg-per-image", "4", "--steps-per-round", "2",
+    "--elevation-offsets-deg", "0", "--refine-steps", "3", "--no-progress",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ddpnvsm") / "ds"
+    cfg = SynthConfig(categories=("car",), n_train=8, n_test=3, scale=0.25, seed=2, procedural=True)
+    build_synth(out, cfg, progress=False)
+    return out
+
+
+def torchrun_nvsm(args: list[str], watch: Path, tmp_path: Path, nproc: int = 2) -> list[str]:
+    """``torchrun --nproc-per-node nproc -m nvsm train --method nvsm ARGS`` (this checkout's nvsm);
+    returns the writes under ``watch`` its processes made (``"RANK event path"`` lines)."""
+    site = tmp_path / "site"
+    site.mkdir(exist_ok=True)
+    (site / "sitecustomize.py").write_text(AUDIT)
+    writes = tmp_path / "writes.txt"
+    writes.write_text("")
+    src = str(Path(nvsm.__file__).resolve().parents[1])
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(site), src, os.environ.get("PYTHONPATH", "")]),
+        "OMP_NUM_THREADS": "1",
+        "NVSM_TEST_WATCH": str(watch),
+        "NVSM_TEST_WRITES": str(writes),
+    }
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}"]
+    cmd += ["-m", "nvsm", "train", "--method", "nvsm", *args]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return writes.read_text().splitlines()
+
+
+def pseudo_labels(run: Path, rnd: int) -> list[dict]:
+    return json.loads((run / "rounds" / f"round_{rnd:02d}.json").read_text())["pseudo_labels"]
+
+
+def assert_same_pseudo_labels(a: list[dict], b: list[dict], atol: float) -> None:
+    assert [p["id"] for p in a] == [p["id"] for p in b] and a
+    assert torch.allclose(torch.tensor([p["pose"] for p in a]), torch.tensor([p["pose"] for p in b]), atol=atol)
+    assert torch.allclose(torch.tensor([p["score"] for p in a]), torch.tensor([p["score"] for p in b]), atol=atol)
+
+
+@pytest.mark.slow
+def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tmp_path):
+    data = ["--data", str(tiny_data), *TINY]
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert main(["train", "--method", "nvsm", *data, "--rounds", "2", "--out", str(one)]) == 0
+    writes = torchrun_nvsm([*data, "--rounds", "1", "--out", str(two)], two, tmp_path)
+    by = {w.split()[0] for w in writes}
+    assert "0" in by, writes  # the audit sees rank 0's writes (config, checkpoint, rounds, model) ...
+    assert "1" not in by, [w for w in writes if w.startswith("1 ")]  # ... and none of rank 1's
+    for f in ("config.json", "checkpoint.pt", "model.pt", "em_log.jsonl", "em.png", "rounds/round_01.json"):
+        assert (two / f).exists(), f
+    assert not (two / "nvsm.lock").exists()
+    config = json.loads((two / "config.json").read_text())
+    assert config["parallel"] == {"world_size": 2, "rank_seeds": [dist.rank_seed(0, 0), dist.rank_seed(0, 1)]}
+    # round 1 matches before any training: the sharded matching is one process's to float rounding
+    assert_same_pseudo_labels(pseudo_labels(two, 1), pseudo_labels(one, 1), atol=1e-5)
+    # resumed in one process: round 2 after the 2-rank round 1 picks one process's pseudo-labels
+    assert main(["train", "--method", "nvsm", *data, "--rounds", "2", "--out", str(two)]) == 0
+    rows = [json.loads(x) for x in (two / "em_log.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [1, 2] and [r.get("processes") for r in rows] == [2, None]
+    assert_same_pseudo_labels(pseudo_labels(two, 2), pseudo_labels(one, 2), atol=1e-2)
+    # the model evaluates
+    assert main(["eval", "--run", str(two), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
