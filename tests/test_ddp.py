@@ -147,13 +147,14 @@ def test_torchrun_nvsm_train_resumes_in_one_process_and_evaluates(tiny_data, tmp
 
 
 def test_other_commands_and_methods_refuse_torchrun(tiny_data, tmp_path, monkeypatch, caplog):
-    """Under WORLD_SIZE > 1 only `nvsm train --method nemo` runs; the rest says to launch without torchrun."""
+    """Under WORLD_SIZE > 1 only `nvsm train --method nemo|nvsm` runs; the rest says to launch without torchrun
+    (NVSM under torchrun: tests/test_ddp_nvsm.py)."""
     monkeypatch.setenv("WORLD_SIZE", "2")
     with caplog.at_level(logging.ERROR):
         assert main(["eval", "--run", str(tmp_path / "r"), "--data", str(tiny_data)]) == 2
     assert "nvsm eval runs in one process; launch it without torchrun" in caplog.text
     caplog.clear()
-    for method in ("anchors", "nvsm"):
+    for method in ("anchors",):
         with caplog.at_level(logging.ERROR):
             code = main(
                 ["train", "--method", method, "--out", str(tmp_path / method), "--data", str(tiny_data)]

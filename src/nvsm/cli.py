@@ -19,7 +19,7 @@ nvsm analyse pca          PCA of a run's features and mesh features
 nvsm bench --config P     the paper's experiments: methods x categories x budgets x seeds
 
 ``python -m nvsm ...`` runs the same command line; ``torchrun --nproc-per-node N -m nvsm train
---method nemo ...`` trains data-parallel over N processes (docs/distributed.md); every other command
+--method nemo|nvsm ...`` trains data-parallel over N processes (docs/distributed.md); every other command
 runs in one process and is refused under torchrun.
 """
 

@@ -72,7 +72,7 @@ def require_one_process(what: str) -> None:
     if n > 1:
         raise RuntimeError(
             f"{what} runs in one process; launch it without torchrun (WORLD_SIZE is {n}; "
-            "only `nvsm train --method nemo` trains data-parallel)"
+            "only `nvsm train --method nemo|nvsm` trains data-parallel)"
         )
 
 

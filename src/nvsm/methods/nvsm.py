@@ -6,7 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from nvsm import dist
 from nvsm.io import read_jsonl
 from nvsm.methods.base import Method, Task, register_method
 from nvsm.methods.nemo import PoseModelPredictor, train_config
@@ -53,12 +52,8 @@ class NVSM(Method):
         return PoseModelPredictor(model, run)
 
     def train(self, config, out: str | Path, progress: bool = True) -> Path:
-        """:func:`nvsm.nvsm.train_nvsm` with ``config``'s training and NVSM settings and pool.
-
-        Raises:
-            RuntimeError: launched by torchrun with more than one process (not data-parallel yet).
-        """
-        dist.require_one_process("--method nvsm")
+        """:func:`nvsm.nvsm.train_nvsm` with ``config``'s training and NVSM settings and pool (under
+        ``torchrun``, data-parallel: docs/distributed.md)."""
         return train_nvsm(
             config.train,
             config.options or NVSMConfig(),
