@@ -3,13 +3,16 @@ over the ranks give what one process gives; ``torchrun --nproc-per-node 2 -m nvs
 picks the pseudo-labels of one process, its rank 1 writes nothing in the run folder, the run
 resumes in one process and evaluates."""
 
+import contextlib
 import json
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -174,12 +177,17 @@ def test_sharded_steps_refuse_bad_shares():
 AUDIT = textwrap.dedent(
     """
     # sitecustomize of the test's torchrun launch: every process records each write it makes under
-    # NVSM_TEST_WATCH (opening for writing, renaming, removing, making folders) in NVSM_TEST_WRITES
+    # NVSM_TEST_WATCH (opening for writing, renaming, removing, making folders) in NVSM_TEST_WRITES,
+    # and each rank its process id in NVSM_TEST_PIDS (torchrun starts them in sessions of their own)
     import os, sys
 
     _root = os.path.realpath(os.environ["NVSM_TEST_WATCH"])
     _fd = os.open(os.environ["NVSM_TEST_WRITES"], os.O_WRONLY | os.O_APPEND | os.O_CREAT)
     _who = os.environ.get("RANK", "launcher")
+    if "RANK" in os.environ:
+        _pids = os.open(os.environ["NVSM_TEST_PIDS"], os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+        os.write(_pids, f"{os.getpid()}\\n".encode())
+        os.close(_pids)
     _WRITE = os.O_WRONLY | os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_TRUNC
 
     def _inside(p):
@@ -221,14 +229,19 @@ def tiny_data(tmp_path_factory):
     return out
 
 
-def torchrun_nvsm(args: list[str], watch: Path, tmp_path: Path, nproc: int = 2) -> list[str]:
+def torchrun_nvsm(
+    args: list[str], watch: Path, tmp_path: Path, nproc: int = 2, kill_when: Path | None = None
+) -> list[str]:
     """``torchrun --nproc-per-node nproc -m nvsm train --method nvsm ARGS`` (this checkout's nvsm);
-    returns the writes under ``watch`` its processes made (``"RANK event path"`` lines)."""
+    returns the writes under ``watch`` its processes made (``"RANK event path"`` lines). With
+    ``kill_when``, its processes and the launcher are killed (SIGKILL) as soon as that file exists."""
     site = tmp_path / "site"
     site.mkdir(exist_ok=True)
     (site / "sitecustomize.py").write_text(AUDIT)
     writes = tmp_path / "writes.txt"
     writes.write_text("")
+    pids = tmp_path / "pids.txt"
+    pids.write_text("")
     src = str(Path(nvsm.__file__).resolve().parents[1])
     env = {
         **os.environ,
@@ -236,11 +249,26 @@ def torchrun_nvsm(args: list[str], watch: Path, tmp_path: Path, nproc: int = 2) 
         "OMP_NUM_THREADS": "1",
         "NVSM_TEST_WATCH": str(watch),
         "NVSM_TEST_WRITES": str(writes),
+        "NVSM_TEST_PIDS": str(pids),
     }
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}"]
     cmd += ["-m", "nvsm", "train", "--method", "nvsm", *args]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    with subprocess.Popen(
+        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    ) as proc:
+        if kill_when is not None:
+            deadline = time.monotonic() + 300
+            while not kill_when.exists() and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            for pid in [int(x) for x in pids.read_text().split()]:  # the ranks, then the launcher
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+            os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=300)
+    if kill_when is None:
+        assert proc.returncode == 0, out[-6000:]
+    else:
+        assert proc.returncode == -signal.SIGKILL and kill_when.exists(), out[-6000:]  # killed in the run
     return writes.read_text().splitlines()
 
 
@@ -254,26 +282,36 @@ def assert_same_pseudo_labels(a: list[dict], b: list[dict], atol: float) -> None
     assert torch.allclose(torch.tensor([p["score"] for p in a]), torch.tensor([p["score"] for p in b]), atol=atol)
 
 
-@pytest.mark.slow
-def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tmp_path):
-    data = ["--data", str(tiny_data), *TINY]
-    one, two = tmp_path / "one", tmp_path / "two"
-    assert main(["train", "--method", "nvsm", *data, "--rounds", "2", "--out", str(one)]) == 0
-    writes = torchrun_nvsm([*data, "--rounds", "1", "--out", str(two)], two, tmp_path)
+def assert_rank1_wrote_nothing(writes: list[str]) -> None:
     by = {w.split()[0] for w in writes}
     assert "0" in by, writes  # the audit sees rank 0's writes (config, checkpoint, rounds, model) ...
     assert "1" not in by, [w for w in writes if w.startswith("1 ")]  # ... and none of rank 1's
-    for f in ("config.json", "checkpoint.pt", "model.pt", "em_log.jsonl", "em.png", "rounds/round_01.json"):
-        assert (two / f).exists(), f
-    assert not (two / "nvsm.lock").exists()
+
+
+@pytest.mark.slow
+def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tmp_path):
+    """One process trains 3 rounds; 2 processes are killed after their round 1, resume under 2
+    processes to round 2 and under 1 process to round 3: each round picks one process's pseudo-labels
+    (round 1, matched before any training, to float rounding), rank 1 never writes in the folder,
+    and the model evaluates."""
+    data = ["--data", str(tiny_data), *TINY]
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(one)]) == 0
+    killed = torchrun_nvsm([*data, "--rounds", "3", "--out", str(two)], two, tmp_path, kill_when=two / "checkpoint.pt")
+    assert_rank1_wrote_nothing(killed)
+    assert (two / "nvsm.lock").exists() and not (two / "model.pt").exists()  # killed: its lock stays
     config = json.loads((two / "config.json").read_text())
     assert config["parallel"] == {"world_size": 2, "rank_seeds": [dist.rank_seed(0, 0), dist.rank_seed(0, 1)]}
-    # round 1 matches before any training: the sharded matching is one process's to float rounding
     assert_same_pseudo_labels(pseudo_labels(two, 1), pseudo_labels(one, 1), atol=1e-5)
-    # resumed in one process: round 2 after the 2-rank round 1 picks one process's pseudo-labels
-    assert main(["train", "--method", "nvsm", *data, "--rounds", "2", "--out", str(two)]) == 0
-    rows = [json.loads(x) for x in (two / "em_log.jsonl").read_text().splitlines()]
-    assert [r["round"] for r in rows] == [1, 2] and [r.get("processes") for r in rows] == [2, None]
+    # resumed under the same number of processes (the killed run's lock taken over)
+    assert_rank1_wrote_nothing(torchrun_nvsm([*data, "--rounds", "2", "--out", str(two)], two, tmp_path))
+    for f in ("config.json", "checkpoint.pt", "model.pt", "em_log.jsonl", "em.png", "rounds/round_02.json"):
+        assert (two / f).exists(), f
+    assert not (two / "nvsm.lock").exists()
     assert_same_pseudo_labels(pseudo_labels(two, 2), pseudo_labels(one, 2), atol=1e-2)
-    # the model evaluates
+    # and under another number: one process
+    assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(two)]) == 0
+    rows = [json.loads(x) for x in (two / "em_log.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [1, 2, 3] and [r.get("processes") for r in rows] == [2, 2, None]
+    assert_same_pseudo_labels(pseudo_labels(two, 3), pseudo_labels(one, 3), atol=1e-2)
     assert main(["eval", "--run", str(two), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
