@@ -215,10 +215,12 @@ AUDIT = textwrap.dedent(
 )
 
 TINY = [
-    "--category", "car", "--shots", "3", "--batch-size", "4", "--no-pretrained", "--dim", "16",
+    "--category", "car", "--shots", "3", "--batch-size", "4", "--dim", "16",
     "--n-vertices", "300", "--clutter-size", "64", "--bg-per-image", "4", "--steps-per-round", "2",
     "--elevation-offsets-deg", "0", "--refine-steps", "3", "--no-progress",
 ]  # fmt: skip
+"""A tiny NVSM on the ImageNet trunk (the package's offline weights): a random trunk is so
+ill-conditioned that one process with 1 or 2 threads already trains apart (docs/distributed.md)."""
 
 
 @pytest.fixture(scope="module")
@@ -292,8 +294,8 @@ def assert_rank1_wrote_nothing(writes: list[str]) -> None:
 def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tmp_path):
     """One process trains 3 rounds; 2 processes are killed after their round 1, resume under 2
     processes to round 2 and under 1 process to round 3: each round picks one process's pseudo-labels
-    (round 1, matched before any training, to float rounding), rank 1 never writes in the folder,
-    and the model evaluates."""
+    to float rounding (measured: poses and scores within 3e-6 after two rounds of training), rank 1
+    never writes in the folder, and the model evaluates."""
     data = ["--data", str(tiny_data), *TINY]
     one, two = tmp_path / "one", tmp_path / "two"
     assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(one)]) == 0
@@ -308,10 +310,10 @@ def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tm
     for f in ("config.json", "checkpoint.pt", "model.pt", "em_log.jsonl", "em.png", "rounds/round_02.json"):
         assert (two / f).exists(), f
     assert not (two / "nvsm.lock").exists()
-    assert_same_pseudo_labels(pseudo_labels(two, 2), pseudo_labels(one, 2), atol=1e-2)
+    assert_same_pseudo_labels(pseudo_labels(two, 2), pseudo_labels(one, 2), atol=1e-4)
     # and under another number: one process
     assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(two)]) == 0
     rows = [json.loads(x) for x in (two / "em_log.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2, 3] and [r.get("processes") for r in rows] == [2, 2, None]
-    assert_same_pseudo_labels(pseudo_labels(two, 3), pseudo_labels(one, 3), atol=1e-2)
+    assert_same_pseudo_labels(pseudo_labels(two, 3), pseudo_labels(one, 3), atol=1e-4)
     assert main(["eval", "--run", str(two), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
