@@ -28,3 +28,16 @@ def test_one_process_collectives_return_their_input():
     assert dist.all_gather_objects({"a": 1}) == [{"a": 1}]
     assert dist.broadcast_object([3]) == [3]
     assert dist.rank_seed(5) == 5 and dist.rank_seed(5, 1) != 5
+
+
+def test_comm_device_sends_cpu_tensors_through_the_gpu_under_nccl(monkeypatch):
+    """NCCL takes CUDA tensors only: under it a CPU tensor's collective goes through this rank's GPU
+    (the backend is faked: no GPU or second process is needed to check the choice)."""
+    t = torch.zeros(2)
+    assert dist.comm_device(t) == t.device  # no process group
+    monkeypatch.setattr(dist, "is_distributed", lambda: True)
+    monkeypatch.setattr(dist.td, "get_backend", lambda: "gloo")
+    assert dist.comm_device(t) == torch.device("cpu")
+    monkeypatch.setattr(dist.td, "get_backend", lambda: "nccl")
+    monkeypatch.setattr(dist.torch.cuda, "current_device", lambda: 1)
+    assert dist.comm_device(t) == torch.device("cuda", 1)
