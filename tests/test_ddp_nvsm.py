@@ -27,14 +27,17 @@ from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.geometry import Camera, make_poses
 from nvsm.mesh import make_cuboid
 from nvsm.nvsm import (
+    NVSMConfig,
     anchor_mesh_features,
     anchor_mesh_features_ranks,
     pool_match_scores,
     refine_owned,
     score_poses,
     synthesis_poses,
+    train_nvsm,
 )
 from nvsm.render import render_features
+from nvsm.train import TrainConfig
 
 
 def free_port() -> int:
@@ -317,3 +320,13 @@ def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tm
     assert [r["round"] for r in rows] == [1, 2, 3] and [r.get("processes") for r in rows] == [2, 2, None]
     assert_same_pseudo_labels(pseudo_labels(two, 3), pseudo_labels(one, 3), atol=1e-4)
     assert main(["eval", "--run", str(two), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
+
+
+def test_nvsm_refuses_fewer_labelled_images_than_processes(tiny_data, tmp_path, monkeypatch):
+    """A round may train on the labelled images alone, so NVSM needs a global batch of them per
+    process (the world size is faked: the check comes before any collective)."""
+    monkeypatch.setattr(dist, "world_size", lambda: 4)
+    cfg = TrainConfig(data=str(tiny_data), category="car", method="nvsm", shots=3, pretrained=False, dim=16)
+    with pytest.raises(ValueError, match=r"batch_size: NVSM over 4 processes .* the 3 labelled image\(s\) alone"):
+        train_nvsm(cfg, NVSMConfig(rounds=1), tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()

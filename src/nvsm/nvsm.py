@@ -51,6 +51,14 @@ NeMo, so ``nvsm eval`` and ``nvsm predict`` work on NVSM runs unchanged.
 Anchors are mirrored by default (``flip_anchors``): a left-right mirrored labelled image is a
 labelled image of the mirrored pose ``(2 pi - a, e, -theta)`` (the categories are symmetric), which
 doubles the labelled views at no cost (NVSM's public script has the same idea, disabled).
+
+**Over several processes** (``torchrun --nproc-per-node N -m nvsm train --method nvsm``; section 3b,
+docs/distributed.md): each rank extracts and sums eq. 7's features over its contiguous share of the
+anchors (sums and counts all-reduced), extracts its share of the unlabelled pool and scores every
+synthesized view against it (the ``(S, M)`` scores gathered in rank order), refines the pseudo-labels
+of its share (gathered in order), so every rank selects and holds one process's pseudo-labels; the
+warm-up and the rounds train through the data-parallel step of :mod:`nvsm.train` on the same global
+batches; rank 0 alone writes the run folder. In one process every collective returns its input.
 """
 
 from __future__ import annotations
@@ -783,11 +791,15 @@ def train_nvsm(
             pseudo-label with its score, and its error where ground truth exists).
 
     One process at a time trains in a folder (:func:`nvsm.io.run_lock`); a finished run asked for no
-    more rounds than it has is left as it is.
+    more rounds than it has is left as it is. Under ``torchrun`` (``WORLD_SIZE`` > 1) it trains
+    data-parallel (module docstring): ``cfg.batch_size`` is the global batch, rank 0 alone holds and
+    writes ``out`` (``config.json`` records ``parallel``: the world size and the ranks' seeds; each
+    log row its ``processes``), and the run resumes under any number of processes.
 
     Raises:
         ValueError: no ``shots``, too few labelled images, unreadable labelled images, an empty
-            pool, or a run folder holding a run with another configuration.
+            pool, a run folder holding a run with another configuration, or (under ``torchrun``)
+            fewer than one labelled image per process or a ``batch_size`` below the number of processes.
         nvsm.io.FolderInUseError: another process trains in ``out``.
         nvsm.io.CheckpointError: ``out/checkpoint.pt`` is damaged or unsafe.
     """
