@@ -4,6 +4,7 @@ picks the pseudo-labels of one process, its rank 1 writes nothing in the run fol
 resumes in one process and evaluates."""
 
 import contextlib
+import importlib.util
 import json
 import math
 import os
@@ -330,3 +331,33 @@ def test_nvsm_refuses_fewer_labelled_images_than_processes(tiny_data, tmp_path, 
     with pytest.raises(ValueError, match=r"batch_size: NVSM over 4 processes .* the 3 labelled image\(s\) alone"):
         train_nvsm(cfg, NVSMConfig(rounds=1), tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
+
+
+def test_equivalence_benchmark_compares_rounds(tmp_path):
+    """benchmarks/ddp_nvsm_equivalence.py's comparison of two runs' rounds/round_XX.json."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "ddp_nvsm_equivalence.py"
+    spec = importlib.util.spec_from_file_location("ddp_nvsm_equivalence", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    def write(run, rounds):
+        (run / "rounds").mkdir(parents=True)
+        for k, labels in enumerate(rounds, 1):
+            (run / "rounds" / f"round_{k:02d}.json").write_text(json.dumps({"pseudo_labels": labels}))
+
+    a = [
+        {"id": "x", "pose": [1.0, 0.1, 0.0, 5.0], "score": 0.9},
+        {"id": "y", "pose": [2.0, 0.2, 0.0, 5.0], "score": 1.0},
+    ]
+    b = [dict(a[0], pose=[1.0, 0.1, 0.003, 5.0]), dict(a[1], score=0.99)]
+    write(tmp_path / "one", [a, a])
+    write(tmp_path / "two", [b, a[:1]])
+    rows = bench.compare(tmp_path / "one", tmp_path / "two", 2)
+    assert rows[0] == {
+        "round": 1,
+        "n_pseudo": [2, 2],
+        "same_images": True,
+        "max_pose_diff_rad": 0.003,
+        "max_score_diff": pytest.approx(0.01),
+    }
+    assert rows[1]["same_images"] is False and rows[1]["max_pose_diff_rad"] is None
