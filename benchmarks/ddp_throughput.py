@@ -9,8 +9,9 @@ ImageNet weights, 128 channels, 1000 vertices) on ``--batch`` labelled images of
 with ``nvsm data synth --procedural`` at crop scale ``--scale`` unless ``--data`` names a dataset.
 Steps per second come from each run's ``log.jsonl`` (its ``seconds``: the training loop, model
 building and data loading before it left out). Prints one JSON object with both rates, their ratio
-(torchrun over one process) and each run's last loss. The machine is whatever runs it: on a shared
-one compare within one call only.
+(torchrun over one process), each run's last loss (the same training: equal up to float rounding)
+and the machine's 1-minute load average before and after each run. On a shared machine the figure
+moves with the others' load: compare within one call only.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ def _run(cmd: list[str], threads: int, out: Path) -> dict:
     """Run one training command with ``threads`` threads per process; its log's rate."""
     env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
     env["OMP_NUM_THREADS"] = str(threads)
+    load = os.getloadavg()[0]
     t0 = time.perf_counter()
     res = subprocess.run(cmd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -44,6 +46,7 @@ def _run(cmd: list[str], threads: int, out: Path) -> dict:
         "wall_seconds": round(wall, 1),
         "steps_per_second": round(len(rows) / secs, 4),
         "last_loss": round(float(rows[-1]["loss"]), 4),
+        "load_average_1min": [round(load, 2), round(os.getloadavg()[0], 2)],  # before, after: others' work
     }
 
 

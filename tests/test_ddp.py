@@ -22,7 +22,7 @@ import torch
 from nvsm import dist
 from nvsm.cli import main
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.io import read_jsonl
+from nvsm.io import read_jsonl, run_lock
 from nvsm.model import PoseModel
 from nvsm.parallel import GlobalBatchNorm, global_batch_norm
 
@@ -53,11 +53,12 @@ def _env() -> dict[str, str]:
     return env
 
 
-def torchrun(*args: str, nproc: int = 2, timeout: float = 300) -> subprocess.CompletedProcess:
-    """``torchrun --standalone --nproc-per-node nproc ARGS`` (a free port of its own), this checkout's code."""
+def torchrun(*args: str, nproc: int = 2, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
+    """``torchrun --standalone --nproc-per-node nproc ARGS`` (a free port of its own), this checkout's code;
+    with ``check``, a failure raises with its output."""
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}", *args]
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=timeout, cwd=REPO)
-    if res.returncode != 0:
+    if check and res.returncode != 0:
         raise AssertionError(f"{' '.join(cmd)} failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-6000:]}")
     return res
 
@@ -121,12 +122,18 @@ def test_two_processes_train_the_step_of_one(tiny_data, tmp_path):
 
 @pytest.mark.slow
 def test_torchrun_nvsm_train_resumes_in_one_process_and_evaluates(tiny_data, tmp_path):
-    """``torchrun --nproc-per-node 2 -m nvsm train --method nemo`` trains (rank 0 alone writes); the run
-    resumes in one process for a second epoch and evaluates."""
+    """``torchrun --nproc-per-node 2 -m nvsm train --method nemo`` stops on every rank when the folder is
+    in use, trains (rank 0 alone writes); the run resumes in one process for a second epoch and evaluates."""
     run = tmp_path / "run"
     opts = ["--data", str(tiny_data), "--category", "car", "--batch-size", "5", "--dim", "16"]
     opts += ["--n-vertices", "300", "--clutter-size", "64", "--bg-per-image", "4", "--no-pretrained", "--no-progress"]
-    res = torchrun("-m", "nvsm", "train", "--method", "nemo", "--out", str(run), "--epochs", "1", *opts)
+    train = ["-m", "nvsm", "train", "--method", "nemo", "--out", str(run), "--epochs", "1", *opts]
+    with run_lock(run):  # another process holds the folder: rank 0 says so and every rank stops
+        refused = torchrun(*train, check=False)
+    assert refused.returncode != 0 and "in use by another `nvsm train`" in refused.stderr
+    assert "[rank 1] nvsm: " in refused.stderr and "rank 0 could not open the run folder" in refused.stderr
+    assert not run.exists()
+    res = torchrun(*train)
     lines = res.stderr.splitlines()  # rank 1 logs warnings only (here: its random backbone), with its rank
     assert any(x.startswith("WARNING [rank 1] nvsm.backbones") for x in lines)
     assert not any(x.startswith("INFO [rank 1]") for x in lines) and any(x.startswith("INFO nvsm.train") for x in lines)
