@@ -25,6 +25,7 @@ from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.io import read_jsonl, run_lock
 from nvsm.model import PoseModel
 from nvsm.parallel import GlobalBatchNorm, global_batch_norm
+from nvsm.train import TrainConfig, train
 
 HERE = Path(__file__).parent
 REPO = HERE.parent
@@ -170,6 +171,15 @@ def test_other_commands_and_methods_refuse_torchrun(tiny_data, tmp_path, monkeyp
         assert code == 2 and f"--method {method} runs in one process" in caplog.text, method
         assert not (tmp_path / method).exists()
         caplog.clear()
+
+
+def test_a_global_batch_smaller_than_the_world_is_refused(tiny_data, tmp_path, monkeypatch):
+    """Every rank needs an image of each global batch: 3 images over 4 processes stop before training."""
+    monkeypatch.setattr(dist, "world_size", lambda: 4)  # what train() sees under a 4-process group
+    cfg = TrainConfig(data=str(tiny_data), category="car", batch_size=3, pretrained=False, dim=16, n_vertices=300)
+    with pytest.raises(ValueError, match="batch_size: a global batch of 3 images cannot be split over 4 processes"):
+        train(cfg, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
 
 
 def test_global_batch_norm_is_batch_norm_in_one_process():
