@@ -2,10 +2,11 @@
 
     python benchmarks/ddp_nvsm_equivalence.py [--processes 2] [--rounds 3] [--no-pretrained] [--data DIR] [--out DIR]
 
-Both runs are ``nvsm train --method nvsm`` with the tiny settings of tests/test_ddp_nvsm.py (3 labels,
-16 channels, 300 vertices, global batch 4, 2 training steps a round, one elevation, 3 refinement
-steps) on the rendered cars (8 training images: 3 labelled, 5 unlabelled; ``nvsm data synth
---procedural`` at crop scale 0.25 unless ``--data`` names a dataset), one in one process and one as
+Both runs are ``nvsm train --method nvsm`` with the tiny settings of tests/test_ddp_nvsm.py (3
+labels, 16 channels, 300 vertices, global batch 4, one warm-up step, 2 training steps a round, one
+elevation, 3 refinement steps) on the rendered cars (8 training images: 3 labelled, 5 unlabelled;
+``nvsm data synth --procedural`` at crop scale 0.25 unless ``--data`` names a dataset), one in one
+process and one as
 ``torchrun --standalone --nproc-per-node P -m nvsm``, each on one thread per process. Prints one JSON
 object: per round, whether both runs pseudo-labelled the same images in the same order, and the
 largest difference of their poses (radians) and calibrated scores (``rounds/round_XX.json``). The
@@ -29,7 +30,7 @@ from nvsm.io import json_text, machine
 TINY = [
     "--category", "car", "--shots", "3", "--batch-size", "4", "--dim", "16", "--n-vertices", "300",
     "--clutter-size", "64", "--bg-per-image", "4", "--steps-per-round", "2", "--elevation-offsets-deg", "0",
-    "--refine-steps", "3", "--no-progress",
+    "--refine-steps", "3", "--warmup-steps", "1", "--no-progress",
 ]  # fmt: skip
 """The settings of tests/test_ddp_nvsm.py."""
 

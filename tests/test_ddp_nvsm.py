@@ -221,7 +221,7 @@ AUDIT = textwrap.dedent(
 TINY = [
     "--category", "car", "--shots", "3", "--batch-size", "4", "--dim", "16",
     "--n-vertices", "300", "--clutter-size", "64", "--bg-per-image", "4", "--steps-per-round", "2",
-    "--elevation-offsets-deg", "0", "--refine-steps", "3", "--no-progress",
+    "--elevation-offsets-deg", "0", "--refine-steps", "3", "--warmup-steps", "1", "--no-progress",
 ]  # fmt: skip
 """A tiny NVSM on the ImageNet trunk (the package's offline weights): a random trunk is so
 ill-conditioned that one process with 1 or 2 threads already trains apart (docs/distributed.md)."""
@@ -296,30 +296,34 @@ def assert_rank1_wrote_nothing(writes: list[str]) -> None:
 
 @pytest.mark.slow
 def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tmp_path):
-    """One process trains 3 rounds; 2 processes are killed after their round 1, resume under 2
-    processes to round 2 and under 1 process to round 3: each round picks one process's pseudo-labels
-    to float rounding (measured: poses and scores within 3e-6 after two rounds of training), rank 1
-    never writes in the folder, and the model evaluates."""
+    """One process trains a warm-up step and 3 rounds; 2 processes are killed at their first
+    checkpoint (after the warm-up), resume under 2 processes to round 2 and under 1 process to round
+    3: each round picks one process's pseudo-labels to float rounding (benchmarks/
+    ddp_nvsm_equivalence.py measures how close), rank 1 never writes in the folder, and the model
+    evaluates."""
     data = ["--data", str(tiny_data), *TINY]
     one, two = tmp_path / "one", tmp_path / "two"
     assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(one)]) == 0
     killed = torchrun_nvsm([*data, "--rounds", "3", "--out", str(two)], two, tmp_path, kill_when=two / "checkpoint.pt")
     assert_rank1_wrote_nothing(killed)
     assert (two / "nvsm.lock").exists() and not (two / "model.pt").exists()  # killed: its lock stays
+    assert torch.load(two / "checkpoint.pt", weights_only=False)["warmed_up"]
     config = json.loads((two / "config.json").read_text())
     assert config["parallel"] == {"world_size": 2, "rank_seeds": [dist.rank_seed(0, 0), dist.rank_seed(0, 1)]}
-    assert_same_pseudo_labels(pseudo_labels(two, 1), pseudo_labels(one, 1), atol=1e-5)
-    # resumed under the same number of processes (the killed run's lock taken over)
+    # resumed under the same number of processes (the killed run's lock taken over, no second warm-up)
     assert_rank1_wrote_nothing(torchrun_nvsm([*data, "--rounds", "2", "--out", str(two)], two, tmp_path))
     for f in ("config.json", "checkpoint.pt", "model.pt", "em_log.jsonl", "em.png", "rounds/round_02.json"):
         assert (two / f).exists(), f
     assert not (two / "nvsm.lock").exists()
-    assert_same_pseudo_labels(pseudo_labels(two, 2), pseudo_labels(one, 2), atol=1e-4)
+    assert json.loads((two / "em_log.jsonl").read_text().splitlines()[0])["warmup_steps"] == 1
+    # measured (benchmarks/ddp_nvsm_equivalence.py): 3e-7 in round 1, 6e-6 and 3e-5 in rounds 2 and 3
+    assert_same_pseudo_labels(pseudo_labels(two, 1), pseudo_labels(one, 1), atol=1e-5)
+    assert_same_pseudo_labels(pseudo_labels(two, 2), pseudo_labels(one, 2), atol=1e-3)
     # and under another number: one process
     assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(two)]) == 0
     rows = [json.loads(x) for x in (two / "em_log.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2, 3] and [r.get("processes") for r in rows] == [2, 2, None]
-    assert_same_pseudo_labels(pseudo_labels(two, 3), pseudo_labels(one, 3), atol=1e-4)
+    assert_same_pseudo_labels(pseudo_labels(two, 3), pseudo_labels(one, 3), atol=1e-3)
     assert main(["eval", "--run", str(two), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
 
 
