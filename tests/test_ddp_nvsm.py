@@ -8,6 +8,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -237,9 +238,10 @@ def tiny_data(tmp_path_factory):
 
 def torchrun_nvsm(
     args: list[str], watch: Path, tmp_path: Path, nproc: int = 2, kill_when: Path | None = None
-) -> list[str]:
+) -> tuple[list[str], str]:
     """``torchrun --nproc-per-node nproc -m nvsm train --method nvsm ARGS`` (this checkout's nvsm);
-    returns the writes under ``watch`` its processes made (``"RANK event path"`` lines). With
+    returns the writes under ``watch`` its processes made (``"RANK event path"`` lines) and its
+    output. With
     ``kill_when``, its processes and the launcher are killed (SIGKILL) as soon as that file exists."""
     site = tmp_path / "site"
     site.mkdir(exist_ok=True)
@@ -275,7 +277,7 @@ def torchrun_nvsm(
         assert proc.returncode == 0, out[-6000:]
     else:
         assert proc.returncode == -signal.SIGKILL and kill_when.exists(), out[-6000:]  # killed in the run
-    return writes.read_text().splitlines()
+    return writes.read_text().splitlines(), out
 
 
 def pseudo_labels(run: Path, rnd: int) -> list[dict]:
@@ -304,14 +306,19 @@ def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tm
     data = ["--data", str(tiny_data), *TINY]
     one, two = tmp_path / "one", tmp_path / "two"
     assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(one)]) == 0
-    killed = torchrun_nvsm([*data, "--rounds", "3", "--out", str(two)], two, tmp_path, kill_when=two / "checkpoint.pt")
+    three = [*data, "--rounds", "3", "--out", str(two)]
+    killed, _ = torchrun_nvsm(three, two, tmp_path, kill_when=two / "checkpoint.pt")
     assert_rank1_wrote_nothing(killed)
     assert (two / "nvsm.lock").exists() and not (two / "model.pt").exists()  # killed: its lock stays
     assert torch.load(two / "checkpoint.pt", weights_only=False)["warmed_up"]
     config = json.loads((two / "config.json").read_text())
     assert config["parallel"] == {"world_size": 2, "rank_seeds": [dist.rank_seed(0, 0), dist.rank_seed(0, 1)]}
     # resumed under the same number of processes (the killed run's lock taken over, no second warm-up)
-    assert_rank1_wrote_nothing(torchrun_nvsm([*data, "--rounds", "2", "--out", str(two)], two, tmp_path))
+    writes, out = torchrun_nvsm([*data, "--rounds", "2", "--out", str(two)], two, tmp_path)
+    assert_rank1_wrote_nothing(writes)
+    # the run's own warnings once (rank 0's), not once per rank
+    assert re.search(r"WARNING nvsm\.nvsm: round \d: fewer than 7 images passed", out), out
+    assert "[rank 1] nvsm.nvsm" not in out, out
     for f in ("config.json", "checkpoint.pt", "model.pt", "em_log.jsonl", "em.png", "rounds/round_02.json"):
         assert (two / f).exists(), f
     assert not (two / "nvsm.lock").exists()

@@ -758,6 +758,12 @@ def _refine(
     return torch.cat(out)
 
 
+def warn_once(msg: str, *args: Any) -> None:
+    """Log a warning about the run as a whole: on rank 0 (the other ranks of a data-parallel run
+    compute the same and log it at debug level); in one process, :meth:`logging.Logger.warning`."""
+    log.log(logging.WARNING if dist.is_main() else logging.DEBUG, msg, *args)
+
+
 RESUME_FREE = ("rounds", "extra_rounds", "max_minutes", "device", "num_workers", "epochs")
 """Settings a resumed NVSM run may change (how many rounds and where it trains)."""
 
@@ -906,7 +912,7 @@ def _train_nvsm_in(
     check_crops(mcfg, pool_split, pool, "unlabelled pool")
     pool, bad = _readable(pool_split, pool, cache)
     if bad:
-        log.warning(
+        warn_once(
             "%d unlabelled image(s) cannot be read and are left out (listed in %s), e.g. %s",
             len(bad),
             out / "unreadable.txt",
@@ -919,7 +925,7 @@ def _train_nvsm_in(
     cover = coverage_range_deg(a_poses[:, 0])
     ranges = range_schedule(ncfg, cover)
     if len(anchors) > 1 and spread < 20.0:
-        log.warning(
+        warn_once(
             "the %d labelled poses are all alike (at most %.0f degrees apart): matching must reach %.0f degrees "
             "from them; "
             "the schedule has %d rounds (%s degrees). Label more varied poses if you can.",
@@ -930,7 +936,7 @@ def _train_nvsm_in(
             ranges,
         )
     if ranges[-1] < 180.0:
-        log.warning(
+        warn_once(
             "with %d rounds the synthesis range reaches %.0f degrees only; %.0f are needed to cover the pose space",
             len(ranges),
             ranges[-1],
@@ -1052,7 +1058,7 @@ def _train_nvsm_in(
         best = scores.max(0).values
         ref = calibrate(best, ncfg.reference_quantile)
         if not math.isfinite(ref) or ref <= 0:
-            log.warning("round %d: match scores are not positive (reference %.3g); no pseudo-labels", rnd + 1, ref)
+            warn_once("round %d: match scores are not positive (reference %.3g); no pseudo-labels", rnd + 1, ref)
             pl = select_pseudo_labels(
                 torch.full_like(scores, -1.0),
                 syn,
@@ -1091,7 +1097,7 @@ def _train_nvsm_in(
             )
         del fp
         if pl.lowered:
-            log.warning(
+            warn_once(
                 "round %d: fewer than %d images passed tau=%.2f; lowered it to %.2f",
                 rnd + 1,
                 ncfg.min_pseudo,
@@ -1142,7 +1148,7 @@ def _train_nvsm_in(
                 + "\n"
             )
         if not pseudo:
-            log.warning(
+            warn_once(
                 "round %d: no unlabelled image passed the threshold (tau down to %.2f); training on the %d labelled "
                 "images only",
                 rnd + 1,
@@ -1209,7 +1215,7 @@ def _train_nvsm_in(
             plot_em(rows, out / "em.png", f"NVSM {cfg.category}, {len(anchors)} labels: pseudo-labels per round")
         stop = cfg.max_minutes is not None and secs > 60 * cfg.max_minutes
         if bool(dist.broadcast_object(stop)) and rnd + 1 < len(ranges):  # rank 0's clock decides for every rank
-            log.warning(
+            warn_once(
                 "stopping after round %d: %.1f minutes (max_minutes=%s); run again to resume",
                 rnd + 1,
                 secs / 60,
