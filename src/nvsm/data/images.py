@@ -32,8 +32,9 @@ class PoseImages(torch.utils.data.Dataset):
 
     Items: ``(image (3, H, W) float in [0, 1], pose (4,), principal (2,), index)``. With ``flip``,
     each item is mirrored with probability 0.5 (one draw of ``numpy.random.default_rng(seed)`` per
-    item read), its pose ``(2 pi - a, e, -theta)`` and its principal point too. Crops smaller than
-    ``size`` are padded at the right and bottom with grey (0.5) before the flip; the principal
+    item read; in data-loader workers a generator per worker and epoch, see :meth:`_flip_rng`), its
+    pose ``(2 pi - a, e, -theta)`` and its principal point too. Crops smaller than ``size`` are
+    padded at the right and bottom with grey (0.5) before the flip; the principal
     point is in the padded crop's pixels. With ``labelled=False`` records without a pose (format
     label ``"viewpoint"`` or ``"none"``) are allowed and give a NaN pose (feature extraction only).
     With ``unreadable`` (a dict), an image that cannot be read (:class:`~nvsm.data.format.DatasetError`)
@@ -97,7 +98,9 @@ class PoseImages(torch.utils.data.Dataset):
         self.unreadable = unreadable
         self.records = [r for _, r in self.items]
         self.flip = flip
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
+        self._rng_worker: int | None = None  # the data-loader worker seed self.rng was re-seeded for
         if not self.items:
             raise ValueError(f"{where}: no images selected")
         if labelled:
@@ -136,6 +139,17 @@ class PoseImages(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
+    def _flip_rng(self) -> np.random.Generator:
+        """The flips' generator: ``self.rng`` in the main process; in a data-loader worker, re-seeded
+        once from ``(seed, the worker's torch seed)`` (torch draws a new base seed for every epoch's
+        workers), so workers and epochs do not repeat one another's flips (each worker holds a copy
+        of the dataset, and the main process's generator never advances)."""
+        info = torch.utils.data.get_worker_info()
+        if info is not None and self._rng_worker != info.seed:
+            self.rng = np.random.default_rng([self.seed, info.seed])
+            self._rng_worker = info.seed
+        return self.rng
+
     def __getitem__(self, i: int):
         r = self.records[i]
         img = torch.from_numpy(self.image(i)).permute(2, 0, 1).float() / 255.0
@@ -144,7 +158,7 @@ class PoseImages(torch.utils.data.Dataset):
             img = F.pad(img, (0, w - img.shape[2], 0, h - img.shape[1]), value=0.5)
         pose = torch.tensor(r.pose if r.has_pose else [float("nan")] * 3 + [r.distance], dtype=torch.float32)
         principal = torch.tensor(r.principal, dtype=torch.float32)
-        if self.flip and self.rng.random() < 0.5:
+        if self.flip and self._flip_rng().random() < 0.5:
             img = img.flip(-1)
             pose = flip_poses(pose[None])[0]
             principal = flip_principal(torch.tensor(r.principal, dtype=torch.float64), w).float()
