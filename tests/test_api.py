@@ -410,6 +410,9 @@ def test_a_shorter_or_partial_evaluation_keeps_the_full_one(run_dir, tiny_data, 
     assert json.loads((tmp_path / "eval_ds_test_default_steps1_limit2.json").read_text())["n_images"] == 2
     res = json.loads((tmp_path / "eval_ds_test_default_steps0_starts2.json").read_text())
     assert res["n_images"] == 3 and res["pose_config"]["steps"] == 0 and res["pose_config"]["starts"] == 2
+    assert main([*base, "--steps", "0", "--flip-test"]) == 0  # test-time mirroring: a file of its own
+    res = json.loads((tmp_path / "eval_ds_test_default_steps0_flip.json").read_text())
+    assert res["n_images"] == 3 and res["pose_config"]["flip_test"]
 
 
 # ------------------------------------------------------------------------------------ nvsm predict

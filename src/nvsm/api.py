@@ -472,6 +472,7 @@ def evaluate(
     device: str = "cpu",
     progress: bool = True,
     amp: bool = True,
+    flip_test: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a run on a dataset split: the metrics dict ``nvsm eval`` writes as JSON.
 
@@ -482,6 +483,7 @@ def evaluate(
         schedule: ``"default"`` (144 initial poses + ``steps`` Adam steps, 30 unless given) or
             ``"nemo"`` (NeMo's 300 steps).
         steps, starts, backend: :class:`~nvsm.pose.PoseConfig` overrides.
+        flip_test: test-time mirroring of the initial grid (:attr:`nvsm.pose.PoseConfig.flip_test`).
         limit: evaluate only the first ``limit`` records.
         device: where the backbone and the pose estimation run (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...).
         progress: tqdm progress bars.
@@ -518,6 +520,7 @@ def evaluate(
     pc.backend = backend
     if starts is not None:
         pc.starts = starts
+    pc.flip_test = bool(flip_test)
     recs = list(sp.records)[:limit] if limit else None
     t0 = time.perf_counter()
     res = evaluate_model(loaded.model, sp, pc, device=device, progress=progress, records=recs, amp=amp)

@@ -437,12 +437,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         device=args.device,
         progress=not args.no_progress,
         amp=not args.no_amp,
+        flip_test=args.flip_test,
     )
     res.update({"run": str(args.run), "data": str(args.data)})
     stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}"  # a partial or shorter one keeps the full one
     stem += "".join(
         f"_{k}{v}" for k, v in (("steps", args.steps), ("starts", args.starts), ("limit", args.limit)) if v is not None
     )
+    stem += "_flip" if args.flip_test else ""
     write_text(out / f"{stem}.json", json_text(res, indent=2) + "\n", "evaluation")
     md = metrics_markdown(
         res, f"{res['method']} on {args.data} {res['category']}/{args.split} ({args.schedule} schedule)"
@@ -706,6 +708,11 @@ def _add_training_commands(sub) -> None:
         help="refinement steps of the default schedule (default: 30; 0: the best initial pose)",
     )
     p.add_argument("--starts", type=_at_least_1, default=None, help="grid poses refined per image (default 1, as NeMo)")
+    p.add_argument(
+        "--flip-test",
+        action="store_true",
+        help="score the initial grid on each crop and on its mirror at the mirrored poses (PoseConfig.flip_test)",
+    )
     p.add_argument("--backend", default="auto")
     p.add_argument("--limit", type=_at_least_1, default=None, help="evaluate only the first N images")
     p.add_argument(
@@ -718,7 +725,7 @@ def _add_training_commands(sub) -> None:
         "--out",
         default=None,
         metavar="DIR",
-        help="folder for eval_<data>_<split>_<schedule>[_steps<N>][_starts<N>][_limit<N>].json and .md "
+        help="folder for eval_<data>_<split>_<schedule>[_steps<N>][_starts<N>][_limit<N>][_flip].json and .md "
         "(default: the run folder)",
     )
     p.add_argument("--no-progress", action="store_true")
