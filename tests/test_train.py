@@ -218,3 +218,16 @@ def test_freeze_whole_trunk_keeps_imagenet_features(tiny_data, tmp_path):
                 "x",
             ]
         )
+
+
+@pytest.mark.slow
+def test_a_resumed_run_trains_as_the_uninterrupted_one(tiny_data, tmp_path):
+    # flips and background draws continue where the checkpoint left them (torch's RNG too)
+    whole = train(cfg(tiny_data, epochs=3, flip=True), tmp_path / "whole", progress=False)
+    train(cfg(tiny_data, epochs=1, flip=True), tmp_path / "pieces", progress=False)
+    pieces = train(cfg(tiny_data, epochs=3, flip=True), tmp_path / "pieces", progress=False)
+    a = torch.load(whole / "model.pt", weights_only=False)["state"]
+    b = torch.load(pieces / "model.pt", weights_only=False)["state"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    rows = [[json.loads(x)["loss"] for x in (r / "log.jsonl").read_text().splitlines()] for r in (whole, pieces)]
+    assert rows[0] == rows[1]

@@ -539,6 +539,9 @@ def _train_in(
         num_workers=cfg.num_workers,
     )
     gen = torch.Generator().manual_seed(cfg.seed + 1000 * start_epoch)
+    if ck is not None and "flip_rng" in ck:  # the generators where the checkpointed run left them: a resumed
+        data.rng.bit_generator.state = ck["flip_rng"]  # run trains as the uninterrupted one (checkpoints
+        gen.set_state(ck["background_rng"])  # from before they were saved: re-seeded per start epoch)
     t0 = last_save = time.perf_counter()
     stopped = False
     for epoch in range(start_epoch, cfg.epochs):
@@ -571,7 +574,9 @@ def _train_in(
         # a checkpoint at most every CHECKPOINT_SECONDS (few-shot runs have hundreds of one-step
         # epochs), and always after the last epoch
         if stop or epoch + 1 == cfg.epochs or time.perf_counter() - last_save >= CHECKPOINT_SECONDS:
-            run.save_checkpoint(model, opt, epoch + 1, secs)
+            run.save_checkpoint(
+                model, opt, epoch + 1, secs, flip_rng=data.rng.bit_generator.state, background_rng=gen.get_state()
+            )
             last_save = time.perf_counter()
         if stop:
             log.warning("stopping after %.1f minutes (max_minutes=%s)", secs / 60, cfg.max_minutes)
