@@ -466,7 +466,7 @@ def test_bench_over_devices(tiny_data, tmp_path):
         serial = json.loads(run_bench(cfg, progress=False).read_text())["runs"]
     finally:
         torch.set_num_threads(threads)
-    assert all("placement" not in r for r in serial.values())  # ran in this process
+    assert all(r["placement"]["executor"] == "in-process" for r in serial.values())  # ran in this process
     for k in runs:
         assert _comparable(runs[k]) == _comparable(serial[k]) and runs[k]["records"]
 
@@ -652,7 +652,7 @@ def test_bench_through_slurm(tiny_data, tmp_path, fake_slurm, monkeypatch):
     runs = json.loads((tmp_path / "sl" / "results.json").read_text())["runs"]
     lost, ran = runs["spec/car/shots3_seed0"], runs["spec/boat/shots3_seed0"]  # plan order: car is job 1000
     assert lost["status"] == "failed" and "submitit job 1000 (NODE_FAIL)" in lost["error"]
-    assert lost["placement"] == {"executor": "submitit", "job_id": "1000", "log": lost["placement"]["log"]}
+    assert lost["placement"] == {"executor": "submitit", "job_id": "1000", "log": lost["placement"]["log"], "slots": 2}
     assert ran["status"] == "ok" and len(ran["records"]) == 4, ran["error"]
     assert ran["placement"]["job_id"] == "1001" and ran["machine"]["torch_threads"] == 1  # cpus_per_task
     assert (tmp_path / "sl" / "runs" / "spec" / "boat" / "shots3_seed0" / "classifier.pt").exists()

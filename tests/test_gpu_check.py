@@ -60,7 +60,7 @@ def test_tiny_cpu_check(gpu_check, capsys, tmp_path):
     wrapper = subprocess.run(  # through the shell wrapper, in a fresh interpreter
         ["bash", str(ROOT / "benchmarks" / "gpu_check.sh"), "--device", "cpu", "--tiny", "--no-tests"]
         + ["--out", str(tmp_path / "gc")],
-        env=dict(os.environ, PYTHON=sys.executable, OMP_NUM_THREADS="1"),
+        env=dict(os.environ, PYTHON=sys.executable, OMP_NUM_THREADS=str(torch.get_num_threads())),  # as this process
         capture_output=True,
         text=True,
         timeout=600,
