@@ -54,7 +54,7 @@ from nvsm.io import load_checkpoint, machine, read_jsonl, write_json, write_text
 from nvsm.metrics import VIEWPOINTS, viewpoint_bin
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
-from nvsm.report import provenance_lines, settings_lines
+from nvsm.report import provenance_lines, settings_lines, stage_times
 from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
 
 log = logging.getLogger(__name__)
@@ -324,11 +324,7 @@ def run_demo_real(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     data = Path(data) if data is not None else Path("data/synth-quick" if quick else "data/synth")
-    times: dict[str, float] = json.loads((out / "times.json").read_text()) if (out / "times.json").exists() else {}
-
-    def stage(name: str, t0: float) -> None:
-        times[name] = round(times.get(name, 0.0) + time.perf_counter() - t0, 1)
-        write_json(out / "times.json", times, "stage times")
+    times, stage = stage_times(out / "times.json")
 
     t = time.perf_counter()
     if ensure_rendered(data, prof, category, progress):

@@ -15,13 +15,14 @@ A machine is described from the dictionary :func:`nvsm.demo.machine` records (``
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping
+import time
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from nvsm.io import json_text, machine
+from nvsm.io import json_text, machine, write_json
 
-__all__ = ["data_description", "machine_description", "provenance_lines"]
+__all__ = ["data_description", "machine_description", "provenance_lines", "stage_times"]
 
 
 def machine_description(m: Mapping[str, Any]) -> str:
@@ -80,3 +81,21 @@ def settings_lines(heading: str, seconds: Mapping[str, float], profile: Mapping[
     (:func:`nvsm.io.machine`), the seconds of each stage and the profile's settings."""
     block = json_text({"machine": machine(), "seconds": seconds, "profile": profile}, indent=2)
     return ["", f"## {heading}", "", "```", block, "```", ""]
+
+
+def stage_times(path: str | Path) -> tuple[dict[str, float], Callable[[str, float], None]]:
+    """A demo's stage seconds: those recorded in ``path`` (``times.json``; none when it is absent) and
+    ``stage(name, t0)``, which adds ``time.perf_counter() - t0`` to stage ``name`` and rewrites the
+    file atomically, so a resumed demo adds to the stages it had.
+
+    Returns:
+        ``(times, stage)``: the dict ``stage`` updates, and ``stage``.
+    """
+    path = Path(path)
+    times: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
+
+    def stage(name: str, t0: float) -> None:
+        times[name] = round(times.get(name, 0.0) + time.perf_counter() - t0, 1)
+        write_json(path, times, "stage times")
+
+    return times, stage
