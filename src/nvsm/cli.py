@@ -133,6 +133,7 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
         blur_max=args.blur,
         noise_max=args.noise,
         jpeg_quality_min=args.jpeg_quality,
+        lamps=args.lamps,
     )
     if args.procedural:
         log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
@@ -559,6 +560,7 @@ def _add_data_commands(sub) -> None:
     g.add_argument("--blur", type=float, default=0.0, help="Gaussian blur sigma up to this many pixels (0: off)")
     g.add_argument("--noise", type=float, default=0.0, help="sensor noise std up to this, 0-255 units (0: off)")
     g.add_argument("--jpeg-quality", type=int, default=None, help="re-encode as JPEG at quality between this and 95")
+    g.add_argument("--lamps", action="store_true", help="cars: red tail lamps and pale head lamps on every model")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_data_synth)

@@ -44,6 +44,7 @@ from nvsm.data import assets as A
 from nvsm.data.backgrounds import APT_PACKAGES as BG_PACKAGES
 from nvsm.data.backgrounds import Background, load_backgrounds, random_crop, split_backgrounds
 from nvsm.data.format import Annotation, DatasetWriter
+from nvsm.data.lamps import add_lamps
 from nvsm.data.procedural import procedural_instances
 from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL
 from nvsm.mesh import cuboid_dimensions_from_points
@@ -96,6 +97,9 @@ class SynthConfig:
     """Gaussian sensor noise with a standard deviation ``U(0, noise_max)`` (in 0-255 units)."""
     jpeg_quality_min: int | None = None
     """Re-encode each image as JPEG at a quality ``U(jpeg_quality_min, 95)`` before it is stored."""
+    lamps: bool = False
+    """Cars only: red tail lamps and pale head lamps on every car model (:mod:`nvsm.data.lamps`),
+    the front/back cue of real cars that the models' liveries often lack."""
 
     def crop(self, category: str) -> tuple[int, int]:
         h, w = SYNTH_CROPS[category]
@@ -486,6 +490,9 @@ def build_synth(
         raise A.AssetError(f"no background photos found; install the Debian packages {BG_PACKAGES} or scikit-image")
     bg_train, bg_test = split_backgrounds(backgrounds)
     meshes = {c: load_instances(c, cfg, cache_dir) for c in cfg.categories}
+    shapes = {c: [m.vertices for m in ms] for c, ms in meshes.items()}  # the cuboids: the models as they are
+    if cfg.lamps and "car" in meshes:
+        meshes["car"] = [add_lamps(m, seed=zlib.crc32(m.spec.name.encode())) for m in meshes["car"]]
     source = "procedural" if cfg.procedural else "synthetic"
     generator: dict[str, Any] = {
         "command": "nvsm data synth",
@@ -520,7 +527,7 @@ def build_synth(
             names = [m.spec.name for m in ms]
             tr_idx, te_idx = split_instances(names, cfg, cat)
             generator["instances"][cat] = {"train": [names[i] for i in tr_idx], "test": [names[i] for i in te_idx]}
-            generator["cuboid_ranges"][cat] = [list(r) for r in cuboid_dimensions_from_points([m.vertices for m in ms])]
+            generator["cuboid_ranges"][cat] = [list(r) for r in cuboid_dimensions_from_points(shapes[cat])]
             size = cfg.crop(cat)
             h, w = size
             renderer = MeshRenderer(size, cfg.supersample)
