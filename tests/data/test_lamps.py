@@ -1,11 +1,13 @@
 """Lamps on rendered cars (nvsm.data.lamps, ``nvsm data synth --lamps``)."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from nvsm.data.asset_types import TexturedMesh
 from nvsm.data.format import Dataset
 from nvsm.data.lamps import HEAD_RGB, STRIP, TAIL_RGB, add_lamps, first_hits
 from nvsm.data.procedural import procedural_instances
@@ -23,7 +25,7 @@ def _box():
     tex.putpixel((0, 0), (0, 255, 0, 255))  # top-left texel: uv (0, 1)
     uv = np.tile([[0.5, 0.5]], (8, 1)).astype(np.float32)
     uv[0] = (0.0 + 1 / 16, 1.0 - 1 / 16)  # vertex 0 points at the green texel
-    return type(inst)(
+    return TexturedMesh(
         vertices=v, faces=faces, uv=uv, texture=tex, spec=inst.spec, native_scale=1.0, native_center=np.zeros(3)
     )
 
@@ -83,7 +85,7 @@ def test_synth_lamps_option_changes_only_the_cars_appearance(tmp_path):
         a = build_synth(tmp_path / "a", base, progress=False)
     except Exception as e:  # no EGL here
         pytest.skip(f"no headless GL: {e}")
-    b = build_synth(tmp_path / "b", SynthConfig(**{**base.__dict__, "lamps": True}), progress=False)
+    b = build_synth(tmp_path / "b", dataclasses.replace(base, lamps=True), progress=False)
     ga, gb = (json.loads((p / "dataset.json").read_text())["generator"] for p in (a, b))
     assert gb["config"]["lamps"] is True and ga["config"]["lamps"] is False
     assert ga["cuboid_ranges"] == gb["cuboid_ranges"]  # the cuboids come from the models without lamps

@@ -32,7 +32,8 @@ STRIP = 16
 
 def first_hits(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """``(R,)`` distance along ``direction`` from each of ``origins`` ``(R, 3)`` to the first face hit
-    (Moller-Trumbore, both windings), ``inf`` where the ray misses."""
+    (Moller-Trumbore, both windings), ``inf`` where the ray misses. (trimesh's ray casting needs
+    rtree, which nvsm does not depend on.)"""
     tri = vertices[faces].astype(np.float64)  # (F, 3, 3)
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     d = np.asarray(direction, dtype=np.float64)
@@ -76,9 +77,9 @@ def add_lamps(mesh: TexturedMesh, seed: int = 0) -> TexturedMesh:
     strip_v = 0.5 * STRIP / total
     new_v, new_uv, new_f = [], [], []
     n0 = len(v)
-    for _end, sign, z_frac, u_col, (hw, hh) in (
-        ("rear", 1.0, 0.55, 0.25, (0.045, 0.018)),
-        ("front", -1.0, 0.45, 0.75, (0.040, 0.016)),
+    for sign, z_frac, u_col, (hw, hh) in (
+        (1.0, 0.55, 0.25, (0.045, 0.018)),  # rear (+y): tail lamps, the strip's red half
+        (-1.0, 0.45, 0.75, (0.040, 0.016)),  # front (-y): head lamps, its pale half
     ):
         k = float(rng.uniform(0.8, 1.25))
         z = lo[2] + z_frac * height
@@ -95,12 +96,9 @@ def add_lamps(mesh: TexturedMesh, seed: int = 0) -> TexturedMesh:
                 new_v.append((x + dx * hw * k, y, z + dz * hh * k))
                 new_uv.append((u_col, strip_v))
             new_f += [(base, base + 1, base + 2), (base, base + 2, base + 3)]
-    if not new_v:
-        vertices, faces, uv_all = mesh.vertices, mesh.faces, uv.astype(np.float32)
-    else:
-        vertices = np.concatenate([mesh.vertices, np.asarray(new_v, np.float32)])
-        faces = np.concatenate([mesh.faces, np.asarray(new_f, mesh.faces.dtype)])
-        uv_all = np.concatenate([uv, np.asarray(new_uv)]).astype(np.float32)
+    vertices = np.concatenate([mesh.vertices, np.asarray(new_v, np.float32).reshape(-1, 3)])
+    faces = np.concatenate([mesh.faces, np.asarray(new_f, mesh.faces.dtype).reshape(-1, 3)])
+    uv_all = np.concatenate([uv, np.asarray(new_uv).reshape(-1, 2)]).astype(np.float32)
     return TexturedMesh(
         vertices=vertices.astype(np.float32),
         faces=faces,
