@@ -9,7 +9,8 @@ nvsm data card            a dataset's card: counts per category, split and occlu
 nvsm data pascal3d        convert a PASCAL3D+ release into the nvsm format
 nvsm data kitti           convert KITTI object data into the nvsm format
 nvsm data photos          photos listed in an index (box, coarse viewpoint or nothing) into the nvsm format
-nvsm data split           draw a few-shot labelled subset, reproducible from its seed
+nvsm data split           draw a few-shot labelled subset, reproducible from its seed (--out: a
+                          protocol dataset: labelled train, unlabelled pool, held-out test)
 nvsm train                train a pose model (--method nemo|nvsm) into a run folder (resumable)
 nvsm eval                 evaluate a run on a dataset split (JSON + markdown)
 nvsm predict              pose of objects in photos (a box each), as JSON/CSV, drawn on the photos
@@ -17,6 +18,7 @@ nvsm demo [--quick]       NVSM vs NeMo from 7 labels on the rendered cars, with 
 nvsm analyse matching     matching quality vs azimuth offset (ImageNet vs trained features)
 nvsm analyse pca          PCA of a run's features and mesh features
 nvsm bench --config P     the paper's experiments: methods x categories x budgets x seeds
+nvsm kitti-protocol       the paper's KITTI protocol: NeMo and NVSM from 7/20/50 real labelled cars
 
 ``python -m nvsm ...`` runs the same command line; ``torchrun --nproc-per-node N -m nvsm train
 --method nemo|nvsm ...`` trains data-parallel over N processes (docs/distributed.md); every other command
@@ -45,11 +47,15 @@ from nvsm.data.format import Dataset, DatasetError
 from nvsm.data.kitti import convert_kitti
 from nvsm.data.pascal3d import convert_pascal3d
 from nvsm.data.photos import convert_photos, parse_aspect_for
+from nvsm.data.protocol import protocol_dataset
 from nvsm.data.splits import fewshot_split, save_split
 from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_instances
 from nvsm.demo import run_demo
 from nvsm.demo_real import run_demo_real
 from nvsm.io import check_writable, json_text, read_json, write_json, write_text
+from nvsm.kitti_protocol import METHODS as PROTOCOL_METHODS
+from nvsm.kitti_protocol import PROFILES as PROTOCOL_PROFILES
+from nvsm.kitti_protocol import run_protocol
 from nvsm.methods import trainable_methods
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
@@ -222,6 +228,24 @@ def cmd_data_photos(args: argparse.Namespace) -> int:
 
 
 def cmd_data_split(args: argparse.Namespace) -> int:
+    if args.out is not None:  # a protocol dataset (nvsm.data.protocol)
+        out = protocol_dataset(
+            args.data,
+            args.out,
+            args.category,
+            args.shots,
+            args.seed,
+            extra_labelled=args.extra_labelled,
+            extra_unlabelled=args.extra_unlabelled,
+            test_split=args.test_split,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+        )
+        print(dataset_card(out))
+        return 0
+    if args.extra_labelled or args.extra_unlabelled:
+        log.error("--extra-labelled, --extra-unlabelled: only with --out (a protocol dataset)")
+        return 2
     ds = Dataset(args.data)
     info = fewshot_split(ds.split(args.category, args.split), args.shots, args.seed)
     path = save_split(args.data, info)
@@ -641,6 +665,25 @@ def _add_data_commands(sub) -> None:
     p.add_argument("--split", default="train")
     p.add_argument("--shots", type=int, required=True)
     p.add_argument("--seed", type=int, default=0)
+    g = p.add_argument_group("protocol dataset", "with --out: labelled train, unlabelled pool, held-out test")
+    g.add_argument("--out", default=None, help="write a protocol dataset here (nvsm.data.protocol)")
+    g.add_argument(
+        "--extra-labelled",
+        nargs="+",
+        default=[],
+        metavar="DATA",
+        help="datasets whose <category>/train labels all join the labelled split (same crop scale)",
+    )
+    g.add_argument(
+        "--extra-unlabelled",
+        nargs="+",
+        default=[],
+        metavar="DATA[:SPLIT]",
+        help="datasets whose split (default train) joins the unlabelled pool, labels dropped (same crop scale)",
+    )
+    g.add_argument("--test-split", default="test", help="the held-out split of --data")
+    g.add_argument("--overwrite", action="store_true")
+    g.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_data_split)
 
 
@@ -902,7 +945,40 @@ def build_parser() -> argparse.ArgumentParser:
     _add_analysis_commands(sub)
     _add_bench_command(sub)
     _add_predict_command(sub)
+    _add_protocol_command(sub)
     return ap
+
+
+def cmd_kitti_protocol(args: argparse.Namespace) -> int:
+    report = run_protocol(
+        args.data,
+        args.out,
+        shots=tuple(args.shots),
+        methods=tuple(args.methods),
+        extra_labelled=args.extra_labelled,
+        extra_unlabelled=args.extra_unlabelled,
+        seed=args.seed,
+        profile=args.profile,
+        progress=not args.no_progress,
+        command="nvsm kitti-protocol " + " ".join(sys.argv[2:]),
+    )
+    print(Path(report).read_text())
+    return 0
+
+
+def _add_protocol_command(sub) -> None:
+    """``nvsm kitti-protocol``: the paper's KITTI few-shot protocol (nvsm.kitti_protocol)."""
+    p = sub.add_parser("kitti-protocol", help="NeMo and NVSM from 7/20/50 labelled real cars, on held-out cars")
+    p.add_argument("--data", required=True, help="converted KITTI cars (nvsm data kitti): car/train and car/test")
+    p.add_argument("--out", default="runs/kitti-protocol")
+    p.add_argument("--shots", type=int, nargs="+", default=[7, 20, 50])
+    p.add_argument("--methods", nargs="+", default=list(PROTOCOL_METHODS), choices=PROTOCOL_METHODS)
+    p.add_argument("--extra-labelled", nargs="+", default=[], metavar="DATA", help="e.g. rendered labels (same scale)")
+    p.add_argument("--extra-unlabelled", nargs="+", default=[], metavar="DATA[:SPLIT]", help="more pool images")
+    p.add_argument("--profile", choices=sorted(PROTOCOL_PROFILES), default="default")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_kitti_protocol)
 
 
 EXIT_ERROR = 2
