@@ -10,7 +10,8 @@ labelled cars, the rest of the training cars unlabelled, scored on held-out test
 
 Training follows a profile (:data:`PROFILES`; ``default`` is ``nvsm demo --real``'s: the ImageNet
 trunk frozen, NeMo 300 steps, NVSM 300 warm-up steps on the labels then 3 EM rounds of 100 steps
-with the pool of unlabelled cars). NeMo trains on every record of the dataset's ``train`` split
+with the pool of unlabelled cars; ``short``: half of it, NeMo 150 steps, NVSM 150 warm-up steps
+and 2 rounds of 60). NeMo trains on every record of the dataset's ``train`` split
 (the few real labels and any ``--extra-labelled`` rendered labels), NVSM on the same labels plus
 the ``pool`` split. Each finished run is reused (an interrupted protocol resumes).
 
@@ -70,6 +71,7 @@ class ProtocolProfile:
 
 PROFILES = {
     "default": ProtocolProfile("default"),
+    "short": ProtocolProfile("short", nemo_steps=150, warmup_steps=150, rounds=2, steps_per_round=60),
     "quick": ProtocolProfile(
         "quick",
         nemo_steps=4,
