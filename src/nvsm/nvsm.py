@@ -100,6 +100,7 @@ from nvsm.mesh import CuboidMesh, vertex_visibility
 from nvsm.metrics import viewpoint_bin, viewpoint_index
 from nvsm.model import ModelConfig, PoseModel
 from nvsm.parallel import data_parallel
+from nvsm.pool_select import mirror_consistent, select_balanced, subset
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.pseudo import PseudoLabels, calibrate, pseudo_record, select_pseudo_labels
 from nvsm.render import rasterize, render_features
@@ -604,6 +605,20 @@ class NVSMConfig:
     synthesized pose, with the round's features and mesh features. 0 gives the paper's
     pseudo-label, the synthesized pose itself (quantised to the 10-degree synthesis grid); on the
     rendered cars refinement raised the final L0 accuracy from 61.5% to 75.0% (README)."""
+    balance_views: int = setting(
+        0,
+        help="keep at most this many pseudo-labels per predicted 8-bin view, best first, down to tau_min "
+        "(nvsm.pool_select; 0: the paper's selection per synthesized view)",
+        section="nvsm",
+        low=0,
+    )
+    mirror_tolerance_deg: float | None = setting(
+        None,
+        help="keep a pseudo-label only if its mirrored image matches the mirrored azimuth within this many "
+        "degrees (nvsm.pool_select; none: off)",
+        section="nvsm",
+        low=0,
+    )
 
     def __post_init__(self) -> None:
         validate(self)  # every field's type, range and choices, naming the field (nvsm.settings)
@@ -1068,6 +1083,8 @@ def _train_nvsm_in(
                 tau_min=ncfg.tau_min,
                 tau_decrement=ncfg.tau_decrement,
             )
+        elif ncfg.balance_views > 0:
+            pl = select_balanced(scores / ref, syn, ncfg.balance_views, ncfg.tau_min)
         else:
             pl = select_pseudo_labels(
                 scores / ref,
@@ -1096,6 +1113,15 @@ def _train_nvsm_in(
                 ),
             )
         del fp
+        if ncfg.mirror_tolerance_deg is not None and len(pl):  # the mirrored pool, matched against the same views
+            fm = feats(rank_subset(pool_data, dist.shard(len(pool))), flip=True, desc=f"round {rnd + 1}: mirrored")
+            ms = pool_match_scores(
+                verts, faces, sigma.to(dev), syn.to(dev), model.grid_camera().to(dev), fm, len(pool), region=ncfg.region
+            )
+            n_before = len(pl)
+            pl = subset(pl, mirror_consistent(pl, ms.cpu(), syn, ncfg.mirror_tolerance_deg))
+            log.info("round %d: %d of %d pseudo-labels mirror-consistent", rnd + 1, len(pl), n_before)
+            del fm
         if pl.lowered:
             warn_once(
                 "round %d: fewer than %d images passed tau=%.2f; lowered it to %.2f",
