@@ -147,3 +147,19 @@ def test_real_kitti_cars_protocol(tmp_path):
         assert len(ds.split("car", POOL_SPLIT).records) == 64 - shots
         assert {r.id.split("_")[0] for r in ds.split("car", "test").records} <= test_frames
         assert json.loads((tmp_path / f"k{shots}" / "dataset.json").read_text())["generator"]["shots"] == shots
+
+
+def test_extra_pool_leaves_out_known_cars_and_refuses_held_out_ones(sources, tmp_path):
+    """A second conversion of the same frames (looser filters) repeats the training cars' ids: those
+    are left out of the pool; a held-out test car is refused."""
+    root, real, *_ = sources
+    loose = tmp_path / "loose"
+    with DatasetWriter(loose, source="kitti") as w:
+        for rid in ("rtrain_000", "rtrain_001", "rnew_000"):
+            w.add(record(rid, 0.5), Image.new("RGB", (16, 16)), split="train")
+        w.add(record("rtest_000", 0.5), Image.new("RGB", (16, 16)), split="test")
+    ds = Dataset(protocol_dataset(real, tmp_path / "p", "car", 7, extra_unlabelled=[str(loose)], progress=False))
+    lab = ids(ds, "train")
+    assert ids(ds, POOL_SPLIT) == (ids(Dataset(real), "train") - lab) | {"rnew_000"}
+    with pytest.raises(DatasetError, match="rtest_000.*held-out"):
+        protocol_dataset(real, tmp_path / "q", "car", 7, extra_unlabelled=[f"{loose}:test"])

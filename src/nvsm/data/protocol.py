@@ -90,6 +90,40 @@ def _copy(
         writer.add(rec, split.load_image(r), split=out_split, mask=mask)
 
 
+def _new_pool_records(
+    sp: Split, what: str, train: Split, test: Split, data: str | Path
+) -> tuple[Split, list[Annotation]]:
+    """The records of an extra pool source that are not already ``train``'s (the same id: the same
+    car of another conversion of the same frames, e.g. ``nvsm data kitti`` with looser filters).
+
+    Raises:
+        DatasetError: a record that is a held-out test record, or (KITTI conversions) that comes
+            from one of ``data``'s test frames.
+    """
+    test_ids = {r.id for r in test.records}
+    test_frames = set(Dataset(data).meta.get("generator", {}).get("frames", {}).get(test.name, []))
+    have = {r.id for r in train.records}
+    out = []
+    for r in sp.records:
+        frame = r.extra.get("label", {}).get("frame") if isinstance(r.extra.get("label"), dict) else None
+        if r.id in test_ids or (frame is not None and frame in test_frames):
+            raise DatasetError(
+                f"--extra-unlabelled {what}: record {r.id!r} is a held-out car of {test.root} (or of its frames): "
+                "convert the extra pool with the same --seed and frame split, and pass its train split"
+            )
+        if r.id not in have:
+            out.append(r)
+    if len(out) < len(sp.records):
+        log.info(
+            "%s: %d of its %d records are already in %s (left out)",
+            what,
+            len(sp.records) - len(out),
+            len(sp.records),
+            train.root,
+        )
+    return sp, out
+
+
 def protocol_dataset(
     data: str | Path,
     out: str | Path,
@@ -112,7 +146,9 @@ def protocol_dataset(
         extra_labelled: datasets whose ``<category>/train`` records all join the labelled split
             (e.g. rendered labels from ``nvsm data synth``).
         extra_unlabelled: ``DATA`` or ``DATA:SPLIT`` (default split ``train``) whose records join the
-            pool as unlabelled (label ``none``: their labels, if any, are dropped).
+            pool as unlabelled (label ``none``: their labels, if any, are dropped); records whose id
+            is already in ``data``'s train split are left out (the same car), and a held-out car
+            (an id of the test split, or a KITTI record from one of its frames) is refused.
 
     Raises:
         DatasetError: a missing dataset, category or split, a crop scale unlike ``data``'s, record
@@ -135,9 +171,12 @@ def protocol_dataset(
         check_same_crops(train, sp, what)
     for sp, what in pools:
         check_same_crops(train, sp, f"--extra-unlabelled {what}")
+    pools = [(_new_pool_records(sp, what, train, test, data), what) for sp, what in pools]
     seen: dict[str, Path] = {}
-    for sp in [train, test] + [s for s, _ in extras] + [s for s, _ in pools]:
-        for r in sp.records:
+    for sp, recs in [(s_, s_.records) for s_ in [train, test] + [s for s, _ in extras]] + [
+        (s_, r_) for (s_, r_), _ in pools
+    ]:
+        for r in recs:
             if r.id in seen:
                 raise DatasetError(
                     f"record id {r.id!r} is in both {seen[r.id]} and {sp.root}: the sources of a protocol dataset "
@@ -169,8 +208,8 @@ def protocol_dataset(
         for sp, _ in extras:
             _copy(w, sp, [r for r in sp.records if r.label == "pose"], "train", None, progress)
         _copy(w, train, [r for r in train.records if r.id not in labelled_ids], POOL_SPLIT, None, progress)
-        for sp, _ in pools:
-            _copy(w, sp, list(sp.records), POOL_SPLIT, "none", progress)
+        for (sp, recs), _ in pools:
+            _copy(w, sp, recs, POOL_SPLIT, "none", progress)
         _copy(w, test, list(test.records), "test", None, progress)
     save_split(out, info)
     log.info(
@@ -179,7 +218,7 @@ def protocol_dataset(
         len(labelled_ids),
         len(train.records),
         sum(len(s.records) for s, _ in extras),
-        len(train.records) - len(labelled_ids) + sum(len(s.records) for s, _ in pools),
+        len(train.records) - len(labelled_ids) + sum(len(r) for (_, r), _ in pools),
         len(test.records),
     )
     return Path(out)
