@@ -51,11 +51,12 @@ def test_demo_real_without_shared_skips_real_pieces(tiny_data, tmp_path, monkeyp
     assert "| ImageNet features + rendered anchors (no training) |" in text and "| NeMo, all rendered labels |" in text
     assert "| NVSM, 3 rendered labels + rendered pool |" in text
     assert "real-pool model was not trained" in text and "not found (skipped)" in text
+    assert "KITTI-label model was not trained" in text
     for m in ("anchors", "nemo", "nvsm-rendered"):
         res = json.loads((tmp_path / "demo" / m / "eval_rendered_test.json").read_text())
         assert res["n_images"] == 3 and m in {"anchors": "anchors", "nemo": "nemo", "nvsm-rendered": "nvsm-rendered"}
         assert f"{100 * res['by_occlusion']['L0']['acc_pi_6']:.1f}" in text
-    assert not (tmp_path / "demo" / "nvsm").exists()
+    assert not (tmp_path / "demo" / "nvsm").exists() and not (tmp_path / "demo" / "nvsm-kitti7").exists()
     assert docs.read_text().startswith("# nvsm demo --real") and "![" not in docs.read_text()
     # a second call reuses every model and evaluation and writes the same table
     again = run_demo_real(
@@ -70,20 +71,18 @@ def test_demo_real_with_shared_photos_and_kitti(tiny_data, tmp_path):
     if (
         root is None
         or not (root / "data" / "real_car_photos" / "index.jsonl").exists()
-        or not (root / "data" / "kitti_sample").exists()
+        or not (root / "data" / "kitti_dev" / "label_2").exists()
     ):
-        pytest.skip("the shared real photos / KITTI sample are not here (set NVSM_SHARED)")
+        pytest.skip("the shared real photos / KITTI cars (kitti_dev) are not here (set NVSM_SHARED)")
     report = run_demo_real(
         tmp_path / "demo", data=tiny_data, progress=False, profile=RealDemoProfile("tiny", 12, 3, **TINY)
     )
     text = report.read_text()
-    assert (
-        "| NVSM, all rendered labels + real pool |" in text
-        and "## Web photos per view" in text
-        and "## KITTI cars" in text
-    )
+    assert "| NVSM, all rendered labels + real pool (no real label) |" in text and "## Web photos per view" in text
+    assert "| NVSM, 7 real KITTI labels + rendered labels + real pool |" in text
     # the sources are named relative to the shared folder, never by this machine's path
     assert "converted from `<shared>/data/real_car_photos`" in text and str(root) not in text
+    assert "the cars of `<shared>/data/kitti_dev`" in text
     assert "## The real-pool model's EM rounds" in text and "| 1 | 8 |" in text
     cfg = json.loads((tmp_path / "demo" / "nvsm" / "config.json").read_text())
     assert cfg["pool_size"] == 8 and cfg["n_labelled"] == 12 and cfg["unlabelled"]["labels"] == {"none": 8}
@@ -91,11 +90,21 @@ def test_demo_real_with_shared_photos_and_kitti(tiny_data, tmp_path):
 
     n = len(Dataset(tiny_data.parent / "real_car_photos-tiny").split("car", "test").records)
     assert 6 <= n <= 12  # at most 2 a view of the 6 labelled views (front_right has 3, rear_right 1)
-    for m in ("anchors", "nemo", "nvsm-rendered", "nvsm"):
+    kitti = Dataset(tiny_data.parent / "kitti_dev_cars-tiny")
+    n_test, n_train = (len(kitti.split("car", s).records) for s in ("test", "train"))
+    assert n_test + n_train == 89  # the cars that nvsm data kitti --min-box-side 40 --max-truncation 0.3 keeps
+    for m in ("anchors", "nemo", "nvsm-rendered", "nvsm", "nvsm-kitti7"):
         ph = json.loads((tmp_path / "demo" / m / "eval_photos_test.json").read_text())["coarse_viewpoint"]
         assert ph["n"] == n and f"{100 * ph['accuracy']:.1f} (n={n})" in text
-        k = json.loads((tmp_path / "demo" / m / "eval_kitti_cars.json").read_text())
-        assert k["overall"]["n"] == 5
+        k = json.loads((tmp_path / "demo" / m / "eval_kitti_test.json").read_text())
+        assert k["overall"]["n"] == n_test
+        # the model trained on KITTI's training cars is not measured on them
+        assert (tmp_path / "demo" / m / "eval_kitti_train.json").exists() == (m != "nvsm-kitti7")
+    # the 7 labelled KITTI cars come from the training frames, never from the held-out ones
+    labelled = Dataset(tmp_path / "demo" / "data-kitti7").split("car", "train").records
+    test_ids = {r.id for r in kitti.split("car", "test").records}
+    assert sum(r.id in {x.id for x in kitti.split("car", "train").records} for r in labelled) == 7
+    assert not test_ids & {r.id for r in labelled}
 
 
 def test_em_rounds_table_counts_pseudo_labels_by_predicted_view(tmp_path):

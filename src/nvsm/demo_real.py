@@ -1,37 +1,43 @@
-"""``nvsm demo --real``: pose models from rendered labels (and unlabelled real photos) measured on real photos.
+"""``nvsm demo --real``: pose models from rendered labels (and unlabelled real photos, and a few
+real KITTI labels) measured on real photos.
 
-The real-photo demo on cars (issue "Real photographs"), end to end, offline. Stages, each skipped
-when its output exists (an interrupted demo resumes):
+The real-photo demo on cars, end to end, offline. Stages, each skipped when its output exists (an
+interrupted demo resumes):
 
 1. data: the rendered benchmark (``--data``, default ``data/synth``; built if missing, as ``nvsm
-   demo``), and, when the shared data are present (:func:`shared_root`), the real photos converted
-   by ``nvsm data photos`` into ``data/real_car_photos`` (``car/train``: the unlabelled Stanford Cars
-   pool; ``car/test``: the web photos with coarse viewpoints, used **only to measure**) and the KITTI
-   sample's cars converted by ``nvsm data kitti`` into ``data/kitti_sample_cars`` (every car of the
-   six frames, whatever its size or truncation, all in its ``train`` split: a smoke check of 5 cars
-   with exact poses);
-2. four models, all with the ImageNet trunk frozen (``freeze_stages``) unless the profile says
+   demo``); renders of car models that no model trains on (``data/synth-unseen``, built when the
+   profile asks for them and their models are installed: :attr:`RealDemoProfile.unseen_test`);
+   and, when the shared data are present (:func:`shared_root`), the real photos converted by
+   ``nvsm data photos`` into ``data/real_car_photos`` (``car/train``: the unlabelled Stanford Cars
+   pool; ``car/test``: the web photos with coarse viewpoints, used **only to measure**) and the
+   real KITTI cars of ``kitti_dev`` converted by ``nvsm data kitti --min-box-side 40
+   --max-truncation 0.3`` into ``data/kitti_dev_cars`` (split by frame: ``train`` holds the KITTI
+   protocol's labelled cars and pool, ``test`` is held out from every model);
+2. five models, all with the ImageNet trunk frozen (``freeze_stages``) unless the profile says
    otherwise:
 
    * ``anchors``: no training at all: ImageNet trunk features and mesh features averaged over all
      rendered training labels (:func:`nvsm.nvsm.fit_anchors`);
    * ``nemo``: NeMo trained on all rendered training labels;
-   * ``nvsm``: NVSM from ``nvsm_shots`` rendered labels plus the rest of the rendered training split
-     unlabelled (the rendered demo's NVSM);
-   * ``nvsm-real`` (the model of this demo, ``runs/demo-real/nvsm``): NVSM with every rendered
-     training label as an anchor and the real photos' unlabelled pool (``--real-pool``); skipped, and
-     said so in the report, when no pool is found;
-3. every model (in the order anchors, NeMo, the real-pool NVSM, the rendered NVSM: the real-photo
-   models first), as soon as it is trained, evaluated on the rendered test split, on the web photos (8-bin coarse
-   viewpoint
-   accuracy) and on the KITTI cars (Acc@pi/6), each a JSON file in the model's folder;
-4. ``report.md``, rewritten after each model (an interrupted demo leaves the models so far, and
-   says which are still to come): the models side by side, with the machine, the command, the data
-   and the settings;
-   with ``write_docs`` the same page goes to ``docs/results-real.md``.
+   * ``nvsm-rendered``: NVSM from ``nvsm_shots`` rendered labels plus the rest of the rendered
+     training split unlabelled (the rendered demo's NVSM);
+   * ``nvsm`` (the model of this demo with no real label, ``runs/demo-real/nvsm``): NVSM with every
+     rendered training label as an anchor and the real photos' unlabelled pool (``--real-pool``);
+     skipped, and said so in the report, when no pool is found;
+   * ``nvsm-kitti7``: NVSM from 7 real KITTI labels + every rendered label + the unlabelled pool
+     (the other KITTI training cars and the real photos) (:func:`nvsm.kitti_protocol.train_kitti7`);
+     skipped without the KITTI cars;
+3. every model, as soon as it is trained, evaluated on the rendered test split, the renders of
+   unseen car models, the web photos (8-bin coarse viewpoint accuracy) and the held-out KITTI cars
+   (the models without a real label also on the KITTI training cars), each a JSON file in the
+   model's folder;
+4. ``report.md`` (:mod:`nvsm.demo_real_report`), rewritten after each model (an interrupted demo
+   leaves the models so far, and says which are still to come): the models side by side, with the
+   machine, the command, the data and the settings; with ``write_docs`` the same page also goes
+   there.
 
-No real pose or viewpoint label is used for training or for choosing anything: the web photos'
-labels only score the finished models.
+Only the ``nvsm-kitti7`` model uses real labels (7 KITTI training cars); the web photos' labels and
+the held-out KITTI cars only score the finished models.
 """
 
 from __future__ import annotations
@@ -40,7 +46,7 @@ import json
 import logging
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,24 +56,31 @@ from nvsm.data.format import Dataset
 from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.io import load_checkpoint, machine, read_jsonl, write_json, write_text
-from nvsm.metrics import VIEWPOINTS, viewpoint_bin
+from nvsm.demo_real_report import LABELS, convert_description, em_rounds_lines, write_report_real
+from nvsm.io import load_checkpoint, write_json, write_text
+from nvsm.kitti_protocol import ProtocolProfile, train_kitti7
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
-from nvsm.report import provenance_lines, settings_lines, stage_times
+from nvsm.pose import PoseConfig
+from nvsm.report import stage_times
 from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
+
+__all__ = [
+    "LABELS",
+    "MODELS",
+    "PROFILES",
+    "RealDemoProfile",
+    "convert_description",
+    "em_rounds_lines",
+    "run_demo_real",
+    "shared_root",
+    "write_report_real",
+]
 
 log = logging.getLogger(__name__)
 
-MODELS = ("anchors", "nemo", "nvsm", "nvsm-real")
-"""The demo's models, in the report's order (folder names under ``--out``)."""
-
-LABELS = {
-    "anchors": "ImageNet features + rendered anchors (no training)",
-    "nemo": "NeMo, all rendered labels",
-    "nvsm": "NVSM, {shots} rendered labels + rendered pool",
-    "nvsm-real": "NVSM, all rendered labels + real pool",
-}
+MODELS = ("anchors", "nemo", "nvsm", "nvsm-kitti7", "nvsm-rendered")
+"""The demo's models (their folder names under ``--out``), in the order they are trained and reported."""
 
 
 @dataclass
@@ -107,6 +120,21 @@ class RealDemoProfile:
     """Extra :class:`nvsm.train.TrainConfig` fields (tests: tiny random models)."""
     nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
     """Extra :class:`nvsm.nvsm.NVSMConfig` fields."""
+    real_train_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra :class:`nvsm.train.TrainConfig` fields of the two models meant for real photos (``nvsm``
+    and ``nvsm-kitti7``), on top of ``train_kwargs``."""
+    real_nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra :class:`nvsm.nvsm.NVSMConfig` fields of those two models, on top of ``nvsm_kwargs``."""
+    pose_kwargs: dict[str, Any] = field(default_factory=dict)
+    """:class:`nvsm.pose.PoseConfig` fields of every evaluation (default: its defaults)."""
+    kitti_steps: tuple[int, int, int] = (300, 3, 100)
+    """``nvsm-kitti7``: NVSM's warm-up steps, EM rounds and steps per round."""
+    kitti_seed: int = 0
+    """The seed of the KITTI cars' frame split and of the choice of the 7 labelled cars."""
+    unseen_test: int = 0
+    """Renders of unseen car models to build and measure on (0: none); needs their models installed."""
+    unseen_synth: dict[str, Any] = field(default_factory=dict)
+    """:class:`nvsm.data.synth.SynthConfig` fields of those renders (their car-model source)."""
 
 
 WEB_ASPECT = 1.9
@@ -259,32 +287,51 @@ def _pick(items: list[int], limit: int | None, groups: list | None, seed: int) -
     return sorted(out)[:limit]
 
 
-def prepare_kitti(root: Path, out: Path, scale: float, progress: bool) -> Path:
-    """Every car of a KITTI folder (``image_2``, ``label_2``, ``calib``), any size or truncation,
-    all in split ``train`` (``test_fraction=0``: no frame held out, since nothing trains on them),
-    converted once into ``out`` (:func:`nvsm.data.kitti.convert_kitti`)."""
+def prepare_kitti(root: Path, out: Path, scale: float, seed: int, progress: bool) -> Path:
+    """The usable cars of a KITTI folder (``image_2``, ``label_2``, ``calib``), those of the KITTI
+    protocol (``nvsm data kitti --min-box-side 40 --max-truncation 0.3``), split by frame into
+    ``train`` and ``test`` (``seed``), converted once into ``out`` (:func:`nvsm.data.kitti.convert_kitti`)."""
     if not (out / "dataset.json").exists():
         convert_kitti(
-            root,
-            out,
-            scale=scale,
-            min_box_side=0,
-            max_truncation=1.0,
-            test_fraction=0.0,
-            on_error="skip",
-            progress=progress,
+            root, out, scale=scale, min_box_side=40, max_truncation=0.3, seed=seed, on_error="skip", progress=progress
         )
     return out
 
 
-def evaluate_on(run: Path, name: str, data: Path, split: str, records: list | None, progress: bool) -> dict[str, Any]:
-    """Evaluate ``run`` on ``data``'s ``split`` (the given records), cached in ``run/eval_<name>.json``."""
+def prepare_unseen(out: Path, prof: RealDemoProfile, category: str, scale: float, progress: bool) -> Path | None:
+    """Renders of car models that no model of the demo trains on (``prof.unseen_synth``: their
+    source), built once into ``out``; ``None`` (with a warning) when the profile asks for none or
+    their models are not installed."""
+    if prof.unseen_test <= 0:
+        return None
+    if (out / "dataset.json").exists():
+        return out
+    cfg = SynthConfig(categories=(category,), n_train=0, n_test=prof.unseen_test, scale=scale, **prof.unseen_synth)
+    try:
+        build_synth(out, cfg, progress=progress)
+    except Exception as e:  # a missing package or model source: the demo goes on without these renders
+        log.warning("no renders of unseen car models (%s): that column is skipped", e)
+        return None
+    return out
+
+
+def evaluate_on(
+    run: Path,
+    name: str,
+    data: Path,
+    split: str,
+    records: list | None,
+    progress: bool,
+    pose: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Evaluate ``run`` on ``data``'s ``split`` (the given records; ``pose``: :class:`PoseConfig`
+    fields), cached in ``run/eval_<name>.json``."""
     path = run / f"eval_{name}.json"
     if path.exists():
         return json.loads(path.read_text())
     model, ck = PoseModel.load(run / "model.pt")
     sp = Dataset(data).split(model.config.category, split)
-    res = evaluate(model, sp, progress=progress, records=records)
+    res = evaluate(model, sp, pose_config=PoseConfig(**(pose or {})), progress=progress, records=records)
     res.update({"run": str(run), "data": str(data), "split": split, "method": ck["method"]})
     write_json(path, res, "evaluation")
     (run / f"eval_{name}.md").write_text(
@@ -310,12 +357,12 @@ def run_demo_real(
     Args:
         out: the demo folder (one subfolder per model).
         data: the rendered dataset (default ``data/synth``, ``data/synth-quick`` with ``quick``;
-            built if missing).
+            built if missing). The other datasets are made beside it.
         real_pool: photos with an ``index.jsonl`` (converted here) or a converted dataset whose
             ``<category>/train`` is the unlabelled pool and whose ``<category>/test`` holds the
             coarse-labelled photos; default :func:`default_pool`.
         profile: replaces the ``default``/``quick`` profiles (tests use a tiny one).
-        write_docs: also write the report there (``docs/results-real.md``).
+        write_docs: also write the report there (without its pictures).
 
     Raises:
         ValueError: a ``real_pool`` that is neither photos with an index nor a dataset.
@@ -325,26 +372,74 @@ def run_demo_real(
     out.mkdir(parents=True, exist_ok=True)
     data = Path(data) if data is not None else Path("data/synth-quick" if quick else "data/synth")
     times, stage = stage_times(out / "times.json")
-
     t = time.perf_counter()
     if ensure_rendered(data, prof, category, progress):
         stage("data", t)
     scale = crop_scale(data, category)
+    t = time.perf_counter()
+    src = _real_sources(data, real_pool, prof, category, scale, seed, progress)
+    stage("real_data", t)
+    photos = src["photos"]
+    pool_split = None
+    if photos is not None:
+        ds = Dataset(photos)
+        pool_split = "train" if category in ds.categories and "train" in ds.splits(category) else None
+    evals = _eval_sets(data, src, prof, category)
+    todo = [m for m in MODELS if (m != "nvsm" or pool_split is not None) and (m != "nvsm-kitti7" or src["kitti"])]
+    res: dict[str, dict[str, Any]] = {}
+    report = out / "report.md"
+    for m in todo:
+        d = out / m
+        if not _done(d):
+            t = time.perf_counter()
+            _fit(m, d, prof, data, src, category, seed, progress)
+            stage(f"{m}_train", t)
+        t = time.perf_counter()
+        res[m] = {
+            name: evaluate_on(
+                d, f"{name}_test" if name in ("rendered", "photos") else name, *e, progress, prof.pose_kwargs
+            )
+            for name, e in evals.items()
+            if name != "kitti_train" or m != "nvsm-kitti7"
+        }
+        stage(f"{m}_eval", t)
+        report = write_report_real(out, res, prof, data, src, times, command, pending=[k for k in todo if k not in res])
+        if write_docs is not None:  # the same page, without the run's figures (they stay in the run)
+            Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
+            text = "\n".join(line for line in report.read_text().splitlines() if not line.startswith("!["))
+            write_text(Path(write_docs), text + "\n", "results page")
+    log.info("report: %s", report)
+    return report
+
+
+def _done(d: Path) -> bool:
+    return (d / "model.pt").exists() and not load_checkpoint(d / "model.pt", "model").get("stopped_early", False)
+
+
+def _real_sources(
+    data: Path,
+    real_pool: str | Path | None,
+    prof: RealDemoProfile,
+    category: str,
+    scale: float,
+    seed: int,
+    progress: bool,
+) -> dict[str, Any]:
+    """The real datasets of the demo, converted beside ``data`` (``None`` for those not found), and
+    how the report names their sources (as the user gave them, or under ``<shared>``)."""
     shared = shared_root()
     pool_src = Path(real_pool) if real_pool is not None else default_pool()
-    # how the report names the sources: as the user gave them, or relative to the shared folder
-    pool_name = str(real_pool) if real_pool is not None else "<shared>/data/real_car_photos"
-    photos = kitti = eval_photos = None
-    t = time.perf_counter()
+    tag = "" if prof.name == "default" else f"-{prof.name}"
+    src: dict[str, Any] = dict(photos=None, eval_photos=None, kitti=None, kitti_source=None, unseen=None)
+    src.update(pool_convert=prof.pool_convert, photo_convert=prof.photo_convert)
     if pool_src is not None:
-        tag = "" if prof.name == "default" else f"-{prof.name}"
+        src["pool"] = str(real_pool) if real_pool is not None else "<shared>/data/real_car_photos"
         lim = (prof.pool_limit, prof.photo_limit, seed)
-        photos = prepare_photos(
+        src["photos"] = src["eval_photos"] = prepare_photos(
             pool_src, data.parent / f"real_car_photos{tag}", category, scale, progress, *lim, convert=prof.pool_convert
         )
-        eval_photos = photos
         if prof.photo_convert != prof.pool_convert:
-            eval_photos = prepare_photos(
+            src["eval_photos"] = prepare_photos(
                 pool_src,
                 data.parent / f"real_car_photos-eval{tag}",
                 category,
@@ -359,245 +454,95 @@ def run_demo_real(
             "the real-pool model and the photo evaluation are skipped",
             shared,
         )
-    kroot = shared / "data" / "kitti_sample" if shared is not None else None
+    kroot = shared / "data" / "kitti_dev" if shared is not None else None
     if kroot is not None and (kroot / "label_2").is_dir():
-        kitti = prepare_kitti(
-            kroot,
-            data.parent / ("kitti_sample_cars" if prof.name == "default" else f"kitti_sample_cars-{prof.name}"),
-            scale,
-            progress,
-        )
+        src["kitti"] = prepare_kitti(kroot, data.parent / f"kitti_dev_cars{tag}", scale, prof.kitti_seed, progress)
+        src["kitti_source"] = "<shared>/data/kitti_dev"
     else:
-        log.warning("no KITTI sample under the shared folder (%s): the KITTI evaluation is skipped", shared)
-    stage("real_data", t)
+        log.warning("no KITTI cars under the shared folder (%s): the KITTI model and evaluation are skipped", shared)
+    src["unseen"] = prepare_unseen(data.parent / f"synth-unseen{tag}", prof, category, scale, progress)
+    if src["unseen"] is not None:
+        src["unseen_desc"] = ", ".join(f"{k} {v}" for k, v in prof.unseen_synth.items()) or "defaults"
+    return src
 
-    base = dict(
-        data=str(data),
-        category=category,
-        seed=seed,
-        split_seed=seed,
-        freeze_stages=prof.freeze_stages,
-        **prof.train_kwargs,
-    )
-    dirs = {m: out / ("nvsm" if m == "nvsm-real" else m) for m in MODELS}
-    dirs["nvsm"] = out / "nvsm-rendered"
-    pool_split = None
-    if photos is not None:
-        ds = Dataset(photos)
-        pool_split = "train" if category in ds.categories and "train" in ds.splits(category) else None
 
-    def done(d: Path) -> bool:
-        return (d / "model.pt").exists() and not load_checkpoint(d / "model.pt", "model").get("stopped_early", False)
-
-    n_train = len(Dataset(data).split(category, "train").records)
-    bs = base.get("batch_size", TrainConfig.batch_size)
-
-    def fit(m: str) -> None:
-        if m == "anchors":
-            fit_anchors(TrainConfig(method="anchors", shots=None, **base), dirs[m], progress=progress)
-        elif m == "nemo":
-            epochs = max(1, -(-prof.nemo_steps * bs // n_train))  # ceil(steps * batch / images)
-            log.info("training NeMo on all %d rendered labels (%d epochs)", n_train, epochs)
-            train(TrainConfig(method="nemo", shots=None, epochs=epochs, **base), dirs[m], progress=progress)
-        elif m == "nvsm-real":
-            log.info("training NVSM on all rendered labels + the real pool of %s", photos)
-            ncfg = NVSMConfig(
-                rounds=prof.real_rounds,
-                steps_per_round=prof.real_steps_per_round,
-                warmup_steps=prof.real_warmup_steps,
-                initial_features="model" if prof.real_warmup_steps > 0 else "imagenet",
-                **prof.nvsm_kwargs,
-            )
-            train_nvsm(
-                TrainConfig(method="nvsm", shots=None, **base),
-                ncfg,
-                dirs[m],
-                progress=progress,
-                unlabelled=photos,
-                unlabelled_split="train",
-            )
-        else:
-            log.info("training NVSM on %d rendered labels + the rendered pool", prof.nvsm_shots)
-            ncfg = NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs)
-            train_nvsm(TrainConfig(method="nvsm", shots=prof.nvsm_shots, **base), ncfg, dirs[m], progress=progress)
-
+def _eval_sets(data: Path, src: dict[str, Any], prof: RealDemoProfile, category: str) -> dict[str, tuple]:
+    """What every model is measured on: name -> ``(dataset, split, records)``."""
     test = Dataset(data).split(category, "test")
-    syn_recs = [r for r in test.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
-    photo_recs = None
-    if eval_photos is not None and "test" in Dataset(eval_photos).splits(category):
-        photo_recs = [r for r in Dataset(eval_photos).split(category, "test").records if r.label == "viewpoint"]
-    res: dict[str, dict[str, Any]] = {}
-    # the real-photo models first; each is evaluated, and the report rewritten, as soon as it is trained
-    order = [m for m in ("anchors", "nemo", "nvsm-real", "nvsm") if m != "nvsm-real" or pool_split is not None]
-    for m in order:
-        if not done(dirs[m]):
-            t = time.perf_counter()
-            fit(m)
-            stage(f"{m}_train", t)
-        t = time.perf_counter()
-        r = {"rendered": evaluate_on(dirs[m], "rendered_test", data, "test", syn_recs, progress)}
-        if photo_recs:
-            r["photos"] = evaluate_on(dirs[m], "photos_test", eval_photos, "test", photo_recs, progress)
-        if kitti is not None:
-            r["kitti"] = evaluate_on(dirs[m], "kitti_cars", kitti, "train", None, progress)
-        res[m] = r
-        stage(f"{m}_eval", t)
-        report = write_report_real(
-            out,
-            {k: res[k] for k in MODELS if k in res},
-            prof,
-            data,
-            photos,
-            kitti,
-            pool_name if pool_src is not None else None,
-            times,
-            command,
-            eval_photos,
-            pending=[k for k in order if k not in res],
-            kitti_source="<shared>/data/kitti_sample" if kitti is not None else None,
-        )
-        if write_docs is not None:  # the same page, without the run's figures (they stay in the run)
-            Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
-            text = "\n".join(line for line in report.read_text().splitlines() if not line.startswith("!["))
-            write_text(Path(write_docs), text + "\n", "results page")
-    log.info("report: %s", report)
-    return report
+    syn = [r for r in test.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
+    sets: dict[str, tuple] = {"rendered": (data, "test", syn)}
+    if src["unseen"] is not None:
+        sets["unseen"] = (src["unseen"], "test", None)
+    ep = src["eval_photos"]
+    if ep is not None and "test" in Dataset(ep).splits(category):
+        recs = [r for r in Dataset(ep).split(category, "test").records if r.label == "viewpoint"]
+        if recs:
+            sets["photos"] = (ep, "test", recs)
+    if src["kitti"] is not None:
+        sets["kitti_test"] = (src["kitti"], "test", None)
+        sets["kitti_train"] = (src["kitti"], "train", None)  # not for the model trained on them
+    return sets
 
 
-def _pct(x: float | None) -> str:
-    return "-" if x is None else f"{100 * x:.1f}"
-
-
-def convert_description(opts: dict[str, Any]) -> str:
-    """Conversion options of :func:`nvsm.data.photos.convert_photos` in words, e.g. ``"aspect 1.9
-    for vehicle_orientation_web, fill 0.75"`` (``"defaults"`` when empty)."""
-    bits = [f"aspect {a} for {d}" for d, a in (opts.get("aspect_for") or {}).items()]
-    bits += [f"{k} {v}" for k, v in opts.items() if k != "aspect_for"]
-    return ", ".join(bits) if bits else "defaults"
-
-
-def em_rounds_lines(run: Path) -> list[str]:
-    """A table of an NVSM run's EM rounds (``em_log.jsonl``, ``rounds/round_XX.json``): the pool,
-    the pseudo-labels kept, tau, and the pseudo-labels' predicted coarse views (label-free: the
-    pool carries no label). Empty when the run has no log."""
-    rows = read_jsonl(run / "em_log.jsonl")
-    if not rows:
-        return []
-    out = [
-        "| round | pool | pseudo-labelled | tau | seconds | pseudo-labels by predicted view |",
-        "|---|---|---|---|---|---|",
-    ]
-    for row in rows:
-        views = "-"
-        rf = run / "rounds" / f"round_{row['round']:02d}.json"
-        if rf.is_file():
-            pl = json.loads(rf.read_text()).get("pseudo_labels", [])
-            bins = viewpoint_bin([p["pose"][0] for p in pl]) if pl else np.zeros(0, dtype=np.int64)
-            counts = np.bincount(bins, minlength=len(VIEWPOINTS))
-            views = ", ".join(f"{v} {int(c)}" for v, c in zip(VIEWPOINTS, counts) if c) or "none"
-        out.append(
-            f"| {row['round']} | {row['pool']} | {row['n_pseudo']} | {row['tau']:.2f} | "
-            f"{row.get('round_seconds', 0):.0f} | {views} |"
-        )
-    return out
-
-
-def write_report_real(
-    out: Path,
-    res: dict[str, dict[str, Any]],
+def _fit(
+    m: str,
+    d: Path,
     prof: RealDemoProfile,
     data: Path,
-    photos: Path | None,
-    kitti: Path | None,
-    pool: str | Path | None,
-    times: dict[str, float],
-    command: str,
-    eval_photos: Path | None = None,
-    pending: list[str] | None = None,
-    kitti_source: str | Path | None = None,
-) -> Path:
-    """``report.md`` from the evaluations (nothing typed in): the models side by side.
-
-    ``pool`` and ``kitti_source`` name where the photos and the KITTI sample were converted from, as
-    the user gave them (``--real-pool``) or relative to the shared folder (``<shared>/...``), so that
-    the page names no path of this machine; ``pending``: the models still to come (an interrupted
-    or running demo)."""
-    shots = prof.nvsm_shots
-    lines = [f"# nvsm demo --real ({prof.name} profile)", ""]
-    lines += provenance_lines(command, data, [machine()])
-    lines += [
-        "Pose models of cars trained from **rendered labels only** (and, for the last one, unlabelled real photos), "
-        "measured on real photographs. No real pose or viewpoint label is used for training or for choosing anything.",
-        "",
-    ]
-    shared_note = any(str(x).startswith("<shared>") for x in (pool, kitti_source) if x is not None)
-    lines += [
-        f"- Real photos (unlabelled pool, `train`): {'`' + str(photos) + '`' if photos else 'not found (skipped)'}"
-        + (f", converted from `{pool}`" if pool and photos and Path(pool) != Path(photos) else "")
-        + (f" with {convert_description(prof.pool_convert)}" if photos and prof.pool_convert else ""),
-        f"- Real photos measured (coarse viewpoints, `test`): {'`' + str(eval_photos) + '`' if eval_photos else '-'}"
-        + (f" converted with {convert_description(prof.photo_convert)}" if eval_photos and prof.photo_convert else ""),
-        f"- KITTI cars: {'`' + str(kitti) + '`' if kitti else 'not found (skipped)'}"
-        + (f", every car of `{kitti_source}`" if kitti and kitti_source else ""),
-    ]
-    if shared_note:
-        lines.append("- `<shared>`: the shared data folder (`$NVSM_SHARED`, else `../shared`)")
-    lines.append("")
-    lv0 = None
-    head = (
-        "| model | rendered test Acc@pi/6 L0 (%) | rendered test, all levels (%) | web photos, 8-bin viewpoint (%) "
-        "| KITTI cars Acc@pi/6 (%) |"
-    )
-    lines += [head, "|---|---|---|---|---|"]
-    for m, r in res.items():
-        b = r["rendered"]["by_occlusion"]
-        lv0 = next(iter(b))
-        ph = r.get("photos", {}).get("coarse_viewpoint")
-        k = r.get("kitti")
-        ph_cell = f"{_pct(ph['accuracy'])} (n={ph['n']})" if ph else "-"
-        k_cell = f"{_pct(k['overall']['acc_pi_6'])} (n={k['overall']['n']})" if k else "-"
-        cells = [LABELS[m].format(shots=shots), _pct(b[lv0]["acc_pi_6"]), _pct(r["rendered"]["overall"]["acc_pi_6"])]
-        cells += [ph_cell, k_cell]
-        lines.append("| " + " | ".join(cells) + " |")
-    if "nvsm-real" not in res and not pending:
-        lines += ["", "The real-pool model was not trained: no real photos were found (pass `--real-pool DIR`)."]
-    if pending:
-        lines += ["", f"Still to come (the demo writes this page after each model): {', '.join(pending)}."]
-    if any("photos" in r for r in res.values()):
-        lines += [
-            "",
-            "## Web photos per view",
-            "",
-            "8-bin viewpoint accuracy per labelled view (%), and the share of all photos "
-            "whose prediction is the front/back or left/right mirror of the label:",
-            "",
-        ]
-        first = next(r["photos"]["coarse_viewpoint"]["per_view"] for r in res.values() if "photos" in r)
-        views = list(first)
-        lines += [
-            "| model | " + " | ".join(f"{v} (n={first[v]['n']})" for v in views) + " | front/back | left/right |",
-            "|---|" + "---|" * (len(views) + 2),
-        ]
-        for m, r in res.items():
-            if "photos" in r:
-                cv = r["photos"]["coarse_viewpoint"]
-                lines.append(
-                    f"| {LABELS[m].format(shots=shots)} | "
-                    + " | ".join(_pct(cv["per_view"][v]["accuracy"]) for v in views)
-                    + f" | {_pct(cv['front_back'])} | {_pct(cv['left_right'])} |"
-                )
-    if any("kitti" in r for r in res.values()):
-        lines += ["", "## KITTI cars", "", "Rotation error (degrees) of each car:", ""]
-        for m, r in res.items():
-            if "kitti" in r:
-                errs = ", ".join(f"{p['error_deg']:.0f}" for p in r["kitti"]["predictions"])
-                lines.append(f"- {LABELS[m].format(shots=shots)}: {errs}")
-    if "nvsm-real" in res:
-        em = em_rounds_lines(out / "nvsm")
-        lines += ["", "## The real-pool model's EM rounds", "", "![EM](nvsm/em.png)", ""] + em
-    total = sum(times.values())
-    lines += ["", f"Time: {total / 60:.1f} minutes over all stages (the sum of the stage seconds below)."]
-    lines += settings_lines("Settings and time", times, asdict(prof))
-    path = out / "report.md"
-    path.write_text("\n".join(lines))
-    return path
+    src: dict[str, Any],
+    category: str,
+    seed: int,
+    progress: bool,
+) -> None:
+    """Train the demo's model ``m`` into ``d``."""
+    base = dict(data=str(data), category=category, seed=seed, split_seed=seed, freeze_stages=prof.freeze_stages)
+    base.update(prof.train_kwargs)
+    real = {**base, **prof.real_train_kwargs}
+    if m == "anchors":
+        fit_anchors(TrainConfig(method="anchors", shots=None, **base), d, progress=progress)
+    elif m == "nemo":
+        n_train = len(Dataset(data).split(category, "train").records)
+        bs = base.get("batch_size", TrainConfig.batch_size)
+        epochs = max(1, -(-prof.nemo_steps * bs // n_train))  # ceil(steps * batch / images)
+        log.info("training NeMo on all %d rendered labels (%d epochs)", n_train, epochs)
+        train(TrainConfig(method="nemo", shots=None, epochs=epochs, **base), d, progress=progress)
+    elif m == "nvsm":
+        log.info("training NVSM on all rendered labels + the real pool of %s", src["photos"])
+        ncfg = NVSMConfig(
+            rounds=prof.real_rounds,
+            steps_per_round=prof.real_steps_per_round,
+            warmup_steps=prof.real_warmup_steps,
+            initial_features="model" if prof.real_warmup_steps > 0 else "imagenet",
+            **{**prof.nvsm_kwargs, **prof.real_nvsm_kwargs},
+        )
+        cfg = TrainConfig(method="nvsm", shots=None, **real)
+        train_nvsm(cfg, ncfg, d, progress=progress, unlabelled=src["photos"], unlabelled_split="train")
+    elif m == "nvsm-kitti7":
+        log.info("training NVSM on 7 real KITTI labels + all rendered labels + the real pool")
+        warm, rounds, steps = prof.kitti_steps
+        kprof = ProtocolProfile(
+            "demo",
+            warmup_steps=warm,
+            rounds=rounds,
+            steps_per_round=steps,
+            freeze_stages=prof.freeze_stages,
+            train_kwargs={
+                k: v for k, v in real.items() if k not in ("data", "category", "seed", "split_seed", "freeze_stages")
+            },
+            nvsm_kwargs={**prof.nvsm_kwargs, **prof.real_nvsm_kwargs},
+        )
+        pool = [f"{src['photos']}:train"] if src["photos"] is not None else []
+        train_kitti7(
+            src["kitti"],
+            data,
+            d,
+            pool=pool,
+            data_dir=d.parent / "data-kitti7",
+            seed=prof.kitti_seed,
+            profile=kprof,
+            progress=progress,
+        )
+    else:
+        log.info("training NVSM on %d rendered labels + the rendered pool", prof.nvsm_shots)
+        ncfg = NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs)
+        train_nvsm(TrainConfig(method="nvsm", shots=prof.nvsm_shots, **base), ncfg, d, progress=progress)
