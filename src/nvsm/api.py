@@ -45,7 +45,7 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +56,7 @@ from nvsm import dist
 from nvsm.config import RunConfig
 from nvsm.data.format import CROP_SIZES, Dataset, crop_size, open_photo
 from nvsm.data.photos import clip_box, default_focal, photo_crop, reference_box
+from nvsm.detect import Detector
 from nvsm.devices import feature_autocast
 from nvsm.geometry import (
     CANONICAL_DISTANCE,
@@ -97,6 +98,8 @@ class PosePrediction:
         image_size: ``(H, W)`` of the photo.
         crop_distance: the refined distance in the normalised crop (5 = as the box size predicted).
         crop_scale: crop pixels per photo pixel.
+        score, label: the detector's score and COCO class when a detector found the box
+            (``box="detect"``, :mod:`nvsm.detect`); ``None`` otherwise.
     """
 
     azimuth: float
@@ -111,6 +114,8 @@ class PosePrediction:
     image_size: tuple[int, int]
     crop_distance: float
     crop_scale: float
+    score: float | None = None
+    label: str | None = None
 
     @property
     def camera(self) -> Camera:
@@ -148,6 +153,7 @@ class PosePrediction:
             "image_size": list(self.image_size),
             "rotation": np.asarray(self.rotation).tolist(),
             "crop_distance": self.crop_distance,
+            **({} if self.score is None else {"detector_score": self.score, "detector_label": self.label}),
         }
 
 
@@ -284,6 +290,9 @@ class LoadedRun:
         checkpoint: the checkpoint's metadata (everything but the weights).
         pose_config: the render-and-compare schedule of :meth:`predict` (the default of ``nvsm eval``).
         amp: run the backbone under float16 autocast on CUDA (default ``True``; ignored on the CPU).
+        detector: what ``predict(..., box="detect")`` finds the objects with: a callable ``PIL.Image
+            -> list of`` :class:`nvsm.detect.Detection` (default: :class:`nvsm.detect.Detector` with
+            :class:`~nvsm.detect.DetectConfig`'s defaults, built on first use).
     """
 
     def __init__(self, model: PoseModel, checkpoint: dict[str, Any], path: Path):
@@ -294,6 +303,7 @@ class LoadedRun:
         self.checkpoint = {k: v for k, v in checkpoint.items() if k != "state"}
         self.pose_config = PoseConfig()
         self.amp = True
+        self.detector: Any = None
         self._estimators: dict[str, PoseEstimator] = {}
         self._reference: tuple[float, float] | None = None
         want = crop_size(self.category, self.crop_scale) if self.category in CROP_SIZES else None
@@ -363,15 +373,18 @@ class LoadedRun:
         Args:
             image: a ``PIL.Image``, an ``(H, W, 3)`` uint8 array or an image path; or a list of them
                 (predicted as one batch).
-            box: ``(x0, y0, x1, y1)`` photo pixels around the object; ``None``: the whole image. For a
-                list of images, ``None`` or a list with one box (or ``None``) per image.
+            box: ``(x0, y0, x1, y1)`` photo pixels around the object; ``None``: the whole image;
+                ``"detect"``: every object :attr:`detector` finds. For a list of images, ``None``,
+                ``"detect"`` or a list with one box (or ``None``) per image.
             focal: the photo's focal length in pixels; ``None``: :func:`nvsm.data.photos.default_focal`
                 (a 55-degree field of view across the longer side). A number, or a list of them.
             device: where the backbone and the pose fitting run (``None``: the CPU); the model is
                 moved there (see :meth:`predict_prepared`).
 
         Returns:
-            A :class:`PosePrediction`, or a list of them for a list of images.
+            A :class:`PosePrediction`, or a list of them for a list of images. With ``box="detect"``:
+            a list of them, one per object found (best detector score first, with ``score`` and
+            ``label``), or a list of such lists for a list of images.
 
         Raises:
             ValueError: a bad image, box, focal or device (naming the image's index in a list).
@@ -380,9 +393,14 @@ class LoadedRun:
         single = not isinstance(image, (list, tuple))
         images = [image] if single else list(image)
         n = len(images)
-        boxes = [box] if single else _boxes_for(box, n)
         focals = [focal] if single else _focals_for(focal, n)
         dev = check_device(device)
+        if isinstance(box, str):
+            if box != "detect":
+                raise ValueError(f"box: (x0, y0, x1, y1), None or 'detect', got {box!r}")
+            found = [self._predict_detected(im, f, dev) for im, f in zip(images, focals)]
+            return found[0] if single else found
+        boxes = [box] if single else _boxes_for(box, n)
         prepared = []
         for i, (im, b, f) in enumerate(zip(images, boxes, focals)):
             try:
@@ -393,6 +411,16 @@ class LoadedRun:
                 raise type(exc)(f"image {i}: {exc}") from None
         out = self.predict_prepared(prepared, dev)
         return out[0] if single else out
+
+    def _predict_detected(self, image, focal, device) -> list[PosePrediction]:
+        """The poses of every object :attr:`detector` finds in one image (``predict(box="detect")``)."""
+        img = as_pil(image)
+        if self.detector is None:
+            self.detector = Detector(category=self.category).load()
+        found = self.detector(img, min_side=MIN_BOX_SIDE)
+        prepared = [self.prepare(img, d.box, focal) for d in found]
+        preds = self.predict_prepared(prepared, device)
+        return [replace(p, score=d.score, label=d.label) for p, d in zip(preds, found)]
 
     @torch.no_grad()
     def predict_prepared(

@@ -49,11 +49,13 @@ from nvsm.data.splits import fewshot_split, save_split
 from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_instances
 from nvsm.demo import run_demo
 from nvsm.demo_real import run_demo_real
+from nvsm.detect import DetectConfig, Detector, check_detect_options
 from nvsm.io import check_writable, json_text, read_json, write_json, write_text
 from nvsm.methods import trainable_methods
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
 from nvsm.predict import check_output, jobs_from_paths, predict_jobs, read_boxes, write_results
+from nvsm.predict_detect import predict_detected
 from nvsm.render import get_rasterizer, gl_available, gl_error
 from nvsm.settings import add_arguments, given_options, merge, read_yaml
 from nvsm.smoke import run_smoke, smoke_ok
@@ -464,16 +466,21 @@ def cmd_predict(args: argparse.Namespace) -> int:
             raise ValueError("--box and --boxes: give one (a boxes file names each image's boxes)")
         if not args.boxes and not args.images:
             raise ValueError("no images: give IMAGE or FOLDER arguments, or --boxes FILE.jsonl")
+        detection = check_detect_options(args)
         if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):
             raise ValueError(f"--focal: must be a positive number of pixels, got {args.focal}")
         out = check_output(args.out)
         check_device(args.device, "--device")
         jobs = read_boxes(args.boxes, args.focal) if args.boxes else jobs_from_paths(args.images, args.box, args.focal)
         run = load_run(args.run)
+        detector = None if detection is None else Detector(detection, run.category).load()
     except ValueError as exc:
         log.error("%s", exc)
         return 2
-    records = predict_jobs(run, jobs, device=args.device, viz=args.viz, progress=not args.no_progress)
+    if detector is not None:
+        records = predict_detected(run, detector, jobs, device=args.device, viz=args.viz, progress=not args.no_progress)
+    else:
+        records = predict_jobs(run, jobs, device=args.device, viz=args.viz, progress=not args.no_progress)
     if out is not None:
         write_results(records, out)
         log.info("wrote %d records to %s", len(records), out)
@@ -889,6 +896,8 @@ def _add_predict_command(sub) -> None:
     p.add_argument("--out", default=None, metavar="FILE.jsonl|.csv", help="also write the records here")
     p.add_argument("--device", default="cpu", help="where the backbone and the pose fitting run (cpu, cuda, ...)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--detect", action="store_true", help="find the objects with a detector (one record per object)")
+    add_arguments(p, DetectConfig, {"detection": "--detect's detector (nvsm.detect.DetectConfig)"})
     p.set_defaults(func=cmd_predict)
 
 

@@ -50,6 +50,8 @@ CSV_FIELDS = (
     "focal",
     "crop_distance",
     *(f"r{i}{j}" for i in range(3) for j in range(3)),
+    "detector_score",
+    "detector_label",
     "viz",
     "error",
 )
