@@ -13,6 +13,7 @@ nvsm data split           draw a few-shot labelled subset, reproducible from its
 nvsm train                train a pose model (--method nemo|nvsm) into a run folder (resumable)
 nvsm eval                 evaluate a run on a dataset split (JSON + markdown)
 nvsm predict              pose of objects in photos (a box each), as JSON/CSV, drawn on the photos
+nvsm serve                a local web page to try a run on photos (and its JSON endpoint)
 nvsm demo [--quick]       NVSM vs NeMo from 7 labels on the rendered cars, with a report
 nvsm analyse matching     matching quality vs azimuth offset (ImageNet vs trained features)
 nvsm analyse pca          PCA of a run's features and mesh features
@@ -37,6 +38,7 @@ import torch
 from nvsm import dist
 from nvsm.analysis import matching_quality, pca_figure, plot_matching
 from nvsm.api import evaluate, load_run, train_run
+from nvsm.app import ServeConfig, require_flask, serve
 from nvsm.bench import EXECUTORS, BenchConfig, parse_devices, run_bench, write_tables
 from nvsm.config import RunConfig, preset_path
 from nvsm.data.assets import AssetError
@@ -491,6 +493,19 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    opts = given_options(args)
+    try:
+        require_flask()
+    except ImportError as exc:
+        log.error("%s", exc)
+        return 2
+    run = load_run(args.run)
+    detect = DetectConfig(**opts.get("detection", {}))
+    serve(run, ServeConfig(**opts.get("server", {})), detect, strict=bool(opts.get("detection")))
+    return 0
+
+
 def _whole_number(text: str, low: int) -> int:
     """argparse type: a whole number >= ``low``."""
     try:
@@ -901,6 +916,22 @@ def _add_predict_command(sub) -> None:
     p.set_defaults(func=cmd_predict)
 
 
+def _add_serve_command(sub) -> None:
+    """``nvsm serve``."""
+    p = sub.add_parser(
+        "serve",
+        help="a local web page to try a run on photos",
+        description="Serve a page where a photo dropped in gets each object found (or a box drawn by hand), its "
+        "cuboid drawn on the photo, azimuth, elevation, in-plane rotation, distance and confidence; and the same "
+        "as JSON (POST /predict). Listens on 127.0.0.1 (this machine only) unless --host says otherwise. "
+        "Needs Flask (pip install 'nvsm[app]').",
+    )
+    p.add_argument("--run", required=True, help="a NeMo, NVSM or anchors run folder, or its model.pt")
+    add_arguments(p, ServeConfig, {"server": "where it listens, what it accepts (nvsm.app.ServeConfig)"})
+    add_arguments(p, DetectConfig, {"detection": "the detector used when no box is drawn (nvsm.detect.DetectConfig)"})
+    p.set_defaults(func=cmd_serve)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="nvsm", description="Neural View Synthesis and Matching (NeurIPS 2021)")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -911,6 +942,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_analysis_commands(sub)
     _add_bench_command(sub)
     _add_predict_command(sub)
+    _add_serve_command(sub)
     return ap
 
 
