@@ -123,12 +123,12 @@ def detector_name(detector: Any) -> str | None:
 def overlay_data_url(image: Any, ranges: Any, predictions: list) -> str:
     """The photo with every prediction's cuboid (front face green) and box (yellow) drawn on it, as
     a ``data:image/jpeg;base64`` URL."""
-    width = max(2, round(max(image.size) / 400))
+    width = max(3, round(max(image.size) / 400))
     img = image
     for p in predictions:
         img = draw_cuboid_in_camera(img, ranges, p.rotation, p.translation, p.camera, p.box, width=width)
     buf = io.BytesIO()
-    img.save(buf, "JPEG", quality=90)
+    img.save(buf, "JPEG", quality=90, subsampling=0)  # full-resolution colour: thin lines stay yellow
     return "data:image/jpeg;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
