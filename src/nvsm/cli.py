@@ -12,7 +12,7 @@ nvsm data photos          photos listed in an index (box, coarse viewpoint or no
 nvsm data split           draw a few-shot labelled subset, reproducible from its seed
 nvsm train                train a pose model (--method nemo|nvsm) into a run folder (resumable)
 nvsm eval                 evaluate a run on a dataset split (JSON + markdown)
-nvsm predict              pose of objects in photos (a box each), as JSON/CSV, drawn on the photos
+nvsm predict              pose of objects in photos (a box each, or --detect), as JSON/CSV, drawn on the photos
 nvsm serve                a local web page to try a run on photos (and its JSON endpoint)
 nvsm demo [--quick]       NVSM vs NeMo from 7 labels on the rendered cars, with a report
 nvsm analyse matching     matching quality vs azimuth offset (ImageNet vs trained features)
@@ -870,8 +870,9 @@ def _add_predict_command(sub) -> None:
     """``nvsm predict``."""
     p = sub.add_parser(
         "predict",
-        help="pose of the object in photos (a box each, or the whole image)",
-        description="Crop each photo around its box (the whole image without one) as the converters do, estimate "
+        help="pose of the object in photos (a box each, the whole image, or each object found with --detect)",
+        description="Crop each photo around its box (the whole image without one; each object a COCO detector "
+        "finds with --detect) as the converters do, estimate "
         "the pose and print one JSON record per box: the viewpoint relative to the ray through the box "
         "centre (degrees), the 3x3 rotation in the photo's camera frame, distance, confidence, or an "
         "error. Exit 1 if any failed.",

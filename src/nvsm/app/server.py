@@ -24,6 +24,7 @@ from importlib import resources
 from typing import Any
 
 from nvsm.api import LoadedRun
+from nvsm.io import json_text
 from nvsm.settings import setting, validate
 from nvsm.viz import draw_cuboid_in_camera
 
@@ -257,7 +258,7 @@ def create_app(
         except UploadError as exc:
             return fail(str(exc), exc.status)
         log.info("%s: %d object(s)", upload.filename or "upload", len(out["objects"]))
-        return flask.jsonify(out)
+        return flask.Response(json_text(out), mimetype="application/json")  # strict JSON: NaN as null
 
     @app.errorhandler(413)
     def too_large(_exc):
