@@ -277,3 +277,12 @@ def test_the_page_in_a_headless_browser(run, photo, live_url, tmp_path):
         assert row["azimuth"] == f"{np.degrees(by_hand.azimuth):.1f}\u00b0"
     finally:
         browser.quit()
+
+
+def test_serve_refuses_a_detector_asked_for_that_cannot_load(run, tmp_path, caplog):
+    """Detection options given: a detector that cannot load is an error (exit 2), not a warning."""
+    assert main(["serve", "--run", str(run.path), "--detector-weights", str(tmp_path / "none.pth")]) == 2
+    assert "--detector-weights" in caplog.text and "no such file" in caplog.text
+    with pytest.raises(SystemExit) as bad:  # argparse: a port out of range
+        main(["serve", "--run", str(run.path), "--port", "70000"])
+    assert bad.value.code == 2

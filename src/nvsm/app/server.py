@@ -213,7 +213,15 @@ def create_app(
     app.config["MAX_CONTENT_LENGTH"] = int(cfg.max_upload_mb * 2**20)
     lock = threading.Lock()
     page = resources.files("nvsm.app").joinpath("page.html").read_text()
-    label = name or str(run.path.parent if run.path.name == "model.pt" else run.path)
+    about = {  # GET /info
+        "run": name or str(run.path.parent if run.path.name == "model.pt" else run.path),
+        "method": run.method,
+        "category": run.category,
+        "detector": detector_name(detector),
+        "detector_error": detector_error,
+        "max_upload_mb": cfg.max_upload_mb,
+        "max_pixels": cfg.max_pixels,
+    }
 
     def fail(message: str, status: int):
         log.warning("%d: %s", status, message)
@@ -225,17 +233,7 @@ def create_app(
 
     @app.get("/info")
     def info():
-        return flask.jsonify(
-            {
-                "run": label,
-                "method": run.method,
-                "category": run.category,
-                "detector": detector_name(detector),
-                "detector_error": detector_error,
-                "max_upload_mb": cfg.max_upload_mb,
-                "max_pixels": cfg.max_pixels,
-            }
-        )
+        return flask.jsonify(about)
 
     @app.post("/predict")
     def predict():
