@@ -50,7 +50,7 @@ DETECTORS: dict[str, str] = {
 """The detectors by torchvision model name (torchvision's COCO weights; figures from torchvision's docs)."""
 
 DEFAULT_DETECTOR = "fasterrcnn_mobilenet_v3_large_fpn"
-"""The smallest two-stage detector of the registry: quick on a CPU, good for objects that fill part of a photo."""
+"""Faster R-CNN on MobileNetV3 at full resolution: quick on a CPU, good for objects that fill part of a photo."""
 
 COCO_CLASSES: dict[str, tuple[str, ...]] = {
     "car": ("car", "truck"),  # COCO's trucks include the pickups and vans PASCAL3D+ and KITTI call cars
