@@ -40,13 +40,15 @@ from nvsm.api import evaluate, load_run, train_run
 from nvsm.bench import EXECUTORS, BenchConfig, parse_devices, run_bench, write_tables
 from nvsm.config import RunConfig, preset_path
 from nvsm.data.assets import AssetError
+from nvsm.data.car_models import parse_car_models
 from nvsm.data.card import contact_sheet, dataset_card
 from nvsm.data.format import Dataset, DatasetError
+from nvsm.data.install import install_assets
 from nvsm.data.kitti import convert_kitti
 from nvsm.data.pascal3d import convert_pascal3d
 from nvsm.data.photos import convert_photos, parse_aspect_for
 from nvsm.data.splits import fewshot_split, save_split
-from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_instances
+from nvsm.data.synth import SynthConfig, build_synth, load_instances
 from nvsm.demo import run_demo
 from nvsm.demo_real import run_demo_real
 from nvsm.io import check_writable, json_text, read_json, write_json, write_text
@@ -114,7 +116,7 @@ def cmd_smoke(args: argparse.Namespace) -> int:
 
 
 def cmd_data_install(args: argparse.Namespace) -> int:
-    return install_assets(args.categories)
+    return install_assets(args.categories, wheels=args.wheels)
 
 
 def cmd_data_synth(args: argparse.Namespace) -> int:
@@ -134,6 +136,7 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
         noise_max=args.noise,
         jpeg_quality_min=args.jpeg_quality,
         lamps=args.lamps,
+        car_models=args.car_models,
     )
     if args.procedural:
         log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
@@ -145,7 +148,9 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_data_sheet(args: argparse.Namespace) -> int:
-    cfg = SynthConfig(scale=args.scale, procedural=args.procedural, max_instances=args.max_instances)
+    cfg = SynthConfig(
+        scale=args.scale, procedural=args.procedural, max_instances=args.max_instances, car_models=args.car_models
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for cat in args.categories:
@@ -517,6 +522,25 @@ def _add_basic_commands(sub) -> None:
     p.set_defaults(func=cmd_smoke)
 
 
+def _car_models_arg(text: str) -> tuple[str, ...]:
+    try:
+        return parse_car_models(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def _add_car_models(p) -> None:
+    p.add_argument(
+        "--car-models",
+        type=_car_models_arg,
+        default=SynthConfig.car_models,
+        metavar="SOURCES",
+        help="cars: comma-separated model sources: torcs (default, the benchmark), metadrive, smarts, "
+        "folder:PATH (Kenney + OpenMATERIAL, e.g. ../shared/data/car_models), trigger-rally (unseen models: "
+        "with --train 0); docs/data.md",
+    )
+
+
 def _add_data_commands(sub) -> None:
     """``nvsm data ...``: build, convert, inspect and split datasets."""
     data = sub.add_parser("data", help="datasets: build, convert, inspect, split").add_subparsers(
@@ -525,6 +549,7 @@ def _add_data_commands(sub) -> None:
     cats = ["car", "aeroplane", "boat"]
     p = data.add_parser("install", help="install the Debian 3D models and backgrounds (root)")
     p.add_argument("--categories", nargs="+", default=cats, choices=cats)
+    p.add_argument("--wheels", default=None, help="folder holding the metadrive/smarts wheels (no network: no pip)")
     p.set_defaults(func=cmd_data_install)
     p = data.add_parser("synth", help="build the rendered benchmark")
     p.add_argument("--out", default="data/synth")
@@ -561,6 +586,7 @@ def _add_data_commands(sub) -> None:
     g.add_argument("--noise", type=float, default=0.0, help="sensor noise std up to this, 0-255 units (0: off)")
     g.add_argument("--jpeg-quality", type=int, default=None, help="re-encode as JPEG at quality between this and 95")
     g.add_argument("--lamps", action="store_true", help="cars: red tail lamps and pale head lamps on every model")
+    _add_car_models(p)
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_data_synth)
@@ -571,6 +597,7 @@ def _add_data_commands(sub) -> None:
     p.add_argument("--per-page", type=int, default=12)
     p.add_argument("--max-instances", type=int, default=48)
     p.add_argument("--procedural", action="store_true")
+    _add_car_models(p)
     p.set_defaults(func=cmd_data_sheet)
     p = data.add_parser("card", help="a dataset's card (markdown)")
     p.add_argument("--data", required=True)

@@ -68,6 +68,7 @@ from nvsm.data.ac3d import convert_ac3d, load_parts
 from nvsm.data.asset_cache import CACHE_VERSION, file_stamp, read_cached_mesh, spec_json, write_cached_mesh
 from nvsm.data.asset_types import FRONT_MINUS_X, AssetError, AssetSpec, TexturedMesh
 from nvsm.data.atlas import bake_atlas
+from nvsm.data.gltf import GltfSpec, gltf_parts
 from nvsm.data.mesh_cleanup import remove_detached, remove_water_sheets, torcs_wheels
 
 logger = logging.getLogger(__name__)
@@ -464,14 +465,19 @@ def load_instance(
 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    table = convert_ac3d(spec, work, refresh=refresh, timings=timings)
-    t1 = time.perf_counter()
-    parts = load_parts(work, table, spec)
-    timings["load_obj"] = time.perf_counter() - t1
-    t2 = time.perf_counter()
-    rotation = np.asarray(spec.native_to_canonical, dtype=np.float64)
-    for part in parts:
-        part.vertices = part.vertices @ rotation.T
+    if isinstance(spec, GltfSpec):  # glTF/GLB/OBJ car models: rotated as their part names say
+        parts = gltf_parts(spec)
+        timings["load_gltf"] = time.perf_counter() - t0
+        t2 = time.perf_counter()
+    else:
+        table = convert_ac3d(spec, work, refresh=refresh, timings=timings)
+        t1 = time.perf_counter()
+        parts = load_parts(work, table, spec)
+        timings["load_obj"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        rotation = np.asarray(spec.native_to_canonical, dtype=np.float64)
+        for part in parts:
+            part.vertices = part.vertices @ rotation.T
     if spec.remove_water_sheets:
         parts = remove_water_sheets(parts, spec)
     parts = remove_detached(parts, spec)

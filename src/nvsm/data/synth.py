@@ -26,8 +26,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
-import shutil
 import subprocess
 import time
 import zlib
@@ -43,6 +41,14 @@ from tqdm import tqdm
 from nvsm.data import assets as A
 from nvsm.data.backgrounds import APT_PACKAGES as BG_PACKAGES
 from nvsm.data.backgrounds import Background, load_backgrounds, random_crop, split_backgrounds
+from nvsm.data.car_models import (
+    DEFAULT_CAR_MODELS,
+    check_sources,
+    list_car_models,
+    model_card,
+    parse_car_models,
+    split_by_source,
+)
 from nvsm.data.format import Annotation, DatasetWriter
 from nvsm.data.lamps import add_lamps
 from nvsm.data.procedural import procedural_instances
@@ -100,6 +106,10 @@ class SynthConfig:
     lamps: bool = False
     """Cars only: red tail lamps and pale head lamps on every car model (:mod:`nvsm.data.lamps`),
     the front/back cue of real cars that the models' liveries often lack."""
+    car_models: tuple[str, ...] = DEFAULT_CAR_MODELS
+    """Cars only: the car-model sources (:mod:`nvsm.data.car_models`): ``torcs`` (the benchmark),
+    ``metadrive``, ``smarts``, ``folder:PATH`` (Kenney and OpenMATERIAL), ``trigger-rally`` (the
+    renders of unseen car models, never for training)."""
 
     def crop(self, category: str) -> tuple[int, int]:
         h, w = SYNTH_CROPS[category]
@@ -420,15 +430,18 @@ def load_instances(category: str, cfg: SynthConfig, cache_dir: Path | None = Non
     """The category's meshes: Debian models (at most ``cfg.max_instances``) or procedural ones."""
     if cfg.procedural:
         return procedural_instances(category, seed=cfg.seed)
-    missing = A.missing_requirements([category])
-    if missing:
-        raise A.AssetError(
-            "the Debian 3D models are not installed: missing "
-            + "; ".join(missing)
-            + ".\nInstall them with `nvsm data install` (root: apt-get), or pass --procedural for the clearly"
-            " labelled parametric fallback (never reported as the benchmark)."
-        )
-    specs = A.list_instances(category)
+    if category == "car" and tuple(cfg.car_models) != DEFAULT_CAR_MODELS:
+        specs = list_car_models(parse_car_models(cfg.car_models), cache_dir)
+    else:
+        missing = A.missing_requirements([category])
+        if missing:
+            raise A.AssetError(
+                "the Debian 3D models are not installed: missing "
+                + "; ".join(missing)
+                + ".\nInstall them with `nvsm data install` (root: apt-get), or pass --procedural for the clearly"
+                " labelled parametric fallback (never reported as the benchmark)."
+            )
+        specs = A.list_instances(category)
     if len(specs) > cfg.max_instances:
         rng = _rng(cfg.seed, "instances", category)
         keep = sorted(rng.choice(len(specs), cfg.max_instances, replace=False).tolist())
@@ -437,14 +450,19 @@ def load_instances(category: str, cfg: SynthConfig, cache_dir: Path | None = Non
 
 
 def split_instances(names: Sequence[str], cfg: SynthConfig, category: str) -> tuple[list[int], list[int]]:
-    """Indices of train and test instances (a seeded choice; at least 3 test, 3 train)."""
+    """Indices of train and test instances: a seeded choice per model source (at least 3 test, 3
+    train; see :func:`nvsm.data.car_models.split_by_source`). With ``n_train == 0`` (renders of
+    unseen car models) every instance is a test instance."""
     n = len(names)
+    if cfg.n_train == 0:
+        return [], list(range(n))
     if n < 6:
         raise ValueError(f"{category}: need at least 6 instances to split by instance, got {n}")
-    n_test = max(3, int(round(cfg.test_instance_fraction * n)))
-    order = _rng(cfg.seed, "split", category).permutation(n)
-    test = sorted(order[:n_test].tolist())
-    train = sorted(order[n_test:].tolist())
+    train, test = split_by_source(
+        names, cfg.test_instance_fraction, lambda *key: _rng(cfg.seed, "split", category, *key)
+    )
+    if len(test) < 3 or len(train) < 3:
+        raise ValueError(f"{category}: {len(train)} train and {len(test)} test instances; need 3 of each")
     return train, test
 
 
@@ -484,6 +502,7 @@ def build_synth(
     for c in cfg.categories:
         if c not in SYNTH_CROPS:
             raise ValueError(f"category: the rendered benchmark has {sorted(SYNTH_CROPS)}, not {c!r}")
+    check_sources(cfg.car_models, cfg.categories, cfg.n_train)
     DatasetWriter.check_target(out, overwrite)  # before the backgrounds and meshes are loaded
     backgrounds = load_backgrounds()
     if not backgrounds:
@@ -508,6 +527,7 @@ def build_synth(
         ),
         "backgrounds": {"train": [b.name for b in bg_train], "test": [b.name for b in bg_test]},
         "instances": {},
+        "models": {},
         "cuboid_ranges": {},
         "camera": {
             "focal": CANONICAL_FOCAL * cfg.scale,
@@ -527,6 +547,7 @@ def build_synth(
             names = [m.spec.name for m in ms]
             tr_idx, te_idx = split_instances(names, cfg, cat)
             generator["instances"][cat] = {"train": [names[i] for i in tr_idx], "test": [names[i] for i in te_idx]}
+            generator["models"][cat] = model_card(ms)
             generator["cuboid_ranges"][cat] = [list(r) for r in cuboid_dimensions_from_points(shapes[cat])]
             size = cfg.crop(cat)
             h, w = size
@@ -595,28 +616,3 @@ def build_synth(
         bar.close()
         generator["build_seconds"] = round(time.perf_counter() - t0, 1)
     return out
-
-
-def install_command(categories: Sequence[str] = ("car", "aeroplane", "boat")) -> list[str]:
-    """The ``apt-get install`` command line for the models, converter and backgrounds."""
-    pk = list(A.APT_PACKAGES["converter"]) + [p for c in categories for p in A.APT_PACKAGES[c]] + list(BG_PACKAGES)
-    return ["apt-get", "install", "-y", "--no-install-recommends", *dict.fromkeys(pk)]
-
-
-def install_assets(categories: Sequence[str] = ("car", "aeroplane", "boat")) -> int:
-    """Install the Debian packages (needs root and apt-get); returns apt-get's exit code."""
-    if shutil.which("apt-get") is None:
-        log.error(
-            "apt-get not found: this is not a Debian-like system. Use `nvsm data synth --procedural` for the "
-            "parametric fallback."
-        )
-        return 2
-    if hasattr(os, "geteuid") and os.geteuid() != 0:
-        log.error(
-            "installing Debian packages needs root; run as root or: sudo %s", " ".join(install_command(categories))
-        )
-        return 2
-    r = subprocess.run(["apt-get", "update"], check=False)
-    if r.returncode != 0:
-        return r.returncode
-    return subprocess.run(install_command(categories), check=False).returncode
