@@ -177,6 +177,7 @@ def metadrive_vehicle_types(path: Path) -> dict[str, dict[str, object]]:
     tree = ast.parse(path.read_text())
     names: dict[str, object] = {}
     classes: dict[str, dict[str, object]] = {}
+    with_path: list[str] = []
     for stmt in tree.body:
         if isinstance(stmt, ast.Assign) and len(stmt.targets) == 1 and isinstance(stmt.targets[0], ast.Name):
             try:
@@ -196,8 +197,10 @@ def metadrive_vehicle_types(path: Path) -> dict[str, dict[str, object]]:
                     except ValueError:
                         pass
             values.update(own)
-            classes[stmt.name] = values if "path" in own else {**values, "_inherited": True}
-    return {k: v for k, v in classes.items() if "path" in v and not v.get("_inherited")}
+            classes[stmt.name] = values
+            if "path" in own:
+                with_path.append(stmt.name)
+    return {k: classes[k] for k in with_path}
 
 
 def list_metadrive(root: Path) -> list[AssetSpec]:
@@ -213,9 +216,10 @@ def list_metadrive(root: Path) -> list[AssetSpec]:
         lateral, front, rear = (float(c[k]) for k in ("LATERAL_TIRE_TO_CENTER", "FRONT_WHEELBASE", "REAR_WHEELBASE"))
         ox, oy = float(offset[0]), float(offset[1])
         wheels = []
-        for along, tyre in ((front, "right_tire_front.gltf"), (-rear, "right_tire_back.gltf")):
+        for along, end in ((front, "front"), (-rear, "back")):
+            tyre = str(model_dir / f"right_tire_{end}.gltf")
             for side in (1.0, -1.0):  # Panda3D (x, y) -> glTF (x, -y); the body sits at (ox, oy)
-                wheels.append((str(model_dir / tyre), (side * lateral - ox, 0.0, -(along - oy)), side))
+                wheels.append((tyre, (side * lateral - ox, 0.0, -(along - oy)), side, f"wheel {end}"))
         specs.append(
             GltfSpec(
                 category="car",
@@ -330,10 +334,11 @@ def _trigger_spec(vehicle: Path, copyright_text: str) -> GltfSpec | None:
     wheel_model = vehicle.parent / str(gen.get("wheelmodel"))
     wscale = float(gen.get("wheelscale", "1"))
     placed = []
-    for w, p in zip(wheels, pos, strict=True):
+    for w, p, steered in zip(wheels, pos, steer > 0, strict=True):
         radius = float(w.get("radius", "0.3"))
         bottom = p - up * radius  # the anchor of GltfSpec.wheels: bounding-box bottom centre
-        placed.append((str(wheel_model), tuple(float(x) for x in bottom), wscale * radius))
+        end = "wheel front" if steered else "wheel back"  # the steered axle is the front one
+        placed.append((str(wheel_model), tuple(float(x) for x in bottom), wscale * radius, end))
     texture = vehicle.parent / f"{Path(str(part.get('model'))).stem}.png"
     licence = A._dep5_licence(copyright_text, f"data/data.zip/vehicles/{vehicle.parent.name}/x") or "GPL-2+"
     return GltfSpec(

@@ -91,6 +91,16 @@ def dataset_card(root: str | Path) -> str:
         lines.append(
             "Debian packages: " + ", ".join(f"{k} {v}" for k, v in sorted(gen["asset_packages"].items())) + "."
         )
+    if gen.get("models"):
+        lines += ["", "| category | model | split | faces | source | licence |", "|---|---|---|---|---|---|"]
+        for cat, models in sorted(gen["models"].items()):
+            split_of = {n: s for s, names in gen.get("instances", {}).get(cat, {}).items() for n in names}
+            for m in models:
+                lines.append(
+                    f"| {cat} | {m['name']} | {split_of.get(m['name'], '-')} | {m['faces']} | {m['package']} "
+                    f"| {m['licence']} |"
+                )
+        lines.append("")
     if gen.get("cuboid_ranges"):
         lines.append(
             "Cuboids (99% of the instances' vertices): "

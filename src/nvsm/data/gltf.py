@@ -48,9 +48,10 @@ class GltfSpec(AssetSpec):
         up: the native up axis (glTF's ``+y``).
         front_hint: the native front direction the source's own code documents, used only where
             the part names say nothing; ``None``: the names must tell.
-        wheels: extra wheel meshes ``(file, anchor (native axes), scale)``: the scaled mesh's
-            bounding box is centred on the anchor across and along, its bottom at the anchor's
-            height; a negative scale is the point inversion MetaDrive applies to its left tyres.
+        wheels: extra wheel meshes ``(file, anchor (native axes), scale, label)``: the scaled
+            mesh's bounding box is centred on the anchor across and along, its bottom at the
+            anchor's height; a negative scale is the point inversion MetaDrive applies to its left
+            tyres; ``label`` (``"wheel front"``, ``"wheel back"``) names the end it sits at.
         body_scale, body_offset: the body file's vertices become ``v * body_scale + body_offset``.
         texture: the image for body parts that have texture coordinates but whose material names
             no image (Trigger Rally's OBJ files name materials their MTL files lack).
@@ -61,7 +62,7 @@ class GltfSpec(AssetSpec):
     source: str = ""
     up: Vec3 = (0.0, 1.0, 0.0)
     front_hint: Vec3 | None = None
-    wheels: tuple[tuple[str, Vec3, float], ...] = ()
+    wheels: tuple[tuple[str, Vec3, float, str], ...] = ()
     paint_by_material: bool = False
     body_scale: float = 1.0
     body_offset: Vec3 = (0.0, 0.0, 0.0)
@@ -178,10 +179,10 @@ def material_paint(name: str) -> Vec3:
 
 def wheel_parts(spec: GltfSpec) -> list[Part]:
     """The spec's extra wheel meshes, each scaled and placed at its anchor (native axes; see
-    :class:`GltfSpec`). Their labels keep the file's front/back words, not its left/right ones."""
+    :class:`GltfSpec`), labelled ``"<the spec's label>|<material>"``."""
     out: list[Part] = []
     up = int(np.argmax(np.abs(spec.up)))
-    for path, anchor, scale in spec.wheels:
+    for path, anchor, scale, label in spec.wheels:
         parts = remove_detached(scene_parts(path, paint_by_material=spec.paint_by_material), spec)
         # MetaDrive's left tyres: the right tyre scaled by -1 (a point inversion)
         verts = [p.vertices * scale for p in parts]
@@ -189,9 +190,8 @@ def wheel_parts(spec: GltfSpec) -> list[Part]:
         lo, hi = allv.min(0), allv.max(0)
         shift = np.asarray(anchor, dtype=np.float64) - (lo + hi) / 2
         shift[up] = anchor[up] - lo[up]
-        stem = re.sub(r"(?i)left|right", "", Path(path).stem)
         for part, v in zip(parts, verts, strict=True):
-            out.append(dataclasses.replace(part, vertices=v + shift, label=f"wheel {stem}|{part.label.split('|')[-1]}"))
+            out.append(dataclasses.replace(part, vertices=v + shift, label=f"{label}|{part.label.split('|')[-1]}"))
     return out
 
 
