@@ -275,6 +275,13 @@ def test_install_unpacks_only_the_vehicle_folders(tmp_path):
     assert C.install_car_models(tmp_path / "cache2", tmp_path) == 2  # no wheels there: logged, exit 2
 
 
+def test_data_install_adds_trigger_rally_with_cars_only():
+    from nvsm.data.install import install_command
+
+    assert "trigger-rally-data" in install_command(["car"])
+    assert "trigger-rally-data" not in install_command(["boat"])
+
+
 def test_offline_download_says_how_to_bring_the_wheel(tmp_path, monkeypatch):
     import subprocess
 

@@ -36,10 +36,10 @@ def install_assets(
 ) -> int:
     """Install the Debian packages (needs root and apt-get), then, with cars and ``car_models``,
     the MetaDrive and SMARTS vehicle folders (``wheels``: a folder holding the two wheels, for a
-    machine without network); returns 0 or the first failing step's exit code."""
+    machine without network); returns 0, else the exit code of a failing step."""
     status = _install_debian(categories)
-    if car_models and "car" in categories:
-        status = status or install_car_models(cache_dir, wheels)
+    if car_models and "car" in categories:  # needs no root: tried even when apt-get could not run
+        status = install_car_models(cache_dir, wheels) or status
     return status
 
 
