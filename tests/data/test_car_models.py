@@ -100,6 +100,15 @@ def test_kenney_like_wheel_nodes_front_plus_z_and_left_on_plus_x(tmp_path):
     np.testing.assert_allclose(_centre(parts, "wheel-back-right"), [-0.6, 0.8, 0.3], atol=1e-6)
 
 
+def test_upside_down_or_tall_frames_are_refused(tmp_path):
+    boxes = {"body": ((1.5, 1.0, 2.6), (0, 0.7, 0), "m"), "wheel-front-left": ((0.2, 0.6, 0.6), (0.6, 0.3, 0.8), "m")}
+    path = _glb(tmp_path / "k.glb", boxes)
+    with pytest.raises(AssetError, match="upside down"):
+        gltf_parts(_spec(path, up=(0.0, -1.0, 0.0)))
+    with pytest.raises(AssetError, match="taller"):
+        gltf_parts(_spec(path, up=(0.0, 0.0, 1.0)))
+
+
 def test_mirrored_left_right_names_are_refused(tmp_path):
     boxes = {"body": ((1.5, 1.0, 2.6), (0, 0.7, 0), "m")}
     boxes["wheel-front-left"] = ((0.2, 0.6, 0.6), (-0.6, 0.3, 0.8), "m")  # left on the car's right

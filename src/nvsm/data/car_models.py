@@ -473,15 +473,21 @@ def split_by_source(
     return sorted(train), sorted(test)
 
 
-def check_sources(sources: Sequence[str], categories: Sequence[str], n_train: int) -> tuple[str, ...]:
-    """Validate ``SynthConfig.car_models`` against the rest of the settings (warnings logged).
+def check_sources(
+    sources: Sequence[str], categories: Sequence[str], n_train: int, cache_dir: Path | str | None = None
+) -> tuple[str, ...]:
+    """Validate ``SynthConfig.car_models`` against the rest of the settings before a build (warnings
+    logged; the sources' files are listed, so that a missing one stops the build at once).
 
     Raises:
         ValueError: see :func:`parse_car_models`.
+        AssetError: a source's files are missing (see :func:`list_car_models`).
     """
     parsed = parse_car_models(sources)
     if parsed != DEFAULT_CAR_MODELS and "car" not in categories:
         logger.warning("--car-models %s: ignored, the categories hold no car", ",".join(parsed))
+    elif parsed != DEFAULT_CAR_MODELS:
+        list_car_models(parsed, cache_dir)
     unseen = [s for s in parsed if s in UNSEEN_SOURCES]
     if unseen and n_train > 0:
         logger.warning(

@@ -246,6 +246,14 @@ def decide_frame(parts: list[Part], spec: GltfSpec) -> np.ndarray:
     lo, hi = allv.min(0), allv.max(0)
     horizontal = [i for i in range(3) if abs(up[i]) < 0.5]
     length_axis = max(horizontal, key=lambda i: hi[i] - lo[i])
+    up_axis = int(np.argmax(np.abs(up)))
+    if hi[up_axis] - lo[up_axis] >= hi[length_axis] - lo[length_axis]:
+        raise AssetError(f"{spec.path}: taller along the up axis {up_axis} than long: not a car in these axes")
+    wheels = [p.vertices for p in parts if re.search(r"(?i)wheel|tire|tyre", p.label.split("|")[0])]
+    if wheels and float(np.concatenate(wheels)[:, up_axis].mean() * np.sign(up[up_axis])) > float(
+        (lo[up_axis] + hi[up_axis]) / 2 * np.sign(up[up_axis])
+    ):
+        raise AssetError(f"{spec.path}: its wheels sit in the upper half along the up axis {up_axis}: upside down?")
     axis = np.zeros(3)
     axis[length_axis] = 1.0
     centre = (lo + hi) / 2

@@ -502,7 +502,7 @@ def build_synth(
     for c in cfg.categories:
         if c not in SYNTH_CROPS:
             raise ValueError(f"category: the rendered benchmark has {sorted(SYNTH_CROPS)}, not {c!r}")
-    check_sources(cfg.car_models, cfg.categories, cfg.n_train)
+    check_sources(cfg.car_models, cfg.categories, cfg.n_train, cache_dir)
     DatasetWriter.check_target(out, overwrite)  # before the backgrounds and meshes are loaded
     backgrounds = load_backgrounds()
     if not backgrounds:
