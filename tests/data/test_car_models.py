@@ -209,12 +209,12 @@ def test_trigger_vehicle_up_and_front_from_its_wheels(tmp_path):
     (d / "car.obj").write_text(trimesh.exchange.obj.export_obj(box))
     (d / "car_wheel.obj").write_text(trimesh.exchange.obj.export_obj(trimesh.creation.box(extents=(30, 60, 60))))
     wheels = "".join(
-        f'<wheel steer="{s}" pos="{x}, {y}, -0.17" radius="0.3" />'
+        f'<wheel steer="{s}" pos="{x}, {y}, -0.17" radius="0.3" force="45000.0" />'
         for x in (0.63, -0.63)
         for y, s in ((0.87, 0.85), (-1.27, 0.0))
     )
     (d / "car.vehicle").write_text(
-        '<vehicle type="car"><genparams wheelmodel="car_wheel.obj" wheelscale="0.033" />'
+        '<vehicle type="car"><genparams mass="1270.0" wheelmodel="car_wheel.obj" wheelscale="0.033" />'
         f'<part pos="0.0, 0.3, 0.1" model="car.obj" scale="0.01">{wheels}</part></vehicle>'
     )
     (spec,) = C.list_trigger(tmp_path)
@@ -224,7 +224,8 @@ def test_trigger_vehicle_up_and_front_from_its_wheels(tmp_path):
     c = _centre(parts, "wheel front")
     np.testing.assert_allclose(c[:2], [0.0, -0.87], atol=1e-6)
     lo = np.concatenate([p.vertices for p in parts if p.label.startswith("wheel")]).min(0)
-    assert lo[2] == pytest.approx(-0.47)  # bottom at the axle height minus the radius
+    # bottom at the axle height minus the radius, raised by the springs' sag 1270 * 9.81 / (4 * 45000)
+    assert lo[2] == pytest.approx(-0.47 + 1270 * 9.81 / 180000)
 
 
 # ------------------------------------------------------------------------------ options, install, split

@@ -68,7 +68,7 @@ from nvsm.data.ac3d import convert_ac3d, load_parts
 from nvsm.data.asset_cache import CACHE_VERSION, file_stamp, read_cached_mesh, spec_json, write_cached_mesh
 from nvsm.data.asset_types import FRONT_MINUS_X, AssetError, AssetSpec, TexturedMesh
 from nvsm.data.atlas import bake_atlas
-from nvsm.data.gltf import GltfSpec, gltf_parts
+from nvsm.data.gltf import GLTF_LOADER_VERSION, GltfSpec, gltf_parts
 from nvsm.data.mesh_cleanup import remove_detached, remove_water_sheets, torcs_wheels
 
 logger = logging.getLogger(__name__)
@@ -458,6 +458,8 @@ def load_instance(
         "max_texture_size": max_texture_size,
         "max_atlas_size": max_atlas_size,
     }
+    if isinstance(spec, GltfSpec):  # its own version: bumping it leaves the cached TORCS meshes alone
+        settings["gltf_loader"] = GLTF_LOADER_VERSION
     if not refresh:
         cached = read_cached_mesh(work, spec, settings)
         if cached is not None:

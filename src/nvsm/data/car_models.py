@@ -29,8 +29,9 @@ Native axes and where each front comes from (:mod:`nvsm.data.gltf` decides and c
 * OpenMATERIAL: glTF ``+y`` up; front from ``Plastic_Red`` / ``Plastic_Clear`` and the ``_F*``/``_B*``
   node names; parts coloured by material name (its base colours are all white).
 * Trigger Rally: its ``.vehicle`` file places the body (``<part pos scale>``) and the wheels
-  (``<wheel pos radius steer>``, ``wheelmodel``/``wheelscale``); up is the axis on which the four
-  wheels agree, the front the end of the steered wheels.
+  (``<wheel pos radius steer>``, ``wheelmodel``/``wheelscale``), raised by the static compression
+  of their springs (``mass * g / (4 * force)``); up is the axis on which the four wheels agree, the
+  front the end of the steered wheels.
 """
 
 from __future__ import annotations
@@ -334,9 +335,12 @@ def _trigger_spec(vehicle: Path, copyright_text: str) -> GltfSpec | None:
     wheel_model = vehicle.parent / str(gen.get("wheelmodel"))
     wscale = float(gen.get("wheelscale", "1"))
     placed = []
+    mass = float(gen.get("mass", "0"))
     for w, p, steered in zip(wheels, pos, steer > 0, strict=True):
         radius = float(w.get("radius", "0.3"))
-        bottom = p - up * radius  # the anchor of GltfSpec.wheels: bounding-box bottom centre
+        force = float(w.get("force", "0"))
+        sag = mass * 9.81 / (len(wheels) * force) if force > 0 else 0.0  # the spring's static compression
+        bottom = p + up * (sag - radius)  # the anchor of GltfSpec.wheels: bounding-box bottom centre
         end = "wheel front" if steered else "wheel back"  # the steered axle is the front one
         placed.append((str(wheel_model), tuple(float(x) for x in bottom), wscale * radius, end))
     texture = vehicle.parent / f"{Path(str(part.get('model'))).stem}.png"
@@ -498,6 +502,11 @@ def check_sources(
             ",".join(unseen),
         )
     return parsed
+
+
+def debian_car_packages(sources: Sequence[str]) -> tuple[str, ...]:
+    """The Debian packages of ``sources`` beyond the benchmark's (``trigger-rally-data``)."""
+    return (TRIGGER_APT,) if "trigger-rally" in sources else ()
 
 
 def model_card(meshes: Sequence) -> list[dict[str, object]]:

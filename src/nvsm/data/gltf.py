@@ -37,6 +37,9 @@ logger = logging.getLogger(__name__)
 
 Vec3 = tuple[float, float, float]
 
+#: Bump when this loader's output changes, so that cached glTF/OBJ meshes are rebuilt.
+GLTF_LOADER_VERSION = 3
+
 
 @dataclasses.dataclass(frozen=True)
 class GltfSpec(AssetSpec):
@@ -75,7 +78,8 @@ class GltfSpec(AssetSpec):
 
 def scene_parts(path: Path | str, *, paint_by_material: bool = False, texture: str | None = None) -> list[Part]:
     """One :class:`Part` per geometry node of ``path`` (native axes, node transforms applied);
-    ``texture``: the image for parts with texture coordinates and no image of their own."""
+    ``texture``: the image for parts with texture coordinates and no image of their own (or only
+    trimesh's 2x2 stand-in for a material its MTL file lacks), shown as it is."""
     import trimesh
 
     try:
@@ -92,10 +96,11 @@ def scene_parts(path: Path | str, *, paint_by_material: bool = False, texture: s
         material = getattr(geometry.visual, "material", None)
         name = str(getattr(material, "name", None) or "")
         uv, image, colour = _appearance(geometry.visual, material)
-        if image is None and texture is not None and getattr(geometry.visual, "uv", None) is not None:
+        placeholder = image is None or max(image.size) < 4  # trimesh's 2x2 stand-in for a material not found
+        if placeholder and texture is not None and getattr(geometry.visual, "uv", None) is not None:
             with Image.open(texture) as fallback:
                 image = fallback.convert("RGBA")
-            uv, name = np.asarray(geometry.visual.uv, dtype=np.float64), name or Path(texture).name
+            uv, colour = np.asarray(geometry.visual.uv, dtype=np.float64), (1.0, 1.0, 1.0)
         if paint_by_material:
             uv, image, colour = None, None, material_paint(name)
         parts.append(

@@ -44,6 +44,7 @@ from nvsm.data.backgrounds import Background, load_backgrounds, random_crop, spl
 from nvsm.data.car_models import (
     DEFAULT_CAR_MODELS,
     check_sources,
+    debian_car_packages,
     list_car_models,
     model_card,
     parse_car_models,
@@ -523,6 +524,7 @@ def build_synth(
                 {p for c in cfg.categories for p in A.APT_PACKAGES[c]}
                 | set(A.APT_PACKAGES["converter"])
                 | set(BG_PACKAGES)
+                | set(debian_car_packages(cfg.car_models) if "car" in cfg.categories else ())
             )
         ),
         "backgrounds": {"train": [b.name for b in bg_train], "test": [b.name for b in bg_test]},
