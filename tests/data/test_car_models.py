@@ -85,8 +85,9 @@ def test_smarts_like_glb_front_minus_z_comes_out_front_minus_y(tmp_path):
     mesh = load_instance(_spec(path), tmp_path / "cache")
     assert mesh.native_scale == pytest.approx(4.0)
     np.testing.assert_allclose(mesh.vertices.max(0) - mesh.vertices.min(0), [0.45, 1.0, 0.35], atol=1e-6)
-    again = load_instance(_spec(path), tmp_path / "cache")  # from the cache
+    again = load_instance(_spec(path), tmp_path / "cache")  # from the cache: no build timings
     np.testing.assert_array_equal(again.vertices, mesh.vertices)
+    assert "total" in mesh.timings and again.timings == {}
 
 
 def test_kenney_like_wheel_nodes_front_plus_z_and_left_on_plus_x(tmp_path):

@@ -51,6 +51,7 @@ frame has ``x`` pointing aft). Exceptions are listed in ``_FRONT_OVERRIDES``.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -460,6 +461,7 @@ def load_instance(
     }
     if isinstance(spec, GltfSpec):  # its own version: bumping it leaves the cached TORCS meshes alone
         settings["gltf_loader"] = GLTF_LOADER_VERSION
+        settings = json.loads(json.dumps(settings))  # as read back from mesh.json (tuples become lists)
     if not refresh:
         cached = read_cached_mesh(work, spec, settings)
         if cached is not None:
