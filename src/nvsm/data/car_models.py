@@ -172,33 +172,33 @@ def _evaluate(node: ast.AST, names: dict[str, object]) -> object:
     raise ValueError(f"not a literal: {ast.dump(node)[:80]}")
 
 
+def _literals(body: Sequence[ast.stmt], names: dict[str, object]) -> dict[str, object]:
+    """``NAME = <literal>`` assignments of a module or class body (others skipped)."""
+    out: dict[str, object] = {}
+    for stmt in body:
+        if isinstance(stmt, ast.Assign) and len(stmt.targets) == 1 and isinstance(stmt.targets[0], ast.Name):
+            try:
+                out[stmt.targets[0].id] = _evaluate(stmt.value, {**names, **out})
+            except ValueError:
+                pass
+    return out
+
+
 def metadrive_vehicle_types(path: Path) -> dict[str, dict[str, object]]:
     """``{class name: {constant: value}}`` for every class of ``vehicle_type.py`` that sets its own
     ``path`` (read with ``ast``, never imported; constants a class does not set come from its base)."""
     tree = ast.parse(path.read_text())
-    names: dict[str, object] = {}
+    names = _literals(tree.body, {})
     classes: dict[str, dict[str, object]] = {}
     with_path: list[str] = []
     for stmt in tree.body:
-        if isinstance(stmt, ast.Assign) and len(stmt.targets) == 1 and isinstance(stmt.targets[0], ast.Name):
-            try:
-                names[stmt.targets[0].id] = _evaluate(stmt.value, names)
-            except ValueError:
-                pass
-        elif isinstance(stmt, ast.ClassDef):
+        if isinstance(stmt, ast.ClassDef):
             values: dict[str, object] = {}
             for base in stmt.bases:
                 if isinstance(base, ast.Name) and base.id in classes:
                     values.update(classes[base.id])
-            own = {}
-            for s in stmt.body:
-                if isinstance(s, ast.Assign) and len(s.targets) == 1 and isinstance(s.targets[0], ast.Name):
-                    try:
-                        own[s.targets[0].id] = _evaluate(s.value, names)
-                    except ValueError:
-                        pass
-            values.update(own)
-            classes[stmt.name] = values
+            own = _literals(stmt.body, names)
+            classes[stmt.name] = {**values, **own}
             if "path" in own:
                 with_path.append(stmt.name)
     return {k: classes[k] for k in with_path}
@@ -258,38 +258,48 @@ def list_smarts(root: Path) -> list[AssetSpec]:
     ]
 
 
+#: The sub-folders of a ``folder:PATH`` source: (sub-folder, file pattern, source, package, licence,
+#: paint by material name, where the files come from).
+FOLDER_SETS: tuple[tuple[str, str, str, str, str, bool, str], ...] = (
+    (
+        "kenney_car_kit",
+        "*.glb",
+        "kenney",
+        "Kenney Car Kit",
+        "CC0-1.0 (Kenney Car Kit, kenney.nl)",
+        False,
+        "https://github.com/francisyo86/threejs-game-assets/tree/378346fcce171b14babe127997e70f042491ad3f/models/cars",
+    ),
+    (
+        "openmaterial",
+        "*.gltf",
+        "openmaterial",
+        "OpenMATERIAL",
+        "MPL-2.0 (OpenMATERIAL's LICENSE)",
+        True,
+        "https://github.com/LudwigFriedmann/OpenMATERIAL/tree/ae84760bbd097ecc140f35d7e609dca7f63bdbb7/model_structure/objects",
+    ),
+)
+
+
 def list_folder(root: Path) -> list[AssetSpec]:
     """The Kenney Car Kit and OpenMATERIAL models of a folder laid out as ``shared/data/car_models``."""
-    kenney, om = root / "kenney_car_kit", root / "openmaterial"
-    if not (kenney.is_dir() or om.is_dir()):
+    if not any((root / sub).is_dir() for sub, *_ in FOLDER_SETS):
         raise AssetError(f"{root}: no kenney_car_kit/ or openmaterial/ folder; get the models from {FOLDER_README}")
-    specs: list[AssetSpec] = []
-    for path in sorted(kenney.glob("*.glb")) if kenney.is_dir() else []:
-        specs.append(
-            GltfSpec(
-                category="car",
-                name=f"kenney/{path.stem}",
-                package="Kenney Car Kit",
-                path=path,
-                licence="CC0-1.0 (Kenney Car Kit, kenney.nl)",
-                source="kenney",
-                url="https://github.com/francisyo86/threejs-game-assets/tree/378346fcce171b14babe127997e70f042491ad3f/models/cars",
-            )
+    return [
+        GltfSpec(
+            category="car",
+            name=f"{source}/{path.stem}",
+            package=package,
+            path=path,
+            licence=licence,
+            source=source,
+            paint_by_material=paint,
+            url=url,
         )
-    for path in sorted(om.glob("*.gltf")) if om.is_dir() else []:
-        specs.append(
-            GltfSpec(
-                category="car",
-                name=f"openmaterial/{path.stem}",
-                package="OpenMATERIAL",
-                path=path,
-                licence="MPL-2.0 (OpenMATERIAL's LICENSE)",
-                source="openmaterial",
-                paint_by_material=True,
-                url="https://github.com/LudwigFriedmann/OpenMATERIAL/tree/ae84760bbd097ecc140f35d7e609dca7f63bdbb7/model_structure/objects",
-            )
-        )
-    return specs
+        for sub, pattern, source, package, licence, paint, url in FOLDER_SETS
+        for path in sorted((root / sub).glob(pattern))
+    ]
 
 
 def _floats(text: str | None) -> np.ndarray:
