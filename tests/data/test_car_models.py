@@ -241,6 +241,7 @@ def test_parse_car_models_and_its_errors():
         C.parse_car_models("smarts,smarts")
 
 
+@pytest.mark.slow  # importing the CLI loads torch: about 10 s on the shared 2 cores
 def test_cli_rejects_a_bad_source_with_exit_2(capsys):
     from nvsm.cli import main
 
