@@ -65,6 +65,7 @@ def test_end_and_side_tags_of_the_sources_names():
     assert end_tag("Reflector_BR_Glass|Plastic_Red") == "rear"
     assert end_tag("Rear_4_0|material_2") == "rear"  # MetaDrive beetle's nodes
     assert end_tag("Number_Plate_R|Number_Plate") is None
+    assert end_tag("body_bk_0.001|bk") is None  # MetaDrive 130's black paint, not its back
     assert side_tag("wheel-front-left|colormap") == "left"
     assert side_tag("Tire_FR|Rubber_Black") == "right"
     assert side_tag("body|left_material") is None  # only node names count

@@ -10,7 +10,7 @@ says (:func:`material_paint`).
 
 Frame (:func:`decide_frame`): up is the file's ``up`` axis (glTF: ``+y``); the length axis is the
 longer horizontal extent; the front is the end that the part names point to: rear words (``back``,
-``rear``, ``tail``, ``brake``, ``Bk``/``BL``/``BR``) and red lamp materials (``light_red_back``,
+``rear``, ``tail``, ``brake``, ``BL``/``BR``) and red lamp materials (``light_red_back``,
 ``lights.red``, ``Plastic_Red``) against front words (``front``, ``head``, ``FL``/``FR``) and clear
 head lamps (``Plastic_Clear``). Where the names say nothing the source's documented front
 (``front_hint``, read from the source's own code, e.g. MetaDrive's ``vehicle_type.py``) is used and
@@ -202,7 +202,7 @@ def wheel_parts(spec: GltfSpec) -> list[Part]:
 
 # -------------------------------------------------------------------------------- frame
 
-_REAR_WORDS = {"back", "rear", "tail", "taillight", "taillights", "brake", "bk", "bl", "br"}
+_REAR_WORDS = {"back", "rear", "tail", "taillight", "taillights", "brake", "bl", "br"}
 _FRONT_WORDS = {"front", "head", "headlight", "headlights", "headlamp", "fl", "fr"}
 _RED_LAMP = re.compile(r"(?i)(plastic_?red|lights?[._ ]?red|red[._ ]?(light|lamp|lens))")
 _CLEAR_LAMP = re.compile(r"(?i)plastic_?clear")
