@@ -12,6 +12,12 @@ downloaded results folder), so:
   target, then :func:`os.replace`), so a killed process or a full disk never leaves a half-written
   file where a good one was; a failed write raises :class:`WriteError` naming the file.
 * :func:`run_lock` lets one process at a time work in a folder (``nvsm train --out``, ``nvsm bench``).
+* :func:`open_regular` is how readers of received folders open a file: only a regular file (never a
+  FIFO, which would block the reader, a device or a socket), and inside :func:`confined` (or with
+  ``root``) only one whose resolved path lies inside the root (a symbolic link leaving it is refused).
+  :data:`MAX_IMAGE_PIXELS` and :data:`MAX_FILE_BYTES` bound what one image may cost to decode.
+* :func:`clean_temporaries` removes what a killed writer left (``.NAME.tmp-PID`` of a process that
+  no longer runs); :func:`check_free_space` finds a full disk before the work.
 * Every JSON file nvsm writes is strict JSON (:func:`json_text`, :func:`write_json`): a missing number
   (NaN, such as the metrics of an empty group or the pose of an image that could not be read) is written
   as ``null``, never as the ``NaN`` that strict JSON readers (browsers, ``jq``, other languages) reject.
@@ -20,13 +26,16 @@ downloaded results folder), so:
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import json
 import logging
 import math
 import os
 import pathlib
 import re
+import shutil
 import socket
+import stat
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -49,6 +58,12 @@ __all__ = [
     "read_jsonl",
     "json_default",
     "run_lock",
+    "UnsafeFileError",
+    "check_regular",
+    "open_regular",
+    "confined",
+    "clean_temporaries",
+    "check_free_space",
 ]
 
 
@@ -60,6 +75,11 @@ class CheckpointError(ValueError):
 class WriteError(OSError):
     """A file that could not be written (disk full, read-only folder, ...). The message names the
     file; nothing half-written is left in its place."""
+
+
+class UnsafeFileError(ValueError):
+    """A file a reader refuses to open: not a regular file (a FIFO, device, socket, folder), too
+    large, or resolving outside the root it must lie in. The message names the file."""
 
 
 class FolderInUseError(ValueError):
@@ -440,3 +460,168 @@ def run_lock(folder: str | Path, what: str = "nvsm train", name: str = "nvsm.loc
         if created:
             with contextlib.suppress(OSError):
                 folder.rmdir()  # only if empty: a call refused before any work leaves nothing behind
+
+
+# ------------------------------------------------------------------------------ reading received files
+
+MAX_FILE_BYTES = 512 * 2**20
+"""The largest file :func:`open_regular` opens for a reader with ``max_bytes`` unset (512 MiB)."""
+MAX_IMAGE_PIXELS = 120_000_000
+"""The most pixels an image may have to be decoded (about 11000 x 11000; a camera's photo has under
+50 million). Decoding time grows with the pixel count, so this bounds it too."""
+
+_ROOT: contextvars.ContextVar[Path | None] = contextvars.ContextVar("nvsm_read_root", default=None)
+
+_KINDS = (
+    (stat.S_ISFIFO, "FIFO (named pipe)"),
+    (stat.S_ISCHR, "character device"),
+    (stat.S_ISBLK, "block device"),
+    (stat.S_ISSOCK, "socket"),
+    (stat.S_ISDIR, "folder"),
+)
+
+
+@contextlib.contextmanager
+def confined(root: str | Path) -> Iterator[Path]:
+    """Within the block, :func:`open_regular` (and so every reader of nvsm's converters and datasets)
+    opens only files whose resolved path lies inside ``root``."""
+    token = _ROOT.set(Path(root).resolve())
+    try:
+        yield Path(root)
+    finally:
+        _ROOT.reset(token)
+
+
+def _file_kind(mode: int) -> str | None:
+    """What a non-regular file is (``None`` for a regular file)."""
+    if stat.S_ISREG(mode):
+        return None
+    return next((name for test, name in _KINDS if test(mode)), "special file")
+
+
+def check_regular(path: str | Path, what: str = "file", root: str | Path | None = None) -> os.stat_result:
+    """``path``'s status, if a reader may open it: a regular file (symbolic links followed) that
+    resolves inside ``root`` (or the :func:`confined` root; anywhere when there is none). Nothing is
+    opened, so a FIFO cannot block here.
+
+    Raises:
+        FileNotFoundError: no such file.
+        UnsafeFileError: a FIFO, device, socket or folder, or a path resolving outside the root
+            (naming the file and, for a link, where it points).
+    """
+    path = Path(path)
+    base = Path(root).resolve() if root is not None else _ROOT.get()
+    st = os.stat(path)  # follows links; raises FileNotFoundError
+    if base is not None:
+        real = path.resolve()
+        if not real.is_relative_to(base):
+            raise UnsafeFileError(
+                f"{path}: the {what} resolves to {real}, outside {base} (a link leaving the folder); refused, "
+                "nothing read from it"
+            )
+    kind = _file_kind(st.st_mode)
+    if kind is not None:
+        raise UnsafeFileError(f"{path}: the {what} is a {kind}, not a regular file; refused, nothing read from it")
+    return st
+
+
+def open_regular(
+    path: str | Path, what: str = "file", root: str | Path | None = None, max_bytes: int | None = MAX_FILE_BYTES
+):
+    """Open ``path`` for binary reading if :func:`check_regular` allows it and it holds at most
+    ``max_bytes``. The file is opened non-blocking and checked again on the open descriptor, so one
+    swapped for a FIFO in between does not block either.
+
+    Returns:
+        A binary file object (close it, e.g. ``with open_regular(...) as fh``).
+
+    Raises:
+        FileNotFoundError: no such file.
+        UnsafeFileError: as :func:`check_regular`, or larger than ``max_bytes``.
+        OSError: it cannot be opened.
+    """
+    st = check_regular(path, what, root)
+    if max_bytes is not None and st.st_size > max_bytes:
+        raise UnsafeFileError(
+            f"{path}: the {what} holds {st.st_size} bytes, more than the {max_bytes} nvsm reads; refused"
+        )
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    try:
+        kind = _file_kind(os.fstat(fd).st_mode)
+        if kind is not None:
+            raise UnsafeFileError(f"{path}: the {what} is a {kind}, not a regular file; refused, nothing read from it")
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+# ------------------------------------------------------------------------------ kills and full disks
+
+_TMP = re.compile(r"^\.(?P<name>.+)\.(?:tmp|old)-(?P<pid>\d+)$")
+
+
+def clean_temporaries(folder: str | Path, names: tuple[str, ...] | None = None) -> list[Path]:
+    """Remove the temporary files and folders a killed nvsm process left in ``folder``:
+    ``.NAME.tmp-PID`` (and a dataset writer's ``.NAME.old-PID``) whose process ``PID`` no longer runs
+    on this host (a running writer's are kept).
+
+    Args:
+        folder: where to look (not recursively).
+        names: only temporaries of these target names (``None``: every one).
+
+    Returns:
+        What was removed.
+    """
+    folder = Path(folder)
+    removed: list[Path] = []
+    try:
+        entries = list(folder.iterdir())
+    except OSError:
+        return removed
+    for p in entries:
+        m = _TMP.match(p.name)
+        if not m or (names is not None and m.group("name") not in names):
+            continue
+        pid = int(m.group("pid"))
+        if pid == os.getpid() or _alive(pid):
+            continue
+        with contextlib.suppress(OSError):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            removed.append(p)
+            log.info("%s: removed what a killed process left", p)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def check_free_space(folder: str | Path, need_bytes: int, what: str = "output") -> None:
+    """Refuse to start work whose output (about ``need_bytes``) cannot fit in ``folder``'s file system.
+
+    Raises:
+        WriteError: less than ``need_bytes`` free (naming the folder, what was needed and what is free).
+    """
+    folder = Path(folder)
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    try:
+        free = shutil.disk_usage(probe).free
+    except OSError:
+        return  # cannot tell: the write itself reports a full disk
+    if free < need_bytes:
+        raise WriteError(
+            f"{folder}: the disk is full ({free} bytes free, the {what} needs about {need_bytes}); free disk space "
+            "or choose another folder (nothing was done)"
+        )

@@ -52,6 +52,7 @@ leaves a half-made dataset where a good one is expected.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -65,8 +66,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from nvsm.io import json_text
+from nvsm.io import MAX_IMAGE_PIXELS, UnsafeFileError, clean_temporaries, confined, json_text, open_regular
 from nvsm.metrics import VIEWPOINTS
+from nvsm.validate import SchemaError, check_dataset_meta, check_record_fields
 
 log = logging.getLogger(__name__)
 
@@ -186,27 +188,40 @@ class ErrorPolicy:
         self(str(exc))
 
 
-def open_image(path: Path, exif_orientation: bool = False):
+def open_image(path: Path, exif_orientation: bool = False, root: Path | None = None):
     """Decode an image fully as RGB (a truncated file fails here, not later).
+
+    Only a regular file is opened (:func:`nvsm.io.open_regular`: a FIFO, device or socket is refused
+    without blocking; with ``root``, or inside :func:`nvsm.io.confined`, only one that resolves inside
+    it), and only one of at most :data:`nvsm.io.MAX_IMAGE_PIXELS` pixels is decoded.
 
     Args:
         path: the image file.
         exif_orientation: turn the image as its EXIF ``Orientation`` tag says (phone photos are often
             stored sideways with such a tag; viewers show them turned, so boxes drawn on them refer to
             the turned image). Off by default: dataset images are used as stored.
+        root: the folder the file must lie in (``None``: the :func:`~nvsm.io.confined` one, if any).
 
     Raises:
-        DatasetError: a missing or unreadable image, naming the file.
+        DatasetError: a missing, unreadable, refused or too large image, naming the file.
     """
     from PIL import Image, ImageOps
 
     try:
-        with Image.open(path) as im:
+        with open_regular(path, "image", root) as fh, Image.open(fh) as im:
+            if im.width * im.height > MAX_IMAGE_PIXELS:
+                raise DatasetError(
+                    f"{path}: image is {im.width}x{im.height}, more than the {MAX_IMAGE_PIXELS} pixels nvsm decodes"
+                )
             im.load()  # decode now: a truncated file raises here
             return (ImageOps.exif_transpose(im) if exif_orientation else im).convert("RGB")
     except FileNotFoundError:
         raise DatasetError(f"{path}: image not found") from None
+    except UnsafeFileError as exc:
+        raise DatasetError(str(exc)) from None
     except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+        if isinstance(exc, DatasetError):
+            raise
         raise DatasetError(f"{path}: cannot read image ({exc})") from exc
 
 
@@ -225,15 +240,25 @@ def open_photo(path: Path):
     return open_image(path, exif_orientation=True)
 
 
-def read_text_lines(path: Path, what: str) -> list[str]:
-    """The lines of a text file; a missing or unreadable file raises :class:`DatasetError`
-    naming the file and ``what`` it is (e.g. ``"label file"``)."""
+def read_text_lines(path: Path, what: str, root: Path | None = None) -> list[str]:
+    """The lines of a UTF-8 text file, opened by :func:`nvsm.io.open_regular` (a regular file, inside
+    ``root`` or the :func:`~nvsm.io.confined` root when there is one).
+
+    Raises:
+        DatasetError: a missing, refused or unreadable file (not UTF-8), naming the file and ``what``
+            it is (e.g. ``"label file"``).
+    """
     try:
-        return Path(path).read_text().splitlines()
+        with open_regular(path, what, root) as fh:
+            return fh.read().decode("utf-8").splitlines()
     except FileNotFoundError:
         raise DatasetError(f"{path}: {what} not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read {what} ({exc})") from exc
+    except UnsafeFileError as exc:
+        raise DatasetError(str(exc)) from None
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"{path}: {what} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
 
 
 @dataclass
@@ -313,6 +338,10 @@ class Annotation:
         """
         import math
 
+        try:
+            check_record_fields(vars(self), where)
+        except SchemaError as exc:
+            raise DatasetError(str(exc)) from None
         if self.label not in LABELS:
             raise DatasetError(f"{where}: label must be one of {LABELS}, got {self.label!r}")
         angles = ("azimuth", "elevation", "theta")
@@ -373,7 +402,7 @@ class Split:
                 record says (naming the file).
         """
         p = self.image_path(rec)
-        img = open_image(p)
+        img = open_image(p, root=self.root)
         if img.size != (rec.width, rec.height):
             raise DatasetError(
                 f"{p}: image is {img.width}x{img.height} but record {rec.id!r} says "
@@ -395,14 +424,12 @@ class Dataset:
     def __init__(self, root: str | Path):
         self.root = Path(root)
         meta_path = self.root / "dataset.json"
-        if not meta_path.is_file():
+        if not meta_path.exists():
             raise DatasetError(
                 f"{meta_path}: not found; is {self.root} an nvsm dataset (nvsm data synth/pascal3d/kitti)?"
             )
         try:
-            self.meta = json.loads(meta_path.read_text())
-        except (OSError, UnicodeDecodeError) as exc:
-            raise DatasetError(f"{meta_path}: cannot read ({exc})") from None
+            self.meta = json.loads("\n".join(read_text_lines(meta_path, "dataset description", self.root)))
         except json.JSONDecodeError as exc:
             raise DatasetError(f"{meta_path}: not JSON ({exc}); rebuild or re-copy the dataset") from None
         if not isinstance(self.meta, dict):
@@ -423,6 +450,10 @@ class Dataset:
             check_name(cat, "category", str(meta_path))
             for sp in v.get("splits", {}):
                 check_name(sp, "split", str(meta_path))
+        try:
+            check_dataset_meta(self.meta, str(meta_path))
+        except SchemaError as exc:
+            raise DatasetError(str(exc)) from None
         self._splits: dict[tuple[str, str], Split] = {}
 
     @property
@@ -442,24 +473,23 @@ class Dataset:
         check_name(name, "split", str(self.root))
         folder = self.root / category / name
         ann = folder / "annotations.jsonl"
-        if not ann.is_file():
+        if not ann.exists():
             raise DatasetError(f"{ann}: not found; splits of {category!r}: {self.splits(category)}")
         recs = []
-        with ann.open() as fh:
-            for i, line in enumerate(fh, 1):
-                if line.strip():
-                    where = f"{ann}:{i}"
-                    try:
-                        d = json.loads(line)
-                    except json.JSONDecodeError as exc:
-                        raise DatasetError(f"{where}: not JSON ({exc})") from None
-                    if not isinstance(d, dict):
-                        raise DatasetError(f"{where}: a record must be a JSON object")
-                    rec = Annotation.from_dict(d, where=where)
-                    check_relative(folder, rec.image, f"record {rec.id!r}: image", where)
-                    if rec.mask is not None:
-                        check_relative(folder, rec.mask, f"record {rec.id!r}: mask", where)
-                    recs.append(rec)
+        for i, line in enumerate(read_text_lines(ann, "annotations file", self.root), 1):
+            if line.strip():
+                where = f"{ann}:{i}"
+                try:
+                    d = json.loads(line)
+                except json.JSONDecodeError as exc:
+                    raise DatasetError(f"{where}: not JSON ({exc})") from None
+                if not isinstance(d, dict):
+                    raise DatasetError(f"{where}: a record must be a JSON object")
+                rec = Annotation.from_dict(d, where=where)
+                check_relative(folder, rec.image, f"record {rec.id!r}: image", where)
+                if rec.mask is not None:
+                    check_relative(folder, rec.mask, f"record {rec.id!r}: mask", where)
+                recs.append(rec)
         split = Split(folder, category, name, recs)
         self._splits[key] = split
         return split
@@ -482,13 +512,18 @@ def write_conversion(
     overwrite: bool,
     progress: bool,
     unit: str,
+    root: Path | None = None,
 ) -> Path:
     """The converters' common loop: ``convert(writer, item)`` for every item into one atomic
     :class:`DatasetWriter`, bad items handled by ``errors``; stops with ``nothing_kept`` when
-    ``counts["kept"]`` stays 0, and records ``counts`` in the generator metadata."""
+    ``counts["kept"]`` stays 0, and records ``counts`` in the generator metadata. With ``root`` (the
+    source folder), ``convert`` reads only regular files inside it (:func:`nvsm.io.confined`)."""
     from tqdm import tqdm
 
-    with DatasetWriter(out, source=source, generator=generator, overwrite=overwrite, image_format="jpg") as writer:
+    with (
+        DatasetWriter(out, source=source, generator=generator, overwrite=overwrite, image_format="jpg") as writer,
+        confined(root) if root is not None else contextlib.nullcontext(),
+    ):
         for item in tqdm(items, desc=source, unit=unit, disable=not progress):
             try:
                 convert(writer, item)
@@ -563,6 +598,7 @@ class DatasetWriter:
             raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
 
     def __enter__(self) -> DatasetWriter:
+        clean_temporaries(self.out.parent, (self.out.name,))  # what a killed writer left beside out
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
         self.tmp.mkdir(parents=True)
