@@ -49,7 +49,7 @@ from nvsm.data.splits import fewshot_split, save_split
 from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_instances
 from nvsm.demo import run_demo
 from nvsm.demo_real import run_demo_real
-from nvsm.io import check_writable, json_text, read_json, write_json, write_text
+from nvsm.io import WriteError, check_writable, json_text, read_json, write_json, write_text
 from nvsm.methods import trainable_methods
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
@@ -58,6 +58,7 @@ from nvsm.render import get_rasterizer, gl_available, gl_error
 from nvsm.settings import add_arguments, given_options, merge, read_yaml
 from nvsm.smoke import run_smoke, smoke_ok
 from nvsm.train import TrainConfig, check_device, metrics_markdown, model_config_for
+from nvsm.validate import number_arg
 from nvsm.version import __version__
 
 log = logging.getLogger("nvsm")
@@ -425,7 +426,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     run = load_run(args.run)
     ds = Dataset(args.data)
     ds.split(run.category, args.split)  # a missing split is refused before anything is written
-    check_writable(out, "--out" if args.out else "the run folder (choose another with --out)")
+    check_writable(out, "--out" if args.out else "the run folder (choose another with --out)", EVAL_BYTES)
     res = evaluate(
         run,
         ds,
@@ -446,14 +447,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
         f"_{k}{v}" for k, v in (("steps", args.steps), ("starts", args.starts), ("limit", args.limit)) if v is not None
     )
     stem += "_flip" if args.flip_test else ""
-    write_text(out / f"{stem}.json", json_text(res, indent=2) + "\n", "evaluation")
     md = metrics_markdown(
         res, f"{res['method']} on {args.data} {res['category']}/{args.split} ({args.schedule} schedule)"
     )
-    write_text(out / f"{stem}.md", md, "evaluation")
+    try:
+        write_text(out / f"{stem}.json", json_text(res, indent=2) + "\n", "evaluation")
+        write_text(out / f"{stem}.md", md, "evaluation")
+    except WriteError:
+        print(json_text(res, indent=2))  # the computed result is kept: on stdout
+        raise
     print(md)
     log.info("wrote %s.json and .md in %s", stem, out)
     return 0
+
+
+EVAL_BYTES = 4 * 2**20
+"""Free space ``nvsm eval`` asks for before it starts (its JSON and markdown are well below)."""
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
@@ -474,10 +483,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         return 2
     records = predict_jobs(run, jobs, device=args.device, viz=args.viz, progress=not args.no_progress)
+    print(json_text(records, indent=2))  # first: a failed --out write keeps them
     if out is not None:
         write_results(records, out)
         log.info("wrote %d records to %s", len(records), out)
-    print(json_text(records, indent=2))
     bad = sum("error" in r for r in records)
     if bad:
         log.error("%d of %d predictions failed (see their error entries)", bad, len(records))
@@ -505,6 +514,12 @@ def _at_least_0(text: str) -> int:
     return _whole_number(text, 0)
 
 
+_count = number_arg(0, whole=True)  # image counts
+_positive = number_arg(0, low_open=True)  # scales
+_nonnegative = number_arg(0)
+_finite = number_arg()
+
+
 def _add_basic_commands(sub) -> None:
     """``nvsm info`` and ``nvsm smoke``."""
     p = sub.add_parser("info", help="versions and available backends")
@@ -529,11 +544,11 @@ def _add_data_commands(sub) -> None:
     p = data.add_parser("synth", help="build the rendered benchmark")
     p.add_argument("--out", default="data/synth")
     p.add_argument("--categories", nargs="+", default=cats, choices=cats)
-    p.add_argument("--train", type=int, default=600, help="training images per category")
-    p.add_argument("--test", type=int, default=200, help="test images per category (each at every occlusion level)")
-    p.add_argument("--scale", type=float, default=0.5, help="crop scale (1 = NeMo's crops, focal 3000)")
+    p.add_argument("--train", type=_count, default=600, help="training images per category")
+    p.add_argument("--test", type=_count, default=200, help="test images per category (each at every occlusion level)")
+    p.add_argument("--scale", type=_positive, default=0.5, help="crop scale (1 = NeMo's crops, focal 3000)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-instances", type=int, default=48)
+    p.add_argument("--max-instances", type=_at_least_1, default=48)
     p.add_argument(
         "--procedural",
         action="store_true",
@@ -542,7 +557,7 @@ def _add_data_commands(sub) -> None:
     g = p.add_argument_group("realism", "options toward real photographs (defaults: the benchmark as it was)")
     g.add_argument(
         "--elevation",
-        type=float,
+        type=_finite,
         nargs=2,
         default=[12.0, 12.0],
         metavar=("MEAN", "STD"),
@@ -550,15 +565,17 @@ def _add_data_commands(sub) -> None:
     )
     g.add_argument(
         "--elevation-range",
-        type=float,
+        type=_finite,
         nargs=2,
         default=[-15.0, 60.0],
         metavar=("LO", "HI"),
         help="elevations are clipped to this range, degrees (street photos: e.g. 0 15)",
     )
-    g.add_argument("--colour-jitter", type=float, default=0.0, help="body hue/saturation randomisation, 0-0.5 (0: off)")
-    g.add_argument("--blur", type=float, default=0.0, help="Gaussian blur sigma up to this many pixels (0: off)")
-    g.add_argument("--noise", type=float, default=0.0, help="sensor noise std up to this, 0-255 units (0: off)")
+    g.add_argument(
+        "--colour-jitter", type=_nonnegative, default=0.0, help="body hue/saturation randomisation, 0-0.5 (0: off)"
+    )
+    g.add_argument("--blur", type=_nonnegative, default=0.0, help="Gaussian blur sigma up to this many pixels (0: off)")
+    g.add_argument("--noise", type=_nonnegative, default=0.0, help="sensor noise std up to this, 0-255 units (0: off)")
     g.add_argument("--jpeg-quality", type=int, default=None, help="re-encode as JPEG at quality between this and 95")
     g.add_argument("--lamps", action="store_true", help="cars: red tail lamps and pale head lamps on every model")
     p.add_argument("--overwrite", action="store_true")
@@ -582,7 +599,7 @@ def _add_data_commands(sub) -> None:
         p = data.add_parser(name, help=help_)
         p.add_argument("--root", required=True)
         p.add_argument("--out", required=True)
-        p.add_argument("--scale", type=float, default=1.0)
+        p.add_argument("--scale", type=_positive, default=1.0)
         p.add_argument("--on-error", choices=["stop", "skip"], default="stop")
         p.add_argument("--overwrite", action="store_true")
         if name == "pascal3d":
@@ -600,7 +617,7 @@ def _add_data_commands(sub) -> None:
     p.add_argument("--category", default="car")
     p.add_argument(
         "--scale",
-        type=float,
+        type=_positive,
         default=0.5,
         help="crop scale; must match the models' data (nvsm data synth's default 0.5: car 128x336)",
     )

@@ -276,9 +276,10 @@ def write_json(
     return write_text(path, json_text(obj, indent=indent, sort_keys=sort_keys, default=default) + "\n", what)
 
 
-def check_writable(folder: str | Path, what: str = "output folder") -> Path:
+def check_writable(folder: str | Path, what: str = "output folder", need_bytes: int = 0) -> Path:
     """Make sure files can be written in ``folder`` (created if missing) before any work is done,
-    by creating and removing a small file there.
+    by creating and removing a small file there, and that ``need_bytes`` are free there
+    (:func:`check_free_space`).
 
     Raises:
         ValueError: ``folder`` is an existing file.
@@ -297,6 +298,8 @@ def check_writable(folder: str | Path, what: str = "output folder") -> Path:
         raise WriteError(
             f"{folder}: cannot write here ({exc.strerror or exc}); {what} must be a writable folder (nothing was done)"
         ) from None
+    if need_bytes:
+        check_free_space(folder, need_bytes, what)
     return folder
 
 

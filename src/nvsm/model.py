@@ -10,7 +10,7 @@ message.
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +22,7 @@ from nvsm.io import CheckpointError, load_checkpoint, save_checkpoint
 from nvsm.memory import ClutterBank, VertexMemory
 from nvsm.mesh import CuboidMesh, make_cuboid
 from nvsm.pose import PoseConfig, PoseEstimator
+from nvsm.validate import check_model_config, made_by
 from nvsm.version import __version__
 
 log = logging.getLogger(__name__)
@@ -189,11 +190,18 @@ class PoseModel(torch.nn.Module):
         if ck.get("format") != CHECKPOINT_FORMAT or "model_config" not in ck or "state" not in ck:
             raise CheckpointError(
                 f"{path}: checkpoint format {ck.get('format')} is not {CHECKPOINT_FORMAT} "
-                "(not an nvsm model, or made by another nvsm version); retrain"
+                f"(not an nvsm model, or {made_by(ck.get('nvsm_version'))}); retrain"
             )
-        if method is not None and ck["method"] != method:
+        if method is not None and ck.get("method") != method:
             raise ValueError(f"{path}: a {ck['method']!r} run, not {method!r}")
-        cfg = ModelConfig.from_dict(ck["model_config"])
+        version = ck.get("nvsm_version")
+        known = {f.name: f for f in fields(ModelConfig)}
+        required = [n for n, f in known.items() if f.default is MISSING and f.default_factory is MISSING]
+        mc = check_model_config(ck["model_config"], str(path), known, required, version)
+        try:
+            cfg = ModelConfig.from_dict(mc)
+        except ValueError as exc:
+            raise CheckpointError(f"{path}: model_config: {exc}") from None
         if category is not None and cfg.category != category:
             raise ValueError(f"{path}: trained for category {cfg.category!r}, not {category!r}")
         blog = logging.getLogger("nvsm.backbones")
@@ -203,5 +211,14 @@ class PoseModel(torch.nn.Module):
             model = PoseModel(cfg, pretrained=False)
         finally:
             blog.setLevel(level)
-        model.load_state_dict(ck["state"])
+        try:
+            model.load_state_dict(ck["state"])
+        except (RuntimeError, TypeError, AttributeError) as exc:
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            lines = " ".join(str(exc).split())[:300]
+            newer = version != __version__ or set(ck["model_config"]) - set(known)
+            raise CheckpointError(
+                f"{path}: the model's weights do not fit its settings ({lines or first})"
+                + (f"; {made_by(version)}" if newer else "; the file is damaged: copy it again or retrain")
+            ) from None
         return model, ck

@@ -889,7 +889,7 @@ def _train_nvsm_in(
             "NVSM needs --shots: the number of labelled images (the rest of the split is the "
             "unlabelled pool), or --shots all with an --unlabelled pool"
         )
-    split = ds.split(cfg.category, "train")
+    split = ds.split(cfg.category, "train", nonempty=True)
     if unlabelled is None and cfg.shots >= len(split.records):
         raise ValueError(
             f"shots: {cfg.shots} labelled images leave no unlabelled pool in {cfg.category}/train "
@@ -1271,7 +1271,7 @@ def fit_anchors(
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
-    split = ds.split(cfg.category, "train")
+    split = ds.split(cfg.category, "train", nonempty=True)
     cache: dict = {}
     anchors, bad = _readable(split, select_records(split, cfg.shots, cfg.split_seed), cache)
     if bad:

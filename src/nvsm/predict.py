@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from nvsm.api import LoadedRun, PreparedCrop, as_pil
-from nvsm.io import json_text
+from nvsm.io import json_text, write_text
 from nvsm.viz import draw_cuboid_in_camera
 
 log = logging.getLogger(__name__)
@@ -272,7 +272,4 @@ def write_results(records: Sequence[dict[str, Any]], path: str | Path) -> Path:
         text = buf.getvalue()
     else:
         text = "".join(json_text(r) + "\n" for r in records)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
+    return write_text(path, text, "predictions")  # atomic; a failed write names the file and leaves nothing

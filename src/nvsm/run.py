@@ -58,6 +58,7 @@ from nvsm import dist
 from nvsm.io import (
     CheckpointError,
     append_jsonl,
+    clean_temporaries,
     json_default,
     json_text,
     load_checkpoint,
@@ -67,6 +68,8 @@ from nvsm.io import (
     save_checkpoint,
     write_text,
 )
+from nvsm.validate import check_checkpoint, check_finite_state, check_run_config
+from nvsm.version import __version__
 
 log = logging.getLogger(__name__)
 
@@ -160,6 +163,7 @@ class RunDir:
             if path.exists() and not path.is_dir():
                 raise ValueError(f"--out: {path} is a file, not a run folder; choose another path")
             with run_lock(path, what):
+                clean_temporaries(path)  # what a killed writer left (.checkpoint.pt.tmp-PID, ...)
                 yield cls(path, log_name, unit)
             return
         if not dist.is_main():
@@ -173,6 +177,7 @@ class RunDir:
                 if path.exists() and not path.is_dir():
                     raise ValueError(f"--out: {path} is a file, not a run folder; choose another path")
                 stack.enter_context(run_lock(path, what))
+                clean_temporaries(path)
             except Exception as exc:
                 dist.broadcast_object(str(exc) or type(exc).__name__)
                 raise
@@ -220,9 +225,13 @@ class RunDir:
             nvsm.io.CheckpointError: a damaged or unsafe checkpoint.
         """
         if self.config_path.exists() and self.checkpoint_path.exists():
-            check_resumable(
-                self.path, read_json(self.config_path, "run configuration"), resolved, parts, free, defaults
+            old = check_run_config(
+                read_json(self.config_path, "run configuration"),
+                str(self.config_path),
+                parts,
+                {p: set(_plain(resolved[p])) for p in parts if isinstance(resolved.get(p), dict)},
             )
+            check_resumable(self.path, old, resolved, parts, free, defaults)
         ck = self.load_checkpoint(device) if self.checkpoint_path.exists() else None
         self.finished = ck is not None and self._finished(int(ck["done"]), target)
         return ck
@@ -246,10 +255,11 @@ class RunDir:
             ck = {
                 **{k: v for k, v in ck.items() if k not in (legacy_done, legacy_secs)},
                 "format": CHECKPOINT_FORMAT,
-                "done": int(ck[legacy_done]),
+                "done": ck[legacy_done],
                 "unit": self.unit,
-                "seconds": float(ck.get(legacy_secs, 0.0)),
+                "seconds": ck.get(legacy_secs, 0.0),
             }
+        check_checkpoint(ck, str(self.checkpoint_path), self.unit)
         return ck
 
     def _finished(self, done: int, target: int) -> bool:
@@ -290,10 +300,16 @@ class RunDir:
         back to it (a fresh log without one). Returns ``(units done, seconds trained before)``."""
         done, seconds = 0, 0.0
         if ck is not None:
-            model.load_state_dict(ck["state"])
-            optimizer.load_state_dict(ck["optimizer"])
+            try:
+                model.load_state_dict(ck["state"])
+                optimizer.load_state_dict(ck["optimizer"])
+                torch.set_rng_state(ck["torch_rng"].cpu())
+            except (RuntimeError, ValueError, TypeError, KeyError, IndexError) as exc:
+                raise CheckpointError(
+                    f"{self.checkpoint_path}: does not fit this run's model ({' '.join(str(exc).split())[:300]}); "
+                    "delete it to start over, or use another --out"
+                ) from None
             done, seconds = int(ck["done"]), float(ck["seconds"])
-            torch.set_rng_state(ck["torch_rng"])
             log.info("resuming %s after %s %d", self.path, self.unit, done)
         self.truncate_log(done)
         return done, seconds
@@ -323,6 +339,7 @@ class RunDir:
         """Write the resolved configuration as ``config.json`` (nothing in a read-only view)."""
         if not self.writes:
             return self.config_path
+        resolved = {**resolved, "nvsm_version": __version__}  # a later nvsm can say which one made the run
         return write_text(
             self.config_path, json_text(resolved, indent=2, default=json_default) + "\n", "run configuration"
         )
@@ -338,6 +355,7 @@ class RunDir:
         """
         if not self.writes:
             return self.checkpoint_path
+        check_finite_state(model.state_dict(), f"{self.path}: {self.unit} {done}")
         ck = {
             "format": CHECKPOINT_FORMAT,
             "state": model.state_dict(),

@@ -114,8 +114,8 @@ def _check_value(where: str, value: Any, tp: Any, meta: dict[str, Any]) -> Any:
         raise ValueError(f"{where}: must be one of {list(meta['choices'])}, got {value!r}")
     low, high = meta.get("low"), meta.get("high")
     if isinstance(value, (int, float)) and not isinstance(value, bool):
-        if value != value:  # NaN
-            raise ValueError(f"{where}: must be a number, got nan")
+        if value != value or value in (float("inf"), float("-inf")):  # NaN, infinities
+            raise ValueError(f"{where}: must be a finite number, got {value!r}")
         if low is not None and (value < low or (meta.get("low_open") and value == low)):
             raise ValueError(f"{where}: must be {'>' if meta.get('low_open') else '>='} {low}, got {value!r}")
         if high is not None and value > high:

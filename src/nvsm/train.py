@@ -47,6 +47,7 @@ from nvsm.pose import PoseConfig
 from nvsm.render import rasterize
 from nvsm.run import RunDir
 from nvsm.settings import defaults_of, setting, validate
+from nvsm.validate import check_finite_loss
 
 log = logging.getLogger(__name__)
 
@@ -402,6 +403,8 @@ def train_pass(
     bar = tqdm(loader, desc=desc, disable=not progress or not dist.is_main(), leave=False)
     for batch in bar:
         st = train_step(model, batch, cfg, scale, gen, optimizer, scaler, net)
+        if scaler is None:  # (AMP's scaler skips an overflowing step itself)
+            check_finite_loss(st, desc)  # stops a diverged run; its last good checkpoint is kept
         n += 1
         for k, v in st.items():
             sums[k] = sums.get(k, 0.0) + v
@@ -507,7 +510,7 @@ def _train_in(
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
-    split = ds.split(cfg.category, "train")
+    split = ds.split(cfg.category, "train", nonempty=True)
     recs = list(records) if records is not None else select_records(split, cfg.shots, cfg.split_seed)
     resolved = {"train": asdict(cfg), "n_images": len(recs), "image_ids": sorted(r.id for r in recs)}
     world = dist.world_size()

@@ -283,3 +283,23 @@ def check_finite_state(state: Mapping[str, Any], where: str) -> None:
                 f"{where}: the weights became non-finite ({name}); the run stopped and its last good "
                 "checkpoint is kept: lower --lr or --weight-decay and train again"
             )
+
+
+def number_arg(low: float | None = None, *, low_open: bool = False, whole: bool = False):
+    """An argparse ``type`` for a finite number (a whole one with ``whole``) of at least ``low``
+    (above it with ``low_open``): ``nan``, ``inf`` and numbers out of range are refused by argparse
+    with the flag named, before any work (``argument --scale: must be > 0, got 0.0``)."""
+    import argparse
+
+    def parse(text: str) -> float | int:
+        try:
+            v = int(text) if whole else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'a whole' if whole else 'a'} number, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        if low is not None and (v < low or (low_open and v == low)):
+            raise argparse.ArgumentTypeError(f"must be {'>' if low_open else '>='} {low}, got {v}")
+        return v
+
+    return parse

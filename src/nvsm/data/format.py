@@ -463,11 +463,15 @@ class Dataset:
     def splits(self, category: str) -> list[str]:
         return sorted(self.meta["categories"].get(category, {}).get("splits", {}))
 
-    def split(self, category: str, name: str) -> Split:
-        """Load (and cache) the records of a category's split."""
+    def split(self, category: str, name: str, nonempty: bool = False) -> Split:
+        """Load (and cache) the records of a category's split (``nonempty``: refuse one without records,
+        as training does, naming its ``annotations.jsonl``)."""
         key = (category, name)
         if key in self._splits:
-            return self._splits[key]
+            split = self._splits[key]
+            if nonempty and not split.records:
+                raise DatasetError(f"{split.root / 'annotations.jsonl'}: no records; training needs images there")
+            return split
         if category not in self.meta.get("categories", {}):
             raise DatasetError(f"{self.root}: no category {category!r}; it has {self.categories}")
         check_name(name, "split", str(self.root))
@@ -490,9 +494,8 @@ class Dataset:
                 if rec.mask is not None:
                     check_relative(folder, rec.mask, f"record {rec.id!r}: mask", where)
                 recs.append(rec)
-        split = Split(folder, category, name, recs)
-        self._splits[key] = split
-        return split
+        self._splits[key] = Split(folder, category, name, recs)
+        return self.split(category, name, nonempty)
 
 
 SPLITS_DIR = "fewshot"

@@ -425,6 +425,7 @@ def convert_kitti(
         overwrite=overwrite,
         progress=progress,
         unit="frame",
+        root=root,
     )
 
 

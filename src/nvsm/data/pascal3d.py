@@ -72,6 +72,7 @@ from nvsm.data.format import (
     write_conversion,
 )
 from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL, normalise_crop
+from nvsm.io import UnsafeFileError, open_regular
 from nvsm.mesh import cuboid_dimensions_from_points
 
 log = logging.getLogger(__name__)
@@ -326,10 +327,13 @@ def read_annotation(path: str | Path) -> PascalRecord:
     import scipy.io
 
     path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: annotation not found")
     try:
-        mat = scipy.io.loadmat(str(path), squeeze_me=True, struct_as_record=False)
+        with open_regular(path, "annotation") as fh:
+            mat = scipy.io.loadmat(fh, squeeze_me=True, struct_as_record=False)
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: annotation not found") from None
+    except UnsafeFileError as exc:
+        raise DatasetError(str(exc)) from None
     except Exception as exc:  # scipy raises ValueError, TypeError, MatReadError, ... on bad files
         raise DatasetError(f"{path}: cannot read .mat file ({type(exc).__name__}: {exc})") from exc
     if "record" not in mat:
@@ -355,7 +359,7 @@ def _read_list(path: Path, errors: ErrorPolicy) -> list[str]:
     ``..``: it would make the converter read, and name its output, outside the release) is refused
     by ``errors`` (naming the list and line)."""
     names = []
-    for i, line in enumerate(read_text_lines(path, "image list"), 1):
+    for i, line in enumerate(read_text_lines(path, "image list", path.parent.parent), 1):
         s = line.strip()
         if s:
             name = s.split()[0]
@@ -541,6 +545,7 @@ def convert_pascal3d(
         overwrite=overwrite,
         progress=progress,
         unit="img",
+        root=root,
     )
 
 

@@ -556,6 +556,7 @@ def convert_photos(
         overwrite=overwrite,
         progress=progress,
         unit="photo",
+        root=root,
     )
 
 
