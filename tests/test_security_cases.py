@@ -458,7 +458,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(run, data, tmp
 def test_overflowing_weights_are_never_saved(data, tmp_path, caplog):
     # a learning rate that is finite but makes the weights overflow on the first steps
     out = tmp_path / "r"
-    assert main(train_args(data, out, "--epochs", "2", "--lr", "1e38")) == 2
+    assert main(train_args(data, out, "--epochs", "2", "--lr", "1e30")) == 2
     msg = one_line_error(caplog)
     assert "non-finite" in msg or "nan" in msg or "inf" in msg, msg
     assert not (out / "model.pt").exists() and not (out / "checkpoint.pt").exists()
@@ -578,7 +578,7 @@ def _enospc_for(monkeypatch, match: str) -> None:
 
     def opener(real):
         def fake(file, mode="r", *a, **kw):
-            if match in os.fspath(file) if isinstance(file, (str, os.PathLike)) else False:
+            if isinstance(file, (str, os.PathLike)) and match in os.path.basename(os.fspath(file)):
                 if any(m in mode for m in "wax"):
                     raise OSError(errno.ENOSPC, "No space left on device", os.fspath(file))
             return real(file, mode, *a, **kw)
