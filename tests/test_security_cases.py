@@ -35,7 +35,7 @@ from PIL import Image
 import nvsm.io
 from nvsm.cli import main
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.io import clean_temporaries, load_checkpoint
+from nvsm.io import load_checkpoint
 
 SRC = str(Path(__file__).parents[1] / "src")
 TINY_FLAGS = [
@@ -545,6 +545,8 @@ def test_kill_during_synth_leaves_nothing_after_the_next_run(overwrite, data, tm
 
 
 def test_clean_temporaries_keeps_a_running_writers(tmp_path):
+    from nvsm.io import clean_temporaries
+
     (tmp_path / f".x.tmp-{os.getpid()}").write_text("mine")
     (tmp_path / ".x.tmp-999999999").write_text("dead")
     (tmp_path / ".y.tmp-999999999").mkdir()
