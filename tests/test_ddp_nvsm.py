@@ -284,10 +284,31 @@ def pseudo_labels(run: Path, rnd: int) -> list[dict]:
     return json.loads((run / "rounds" / f"round_{rnd:02d}.json").read_text())["pseudo_labels"]
 
 
-def assert_same_pseudo_labels(a: list[dict], b: list[dict], atol: float) -> None:
+def label_spread(a: list[dict], b: list[dict]) -> float:
+    """The largest difference between two runs' pseudo-labels (poses in radians and scores), which
+    must be of the same images in the same order."""
     assert [p["id"] for p in a] == [p["id"] for p in b] and a
-    assert torch.allclose(torch.tensor([p["pose"] for p in a]), torch.tensor([p["pose"] for p in b]), atol=atol)
-    assert torch.allclose(torch.tensor([p["score"] for p in a]), torch.tensor([p["score"] for p in b]), atol=atol)
+    poses = torch.tensor([p["pose"] for p in a]) - torch.tensor([p["pose"] for p in b])
+    scores = torch.tensor([p["score"] for p in a]) - torch.tensor([p["score"] for p in b])
+    return float(max(poses.abs().max(), scores.abs().max()))
+
+
+ROUNDING_MARGIN = 100.0
+"""How far the processes' pseudo-labels may differ from one process's, in units of how far one
+process's differ between 1 and 2 threads, measured in the test: both are float rounding of one
+computation in another order (the threads' reductions, the ranks' all-reduce)."""
+ROUNDING_FLOOR = 1e-3
+"""The least tolerance (radians, score units), for a round whose labels agree to the last bit under
+two thread counts: another reduction order gave up to 2e-5 in round 1 and 3e-5 in round 3 on a loaded
+machine, while a bug (a rank scoring its own shard only, a label of another image) moves a pose by a
+tenth of a radian or more and a score by a hundredth or more."""
+
+
+def assert_same_pseudo_labels(a: list[dict], b: list[dict], spread: float) -> None:
+    """``a`` and ``b`` pick the same images, with poses and scores within ``ROUNDING_MARGIN`` times
+    the thread-count ``spread`` measured in the test, or ``ROUNDING_FLOOR``."""
+    tol = max(ROUNDING_MARGIN * spread, ROUNDING_FLOOR)
+    assert label_spread(a, b) <= tol, (label_spread(a, b), tol)
 
 
 def assert_rank1_wrote_nothing(writes: list[str]) -> None:
@@ -304,8 +325,16 @@ def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tm
     ddp_nvsm_equivalence.py measures how close), rank 1 never writes in the folder, and the model
     evaluates."""
     data = ["--data", str(tiny_data), *TINY]
-    one, two = tmp_path / "one", tmp_path / "two"
+    one, two, threads = tmp_path / "one", tmp_path / "two", tmp_path / "threads"
     assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(one)]) == 0
+    # the tolerance: how far one process's pseudo-labels move between 1 and 2 threads (float rounding)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1 if n > 1 else 2)
+    try:
+        assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(threads)]) == 0
+    finally:
+        torch.set_num_threads(n)
+    spread = {k: label_spread(pseudo_labels(threads, k), pseudo_labels(one, k)) for k in (1, 2, 3)}
     three = [*data, "--rounds", "3", "--out", str(two)]
     killed, _ = torchrun_nvsm(three, two, tmp_path, kill_when=two / "checkpoint.pt")
     assert_rank1_wrote_nothing(killed)
@@ -323,14 +352,13 @@ def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tm
         assert (two / f).exists(), f
     assert not (two / "nvsm.lock").exists()
     assert json.loads((two / "em_log.jsonl").read_text().splitlines()[0])["warmup_steps"] == 1
-    # measured (benchmarks/ddp_nvsm_equivalence.py): 3e-7 in round 1, 6e-6 and 3e-5 in rounds 2 and 3
-    assert_same_pseudo_labels(pseudo_labels(two, 1), pseudo_labels(one, 1), atol=1e-5)
-    assert_same_pseudo_labels(pseudo_labels(two, 2), pseudo_labels(one, 2), atol=1e-3)
+    assert_same_pseudo_labels(pseudo_labels(two, 1), pseudo_labels(one, 1), spread[1])
+    assert_same_pseudo_labels(pseudo_labels(two, 2), pseudo_labels(one, 2), spread[2])
     # and under another number: one process
     assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(two)]) == 0
     rows = [json.loads(x) for x in (two / "em_log.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2, 3] and [r.get("processes") for r in rows] == [2, 2, None]
-    assert_same_pseudo_labels(pseudo_labels(two, 3), pseudo_labels(one, 3), atol=1e-3)
+    assert_same_pseudo_labels(pseudo_labels(two, 3), pseudo_labels(one, 3), max(spread[2], spread[3]))
     assert main(["eval", "--run", str(two), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
 
 

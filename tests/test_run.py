@@ -6,6 +6,7 @@ import json
 import pytest
 import torch
 
+import nvsm
 from nvsm.io import FolderInUseError, save_checkpoint
 from nvsm.run import CHECKPOINT_FORMAT, CHECKPOINT_KEYS, RunDir
 
@@ -56,7 +57,7 @@ def test_changed_configuration_is_refused_and_finished_runs_are_left_alone(tmp_p
     run = RunDir(tmp_path)
     run.write_config(resolved)
     run.save_checkpoint(model, opt, 2, 1.0)
-    assert json.loads(run.config_path.read_text()) == resolved
+    assert json.loads(run.config_path.read_text()) == {**resolved, "nvsm_version": nvsm.__version__}
     free = ("epochs", "device")
     assert run.resume({"train": {**resolved["train"], "epochs": 5, "device": "cuda"}}, ("train",), free, 5) is not None
     assert not run.finished  # more epochs asked for: it resumes

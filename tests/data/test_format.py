@@ -193,8 +193,11 @@ def test_writer_refusals(tmp_path):
         (dict(elevation="0.3"), "elevation must be a finite number"),
         (dict(distance=0.0), "distance and focal must be positive"),
         (dict(focal=-3.0), "distance and focal must be positive"),
-        (dict(principal=[1.0]), "principal needs 2 values and bbox 4"),
-        (dict(bbox=[0, 0, 1]), "principal needs 2 values and bbox 4"),
+        (dict(principal=[1.0]), r"principal must be 2 finite numbers, got \[1.0\]"),
+        (dict(bbox=[0, 0, 1]), r"bbox must be 4 finite numbers, got \[0, 0, 1\]"),
+        (dict(principal=5), "principal must be 2 finite numbers, got 5"),
+        (dict(height="128"), "height must be a whole number >= 1, got '128'"),
+        (dict(occlusion=2.0), r"occlusion must be null or a number in \[0, 1\]"),
         (dict(source="web"), "source must be one of"),
     ],
 )
@@ -275,15 +278,15 @@ def test_images_and_text_files(small, tmp_path):
     garbage.write_bytes(b"not an image at all")
     with pytest.raises(DatasetError, match="g.png: cannot read image"):
         open_image(garbage)
-    with pytest.raises(DatasetError, match=r"g.png: cannot read image"):
-        split.load_image(replace(rec, image=str(garbage)))
+    with pytest.raises(DatasetError, match=r"g.png: the image resolves to .*, outside .*car/train"):
+        split.load_image(replace(rec, image=str(garbage)))  # a split reads only inside its folder
     p = tmp_path / "labels.txt"
     p.write_text("a\nb\n")
     assert read_text_lines(p, "label file") == ["a", "b"]
     with pytest.raises(DatasetError, match="missing.txt: label file not found"):
         read_text_lines(tmp_path / "missing.txt", "label file")
     p.write_bytes(b"\xff\xfe\xfa")
-    with pytest.raises(DatasetError, match="labels.txt: cannot read calibration file"):
+    with pytest.raises(DatasetError, match="labels.txt: calibration file is not UTF-8 text"):
         read_text_lines(p, "calibration file")
 
 
