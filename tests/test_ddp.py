@@ -4,8 +4,9 @@ The equivalence test runs tests/ddp_steps.py in one process and under ``torchrun
 and compares the parameters, the vertex and clutter banks and batch norm's statistics after two
 steps. Breaking one part of the data-parallel step (``ddp_steps.py --break bank|weights|bn``: no sum
 over the ranks in the vertex bank's average, unweighted rank losses, per-rank batch norm) makes the
-comparison fail by 1e-1 or more (tried by hand; see /work/notes/ddp.md), against a tolerance of 1e-3
-and a measured agreement of 1e-4 (the difference one process shows between 1 and 2 threads).
+comparison fail by 1e-1 or more (tried by hand), against tolerances of :data:`MARGIN` times the
+difference one process shows between 1 and 2 threads, measured in the test (both are float rounding
+of one computation in another order), and at least :data:`FLOOR` (relative).
 """
 
 import importlib.util
@@ -64,6 +65,13 @@ def torchrun(*args: str, nproc: int = 2, timeout: float = 300, check: bool = Tru
     return res
 
 
+MARGIN = 100.0
+"""How many times the 1-vs-2-thread difference the processes' results may differ from one process's."""
+FLOOR = 1e-3
+"""The least relative tolerance, for quantities that agree to the last bit under two thread counts:
+rounding of another reduction order measured 2e-5..8e-5 on the parameters; a broken part 7e-2..4e-1."""
+
+
 def relative_error(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
     """``||a - b|| / ||a||`` over all tensors of ``a`` together."""
     num = sum(float(((a[k].double() - b[k].double()) ** 2).sum()) for k in a)
@@ -90,6 +98,8 @@ def test_two_processes_train_the_step_of_one(tiny_data, tmp_path):
     try:
         torch.set_num_threads(1)
         one = {int(b): steps.run_steps(str(tiny_data), int(b)) for b in sizes}
+        torch.set_num_threads(2)  # the rounding spread the tolerances are made of
+        spread = {int(b): steps.run_steps(str(tiny_data), int(b)) for b in sizes}
     finally:
         torch.set_num_threads(threads)
     out, err = proc.communicate(timeout=300)
@@ -100,20 +110,24 @@ def test_two_processes_train_the_step_of_one(tiny_data, tmp_path):
         trained = set(ref["update"])
         buffers = [k for k in ref["state"] if k not in trained]
         assert any(k.startswith("memory.") for k in buffers) and any(k.endswith("running_var") for k in buffers)
+        alt = spread[int(b)]
+        update_tol = max(MARGIN * relative_error(ref["update"], alt["update"]), FLOOR)
         for rank in ranks:
             got = rank["results"][b]
             # the parameters moved as in one process (measured: 2e-5..8e-5; broken parts: 7e-2..4e-1)
-            assert relative_error(ref["update"], got["update"]) < 1e-3, b
+            assert relative_error(ref["update"], got["update"]) < update_tol, b
             for k in buffers:
                 want, have = ref["state"][k], got["state"][k]
                 if want.dtype.is_floating_point:
-                    scale = float(want.abs().max()) or 1.0
-                    assert float((want - have).abs().max()) <= 1e-4 * max(1.0, scale), (b, k)
+                    scale = max(1.0, float(want.abs().max()))
+                    tol = max(MARGIN * float((want - alt["state"][k]).abs().max()), FLOOR * scale)
+                    assert float((want - have).abs().max()) <= tol, (b, k)
                 else:
                     assert torch.equal(want, have), (b, k)  # vertex counts, clutter pointer and fill, BN counters
             assert got["stats"].keys() == ref["stats"].keys()
             for k, v in ref["stats"].items():
-                assert got["stats"][k] == pytest.approx(v, rel=1e-4, abs=1e-6), (b, k)
+                tol = max(MARGIN * abs(alt["stats"][k] - v), FLOOR * max(1.0, abs(v)))
+                assert abs(got["stats"][k] - v) <= tol, (b, k)
         assert int(ref["state"]["clutter.filled"]) == 2 * b * 4  # both steps' background features, every rank's
     # the ranks hold the same model
     for b in one:
