@@ -625,3 +625,15 @@ def test_images_are_bounded(tmp_path, monkeypatch):
     monkeypatch.setattr(nvsm.io, "MAX_FILE_BYTES", 10)
     with pytest.raises(nvsm.io.UnsafeFileError, match="more than the 10"):
         nvsm.io.open_regular(tmp_path / "big.png", "image", max_bytes=10)
+
+
+def test_a_dataset_moved_aside_by_a_killed_writer_is_put_back(data, tmp_path):
+    # killed between the writer's two renames: the old dataset is .NAME.old-PID, NAME is missing
+    from nvsm.data.format import Dataset, DatasetWriter
+
+    out = tmp_path / "ds"
+    shutil.copytree(data, tmp_path / ".ds.old-999999999")
+    with pytest.raises(FileExistsError, match="exists; pass --overwrite"):
+        DatasetWriter(out, source="procedural")  # the old dataset is back, so it is not overwritten silently
+    assert snapshot(out) == snapshot(data) and Dataset(out).categories == ["car"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]

@@ -64,6 +64,7 @@ __all__ = [
     "confined",
     "clean_temporaries",
     "check_free_space",
+    "process_alive",
 ]
 
 
@@ -587,7 +588,7 @@ def clean_temporaries(folder: str | Path, names: tuple[str, ...] | None = None) 
         if not m or (names is not None and m.group("name") not in names):
             continue
         pid = int(m.group("pid"))
-        if pid == os.getpid() or _alive(pid):
+        if pid == os.getpid() or process_alive(pid):
             continue
         with contextlib.suppress(OSError):
             if p.is_dir() and not p.is_symlink():
@@ -599,7 +600,8 @@ def clean_temporaries(folder: str | Path, names: tuple[str, ...] | None = None) 
     return removed
 
 
-def _alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs on this host (one of another user counts as running)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -66,7 +66,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from nvsm.io import MAX_IMAGE_PIXELS, UnsafeFileError, clean_temporaries, confined, json_text, open_regular
+from nvsm.io import (
+    MAX_IMAGE_PIXELS,
+    UnsafeFileError,
+    clean_temporaries,
+    confined,
+    json_text,
+    open_regular,
+    process_alive,
+)
 from nvsm.metrics import VIEWPOINTS
 from nvsm.validate import SchemaError, check_dataset_meta, check_record_fields
 
@@ -576,6 +584,7 @@ class DatasetWriter:
         image_format: str = "png",
     ):
         self.out = Path(out)
+        self.restore_moved_aside(self.out)
         self.check_target(self.out, overwrite)
         if source not in SOURCES:
             raise ValueError(f"source: must be one of {SOURCES}, got {source!r}")
@@ -585,6 +594,19 @@ class DatasetWriter:
         self.image_format = image_format
         self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
         self._records: dict[tuple[str, str], list[Annotation]] = {}
+
+    @staticmethod
+    def restore_moved_aside(out: Path) -> None:
+        """Put back the dataset a writer killed between its two renames had moved aside
+        (``.NAME.old-PID`` of a process that no longer runs, with ``out`` missing)."""
+        if out.exists():
+            return
+        for old in sorted(out.parent.glob(f".{out.name}.old-*")):
+            pid = old.name.rsplit("-", 1)[-1]
+            if pid.isdigit() and int(pid) != os.getpid() and not process_alive(int(pid)):
+                old.rename(out)
+                log.warning("%s: restored the dataset a killed writer had moved aside", out)
+                return
 
     @staticmethod
     def check_target(out: str | Path, overwrite: bool = False) -> None:
