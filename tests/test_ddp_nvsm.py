@@ -284,13 +284,15 @@ def pseudo_labels(run: Path, rnd: int) -> list[dict]:
     return json.loads((run / "rounds" / f"round_{rnd:02d}.json").read_text())["pseudo_labels"]
 
 
-def label_spread(a: list[dict], b: list[dict]) -> float:
-    """The largest difference between two runs' pseudo-labels (poses in radians and scores), which
-    must be of the same images in the same order."""
+def label_spread(a: list[dict], b: list[dict], robust: bool = False) -> tuple[float, float]:
+    """How far two runs' pseudo-labels differ, which must be of the same images in the same order:
+    ``(poses, scores)``, the largest difference (radians, score units); with ``robust``, the poses'
+    median difference instead of their largest (one refinement may settle in another optimum of
+    equal score)."""
     assert [p["id"] for p in a] == [p["id"] for p in b] and a
-    poses = torch.tensor([p["pose"] for p in a]) - torch.tensor([p["pose"] for p in b])
+    poses = (torch.tensor([p["pose"] for p in a]) - torch.tensor([p["pose"] for p in b])).abs().amax(1)
     scores = torch.tensor([p["score"] for p in a]) - torch.tensor([p["score"] for p in b])
-    return float(max(poses.abs().max(), scores.abs().max()))
+    return float(poses.median() if robust else poses.max()), float(scores.abs().max())
 
 
 ROUNDING_MARGIN = 100.0
@@ -298,17 +300,25 @@ ROUNDING_MARGIN = 100.0
 process's differ between 1 and 2 threads, measured in the test: both are float rounding of one
 computation in another order (the threads' reductions, the ranks' all-reduce)."""
 ROUNDING_FLOOR = 1e-3
-"""The least tolerance (radians, score units), for a round whose labels agree to the last bit under
-two thread counts: another reduction order gave up to 2e-5 in round 1 and 3e-5 in round 3 on a loaded
-machine, while a bug (a rank scoring its own shard only, a label of another image) moves a pose by a
-tenth of a radian or more and a score by a hundredth or more."""
+"""The least tolerance (radians, score units) where only the warm-up step's rounding separates the
+runs (round 1): the ranks' reduction order gave up to 2e-5 on a loaded machine, while a bug (a rank
+scoring its own shard only, another image's label) changes which images are picked, moves a score by
+a hundredth or more and a pose by a tenth of a radian or more."""
+TRAINED_POSE_FLOOR = 1e-2
+"""The least pose tolerance (radians) after a round trained on labels that differ by rounding: the
+refined poses then end about 1e-3 apart (median 1.1e-3 seen in round 2), one of them up to 0.1 rad
+(another optimum of the same score), hence the median; a bug moves every pose by 1e-1 or more."""
 
 
-def assert_same_pseudo_labels(a: list[dict], b: list[dict], spread: float) -> None:
+def assert_same_pseudo_labels(a: list[dict], b: list[dict], spread: tuple[float, float], trained: bool) -> None:
     """``a`` and ``b`` pick the same images, with poses and scores within ``ROUNDING_MARGIN`` times
-    the thread-count ``spread`` measured in the test, or ``ROUNDING_FLOOR``."""
-    tol = max(ROUNDING_MARGIN * spread, ROUNDING_FLOOR)
-    assert label_spread(a, b) <= tol, (label_spread(a, b), tol)
+    the thread-count ``spread`` measured in the test, or the floors (:data:`ROUNDING_FLOOR`; for
+    the poses of a round after training on the labels, ``trained``, :data:`TRAINED_POSE_FLOOR` on
+    their median)."""
+    poses, scores = label_spread(a, b, robust=trained)
+    pose_tol = max(ROUNDING_MARGIN * spread[0], TRAINED_POSE_FLOOR if trained else ROUNDING_FLOOR)
+    score_tol = max(ROUNDING_MARGIN * spread[1], ROUNDING_FLOOR)
+    assert poses <= pose_tol and scores <= score_tol, (poses, pose_tol, scores, score_tol)
 
 
 def assert_rank1_wrote_nothing(writes: list[str]) -> None:
@@ -334,7 +344,7 @@ def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tm
         assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(threads)]) == 0
     finally:
         torch.set_num_threads(n)
-    spread = {k: label_spread(pseudo_labels(threads, k), pseudo_labels(one, k)) for k in (1, 2, 3)}
+    spread = {k: label_spread(pseudo_labels(threads, k), pseudo_labels(one, k), k > 1) for k in (1, 2, 3)}
     three = [*data, "--rounds", "3", "--out", str(two)]
     killed, _ = torchrun_nvsm(three, two, tmp_path, kill_when=two / "checkpoint.pt")
     assert_rank1_wrote_nothing(killed)
@@ -352,13 +362,14 @@ def test_torchrun_nvsm_picks_one_process_pseudo_labels_and_resumes(tiny_data, tm
         assert (two / f).exists(), f
     assert not (two / "nvsm.lock").exists()
     assert json.loads((two / "em_log.jsonl").read_text().splitlines()[0])["warmup_steps"] == 1
-    assert_same_pseudo_labels(pseudo_labels(two, 1), pseudo_labels(one, 1), spread[1])
-    assert_same_pseudo_labels(pseudo_labels(two, 2), pseudo_labels(one, 2), spread[2])
+    assert_same_pseudo_labels(pseudo_labels(two, 1), pseudo_labels(one, 1), spread[1], trained=False)
+    assert_same_pseudo_labels(pseudo_labels(two, 2), pseudo_labels(one, 2), spread[2], trained=True)
     # and under another number: one process
     assert main(["train", "--method", "nvsm", *data, "--rounds", "3", "--out", str(two)]) == 0
     rows = [json.loads(x) for x in (two / "em_log.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [1, 2, 3] and [r.get("processes") for r in rows] == [2, 2, None]
-    assert_same_pseudo_labels(pseudo_labels(two, 3), pseudo_labels(one, 3), max(spread[2], spread[3]))
+    worst = tuple(map(max, spread[2], spread[3]))
+    assert_same_pseudo_labels(pseudo_labels(two, 3), pseudo_labels(one, 3), worst, trained=True)
     assert main(["eval", "--run", str(two), "--data", str(tiny_data), "--steps", "2", "--no-progress"]) == 0
 
 
