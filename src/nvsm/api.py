@@ -411,7 +411,8 @@ class LoadedRun:
         dev = check_device(device)
         if not prepared:
             return []
-        self.model.to(dev)
+        if self.model.device != dev:  # .to() walks every module: about 20 ms a call on the CPU
+            self.model.to(dev)
         est = self.estimator()
         bs = max(1, self.pose_config.batch_size)
         out = []

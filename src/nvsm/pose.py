@@ -36,6 +36,7 @@ import torch
 from nvsm.checks import check_shape
 from nvsm.geometry import Camera, flip_poses, make_poses, pose_to_rotation, rotation_error
 from nvsm.render import rasterize
+from nvsm.threads import cpu_threads
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +88,9 @@ class PoseConfig:
     averaged before the best starts are chosen; refinement then runs on the image alone. Callers pass
     the mirrored image's features (:meth:`PoseEstimator.__call__`'s ``mirrored``); costs one more
     feature pass and grid scoring per image."""
+    threads: int | None = 1
+    """CPU intra-op threads of the scoring and refinement (:func:`nvsm.threads.cpu_threads`: many small
+    operations, which more threads only slow down, most on a shared machine); ``None``: torch's setting."""
 
     @staticmethod
     def nemo() -> PoseConfig:
@@ -341,7 +345,11 @@ class PoseEstimator:
                 "mirrored: the mirrored images' features are needed with PoseConfig.flip_test and only then "
                 f"(flip_test={self.cfg.flip_test}, mirrored {'given' if mirrored is not None else 'missing'})"
             )
-        fmaps = fmaps.to(self.device)
+        with cpu_threads(self.cfg.threads, self.device):
+            return self._estimate(fmaps.to(self.device), mirrored)
+
+    def _estimate(self, fmaps: torch.Tensor, mirrored: torch.Tensor | None) -> PoseResult:
+        """:meth:`__call__`'s work, its arguments checked."""
         grid = self.score_grid(fmaps)
         if mirrored is not None:
             if mirrored.shape != fmaps.shape:

@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -174,11 +175,16 @@ def predict_jobs(
     overlay ``<stem>_pose.png`` (``<stem>_<n>_pose.png`` when names repeat) drawing, on the original
     photo, each fitted cuboid (front face green) and its box (yellow).
 
+    The crops go through the backbone and the pose fitting in batches of ``run.pose_config.batch_size``
+    (a progress bar counts the photos when ``progress`` and there are several); with several jobs,
+    the photos per second (reading the images to drawing the overlays) are logged at the end.
+
     Raises:
         ValueError: a bad device (before any work).
     """
     from tqdm import tqdm
 
+    start = time.perf_counter()
     records: list[dict[str, Any]] = [
         {"image": str(j.image), "box": None if j.box is None else list(j.box)} for j in jobs
     ]
@@ -201,7 +207,8 @@ def predict_jobs(
     cache = None
     order = sorted(prepared)
     bs = max(1, run.pose_config.batch_size)
-    for s in tqdm(range(0, len(order), bs), desc="poses", disable=not progress, leave=False):
+    bar = tqdm(total=len(order), desc="poses", unit="photo", disable=not progress or len(order) < 2)
+    for s in range(0, len(order), bs):
         idx = order[s : s + bs]
         try:
             preds = run.predict_prepared([prepared[i] for i in idx], device)
@@ -221,8 +228,14 @@ def predict_jobs(
             if p is not None:
                 records[i].update(p.to_dict())
                 records[i]["prediction"] = p
+        bar.update(len(idx))
+    bar.close()
     if viz is not None:
         draw_overlays(run, jobs, records, Path(viz))
+    if len(jobs) > 1:
+        secs = max(time.perf_counter() - start, 1e-9)
+        n = len({j.image for j in jobs})
+        log.info("%d photos (%d boxes) in %.1f s: %.2f photos/s", n, len(jobs), secs, n / secs)
     for r in records:
         r.pop("prediction", None)
     return records

@@ -1,0 +1,48 @@
+"""CPU thread settings for small-tensor work (render-and-compare's scoring and refinement).
+
+The render-and-compare loop (:class:`nvsm.pose.PoseEstimator`) runs hundreds of small PyTorch
+operations per image (a few hundred covered cells of a 16x42 feature grid per pose). On the CPU,
+splitting such operations over several intra-op threads only adds synchronisation: each operation
+waits for every thread at its end, and on a machine shared with other work one descheduled thread
+stalls all of them (OpenMP's waiting threads also spin, burning the CPU time the others need).
+Measured with ``benchmarks/predict_speed.py`` on the project's 2-core VM: with torch's default of
+2 threads, one photo took several seconds of wall time and ten times the CPU time of one thread.
+
+:func:`cpu_threads` runs a block with a given number of intra-op threads and restores the previous
+setting afterwards; the backbone (large convolutions, where threads do help) keeps the caller's
+setting. ``torch.set_num_threads`` is process-wide: a program that runs other PyTorch work in other
+threads at the same time sees the setting too while the block runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
+
+
+@contextmanager
+def cpu_threads(n: int | None, device: torch.device | str | None = None) -> Iterator[None]:
+    """Run the block with at most ``n`` torch intra-op threads when ``device`` is the CPU.
+
+    Args:
+        n: the thread count (``None`` or ``0``: leave torch's setting alone); never raises the
+            current count, only lowers it.
+        device: where the block computes (``None``: the CPU); on another device nothing changes.
+
+    Raises:
+        ValueError: a negative ``n``.
+    """
+    if n is not None and n < 0:
+        raise ValueError(f"threads: a non-negative count, got {n}")
+    dev = torch.device("cpu") if device is None else torch.device(device)
+    before = torch.get_num_threads()
+    if not n or dev.type != "cpu" or n >= before:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
