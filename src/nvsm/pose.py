@@ -36,7 +36,7 @@ import torch
 from nvsm.checks import check_shape
 from nvsm.geometry import Camera, flip_poses, make_poses, pose_to_rotation, rotation_error
 from nvsm.render import rasterize
-from nvsm.threads import cpu_threads
+from nvsm.threads import threads_of_config
 
 log = logging.getLogger(__name__)
 
@@ -329,6 +329,7 @@ class PoseEstimator:
         frags, _, _ = rasterize(self.vertices, self.faces, poses, self.camera, self.cfg.backend)
         return self._loss(s, clu, frags.pix, frags.pix_face, frags.bary, poses.shape[0], img)
 
+    @threads_of_config
     def __call__(self, fmaps: torch.Tensor, mirrored: torch.Tensor | None = None) -> PoseResult:
         """Estimate the pose of each image from its ``(B, D, h, w)`` feature map (any device: moved to
         :attr:`device`, where the :class:`PoseResult` is returned).
@@ -345,11 +346,7 @@ class PoseEstimator:
                 "mirrored: the mirrored images' features are needed with PoseConfig.flip_test and only then "
                 f"(flip_test={self.cfg.flip_test}, mirrored {'given' if mirrored is not None else 'missing'})"
             )
-        with cpu_threads(self.cfg.threads, self.device):
-            return self._estimate(fmaps.to(self.device), mirrored)
-
-    def _estimate(self, fmaps: torch.Tensor, mirrored: torch.Tensor | None) -> PoseResult:
-        """:meth:`__call__`'s work, its arguments checked."""
+        fmaps = fmaps.to(self.device)
         grid = self.score_grid(fmaps)
         if mirrored is not None:
             if mirrored.shape != fmaps.shape:

@@ -9,17 +9,22 @@ Measured with ``benchmarks/predict_speed.py`` on the project's 2-core VM: with t
 2 threads, one photo took several seconds of wall time and ten times the CPU time of one thread.
 
 :func:`cpu_threads` runs a block with a given number of intra-op threads and restores the previous
-setting afterwards; the backbone (large convolutions, where threads do help) keeps the caller's
+setting afterwards (:func:`threads_of_config`: the same around a method, the count from the object's
+settings); the backbone (large convolutions, where threads do help) keeps the caller's
 setting. ``torch.set_num_threads`` is process-wide: a program that runs other PyTorch work in other
 threads at the same time sees the setting too while the block runs.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import functools
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import TypeVar
 
 import torch
+
+F = TypeVar("F", bound=Callable)
 
 
 @contextmanager
@@ -46,3 +51,15 @@ def cpu_threads(n: int | None, device: torch.device | str | None = None) -> Iter
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def threads_of_config(method: F) -> F:
+    """Decorate a method of an object with ``cfg.threads`` and ``device`` (such as
+    :class:`nvsm.pose.PoseEstimator`) to run it under :func:`cpu_threads` with them."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with cpu_threads(self.cfg.threads, self.device):
+            return method(self, *args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
