@@ -1,7 +1,7 @@
 """How fast a run predicts photos: one photo after the model is loaded, and a folder's photos per second.
 
     python benchmarks/predict_speed.py --run RUN --photos DIR [--limit 32] [--repeat 5]
-        [--pose-threads 1|none] [--out FILE.json]
+        [--threads 1|none] [--pose-threads 1|none] [--out FILE.json]
 
 Times, in one process: importing nvsm, loading the run (:func:`nvsm.load_run`), the first photo
 (which also builds the estimator: the rasterised initial grid and, on the CPU, the OpenGL context),
@@ -10,8 +10,9 @@ then ``--repeat`` more predictions of that photo (``run.predict``, the whole ima
 ``--limit`` images of the folder through :func:`nvsm.predict.predict_jobs` (what ``nvsm predict DIR``
 runs: batched through the backbone; photos per second). Prints one JSON object, with the torch thread
 count and the machine's load average at the start and the end (compare runs on a shared machine as
-ratios, ideally in one call: ``--pose-threads none`` leaves the render-and-compare on torch's thread
-setting, as before :attr:`nvsm.pose.PoseConfig.threads` existed).
+ratios): ``--threads none --pose-threads none`` leaves the backbone and the render-and-compare on
+torch's thread setting, as before :attr:`nvsm.api.LoadedRun.threads` and
+:attr:`nvsm.pose.PoseConfig.threads` existed.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--limit", type=int, default=32, help="photos of the folder measurement")
     ap.add_argument("--repeat", type=int, default=5, help="timed predictions of the one photo")
     ap.add_argument("--pose-threads", type=_threads, default=1, help="PoseConfig.threads: a count or 'none'")
+    ap.add_argument("--threads", type=_threads, default=1, help="LoadedRun.threads (the backbone): a count or 'none'")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
 
@@ -56,6 +58,7 @@ def main(argv=None) -> dict:
     run = nvsm.load_run(args.run)
     load_s = time.perf_counter() - t
     run.pose_config.threads = args.pose_threads
+    run.threads = args.threads
     jobs = jobs_from_paths([args.photos], args.box)[: max(1, args.limit)]
     photo = jobs[0].image
     t = time.perf_counter()
@@ -76,6 +79,7 @@ def main(argv=None) -> dict:
         "photos": args.photos,
         "one_photo": str(photo),
         "pose_threads": args.pose_threads,
+        "threads": args.threads,
         "torch_threads": torch.get_num_threads(),
         "cpu_count": os.cpu_count(),
         "loadavg_start": [round(x, 2) for x in load0],

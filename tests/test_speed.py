@@ -142,3 +142,26 @@ def test_folder_shows_a_progress_bar_and_photos_per_second(folder_run, capsys, c
     with caplog.at_level(logging.INFO, logger="nvsm.predict"):
         predict_jobs(run, jobs_from_paths([folder / "p0.png"]), progress=True)
     assert not any("photos/s" in r.getMessage() for r in caplog.records)  # one photo: no rate
+
+
+def test_predict_runs_the_backbone_on_the_runs_threads(folder_run, two_threads, monkeypatch):
+    """LoadedRun.threads (default 1) holds for the backbone; ``None`` leaves torch's setting."""
+    run, folder = folder_run
+    seen = []
+    real = run.model.features
+
+    def spy(x):
+        seen.append(torch.get_num_threads())
+        return real(x)
+
+    monkeypatch.setattr(run.model, "features", spy)
+    photo = folder / "p0.png"
+    fast = run.predict(photo)
+    assert seen == [1] and torch.get_num_threads() == 2
+    run.threads = None
+    try:
+        ref = run.predict(photo)
+    finally:
+        run.threads = 1
+    assert seen == [1, 2]
+    assert abs(fast.azimuth - ref.azimuth) < 1e-4 and abs(fast.elevation - ref.elevation) < 1e-4

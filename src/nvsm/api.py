@@ -69,6 +69,7 @@ from nvsm.io import write_text
 from nvsm.methods import get_method, pose_model_methods
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig, PoseEstimator
+from nvsm.threads import cpu_threads
 from nvsm.train import check_device as train_check_device
 from nvsm.train import evaluate as evaluate_model
 
@@ -284,6 +285,9 @@ class LoadedRun:
         checkpoint: the checkpoint's metadata (everything but the weights).
         pose_config: the render-and-compare schedule of :meth:`predict` (the default of ``nvsm eval``).
         amp: run the backbone under float16 autocast on CUDA (default ``True``; ignored on the CPU).
+        threads: CPU intra-op threads of :meth:`predict` (backbone and fitting; default 1,
+            :func:`nvsm.threads.cpu_threads`: one crop's convolutions are too small to share, and
+            on the 2-core VM torch's 2 threads cost several times the CPU time); ``None``: torch's setting.
     """
 
     def __init__(self, model: PoseModel, checkpoint: dict[str, Any], path: Path):
@@ -294,6 +298,7 @@ class LoadedRun:
         self.checkpoint = {k: v for k, v in checkpoint.items() if k != "state"}
         self.pose_config = PoseConfig()
         self.amp = True
+        self.threads: int | None = 1
         self._estimators: dict[str, PoseEstimator] = {}
         self._reference: tuple[float, float] | None = None
         want = crop_size(self.category, self.crop_scale) if self.category in CROP_SIZES else None
@@ -419,7 +424,7 @@ class LoadedRun:
         for s in range(0, len(prepared), bs):
             part = prepared[s : s + bs]
             x = torch.stack([c.tensor() for c in part]).to(dev)
-            with feature_autocast(dev, self.amp):
+            with cpu_threads(self.threads, dev), feature_autocast(dev, self.amp):
                 fmaps = self.model.features(x)
                 mirrored = self.model.features(x.flip(-1)) if self.pose_config.flip_test else None
             res = est(fmaps.float(), None if mirrored is None else mirrored.float())
