@@ -49,7 +49,7 @@ def main(argv=None) -> dict:
     import torch
 
     import nvsm
-    from nvsm.io import json_text
+    from nvsm.io import json_text, write_json
     from nvsm.predict import jobs_from_paths, predict_jobs
 
     import_s = time.perf_counter() - t
@@ -95,11 +95,9 @@ def main(argv=None) -> dict:
         "folder_photos_per_s": round(len(jobs) / folder_s, 3),
         "folder_cpu_s_per_photo": round(folder_cpu / len(jobs), 4),
     }
-    text = json_text(out, indent=2)
-    print(text)
+    print(json_text(out, indent=2))
     if args.out:
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
+        write_json(args.out, out, "benchmark results")
     return out
 
 
