@@ -36,6 +36,7 @@ import torch
 from nvsm.checks import check_shape
 from nvsm.geometry import Camera, flip_poses, make_poses, pose_to_rotation, rotation_error
 from nvsm.render import rasterize
+from nvsm.threads import threads_of_config
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +88,9 @@ class PoseConfig:
     averaged before the best starts are chosen; refinement then runs on the image alone. Callers pass
     the mirrored image's features (:meth:`PoseEstimator.__call__`'s ``mirrored``); costs one more
     feature pass and grid scoring per image."""
+    threads: int | None = 1
+    """CPU intra-op threads of the scoring and refinement (:func:`nvsm.threads.cpu_threads`: many small
+    operations, which more threads only slow down, most on a shared machine); ``None``: torch's setting."""
 
     @staticmethod
     def nemo() -> PoseConfig:
@@ -325,6 +329,7 @@ class PoseEstimator:
         frags, _, _ = rasterize(self.vertices, self.faces, poses, self.camera, self.cfg.backend)
         return self._loss(s, clu, frags.pix, frags.pix_face, frags.bary, poses.shape[0], img)
 
+    @threads_of_config
     def __call__(self, fmaps: torch.Tensor, mirrored: torch.Tensor | None = None) -> PoseResult:
         """Estimate the pose of each image from its ``(B, D, h, w)`` feature map (any device: moved to
         :attr:`device`, where the :class:`PoseResult` is returned).
