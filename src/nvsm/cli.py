@@ -134,6 +134,15 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
         noise_max=args.noise,
         jpeg_quality_min=args.jpeg_quality,
         lamps=args.lamps,
+        body_paint=args.body_paint,
+        body_hsv_jitter=args.body_hsv_jitter,
+        body_pattern=args.body_pattern,
+        specular_max=args.specular,
+        lighting=args.lighting,
+        background_dir=args.background_dir,
+        background_share=args.background_share,
+        elevation_dist=args.elevation_dist,
+        stretch_max=args.stretch,
     )
     if args.procedural:
         log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
@@ -561,6 +570,15 @@ def _add_data_commands(sub) -> None:
     g.add_argument("--noise", type=float, default=0.0, help="sensor noise std up to this, 0-255 units (0: off)")
     g.add_argument("--jpeg-quality", type=int, default=None, help="re-encode as JPEG at quality between this and 95")
     g.add_argument("--lamps", action="store_true", help="cars: red tail lamps and pale head lamps on every model")
+    g.add_argument("--body-paint", type=float, default=0.0, help="share of images repainted in a real car colour")
+    g.add_argument("--body-hsv-jitter", type=float, default=0.0, help="else the livery's hue/sat/value jitter, 0-1")
+    g.add_argument("--body-pattern", type=float, default=0.0, help="share of images with a random body pattern")
+    g.add_argument("--specular", type=float, default=0.0, help="metallic-like highlight strength up to this (0: off)")
+    g.add_argument("--lighting", choices=("default", "wide"), default="default", help="light direction/strength range")
+    g.add_argument("--background-dir", default=None, help="street photos (or KITTI image_2 + label_2) as backgrounds")
+    g.add_argument("--background-share", type=float, default=1.0, help="share of images on --background-dir photos")
+    g.add_argument("--elevation-dist", choices=("normal", "street"), default="normal", help="street: 80%% in 0-20 deg")
+    g.add_argument("--stretch", type=float, default=0.0, help="per-axis model stretch U(1-s, 1+s) (e.g. 0.1)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_data_synth)

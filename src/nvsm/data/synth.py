@@ -33,6 +33,7 @@ import time
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from nvsm.data import assets as A
+from nvsm.data import realism as R
 from nvsm.data.backgrounds import APT_PACKAGES as BG_PACKAGES
 from nvsm.data.backgrounds import Background, load_backgrounds, random_crop, split_backgrounds
 from nvsm.data.format import Annotation, DatasetWriter
@@ -100,6 +102,25 @@ class SynthConfig:
     lamps: bool = False
     """Cars only: red tail lamps and pale head lamps on every car model (:mod:`nvsm.data.lamps`),
     the front/back cue of real cars that the models' liveries often lack."""
+    # Renders that transfer (:mod:`nvsm.data.realism`; every default: off, the benchmark as it was).
+    body_paint: float = 0.0
+    """Share of images whose body is repainted in a real car paint colour (lamps, glass kept)."""
+    body_hsv_jitter: float = 0.0
+    """Else the body's own livery: hue ``U(-j, j)`` of the circle, saturation and value scaled."""
+    body_pattern: float = 0.0
+    """Share of images whose body gets a random two-colour procedural pattern."""
+    specular_max: float = 0.0
+    """Metallic-like highlight strength ``U(0, specular_max)`` (0: matte, as before)."""
+    lighting: str = "default"
+    """``default`` (:func:`sample_light`) or ``wide`` (:func:`nvsm.data.realism.sample_wide_light`)."""
+    background_dir: str | None = None
+    """A folder of street photos (or KITTI-style ``image_2/`` + ``label_2/``: crops avoid the boxes)."""
+    background_share: float = 1.0
+    """With ``background_dir``: the share of images on its photos (the rest: the default photos)."""
+    elevation_dist: str = "normal"
+    """``normal`` (the ``elevation_*`` fields) or ``street`` (80% in 0-20 degrees, 20% in 20-40)."""
+    stretch_max: float = 0.0
+    """Per-image stretch of the model's width, length and height, each ``U(1 - s, 1 + s)``."""
 
     def crop(self, category: str) -> tuple[int, int]:
         h, w = SYNTH_CROPS[category]
@@ -129,6 +150,8 @@ uniform sampler2D atlas;
 uniform vec3 light_dir;
 uniform float ambient;
 uniform float intensity;
+uniform float specular;
+uniform float shininess;
 in vec2 uv;
 in vec3 cam_position;
 out vec4 colour;
@@ -138,6 +161,11 @@ void main() {
     vec3 normal = normalize(cross(dFdx(cam_position), dFdy(cam_position)));
     float lambert = abs(dot(normal, normalize(light_dir)));
     vec3 c = albedo.rgb * min(1.0, intensity * (ambient + (1.0 - ambient) * lambert));
+    if (specular > 0.0) {  // metallic-like Blinn-Phong highlight (off: the matte shading as before)
+        vec3 v = normalize(-cam_position);
+        vec3 hv = normalize(normalize(light_dir) + v);
+        c = min(c + specular * intensity * pow(abs(dot(normal, hv)), shininess), vec3(1.0));
+    }
     colour = vec4(c, 1.0);
 }
 """
@@ -188,6 +216,7 @@ class MeshRenderer:
             depth_attachment=self.ctx.depth_renderbuffer((w * self.ss, h * self.ss)),
         )
         self._cache: dict[int, Any] = {}
+        self._retextured: set[int] = set()  # cache keys whose GL texture holds a per-image atlas
         self._mgl = moderngl
 
     def _upload(self, mesh: A.TexturedMesh):
@@ -212,24 +241,36 @@ class MeshRenderer:
         light_dir: Sequence[float] = (-0.3, 0.5, 1.0),
         ambient: float = 0.35,
         intensity: float = 1.0,
+        specular: float = 0.0,
+        shininess: float = 32.0,
+        stretch: Sequence[float] | None = None,
+        texture: Image.Image | None = None,
     ) -> np.ndarray:
         """``(H, W, 4)`` uint8 RGBA; ``pose = (azimuth, elevation, theta, distance)`` in radians;
-        ``focal`` and ``principal = (u, v)`` in output pixels."""
+        ``focal`` and ``principal = (u, v)`` in output pixels; ``stretch``: per-axis factors of the
+        object frame; ``texture``: an atlas of the mesh's texture size used for this render only."""
         a, e, t, d = (float(x) for x in pose)
         rot = _rot_z(t) @ _rot_x(e - math.pi / 2) @ _rot_z(-a)
         centre = d * np.array([math.cos(e) * math.sin(a), -math.cos(e) * math.cos(a), math.sin(e)])
         view = np.eye(4)
         view[:3, :3], view[:3, 3] = rot, -rot @ centre
+        if stretch is not None:
+            view[:3, :3] = rot @ np.diag(np.asarray(stretch, dtype=np.float64))
         h, w = self.size
         ss = self.ss
         proj = gl_projection(focal * ss, w * ss, h * ss, principal[0] * ss, principal[1] * ss)
         with self.ctx:  # this context must be current (other moderngl contexts may exist)
-            return self._draw(mesh, proj, view, light_dir, ambient, intensity)
+            return self._draw(mesh, proj, view, light_dir, ambient, intensity, specular, shininess, texture)
 
-    def _draw(self, mesh, proj, view, light_dir, ambient, intensity) -> np.ndarray:
+    def _draw(self, mesh, proj, view, light_dir, ambient, intensity, specular, shininess, texture) -> np.ndarray:
         h, w = self.size
         ss = self.ss
         vao, tex, _ = self._upload(mesh)
+        if texture is not None or id(mesh) in self._retextured:
+            img = (texture or mesh.texture).convert("RGBA").transpose(Image.Transpose.FLIP_TOP_BOTTOM)
+            tex.write(img.tobytes())
+            tex.build_mipmaps()
+            (self._retextured.add if texture is not None else self._retextured.discard)(id(mesh))
         self.fbo.use()
         self.ctx.enable(self._mgl.DEPTH_TEST)
         self.ctx.disable(self._mgl.CULL_FACE)
@@ -241,6 +282,8 @@ class MeshRenderer:
         self.prog["light_dir"].value = tuple(float(x) for x in light_dir)
         self.prog["ambient"].value = float(ambient)
         self.prog["intensity"].value = float(intensity)
+        self.prog["specular"].value = float(specular)
+        self.prog["shininess"].value = float(shininess)
         vao.render(self._mgl.TRIANGLES)
         px = np.frombuffer(self.fbo.read(components=4), dtype=np.uint8).reshape(h * ss, w * ss, 4)[::-1]
         if ss > 1:  # box-filter down: premultiplied colour (background is transparent black)
@@ -484,6 +527,7 @@ def build_synth(
     for c in cfg.categories:
         if c not in SYNTH_CROPS:
             raise ValueError(f"category: the rendered benchmark has {sorted(SYNTH_CROPS)}, not {c!r}")
+    R.check_config(cfg)
     DatasetWriter.check_target(out, overwrite)  # before the backgrounds and meshes are loaded
     backgrounds = load_backgrounds()
     if not backgrounds:
@@ -527,8 +571,12 @@ def build_synth(
             names = [m.spec.name for m in ms]
             tr_idx, te_idx = split_instances(names, cfg, cat)
             generator["instances"][cat] = {"train": [names[i] for i in tr_idx], "test": [names[i] for i in te_idx]}
-            generator["cuboid_ranges"][cat] = [list(r) for r in cuboid_dimensions_from_points(shapes[cat])]
+            shown = R.stretched_point_sets(shapes[cat], cfg.stretch_max, _rng(cfg.seed, "stretch-ranges", cat))
+            generator["cuboid_ranges"][cat] = [list(r) for r in cuboid_dimensions_from_points(shown)]
             size = cfg.crop(cat)
+            street = R.StreetBackgrounds(cfg.background_dir, size, cfg.seed) if cfg.background_dir else None
+            if street is not None:
+                generator["street_backgrounds"] = {s: [p.name for p in ps] for s, ps in street.splits.items()}
             h, w = size
             renderer = MeshRenderer(size, cfg.supersample)
             focal = CANONICAL_FOCAL * cfg.scale
@@ -548,8 +596,13 @@ def build_synth(
                         h / 2 + rng.uniform(-1, 1) * cfg.principal_jitter * h,
                     )
                     light = sample_light(rng)
-                    rgba = renderer.render(mesh, pose, focal, pr, **light)
+                    draw = R.draw_image(cfg, mesh.texture, pose, light, partial(_rng, cfg.seed, cat, split, i))
+                    pose, light = draw.pose, draw.light
+                    rgba = renderer.render(mesh, pose, focal, pr, **light, **draw.render)
                     bg = random_crop(bgs[int(rng.integers(len(bgs)))], size, rng)
+                    brng = _rng(cfg.seed, cat, split, i, "background")
+                    if street is not None and brng.random() < cfg.background_share:
+                        bg = street.crop(split, brng)
                     prng = _rng(cfg.seed, cat, split, i, "photometric")  # own stream: the defaults stay as they were
                     img = composite(jitter_body_colour(rgba, cfg.body_colour_jitter, prng), bg)
                     mask = rgba[..., 3] >= 128
@@ -585,7 +638,7 @@ def build_synth(
                             source=source,
                             occlusion_level=int(level),
                             occlusion=float(frac),
-                            extra={"light": light, "base_image": f"{i:05d}"},
+                            extra={"light": light, "base_image": f"{i:05d}", **draw.extra},
                         )
                         writer.add(
                             rec, Image.fromarray(im), split=split, mask=Image.fromarray((mask * 255).astype(np.uint8))
