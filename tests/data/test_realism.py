@@ -184,3 +184,64 @@ def test_stretched_render_matches_stretched_vertices():
     got = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
     assert max(abs(a - b) for a, b in zip(got, boxes[0])) <= 1.5
     assert max(abs(a - b) for a, b in zip(got, boxes[1])) > 2.0
+
+
+def _street_folder(root):
+    (root / "image_2").mkdir(parents=True)
+    (root / "label_2").mkdir()
+    img = np.random.default_rng(0).integers(60, 160, (120, 400, 3)).astype(np.uint8)
+    Image.fromarray(img).save(root / "image_2" / "000000.png")
+    (root / "label_2" / "000000.txt").write_text("Car 0.00 0 0.0 150 30 250 100 1.5 1.6 3.9 0 1.6 20 0\n")
+    return root
+
+
+@pytest.mark.slow
+def test_build_with_every_option_keeps_the_annotation_right(tmp_path):
+    """A procedural build with every option on: elevations from the street distribution, each
+    record's stretch stored and its mask where the pose projects the stretched mesh, the cuboid
+    ranges those of the stretched shapes; the backgrounds folder at share 0 changes no image."""
+    from nvsm.data.format import Dataset
+    from nvsm.data.synth import _rng, build_synth, load_instances
+    from nvsm.geometry import Camera, make_poses, project_points
+    from nvsm.mesh import cuboid_dimensions_from_points
+
+    street = _street_folder(tmp_path / "street")
+    base = dict(categories=("car",), n_train=6, n_test=1, scale=0.25, seed=2, procedural=True, occlusion_levels=(0,))
+    cfg = SynthConfig(
+        **base,
+        body_paint=0.5,
+        body_pattern=0.2,
+        specular_max=0.5,
+        lighting="wide",
+        background_dir=str(street),
+        elevation_dist="street",
+        stretch_max=0.1,
+    )
+    ds = Dataset(build_synth(tmp_path / "all", cfg, progress=False))
+    meshes = {m.spec.name: m for m in load_instances("car", cfg)}
+    split = ds.split("car", "train")
+    for r in split.records:
+        assert 0.0 <= math.degrees(r.elevation) <= 40.0 + 1e-9
+        f = np.asarray(r.extra["stretch"])
+        assert f.shape == (3,) and np.all(np.abs(f - 1) <= 0.1)
+        cam = Camera(r.focal, (r.height, r.width), torch.tensor(r.principal, dtype=torch.float64))
+        v = torch.from_numpy(meshes[r.instance].vertices * f).double()
+        uv = project_points(v, make_poses(*r.pose, dtype=torch.float64), cam)[0][0].numpy()
+        ys, xs = np.nonzero(np.asarray(Image.open(split.mask_path(r))) > 127)
+        x0, x1 = max(0, uv[:, 0].min()), min(r.width, uv[:, 0].max())
+        y0, y1 = max(0, uv[:, 1].min()), min(r.height, uv[:, 1].max())
+        assert abs(xs.min() - x0) <= 1.5 and abs(xs.max() + 1 - x1) <= 1.5
+        assert abs(ys.min() - y0) <= 1.5 and abs(ys.max() + 1 - y1) <= 1.5
+    shapes = [m.vertices for m in meshes.values()]
+    want = cuboid_dimensions_from_points(R.stretched_point_sets(shapes, 0.1, _rng(2, "stretch-ranges", "car")))
+    np.testing.assert_allclose(ds.meta["generator"]["cuboid_ranges"]["car"], want)
+    assert ds.meta["generator"]["street_backgrounds"]["train"] == ["000000.png"]
+
+    plain = Dataset(build_synth(tmp_path / "plain", SynthConfig(**base), progress=False))
+    off = Dataset(
+        build_synth(
+            tmp_path / "off", SynthConfig(**base, background_dir=str(street), background_share=0.0), progress=False
+        )
+    )
+    assert plain.meta["content_sha256"] == off.meta["content_sha256"]
+    assert plain.meta["content_sha256"] != ds.meta["content_sha256"]
