@@ -121,6 +121,23 @@ def _pattern(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
     return a * mix + b * (1 - mix)
 
 
+_PREPARED: dict[int, tuple[Image.Image, tuple[np.ndarray, ...]]] = {}
+
+
+def _prepared(texture: Image.Image) -> tuple[np.ndarray, ...]:
+    """``(RGBA uint8, RGB float32, keep (H, W, 1), shading (H, W, 1))`` of an atlas, computed once
+    per atlas object (the last 64 kept; the atlas is held so that its ``id`` stays unique)."""
+    hit = _PREPARED.get(id(texture))
+    if hit is None or hit[0] is not texture:
+        tex = np.asarray(texture.convert("RGBA"))
+        rgb = tex[..., :3].astype(np.float32)
+        keep = keep_mask(tex)[..., None]
+        if len(_PREPARED) >= 64:
+            _PREPARED.clear()
+        hit = _PREPARED[id(texture)] = (texture, (tex, rgb, keep, _shading(rgb, 1 - keep[..., 0])))
+    return hit[1]
+
+
 def body_texture(
     texture: Image.Image, rng: np.random.Generator, paint: float, jitter: float, pattern: float
 ) -> Image.Image:
@@ -130,14 +147,12 @@ def body_texture(
     ``paint`` a paint colour (:data:`PAINTS`), else the livery's hue/saturation/value jittered by
     ``jitter`` (returned unchanged when ``jitter`` is 0). Lamps and dark texels keep their colour.
     """
-    tex = np.asarray(texture.convert("RGBA"))
-    rgb = tex[..., :3].astype(np.float32)
-    keep = keep_mask(tex)[..., None]
+    tex, rgb, keep, shade = _prepared(texture)
     u = rng.random()
     if u < pattern:
-        new = _pattern(tex.shape[:2], rng) * _shading(rgb, 1 - keep[..., 0])
+        new = _pattern(tex.shape[:2], rng) * shade
     elif u < pattern + paint:
-        new = _paint(rng) * _shading(rgb, 1 - keep[..., 0])
+        new = _paint(rng) * shade
     elif jitter > 0:
         new = _hsv_jitter(rgb, jitter, rng)
     else:
