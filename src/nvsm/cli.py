@@ -241,7 +241,9 @@ def cmd_data_split(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             progress=not args.no_progress,
         )
-        print(dataset_card(out))
+        card = dataset_card(out)
+        write_text(Path(out) / "CARD.md", card, "dataset card")
+        print(card)
         return 0
     if args.extra_labelled or args.extra_unlabelled:
         log.error("--extra-labelled, --extra-unlabelled: only with --out (a protocol dataset)")

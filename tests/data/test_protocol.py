@@ -124,6 +124,7 @@ def test_cli_protocol_dataset(sources, tmp_path, caplog):
     argv = ["data", "split", "--data", str(real), "--category", "car", "--shots", "20", "--out", str(out)]
     assert main(argv + ["--extra-labelled", str(rendered), "--no-progress"]) == 0
     assert len(ids(Dataset(out), "train")) == 30 and len(ids(Dataset(out), POOL_SPLIT)) == 44
+    assert "| pool |" in (out / "CARD.md").read_text()
     assert main(argv) == 2  # exists: --overwrite
     assert "exists; pass --overwrite" in caplog.text
     assert (
