@@ -14,6 +14,7 @@ from PIL import Image
 
 from nvsm.cli import main
 from nvsm.data.format import Annotation, Dataset, DatasetError, DatasetWriter
+from nvsm.data.kitti import convert_kitti
 from nvsm.data.protocol import POOL_SPLIT, parse_source, protocol_dataset
 from nvsm.data.splits import load_split
 
@@ -164,3 +165,21 @@ def test_extra_pool_leaves_out_known_cars_and_refuses_held_out_ones(sources, tmp
     assert ids(ds, POOL_SPLIT) == (ids(Dataset(real), "train") - lab) | {"rnew_000"}
     with pytest.raises(DatasetError, match="rtest_000.*held-out"):
         protocol_dataset(real, tmp_path / "q", "car", 7, extra_unlabelled=[f"{loose}:test"])
+
+
+KITTI_DEV = Path(os.environ.get("NVSM_SHARED", Path(__file__).resolve().parents[3] / "shared")) / "data" / "kitti_dev"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not (KITTI_CARS / "dataset.json").is_file() or not (KITTI_DEV / "label_2").is_dir(),
+    reason="the KITTI dev frames and their converted cars are not here",
+)
+def test_real_kitti_more_unlabelled_cars(tmp_path):
+    """The frames' other cars (looser filters, same frame split) join the pool; none of a test frame."""
+    loose = convert_kitti(KITTI_DEV, tmp_path / "loose", scale=0.5, min_box_side=20, max_truncation=0.6, progress=False)
+    ds = Dataset(protocol_dataset(KITTI_CARS, tmp_path / "p", "car", 7, extra_unlabelled=[str(loose)], progress=False))
+    test_frames = set(Dataset(KITTI_CARS).meta["generator"]["frames"]["test"])
+    pool = ds.split("car", POOL_SPLIT).records
+    assert len(pool) == len(Dataset(loose).split("car", "train").records) - 7 > 64 - 7
+    assert not {r.id.split("_")[0] for r in pool} & test_frames
