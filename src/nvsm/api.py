@@ -473,6 +473,8 @@ def evaluate(
     progress: bool = True,
     amp: bool = True,
     flip_test: bool = False,
+    front_back: bool = False,
+    front_back_diagonal: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a run on a dataset split: the metrics dict ``nvsm eval`` writes as JSON.
 
@@ -484,6 +486,8 @@ def evaluate(
             ``"nemo"`` (NeMo's 300 steps).
         steps, starts, backend: :class:`~nvsm.pose.PoseConfig` overrides.
         flip_test: test-time mirroring of the initial grid (:attr:`nvsm.pose.PoseConfig.flip_test`).
+        front_back, front_back_diagonal: the front/back decision (:attr:`nvsm.pose.PoseConfig.frontback`,
+            :mod:`nvsm.frontback`) and its mirrored candidates.
         limit: evaluate only the first ``limit`` records.
         device: where the backbone and the pose estimation run (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...).
         progress: tqdm progress bars.
@@ -521,6 +525,8 @@ def evaluate(
     if starts is not None:
         pc.starts = starts
     pc.flip_test = bool(flip_test)
+    pc.frontback = bool(front_back or front_back_diagonal)
+    pc.frontback_diagonal = bool(front_back_diagonal)
     recs = list(sp.records)[:limit] if limit else None
     t0 = time.perf_counter()
     res = evaluate_model(loaded.model, sp, pc, device=device, progress=progress, records=recs, amp=amp)

@@ -439,6 +439,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         amp=not args.no_amp,
         flip_test=args.flip_test,
+        front_back=args.front_back,
+        front_back_diagonal=args.front_back_diagonal,
     )
     res.update({"run": str(args.run), "data": str(args.data)})
     stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}"  # a partial or shorter one keeps the full one
@@ -446,6 +448,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         f"_{k}{v}" for k, v in (("steps", args.steps), ("starts", args.starts), ("limit", args.limit)) if v is not None
     )
     stem += "_flip" if args.flip_test else ""
+    stem += "_fbd" if args.front_back_diagonal else "_fb" if args.front_back else ""
     write_text(out / f"{stem}.json", json_text(res, indent=2) + "\n", "evaluation")
     md = metrics_markdown(
         res, f"{res['method']} on {args.data} {res['category']}/{args.split} ({args.schedule} schedule)"
@@ -473,6 +476,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
     except ValueError as exc:
         log.error("%s", exc)
         return 2
+    run.pose_config.frontback = bool(args.front_back or args.front_back_diagonal)
+    run.pose_config.frontback_diagonal = bool(args.front_back_diagonal)
     records = predict_jobs(run, jobs, device=args.device, viz=args.viz, progress=not args.no_progress)
     if out is not None:
         write_results(records, out)
@@ -715,6 +720,7 @@ def _add_training_commands(sub) -> None:
         action="store_true",
         help="score the initial grid on each crop and on its mirror at the mirrored poses (PoseConfig.flip_test)",
     )
+    _add_front_back_flags(p)
     p.add_argument("--backend", default="auto")
     p.add_argument("--limit", type=_at_least_1, default=None, help="evaluate only the first N images")
     p.add_argument(
@@ -844,6 +850,21 @@ def _add_bench_command(sub) -> None:
     p.set_defaults(func=cmd_bench)
 
 
+def _add_front_back_flags(p: argparse.ArgumentParser) -> None:
+    """``--front-back`` and ``--front-back-diagonal`` (:attr:`nvsm.pose.PoseConfig.frontback`)."""
+    p.add_argument(
+        "--front-back",
+        action="store_true",
+        help="after render-and-compare, refine each pose's twin turned 180 degrees in azimuth and keep the "
+        "lower loss (PoseConfig.frontback, nvsm.frontback)",
+    )
+    p.add_argument(
+        "--front-back-diagonal",
+        action="store_true",
+        help="--front-back with the front/back and left/right mirrored poses as candidates too",
+    )
+
+
 def _add_predict_command(sub) -> None:
     """``nvsm predict``."""
     p = sub.add_parser(
@@ -888,6 +909,7 @@ def _add_predict_command(sub) -> None:
     )
     p.add_argument("--out", default=None, metavar="FILE.jsonl|.csv", help="also write the records here")
     p.add_argument("--device", default="cpu", help="where the backbone and the pose fitting run (cpu, cuda, ...)")
+    _add_front_back_flags(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_predict)
 

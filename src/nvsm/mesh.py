@@ -1,4 +1,5 @@
-"""The neural cuboid: a closed box of six gridded faces whose vertices carry features.
+"""The neural mesh: a closed box of six gridded faces whose vertices carry features, or that box
+moved onto a category's mean shape.
 
 NeMo and NVSM represent every object category by one cuboid (NeMo's ``CreateCuboidMesh.py``,
 ``--mesh_d single``), sized per category and gridded so that it has about ``R = 1000`` vertices:
@@ -12,13 +13,20 @@ NeMo and NVSM represent every object category by one cuboid (NeMo's ``CreateCubo
   (outward normals).
 
 A unit cube with ``R = 1000`` gives 13 samples per axis, 1014 vertices and 1728 faces (NeMo's count).
+
+**The car-shaped mesh** (``kind="car"``, not in the paper): the same grid, each vertex ``p`` moved
+along the ray from the box centre ``c`` through it, ``p' = c + s_p (p - c)``, onto the mean outer
+surface of the category's training models (:func:`radial_mean_surface`). Its faces, vertex count,
+sheets and winding are the cuboid's; duplicated edge vertices move alike (same ray), so the mesh stays
+closed. Unlike the cuboid it is not the same both ways round: a car's front and back differ in
+silhouette (bonnet against boot, windscreen against rear window).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -42,16 +50,23 @@ CATEGORY_DIMENSIONS: dict[str, tuple[Range, Range, Range]] = {
 """Default per-category cuboid ranges ``(x_range, y_range, z_range)``."""
 
 
+MESH_KINDS = ("cuboid", "car")
+"""The neural meshes: NeMo's ``"cuboid"``, or the ``"car"``-shaped one (the module docstring)."""
+
+
 @dataclass
 class CuboidMesh:
-    """A cuboid triangle mesh.
+    """The neural mesh: the gridded cuboid, or the cuboid moved radially (``kind="car"``).
 
     Attributes:
         vertices: ``(V, 3)`` float32 positions in the object frame.
         faces: ``(F, 3)`` int64 vertex indices, counter-clockwise seen from outside.
-        ranges: the box ``((x0, x1), (y0, y1), (z0, z1))``.
-        sheet: ``(V,)`` int64, which of the six faces (0..5: -x, +x, -y, +y, -z, +z) each vertex lies on.
+        ranges: the box ``((x0, x1), (y0, y1), (z0, z1))`` (the car-shaped mesh lies inside it).
+        sheet: ``(V,)`` int64, which of the six cuboid faces (0..5: -x, +x, -y, +y, -z, +z) each
+            vertex lies on (before any radial move).
         n_target: the target vertex count it was built with.
+        kind: one of :data:`MESH_KINDS`.
+        radial: ``(V,)`` float32 radial scales ``s_p`` of the car-shaped mesh (``None`` for the cuboid).
     """
 
     vertices: torch.Tensor
@@ -59,6 +74,8 @@ class CuboidMesh:
     ranges: tuple[Range, Range, Range]
     sheet: torch.Tensor
     n_target: int = 1000
+    kind: str = "cuboid"
+    radial: torch.Tensor | None = None
 
     @property
     def n_vertices(self) -> int:
@@ -69,17 +86,24 @@ class CuboidMesh:
         return int(self.faces.shape[0])
 
     def to(self, device: torch.device | str) -> CuboidMesh:
-        return CuboidMesh(
-            self.vertices.to(device), self.faces.to(device), self.ranges, self.sheet.to(device), self.n_target
+        return replace(
+            self,
+            vertices=self.vertices.to(device),
+            faces=self.faces.to(device),
+            sheet=self.sheet.to(device),
+            radial=None if self.radial is None else self.radial.to(device),
         )
 
     def to_dict(self) -> dict:
-        """A JSON-friendly description from which :func:`make_cuboid` rebuilds the same mesh."""
-        return {"ranges": [list(r) for r in self.ranges], "n_target": self.n_target}
+        """A JSON-friendly description from which :meth:`from_dict` rebuilds the same mesh."""
+        d: dict = {"ranges": [list(r) for r in self.ranges], "n_target": self.n_target, "kind": self.kind}
+        if self.radial is not None:
+            d["radial"] = [float(x) for x in self.radial.tolist()]
+        return d
 
     @staticmethod
     def from_dict(d: dict) -> CuboidMesh:
-        return make_cuboid(*[tuple(r) for r in d["ranges"]], n_vertices=int(d["n_target"]))
+        return build_mesh([tuple(r) for r in d["ranges"]], int(d["n_target"]), d.get("kind", "cuboid"), d.get("radial"))
 
 
 def _check_range(r: Sequence[float], name: str) -> Range:
@@ -144,6 +168,139 @@ def make_cuboid(
     return mesh
 
 
+def build_mesh(
+    ranges: Sequence[Sequence[float]],
+    n_vertices: int = 1000,
+    kind: str = "cuboid",
+    radial: Sequence[float] | np.ndarray | torch.Tensor | None = None,
+) -> CuboidMesh:
+    """The neural mesh of a :class:`CuboidMesh` description: the cuboid ``ranges`` with about
+    ``n_vertices`` vertices, moved by the radial scales ``radial (V,)`` when ``kind="car"``.
+
+    Raises:
+        ValueError: unknown ``kind``; ``radial`` missing for ``"car"``, given for ``"cuboid"``, or not
+            one positive finite scale per vertex.
+    """
+    if kind not in MESH_KINDS:
+        raise ValueError(f"mesh: one of {MESH_KINDS}, got {kind!r}")
+    mesh = make_cuboid(*ranges, n_vertices=n_vertices)
+    if kind == "cuboid":
+        if radial is not None:
+            raise ValueError("radial: only the car-shaped mesh has radial scales")
+        return mesh
+    if radial is None:
+        raise ValueError("radial: the car-shaped mesh needs its radial scales (radial_mean_surface)")
+    return deform_radially(mesh, radial, kind)
+
+
+def box_centre(ranges: Sequence[Sequence[float]]) -> np.ndarray:
+    """``(3,)`` float64 centre of the box ``((x0, x1), (y0, y1), (z0, z1))``."""
+    return np.array([(float(lo) + float(hi)) / 2.0 for lo, hi in ranges])
+
+
+def deform_radially(
+    mesh: CuboidMesh, radial: Sequence[float] | np.ndarray | torch.Tensor, kind: str = "car"
+) -> CuboidMesh:
+    """``mesh`` with every vertex ``p`` moved to ``c + s_p (p - c)`` (``c``: the box centre, ``s_p``:
+    ``radial (V,)``, positive); faces, sheets and ranges unchanged."""
+    s = torch.as_tensor(np.asarray(radial, dtype=np.float32).reshape(-1))
+    if s.shape[0] != mesh.n_vertices or not bool(torch.isfinite(s).all()) or not bool((s > 0).all()):
+        raise ValueError(
+            f"radial: need {mesh.n_vertices} positive finite scales (one per vertex), got {s.shape[0]} values"
+        )
+    c = torch.from_numpy(box_centre(mesh.ranges)).float()
+    verts = c + s[:, None] * (mesh.vertices - c)
+    return replace(mesh, vertices=verts.float(), kind=kind, radial=s.clone())
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """``(n, 3)`` points drawn uniformly by area on the triangles ``faces`` of ``vertices`` (seeded)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    tri = v[np.asarray(faces, dtype=np.int64)]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if not area.sum() > 0:
+        raise ValueError("faces: the model has no area")
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(tri), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    flip = r1 + r2 > 1
+    r1, r2 = np.where(flip, 1 - r1, r1), np.where(flip, 1 - r2, r2)
+    t = tri[pick]
+    return t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+
+
+def _outer_radius(dirs: np.ndarray, points: np.ndarray, centre: np.ndarray, cone_deg: float) -> np.ndarray:
+    """``(V,)`` the largest distance from ``centre`` of the ``points`` within ``cone_deg`` of each unit
+    direction ``dirs (V, 3)`` (the cone doubles until it holds a point)."""
+    rel = points - centre
+    rad = np.linalg.norm(rel, axis=1)
+    u = rel / np.maximum(rad, 1e-12)[:, None]
+    out = np.zeros(len(dirs))
+    todo = np.arange(len(dirs))
+    cone = cone_deg
+    while todo.size and cone <= 180.0:
+        cos = np.cos(np.radians(cone))
+        for lo in range(0, todo.size, 256):
+            idx = todo[lo : lo + 256]
+            hit = (dirs[idx] @ u.T) >= cos  # (k, N)
+            out[idx] = np.where(hit, rad[None, :], 0.0).max(1)
+        todo = todo[out[todo] <= 0]
+        cone *= 2
+    return out
+
+
+def radial_mean_surface(
+    mesh: CuboidMesh,
+    shapes: Sequence[tuple[np.ndarray, np.ndarray]],
+    points_per_model: int = 20000,
+    cone_deg: float = 6.0,
+    smooth: int = 2,
+    seed: int = 0,
+) -> np.ndarray:
+    """Radial scales that move the cuboid's vertices onto the models' mean outer surface.
+
+    For each vertex ``p`` (ray ``d`` from the box centre ``c``) and each model, the model's outer
+    radius along ``d`` is the largest distance from ``c`` of its surface samples (``points_per_model``,
+    area-uniform, seeded by ``seed`` and the model's index) within ``cone_deg`` of ``d``; the radii are
+    averaged over the models, smoothed ``smooth`` times over the grid's neighbours (duplicated edge
+    vertices as one) and divided by ``|p - c|``, at most 1 (the mesh stays inside the box).
+
+    Args:
+        mesh: the category's cuboid.
+        shapes: ``(vertices (N, 3), faces (F, 3))`` of each training model in the object frame.
+
+    Returns:
+        ``(V,)`` float32 scales in ``(0, 1]`` (deterministic for the same inputs).
+    """
+    if not shapes:
+        raise ValueError("shapes: no models to take the mean surface of")
+    c = box_centre(mesh.ranges)
+    rel = mesh.vertices.double().numpy() - c
+    norm = np.linalg.norm(rel, axis=1)
+    dirs = rel / norm[:, None]
+    radii = np.mean(
+        [
+            _outer_radius(dirs, sample_surface(v, f, points_per_model, seed + i), c, cone_deg)
+            for i, (v, f) in enumerate(shapes)
+        ],
+        axis=0,
+    )
+    key = np.round(mesh.vertices.double().numpy(), 6)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    n_u = int(inv.max()) + 1
+    r_u = np.bincount(inv, radii, n_u) / np.bincount(inv, None, n_u)
+    f = inv[mesh.faces.numpy()]
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    edges = np.unique(np.sort(edges, axis=1), axis=0)
+    deg = np.bincount(edges.reshape(-1), None, n_u)
+    for _ in range(smooth):
+        nb = np.bincount(edges[:, 0], r_u[edges[:, 1]], n_u) + np.bincount(edges[:, 1], r_u[edges[:, 0]], n_u)
+        r_u = 0.5 * r_u + 0.5 * nb / np.maximum(deg, 1)
+    scale = np.clip(r_u[inv] / norm, 1e-3, 1.0)
+    return scale.astype(np.float32)
+
+
 def shortest_interval(values: np.ndarray, coverage: float = 0.99) -> Range:
     """The shortest interval holding ``coverage`` of the values (NeMo's ``linear_coverage``)."""
     v = np.sort(np.asarray(values, dtype=np.float64).reshape(-1))
@@ -199,11 +356,12 @@ def vertex_visibility(
 
     A vertex is visible when it projects inside the image and at least one face that holds it wins a
     pixel of the z-buffer at the camera's resolution (self-occlusion; NeuralVS's rule). For a convex
-    mesh rendered at a resolution where each face covers pixels, this is exactly front-facing-ness.
+    mesh rendered at a resolution where each face covers pixels, this is exactly front-facing-ness;
+    the rule needs no convexity (the car-shaped mesh's hidden hollows are hidden).
     Use the image resolution (not a coarse feature grid) for reliable results.
 
     Args:
-        mesh: the cuboid.
+        mesh: the neural mesh (cuboid or car-shaped: any closed mesh).
         poses: ``(B, 4)`` poses.
         camera: a :class:`nvsm.geometry.Camera`; its ``image_size`` is the z-buffer's resolution.
         backend: rasteriser backend (``"auto"``, ``"torch"``, ``"gl"``).

@@ -20,7 +20,7 @@ from nvsm.backbones import build_backbone
 from nvsm.geometry import Camera
 from nvsm.io import CheckpointError, load_checkpoint, save_checkpoint
 from nvsm.memory import ClutterBank, VertexMemory
-from nvsm.mesh import CuboidMesh, make_cuboid
+from nvsm.mesh import MESH_KINDS, CuboidMesh, build_mesh
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.version import __version__
 
@@ -48,6 +48,10 @@ class ModelConfig:
             ``imagenet_strides``, :meth:`nvsm.backbones.FeatureExtractor.pretrained_features`, whose
             channel count replaces ``dim``; the ``anchors`` method: no training of the features).
         imagenet_strides: the trunk strides of ``feature_source="imagenet"``.
+        mesh: the neural mesh, one of :data:`nvsm.mesh.MESH_KINDS` (``"cuboid"``: the paper's).
+        mesh_radial: the car-shaped mesh's ``(V,)`` radial scales (:func:`nvsm.mesh.radial_mean_surface`),
+            stored here so that a saved model rebuilds its mesh without the car models; ``None`` for
+            the cuboid.
     """
 
     category: str
@@ -61,11 +65,19 @@ class ModelConfig:
     clutter_size: int = 2560
     feature_source: str = "trained"
     imagenet_strides: tuple[int, ...] = (8, 16)
+    mesh: str = "cuboid"
+    mesh_radial: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.feature_source not in ("trained", "imagenet"):
             raise ValueError(f"feature_source: 'trained' or 'imagenet', got {self.feature_source!r}")
+        if self.mesh not in MESH_KINDS:
+            raise ValueError(f"mesh: one of {MESH_KINDS}, got {self.mesh!r}")
+        if (self.mesh == "car") != (self.mesh_radial is not None):
+            raise ValueError(f"mesh_radial: needed with mesh='car' and only then (mesh={self.mesh!r})")
         self.imagenet_strides = tuple(int(x) for x in self.imagenet_strides)
+        if self.mesh_radial is not None:
+            self.mesh_radial = tuple(float(x) for x in self.mesh_radial)
 
     @property
     def feature_dim(self) -> int:
@@ -80,6 +92,8 @@ class ModelConfig:
         d = asdict(self)
         d["cuboid_ranges"] = [list(r) for r in self.cuboid_ranges]
         d["crop_size"] = list(self.crop_size)
+        if self.mesh_radial is not None:
+            d["mesh_radial"] = list(self.mesh_radial)
         return d
 
     @staticmethod
@@ -93,7 +107,7 @@ class ModelConfig:
 
 
 class PoseModel(torch.nn.Module):
-    """Backbone + neural cuboid + vertex and clutter banks.
+    """Backbone + neural mesh (cuboid or car-shaped, :attr:`ModelConfig.mesh`) + vertex and clutter banks.
 
     Args:
         config: the :class:`ModelConfig`.
@@ -105,7 +119,7 @@ class PoseModel(torch.nn.Module):
 
         self.config = config
         self.backbone = build_backbone(config.backbone, dim=config.dim, pretrained=pretrained)
-        self.mesh: CuboidMesh = make_cuboid(*config.cuboid_ranges, n_vertices=config.n_vertices)
+        self.mesh: CuboidMesh = build_mesh(config.cuboid_ranges, config.n_vertices, config.mesh, config.mesh_radial)
         self.register_buffer("vertices", self.mesh.vertices.clone())
         self.register_buffer("faces", self.mesh.faces.clone())
         self.memory = VertexMemory(self.mesh.n_vertices, config.feature_dim, momentum=config.momentum)

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from nvsm import frontback
 from nvsm.checks import check_shape
 from nvsm.geometry import Camera, flip_poses, make_poses, pose_to_rotation, rotation_error
 from nvsm.render import rasterize
@@ -88,6 +89,15 @@ class PoseConfig:
     the mirrored image's features (:meth:`PoseEstimator.__call__`'s ``mirrored``); costs one more
     feature pass and grid scoring per image."""
 
+    frontback: bool = False
+    """After refinement, compare each prediction with its twin turned by pi in azimuth, both refined,
+    and keep the lower loss (:mod:`nvsm.frontback`; not in the paper). Costs one more refinement per
+    candidate."""
+    frontback_diagonal: bool = False
+    """With ``frontback``: also the front/back and left/right mirrored poses as candidates."""
+    frontback_steps: int | None = None
+    """Adam steps per front/back candidate (``None``: ``steps``)."""
+
     @staticmethod
     def nemo() -> PoseConfig:
         """NeMo's own schedule: 144 initial poses, the best one refined by 300 Adam steps with
@@ -114,6 +124,9 @@ class PoseResult:
     confidence: torch.Tensor
     init: torch.Tensor
     failed: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.bool))
+    turned: torch.Tensor | None = None
+    """With ``PoseConfig.frontback``: ``(B,)`` int64, 0 where the prediction was kept, ``k >= 1`` where
+    front/back candidate ``k - 1`` (:func:`nvsm.frontback.twin_poses`) replaced it."""
 
 
 class PoseEstimator:
@@ -368,4 +381,9 @@ class PoseEstimator:
             log.warning("pose refinement produced NaN for %d image(s); keeping their initial poses", int(failed.sum()))
             poses = torch.where(failed[:, None], init, poses)
             loss = torch.where(failed, grid.gather(1, best[:, None])[:, 0], loss)
-        return PoseResult(poses=poses, confidence=1.0 - loss, init=init, failed=failed)
+        turned = None
+        if self.cfg.frontback:  # the front/back decision (nvsm.frontback)
+            poses, loss, turned = frontback.decide(
+                self, fmaps, poses, loss, self.cfg.frontback_diagonal, self.cfg.frontback_steps
+            )
+        return PoseResult(poses=poses, confidence=1.0 - loss, init=init, failed=failed, turned=turned)

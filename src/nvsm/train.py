@@ -34,12 +34,13 @@ from tqdm import tqdm
 from nvsm import dist
 from nvsm.data.format import Annotation, Dataset, DatasetError, Split
 from nvsm.data.images import PoseImages
+from nvsm.data.shapes import mesh_radial_for
 from nvsm.data.splits import select_records
 from nvsm.devices import feature_autocast
 from nvsm.geometry import pose_error, pose_metrics, project_points
 from nvsm.losses import vertex_contrastive_terms
 from nvsm.memory import sample_features
-from nvsm.mesh import CATEGORY_DIMENSIONS, vertex_visibility
+from nvsm.mesh import CATEGORY_DIMENSIONS, MESH_KINDS, vertex_visibility
 from nvsm.metrics import VIEWPOINTS, coarse_markdown, coarse_viewpoint_metrics, viewpoint_bin
 from nvsm.model import ModelConfig, PoseModel
 from nvsm.parallel import data_parallel
@@ -71,6 +72,13 @@ class TrainConfig:
     backbone: str = setting("effnet-lite0", help="the feature extractor (nvsm.backbones registry)", section="model")
     dim: int = setting(128, help="feature channels", section="model", low=1)
     n_vertices: int = setting(1000, help="vertices of the neural cuboid", section="model", low=1)
+    mesh: str = setting(
+        "cuboid",
+        help="the neural mesh: cuboid (the paper's) or car (the cuboid moved onto the mean surface of "
+        "the dataset's training car models; not the same both ways round)",
+        section="model",
+        choices=MESH_KINDS,
+    )
     epochs: int = setting(
         40,
         help="passes over the labelled images (one step each when shots <= batch_size)",
@@ -169,8 +177,13 @@ def model_config_for(cfg: TrainConfig, ds: Dataset, split: Split) -> ModelConfig
         ranges = CATEGORY_DIMENSIONS[cfg.category]
         log.warning("dataset has no cuboid for %s: using the default box %s", cfg.category, ranges)
     r0 = split.records[0]
+    radial = None
+    if cfg.mesh == "car":
+        radial = mesh_radial_for(ds, cfg.category, ranges, cfg.n_vertices)
     return ModelConfig(
         category=cfg.category,
+        mesh=cfg.mesh,
+        mesh_radial=None if radial is None else tuple(radial),
         cuboid_ranges=tuple(tuple(x) for x in ranges),
         crop_size=(r0.height, r0.width),
         focal=float(r0.focal),
