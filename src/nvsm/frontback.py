@@ -25,11 +25,14 @@ Switched by :attr:`nvsm.pose.PoseConfig.frontback` (``nvsm eval --front-back``, 
 from __future__ import annotations
 
 import math
-from typing import Protocol
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 import torch
 
 from nvsm.checks import check_shape
+from nvsm.geometry import pose_error
+from nvsm.metrics import VIEWPOINTS, viewpoint_bin
 
 
 class Refiner(Protocol):
@@ -88,3 +91,39 @@ def decide(
     turned = all_loss.argmin(1)
     ar = torch.arange(b, device=all_loss.device)
     return all_poses[ar, turned], all_loss[ar, turned], turned
+
+
+def annotate_predictions(
+    rows: Sequence[dict[str, Any]], poses: Sequence[Any], before: torch.Tensor, turned: torch.Tensor
+) -> dict[str, Any]:
+    """Record the decision in an evaluation's per-image ``rows`` (those of :func:`nvsm.train.evaluate`,
+    in place) and summarise it.
+
+    Each row gets ``frontback_turned`` (0: kept; ``k >= 1``: candidate ``k - 1`` of :func:`twin_poses`);
+    a turned row also ``pose_before_frontback`` (radians) and, as the row's label allows,
+    ``error_deg_before_frontback`` (against ``poses[i]``, the record's ground-truth pose or ``None``)
+    or ``viewpoint_before_frontback`` (the 8-bin view of the azimuth before). So one evaluation with the
+    step on also gives the step off: every row's value before the decision.
+
+    Args:
+        rows: the evaluation's prediction rows, one per image.
+        poses: per image, the ground-truth pose ``(4,)`` or ``None``.
+        before: ``(N, 4)`` the poses before the decision; ``turned``: ``(N,)`` int64.
+
+    Returns:
+        ``{"turned": share of images turned, "n_turned": count}``.
+    """
+    n_turned = 0
+    for i, row in enumerate(rows):
+        k = int(turned[i])
+        row["frontback_turned"] = k
+        if k == 0 or not bool(torch.isfinite(before[i]).all()):
+            continue
+        n_turned += 1
+        row["pose_before_frontback"] = before[i].tolist()
+        if poses[i] is not None:
+            gt = torch.as_tensor(poses[i], dtype=torch.float64)[None]
+            row["error_deg_before_frontback"] = math.degrees(float(pose_error(before[i : i + 1].double(), gt)[0]))
+        if row.get("label") == "viewpoint":
+            row["viewpoint_before_frontback"] = VIEWPOINTS[int(viewpoint_bin(float(before[i, 0])))]
+    return {"turned": n_turned / max(1, len(rows)), "n_turned": n_turned}

@@ -127,6 +127,8 @@ class PoseResult:
     turned: torch.Tensor | None = None
     """With ``PoseConfig.frontback``: ``(B,)`` int64, 0 where the prediction was kept, ``k >= 1`` where
     front/back candidate ``k - 1`` (:func:`nvsm.frontback.twin_poses`) replaced it."""
+    before: torch.Tensor | None = None
+    """With ``PoseConfig.frontback``: ``(B, 4)`` the poses before the front/back decision."""
 
 
 class PoseEstimator:
@@ -381,9 +383,10 @@ class PoseEstimator:
             log.warning("pose refinement produced NaN for %d image(s); keeping their initial poses", int(failed.sum()))
             poses = torch.where(failed[:, None], init, poses)
             loss = torch.where(failed, grid.gather(1, best[:, None])[:, 0], loss)
-        turned = None
+        turned = before = None
         if self.cfg.frontback:  # the front/back decision (nvsm.frontback)
+            before = poses
             poses, loss, turned = frontback.decide(
                 self, fmaps, poses, loss, self.cfg.frontback_diagonal, self.cfg.frontback_steps
             )
-        return PoseResult(poses=poses, confidence=1.0 - loss, init=init, failed=failed, turned=turned)
+        return PoseResult(poses=poses, confidence=1.0 - loss, init=init, failed=failed, turned=turned, before=before)

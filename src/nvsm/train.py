@@ -37,6 +37,7 @@ from nvsm.data.images import PoseImages
 from nvsm.data.shapes import mesh_radial_for
 from nvsm.data.splits import select_records
 from nvsm.devices import feature_autocast
+from nvsm.frontback import annotate_predictions
 from nvsm.geometry import pose_error, pose_metrics, project_points
 from nvsm.losses import vertex_contrastive_terms
 from nvsm.memory import sample_features
@@ -717,7 +718,7 @@ def evaluate(
     t_feat = time.perf_counter() - t0
     est = model.estimator(pc)  # on the model's device: extract_features moved it to `device`
     t1 = time.perf_counter()
-    preds, confs, failed = [], [], []
+    preds, confs, failed, fb = [], [], [], []
     for s in tqdm(range(0, len(recs), pc.batch_size), desc="pose", disable=not progress, leave=False):
         fm = feats[s : s + pc.batch_size].to(est.device)
         fmm = None if mirrored is None else mirrored[s : s + pc.batch_size].to(est.device)
@@ -725,6 +726,8 @@ def evaluate(
             res = est(fm, fmm)
             preds.append(res.poses.cpu())  # cpu: the report
             confs.append(res.confidence.cpu())  # cpu: the report
+            if res.turned is not None:  # the front/back decision (nvsm.frontback): what it changed
+                fb.append((s, res.before.cpu(), res.turned.cpu()))  # cpu: the report
             failed += [recs[s + i].id for i in torch.nonzero(res.failed).flatten().tolist()]
         except Exception as exc:  # a batch never lost: fall back to one image at a time
             log.warning("pose batch at %d failed (%s); retrying image by image", s, exc)
@@ -775,6 +778,13 @@ def evaluate(
         if r.label == "viewpoint":
             row.update({"viewpoint": r.viewpoint, "predicted_viewpoint": pred_bin.get(i)})
         predictions.append(row)
+    if fb:
+        before, turned = pred.clone(), torch.zeros(n, dtype=torch.long)
+        for s, b, t in fb:
+            before[s : s + len(t)], turned[s : s + len(t)] = b, t
+        out["frontback"] = annotate_predictions(
+            predictions, [r.pose if r.has_pose else None for r in recs], before, turned
+        )
     return {
         **out,
         "labels": dict(sorted(Counter(r.label for r in recs).items())),

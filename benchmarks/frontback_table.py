@@ -1,0 +1,73 @@
+"""Front/back table of `nvsm eval` results: the mesh and front/back comparison of docs/real-photos.md.
+
+For each run folder given, reads the JSON files that `nvsm eval ... --front-back` wrote there
+(default names, `eval_<data>_<split>_default_fb.json`) and prints two markdown rows: the step off
+(each image's value before the decision, which the JSON records: `error_deg_before_frontback`,
+`viewpoint_before_frontback`; the same as a plain `nvsm eval`) and on:
+
+- rendered L0: Acc@pi/6 of `eval_synth_test_default*.json` at occlusion level 0, and the share of
+  those images more than 150 degrees off (the per-image errors of the JSON);
+- KITTI: the same on all cars at occlusion 0 of `eval_kitti_dev_cars_train_default*.json` and
+  `eval_kitti_dev_cars_test_default*.json` together (the 89 cars of /work/data/kitti_dev_cars: 42 at
+  occlusion 0);
+- web: the 8-bin viewpoint accuracy of `eval_real_photos_test_default*.json`, and the share of the web
+  photos read in the opposite bin.
+
+Usage: `python benchmarks/frontback_table.py RUN [RUN ...]`.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from nvsm.metrics import VIEWPOINTS
+
+
+def _pose_cells(files: list[Path], on: bool) -> str:
+    rows = []
+    for f in files:
+        if not f.is_file():
+            return "-"
+        rows += [p for p in json.loads(f.read_text())["predictions"] if p["occlusion_level"] == 0]
+    key = "error_deg"
+    err = [p[key] if on else p.get("error_deg_before_frontback", p[key]) for p in rows if p[key] is not None]
+    if not err:
+        return "-"
+    acc = 100.0 * sum(e < 30.0 for e in err) / len(err)
+    flip = 100.0 * sum(e > 150.0 for e in err) / len(err)
+    return f"{acc:.1f} / {flip:.1f} (n={len(err)})"
+
+
+def _web_cell(f: Path, on: bool) -> str:
+    if not f.is_file():
+        return "-"
+    rows = [p for p in json.loads(f.read_text())["predictions"] if p.get("label") == "viewpoint"]
+    got = [
+        p["predicted_viewpoint"] if on else p.get("viewpoint_before_frontback", p["predicted_viewpoint"]) for p in rows
+    ]
+    want = [VIEWPOINTS.index(p["viewpoint"]) for p in rows]
+    pred = [None if g is None else VIEWPOINTS.index(g) for g in got]
+    acc = 100.0 * sum(p == w for p, w in zip(pred, want)) / len(rows)
+    opp = 100.0 * sum(p is not None and p == (w + 4) % 8 for p, w in zip(pred, want)) / len(rows)
+    return f"{acc:.1f} / {opp:.1f}"
+
+
+def main(runs: list[str]) -> None:
+    print(
+        "| run | step | rendered L0: Acc@pi/6 / >150 deg | KITTI occ. 0: Acc@pi/6 / >150 deg | web: 8-bin / opposite |"
+    )
+    print("|---|---|---|---|---|")
+    for run in runs:
+        r = Path(run)
+        synth = r / "eval_synth_test_default_fb.json"
+        kitti = [r / f"eval_kitti_dev_cars_{s}_default_fb.json" for s in ("train", "test")]
+        web = r / "eval_real_photos_test_default_fb.json"
+        for on, name in ((False, "off"), (True, "--front-back")):
+            cells = f"{_pose_cells([synth], on)} | {_pose_cells(kitti, on)} | {_web_cell(web, on)}"
+            print(f"| {r.name} | {name} | {cells} |")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
