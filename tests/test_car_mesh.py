@@ -215,3 +215,19 @@ def test_a_car_mesh_run_trains_saves_loads_and_predicts(tiny_data, tmp_path, mon
     assert main(ev) == 0
     res = json.loads((run / "eval_ds_test_default_steps2_fb.json").read_text())
     assert res["pose_config"]["frontback"] and res["n_images"] == 12
+    rows = res["predictions"]
+    assert all("frontback_turned" in r for r in rows)
+    assert res["frontback"]["n_turned"] == sum(r["frontback_turned"] > 0 for r in rows)
+    for r in rows:  # a turned row records its error before the decision, a kept one does not
+        assert ("error_deg_before_frontback" in r) == (r["frontback_turned"] > 0)
+
+
+def test_annotate_predictions_records_the_values_before_the_decision():
+    gt = [0.3, 0.2, 0.0, 5.0]
+    rows = [{"label": "pose"}, {"label": "viewpoint"}, {"label": "pose"}]
+    before = torch.tensor([[0.3 + math.pi, 0.2, 0.0, 5.0], [math.pi, 0.1, 0.0, 5.0], [0.3, 0.2, 0.0, 5.0]])
+    out = frontback.annotate_predictions(rows, [gt, None, gt], before, torch.tensor([1, 1, 0]))
+    assert out == {"turned": 2 / 3, "n_turned": 2}
+    assert rows[0]["error_deg_before_frontback"] == pytest.approx(180.0, abs=1e-4)
+    assert rows[1]["viewpoint_before_frontback"] == frontback.VIEWPOINTS[int(frontback.viewpoint_bin(math.pi))]
+    assert "error_deg_before_frontback" not in rows[2] and rows[2]["frontback_turned"] == 0
