@@ -1,19 +1,18 @@
-"""Front/back table of `nvsm eval` results: the mesh and front/back comparison of docs/real-photos.md.
+"""The mesh and front/back table of docs/real-photos.md, from front/back evaluations' JSON.
 
-For each run folder given, reads the JSON files that `nvsm eval ... --front-back` wrote there
-(default names, `eval_<data>_<split>_default_fb.json`) and prints two markdown rows: the step off
-(each image's value before the decision, which the JSON records: `error_deg_before_frontback`,
-`viewpoint_before_frontback`; the same as a plain `nvsm eval`) and on:
+    python benchmarks/frontback_table.py RUN [RUN ...]
 
-- rendered L0: Acc@pi/6 of `eval_synth_test_default*.json` at occlusion level 0, and the share of
-  those images more than 150 degrees off (the per-image errors of the JSON);
-- KITTI: the same on all cars at occlusion 0 of `eval_kitti_dev_cars_train_default*.json` and
-  `eval_kitti_dev_cars_test_default*.json` together (the 89 cars of /work/data/kitti_dev_cars: 42 at
-  occlusion 0);
-- web: the 8-bin viewpoint accuracy of `eval_real_photos_test_default*.json`, and the share of the web
-  photos read in the opposite bin.
+For each run folder, reads the JSON that `nvsm eval ... --front-back` and
+`benchmarks/frontback_eval.py` wrote there and prints two markdown rows: the step off (each image's
+value before the decision, which the JSON records: `error_deg_before_frontback`,
+`viewpoint_before_frontback`; the same as a plain `nvsm eval`) and on. Columns:
 
-Usage: `python benchmarks/frontback_table.py RUN [RUN ...]`.
+- rendered L0 and unseen models L0: Acc@pi/6 and the share of images more than 150 degrees off, of
+  `eval_synth_test_L0_default_fb.json` and `eval_synth-unseen_test_L0_default_fb.json`;
+- KITTI: the same on the cars at occlusion 0 of `eval_kitti_dev_cars_train_default_fb.json` and
+  `eval_kitti_dev_cars_test_default_fb.json` together (42 of the 89 cars of /work/data/kitti_dev_cars);
+- web: the 8-bin viewpoint accuracy and the share read in the opposite bin of
+  `eval_real_photos_test_perview50_default_fb.json`.
 """
 
 from __future__ import annotations
@@ -56,17 +55,19 @@ def _web_cell(f: Path, on: bool) -> str:
 
 def main(runs: list[str]) -> None:
     print(
-        "| run | step | rendered L0: Acc@pi/6 / >150 deg | KITTI occ. 0: Acc@pi/6 / >150 deg | web: 8-bin / opposite |"
+        "| run | front/back step | rendered L0: Acc@pi/6 / >150 deg | unseen models L0 | KITTI occ. 0 "
+        "| web: 8-bin / opposite |"
     )
-    print("|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|")
     for run in runs:
         r = Path(run)
-        synth = r / "eval_synth_test_default_fb.json"
+        synth = r / "eval_synth_test_L0_default_fb.json"
+        unseen = r / "eval_synth-unseen_test_L0_default_fb.json"
         kitti = [r / f"eval_kitti_dev_cars_{s}_default_fb.json" for s in ("train", "test")]
-        web = r / "eval_real_photos_test_default_fb.json"
+        web = r / "eval_real_photos_test_perview50_default_fb.json"
         for on, name in ((False, "off"), (True, "--front-back")):
-            cells = f"{_pose_cells([synth], on)} | {_pose_cells(kitti, on)} | {_web_cell(web, on)}"
-            print(f"| {r.name} | {name} | {cells} |")
+            cells = [_pose_cells([synth], on), _pose_cells([unseen], on), _pose_cells(kitti, on), _web_cell(web, on)]
+            print(f"| {r.name} | {name} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
