@@ -50,7 +50,9 @@ def main() -> None:
                 keep.append(r)
         recs, tag = keep, f"perview{args.per_view}"
     res = evaluate(run.model, sp, PoseConfig(frontback=True), progress=False, records=recs)
-    res.update({"run": str(args.run), "data": str(args.data), "split": args.split, "subset": tag})
+    res.update(
+        {"run": str(args.run), "data": str(args.data), "split": args.split, "category": run.category, "subset": tag}
+    )
     out = Path(args.run) / f"eval_{Path(args.data).name}_{args.split}_{tag}_default_fb.json"
     write_json(out, res, "evaluation")
     logging.info("wrote %s (%d images)", out, len(recs))

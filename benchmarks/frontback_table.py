@@ -12,15 +12,19 @@ value before the decision, which the JSON records: `error_deg_before_frontback`,
 - KITTI: the same on the cars at occlusion 0 of `eval_kitti_dev_cars_train_default_fb.json` and
   `eval_kitti_dev_cars_test_default_fb.json` together (42 of the 89 cars of /work/data/kitti_dev_cars);
 - web: the 8-bin viewpoint accuracy and the share read in the opposite bin of
-  `eval_real_photos_test_perview50_default_fb.json`.
+  `eval_real_photos_test_perview50_default_fb.json` (204 photos: the first 50 of each common view and
+  the 4 of the rare views), and its full-set estimate: the per-view accuracies weighted by the
+  split's view counts (1225 photos: front 186, front_left 430, rear_left 408, rear 197).
 """
 
 from __future__ import annotations
 
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
+from nvsm.data.format import Dataset
 from nvsm.metrics import VIEWPOINTS
 
 
@@ -40,17 +44,24 @@ def _pose_cells(files: list[Path], on: bool) -> str:
 
 
 def _web_cell(f: Path, on: bool) -> str:
+    """8-bin accuracy / opposite share on the subset, and the accuracy re-weighted to the full split's
+    view counts (the subset's per-view accuracies weighted by the counts of the split it came from)."""
     if not f.is_file():
         return "-"
-    rows = [p for p in json.loads(f.read_text())["predictions"] if p.get("label") == "viewpoint"]
+    res = json.loads(f.read_text())
+    rows = [p for p in res["predictions"] if p.get("label") == "viewpoint"]
     got = [
         p["predicted_viewpoint"] if on else p.get("viewpoint_before_frontback", p["predicted_viewpoint"]) for p in rows
     ]
-    want = [VIEWPOINTS.index(p["viewpoint"]) for p in rows]
-    pred = [None if g is None else VIEWPOINTS.index(g) for g in got]
-    acc = 100.0 * sum(p == w for p, w in zip(pred, want)) / len(rows)
-    opp = 100.0 * sum(p is not None and p == (w + 4) % 8 for p, w in zip(pred, want)) / len(rows)
-    return f"{acc:.1f} / {opp:.1f}"
+    want = [p["viewpoint"] for p in rows]
+    hit = [g == w for g, w in zip(got, want)]
+    opp = [g is not None and VIEWPOINTS.index(g) == (VIEWPOINTS.index(w) + 4) % 8 for g, w in zip(got, want)]
+    ds = Dataset(res["data"])
+    cat = res.get("category") or ds.categories[0]
+    full = Counter(r.viewpoint for r in ds.split(cat, res["split"]).records)
+    per_view = {v: sum(h for h, w in zip(hit, want) if w == v) / sum(w == v for w in want) for v in set(want)}
+    est = sum(per_view[v] * full[v] for v in per_view) / sum(full[v] for v in per_view)
+    return f"{100 * sum(hit) / len(rows):.1f} / {100 * sum(opp) / len(rows):.1f} (full-set estimate {100 * est:.1f})"
 
 
 def main(runs: list[str]) -> None:
