@@ -6,7 +6,8 @@ The same evaluation as `nvsm eval --run RUN --data DATA --split SPLIT --front-ba
 behind it, :func:`nvsm.train.evaluate`, with :class:`nvsm.pose.PoseConfig` ``frontback=True``), on
 the records of occlusion level ``--level`` only, or on the first ``--per-view`` records of each coarse
 view (the web photos are stored grouped by view, so `nvsm eval --limit` would take one view). Writes
-``RUN/eval_<data>_<split>_<subset>_default_fb.json`` (``<subset>``: ``L0``, ``perview50``), the same
+``RUN/eval_<data>_<split>_<subset>_default_fb.json`` (``<subset>``: ``L0``, ``perview50``; ``_fbd``
+with ``--diagonal``, the mirrored candidates too, as ``--front-back-diagonal``), the same
 JSON as `nvsm eval`, whose rows give each image's value with the step off and on
 (:func:`nvsm.frontback.annotate_predictions`).
 """
@@ -32,6 +33,7 @@ def main() -> None:
     ap.add_argument("--split", default="test")
     ap.add_argument("--level", type=int, default=None, help="only the records of this occlusion level")
     ap.add_argument("--per-view", type=int, default=None, help="only the first N records of each coarse view")
+    ap.add_argument("--diagonal", action="store_true", help="the mirrored candidates too (--front-back-diagonal)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     run = load_run(args.run)
@@ -49,11 +51,13 @@ def main() -> None:
                 seen[r.viewpoint] += 1
                 keep.append(r)
         recs, tag = keep, f"perview{args.per_view}"
-    res = evaluate(run.model, sp, PoseConfig(frontback=True), progress=False, records=recs)
+    pc = PoseConfig(frontback=True, frontback_diagonal=args.diagonal)
+    res = evaluate(run.model, sp, pc, progress=False, records=recs)
     res.update(
         {"run": str(args.run), "data": str(args.data), "split": args.split, "category": run.category, "subset": tag}
     )
-    out = Path(args.run) / f"eval_{Path(args.data).name}_{args.split}_{tag}_default_fb.json"
+    fb = "fbd" if args.diagonal else "fb"
+    out = Path(args.run) / f"eval_{Path(args.data).name}_{args.split}_{tag}_default_{fb}.json"
     write_json(out, res, "evaluation")
     logging.info("wrote %s (%d images)", out, len(recs))
 

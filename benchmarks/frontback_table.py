@@ -3,9 +3,10 @@
     python benchmarks/frontback_table.py RUN [RUN ...]
 
 For each run folder, reads the JSON that `nvsm eval ... --front-back` and
-`benchmarks/frontback_eval.py` wrote there and prints two markdown rows: the step off (each image's
+`benchmarks/frontback_eval.py` wrote there and prints markdown rows: the step off (each image's
 value before the decision, which the JSON records: `error_deg_before_frontback`,
-`viewpoint_before_frontback`; the same as a plain `nvsm eval`) and on. Columns:
+`viewpoint_before_frontback`; the same as a plain `nvsm eval`), on, and, where those files exist
+(`..._fbd.json`), on with the mirrored candidates (`--front-back-diagonal`). Columns:
 
 - rendered L0 and unseen models L0: Acc@pi/6 and the share of images more than 150 degrees off, of
   `eval_synth_test_L0_default_fb.json` and `eval_synth-unseen_test_L0_default_fb.json`;
@@ -72,13 +73,16 @@ def main(runs: list[str]) -> None:
     print("|---|---|---|---|---|---|")
     for run in runs:
         r = Path(run)
-        synth = r / "eval_synth_test_L0_default_fb.json"
-        unseen = r / "eval_synth-unseen_test_L0_default_fb.json"
-        kitti = [r / f"eval_kitti_dev_cars_{s}_default_fb.json" for s in ("train", "test")]
-        web = r / "eval_real_photos_test_perview50_default_fb.json"
-        for on, name in ((False, "off"), (True, "--front-back")):
-            cells = [_pose_cells([synth], on), _pose_cells([unseen], on), _pose_cells(kitti, on), _web_cell(web, on)]
-            print(f"| {r.name} | {name} | " + " | ".join(cells) + " |")
+        for tag, name in (("fb", "--front-back"), ("fbd", "--front-back-diagonal")):
+            synth = r / f"eval_synth_test_L0_default_{tag}.json"
+            unseen = r / f"eval_synth-unseen_test_L0_default_{tag}.json"
+            kitti = [r / f"eval_kitti_dev_cars_{s}_default_{tag}.json" for s in ("train", "test")]
+            web = r / f"eval_real_photos_test_perview50_default_{tag}.json"
+            if not any(f.is_file() for f in [synth, unseen, web, *kitti]):
+                continue
+            for on, step in ((False, "off"), (True, name)) if tag == "fb" else ((True, name),):
+                cells = [_pose_cells([synth], on), _pose_cells([unseen], on), _pose_cells(kitti, on)]
+                print(f"| {r.name} | {step} | " + " | ".join([*cells, _web_cell(web, on)]) + " |")
 
 
 if __name__ == "__main__":
