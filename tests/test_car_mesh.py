@@ -100,9 +100,10 @@ def test_the_car_mesh_of_the_torcs_models_is_not_the_same_both_ways_round():
     ranges = M.cuboid_dimensions_from_points([v for v, _ in models])
     cub = M.make_cuboid(*ranges)
     car = M.build_mesh(ranges, 1000, "car", M.radial_mean_surface(cub, models))
-    # measured: the cuboid's silhouettes at azimuth 0 and pi (elevation 15) overlap 0.98 (its box is
-    # slightly off-centre in y), the car mesh's 0.79 (bonnet against boot); at 45 / 225 degrees 0.98 / 0.78
-    assert silhouette_iou(cub, 0.0, math.pi) > 0.97
+    # measured: the cuboid's silhouettes at azimuth 0 and pi (elevation 15) overlap by 0.999 of their
+    # union (0.989 at 45 / 225 degrees), the car mesh's by 0.80 (0.78): bonnet against boot
+    assert silhouette_iou(cub, 0.0, math.pi) > 0.98
+    assert silhouette_iou(cub, math.pi / 4, 5 * math.pi / 4) > 0.98
     assert silhouette_iou(car, 0.0, math.pi) < 0.85
     assert silhouette_iou(car, math.pi / 4, 5 * math.pi / 4) < 0.85
     # its front/back asymmetry: the mean radial gap between a vertex and its y-mirror's ray
@@ -113,7 +114,7 @@ def test_the_car_mesh_of_the_torcs_models_is_not_the_same_both_ways_round():
     m_dir = mirror / np.linalg.norm(mirror, axis=1, keepdims=True)
     nearest = np.argmax(m_dir @ r_dir.T, axis=1)
     gap = np.abs(np.linalg.norm(rel, axis=1) - np.linalg.norm(rel[nearest], axis=1)).mean()
-    assert gap > 0.01  # measured 0.02 (object units: the car is 1 long); the cuboid: < 0.002
+    assert gap > 0.03  # measured 0.044 (object units: the car is 1 long); the cuboid's is 0
 
 
 def pose_model_car(tmp_path):
