@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from nvsm.data import assets as A
+from nvsm.data.car_models import list_car_models
 from nvsm.data.format import Dataset
 from nvsm.data.procedural import procedural_instances
 from nvsm.io import WriteError, read_json, write_json
@@ -59,7 +60,9 @@ def training_shapes(ds: Dataset, category: str) -> list[tuple[np.ndarray, np.nda
     if cfg.get("procedural"):
         meshes = {m.spec.name: m for m in procedural_instances(category, seed=int(cfg.get("seed", 0)))}
     else:
-        specs = {s.name: s for s in A.list_instances(category)}
+        sources = cfg.get("car_models") if category == "car" else None
+        found = list_car_models(sources) if sources else A.list_instances(category)
+        specs = {s.name: s for s in found}
         missing = [n for n in names if n not in specs]
         if missing:
             raise ValueError(
