@@ -45,7 +45,7 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +56,7 @@ from nvsm import dist
 from nvsm.config import RunConfig
 from nvsm.data.format import CROP_SIZES, Dataset, crop_size, open_photo
 from nvsm.data.photos import clip_box, default_focal, photo_crop, reference_box
+from nvsm.detect import Detector
 from nvsm.devices import feature_autocast
 from nvsm.geometry import (
     CANONICAL_DISTANCE,
@@ -69,6 +70,7 @@ from nvsm.io import write_text
 from nvsm.methods import get_method, pose_model_methods
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig, PoseEstimator
+from nvsm.threads import cpu_threads
 from nvsm.train import check_device as train_check_device
 from nvsm.train import evaluate as evaluate_model
 
@@ -97,6 +99,8 @@ class PosePrediction:
         image_size: ``(H, W)`` of the photo.
         crop_distance: the refined distance in the normalised crop (5 = as the box size predicted).
         crop_scale: crop pixels per photo pixel.
+        score, label: the detector's score and COCO class when a detector found the box
+            (``box="detect"``, :mod:`nvsm.detect`); ``None`` otherwise.
     """
 
     azimuth: float
@@ -111,6 +115,8 @@ class PosePrediction:
     image_size: tuple[int, int]
     crop_distance: float
     crop_scale: float
+    score: float | None = None
+    label: str | None = None
 
     @property
     def camera(self) -> Camera:
@@ -148,6 +154,7 @@ class PosePrediction:
             "image_size": list(self.image_size),
             "rotation": np.asarray(self.rotation).tolist(),
             "crop_distance": self.crop_distance,
+            **({} if self.score is None else {"detector_score": self.score, "detector_label": self.label}),
         }
 
 
@@ -284,6 +291,12 @@ class LoadedRun:
         checkpoint: the checkpoint's metadata (everything but the weights).
         pose_config: the render-and-compare schedule of :meth:`predict` (the default of ``nvsm eval``).
         amp: run the backbone under float16 autocast on CUDA (default ``True``; ignored on the CPU).
+        detector: what ``predict(..., box="detect")`` finds the objects with: a callable ``PIL.Image
+            -> list of`` :class:`nvsm.detect.Detection` (default: :class:`nvsm.detect.Detector` with
+            :class:`~nvsm.detect.DetectConfig`'s defaults, built on first use).
+        threads: CPU intra-op threads of :meth:`predict` (backbone and fitting; default 1,
+            :func:`nvsm.threads.cpu_threads`: one crop's convolutions are too small to share, and
+            on the 2-core VM torch's 2 threads cost several times the CPU time); ``None``: torch's setting.
     """
 
     def __init__(self, model: PoseModel, checkpoint: dict[str, Any], path: Path):
@@ -294,6 +307,8 @@ class LoadedRun:
         self.checkpoint = {k: v for k, v in checkpoint.items() if k != "state"}
         self.pose_config = PoseConfig()
         self.amp = True
+        self.detector: Any = None
+        self.threads: int | None = 1
         self._estimators: dict[str, PoseEstimator] = {}
         self._reference: tuple[float, float] | None = None
         want = crop_size(self.category, self.crop_scale) if self.category in CROP_SIZES else None
@@ -363,15 +378,18 @@ class LoadedRun:
         Args:
             image: a ``PIL.Image``, an ``(H, W, 3)`` uint8 array or an image path; or a list of them
                 (predicted as one batch).
-            box: ``(x0, y0, x1, y1)`` photo pixels around the object; ``None``: the whole image. For a
-                list of images, ``None`` or a list with one box (or ``None``) per image.
+            box: ``(x0, y0, x1, y1)`` photo pixels around the object; ``None``: the whole image;
+                ``"detect"``: every object :attr:`detector` finds. For a list of images, ``None``,
+                ``"detect"`` or a list with one box (or ``None``) per image.
             focal: the photo's focal length in pixels; ``None``: :func:`nvsm.data.photos.default_focal`
                 (a 55-degree field of view across the longer side). A number, or a list of them.
             device: where the backbone and the pose fitting run (``None``: the CPU); the model is
                 moved there (see :meth:`predict_prepared`).
 
         Returns:
-            A :class:`PosePrediction`, or a list of them for a list of images.
+            A :class:`PosePrediction`, or a list of them for a list of images. With ``box="detect"``:
+            a list of them, one per object found (best detector score first, with ``score`` and
+            ``label``), or a list of such lists for a list of images.
 
         Raises:
             ValueError: a bad image, box, focal or device (naming the image's index in a list).
@@ -380,9 +398,14 @@ class LoadedRun:
         single = not isinstance(image, (list, tuple))
         images = [image] if single else list(image)
         n = len(images)
-        boxes = [box] if single else _boxes_for(box, n)
         focals = [focal] if single else _focals_for(focal, n)
         dev = check_device(device)
+        if isinstance(box, str):
+            if box != "detect":
+                raise ValueError(f"box: (x0, y0, x1, y1), None or 'detect', got {box!r}")
+            found = [self._predict_detected(im, f, dev) for im, f in zip(images, focals)]
+            return found[0] if single else found
+        boxes = [box] if single else _boxes_for(box, n)
         prepared = []
         for i, (im, b, f) in enumerate(zip(images, boxes, focals)):
             try:
@@ -393,6 +416,16 @@ class LoadedRun:
                 raise type(exc)(f"image {i}: {exc}") from None
         out = self.predict_prepared(prepared, dev)
         return out[0] if single else out
+
+    def _predict_detected(self, image, focal, device) -> list[PosePrediction]:
+        """The poses of every object :attr:`detector` finds in one image (``predict(box="detect")``)."""
+        img = as_pil(image)
+        if self.detector is None:
+            self.detector = Detector(category=self.category).load()
+        found = self.detector(img, min_side=MIN_BOX_SIDE)
+        prepared = [self.prepare(img, d.box, focal) for d in found]
+        preds = self.predict_prepared(prepared, device)
+        return [replace(p, score=d.score, label=d.label) for p, d in zip(preds, found)]
 
     @torch.no_grad()
     def predict_prepared(
@@ -411,14 +444,15 @@ class LoadedRun:
         dev = check_device(device)
         if not prepared:
             return []
-        self.model.to(dev)
+        if self.model.device != dev:  # .to() walks every module: about 20 ms a call on the CPU
+            self.model.to(dev)
         est = self.estimator()
         bs = max(1, self.pose_config.batch_size)
         out = []
         for s in range(0, len(prepared), bs):
             part = prepared[s : s + bs]
             x = torch.stack([c.tensor() for c in part]).to(dev)
-            with feature_autocast(dev, self.amp):
+            with cpu_threads(self.threads, dev), feature_autocast(dev, self.amp):
                 fmaps = self.model.features(x)
                 mirrored = self.model.features(x.flip(-1)) if self.pose_config.flip_test else None
             res = est(fmaps.float(), None if mirrored is None else mirrored.float())
@@ -473,6 +507,8 @@ def evaluate(
     progress: bool = True,
     amp: bool = True,
     flip_test: bool = False,
+    front_back: bool = False,
+    front_back_diagonal: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a run on a dataset split: the metrics dict ``nvsm eval`` writes as JSON.
 
@@ -484,6 +520,8 @@ def evaluate(
             ``"nemo"`` (NeMo's 300 steps).
         steps, starts, backend: :class:`~nvsm.pose.PoseConfig` overrides.
         flip_test: test-time mirroring of the initial grid (:attr:`nvsm.pose.PoseConfig.flip_test`).
+        front_back, front_back_diagonal: the front/back decision (:attr:`nvsm.pose.PoseConfig.frontback`,
+            :mod:`nvsm.frontback`) and its mirrored candidates.
         limit: evaluate only the first ``limit`` records.
         device: where the backbone and the pose estimation run (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...).
         progress: tqdm progress bars.
@@ -521,6 +559,8 @@ def evaluate(
     if starts is not None:
         pc.starts = starts
     pc.flip_test = bool(flip_test)
+    pc.frontback = bool(front_back or front_back_diagonal)
+    pc.frontback_diagonal = bool(front_back_diagonal)
     recs = list(sp.records)[:limit] if limit else None
     t0 = time.perf_counter()
     res = evaluate_model(loaded.model, sp, pc, device=device, progress=progress, records=recs, amp=amp)
@@ -560,6 +600,15 @@ def as_run_config(config: RunConfig | dict[str, Any] | str | Path) -> RunConfig:
     raise TypeError(f"config: a RunConfig, a dict of run-file sections or a YAML path, got {type(config).__name__}")
 
 
+def _model_stamp(out: Path) -> tuple[int, int, int] | None:
+    """``out/model.pt``'s (inode, size, mtime), ``None`` without one: whether training wrote it."""
+    try:
+        st = (out / "model.pt").stat()
+    except OSError:
+        return None
+    return (st.st_ino, st.st_size, st.st_mtime_ns)
+
+
 def train_run(config: RunConfig | dict[str, Any] | str | Path, out: str | Path, *, progress: bool = True) -> Path:
     """Train one run into the folder ``out`` exactly as ``nvsm train`` does (the command calls this).
 
@@ -585,7 +634,10 @@ def train_run(config: RunConfig | dict[str, Any] | str | Path, out: str | Path, 
             changed configuration over an existing checkpoint.
     """
     cfg = as_run_config(config)
+    before = _model_stamp(Path(out))
     run = Path(get_method(cfg.method).train(cfg, out, progress=progress))
+    if before is not None and _model_stamp(run) == before:
+        return run  # a finished run left alone (or refused): nothing written
     if dist.is_main():  # under torchrun, rank 0 alone writes in the run folder
         write_text(run / "config.yaml", cfg.to_yaml(), "run configuration")
         log.info("trained run %s (settings in %s)", run, run / "config.yaml")

@@ -13,7 +13,8 @@ nvsm data split           draw a few-shot labelled subset, reproducible from its
                           protocol dataset: labelled train, unlabelled pool, held-out test)
 nvsm train                train a pose model (--method nemo|nvsm) into a run folder (resumable)
 nvsm eval                 evaluate a run on a dataset split (JSON + markdown)
-nvsm predict              pose of objects in photos (a box each), as JSON/CSV, drawn on the photos
+nvsm predict              pose of objects in photos (a box each, or --detect), as JSON/CSV, drawn on the photos
+nvsm serve                a local web page to try a run on photos (and its JSON endpoint)
 nvsm demo [--quick]       NVSM vs NeMo from 7 labels on the rendered cars, with a report
 nvsm analyse matching     matching quality vs azimuth offset (ImageNet vs trained features)
 nvsm analyse pca          PCA of a run's features and mesh features
@@ -39,20 +40,24 @@ import torch
 from nvsm import dist
 from nvsm.analysis import matching_quality, pca_figure, plot_matching
 from nvsm.api import evaluate, load_run, train_run
+from nvsm.app import ServeConfig, require_flask, serve
 from nvsm.bench import EXECUTORS, BenchConfig, parse_devices, run_bench, write_tables
 from nvsm.config import RunConfig, preset_path
 from nvsm.data.assets import AssetError
+from nvsm.data.car_models import parse_car_models
 from nvsm.data.card import contact_sheet, dataset_card
 from nvsm.data.format import Dataset, DatasetError
+from nvsm.data.install import install_assets
 from nvsm.data.kitti import convert_kitti
 from nvsm.data.pascal3d import convert_pascal3d
 from nvsm.data.photos import convert_photos, parse_aspect_for
 from nvsm.data.protocol import protocol_dataset
 from nvsm.data.splits import fewshot_split, save_split
-from nvsm.data.synth import SynthConfig, build_synth, install_assets, load_instances
+from nvsm.data.synth import SynthConfig, build_synth, load_instances
 from nvsm.demo import run_demo
 from nvsm.demo_real import run_demo_real
-from nvsm.io import check_writable, json_text, read_json, write_json, write_text
+from nvsm.detect import DetectConfig, Detector, check_detect_options
+from nvsm.io import WriteError, check_writable, json_text, read_json, write_json, write_text
 from nvsm.kitti_protocol import METHODS as PROTOCOL_METHODS
 from nvsm.kitti_protocol import PROFILES as PROTOCOL_PROFILES
 from nvsm.kitti_protocol import run_protocol
@@ -60,10 +65,12 @@ from nvsm.methods import trainable_methods
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
 from nvsm.predict import check_output, jobs_from_paths, predict_jobs, read_boxes, write_results
+from nvsm.predict_detect import predict_detected
 from nvsm.render import get_rasterizer, gl_available, gl_error
 from nvsm.settings import add_arguments, given_options, merge, read_yaml
 from nvsm.smoke import run_smoke, smoke_ok
 from nvsm.train import TrainConfig, check_device, metrics_markdown, model_config_for
+from nvsm.validate import number_arg
 from nvsm.version import __version__
 
 log = logging.getLogger("nvsm")
@@ -120,7 +127,7 @@ def cmd_smoke(args: argparse.Namespace) -> int:
 
 
 def cmd_data_install(args: argparse.Namespace) -> int:
-    return install_assets(args.categories)
+    return install_assets(args.categories, wheels=args.wheels)
 
 
 def cmd_data_synth(args: argparse.Namespace) -> int:
@@ -140,6 +147,16 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
         noise_max=args.noise,
         jpeg_quality_min=args.jpeg_quality,
         lamps=args.lamps,
+        car_models=args.car_models,
+        body_paint=args.body_paint,
+        body_hsv_jitter=args.body_hsv_jitter,
+        body_pattern=args.body_pattern,
+        specular_max=args.specular,
+        lighting=args.lighting,
+        background_dir=args.background_dir,
+        background_share=args.background_share,
+        elevation_dist=args.elevation_dist,
+        stretch_max=args.stretch,
     )
     if args.procedural:
         log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
@@ -151,7 +168,9 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_data_sheet(args: argparse.Namespace) -> int:
-    cfg = SynthConfig(scale=args.scale, procedural=args.procedural, max_instances=args.max_instances)
+    cfg = SynthConfig(
+        scale=args.scale, procedural=args.procedural, max_instances=args.max_instances, car_models=args.car_models
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for cat in args.categories:
@@ -241,7 +260,9 @@ def cmd_data_split(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             progress=not args.no_progress,
         )
-        print(dataset_card(out))
+        card = dataset_card(out)
+        write_text(Path(out) / "CARD.md", card, "dataset card")
+        print(card)
         return 0
     if args.extra_labelled or args.extra_unlabelled:
         log.error("--extra-labelled, --extra-unlabelled: only with --out (a protocol dataset)")
@@ -449,7 +470,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     run = load_run(args.run)
     ds = Dataset(args.data)
     ds.split(run.category, args.split)  # a missing split is refused before anything is written
-    check_writable(out, "--out" if args.out else "the run folder (choose another with --out)")
+    check_writable(out, "--out" if args.out else "the run folder (choose another with --out)", EVAL_BYTES)
     res = evaluate(
         run,
         ds,
@@ -463,6 +484,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         amp=not args.no_amp,
         flip_test=args.flip_test,
+        front_back=args.front_back,
+        front_back_diagonal=args.front_back_diagonal,
     )
     res.update({"run": str(args.run), "data": str(args.data)})
     stem = f"eval_{Path(args.data).name}_{args.split}_{args.schedule}"  # a partial or shorter one keeps the full one
@@ -470,14 +493,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
         f"_{k}{v}" for k, v in (("steps", args.steps), ("starts", args.starts), ("limit", args.limit)) if v is not None
     )
     stem += "_flip" if args.flip_test else ""
-    write_text(out / f"{stem}.json", json_text(res, indent=2) + "\n", "evaluation")
+    stem += "_fbd" if args.front_back_diagonal else "_fb" if args.front_back else ""
     md = metrics_markdown(
         res, f"{res['method']} on {args.data} {res['category']}/{args.split} ({args.schedule} schedule)"
     )
-    write_text(out / f"{stem}.md", md, "evaluation")
+    try:
+        write_text(out / f"{stem}.json", json_text(res, indent=2) + "\n", "evaluation")
+        write_text(out / f"{stem}.md", md, "evaluation")
+    except WriteError:
+        print(json_text(res, indent=2))  # the computed result is kept: on stdout
+        raise
     print(md)
     log.info("wrote %s.json and .md in %s", stem, out)
     return 0
+
+
+EVAL_BYTES = 4 * 2**20
+"""Free space ``nvsm eval`` asks for before it starts (its JSON and markdown are well below)."""
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
@@ -488,24 +520,44 @@ def cmd_predict(args: argparse.Namespace) -> int:
             raise ValueError("--box and --boxes: give one (a boxes file names each image's boxes)")
         if not args.boxes and not args.images:
             raise ValueError("no images: give IMAGE or FOLDER arguments, or --boxes FILE.jsonl")
+        detection = check_detect_options(args)
         if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0):
             raise ValueError(f"--focal: must be a positive number of pixels, got {args.focal}")
         out = check_output(args.out)
         check_device(args.device, "--device")
         jobs = read_boxes(args.boxes, args.focal) if args.boxes else jobs_from_paths(args.images, args.box, args.focal)
         run = load_run(args.run)
+        detector = None if detection is None else Detector(detection, run.category).load()
     except ValueError as exc:
         log.error("%s", exc)
         return 2
-    records = predict_jobs(run, jobs, device=args.device, viz=args.viz, progress=not args.no_progress)
+    run.pose_config.frontback = bool(args.front_back or args.front_back_diagonal)
+    run.pose_config.frontback_diagonal = bool(args.front_back_diagonal)
+    if detector is not None:
+        records = predict_detected(run, detector, jobs, device=args.device, viz=args.viz, progress=not args.no_progress)
+    else:
+        records = predict_jobs(run, jobs, device=args.device, viz=args.viz, progress=not args.no_progress)
+    print(json_text(records, indent=2))  # first: a failed --out write keeps them
     if out is not None:
         write_results(records, out)
         log.info("wrote %d records to %s", len(records), out)
-    print(json_text(records, indent=2))
     bad = sum("error" in r for r in records)
     if bad:
         log.error("%d of %d predictions failed (see their error entries)", bad, len(records))
     return 1 if bad else 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    opts = given_options(args)
+    try:
+        require_flask()
+    except ImportError as exc:
+        log.error("%s", exc)
+        return 2
+    run = load_run(args.run)
+    detect = DetectConfig(**opts.get("detection", {}))
+    serve(run, ServeConfig(**opts.get("server", {})), detect, strict=bool(opts.get("detection")))
+    return 0
 
 
 def _whole_number(text: str, low: int) -> int:
@@ -529,6 +581,12 @@ def _at_least_0(text: str) -> int:
     return _whole_number(text, 0)
 
 
+_count = number_arg(0, whole=True)  # image counts
+_positive = number_arg(0, low_open=True)  # scales
+_nonnegative = number_arg(0)
+_finite = number_arg()
+
+
 def _add_basic_commands(sub) -> None:
     """``nvsm info`` and ``nvsm smoke``."""
     p = sub.add_parser("info", help="versions and available backends")
@@ -541,6 +599,25 @@ def _add_basic_commands(sub) -> None:
     p.set_defaults(func=cmd_smoke)
 
 
+def _car_models_arg(text: str) -> tuple[str, ...]:
+    try:
+        return parse_car_models(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def _add_car_models(p) -> None:
+    p.add_argument(
+        "--car-models",
+        type=_car_models_arg,
+        default=SynthConfig.car_models,
+        metavar="SOURCES",
+        help="cars: comma-separated model sources: torcs (default, the benchmark), metadrive, smarts, "
+        "folder:PATH (Kenney + OpenMATERIAL, e.g. ../shared/data/car_models), trigger-rally (unseen models: "
+        "with --train 0); docs/data.md",
+    )
+
+
 def _add_data_commands(sub) -> None:
     """``nvsm data ...``: build, convert, inspect and split datasets."""
     data = sub.add_parser("data", help="datasets: build, convert, inspect, split").add_subparsers(
@@ -549,15 +626,16 @@ def _add_data_commands(sub) -> None:
     cats = ["car", "aeroplane", "boat"]
     p = data.add_parser("install", help="install the Debian 3D models and backgrounds (root)")
     p.add_argument("--categories", nargs="+", default=cats, choices=cats)
+    p.add_argument("--wheels", default=None, help="folder holding the metadrive/smarts wheels (no network: no pip)")
     p.set_defaults(func=cmd_data_install)
     p = data.add_parser("synth", help="build the rendered benchmark")
     p.add_argument("--out", default="data/synth")
     p.add_argument("--categories", nargs="+", default=cats, choices=cats)
-    p.add_argument("--train", type=int, default=600, help="training images per category")
-    p.add_argument("--test", type=int, default=200, help="test images per category (each at every occlusion level)")
-    p.add_argument("--scale", type=float, default=0.5, help="crop scale (1 = NeMo's crops, focal 3000)")
+    p.add_argument("--train", type=_count, default=600, help="training images per category")
+    p.add_argument("--test", type=_count, default=200, help="test images per category (each at every occlusion level)")
+    p.add_argument("--scale", type=_positive, default=0.5, help="crop scale (1 = NeMo's crops, focal 3000)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-instances", type=int, default=48)
+    p.add_argument("--max-instances", type=_at_least_1, default=48)
     p.add_argument(
         "--procedural",
         action="store_true",
@@ -566,7 +644,7 @@ def _add_data_commands(sub) -> None:
     g = p.add_argument_group("realism", "options toward real photographs (defaults: the benchmark as it was)")
     g.add_argument(
         "--elevation",
-        type=float,
+        type=_finite,
         nargs=2,
         default=[12.0, 12.0],
         metavar=("MEAN", "STD"),
@@ -574,17 +652,29 @@ def _add_data_commands(sub) -> None:
     )
     g.add_argument(
         "--elevation-range",
-        type=float,
+        type=_finite,
         nargs=2,
         default=[-15.0, 60.0],
         metavar=("LO", "HI"),
         help="elevations are clipped to this range, degrees (street photos: e.g. 0 15)",
     )
-    g.add_argument("--colour-jitter", type=float, default=0.0, help="body hue/saturation randomisation, 0-0.5 (0: off)")
-    g.add_argument("--blur", type=float, default=0.0, help="Gaussian blur sigma up to this many pixels (0: off)")
-    g.add_argument("--noise", type=float, default=0.0, help="sensor noise std up to this, 0-255 units (0: off)")
+    g.add_argument(
+        "--colour-jitter", type=_nonnegative, default=0.0, help="body hue/saturation randomisation, 0-0.5 (0: off)"
+    )
+    g.add_argument("--blur", type=_nonnegative, default=0.0, help="Gaussian blur sigma up to this many pixels (0: off)")
+    g.add_argument("--noise", type=_nonnegative, default=0.0, help="sensor noise std up to this, 0-255 units (0: off)")
     g.add_argument("--jpeg-quality", type=int, default=None, help="re-encode as JPEG at quality between this and 95")
     g.add_argument("--lamps", action="store_true", help="cars: red tail lamps and pale head lamps on every model")
+    _add_car_models(p)
+    g.add_argument("--body-paint", type=float, default=0.0, help="share of images repainted in a real car colour")
+    g.add_argument("--body-hsv-jitter", type=float, default=0.0, help="else the livery's hue/sat/value jitter, 0-1")
+    g.add_argument("--body-pattern", type=float, default=0.0, help="share of images with a random body pattern")
+    g.add_argument("--specular", type=float, default=0.0, help="metallic-like highlight strength up to this (0: off)")
+    g.add_argument("--lighting", choices=("default", "wide"), default="default", help="light direction/strength range")
+    g.add_argument("--background-dir", default=None, help="street photos (or KITTI image_2 + label_2) as backgrounds")
+    g.add_argument("--background-share", type=float, default=1.0, help="share of images on --background-dir photos")
+    g.add_argument("--elevation-dist", choices=("normal", "street"), default="normal", help="street: 80%% in 0-20 deg")
+    g.add_argument("--stretch", type=float, default=0.0, help="per-axis model stretch U(1-s, 1+s) (e.g. 0.1)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_data_synth)
@@ -595,6 +685,7 @@ def _add_data_commands(sub) -> None:
     p.add_argument("--per-page", type=int, default=12)
     p.add_argument("--max-instances", type=int, default=48)
     p.add_argument("--procedural", action="store_true")
+    _add_car_models(p)
     p.set_defaults(func=cmd_data_sheet)
     p = data.add_parser("card", help="a dataset's card (markdown)")
     p.add_argument("--data", required=True)
@@ -606,7 +697,7 @@ def _add_data_commands(sub) -> None:
         p = data.add_parser(name, help=help_)
         p.add_argument("--root", required=True)
         p.add_argument("--out", required=True)
-        p.add_argument("--scale", type=float, default=1.0)
+        p.add_argument("--scale", type=_positive, default=1.0)
         p.add_argument("--on-error", choices=["stop", "skip"], default="stop")
         p.add_argument("--overwrite", action="store_true")
         if name == "pascal3d":
@@ -624,7 +715,7 @@ def _add_data_commands(sub) -> None:
     p.add_argument("--category", default="car")
     p.add_argument(
         "--scale",
-        type=float,
+        type=_positive,
         default=0.5,
         help="crop scale; must match the models' data (nvsm data synth's default 0.5: car 128x336)",
     )
@@ -758,6 +849,7 @@ def _add_training_commands(sub) -> None:
         action="store_true",
         help="score the initial grid on each crop and on its mirror at the mirrored poses (PoseConfig.flip_test)",
     )
+    _add_front_back_flags(p)
     p.add_argument("--backend", default="auto")
     p.add_argument("--limit", type=_at_least_1, default=None, help="evaluate only the first N images")
     p.add_argument(
@@ -887,12 +979,28 @@ def _add_bench_command(sub) -> None:
     p.set_defaults(func=cmd_bench)
 
 
+def _add_front_back_flags(p: argparse.ArgumentParser) -> None:
+    """``--front-back`` and ``--front-back-diagonal`` (:attr:`nvsm.pose.PoseConfig.frontback`)."""
+    p.add_argument(
+        "--front-back",
+        action="store_true",
+        help="after render-and-compare, refine each pose's twin turned 180 degrees in azimuth and keep the "
+        "lower loss (PoseConfig.frontback, nvsm.frontback)",
+    )
+    p.add_argument(
+        "--front-back-diagonal",
+        action="store_true",
+        help="--front-back with the front/back and left/right mirrored poses as candidates too",
+    )
+
+
 def _add_predict_command(sub) -> None:
     """``nvsm predict``."""
     p = sub.add_parser(
         "predict",
-        help="pose of the object in photos (a box each, or the whole image)",
-        description="Crop each photo around its box (the whole image without one) as the converters do, estimate "
+        help="pose of the object in photos (a box each, the whole image, or each object found with --detect)",
+        description="Crop each photo around its box (the whole image without one; each object a COCO detector "
+        "finds with --detect) as the converters do, estimate "
         "the pose and print one JSON record per box: the viewpoint relative to the ray through the box "
         "centre (degrees), the 3x3 rotation in the photo's camera frame, distance, confidence, or an "
         "error. Exit 1 if any failed.",
@@ -931,8 +1039,27 @@ def _add_predict_command(sub) -> None:
     )
     p.add_argument("--out", default=None, metavar="FILE.jsonl|.csv", help="also write the records here")
     p.add_argument("--device", default="cpu", help="where the backbone and the pose fitting run (cpu, cuda, ...)")
+    _add_front_back_flags(p)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--detect", action="store_true", help="find the objects with a detector (one record per object)")
+    add_arguments(p, DetectConfig, {"detection": "--detect's detector (nvsm.detect.DetectConfig)"})
     p.set_defaults(func=cmd_predict)
+
+
+def _add_serve_command(sub) -> None:
+    """``nvsm serve``."""
+    p = sub.add_parser(
+        "serve",
+        help="a local web page to try a run on photos",
+        description="Serve a page where a photo dropped in gets each object found (or a box drawn by hand), its "
+        "cuboid drawn on the photo, azimuth, elevation, in-plane rotation, distance and confidence; and the same "
+        "as JSON (POST /predict). Listens on 127.0.0.1 (this machine only) unless --host says otherwise. "
+        "Needs Flask (pip install 'nvsm[app]').",
+    )
+    p.add_argument("--run", required=True, help="a NeMo, NVSM or anchors run folder, or its model.pt")
+    add_arguments(p, ServeConfig, {"server": "where it listens, what it accepts (nvsm.app.ServeConfig)"})
+    add_arguments(p, DetectConfig, {"detection": "the detector used when no box is drawn (nvsm.detect.DetectConfig)"})
+    p.set_defaults(func=cmd_serve)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -945,6 +1072,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_analysis_commands(sub)
     _add_bench_command(sub)
     _add_predict_command(sub)
+    _add_serve_command(sub)
     _add_protocol_command(sub)
     return ap
 

@@ -33,9 +33,11 @@ from dataclasses import dataclass, field
 
 import torch
 
+from nvsm import frontback
 from nvsm.checks import check_shape
 from nvsm.geometry import Camera, flip_poses, make_poses, pose_to_rotation, rotation_error
 from nvsm.render import rasterize
+from nvsm.threads import threads_of_config
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +89,18 @@ class PoseConfig:
     averaged before the best starts are chosen; refinement then runs on the image alone. Callers pass
     the mirrored image's features (:meth:`PoseEstimator.__call__`'s ``mirrored``); costs one more
     feature pass and grid scoring per image."""
+    threads: int | None = 1
+    """CPU intra-op threads of the scoring and refinement (:func:`nvsm.threads.cpu_threads`: many small
+    operations, which more threads only slow down, most on a shared machine); ``None``: torch's setting."""
+
+    frontback: bool = False
+    """After refinement, compare each prediction with its twin turned by pi in azimuth, both refined,
+    and keep the lower loss (:mod:`nvsm.frontback`; not in the paper). Costs one more refinement per
+    candidate."""
+    frontback_diagonal: bool = False
+    """With ``frontback``: also the front/back and left/right mirrored poses as candidates."""
+    frontback_steps: int | None = None
+    """Adam steps per front/back candidate (``None``: ``steps``)."""
 
     @staticmethod
     def nemo() -> PoseConfig:
@@ -114,6 +128,11 @@ class PoseResult:
     confidence: torch.Tensor
     init: torch.Tensor
     failed: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.bool))
+    turned: torch.Tensor | None = None
+    """With ``PoseConfig.frontback``: ``(B,)`` int64, 0 where the prediction was kept, ``k >= 1`` where
+    front/back candidate ``k - 1`` (:func:`nvsm.frontback.twin_poses`) replaced it."""
+    before: torch.Tensor | None = None
+    """With ``PoseConfig.frontback``: ``(B, 4)`` the poses before the front/back decision."""
 
 
 class PoseEstimator:
@@ -325,6 +344,7 @@ class PoseEstimator:
         frags, _, _ = rasterize(self.vertices, self.faces, poses, self.camera, self.cfg.backend)
         return self._loss(s, clu, frags.pix, frags.pix_face, frags.bary, poses.shape[0], img)
 
+    @threads_of_config
     def __call__(self, fmaps: torch.Tensor, mirrored: torch.Tensor | None = None) -> PoseResult:
         """Estimate the pose of each image from its ``(B, D, h, w)`` feature map (any device: moved to
         :attr:`device`, where the :class:`PoseResult` is returned).
@@ -368,4 +388,10 @@ class PoseEstimator:
             log.warning("pose refinement produced NaN for %d image(s); keeping their initial poses", int(failed.sum()))
             poses = torch.where(failed[:, None], init, poses)
             loss = torch.where(failed, grid.gather(1, best[:, None])[:, 0], loss)
-        return PoseResult(poses=poses, confidence=1.0 - loss, init=init, failed=failed)
+        turned = before = None
+        if self.cfg.frontback:  # the front/back decision (nvsm.frontback)
+            before = poses
+            poses, loss, turned = frontback.decide(
+                self, fmaps, poses, loss, self.cfg.frontback_diagonal, self.cfg.frontback_steps
+            )
+        return PoseResult(poses=poses, confidence=1.0 - loss, init=init, failed=failed, turned=turned, before=before)

@@ -34,12 +34,14 @@ from tqdm import tqdm
 from nvsm import dist
 from nvsm.data.format import Annotation, Dataset, DatasetError, Split
 from nvsm.data.images import PoseImages
+from nvsm.data.shapes import mesh_radial_for
 from nvsm.data.splits import select_records
 from nvsm.devices import feature_autocast
+from nvsm.frontback import annotate_predictions
 from nvsm.geometry import pose_error, pose_metrics, project_points
 from nvsm.losses import vertex_contrastive_terms
 from nvsm.memory import sample_features
-from nvsm.mesh import CATEGORY_DIMENSIONS, vertex_visibility
+from nvsm.mesh import CATEGORY_DIMENSIONS, MESH_KINDS, vertex_visibility
 from nvsm.metrics import VIEWPOINTS, coarse_markdown, coarse_viewpoint_metrics, viewpoint_bin
 from nvsm.model import ModelConfig, PoseModel
 from nvsm.parallel import data_parallel
@@ -47,6 +49,7 @@ from nvsm.pose import PoseConfig
 from nvsm.render import rasterize
 from nvsm.run import RunDir
 from nvsm.settings import defaults_of, setting, validate
+from nvsm.validate import check_finite_loss
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +74,13 @@ class TrainConfig:
     backbone: str = setting("effnet-lite0", help="the feature extractor (nvsm.backbones registry)", section="model")
     dim: int = setting(128, help="feature channels", section="model", low=1)
     n_vertices: int = setting(1000, help="vertices of the neural cuboid", section="model", low=1)
+    mesh: str = setting(
+        "cuboid",
+        help="the neural mesh: cuboid (the paper's) or car (the cuboid moved onto the mean surface of "
+        "the dataset's training car models; not the same both ways round)",
+        section="model",
+        choices=MESH_KINDS,
+    )
     epochs: int = setting(
         40,
         help="passes over the labelled images (one step each when shots <= batch_size)",
@@ -169,8 +179,13 @@ def model_config_for(cfg: TrainConfig, ds: Dataset, split: Split) -> ModelConfig
         ranges = CATEGORY_DIMENSIONS[cfg.category]
         log.warning("dataset has no cuboid for %s: using the default box %s", cfg.category, ranges)
     r0 = split.records[0]
+    radial = None
+    if cfg.mesh == "car":
+        radial = mesh_radial_for(ds, cfg.category, ranges, cfg.n_vertices)
     return ModelConfig(
         category=cfg.category,
+        mesh=cfg.mesh,
+        mesh_radial=None if radial is None else tuple(radial),
         cuboid_ranges=tuple(tuple(x) for x in ranges),
         crop_size=(r0.height, r0.width),
         focal=float(r0.focal),
@@ -402,6 +417,8 @@ def train_pass(
     bar = tqdm(loader, desc=desc, disable=not progress or not dist.is_main(), leave=False)
     for batch in bar:
         st = train_step(model, batch, cfg, scale, gen, optimizer, scaler, net)
+        if scaler is None:  # (AMP's scaler skips an overflowing step itself)
+            check_finite_loss(st, desc)  # stops a diverged run; its last good checkpoint is kept
         n += 1
         for k, v in st.items():
             sums[k] = sums.get(k, 0.0) + v
@@ -507,7 +524,7 @@ def _train_in(
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
-    split = ds.split(cfg.category, "train")
+    split = ds.split(cfg.category, "train", nonempty=True)
     recs = list(records) if records is not None else select_records(split, cfg.shots, cfg.split_seed)
     resolved = {"train": asdict(cfg), "n_images": len(recs), "image_ids": sorted(r.id for r in recs)}
     world = dist.world_size()
@@ -704,7 +721,7 @@ def evaluate(
     t_feat = time.perf_counter() - t0
     est = model.estimator(pc)  # on the model's device: extract_features moved it to `device`
     t1 = time.perf_counter()
-    preds, confs, failed = [], [], []
+    preds, confs, failed, fb = [], [], [], []
     for s in tqdm(range(0, len(recs), pc.batch_size), desc="pose", disable=not progress, leave=False):
         fm = feats[s : s + pc.batch_size].to(est.device)
         fmm = None if mirrored is None else mirrored[s : s + pc.batch_size].to(est.device)
@@ -712,6 +729,8 @@ def evaluate(
             res = est(fm, fmm)
             preds.append(res.poses.cpu())  # cpu: the report
             confs.append(res.confidence.cpu())  # cpu: the report
+            if res.turned is not None:  # the front/back decision (nvsm.frontback): what it changed
+                fb.append((s, res.before.cpu(), res.turned.cpu()))  # cpu: the report
             failed += [recs[s + i].id for i in torch.nonzero(res.failed).flatten().tolist()]
         except Exception as exc:  # a batch never lost: fall back to one image at a time
             log.warning("pose batch at %d failed (%s); retrying image by image", s, exc)
@@ -762,6 +781,13 @@ def evaluate(
         if r.label == "viewpoint":
             row.update({"viewpoint": r.viewpoint, "predicted_viewpoint": pred_bin.get(i)})
         predictions.append(row)
+    if fb:
+        before, turned = pred.clone(), torch.zeros(n, dtype=torch.long)
+        for s, b, t in fb:
+            before[s : s + len(t)], turned[s : s + len(t)] = b, t
+        out["frontback"] = annotate_predictions(
+            predictions, [r.pose if r.has_pose else None for r in recs], before, turned
+        )
     return {
         **out,
         "labels": dict(sorted(Counter(r.label for r in recs).items())),

@@ -26,13 +26,12 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
-import shutil
 import subprocess
 import time
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -41,8 +40,18 @@ from PIL import Image
 from tqdm import tqdm
 
 from nvsm.data import assets as A
+from nvsm.data import realism as R
 from nvsm.data.backgrounds import APT_PACKAGES as BG_PACKAGES
 from nvsm.data.backgrounds import Background, load_backgrounds, random_crop, split_backgrounds
+from nvsm.data.car_models import (
+    DEFAULT_CAR_MODELS,
+    check_sources,
+    debian_car_packages,
+    list_car_models,
+    model_card,
+    parse_car_models,
+    split_by_source,
+)
 from nvsm.data.format import Annotation, DatasetWriter
 from nvsm.data.lamps import add_lamps
 from nvsm.data.procedural import procedural_instances
@@ -100,6 +109,29 @@ class SynthConfig:
     lamps: bool = False
     """Cars only: red tail lamps and pale head lamps on every car model (:mod:`nvsm.data.lamps`),
     the front/back cue of real cars that the models' liveries often lack."""
+    car_models: tuple[str, ...] = DEFAULT_CAR_MODELS
+    """Cars only: the car-model sources (:mod:`nvsm.data.car_models`): ``torcs`` (the benchmark),
+    ``metadrive``, ``smarts``, ``folder:PATH`` (Kenney and OpenMATERIAL), ``trigger-rally`` (the
+    renders of unseen car models, never for training)."""
+    # Renders that transfer (:mod:`nvsm.data.realism`; every default: off, the benchmark as it was).
+    body_paint: float = 0.0
+    """Share of images whose body is repainted in a real car paint colour (lamps, glass kept)."""
+    body_hsv_jitter: float = 0.0
+    """Else the body's own livery: hue ``U(-j, j)`` of the circle, saturation and value scaled."""
+    body_pattern: float = 0.0
+    """Share of images whose body gets a random two-colour procedural pattern."""
+    specular_max: float = 0.0
+    """Metallic-like highlight strength ``U(0, specular_max)`` (0: matte, as before)."""
+    lighting: str = "default"
+    """``default`` (:func:`sample_light`) or ``wide`` (:func:`nvsm.data.realism.sample_wide_light`)."""
+    background_dir: str | None = None
+    """A folder of street photos (or KITTI-style ``image_2/`` + ``label_2/``: crops avoid the boxes)."""
+    background_share: float = 1.0
+    """With ``background_dir``: the share of images on its photos (the rest: the default photos)."""
+    elevation_dist: str = "normal"
+    """``normal`` (the ``elevation_*`` fields) or ``street`` (80% in 0-20 degrees, 20% in 20-40)."""
+    stretch_max: float = 0.0
+    """Per-image stretch of the model's width, length and height, each ``U(1 - s, 1 + s)``."""
 
     def crop(self, category: str) -> tuple[int, int]:
         h, w = SYNTH_CROPS[category]
@@ -129,6 +161,8 @@ uniform sampler2D atlas;
 uniform vec3 light_dir;
 uniform float ambient;
 uniform float intensity;
+uniform float specular;
+uniform float shininess;
 in vec2 uv;
 in vec3 cam_position;
 out vec4 colour;
@@ -138,6 +172,11 @@ void main() {
     vec3 normal = normalize(cross(dFdx(cam_position), dFdy(cam_position)));
     float lambert = abs(dot(normal, normalize(light_dir)));
     vec3 c = albedo.rgb * min(1.0, intensity * (ambient + (1.0 - ambient) * lambert));
+    if (specular > 0.0) {  // metallic-like Blinn-Phong highlight (off: the matte shading as before)
+        vec3 v = normalize(-cam_position);
+        vec3 hv = normalize(normalize(light_dir) + v);
+        c = min(c + specular * intensity * pow(abs(dot(normal, hv)), shininess), vec3(1.0));
+    }
     colour = vec4(c, 1.0);
 }
 """
@@ -188,6 +227,7 @@ class MeshRenderer:
             depth_attachment=self.ctx.depth_renderbuffer((w * self.ss, h * self.ss)),
         )
         self._cache: dict[int, Any] = {}
+        self._retextured: set[int] = set()  # cache keys whose GL texture holds a per-image atlas
         self._mgl = moderngl
 
     def _upload(self, mesh: A.TexturedMesh):
@@ -212,24 +252,36 @@ class MeshRenderer:
         light_dir: Sequence[float] = (-0.3, 0.5, 1.0),
         ambient: float = 0.35,
         intensity: float = 1.0,
+        specular: float = 0.0,
+        shininess: float = 32.0,
+        stretch: Sequence[float] | None = None,
+        texture: Image.Image | None = None,
     ) -> np.ndarray:
         """``(H, W, 4)`` uint8 RGBA; ``pose = (azimuth, elevation, theta, distance)`` in radians;
-        ``focal`` and ``principal = (u, v)`` in output pixels."""
+        ``focal`` and ``principal = (u, v)`` in output pixels; ``stretch``: per-axis factors of the
+        object frame; ``texture``: an atlas of the mesh's texture size used for this render only."""
         a, e, t, d = (float(x) for x in pose)
         rot = _rot_z(t) @ _rot_x(e - math.pi / 2) @ _rot_z(-a)
         centre = d * np.array([math.cos(e) * math.sin(a), -math.cos(e) * math.cos(a), math.sin(e)])
         view = np.eye(4)
         view[:3, :3], view[:3, 3] = rot, -rot @ centre
+        if stretch is not None:
+            view[:3, :3] = rot @ np.diag(np.asarray(stretch, dtype=np.float64))
         h, w = self.size
         ss = self.ss
         proj = gl_projection(focal * ss, w * ss, h * ss, principal[0] * ss, principal[1] * ss)
         with self.ctx:  # this context must be current (other moderngl contexts may exist)
-            return self._draw(mesh, proj, view, light_dir, ambient, intensity)
+            return self._draw(mesh, proj, view, light_dir, ambient, intensity, specular, shininess, texture)
 
-    def _draw(self, mesh, proj, view, light_dir, ambient, intensity) -> np.ndarray:
+    def _draw(self, mesh, proj, view, light_dir, ambient, intensity, specular, shininess, texture) -> np.ndarray:
         h, w = self.size
         ss = self.ss
         vao, tex, _ = self._upload(mesh)
+        if texture is not None or id(mesh) in self._retextured:
+            img = (texture or mesh.texture).convert("RGBA").transpose(Image.Transpose.FLIP_TOP_BOTTOM)
+            tex.write(img.tobytes())
+            tex.build_mipmaps()
+            (self._retextured.add if texture is not None else self._retextured.discard)(id(mesh))
         self.fbo.use()
         self.ctx.enable(self._mgl.DEPTH_TEST)
         self.ctx.disable(self._mgl.CULL_FACE)
@@ -241,6 +293,8 @@ class MeshRenderer:
         self.prog["light_dir"].value = tuple(float(x) for x in light_dir)
         self.prog["ambient"].value = float(ambient)
         self.prog["intensity"].value = float(intensity)
+        self.prog["specular"].value = float(specular)
+        self.prog["shininess"].value = float(shininess)
         vao.render(self._mgl.TRIANGLES)
         px = np.frombuffer(self.fbo.read(components=4), dtype=np.uint8).reshape(h * ss, w * ss, 4)[::-1]
         if ss > 1:  # box-filter down: premultiplied colour (background is transparent black)
@@ -420,15 +474,18 @@ def load_instances(category: str, cfg: SynthConfig, cache_dir: Path | None = Non
     """The category's meshes: Debian models (at most ``cfg.max_instances``) or procedural ones."""
     if cfg.procedural:
         return procedural_instances(category, seed=cfg.seed)
-    missing = A.missing_requirements([category])
-    if missing:
-        raise A.AssetError(
-            "the Debian 3D models are not installed: missing "
-            + "; ".join(missing)
-            + ".\nInstall them with `nvsm data install` (root: apt-get), or pass --procedural for the clearly"
-            " labelled parametric fallback (never reported as the benchmark)."
-        )
-    specs = A.list_instances(category)
+    if category == "car" and tuple(cfg.car_models) != DEFAULT_CAR_MODELS:
+        specs = list_car_models(parse_car_models(cfg.car_models), cache_dir)
+    else:
+        missing = A.missing_requirements([category])
+        if missing:
+            raise A.AssetError(
+                "the Debian 3D models are not installed: missing "
+                + "; ".join(missing)
+                + ".\nInstall them with `nvsm data install` (root: apt-get), or pass --procedural for the clearly"
+                " labelled parametric fallback (never reported as the benchmark)."
+            )
+        specs = A.list_instances(category)
     if len(specs) > cfg.max_instances:
         rng = _rng(cfg.seed, "instances", category)
         keep = sorted(rng.choice(len(specs), cfg.max_instances, replace=False).tolist())
@@ -437,14 +494,19 @@ def load_instances(category: str, cfg: SynthConfig, cache_dir: Path | None = Non
 
 
 def split_instances(names: Sequence[str], cfg: SynthConfig, category: str) -> tuple[list[int], list[int]]:
-    """Indices of train and test instances (a seeded choice; at least 3 test, 3 train)."""
+    """Indices of train and test instances: a seeded choice per model source (at least 3 test, 3
+    train; see :func:`nvsm.data.car_models.split_by_source`). With ``n_train == 0`` (renders of
+    unseen car models) every instance is a test instance."""
     n = len(names)
+    if cfg.n_train == 0:
+        return [], list(range(n))
     if n < 6:
         raise ValueError(f"{category}: need at least 6 instances to split by instance, got {n}")
-    n_test = max(3, int(round(cfg.test_instance_fraction * n)))
-    order = _rng(cfg.seed, "split", category).permutation(n)
-    test = sorted(order[:n_test].tolist())
-    train = sorted(order[n_test:].tolist())
+    train, test = split_by_source(
+        names, cfg.test_instance_fraction, lambda *key: _rng(cfg.seed, "split", category, *key)
+    )
+    if len(test) < 3 or len(train) < 3:
+        raise ValueError(f"{category}: {len(train)} train and {len(test)} test instances; need 3 of each")
     return train, test
 
 
@@ -484,6 +546,8 @@ def build_synth(
     for c in cfg.categories:
         if c not in SYNTH_CROPS:
             raise ValueError(f"category: the rendered benchmark has {sorted(SYNTH_CROPS)}, not {c!r}")
+    check_sources(cfg.car_models, cfg.categories, cfg.n_train, cache_dir)
+    R.check_config(cfg)
     DatasetWriter.check_target(out, overwrite)  # before the backgrounds and meshes are loaded
     backgrounds = load_backgrounds()
     if not backgrounds:
@@ -504,10 +568,12 @@ def build_synth(
                 {p for c in cfg.categories for p in A.APT_PACKAGES[c]}
                 | set(A.APT_PACKAGES["converter"])
                 | set(BG_PACKAGES)
+                | set(debian_car_packages(cfg.car_models) if "car" in cfg.categories else ())
             )
         ),
         "backgrounds": {"train": [b.name for b in bg_train], "test": [b.name for b in bg_test]},
         "instances": {},
+        "models": {},
         "cuboid_ranges": {},
         "camera": {
             "focal": CANONICAL_FOCAL * cfg.scale,
@@ -527,8 +593,13 @@ def build_synth(
             names = [m.spec.name for m in ms]
             tr_idx, te_idx = split_instances(names, cfg, cat)
             generator["instances"][cat] = {"train": [names[i] for i in tr_idx], "test": [names[i] for i in te_idx]}
-            generator["cuboid_ranges"][cat] = [list(r) for r in cuboid_dimensions_from_points(shapes[cat])]
+            generator["models"][cat] = model_card(ms)
+            shown = R.stretched_point_sets(shapes[cat], cfg.stretch_max, _rng(cfg.seed, "stretch-ranges", cat))
+            generator["cuboid_ranges"][cat] = [list(r) for r in cuboid_dimensions_from_points(shown)]
             size = cfg.crop(cat)
+            street = R.StreetBackgrounds(cfg.background_dir, size, cfg.seed) if cfg.background_dir else None
+            if street is not None:
+                generator["street_backgrounds"] = {s: [p.name for p in ps] for s, ps in street.splits.items()}
             h, w = size
             renderer = MeshRenderer(size, cfg.supersample)
             focal = CANONICAL_FOCAL * cfg.scale
@@ -548,8 +619,13 @@ def build_synth(
                         h / 2 + rng.uniform(-1, 1) * cfg.principal_jitter * h,
                     )
                     light = sample_light(rng)
-                    rgba = renderer.render(mesh, pose, focal, pr, **light)
+                    draw = R.draw_image(cfg, mesh.texture, pose, light, partial(_rng, cfg.seed, cat, split, i))
+                    pose, light = draw.pose, draw.light
+                    rgba = renderer.render(mesh, pose, focal, pr, **light, **draw.render)
                     bg = random_crop(bgs[int(rng.integers(len(bgs)))], size, rng)
+                    brng = _rng(cfg.seed, cat, split, i, "background")
+                    if street is not None and brng.random() < cfg.background_share:
+                        bg = street.crop(split, brng)
                     prng = _rng(cfg.seed, cat, split, i, "photometric")  # own stream: the defaults stay as they were
                     img = composite(jitter_body_colour(rgba, cfg.body_colour_jitter, prng), bg)
                     mask = rgba[..., 3] >= 128
@@ -585,7 +661,7 @@ def build_synth(
                             source=source,
                             occlusion_level=int(level),
                             occlusion=float(frac),
-                            extra={"light": light, "base_image": f"{i:05d}"},
+                            extra={"light": light, "base_image": f"{i:05d}", **draw.extra},
                         )
                         writer.add(
                             rec, Image.fromarray(im), split=split, mask=Image.fromarray((mask * 255).astype(np.uint8))
@@ -595,28 +671,3 @@ def build_synth(
         bar.close()
         generator["build_seconds"] = round(time.perf_counter() - t0, 1)
     return out
-
-
-def install_command(categories: Sequence[str] = ("car", "aeroplane", "boat")) -> list[str]:
-    """The ``apt-get install`` command line for the models, converter and backgrounds."""
-    pk = list(A.APT_PACKAGES["converter"]) + [p for c in categories for p in A.APT_PACKAGES[c]] + list(BG_PACKAGES)
-    return ["apt-get", "install", "-y", "--no-install-recommends", *dict.fromkeys(pk)]
-
-
-def install_assets(categories: Sequence[str] = ("car", "aeroplane", "boat")) -> int:
-    """Install the Debian packages (needs root and apt-get); returns apt-get's exit code."""
-    if shutil.which("apt-get") is None:
-        log.error(
-            "apt-get not found: this is not a Debian-like system. Use `nvsm data synth --procedural` for the "
-            "parametric fallback."
-        )
-        return 2
-    if hasattr(os, "geteuid") and os.geteuid() != 0:
-        log.error(
-            "installing Debian packages needs root; run as root or: sudo %s", " ".join(install_command(categories))
-        )
-        return 2
-    r = subprocess.run(["apt-get", "update"], check=False)
-    if r.returncode != 0:
-        return r.returncode
-    return subprocess.run(install_command(categories), check=False).returncode
