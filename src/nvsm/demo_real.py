@@ -121,8 +121,9 @@ class RealDemoProfile:
     nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
     """Extra :class:`nvsm.nvsm.NVSMConfig` fields."""
     real_train_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Extra :class:`nvsm.train.TrainConfig` fields of the two models meant for real photos (``nvsm``
-    and ``nvsm-kitti7``), on top of ``train_kwargs``."""
+    """Extra :class:`nvsm.train.TrainConfig` fields of the real-pool model ``nvsm``, on top of
+    ``train_kwargs`` (the KITTI-label model keeps ``train_kwargs``: its protocol dataset lists no
+    rendered models to build the car-shaped mesh from)."""
     real_nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
     """Extra :class:`nvsm.nvsm.NVSMConfig` fields of those two models, on top of ``nvsm_kwargs``."""
     pose_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -131,6 +132,12 @@ class RealDemoProfile:
     """``nvsm-kitti7``: NVSM's warm-up steps, EM rounds and steps per round."""
     kitti_seed: int = 0
     """The seed of the KITTI cars' frame split and of the choice of the 7 labelled cars."""
+    real_synth: dict[str, Any] = field(default_factory=dict)
+    """:class:`nvsm.data.synth.SynthConfig` fields of a second rendered training set for the two
+    models meant for real photos (``data/synth-cars`` beside ``--data``; empty: they train on
+    ``--data``), e.g. more car-model sources; ``folder:<shared>`` in ``car_models`` stands for the
+    shared folder's ``data/car_models`` (left out when it is not there). Its train split must not
+    hold ``--data``'s test models (``nvsm data synth`` keeps the TORCS split whatever else is added)."""
     unseen_test: int = 0
     """Renders of unseen car models to build and measure on (0: none); needs their models installed."""
     unseen_synth: dict[str, Any] = field(default_factory=dict)
@@ -159,6 +166,10 @@ PROFILES = {
         real_steps_per_round=100,
         real_warmup_steps=300,
         photo_convert=dict(aspect_for={"vehicle_orientation_web": WEB_ASPECT}, fill=WEB_FILL),
+        real_synth=dict(n_train=600, n_test=4, car_models=("torcs", "metadrive", "smarts", "folder:<shared>")),
+        real_train_kwargs=dict(mesh="car"),
+        unseen_test=200,
+        unseen_synth=dict(car_models=("trigger-rally",), occlusion_levels=(0,)),
     ),
     "quick": RealDemoProfile(
         "quick",
@@ -298,6 +309,39 @@ def prepare_kitti(root: Path, out: Path, scale: float, seed: int, progress: bool
     return out
 
 
+def prepare_real_synth(data: Path, prof: RealDemoProfile, category: str, scale: float, progress: bool) -> Path:
+    """The rendered training set of the models meant for real photos (:attr:`RealDemoProfile.real_synth`),
+    built once beside ``data``; ``data`` itself when the profile asks for none or it cannot be built
+    (a car-model source not installed: logged)."""
+    if not prof.real_synth:
+        return data
+    out = data.parent / ("synth-cars" if prof.name == "default" else f"synth-cars-{prof.name}")
+    if (out / "dataset.json").exists():
+        return out
+    opts = dict(prof.real_synth)
+    if "car_models" in opts:
+        shared = shared_root()
+        here = shared / "data" / "car_models" if shared is not None else None
+        models = []
+        for m in opts["car_models"]:
+            if m == "folder:<shared>":
+                if here is not None and here.is_dir():
+                    models.append(f"folder:{here}")
+                else:
+                    log.warning("no car models under the shared folder (%s): rendering without them", shared)
+            else:
+                models.append(m)
+        opts["car_models"] = tuple(models)
+    cfg = SynthConfig(categories=(category,), scale=scale, **opts)
+    log.info("building the rendered training set of the real-photo models in %s", out)
+    try:
+        build_synth(out, cfg, progress=progress)
+    except Exception as e:  # a car-model source not installed: those models train on --data
+        log.warning("could not build %s (%s): the real-photo models train on %s", out, e, data)
+        return data
+    return out
+
+
 def prepare_unseen(out: Path, prof: RealDemoProfile, category: str, scale: float, progress: bool) -> Path | None:
     """Renders of car models that no model of the demo trains on (``prof.unseen_synth``: their
     source), built once into ``out``; ``None`` (with a warning) when the profile asks for none or
@@ -430,7 +474,7 @@ def _real_sources(
     shared = shared_root()
     pool_src = Path(real_pool) if real_pool is not None else default_pool()
     tag = "" if prof.name == "default" else f"-{prof.name}"
-    src: dict[str, Any] = dict(photos=None, eval_photos=None, kitti=None, kitti_source=None, unseen=None)
+    src: dict[str, Any] = dict(photos=None, eval_photos=None, kitti=None, kitti_source=None, unseen=None, data=data)
     src.update(pool_convert=prof.pool_convert, photo_convert=prof.photo_convert)
     if pool_src is not None:
         src["pool"] = str(real_pool) if real_pool is not None else "<shared>/data/real_car_photos"
@@ -460,6 +504,7 @@ def _real_sources(
         src["kitti_source"] = "<shared>/data/kitti_dev"
     else:
         log.warning("no KITTI cars under the shared folder (%s): the KITTI model and evaluation are skipped", shared)
+    src["real_synth"] = prepare_real_synth(data, prof, category, scale, progress)
     src["unseen"] = prepare_unseen(data.parent / f"synth-unseen{tag}", prof, category, scale, progress)
     if src["unseen"] is not None:
         src["unseen_desc"] = ", ".join(f"{k} {v}" for k, v in prof.unseen_synth.items()) or "defaults"
@@ -497,7 +542,7 @@ def _fit(
     """Train the demo's model ``m`` into ``d``."""
     base = dict(data=str(data), category=category, seed=seed, split_seed=seed, freeze_stages=prof.freeze_stages)
     base.update(prof.train_kwargs)
-    real = {**base, **prof.real_train_kwargs}
+    real = {**base, "data": str(src.get("real_synth") or data), **prof.real_train_kwargs}
     if m == "anchors":
         fit_anchors(TrainConfig(method="anchors", shots=None, **base), d, progress=progress)
     elif m == "nemo":
@@ -534,7 +579,7 @@ def _fit(
         pool = [f"{src['photos']}:train"] if src["photos"] is not None else []
         train_kitti7(
             src["kitti"],
-            data,
+            Path(src.get("real_synth") or data),
             d,
             pool=pool,
             data_dir=d.parent / "data-kitti7",

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from nvsm.data.format import Dataset
 from nvsm.io import machine, read_jsonl
 from nvsm.kitti_protocol import kitti_scores
 from nvsm.metrics import VIEWPOINTS, viewpoint_bin
@@ -117,6 +118,11 @@ def _source_lines(src: dict[str, Any]) -> list[str]:
         + (f"`{src['unseen']}`" if src.get("unseen") else "not built (skipped)")
         + (f" ({src['unseen_desc']})" if src.get("unseen") and src.get("unseen_desc") else ""),
     ]
+    rs = src.get("real_synth")
+    if rs is not None and str(rs) != str(src.get("data")):
+        models = Dataset(rs).meta.get("generator", {}).get("config", {}).get("car_models", [])
+        names = ", ".join("<shared>/data/car_models" if str(m).startswith("folder:") else str(m) for m in models)
+        lines.append(f"- Rendered labels of the two models meant for real photos: `{rs}` (car models: {names or '-'})")
     if any(str(x).startswith("<shared>") for x in (pool, src.get("kitti_source")) if x is not None):
         lines.append("- `<shared>`: the shared data folder (`$NVSM_SHARED`, else `../shared`)")
     return lines
