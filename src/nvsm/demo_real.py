@@ -507,7 +507,8 @@ def _real_sources(
     src["real_synth"] = prepare_real_synth(data, prof, category, scale, progress)
     src["unseen"] = prepare_unseen(data.parent / f"synth-unseen{tag}", prof, category, scale, progress)
     if src["unseen"] is not None:
-        src["unseen_desc"] = ", ".join(f"{k} {v}" for k, v in prof.unseen_synth.items()) or "defaults"
+        models = ", ".join(prof.unseen_synth.get("car_models", ()))
+        src["unseen_desc"] = f"{prof.unseen_test} renders of the {models or 'default'} car models"
     return src
 
 
@@ -572,7 +573,7 @@ def _fit(
             steps_per_round=steps,
             freeze_stages=prof.freeze_stages,
             train_kwargs={
-                k: v for k, v in real.items() if k not in ("data", "category", "seed", "split_seed", "freeze_stages")
+                k: v for k, v in base.items() if k not in ("data", "category", "seed", "split_seed", "freeze_stages")
             },
             nvsm_kwargs={**prof.nvsm_kwargs, **prof.real_nvsm_kwargs},
         )

@@ -116,7 +116,7 @@ def _source_lines(src: dict[str, Any]) -> list[str]:
         ),
         "- Renders of unseen car models: "
         + (f"`{src['unseen']}`" if src.get("unseen") else "not built (skipped)")
-        + (f" ({src['unseen_desc']})" if src.get("unseen") and src.get("unseen_desc") else ""),
+        + (f" ({src['unseen_desc']}; no model trains on them)" if src.get("unseen") and src.get("unseen_desc") else ""),
     ]
     rs = src.get("real_synth")
     if rs is not None and str(rs) != str(src.get("data")):
@@ -205,10 +205,10 @@ def write_report_real(
     lines = [f"# nvsm demo --real ({prof.name} profile)", ""]
     lines += provenance_lines(command, data, [machine()])
     lines += [
-        "Pose models of cars trained from **rendered labels** (the first four use no real label; the "
-        "real-pool NVSM also learns from unlabelled real photos) and one from **7 real KITTI labels**, "
-        "measured on real photographs. The web photos' labels and the held-out KITTI cars only score the "
-        "finished models.",
+        "Pose models of cars trained from **rendered labels**, the real-pool NVSM also from unlabelled "
+        "real photos, and `nvsm-kitti7` from **7 real KITTI labels** as well (the only model that sees a "
+        "real label), measured on real photographs. The web photos' labels and the held-out KITTI cars "
+        "only score the finished models.",
         "",
     ]
     lines += _source_lines(sources) + [""]
