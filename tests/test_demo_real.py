@@ -74,10 +74,27 @@ def test_demo_real_with_shared_photos_and_kitti(tiny_data, tmp_path):
         or not (root / "data" / "kitti_dev" / "label_2").exists()
     ):
         pytest.skip("the shared real photos / KITTI cars (kitti_dev) are not here (set NVSM_SHARED)")
-    report = run_demo_real(
-        tmp_path / "demo", data=tiny_data, progress=False, profile=RealDemoProfile("tiny", 12, 3, **TINY)
+    # the real-photo models on a second rendered set with the car-shaped mesh; renders of unseen models
+    extra = dict(
+        real_synth=dict(n_train=12, n_test=2, procedural=True, seed=4, occlusion_levels=(0,)),
+        real_train_kwargs=dict(mesh="car"),
+        unseen_test=3,
+        unseen_synth=dict(procedural=True, seed=5, occlusion_levels=(0,)),
     )
+    prof = RealDemoProfile("tiny", 12, 3, **TINY, **extra)
+    report = run_demo_real(tmp_path / "demo", data=tiny_data, progress=False, profile=prof)
     text = report.read_text()
+    assert f"Rendered labels of the two models meant for real photos: `{tiny_data.parent / 'synth-cars-tiny'}`" in text
+    assert json.loads((tmp_path / "demo" / "nvsm" / "config.json").read_text())["train"]["data"] == str(
+        tiny_data.parent / "synth-cars-tiny"
+    )
+    from nvsm.model import PoseModel
+
+    assert PoseModel.load(tmp_path / "demo" / "nvsm" / "model.pt")[0].config.mesh == "car"
+    for m in ("nemo", "nvsm-kitti7"):  # the KITTI-label model's protocol dataset lists no rendered models
+        assert PoseModel.load(tmp_path / "demo" / m / "model.pt")[0].config.mesh == "cuboid"
+    for m in ("anchors", "nvsm", "nvsm-kitti7"):  # every model on the 3 renders of unseen models
+        assert json.loads((tmp_path / "demo" / m / "eval_unseen.json").read_text())["n_images"] == 3
     assert "| NVSM, all rendered labels + real pool (no real label) |" in text and "## Web photos per view" in text
     assert "| NVSM, 7 real KITTI labels + rendered labels + real pool |" in text
     # the sources are named relative to the shared folder, never by this machine's path
