@@ -1119,7 +1119,8 @@ def _train_nvsm_in(
                 verts, faces, sigma.to(dev), syn.to(dev), model.grid_camera().to(dev), fm, len(pool), region=ncfg.region
             )
             n_before = len(pl)
-            pl = subset(pl, mirror_consistent(pl, ms.cpu(), syn, ncfg.mirror_tolerance_deg))
+            ms = ms.cpu()  # cpu: the mirror check indexes the pool's records
+            pl = subset(pl, mirror_consistent(pl, ms, syn, ncfg.mirror_tolerance_deg))
             log.info("round %d: %d of %d pseudo-labels mirror-consistent", rnd + 1, len(pl), n_before)
             del fm
         if pl.lowered:
