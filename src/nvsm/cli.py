@@ -161,9 +161,7 @@ def cmd_data_synth(args: argparse.Namespace) -> int:
     if args.procedural:
         log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
     out = build_synth(args.out, cfg, overwrite=args.overwrite, progress=not args.no_progress)
-    card = dataset_card(out)
-    write_text(Path(out) / "CARD.md", card, "dataset card")
-    print(card)
+    _write_card(out)
     return 0
 
 
@@ -217,6 +215,13 @@ def cmd_data_kitti(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_card(out: str | Path) -> None:
+    """Write a converted dataset's ``CARD.md`` (:func:`nvsm.data.format.dataset_card`) and print it."""
+    card = dataset_card(out)
+    write_text(Path(out) / "CARD.md", card, "dataset card")
+    print(card)
+
+
 def cmd_data_photos(args: argparse.Namespace) -> int:
     try:
         out = convert_photos(
@@ -240,9 +245,7 @@ def cmd_data_photos(args: argparse.Namespace) -> int:
     except (DatasetError, FileExistsError, ValueError) as exc:
         log.error("%s", exc)
         return 2
-    card = dataset_card(out)
-    write_text(Path(out) / "CARD.md", card, "dataset card")
-    print(card)
+    _write_card(out)
     return 0
 
 
@@ -260,9 +263,7 @@ def cmd_data_split(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             progress=not args.no_progress,
         )
-        card = dataset_card(out)
-        write_text(Path(out) / "CARD.md", card, "dataset card")
-        print(card)
+        _write_card(out)
         return 0
     if args.extra_labelled or args.extra_unlabelled:
         log.error("--extra-labelled, --extra-unlabelled: only with --out (a protocol dataset)")
