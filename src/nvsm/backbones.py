@@ -50,6 +50,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from nvsm.checks import check_shape
+from nvsm.configs.model import PRETRAINED_STRIDES, check_strides
 from nvsm.io import CheckpointError, load_checkpoint
 
 __all__ = [
@@ -79,8 +80,6 @@ logger = logging.getLogger(__name__)
 #: ImageNet normalisation used by torchvision's ResNet-50 (and by NeMo).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-PRETRAINED_STRIDES = (8, 16)
-"""The trunk strides :meth:`FeatureExtractor.pretrained_features` concatenates by default."""
 
 
 TRUNK_CHANNELS: dict[str, dict[int, int]] = {
@@ -99,18 +98,6 @@ def trunk_channels(name: str) -> dict[int, int]:
     if name not in TRUNK_CHANNELS:
         raise ValueError(f"backbone {name!r}: trunk channels unknown (known: {sorted(TRUNK_CHANNELS)})")
     return TRUNK_CHANNELS[name]
-
-
-def check_strides(strides: Sequence[int], name: str = "strides") -> tuple[int, ...]:
-    """``strides`` as a tuple of ints after checking they are distinct values among 8, 16, 32.
-
-    Raises:
-        ValueError: empty, repeated, or another stride (the message names ``name``).
-    """
-    out = tuple(int(x) for x in strides)
-    if not out or any(x not in (8, 16, 32) for x in out) or len(set(out)) != len(out):
-        raise ValueError(f"{name}: distinct values among (8, 16, 32), got {out}")
-    return out
 
 
 #: Normalisation of the TF-ported EfficientNet-Lite0 weights (maps [0, 1] to [-1, 1]).

@@ -1,9 +1,9 @@
 """A whole training run's configuration, read from YAML and written resolved, and named presets.
 
 :class:`RunConfig` is the method's name (a registered method, :mod:`nvsm.methods`), the training
-settings (:class:`~nvsm.train.TrainConfig`, sections ``data``, ``model``, ``optimisation``; see
+settings (:class:`~nvsm.configs.train.TrainConfig`, sections ``data``, ``model``, ``optimisation``; see
 :mod:`nvsm.settings`) and the method's own settings (a section named after it, e.g. ``nvsm``:
-:class:`~nvsm.nvsm.NVSMConfig`), read from nested YAML (:meth:`RunConfig.load`)::
+:class:`~nvsm.configs.nvsm.NVSMConfig`), read from nested YAML (:meth:`RunConfig.load`)::
 
     method: nvsm
     data: {data: data/synth, category: car, shots: 7}
@@ -13,6 +13,9 @@ settings (:class:`~nvsm.train.TrainConfig`, sections ``data``, ``model``, ``opti
 and written resolved (every setting) into the run folder as ``config.yaml`` by ``nvsm train``.
 Named presets ship in ``nvsm/configs/presets/`` (:func:`preset_path`): ``recommended`` holds the
 settings behind the benchmark's best numbers (the ``default`` profile's NVSM settings).
+
+The module imports no torch (the method registry loads when a run file is read), so ``nvsm --help``
+stays fast.
 """
 
 from __future__ import annotations
@@ -25,10 +28,9 @@ from typing import Any
 
 import yaml
 
+from nvsm.configs.train import TrainConfig
 from nvsm.io import json_default, json_text
-from nvsm.methods import get_method
 from nvsm.settings import merge, read_yaml, section_fields
-from nvsm.train import TrainConfig
 
 __all__ = ["PRESET_DIR", "RunConfig", "preset_path"]
 
@@ -54,7 +56,7 @@ def preset_path(name: str) -> Path:
 @dataclass
 class RunConfig:
     """One training run: ``method`` (a registered method's name, :mod:`nvsm.methods`), ``train``
-    (:class:`~nvsm.train.TrainConfig`, sections ``data``, ``model``, ``optimisation``), ``options``
+    (:class:`~nvsm.configs.train.TrainConfig`, sections ``data``, ``model``, ``optimisation``), ``options``
     (the method's own settings object, e.g. :class:`~nvsm.nvsm.NVSMConfig`, or ``None``) and
     ``pool`` (NVSM's unlabelled pool: ``{"unlabelled": DATA or None, "unlabelled_split": "train"}``)."""
 
@@ -71,6 +73,8 @@ class RunConfig:
             ValueError: unknown method, section or setting, or a setting of the wrong type or range
                 (naming ``where`` and the setting).
         """
+        from nvsm.methods import get_method  # the registry imports the methods (torch): only when a run is read
+
         d = dict(d)
         name = d.pop("method", "nemo")
         try:

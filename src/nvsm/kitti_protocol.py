@@ -29,10 +29,11 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from nvsm.configs.kitti_protocol import METHODS, PROFILES, SHOTS, ProtocolProfile
 from nvsm.data.format import Dataset
 from nvsm.data.protocol import POOL_SPLIT, protocol_dataset
 from nvsm.io import load_checkpoint, machine, write_json, write_text
@@ -43,45 +44,8 @@ from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
 
 log = logging.getLogger(__name__)
 
-METHODS = ("nemo", "nvsm")
-SHOTS = (7, 20, 50)
-"""The paper's KITTI budgets."""
 WRONG_WAY_DEG = 150.0
 """A car whose rotation error exceeds this is counted as read the wrong way round."""
-
-
-@dataclass
-class ProtocolProfile:
-    """How the protocol's models train (``default``: ``nvsm demo --real``'s settings)."""
-
-    name: str
-    nemo_steps: int = 300
-    """NeMo's training steps (batches) on the labelled split."""
-    warmup_steps: int = 300
-    """NVSM's steps on the labelled split before its first round (0: the paper's ImageNet start)."""
-    rounds: int = 3
-    steps_per_round: int = 100
-    freeze_stages: int = -1
-    """:attr:`nvsm.train.TrainConfig.freeze_stages` (-1: the whole ImageNet trunk frozen)."""
-    train_kwargs: dict[str, Any] = field(default_factory=dict)
-    """More :class:`nvsm.train.TrainConfig` fields (tests: tiny random models)."""
-    nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
-    """More :class:`nvsm.nvsm.NVSMConfig` fields (e.g. the real-pool options)."""
-
-
-PROFILES = {
-    "default": ProtocolProfile("default"),
-    "short": ProtocolProfile("short", nemo_steps=150, warmup_steps=150, rounds=2, steps_per_round=60),
-    "quick": ProtocolProfile(
-        "quick",
-        nemo_steps=4,
-        warmup_steps=2,
-        rounds=1,
-        steps_per_round=3,
-        train_kwargs=dict(batch_size=8, dim=32, n_vertices=300, clutter_size=128, bg_per_image=4),
-        nvsm_kwargs=dict(elevation_offsets_deg=(0.0,)),
-    ),
-}
 
 
 def binomial_se(p: float, n: int) -> float:

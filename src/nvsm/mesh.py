@@ -31,6 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from nvsm.configs.model import MESH_KINDS
 from nvsm.geometry import project_points
 from nvsm.render import get_rasterizer
 
@@ -48,10 +49,6 @@ CATEGORY_DIMENSIONS: dict[str, tuple[Range, Range, Range]] = {
     "motorbike": ((-0.12, 0.12), (-0.5, 0.5), (-0.3, 0.3)),
 }
 """Default per-category cuboid ranges ``(x_range, y_range, z_range)``."""
-
-
-MESH_KINDS = ("cuboid", "car")
-"""The neural meshes: NeMo's ``"cuboid"``, or the ``"car"``-shaped one (the module docstring)."""
 
 
 @dataclass

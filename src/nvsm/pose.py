@@ -35,87 +35,12 @@ import torch
 
 from nvsm import frontback
 from nvsm.checks import check_shape
-from nvsm.geometry import Camera, flip_poses, make_poses, pose_to_rotation, rotation_error
+from nvsm.configs.pose import PoseConfig
+from nvsm.geometry import Camera, flip_poses, pose_to_rotation, rotation_error
 from nvsm.render import rasterize
 from nvsm.threads import threads_of_config
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class PoseConfig:
-    """The render-and-compare schedule.
-
-    Attributes:
-        azimuths: number of initial azimuths, evenly spaced over ``[0, 2 pi)``.
-        elevations_deg: initial elevations.
-        thetas_deg: initial in-plane rotations.
-        steps: Adam refinement steps (NeMo: 300).
-        lr: Adam learning rate (NeMo: 0.05), decayed by ``decay`` at each fraction in ``milestones``.
-        betas: Adam betas (NeMo: 0.4, 0.6).
-        distance: initial distance (crops are normalised to 5).
-        use_clutter: use the clutter vector in the loss (NeMo's default).
-        batch_size: images refined together.
-        backend: rasteriser backend.
-    """
-
-    azimuths: int = 12
-    elevations_deg: tuple[float, ...] = (-30.0, 0.0, 30.0, 60.0)
-    thetas_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
-    steps: int = 30
-    lr: float = 0.05
-    betas: tuple[float, float] = (0.4, 0.6)
-    milestones: tuple[float, ...] = (1 / 3, 2 / 3)
-    decay: float = 0.2
-    distance: float = 5.0
-    use_clutter: bool = True
-    batch_size: int = 16
-    backend: str = "auto"
-    starts: int = 1
-    """Refine this many grid poses per image (the best, then the next best at least
-    ``start_separation_deg`` away in rotation) and keep the lowest final loss. NeMo refines one."""
-    start_separation_deg: float = 60.0
-    init_score: str = "auto"
-    """How the initial grid poses are ranked: ``"loss"`` (NeMo's clutter-robust loss of the module
-    docstring), ``"object"`` (the mean cosine similarity over the cells the pose's cuboid covers,
-    rendered features normalised per cell: NVSM's eq. 3 with ``region="object"``), or ``"auto"``:
-    ``"object"`` for models on ImageNet features
-    (:attr:`nvsm.model.ModelConfig.feature_source`, whose non-negative cosines make NeMo's loss favour
-    poses that cover more cells), ``"loss"`` otherwise. Refinement always uses NeMo's loss."""
-    flip_test: bool = False
-    """Test-time mirroring of the grid: each grid pose ``p`` is scored on the image and, at the mirrored
-    pose :func:`nvsm.geometry.flip_poses` ``(2 pi - a, e, -theta)``, on the horizontally mirrored image
-    (an ``x``-symmetric object's mirror image shows it at the mirrored pose), and the two losses are
-    averaged before the best starts are chosen; refinement then runs on the image alone. Callers pass
-    the mirrored image's features (:meth:`PoseEstimator.__call__`'s ``mirrored``); costs one more
-    feature pass and grid scoring per image."""
-    threads: int | None = 1
-    """CPU intra-op threads of the scoring and refinement (:func:`nvsm.threads.cpu_threads`: many small
-    operations, which more threads only slow down, most on a shared machine); ``None``: torch's setting."""
-
-    frontback: bool = False
-    """After refinement, compare each prediction with its twin turned by pi in azimuth, both refined,
-    and keep the lower loss (:mod:`nvsm.frontback`; not in the paper). Costs one more refinement per
-    candidate."""
-    frontback_diagonal: bool = False
-    """With ``frontback``: also the front/back and left/right mirrored poses as candidates."""
-    frontback_steps: int | None = None
-    """Adam steps per front/back candidate (``None``: ``steps``)."""
-
-    @staticmethod
-    def nemo() -> PoseConfig:
-        """NeMo's own schedule: 144 initial poses, the best one refined by 300 Adam steps with
-        decays at 100 and 200."""
-        return PoseConfig(steps=300, starts=1)
-
-    def initial_poses(self, device: torch.device | str | None = None) -> torch.Tensor:
-        """``(P, 4)`` float32 grid of initial poses on ``device`` (``None``: the CPU)."""
-        dev = torch.device("cpu") if device is None else torch.device(device)
-        az = torch.arange(self.azimuths, dtype=torch.float64, device=dev) * (2 * math.pi / self.azimuths)
-        el = torch.tensor(self.elevations_deg, dtype=torch.float64, device=dev).deg2rad()
-        th = torch.tensor(self.thetas_deg, dtype=torch.float64, device=dev).deg2rad()
-        a, e, t = torch.meshgrid(az, el, th, indexing="ij")
-        return make_poses(a.reshape(-1), e.reshape(-1), t.reshape(-1), self.distance, dtype=torch.float32, device=dev)
 
 
 @dataclass

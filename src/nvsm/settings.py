@@ -1,14 +1,14 @@
 """Typed, validated settings: one source of defaults for the library, the YAML files and the CLI.
 
-Every configuration class (:class:`nvsm.train.TrainConfig`, :class:`nvsm.nvsm.NVSMConfig`,
-:class:`nvsm.baselines.classification.ClassifierConfig`) declares its fields with :func:`setting`:
-the default, a help text, a *section* and the allowed range or choices. :func:`validate` (called
-when an object is built) checks every field's type and range and raises a ``ValueError`` that
-names the field, so ``TrainConfig(lr="fast")`` fails at once::
+Every configuration class (:mod:`nvsm.configs`: :class:`~nvsm.configs.train.TrainConfig`,
+:class:`~nvsm.configs.nvsm.NVSMConfig`, :class:`~nvsm.configs.pose.PoseConfig`, ...) declares its
+fields with :func:`setting`: the default, a help text, a *section* and the allowed range or
+choices. :func:`validate` (called when an object is built) checks every field's type and range and
+raises a ``ValueError`` that names the field, so ``TrainConfig(lr="fast")`` fails at once::
 
     ValueError: TrainConfig.lr: expected a number, got 'fast'
 
-The sections group the flat fields of :class:`~nvsm.train.TrainConfig` the way a run file
+The sections group the flat fields of :class:`~nvsm.configs.train.TrainConfig` the way a run file
 (:class:`nvsm.config.RunConfig`) and ``nvsm train --help`` show them (``data``, ``model``,
 ``optimisation``). This module imports nothing of nvsm, so every configuration class can use it.
 """
@@ -24,7 +24,18 @@ from typing import Any
 
 import yaml
 
-__all__ = ["default_of", "defaults_of", "merge", "read_yaml", "section_fields", "setting", "validate"]
+__all__ = [
+    "add_arguments",
+    "add_override_arguments",
+    "default_of",
+    "defaults_of",
+    "given_options",
+    "merge",
+    "read_yaml",
+    "section_fields",
+    "setting",
+    "validate",
+]
 
 
 def setting(
@@ -263,6 +274,38 @@ def add_arguments(parser: Any, cls: type, titles: dict[str, str] | None = None) 
             else:
                 metavar = "{" + ",".join(map(str, meta["choices"])) + "}" if meta.get("choices") else f.name.upper()
                 group.add_argument(flag, type=_parser(f"{cls.__name__}.{f.name}", tp, meta), metavar=metavar, **kw)
+
+
+def add_override_arguments(parser: Any, cls: type, names: tuple[str, ...]) -> None:
+    """Add to the argparse ``parser`` (in this order) an option for each field ``names`` of the
+    configuration class ``cls`` that overrides it when given (:func:`add_arguments` is for whole
+    configurations): the field's ``flag`` (default ``--<name with dashes>``) and help text, where
+    ``{default}`` stands for the class's default (one source of defaults); values are checked as
+    :func:`validate` checks the field. A ``bool`` field that defaults to off is a switch
+    (``store_true``); any other option is ``None`` when not given. The namespace's name of each option
+    is argparse's own (from the flag: ``--front-back`` -> ``front_back``).
+
+    Raises:
+        ValueError: a name that is no field of ``cls``, or a ``bool`` field that defaults to on.
+    """
+    hints = typing.get_type_hints(cls)
+    by_name = {f.name: f for f in fields(cls)}
+    for name in names:
+        if name not in by_name:
+            raise ValueError(f"{cls.__name__} has no setting {name!r}")
+        f = by_name[name]
+        meta = dict(f.metadata)
+        flag = meta.get("flag") or "--" + name.replace("_", "-")
+        help_text = meta.get("help", "").replace("{default}", _fmt_default(default_of(f))).replace("%", "%%")
+        tp = hints.get(name, Any)
+        if tp is bool:
+            if default_of(f) is not False:
+                raise ValueError(f"{cls.__name__}.{name}: a switch that overrides must default to off")
+            parser.add_argument(flag, action="store_true", help=help_text or None)
+        else:
+            parser.add_argument(
+                flag, type=_parser(f"{cls.__name__}.{name}", tp, meta), default=None, help=help_text or None
+            )
 
 
 def given_options(namespace: Any) -> dict[str, dict[str, Any]]:

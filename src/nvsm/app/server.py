@@ -19,13 +19,12 @@ import json
 import logging
 import math
 import threading
-from dataclasses import dataclass
 from importlib import resources
 from typing import Any
 
 from nvsm.api import LoadedRun
+from nvsm.configs.serve import ServeConfig
 from nvsm.io import json_text
-from nvsm.settings import setting, validate
 from nvsm.viz import draw_cuboid_in_camera
 
 log = logging.getLogger(__name__)
@@ -40,19 +39,6 @@ class UploadError(ValueError):
     def __init__(self, message: str, status: int = 400):
         super().__init__(message)
         self.status = status
-
-
-@dataclass
-class ServeConfig:
-    """Where ``nvsm serve`` listens and what it accepts."""
-
-    host: str = setting("127.0.0.1", "address to listen on (0.0.0.0: every network)", section="server")
-    port: int = setting(8000, "port to listen on (0: any free one)", section="server", low=0, high=65535)
-    max_upload_mb: float = setting(20.0, "largest upload accepted, megabytes", section="server", low=0, low_open=True)
-    max_pixels: int = setting(50_000_000, "largest photo accepted, pixels (width x height)", section="server", low=1)
-
-    def __post_init__(self) -> None:
-        validate(self)
 
 
 def require_flask() -> Any:

@@ -24,7 +24,7 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -34,47 +34,12 @@ from torch import nn
 from tqdm import tqdm
 
 from nvsm.backbones import build_pooled_trunk
+from nvsm.configs.classifier import ClassifierConfig, n_bins
 from nvsm.data.format import Annotation, Split
 from nvsm.data.images import PoseImages
 from nvsm.io import CheckpointError, json_text, load_checkpoint, save_checkpoint, write_text
-from nvsm.settings import setting, validate
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class ClassifierConfig:
-    """Settings of a classification baseline (saved in its run folder)."""
-
-    backbone: str = setting(
-        "effnet-lite0", help="the trunk (any registered backbone, nvsm.backbones)", section="classifier"
-    )
-    bin_deg: float = setting(
-        15.0,
-        help="bin width of azimuth, elevation and theta, degrees (divides 180)",
-        section="classifier",
-        low=0,
-        low_open=True,
-    )
-    steps: int = setting(300, help="training steps", section="classifier", low=1)
-    batch_size: int = setting(16, help="images per step", section="classifier", low=1)
-    lr: float = setting(1e-4, help="Adam learning rate", section="classifier", low=0, low_open=True)
-    weight_decay: float = setting(1e-4, help="Adam weight decay", section="classifier", low=0)
-    flip: bool = setting(True, help="mirror training images with probability 0.5", section="classifier")
-    seed: int = setting(0, help="seed of initialisation and training", section="classifier")
-    device: str = setting("cpu", help="where to train", section="classifier")
-    pretrained: bool = setting(True, help="ImageNet weights for the trunk (off: tests only)", section="classifier")
-
-    def __post_init__(self) -> None:
-        validate(self)
-        n_bins(self.bin_deg)  # ValueError unless it divides 180
-
-
-def n_bins(bin_deg: float) -> tuple[int, int, int]:
-    """Bins of azimuth (over 360 degrees), elevation and theta (over 180 degrees each)."""
-    if bin_deg <= 0 or 360.0 % bin_deg or 180.0 % bin_deg:
-        raise ValueError(f"bin_deg: must divide 180, got {bin_deg}")
-    return int(360 / bin_deg), int(180 / bin_deg), int(180 / bin_deg)
 
 
 def pose_to_bins(poses: torch.Tensor, bin_deg: float) -> torch.Tensor:

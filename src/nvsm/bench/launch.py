@@ -39,11 +39,9 @@ from typing import Any
 import torch
 
 from nvsm.bench.config import BenchConfig
+from nvsm.configs.launch import EXECUTORS
 
 log = logging.getLogger(__name__)
-
-EXECUTORS = ("pool", "submitit", "local")
-"""The values of a profile's ``executor`` (``--executor``)."""
 
 SLURM_SETTINGS: dict[str, tuple[type, ...]] = {
     "partition": (str,),

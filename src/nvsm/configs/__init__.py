@@ -1,0 +1,27 @@
+"""The typed configuration classes, torch-free: each module here imports only the standard library
+and :mod:`nvsm.settings`, so that ``nvsm --help`` (whose options are built from these classes) and
+tools that read or write run files start without torch.
+
+* :class:`~nvsm.configs.train.TrainConfig`: a pose model's training (``nvsm train``);
+* :class:`~nvsm.configs.nvsm.NVSMConfig`: NVSM's pseudo-labels and EM (``--method nvsm``);
+* :class:`~nvsm.configs.classifier.ClassifierConfig`: the classification baselines (``nvsm bench``);
+* :class:`~nvsm.configs.pose.PoseConfig`: render-and-compare (``nvsm eval``, ``nvsm predict``);
+* :class:`~nvsm.configs.detect.DetectConfig`: the detector of ``--detect`` and ``nvsm serve``;
+* :class:`~nvsm.configs.serve.ServeConfig`: where ``nvsm serve`` listens;
+* :mod:`nvsm.configs.model`, :mod:`nvsm.configs.kitti_protocol`, :mod:`nvsm.configs.launch`: the
+  choices and profiles these and the commands validate against.
+
+Each class is also importable from the module that uses it (:mod:`nvsm.train`, :mod:`nvsm.nvsm`,
+:mod:`nvsm.baselines.classification`, :mod:`nvsm.pose`, :mod:`nvsm.detect`, :mod:`nvsm.app`).
+A whole run file is :class:`nvsm.config.RunConfig`. The folders ``bench/`` and ``presets/`` beside
+these modules hold the shipped bench profiles and run presets (YAML).
+"""
+
+from nvsm.configs.classifier import ClassifierConfig
+from nvsm.configs.detect import DetectConfig
+from nvsm.configs.nvsm import NVSMConfig
+from nvsm.configs.pose import PoseConfig
+from nvsm.configs.serve import ServeConfig
+from nvsm.configs.train import TrainConfig
+
+__all__ = ["ClassifierConfig", "DetectConfig", "NVSMConfig", "PoseConfig", "ServeConfig", "TrainConfig"]
