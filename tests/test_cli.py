@@ -1,10 +1,19 @@
 import json
+import os
 import platform
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
+import pytest
 import torch
 
 import nvsm
-from nvsm.cli import main
+from nvsm.cli import build_parser, main
+from nvsm.configs.pose import PoseConfig
+
+SRC = Path(__file__).resolve().parents[1] / "src"
 
 
 def test_smoke_run_end_to_end(tmp_path, capsys):
@@ -27,3 +36,72 @@ def test_info(capsys):
     # exactly one of a renderer name and the reason there is none
     assert (info["gl_renderer"] is None) == (not info["gl_backend"])
     assert (info["gl_error"] is None) == info["gl_backend"]
+
+
+HEAVY = ("torch", "torchvision", "timm", "numpy", "PIL", "scipy", "matplotlib", "trimesh", "moderngl")
+"""Modules ``nvsm --help`` and ``nvsm CMD --help`` must not import (each costs a noticeable share of a second)."""
+
+
+def test_help_of_every_command_imports_no_heavy_module():
+    """`nvsm --help` and `nvsm CMD --help` of every command and subcommand print their help and
+    exit 0 without importing torch (or numpy, ...): the parser is built from torch-free modules and
+    each command imports what it runs when it runs."""
+    code = textwrap.dedent(f"""
+        import argparse, contextlib, io, sys
+        from nvsm.cli import build_parser, main
+
+        def paths(parser, prefix=()):
+            yield prefix
+            for action in parser._actions:
+                if isinstance(action, argparse._SubParsersAction):
+                    for name, sub in action.choices.items():
+                        yield from paths(sub, prefix + (name,))
+
+        seen = []
+        for path in paths(build_parser()):
+            out = io.StringIO()
+            with contextlib.redirect_stdout(out):
+                try:
+                    main([*path, "--help"])
+                except SystemExit as exc:
+                    assert exc.code == 0, (path, exc.code)
+            assert out.getvalue().startswith("usage: nvsm"), (path, out.getvalue()[:200])
+            seen.append(" ".join(path))
+        heavy = sorted(m for m in {HEAVY!r} if m in sys.modules)
+        assert not heavy, heavy
+        print(len(seen), "|".join(seen))
+    """)
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr
+    n, commands = res.stdout.split(" ", 1)
+    assert {"", "train", "eval", "predict", "data synth", "data split", "analyse pca", "kitti-protocol"} <= set(
+        commands.strip().split("|")
+    ), commands
+    assert int(n) >= 20
+    res = subprocess.run(
+        [sys.executable, "-m", "nvsm.cli", "--help"], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert res.returncode == 0 and res.stdout.startswith("usage: nvsm"), res.stderr
+
+
+def test_eval_and_predict_pose_options_are_pose_configs_settings(capsys):
+    """`nvsm eval`'s and `nvsm predict`'s render-and-compare options are generated from PoseConfig:
+    its help texts (with its defaults), its ranges; not given, they leave PoseConfig's values."""
+    ap = build_parser()
+    with pytest.raises(SystemExit):
+        ap.parse_args(["eval", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    steps = PoseConfig.__dataclass_fields__["steps"]
+    assert steps.metadata["help"].format(default=steps.default) in text
+    assert f"(default {PoseConfig().starts}, as NeMo)" in text
+    args = ap.parse_args(["eval", "--run", "r", "--data", "d"])
+    assert (args.steps, args.starts, args.backend, args.flip_test, args.front_back) == (None, None, None, False, False)
+    args = ap.parse_args(["eval", "--run", "r", "--data", "d", "--steps", "0", "--front-back-diagonal"])
+    assert args.steps == 0 and args.front_back_diagonal and not args.front_back
+    for bad, msg in ((["--steps", "-1"], "must be >= 0, got -1"), (["--starts", "x"], "expected a whole number")):
+        with pytest.raises(SystemExit):
+            ap.parse_args(["eval", "--run", "r", "--data", "d", *bad])
+        assert msg in capsys.readouterr().err
+    args = ap.parse_args(["predict", "--run", "r", "a.jpg", "--front-back"])
+    assert args.front_back and not args.front_back_diagonal

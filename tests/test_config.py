@@ -12,7 +12,8 @@ from nvsm.cli import build_parser, main, train_config_from_args
 from nvsm.config import RunConfig, preset_path
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.nvsm import NVSMConfig
-from nvsm.settings import read_yaml
+from nvsm.pose import PoseConfig
+from nvsm.settings import add_override_arguments, read_yaml
 from nvsm.train import TrainConfig, train
 
 BENCH_DEFAULT = preset_path("recommended").parents[1] / "bench" / "default.yaml"
@@ -30,6 +31,10 @@ BENCH_DEFAULT = preset_path("recommended").parents[1] / "bench" / "default.yaml"
         (NVSMConfig, dict(region="all"), r"NVSMConfig\.region: must be one of \['object', 'full'\]"),
         (NVSMConfig, dict(imagenet_strides=[4]), r"NVSMConfig\.imagenet_strides\[0\]: must be one of \[8, 16, 32\]"),
         (ClassifierConfig, dict(steps=0), r"ClassifierConfig\.steps: must be >= 1"),
+        (PoseConfig, dict(steps=-1), r"PoseConfig\.steps: must be >= 0"),
+        (PoseConfig, dict(init_score="best"), r"PoseConfig\.init_score: must be one of \['auto', 'loss', 'object'\]"),
+        (PoseConfig, dict(threads=0), r"PoseConfig\.threads: must be >= 1"),
+        (PoseConfig, dict(flip_test=1), r"PoseConfig\.flip_test: expected true or false"),
     ],
 )
 def test_wrong_types_and_ranges_name_the_field(cls, kw, msg):
@@ -190,3 +195,27 @@ def test_the_method_named_is_the_one_that_trains(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="train\\(\\) trains NeMo, but TrainConfig.method is 'nvsm'"):
         train(TrainConfig(data=str(tiny_data), category="car", method="nvsm"), tmp_path / "r", progress=False)
     assert not (tmp_path / "r").exists()
+
+
+def test_config_classes_live_in_torch_free_modules_and_keep_their_old_names():
+    """The classes are nvsm.configs' (torch-free, so nvsm --help needs no torch); the modules that use
+    them keep exporting the same objects."""
+    import nvsm.app
+    import nvsm.configs as C
+    import nvsm.detect
+    import nvsm.kitti_protocol
+
+    assert TrainConfig is C.TrainConfig and NVSMConfig is C.NVSMConfig and PoseConfig is C.PoseConfig
+    assert ClassifierConfig is C.ClassifierConfig and nvsm.detect.DetectConfig is C.DetectConfig
+    assert nvsm.app.ServeConfig is C.ServeConfig
+    assert nvsm.kitti_protocol.PROFILES is C.kitti_protocol.PROFILES
+    assert PoseConfig.nemo().steps == 300 and PoseConfig().initial_poses().shape == (144, 4)
+
+
+def test_override_arguments_refuse_what_they_cannot_generate():
+    import argparse
+
+    with pytest.raises(ValueError, match="PoseConfig has no setting 'stepz'"):
+        add_override_arguments(argparse.ArgumentParser(), PoseConfig, ("stepz",))
+    with pytest.raises(ValueError, match="PoseConfig.use_clutter: a switch that overrides must default to off"):
+        add_override_arguments(argparse.ArgumentParser(), PoseConfig, ("use_clutter",))
