@@ -6,12 +6,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from nvsm import dist
+from nvsm.configs.train import TrainConfig
 from nvsm.methods.base import Method, Task, register_method
 from nvsm.methods.nemo import PoseModelPredictor, train_config
-from nvsm.model import PoseModel
-from nvsm.nvsm import fit_anchors
-from nvsm.train import TrainConfig
 
 
 @register_method("anchors")
@@ -31,11 +28,15 @@ class Anchors(Method):
         self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True
     ) -> dict[str, dict[str, Any] | None]:
         """:func:`nvsm.nvsm.fit_anchors` (no pseudo-labels: ``None``)."""
+        from nvsm.nvsm import fit_anchors  # torch: where it runs (the registry stays torch-free)
+
         if not (run / "model.pt").exists():
             fit_anchors(configs["train"], run, progress=progress)
         return {task.categories[0]: None}
 
     def load(self, run: Path, configs: dict[str, Any]) -> PoseModelPredictor:
+        from nvsm.model import PoseModel
+
         model, _ = PoseModel.load(run / "model.pt")
         return PoseModelPredictor(model, run)
 
@@ -46,6 +47,9 @@ class Anchors(Method):
             ValueError: ``config`` names an unlabelled pool (NVSM's only).
             RuntimeError: launched by torchrun with more than one process.
         """
+        from nvsm import dist
+        from nvsm.nvsm import fit_anchors
+
         if config.pool.get("unlabelled") is not None:
             raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
         dist.require_one_process("--method anchors")  # no training to spread: one process

@@ -35,10 +35,12 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
-from nvsm.data.format import Split
 from nvsm.io import json_text
+
+if TYPE_CHECKING:  # the registry imports no torch (nor numpy): nvsm train --help lists the methods
+    from nvsm.data.format import Split
 
 __all__ = [
     "Evaluation",

@@ -7,20 +7,24 @@ from __future__ import annotations
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
-
-from nvsm import dist
-from nvsm.baselines.classification import ClassifierConfig, PoseClassifier, predict_records
-from nvsm.baselines.protocol import classifier_with_pseudo_labels
-from nvsm.data.format import Split
-from nvsm.geometry import pose_error, pose_metrics
+from nvsm.configs.classifier import ClassifierConfig
 from nvsm.methods.base import Evaluation, Method, Task, register_method
+
+if TYPE_CHECKING:  # what runs is imported where it runs: the registry stays torch-free (nvsm --help)
+    import torch
+
+    from nvsm.baselines.classification import PoseClassifier
+    from nvsm.data.format import Split
 
 
 def metrics_by_level(records, errors: torch.Tensor) -> dict[int, dict[str, Any]]:
     """:func:`nvsm.geometry.pose_metrics` of ``errors (N,)`` per occlusion level of ``records``."""
+    import torch
+
+    from nvsm.geometry import pose_metrics
+
     out = {}
     for lv in sorted({r.occlusion_level for r in records}):
         m = torch.tensor([r.occlusion_level == lv for r in records])
@@ -35,6 +39,11 @@ class ClassifierPredictor:
         self.model = model
 
     def evaluate(self, split: Split, device: str = "cpu", progress: bool = False) -> Evaluation:
+        import torch
+
+        from nvsm.baselines.classification import predict_records
+        from nvsm.geometry import pose_error
+
         t1 = time.perf_counter()
         poses, _ = predict_records(self.model, split, split.records)
         inf = (time.perf_counter() - t1) / max(1, len(split.records))
@@ -56,6 +65,9 @@ class _Classifier(Method):
     def fit(
         self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True
     ) -> dict[str, dict[str, Any] | None]:
+        from nvsm import dist
+        from nvsm.baselines.protocol import classifier_with_pseudo_labels
+
         dist.require_one_process(f"the {self.name} classifier")
         _, stats = classifier_with_pseudo_labels(
             configs["classifier"],
@@ -70,6 +82,8 @@ class _Classifier(Method):
         return {c: stats.get(c) for c in task.categories}
 
     def load(self, run: Path, configs: dict[str, Any]) -> ClassifierPredictor:
+        from nvsm.baselines.classification import PoseClassifier
+
         return ClassifierPredictor(PoseClassifier.load(run / "classifier.pt").to(configs["classifier"].device))
 
 

@@ -4,14 +4,15 @@ pseudo-label protocol (:func:`nvsm.baselines.protocol.nemo_with_pseudo_labels`).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from nvsm.baselines.protocol import nemo_with_pseudo_labels
-from nvsm.data.format import Split
+from nvsm.configs.train import TrainConfig
 from nvsm.io import write_json
 from nvsm.methods.base import Evaluation, Method, Task, register_method
-from nvsm.model import PoseModel
-from nvsm.train import TrainConfig, evaluate, train
+
+if TYPE_CHECKING:  # what runs is imported where it runs: the registry stays torch-free (nvsm --help)
+    from nvsm.data.format import Split
+    from nvsm.model import PoseModel
 
 
 class PoseModelPredictor:
@@ -23,6 +24,8 @@ class PoseModelPredictor:
         self.run = run
 
     def evaluate(self, split: Split, device: str = "cpu", progress: bool = False) -> Evaluation:
+        from nvsm.train import evaluate
+
         res = evaluate(self.model, split, device=device, progress=progress)
         write_json(self.run / f"eval_{split.name}.json", res, "evaluation")
         levels = {
@@ -75,12 +78,16 @@ class NeMo(Method):
     def fit(
         self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True
     ) -> dict[str, dict[str, Any] | None]:
+        from nvsm.baselines.protocol import nemo_with_pseudo_labels
+
         _, stats = nemo_with_pseudo_labels(
             configs["train"], run, tau=task.tau, final_passes=configs["final_passes"], progress=progress
         )
         return {task.categories[0]: stats}
 
     def load(self, run: Path, configs: dict[str, Any]) -> PoseModelPredictor:
+        from nvsm.model import PoseModel
+
         model, _ = PoseModel.load(run / "model.pt")
         return PoseModelPredictor(model, run)
 
@@ -90,6 +97,8 @@ class NeMo(Method):
         Raises:
             ValueError: ``config`` names an unlabelled pool (NVSM's only).
         """
+        from nvsm.train import train
+
         if config.pool.get("unlabelled") is not None:
             raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
         return train(config.train, out, progress=progress)

@@ -6,12 +6,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from nvsm.configs.nvsm import NVSMConfig
+from nvsm.configs.train import TrainConfig
 from nvsm.io import read_jsonl
 from nvsm.methods.base import Method, Task, register_method
 from nvsm.methods.nemo import PoseModelPredictor, train_config
-from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig, train_nvsm
-from nvsm.train import TrainConfig
 
 
 @register_method("nvsm")
@@ -35,6 +34,8 @@ class NVSM(Method):
         self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True
     ) -> dict[str, dict[str, Any] | None]:
         """:func:`nvsm.nvsm.train_nvsm`; the statistics are its last round's (``em_log.jsonl``)."""
+        from nvsm.nvsm import train_nvsm  # torch: where it runs (the registry stays torch-free)
+
         train_nvsm(configs["train"], configs["nvsm"], run, progress=progress)
         rows = read_jsonl(run / "em_log.jsonl")
         last = rows[-1] if rows else {}
@@ -48,12 +49,16 @@ class NVSM(Method):
         return {task.categories[0]: stats}
 
     def load(self, run: Path, configs: dict[str, Any]) -> PoseModelPredictor:
+        from nvsm.model import PoseModel
+
         model, _ = PoseModel.load(run / "model.pt")
         return PoseModelPredictor(model, run)
 
     def train(self, config, out: str | Path, progress: bool = True) -> Path:
         """:func:`nvsm.nvsm.train_nvsm` with ``config``'s training and NVSM settings and pool (under
         ``torchrun``, data-parallel: docs/distributed.md)."""
+        from nvsm.nvsm import train_nvsm
+
         return train_nvsm(
             config.train,
             config.options or NVSMConfig(),
