@@ -201,7 +201,7 @@ def _add_car_models(p) -> None:
         default=None,
         metavar="SOURCES",
         help="cars: comma-separated model sources: torcs (default, the benchmark), metadrive, smarts, "
-        "folder:PATH (Kenney + OpenMATERIAL, e.g. ../shared/data/car_models), trigger-rally (unseen models: "
+        "folder:PATH (a folder of Kenney Car Kit and OpenMATERIAL models), trigger-rally (unseen models: "
         "with --train 0); docs/data.md",
     )
 

@@ -37,7 +37,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
             seed=args.seed,
             progress=not args.no_progress,
             command=cmd,
-            write_docs=None if args.quick or args.no_docs else Path("docs/results-real.md"),
         )
         print(Path(report).read_text())
         print(f"report: {report}")
@@ -132,9 +131,9 @@ def add_demo_command(sub) -> None:
         "--real-pool",
         default=None,
         metavar="DIR",
-        help="with --real: photos with an index.jsonl or a converted dataset (default: ../shared/data/real_car_photos)",
+        help="with --real: photos with an index.jsonl or a converted dataset (default: "
+        "$NVSM_SHARED/data/real_car_photos; with neither, the command stops and says so)",
     )
-    p.add_argument("--no-docs", action="store_true", help="with --real: do not write docs/results-real.md")
     p.add_argument(
         "--data", default=None, help="dataset (default: data/synth, or data/synth-quick with --quick; built if missing)"
     )
