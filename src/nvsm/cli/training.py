@@ -19,6 +19,7 @@ from nvsm.configs.detect import DetectConfig
 from nvsm.configs.nvsm import NVSMConfig
 from nvsm.configs.pose import PoseConfig
 from nvsm.configs.train import TrainConfig
+from nvsm.methods import trainable_methods
 from nvsm.settings import add_arguments, add_override_arguments, given_options, merge, read_yaml
 
 log = logging.getLogger("nvsm")
@@ -172,8 +173,6 @@ def cmd_predict(args: argparse.Namespace) -> int:
 def add_train_command(sub) -> None:
     """``nvsm train``: options from :class:`~nvsm.configs.train.TrainConfig` and
     :class:`~nvsm.configs.nvsm.NVSMConfig` (:func:`nvsm.settings.add_arguments`)."""
-    from nvsm.methods import trainable_methods
-
     p = sub.add_parser(
         "train",
         help="train a pose model",
@@ -224,7 +223,9 @@ def add_train_command(sub) -> None:
 
 
 def add_eval_command(sub) -> None:
-    """``nvsm eval``."""
+    """``nvsm eval``: the render-and-compare options are :class:`~nvsm.configs.pose.PoseConfig`'s."""
+    default = PoseConfig()
+    grid = default.azimuths * len(default.elevations_deg) * len(default.thetas_deg)
     p = sub.add_parser("eval", help="evaluate a run")
     p.add_argument("--run", required=True)
     p.add_argument("--data", required=True)
@@ -233,7 +234,7 @@ def add_eval_command(sub) -> None:
         "--schedule",
         choices=["default", "nemo"],
         default="default",
-        help="default: 144 initial poses + 30 steps; nemo: 300 steps",
+        help=f"default: {grid} initial poses + {default.steps} steps; nemo: {PoseConfig.nemo().steps} steps",
     )
     add_override_arguments(p, PoseConfig, EVAL_POSE_SETTINGS)
     p.add_argument("--limit", type=A.at_least_1, default=None, help="evaluate only the first N images")
