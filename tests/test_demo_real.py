@@ -1,10 +1,12 @@
 """``nvsm demo --real`` on a tiny procedural dataset with tiny random models (the pipeline, not the numbers).
 
-Without the shared data (``NVSM_SHARED`` pointing nowhere) the real pieces are skipped and the report
-says so; with ``../shared`` (or ``$NVSM_SHARED``) a few real photos and the KITTI sample's cars are
-converted and every model is measured on them."""
+With ``NVSM_SHARED`` naming a folder without the real data the real pieces are skipped and the report
+says so; with neither ``--real-pool`` nor ``NVSM_SHARED`` the demo stops before any work; with the
+shared data (``$NVSM_SHARED``) a few real photos and the KITTI cars are converted and every model is
+measured on them."""
 
 import json
+import os
 
 import pytest
 
@@ -36,16 +38,26 @@ def tiny_data(tmp_path_factory):
     return out
 
 
-def test_demo_real_without_shared_skips_real_pieces(tiny_data, tmp_path, monkeypatch):
+def test_demo_real_without_real_data_stops_before_any_work(tmp_path, monkeypatch):
+    monkeypatch.delenv("NVSM_SHARED", raising=False)
+    with pytest.raises(ValueError, match="--real-pool DIR .* or set NVSM_SHARED"):
+        run_demo_real(tmp_path / "demo", data=tmp_path / "synth", progress=False)
     monkeypatch.setenv("NVSM_SHARED", str(tmp_path / "nowhere"))
-    assert shared_root() is None
-    docs = tmp_path / "docs" / "results-real.md"
+    with pytest.raises(ValueError, match="NVSM_SHARED=.*nowhere: no such folder"):
+        run_demo_real(tmp_path / "demo", data=tmp_path / "synth", progress=False)
+    assert os.listdir(tmp_path) == []  # no run folder, no dataset
+
+
+def test_demo_real_without_shared_skips_real_pieces(tiny_data, tmp_path, monkeypatch):
+    (tmp_path / "empty").mkdir()
+    monkeypatch.setenv("NVSM_SHARED", str(tmp_path / "empty"))
+    assert shared_root() == tmp_path / "empty"
+    monkeypatch.chdir(tmp_path)
     report = run_demo_real(
         tmp_path / "demo",
         data=tiny_data,
         progress=False,
         profile=RealDemoProfile("tiny", 12, 3, **TINY),
-        write_docs=docs,
     )
     text = report.read_text()
     assert "| ImageNet features + rendered anchors (no training) |" in text and "| NeMo, all rendered labels |" in text
@@ -57,7 +69,7 @@ def test_demo_real_without_shared_skips_real_pieces(tiny_data, tmp_path, monkeyp
         assert res["n_images"] == 3 and m in {"anchors": "anchors", "nemo": "nemo", "nvsm-rendered": "nvsm-rendered"}
         assert f"{100 * res['by_occlusion']['L0']['acc_pi_6']:.1f}" in text
     assert not (tmp_path / "demo" / "nvsm").exists() and not (tmp_path / "demo" / "nvsm-kitti7").exists()
-    assert docs.read_text().startswith("# nvsm demo --real") and "![" not in docs.read_text()
+    assert sorted(os.listdir(tmp_path)) == ["demo", "empty"]  # its report is in the run folder only (no docs/)
     # a second call reuses every model and evaluation and writes the same table
     again = run_demo_real(
         tmp_path / "demo", data=tiny_data, progress=False, profile=RealDemoProfile("tiny", 12, 3, **TINY)

@@ -347,7 +347,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
             seed=args.seed,
             progress=not args.no_progress,
             command=cmd,
-            write_docs=None if args.quick or args.no_docs else Path("docs/results-real.md"),
         )
         print(Path(report).read_text())
         print(f"report: {report}")
@@ -614,7 +613,7 @@ def _add_car_models(p) -> None:
         default=SynthConfig.car_models,
         metavar="SOURCES",
         help="cars: comma-separated model sources: torcs (default, the benchmark), metadrive, smarts, "
-        "folder:PATH (Kenney + OpenMATERIAL, e.g. ../shared/data/car_models), trigger-rally (unseen models: "
+        "folder:PATH (a folder of Kenney Car Kit and OpenMATERIAL models), trigger-rally (unseen models: "
         "with --train 0); docs/data.md",
     )
 
@@ -879,9 +878,9 @@ def _add_training_commands(sub) -> None:
         "--real-pool",
         default=None,
         metavar="DIR",
-        help="with --real: photos with an index.jsonl or a converted dataset (default: ../shared/data/real_car_photos)",
+        help="with --real: photos with an index.jsonl or a converted dataset (default: "
+        "$NVSM_SHARED/data/real_car_photos; with neither, the command stops and says so)",
     )
-    p.add_argument("--no-docs", action="store_true", help="with --real: do not write docs/results-real.md")
     p.add_argument(
         "--data", default=None, help="dataset (default: data/synth, or data/synth-quick with --quick; built if missing)"
     )

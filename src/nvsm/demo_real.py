@@ -7,9 +7,10 @@ interrupted demo resumes):
 1. data: the rendered benchmark (``--data``, default ``data/synth``; built if missing, as ``nvsm
    demo``); renders of car models that no model trains on (``data/synth-unseen``, built when the
    profile asks for them and their models are installed: :attr:`RealDemoProfile.unseen_test`);
-   and, when the shared data are present (:func:`shared_root`), the real photos converted by
-   ``nvsm data photos`` into ``data/real_car_photos`` (``car/train``: the unlabelled Stanford Cars
-   pool; ``car/test``: the web photos with coarse viewpoints, used **only to measure**) and the
+   and the real data (``--real-pool``, else under ``$NVSM_SHARED``: :func:`shared_root`; with
+   neither the demo stops before any work): the real photos converted by ``nvsm data photos`` into
+   ``data/real_car_photos`` (``car/train``: the unlabelled Stanford Cars pool; ``car/test``: the
+   web photos with coarse viewpoints, used **only to measure**) and the
    real KITTI cars of ``kitti_dev`` converted by ``nvsm data kitti --min-box-side 40
    --max-truncation 0.3`` into ``data/kitti_dev_cars`` (split by frame: ``train`` holds the KITTI
    protocol's labelled cars and pool, ``test`` is held out from every model);
@@ -33,8 +34,8 @@ interrupted demo resumes):
    model's folder;
 4. ``report.md`` (:mod:`nvsm.demo_real_report`), rewritten after each model (an interrupted demo
    leaves the models so far, and says which are still to come): the models side by side, with the
-   machine, the command, the data and the settings; with ``write_docs`` the same page also goes
-   there.
+   machine, the command, the data and the settings. Everything the demo writes is under ``out``
+   and beside ``--data``.
 
 Only the ``nvsm-kitti7`` model uses real labels (7 KITTI training cars); the web photos' labels and
 the held-out KITTI cars only score the finished models.
@@ -57,7 +58,7 @@ from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo_real_report import LABELS, convert_description, em_rounds_lines, write_report_real
-from nvsm.io import load_checkpoint, write_json, write_text
+from nvsm.io import load_checkpoint, write_json
 from nvsm.kitti_protocol import ProtocolProfile, train_kitti7
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
@@ -69,7 +70,9 @@ __all__ = [
     "LABELS",
     "MODELS",
     "PROFILES",
+    "SHARED_ENV",
     "RealDemoProfile",
+    "check_real_sources",
     "convert_description",
     "em_rounds_lines",
     "run_demo_real",
@@ -190,17 +193,37 @@ PROFILES = {
 }
 
 
+SHARED_ENV = "NVSM_SHARED"
+"""The environment variable naming the shared data folder (``data/real_car_photos``,
+``data/kitti_dev``, ``data/car_models`` inside it); there is no default folder."""
+
+
 def shared_root() -> Path | None:
-    """The shared data folder: ``$NVSM_SHARED`` if set, else ``../shared`` beside the repository
-    (the folder above ``src/``), else ``../shared`` beside the working folder; ``None`` when none
-    of them exists."""
-    env = os.environ.get("NVSM_SHARED")
-    if env:
-        return Path(env) if Path(env).is_dir() else None
-    for cand in (Path(__file__).resolve().parents[2].parent / "shared", Path.cwd().parent / "shared"):
-        if cand.is_dir():
-            return cand
-    return None
+    """The shared data folder, ``$NVSM_SHARED``; ``None`` when the variable is not set.
+
+    Raises:
+        ValueError: ``$NVSM_SHARED`` names no folder.
+    """
+    env = os.environ.get(SHARED_ENV)
+    if not env:
+        return None
+    if not Path(env).is_dir():
+        raise ValueError(f"{SHARED_ENV}={env}: no such folder (unset it, or point it at the shared data folder)")
+    return Path(env)
+
+
+def check_real_sources(real_pool: str | Path | None) -> None:
+    """Refuse a real demo with no real data named: neither ``--real-pool`` nor ``$NVSM_SHARED``.
+
+    Raises:
+        ValueError: neither is given (the message names both), or ``$NVSM_SHARED`` names no folder.
+    """
+    if real_pool is None and shared_root() is None:
+        raise ValueError(
+            "nvsm demo --real needs real photos: pass --real-pool DIR (photos with an index.jsonl, or a "
+            f"converted dataset) or set {SHARED_ENV} to the folder holding data/real_car_photos "
+            "(and data/kitti_dev for the KITTI model, data/car_models for more car models)"
+        )
 
 
 def default_pool() -> Path | None:
@@ -328,7 +351,9 @@ def prepare_real_synth(data: Path, prof: RealDemoProfile, category: str, scale: 
                 if here is not None and here.is_dir():
                     models.append(f"folder:{here}")
                 else:
-                    log.warning("no car models under the shared folder (%s): rendering without them", shared)
+                    log.warning(
+                        "no data/car_models in $%s=%s: rendering without them", SHARED_ENV, shared or "(not set)"
+                    )
             else:
                 models.append(m)
         opts["car_models"] = tuple(models)
@@ -393,7 +418,6 @@ def run_demo_real(
     seed: int = 0,
     progress: bool = True,
     profile: RealDemoProfile | None = None,
-    write_docs: str | Path | None = None,
     command: str = "nvsm demo --real",
 ) -> Path:
     """Run the real-photo demo (see the module docstring); returns the path of ``report.md``.
@@ -406,11 +430,12 @@ def run_demo_real(
             ``<category>/train`` is the unlabelled pool and whose ``<category>/test`` holds the
             coarse-labelled photos; default :func:`default_pool`.
         profile: replaces the ``default``/``quick`` profiles (tests use a tiny one).
-        write_docs: also write the report there (without its pictures).
 
     Raises:
-        ValueError: a ``real_pool`` that is neither photos with an index nor a dataset.
+        ValueError: a ``real_pool`` that is neither photos with an index nor a dataset; no
+            ``real_pool`` and no ``$NVSM_SHARED`` (:func:`check_real_sources`, before any work).
     """
+    check_real_sources(real_pool)
     prof = profile or PROFILES["quick" if quick else "default"]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -448,10 +473,6 @@ def run_demo_real(
         }
         stage(f"{m}_eval", t)
         report = write_report_real(out, res, prof, data, src, times, command, pending=[k for k in todo if k not in res])
-        if write_docs is not None:  # the same page, without the run's figures (they stay in the run)
-            Path(write_docs).parent.mkdir(parents=True, exist_ok=True)
-            text = "\n".join(line for line in report.read_text().splitlines() if not line.startswith("!["))
-            write_text(Path(write_docs), text + "\n", "results page")
     log.info("report: %s", report)
     return report
 
@@ -494,8 +515,9 @@ def _real_sources(
             )
     else:
         log.warning(
-            "no real photos (no --real-pool, and no real_car_photos under the shared folder %s): "
+            "no real photos (no --real-pool, and no data/real_car_photos in $%s=%s): "
             "the real-pool model and the photo evaluation are skipped",
+            SHARED_ENV,
             shared,
         )
     kroot = shared / "data" / "kitti_dev" if shared is not None else None
@@ -503,7 +525,11 @@ def _real_sources(
         src["kitti"] = prepare_kitti(kroot, data.parent / f"kitti_dev_cars{tag}", scale, prof.kitti_seed, progress)
         src["kitti_source"] = "<shared>/data/kitti_dev"
     else:
-        log.warning("no KITTI cars under the shared folder (%s): the KITTI model and evaluation are skipped", shared)
+        log.warning(
+            "no KITTI cars (no data/kitti_dev in $%s=%s): the KITTI model and evaluation are skipped",
+            SHARED_ENV,
+            shared if shared is not None else "(not set)",
+        )
     src["real_synth"] = prepare_real_synth(data, prof, category, scale, progress)
     src["unseen"] = prepare_unseen(data.parent / f"synth-unseen{tag}", prof, category, scale, progress)
     if src["unseen"] is not None:

@@ -124,7 +124,7 @@ def _source_lines(src: dict[str, Any]) -> list[str]:
         names = ", ".join("<shared>/data/car_models" if str(m).startswith("folder:") else str(m) for m in models)
         lines.append(f"- Rendered labels of the two models meant for real photos: `{rs}` (car models: {names or '-'})")
     if any(str(x).startswith("<shared>") for x in (pool, src.get("kitti_source")) if x is not None):
-        lines.append("- `<shared>`: the shared data folder (`$NVSM_SHARED`, else `../shared`)")
+        lines.append("- `<shared>`: the shared data folder (`$NVSM_SHARED`)")
     return lines
 
 

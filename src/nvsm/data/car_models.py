@@ -104,7 +104,7 @@ def parse_car_models(text: str | Sequence[str]) -> tuple[str, ...]:
     for item in items:
         if item.startswith("folder:"):
             if not item[len("folder:") :]:
-                raise ValueError("folder: needs a path, e.g. folder:../shared/data/car_models")
+                raise ValueError("folder: needs a path, e.g. folder:models/cars (with kenney_car_kit/, openmaterial/)")
         elif item not in SOURCES:
             raise ValueError(f"unknown source {item!r}; expected some of {', '.join(SOURCES)}, folder:PATH")
     if len(set(items)) != len(items):
