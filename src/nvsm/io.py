@@ -56,6 +56,7 @@ __all__ = [
     "check_writable",
     "read_json",
     "read_jsonl",
+    "json_object_line",
     "json_default",
     "run_lock",
     "UnsafeFileError",
@@ -336,6 +337,29 @@ def append_jsonl(path: str | Path, row: dict[str, Any], what: str = "log") -> No
             f"{path}: could not write the {what} ({exc.strerror or exc}); free disk space or make the folder "
             "writable, then run again"
         ) from None
+
+
+def json_object_line(
+    text: str, where: str, what: str = "a line", error: type[Exception] = ValueError
+) -> dict[str, Any]:
+    """One line of a JSON-lines file (a dataset's ``annotations.jsonl``, a photo index) as a JSON object.
+
+    Args:
+        text: the line.
+        where: ``FILE:LINE``, which every message starts with.
+        what: what the line holds, with its article, for the message (``"a record"``).
+        error: the exception to raise (:class:`nvsm.data.format.DatasetError` for datasets).
+
+    Raises:
+        error: the line is not JSON, or is JSON but not an object.
+    """
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise error(f"{where}: not JSON ({exc})") from None
+    if not isinstance(d, dict):
+        raise error(f"{where}: {what} must be a JSON object, got {type(d).__name__}")
+    return d
 
 
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:

@@ -71,6 +71,7 @@ from nvsm.io import (
     UnsafeFileError,
     clean_temporaries,
     confined,
+    json_object_line,
     json_text,
     open_regular,
     process_alive,
@@ -491,12 +492,7 @@ class Dataset:
         for i, line in enumerate(read_text_lines(ann, "annotations file", self.root), 1):
             if line.strip():
                 where = f"{ann}:{i}"
-                try:
-                    d = json.loads(line)
-                except json.JSONDecodeError as exc:
-                    raise DatasetError(f"{where}: not JSON ({exc})") from None
-                if not isinstance(d, dict):
-                    raise DatasetError(f"{where}: a record must be a JSON object")
+                d = json_object_line(line, where, "a record", DatasetError)
                 rec = Annotation.from_dict(d, where=where)
                 check_relative(folder, rec.image, f"record {rec.id!r}: image", where)
                 if rec.mask is not None:

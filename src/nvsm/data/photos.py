@@ -79,7 +79,6 @@ logged and skipped with ``on_error="skip"``. The output is written atomically.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from collections import Counter
@@ -109,6 +108,7 @@ from nvsm.geometry import (
     normalise_crop,
     project_points,
 )
+from nvsm.io import json_object_line
 from nvsm.mesh import CATEGORY_DIMENSIONS
 from nvsm.metrics import VIEWPOINTS
 
@@ -203,12 +203,7 @@ def parse_index_line(text: str, line: int, where: str) -> PhotoEntry:
     Raises:
         DatasetError: not a JSON object, or a bad field; the message starts with ``where``.
     """
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise DatasetError(f"{where}: not JSON ({exc})") from None
-    if not isinstance(d, dict):
-        raise DatasetError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    d = json_object_line(text, where, "an index line", DatasetError)
     f = d.get("file")
     if not isinstance(f, str) or not f.strip():
         raise DatasetError(f"{where}: needs 'file', a non-empty path relative to the root")
