@@ -48,153 +48,70 @@ not there. ``label`` and ``viewpoint`` are written only when they differ from ``
 Writing is atomic: :class:`DatasetWriter` builds the dataset in a temporary folder beside the target
 and renames it into place only when everything was written, so a failed or interrupted run never
 leaves a half-made dataset where a good one is expected.
+
+This module reads datasets (:class:`Dataset`, :class:`Split`, :func:`open_image`); the record and the
+format's vocabulary are in :mod:`nvsm.data.records`, the writer in :mod:`nvsm.data.writer`, and every
+name of the three is importable from here.
 """
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
-import hashlib
 import json
 import logging
-import os
-import shutil
-import time
-from collections import Counter
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
+from nvsm.data.records import (
+    CROP_SIZES,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    LABELS,
+    ON_ERROR,
+    READ_VERSIONS,
+    SOURCES,
+    Annotation,
+    DatasetError,
+    ErrorPolicy,
+    check_name,
+    check_relative,
+    crop_size,
+)
+from nvsm.data.writer import SPLITS_DIR, DatasetWriter, hash_tree, write_conversion
 from nvsm.io import (
     MAX_IMAGE_PIXELS,
     UnsafeFileError,
-    clean_temporaries,
-    confined,
     json_object_line,
-    json_text,
     open_regular,
-    process_alive,
 )
-from nvsm.metrics import VIEWPOINTS
-from nvsm.validate import SchemaError, check_dataset_meta, check_record_fields
+from nvsm.validate import SchemaError, check_dataset_meta
+
+__all__ = [
+    "CROP_SIZES",
+    "crop_size",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "READ_VERSIONS",
+    "SOURCES",
+    "LABELS",
+    "DatasetError",
+    "check_name",
+    "check_relative",
+    "ON_ERROR",
+    "ErrorPolicy",
+    "open_image",
+    "open_photo",
+    "read_text_lines",
+    "Annotation",
+    "Split",
+    "Dataset",
+    "SPLITS_DIR",
+    "write_conversion",
+    "hash_tree",
+    "DatasetWriter",
+]
 
 log = logging.getLogger(__name__)
-
-CROP_SIZES: dict[str, tuple[int, int]] = {
-    # NeMo's per-category crop (H, W) at full scale (kp_list.py top_50_size_dict rounded to 32)
-    "aeroplane": (320, 1024),
-    "bicycle": (608, 608),
-    "boat": (480, 1120),
-    "bottle": (512, 736),
-    "bus": (320, 800),
-    "car": (256, 672),
-    "chair": (544, 384),
-    "diningtable": (320, 800),
-    "motorbike": (512, 512),
-    "sofa": (352, 736),
-    "train": (256, 608),
-    "tvmonitor": (480, 480),
-}
-"""NeMo's crop size ``(H, W)`` per category, at scale 1 (focal 3000, distance 5)."""
-
-
-def crop_size(category: str, scale: float = 1.0, multiple: int = 8) -> tuple[int, int]:
-    """The crop ``(H, W)`` of a category scaled by ``scale``, rounded to a multiple of ``multiple``
-    (so that stride-8 feature maps tile it exactly).
-
-    Raises:
-        ValueError: an unknown category or a non-positive scale.
-    """
-    if category not in CROP_SIZES:
-        raise ValueError(f"category: unknown {category!r}; known: {sorted(CROP_SIZES)}")
-    if not scale > 0:
-        raise ValueError(f"scale: must be positive, got {scale}")
-    h, w = CROP_SIZES[category]
-    return (
-        max(multiple, int(round(h * scale / multiple)) * multiple),
-        max(multiple, int(round(w * scale / multiple)) * multiple),
-    )
-
-
-FORMAT_NAME = "nvsm-dataset"
-FORMAT_VERSION = 2
-"""Written by :class:`DatasetWriter`; 2 added the record fields ``label`` and ``viewpoint``."""
-READ_VERSIONS = (1, 2)
-"""Versions :class:`Dataset` reads (a version-1 dataset holds pose records only)."""
-SOURCES = ("synthetic", "procedural", "pascal3d", "kitti", "photos")
-LABELS = ("pose", "viewpoint", "none")
-"""Label kinds of a record: a full pose, a coarse viewpoint only, or nothing."""
-
-
-class DatasetError(ValueError):
-    """A dataset folder or record that does not follow the format (the message names the file)."""
-
-
-def check_name(name: Any, what: str, where: str) -> str:
-    """``name`` if it is a plain file or folder name (a record id, a category, a split): a non-empty
-    string without ``/``, ``\\`` or NUL that is not ``.`` or ``..`` -- so that a path built from it
-    stays in its folder.
-
-    Raises:
-        DatasetError: naming ``where`` and the bad name.
-    """
-    if not isinstance(name, str) or not name or name in (".", "..") or any(c in name for c in "/\\\0"):
-        raise DatasetError(
-            f"{where}: {what} {name!r} is not a plain name (no '/', '\\', '..'); refused, "
-            "as a path made from it could reach outside the dataset"
-        )
-    return name
-
-
-def check_relative(folder: Path, rel: Any, what: str, where: str) -> Path:
-    """``folder / rel`` for a path ``rel`` from a record, if it stays inside ``folder``.
-
-    Refused: an absolute path, and one that resolves (``..``, symbolic links) outside ``folder``.
-
-    Raises:
-        DatasetError: naming ``where`` (the record's file and line) and the path.
-    """
-    if not isinstance(rel, str) or not rel:
-        raise DatasetError(f"{where}: {what} must be a path relative to {folder}, got {rel!r}")
-    if Path(rel).is_absolute() or rel.startswith(("/", "\\")) or (len(rel) > 1 and rel[1] == ":"):
-        raise DatasetError(
-            f"{where}: {what} {rel!r} is an absolute path; records hold paths relative to their "
-            f"split folder {folder} (refused, nothing read)"
-        )
-    path = folder / rel
-    base = folder.resolve()
-    if not path.resolve().is_relative_to(base):
-        raise DatasetError(
-            f"{where}: {what} {rel!r} resolves outside its split folder {folder} (refused, nothing read)"
-        )
-    return path
-
-
-ON_ERROR = ("stop", "skip")
-
-
-class ErrorPolicy:
-    """What to do with bad input: ``stop`` raises :class:`DatasetError`; ``skip`` logs a warning
-    naming the file and records the message in :attr:`skipped` (shared by the converters)."""
-
-    def __init__(self, mode: str):
-        if mode not in ON_ERROR:
-            raise ValueError(f"on_error: must be one of {ON_ERROR}, got {mode!r}")
-        self.mode = mode
-        self.skipped: list[str] = []
-
-    def __call__(self, message: str) -> None:
-        if self.mode == "stop":
-            raise DatasetError(message)
-        log.warning("skipped: %s", message)
-        self.skipped.append(message)
-
-    def caught(self, exc: DatasetError) -> None:
-        """Handle an error raised further down: re-raise it (``stop``) or log and count it."""
-        if self.mode == "stop":
-            raise exc
-        self(str(exc))
 
 
 def open_image(path: Path, exif_orientation: bool = False, root: Path | None = None):
@@ -268,118 +185,6 @@ def read_text_lines(path: Path, what: str, root: Path | None = None) -> list[str
         raise DatasetError(f"{path}: {what} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except OSError as exc:
         raise DatasetError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
-
-
-@dataclass
-class Annotation:
-    """One image's record; see the module docstring for the meaning and units of each field."""
-
-    id: str
-    image: str
-    category: str
-    azimuth: float | None
-    elevation: float | None
-    theta: float | None
-    distance: float
-    focal: float
-    principal: list[float]
-    bbox: list[float]
-    height: int
-    width: int
-    instance: str
-    source: str
-    occlusion_level: int = 0
-    occlusion: float | None = None
-    mask: str | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
-    label: str = "pose"
-    viewpoint: str | None = None
-
-    @property
-    def has_pose(self) -> bool:
-        """Whether the record carries a full pose (``label == "pose"``)."""
-        return self.label == "pose"
-
-    @property
-    def pose(self) -> list[float]:
-        """``[azimuth, elevation, theta, distance]`` (radians), the order of :data:`nvsm.geometry.POSE_FIELDS`.
-
-        Raises:
-            DatasetError: the record carries no pose (``label`` is ``"viewpoint"`` or ``"none"``).
-        """
-        if self.label != "pose":
-            raise DatasetError(
-                f"record {self.id}: carries no pose (label {self.label!r}); it cannot serve as a pose label"
-            )
-        return [self.azimuth, self.elevation, self.theta, self.distance]  # type: ignore[list-item]
-
-    def to_json(self) -> str:
-        d = dataclasses.asdict(self)
-        if d["label"] == "pose":
-            del d["label"]  # version-1 records, byte for byte
-        if d["viewpoint"] is None:
-            del d["viewpoint"]
-        return json_text(d, sort_keys=True)
-
-    @staticmethod
-    def from_dict(d: dict[str, Any], where: str = "") -> Annotation:
-        names = {f.name for f in dataclasses.fields(Annotation)}
-        required = {
-            f.name
-            for f in dataclasses.fields(Annotation)
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-        }  # type: ignore[misc]
-        missing = required - d.keys()
-        if missing:
-            raise DatasetError(f"{where}: record lacks {sorted(missing)}")
-        unknown = d.keys() - names
-        if unknown:
-            raise DatasetError(f"{where}: record has unknown fields {sorted(unknown)}")
-        a = Annotation(**d)
-        a.validate(where)
-        return a
-
-    def validate(self, where: str = "") -> None:
-        """Check field types and the label kind's rules (see the module docstring).
-
-        Raises:
-            DatasetError: naming ``where`` and the offending field.
-        """
-        import math
-
-        try:
-            check_record_fields(vars(self), where)
-        except SchemaError as exc:
-            raise DatasetError(str(exc)) from None
-        if self.label not in LABELS:
-            raise DatasetError(f"{where}: label must be one of {LABELS}, got {self.label!r}")
-        angles = ("azimuth", "elevation", "theta")
-        if self.label == "pose":
-            numbers: tuple[str, ...] = (*angles, "distance", "focal")
-        else:
-            numbers = ("distance", "focal")
-            given = [k for k in angles if getattr(self, k) is not None]
-            if given:
-                raise DatasetError(
-                    f"{where}: a record with label {self.label!r} must have null {list(angles)}, got values for {given}"
-                )
-        if self.label == "viewpoint":
-            if self.viewpoint not in VIEWPOINTS:
-                raise DatasetError(
-                    f"{where}: label 'viewpoint' needs viewpoint in {list(VIEWPOINTS)}, got {self.viewpoint!r}"
-                )
-        elif self.viewpoint is not None:
-            raise DatasetError(f"{where}: viewpoint is only allowed with label 'viewpoint' (label is {self.label!r})")
-        for k in numbers:
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise DatasetError(f"{where}: {k} must be a finite number, got {v!r}")
-        if self.distance <= 0 or self.focal <= 0:
-            raise DatasetError(f"{where}: distance and focal must be positive")
-        if len(self.principal) != 2 or len(self.bbox) != 4:
-            raise DatasetError(f"{where}: principal needs 2 values and bbox 4")
-        if self.source not in SOURCES:
-            raise DatasetError(f"{where}: source must be one of {SOURCES}, got {self.source!r}")
 
 
 @dataclass
@@ -500,195 +305,3 @@ class Dataset:
                 recs.append(rec)
         self._splits[key] = Split(folder, category, name, recs)
         return self.split(category, name, nonempty)
-
-
-SPLITS_DIR = "fewshot"
-"""Folder of a dataset that holds few-shot split files (not part of the content hash)."""
-
-
-def write_conversion(
-    out: Path,
-    source: str,
-    generator: dict[str, Any],
-    items,
-    convert: Callable[[DatasetWriter, Any], None],
-    errors: ErrorPolicy,
-    counts: Counter,
-    *,
-    nothing_kept: str,
-    overwrite: bool,
-    progress: bool,
-    unit: str,
-    root: Path | None = None,
-) -> Path:
-    """The converters' common loop: ``convert(writer, item)`` for every item into one atomic
-    :class:`DatasetWriter`, bad items handled by ``errors``; stops with ``nothing_kept`` when
-    ``counts["kept"]`` stays 0, and records ``counts`` in the generator metadata. With ``root`` (the
-    source folder), ``convert`` reads only regular files inside it (:func:`nvsm.io.confined`)."""
-    from tqdm import tqdm
-
-    with (
-        DatasetWriter(out, source=source, generator=generator, overwrite=overwrite, image_format="jpg") as writer,
-        confined(root) if root is not None else contextlib.nullcontext(),
-    ):
-        for item in tqdm(items, desc=source, unit=unit, disable=not progress):
-            try:
-                convert(writer, item)
-            except DatasetError as exc:
-                errors.caught(exc)
-        if counts["kept"] == 0:
-            raise DatasetError(nothing_kept)
-        counts["skipped_errors"] = len(errors.skipped)
-        generator["counts"] = dict(sorted(counts.items()))
-    log.info("%s: %s", source, ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
-    return out
-
-
-def hash_tree(root: Path) -> str:
-    """SHA-256 over every file below ``root`` except ``dataset.json`` and few-shot split files."""
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        rel = p.relative_to(root)
-        if p.is_file() and p.name != "dataset.json" and rel.parts[0] != SPLITS_DIR:
-            h.update(str(rel).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
-
-
-class DatasetWriter:
-    """Write a dataset atomically.
-
-    Usage::
-
-        with DatasetWriter(out, source="synthetic", generator={...}) as w:
-            w.add(record, image, mask=None, split="train")
-
-    Records are written under ``<tmp>/<category>/<split>/`` and the temporary folder replaces ``out``
-    only when the block finishes without an exception (an existing ``out`` is kept until then and
-    replaced only with ``overwrite=True``).
-
-    Raises:
-        FileExistsError: ``out`` exists and ``overwrite`` is false.
-    """
-
-    def __init__(
-        self,
-        out: str | Path,
-        source: str,
-        generator: dict[str, Any] | None = None,
-        overwrite: bool = False,
-        image_format: str = "png",
-    ):
-        self.out = Path(out)
-        self.restore_moved_aside(self.out)
-        self.check_target(self.out, overwrite)
-        if source not in SOURCES:
-            raise ValueError(f"source: must be one of {SOURCES}, got {source!r}")
-        self.source = source
-        self.generator = generator or {}
-        self.overwrite = overwrite
-        self.image_format = image_format
-        self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
-        self._records: dict[tuple[str, str], list[Annotation]] = {}
-
-    @staticmethod
-    def restore_moved_aside(out: Path) -> None:
-        """Put back the dataset a writer killed between its two renames had moved aside
-        (``.NAME.old-PID`` of a process that no longer runs, with ``out`` missing)."""
-        if out.exists():
-            return
-        for old in sorted(out.parent.glob(f".{out.name}.old-*")):
-            pid = old.name.rsplit("-", 1)[-1]
-            if pid.isdigit() and int(pid) != os.getpid() and not process_alive(int(pid)):
-                old.rename(out)
-                log.warning("%s: restored the dataset a killed writer had moved aside", out)
-                return
-
-    @staticmethod
-    def check_target(out: str | Path, overwrite: bool = False) -> None:
-        """Refuse ``out`` before any work when the writer would refuse it.
-
-        Raises:
-            DatasetError: ``out`` is a file.
-            FileExistsError: ``out`` exists and ``overwrite`` is false.
-        """
-        out = Path(out)
-        if out.exists() and not out.is_dir():
-            raise DatasetError(f"{out}: is a file, not a dataset folder; choose another --out")
-        if out.exists() and not overwrite:
-            raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
-
-    def __enter__(self) -> DatasetWriter:
-        clean_temporaries(self.out.parent, (self.out.name,))  # what a killed writer left beside out
-        if self.tmp.exists():
-            shutil.rmtree(self.tmp)
-        self.tmp.mkdir(parents=True)
-        return self
-
-    def add(self, rec: Annotation, image, split: str, mask=None) -> Annotation:
-        """Write one image (a ``PIL.Image``), its optional mask (``PIL.Image`` mode ``L``) and record."""
-        where = f"record {rec.id!r}"
-        check_name(rec.id, "record id", where)
-        check_name(rec.category, "category", where)
-        check_name(split, "split", where)
-        folder = self.tmp / rec.category / split
-        (folder / "images").mkdir(parents=True, exist_ok=True)
-        ext = self.image_format
-        rec.image = f"images/{rec.id}.{ext}"
-        kw = {"quality": 95} if ext in ("jpg", "jpeg") else {}
-        image.save(folder / rec.image, **kw)
-        if mask is not None:
-            (folder / "masks").mkdir(exist_ok=True)
-            rec.mask = f"masks/{rec.id}.png"
-            mask.save(folder / rec.mask)
-        rec.validate(f"record {rec.id}")
-        self._records.setdefault((rec.category, split), []).append(rec)
-        return rec
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            log.info("%s: dataset not written (%s)", self.out, type(exc).__name__)  # the error itself says why
-            return
-        cats: dict[str, Any] = {}
-        for (cat, split), recs in sorted(self._records.items()):
-            recs.sort(key=lambda r: r.id)
-            ids = [r.id for r in recs]
-            if len(set(ids)) != len(ids):
-                shutil.rmtree(self.tmp, ignore_errors=True)
-                raise DatasetError(f"{cat}/{split}: duplicate record ids")
-            with (self.tmp / cat / split / "annotations.jsonl").open("w") as fh:
-                for r in recs:
-                    fh.write(r.to_json() + "\n")
-            levels: dict[str, int] = {}
-            for r in recs:
-                levels[str(r.occlusion_level)] = levels.get(str(r.occlusion_level), 0) + 1
-            cats.setdefault(cat, {"splits": {}})["splits"][split] = {
-                "images": len(recs),
-                "instances": len({r.instance for r in recs}),
-                "occlusion_levels": levels,
-                "labels": dict(sorted(Counter(r.label for r in recs).items())),
-            }
-        meta = {
-            "format": FORMAT_NAME,
-            "version": FORMAT_VERSION,
-            "source": self.source,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "categories": cats,
-            "generator": self.generator,
-            "content_sha256": hash_tree(self.tmp),
-        }
-        (self.tmp / "dataset.json").write_text(json_text(meta, indent=2, sort_keys=True) + "\n")
-        if self.out.exists():
-            old = self.out.parent / f".{self.out.name}.old-{os.getpid()}"
-            self.out.rename(old)
-            self.tmp.rename(self.out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            self.out.parent.mkdir(parents=True, exist_ok=True)
-            self.tmp.rename(self.out)
-        log.info(
-            "wrote dataset %s (%s)",
-            self.out,
-            ", ".join(f"{c}: {sum(s['images'] for s in v['splits'].values())} images" for c, v in cats.items()),
-        )
