@@ -19,6 +19,9 @@ the crop centre (jittered), crop size per category scaled by ``scale``.
   ``(seed, category, split, index)``; the manifest (``dataset.json``) records the settings, the asset
   packages and versions, the instances of each split, the cuboid ranges (99% coverage of the
   instances' vertices) and a content hash.
+
+The textured renderer is :mod:`nvsm.data.mesh_renderer`, compositing and occluders are
+:mod:`nvsm.data.compositing` (their names are importable from here too).
 """
 
 from __future__ import annotations
@@ -52,19 +55,37 @@ from nvsm.data.car_models import (
     parse_car_models,
     split_by_source,
 )
+from nvsm.data.compositing import OCCLUSION_RANGES, composite, jitter_body_colour, occlude
 from nvsm.data.format import Annotation, DatasetWriter
 from nvsm.data.lamps import add_lamps
+from nvsm.data.mesh_renderer import MeshRenderer, gl_projection
 from nvsm.data.procedural import procedural_instances
 from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL
 from nvsm.mesh import cuboid_dimensions_from_points
-from nvsm.render.raster_gl import preload_triton
+
+__all__ = [
+    "SYNTH_CROPS",
+    "OCCLUSION_RANGES",
+    "SynthConfig",
+    "gl_projection",
+    "MeshRenderer",
+    "jitter_body_colour",
+    "degrade",
+    "composite",
+    "sample_pose",
+    "sample_light",
+    "occlude",
+    "debian_package_versions",
+    "load_instances",
+    "split_instances",
+    "render_cutouts",
+    "build_synth",
+]
 
 log = logging.getLogger(__name__)
 
 SYNTH_CROPS: dict[str, tuple[int, int]] = {"car": (256, 672), "aeroplane": (384, 672), "boat": (320, 672)}
 """Crop ``(H, W)`` per rendered category at scale 1 (NeMo's car crop; the others fit these models)."""
-
-OCCLUSION_RANGES: dict[int, tuple[float, float]] = {0: (0.0, 0.0), 1: (0.2, 0.4), 2: (0.4, 0.6), 3: (0.6, 0.8)}
 
 
 @dataclass
@@ -138,183 +159,7 @@ class SynthConfig:
         return (max(8, int(round(h * self.scale / 8)) * 8), max(8, int(round(w * self.scale / 8)) * 8))
 
 
-# ------------------------------------------------------------------------------------ renderer
-
-_VS = """
-#version 330
-uniform mat4 mvp;
-uniform mat4 view;
-in vec3 in_position;
-in vec2 in_uv;
-out vec2 uv;
-out vec3 cam_position;
-void main() {
-    uv = in_uv;
-    cam_position = (view * vec4(in_position, 1.0)).xyz;
-    gl_Position = mvp * vec4(in_position, 1.0);
-}
-"""
-
-_FS = """
-#version 330
-uniform sampler2D atlas;
-uniform vec3 light_dir;
-uniform float ambient;
-uniform float intensity;
-uniform float specular;
-uniform float shininess;
-in vec2 uv;
-in vec3 cam_position;
-out vec4 colour;
-void main() {
-    vec4 albedo = texture(atlas, uv);
-    if (albedo.a < 0.5) discard;
-    vec3 normal = normalize(cross(dFdx(cam_position), dFdy(cam_position)));
-    float lambert = abs(dot(normal, normalize(light_dir)));
-    vec3 c = albedo.rgb * min(1.0, intensity * (ambient + (1.0 - ambient) * lambert));
-    if (specular > 0.0) {  // metallic-like Blinn-Phong highlight (off: the matte shading as before)
-        vec3 v = normalize(-cam_position);
-        vec3 hv = normalize(normalize(light_dir) + v);
-        c = min(c + specular * intensity * pow(abs(dot(normal, hv)), shininess), vec3(1.0));
-    }
-    colour = vec4(c, 1.0);
-}
-"""
-
-
-def _rot_x(p: float) -> np.ndarray:
-    c, s = math.cos(p), math.sin(p)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _rot_z(p: float) -> np.ndarray:
-    c, s = math.cos(p), math.sin(p)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def gl_projection(
-    focal: float, width: int, height: int, px: float, py: float, near: float = 0.1, far: float = 100.0
-) -> np.ndarray:
-    """OpenGL clip matrix reproducing ``u = px + f X/(-Z)``, ``v = py - f Y/(-Z)`` (rows read top-down)."""
-    return np.array(
-        [
-            [2 * focal / width, 0, 1 - 2 * px / width, 0],
-            [0, 2 * focal / height, 2 * py / height - 1, 0],
-            [0, 0, -(far + near) / (far - near), -2 * far * near / (far - near)],
-            [0, 0, -1, 0],
-        ]
-    )
-
-
-class MeshRenderer:
-    """Textured, lit rendering of :class:`~nvsm.data.assets.TexturedMesh` objects (moderngl, EGL).
-
-    ``render`` returns an RGBA image whose alpha is the object's coverage (antialiased by
-    supersampling), with the PASCAL3D+ camera of :mod:`nvsm.geometry`.
-    """
-
-    def __init__(self, size: tuple[int, int], supersample: int = 2) -> None:
-        preload_triton()
-        import moderngl  # optional (the GL renderer); imported on use so that the CPU paths never load it
-
-        self.size = size
-        self.ss = int(supersample)
-        h, w = size
-        self.ctx = moderngl.create_standalone_context(backend="egl")
-        self.prog = self.ctx.program(vertex_shader=_VS, fragment_shader=_FS)
-        self.fbo = self.ctx.framebuffer(
-            color_attachments=[self.ctx.renderbuffer((w * self.ss, h * self.ss), 4)],
-            depth_attachment=self.ctx.depth_renderbuffer((w * self.ss, h * self.ss)),
-        )
-        self._cache: dict[int, Any] = {}
-        self._retextured: set[int] = set()  # cache keys whose GL texture holds a per-image atlas
-        self._mgl = moderngl
-
-    def _upload(self, mesh: A.TexturedMesh):
-        key = id(mesh)
-        if key not in self._cache:
-            data = np.concatenate([mesh.vertices, mesh.uv], axis=1).astype("f4")
-            vbo = self.ctx.buffer(data.tobytes())
-            ibo = self.ctx.buffer(mesh.faces.astype("i4").tobytes())
-            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 2f", "in_position", "in_uv")], index_buffer=ibo)
-            img = mesh.texture.convert("RGBA").transpose(Image.Transpose.FLIP_TOP_BOTTOM)
-            tex = self.ctx.texture(img.size, 4, img.tobytes())
-            tex.build_mipmaps()
-            self._cache[key] = (vao, tex, mesh)  # keep the mesh alive so id() stays unique
-        return self._cache[key]
-
-    def render(
-        self,
-        mesh: A.TexturedMesh,
-        pose: Sequence[float],
-        focal: float,
-        principal: Sequence[float],
-        light_dir: Sequence[float] = (-0.3, 0.5, 1.0),
-        ambient: float = 0.35,
-        intensity: float = 1.0,
-        specular: float = 0.0,
-        shininess: float = 32.0,
-        stretch: Sequence[float] | None = None,
-        texture: Image.Image | None = None,
-    ) -> np.ndarray:
-        """``(H, W, 4)`` uint8 RGBA; ``pose = (azimuth, elevation, theta, distance)`` in radians;
-        ``focal`` and ``principal = (u, v)`` in output pixels; ``stretch``: per-axis factors of the
-        object frame; ``texture``: an atlas of the mesh's texture size used for this render only."""
-        a, e, t, d = (float(x) for x in pose)
-        rot = _rot_z(t) @ _rot_x(e - math.pi / 2) @ _rot_z(-a)
-        centre = d * np.array([math.cos(e) * math.sin(a), -math.cos(e) * math.cos(a), math.sin(e)])
-        view = np.eye(4)
-        view[:3, :3], view[:3, 3] = rot, -rot @ centre
-        if stretch is not None:
-            view[:3, :3] = rot @ np.diag(np.asarray(stretch, dtype=np.float64))
-        h, w = self.size
-        ss = self.ss
-        proj = gl_projection(focal * ss, w * ss, h * ss, principal[0] * ss, principal[1] * ss)
-        with self.ctx:  # this context must be current (other moderngl contexts may exist)
-            return self._draw(mesh, proj, view, light_dir, ambient, intensity, specular, shininess, texture)
-
-    def _draw(self, mesh, proj, view, light_dir, ambient, intensity, specular, shininess, texture) -> np.ndarray:
-        h, w = self.size
-        ss = self.ss
-        vao, tex, _ = self._upload(mesh)
-        if texture is not None or id(mesh) in self._retextured:
-            img = (texture or mesh.texture).convert("RGBA").transpose(Image.Transpose.FLIP_TOP_BOTTOM)
-            tex.write(img.tobytes())
-            tex.build_mipmaps()
-            (self._retextured.add if texture is not None else self._retextured.discard)(id(mesh))
-        self.fbo.use()
-        self.ctx.enable(self._mgl.DEPTH_TEST)
-        self.ctx.disable(self._mgl.CULL_FACE)
-        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        tex.use(0)
-        self.prog["atlas"].value = 0
-        self.prog["mvp"].write((proj @ view).T.astype("f4").tobytes())
-        self.prog["view"].write(view.T.astype("f4").tobytes())
-        self.prog["light_dir"].value = tuple(float(x) for x in light_dir)
-        self.prog["ambient"].value = float(ambient)
-        self.prog["intensity"].value = float(intensity)
-        self.prog["specular"].value = float(specular)
-        self.prog["shininess"].value = float(shininess)
-        vao.render(self._mgl.TRIANGLES)
-        px = np.frombuffer(self.fbo.read(components=4), dtype=np.uint8).reshape(h * ss, w * ss, 4)[::-1]
-        if ss > 1:  # box-filter down: premultiplied colour (background is transparent black)
-            px = px.reshape(h, ss, w, ss, 4).astype(np.float32).mean((1, 3))
-            return np.clip(np.rint(px), 0, 255).astype(np.uint8)
-        return np.ascontiguousarray(px)
-
-
-def jitter_body_colour(rgba: np.ndarray, amount: float, rng: np.random.Generator) -> np.ndarray:
-    """Premultiplied ``(H, W, 4)`` render with its hue rotated by ``U(-amount, amount)`` of the circle
-    and its saturation scaled by ``U(1 - amount, 1 + amount)`` (alpha and brightness kept)."""
-    if amount <= 0:
-        return rgba
-    a = rgba[..., 3:4].astype(np.float32) / 255.0
-    rgb = np.where(a > 0, rgba[..., :3].astype(np.float32) / np.maximum(a, 1e-6), 0.0)
-    hsv = np.asarray(Image.fromarray(np.clip(np.rint(rgb), 0, 255).astype(np.uint8)).convert("HSV"), dtype=np.float32)
-    hsv[..., 0] = np.mod(hsv[..., 0] + 255.0 * rng.uniform(-amount, amount), 255.0)
-    hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(1 - amount, 1 + amount), 0, 255)
-    out = np.asarray(Image.fromarray(np.rint(hsv).astype(np.uint8), "HSV").convert("RGB"), dtype=np.float32) * a
-    return np.concatenate([np.clip(np.rint(out), 0, 255).astype(np.uint8), rgba[..., 3:4]], axis=-1)
+# ------------------------------------------------------------------------------------ photometric degradation
 
 
 def degrade(image: np.ndarray, cfg: SynthConfig, rng: np.random.Generator) -> np.ndarray:
@@ -335,13 +180,6 @@ def degrade(image: np.ndarray, cfg: SynthConfig, rng: np.random.Generator) -> np
         Image.fromarray(img).save(buf, format="JPEG", quality=int(rng.integers(cfg.jpeg_quality_min, 96)))
         img = np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
     return img
-
-
-def composite(rgba: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """Premultiplied ``rgba`` over an ``(H, W, 3)`` background."""
-    a = rgba[..., 3:4].astype(np.float32) / 255.0
-    out = rgba[..., :3].astype(np.float32) + (1.0 - a) * background.astype(np.float32)
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
 # ------------------------------------------------------------------------------------ sampling
@@ -371,88 +209,6 @@ def sample_light(rng: np.random.Generator) -> dict[str, Any]:
         "ambient": float(rng.uniform(0.25, 0.5)),
         "intensity": float(rng.uniform(0.75, 1.25)),
     }
-
-
-def _ellipse_mask(h: int, w: int, rng: np.random.Generator) -> np.ndarray:
-    yy, xx = np.mgrid[0:h, 0:w]
-    cy, cx = h / 2, w / 2
-    ang = rng.uniform(0, math.pi)
-    x, y = xx - cx, yy - cy
-    xr, yr = x * math.cos(ang) + y * math.sin(ang), -x * math.sin(ang) + y * math.cos(ang)
-    return (xr / (w / 2)) ** 2 + (yr / (h / 2)) ** 2 <= 1.0
-
-
-def occlude(
-    image: np.ndarray,
-    object_mask: np.ndarray,
-    level: int,
-    rng: np.random.Generator,
-    cutouts: Sequence[np.ndarray],
-    textures: Sequence[Background],
-    max_tries: int = 200,
-) -> tuple[np.ndarray, float, np.ndarray]:
-    """Paste occluders until the covered fraction of ``object_mask`` lies in the level's range.
-
-    Args:
-        image: ``(H, W, 3)`` uint8 composited image.
-        object_mask: ``(H, W)`` bool, the object's visible pixels before occlusion.
-        level: 1, 2 or 3 (:data:`OCCLUSION_RANGES`).
-        cutouts: premultiplied RGBA renders of other vehicles, used as occluders.
-        textures: photos from which elliptic texture patches are cut.
-
-    Returns:
-        ``(occluded image, covered fraction, occluder mask)``.
-
-    Raises:
-        RuntimeError: no arrangement reached the range within ``max_tries`` attempts.
-    """
-    lo, hi = OCCLUSION_RANGES[level]
-    h, w = object_mask.shape
-    area = object_mask.sum()
-    ys, xs = np.nonzero(object_mask)
-    if area == 0:
-        raise RuntimeError("object not visible: cannot occlude")
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    bh, bw = y1 - y0, x1 - x0
-    for _ in range(max_tries):
-        out = image.astype(np.float32).copy()
-        occ = np.zeros((h, w), bool)
-        for _k in range(8):
-            # an occluder sized relative to the object box, centred inside it
-            sh = int(np.clip(rng.uniform(0.3, 0.9) * bh, 4, h))
-            sw = int(np.clip(rng.uniform(0.2, 0.6) * bw, 4, w))
-            cy = int(rng.uniform(y0, y1))
-            cx = int(rng.uniform(x0, x1))
-            top, left = cy - sh // 2, cx - sw // 2
-            if cutouts and rng.random() < 0.5:
-                c = cutouts[int(rng.integers(len(cutouts)))]
-                patch = np.asarray(Image.fromarray(c).resize((sw, sh), Image.Resampling.BILINEAR))
-                alpha = patch[..., 3].astype(np.float32) / 255.0
-                rgb = patch[..., :3].astype(np.float32)  # premultiplied
-                m = alpha > 0.5
-            else:
-                t = textures[int(rng.integers(len(textures)))]
-                rgb = random_crop(t, (sh, sw), rng).astype(np.float32)
-                m = _ellipse_mask(sh, sw, rng)
-                alpha = m.astype(np.float32)
-                rgb = rgb * alpha[..., None]
-            # clip the patch to the image
-            ty0, tx0 = max(0, top), max(0, left)
-            ty1, tx1 = min(h, top + sh), min(w, left + sw)
-            if ty1 <= ty0 or tx1 <= tx0:
-                continue
-            py0, px0 = ty0 - top, tx0 - left
-            sl = (slice(ty0, ty1), slice(tx0, tx1))
-            ps = (slice(py0, py0 + ty1 - ty0), slice(px0, px0 + tx1 - tx0))
-            a = alpha[ps][..., None]
-            out[sl] = rgb[ps] + (1 - a) * out[sl]
-            occ[sl] |= m[ps]
-            frac = float((occ & object_mask).sum() / area)
-            if frac > hi:
-                break
-            if frac >= lo:
-                return np.clip(np.rint(out), 0, 255).astype(np.uint8), frac, occ
-    raise RuntimeError(f"could not reach occlusion level {level} ({lo:.0%}-{hi:.0%}) in {max_tries} tries")
 
 
 # ------------------------------------------------------------------------------------ the build
@@ -526,38 +282,20 @@ def render_cutouts(
     return out
 
 
-def build_synth(
-    out: str | Path,
-    cfg: SynthConfig | None = None,
-    cache_dir: Path | None = None,
-    overwrite: bool = False,
-    progress: bool = True,
-) -> Path:
-    """Build the rendered benchmark into ``out`` (atomically); return its path.
-
-    Raises:
-        AssetError: the Debian models are missing (the message says how to install them or to
-            use the procedural fallback).
-        FileExistsError: ``out`` exists and ``overwrite`` is false.
-    """
-    cfg = cfg or SynthConfig()
-    t0 = time.perf_counter()
-    out = Path(out)
+def _check_build(out: Path, cfg: SynthConfig, cache_dir: Path | None, overwrite: bool) -> None:
+    """Refuse a build before any work: an unknown category, missing car-model sources, bad realism
+    options, or an output the writer would refuse."""
     for c in cfg.categories:
         if c not in SYNTH_CROPS:
             raise ValueError(f"category: the rendered benchmark has {sorted(SYNTH_CROPS)}, not {c!r}")
     check_sources(cfg.car_models, cfg.categories, cfg.n_train, cache_dir)
     R.check_config(cfg)
     DatasetWriter.check_target(out, overwrite)  # before the backgrounds and meshes are loaded
-    backgrounds = load_backgrounds()
-    if not backgrounds:
-        raise A.AssetError(f"no background photos found; install the Debian packages {BG_PACKAGES} or scikit-image")
-    bg_train, bg_test = split_backgrounds(backgrounds)
-    meshes = {c: load_instances(c, cfg, cache_dir) for c in cfg.categories}
-    shapes = {c: [m.vertices for m in ms] for c, ms in meshes.items()}  # the cuboids: the models as they are
-    if cfg.lamps and "car" in meshes:
-        meshes["car"] = [add_lamps(m, seed=zlib.crc32(m.spec.name.encode())) for m in meshes["car"]]
-    source = "procedural" if cfg.procedural else "synthetic"
+
+
+def _generator_card(cfg: SynthConfig, bg_train: Sequence[Background], bg_test: Sequence[Background]) -> dict[str, Any]:
+    """The manifest's ``generator`` entry before rendering: settings, asset package versions,
+    backgrounds and camera (instances, models and cuboid ranges are filled in per category)."""
     generator: dict[str, Any] = {
         "command": "nvsm data synth",
         "config": dataclasses.asdict(cfg),
@@ -583,91 +321,166 @@ def build_synth(
     }
     if cfg.procedural:
         generator["warning"] = "PROCEDURAL FALLBACK: parametric vehicles, not the rendered benchmark"
+    return generator
+
+
+@dataclass
+class _Scene:
+    """What every image of one category is rendered with."""
+
+    category: str
+    meshes: list[A.TexturedMesh]
+    names: list[str]
+    source: str
+    size: tuple[int, int]
+    renderer: MeshRenderer
+    cutouts: list[np.ndarray]
+    street: R.StreetBackgrounds | None
+
+
+def _render_category(
+    writer: DatasetWriter,
+    cat: str,
+    meshes: dict[str, list[A.TexturedMesh]],
+    shapes: dict[str, list[np.ndarray]],
+    cfg: SynthConfig,
+    generator: dict[str, Any],
+    source: str,
+    bg_train: Sequence[Background],
+    bg_test: Sequence[Background],
+    bar: tqdm,
+) -> None:
+    """Render and write one category's train and test images, recording its instances, models,
+    cuboid ranges (and street backgrounds) in ``generator``."""
+    ms = meshes[cat]
+    names = [m.spec.name for m in ms]
+    tr_idx, te_idx = split_instances(names, cfg, cat)
+    generator["instances"][cat] = {"train": [names[i] for i in tr_idx], "test": [names[i] for i in te_idx]}
+    generator["models"][cat] = model_card(ms)
+    shown = R.stretched_point_sets(shapes[cat], cfg.stretch_max, _rng(cfg.seed, "stretch-ranges", cat))
+    generator["cuboid_ranges"][cat] = [list(r) for r in cuboid_dimensions_from_points(shown)]
+    size = cfg.crop(cat)
+    street = R.StreetBackgrounds(cfg.background_dir, size, cfg.seed) if cfg.background_dir else None
+    if street is not None:
+        generator["street_backgrounds"] = {s: [p.name for p in ps] for s, ps in street.splits.items()}
+    renderer = MeshRenderer(size, cfg.supersample)
+    others = [m for c2 in cfg.categories for m in meshes[c2]]
+    cutouts = render_cutouts(renderer, others, cfg, _rng(cfg.seed, "cutouts", cat))
+    scene = _Scene(cat, ms, names, source, size, renderer, cutouts, street)
+    for split, n, idxs, bgs in (
+        ("train", cfg.n_train, tr_idx, bg_train),
+        ("test", cfg.n_test, te_idx, bg_test),
+    ):
+        for i in range(n):
+            _render_image(writer, scene, cfg, split, i, idxs, bgs, bg_test if split == "test" else bg_train)
+            bar.update(1)
+    renderer.ctx.release()
+
+
+def _render_image(
+    writer: DatasetWriter,
+    scene: _Scene,
+    cfg: SynthConfig,
+    split: str,
+    i: int,
+    idxs: Sequence[int],
+    bgs: Sequence[Background],
+    textures: Sequence[Background],
+) -> None:
+    """Render image ``i`` of ``split`` (one instance, pose, light and background drawn from its own
+    generator) and write it at each occlusion level of the split (occluder patches from ``textures``)."""
+    cat, ms, size = scene.category, scene.meshes, scene.size
+    h, w = size
+    focal = CANONICAL_FOCAL * cfg.scale
+    rng = _rng(cfg.seed, cat, split, i)
+    inst = idxs[int(rng.integers(len(idxs)))]
+    mesh = ms[inst]
+    pose = sample_pose(cfg, rng)
+    pr = (
+        w / 2 + rng.uniform(-1, 1) * cfg.principal_jitter * w,
+        h / 2 + rng.uniform(-1, 1) * cfg.principal_jitter * h,
+    )
+    light = sample_light(rng)
+    draw = R.draw_image(cfg, mesh.texture, pose, light, partial(_rng, cfg.seed, cat, split, i))
+    pose, light = draw.pose, draw.light
+    rgba = scene.renderer.render(mesh, pose, focal, pr, **light, **draw.render)
+    bg = random_crop(bgs[int(rng.integers(len(bgs)))], size, rng)
+    brng = _rng(cfg.seed, cat, split, i, "background")
+    if scene.street is not None and brng.random() < cfg.background_share:
+        bg = scene.street.crop(split, brng)
+    prng = _rng(cfg.seed, cat, split, i, "photometric")  # own stream: the defaults stay as they were
+    img = composite(jitter_body_colour(rgba, cfg.body_colour_jitter, prng), bg)
+    mask = rgba[..., 3] >= 128
+    if mask.sum() < 16:
+        raise RuntimeError(f"{cat}/{split}/{i}: the object is not visible (pose {pose.tolist()})")
+    ys, xs = np.nonzero(mask)
+    bbox = [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
+    levels = cfg.occlusion_levels if split == "test" else (0,)
+    for level in levels:
+        if level == 0:
+            im, frac = img, 0.0
+        else:
+            im, frac, _ = occlude(img, mask, level, rng, scene.cutouts, textures)
+        if cfg.blur_max > 0 or cfg.noise_max > 0 or cfg.jpeg_quality_min is not None:
+            im = degrade(im, cfg, _rng(cfg.seed, cat, split, i, level, "degrade"))
+        rid = f"{i:05d}" if split == "train" else f"{i:05d}_L{level}"
+        rec = Annotation(
+            id=rid,
+            image="",
+            category=cat,
+            azimuth=float(pose[0]),
+            elevation=float(pose[1]),
+            theta=float(pose[2]),
+            distance=float(pose[3]),
+            focal=focal,
+            principal=[float(pr[0]), float(pr[1])],
+            bbox=bbox,
+            height=h,
+            width=w,
+            instance=scene.names[inst],
+            source=scene.source,
+            occlusion_level=int(level),
+            occlusion=float(frac),
+            extra={"light": light, "base_image": f"{i:05d}", **draw.extra},
+        )
+        writer.add(rec, Image.fromarray(im), split=split, mask=Image.fromarray((mask * 255).astype(np.uint8)))
+
+
+def build_synth(
+    out: str | Path,
+    cfg: SynthConfig | None = None,
+    cache_dir: Path | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Build the rendered benchmark into ``out`` (atomically); return its path.
+
+    Raises:
+        AssetError: the Debian models are missing (the message says how to install them or to
+            use the procedural fallback).
+        FileExistsError: ``out`` exists and ``overwrite`` is false.
+    """
+    cfg = cfg or SynthConfig()
+    t0 = time.perf_counter()
+    out = Path(out)
+    _check_build(out, cfg, cache_dir, overwrite)
+    backgrounds = load_backgrounds()
+    if not backgrounds:
+        raise A.AssetError(f"no background photos found; install the Debian packages {BG_PACKAGES} or scikit-image")
+    bg_train, bg_test = split_backgrounds(backgrounds)
+    meshes = {c: load_instances(c, cfg, cache_dir) for c in cfg.categories}
+    shapes = {c: [m.vertices for m in ms] for c, ms in meshes.items()}  # the cuboids: the models as they are
+    if cfg.lamps and "car" in meshes:
+        meshes["car"] = [add_lamps(m, seed=zlib.crc32(m.spec.name.encode())) for m in meshes["car"]]
+    source = "procedural" if cfg.procedural else "synthetic"
+    generator = _generator_card(cfg, bg_train, bg_test)
     total = sum(cfg.n_train + cfg.n_test for _ in cfg.categories)
     with DatasetWriter(
         out, source=source, generator=generator, overwrite=overwrite, image_format=cfg.image_format
     ) as writer:
         bar = tqdm(total=total, desc="nvsm data synth", unit="img", disable=not progress)
         for cat in cfg.categories:
-            ms = meshes[cat]
-            names = [m.spec.name for m in ms]
-            tr_idx, te_idx = split_instances(names, cfg, cat)
-            generator["instances"][cat] = {"train": [names[i] for i in tr_idx], "test": [names[i] for i in te_idx]}
-            generator["models"][cat] = model_card(ms)
-            shown = R.stretched_point_sets(shapes[cat], cfg.stretch_max, _rng(cfg.seed, "stretch-ranges", cat))
-            generator["cuboid_ranges"][cat] = [list(r) for r in cuboid_dimensions_from_points(shown)]
-            size = cfg.crop(cat)
-            street = R.StreetBackgrounds(cfg.background_dir, size, cfg.seed) if cfg.background_dir else None
-            if street is not None:
-                generator["street_backgrounds"] = {s: [p.name for p in ps] for s, ps in street.splits.items()}
-            h, w = size
-            renderer = MeshRenderer(size, cfg.supersample)
-            focal = CANONICAL_FOCAL * cfg.scale
-            others = [m for c2 in cfg.categories for m in meshes[c2]]
-            cutouts = render_cutouts(renderer, others, cfg, _rng(cfg.seed, "cutouts", cat))
-            for split, n, idxs, bgs in (
-                ("train", cfg.n_train, tr_idx, bg_train),
-                ("test", cfg.n_test, te_idx, bg_test),
-            ):
-                for i in range(n):
-                    rng = _rng(cfg.seed, cat, split, i)
-                    inst = idxs[int(rng.integers(len(idxs)))]
-                    mesh = ms[inst]
-                    pose = sample_pose(cfg, rng)
-                    pr = (
-                        w / 2 + rng.uniform(-1, 1) * cfg.principal_jitter * w,
-                        h / 2 + rng.uniform(-1, 1) * cfg.principal_jitter * h,
-                    )
-                    light = sample_light(rng)
-                    draw = R.draw_image(cfg, mesh.texture, pose, light, partial(_rng, cfg.seed, cat, split, i))
-                    pose, light = draw.pose, draw.light
-                    rgba = renderer.render(mesh, pose, focal, pr, **light, **draw.render)
-                    bg = random_crop(bgs[int(rng.integers(len(bgs)))], size, rng)
-                    brng = _rng(cfg.seed, cat, split, i, "background")
-                    if street is not None and brng.random() < cfg.background_share:
-                        bg = street.crop(split, brng)
-                    prng = _rng(cfg.seed, cat, split, i, "photometric")  # own stream: the defaults stay as they were
-                    img = composite(jitter_body_colour(rgba, cfg.body_colour_jitter, prng), bg)
-                    mask = rgba[..., 3] >= 128
-                    if mask.sum() < 16:
-                        raise RuntimeError(f"{cat}/{split}/{i}: the object is not visible (pose {pose.tolist()})")
-                    ys, xs = np.nonzero(mask)
-                    bbox = [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
-                    levels = cfg.occlusion_levels if split == "test" else (0,)
-                    for level in levels:
-                        if level == 0:
-                            im, frac = img, 0.0
-                        else:
-                            im, frac, _ = occlude(
-                                img, mask, level, rng, cutouts, bg_test if split == "test" else bg_train
-                            )
-                        if cfg.blur_max > 0 or cfg.noise_max > 0 or cfg.jpeg_quality_min is not None:
-                            im = degrade(im, cfg, _rng(cfg.seed, cat, split, i, level, "degrade"))
-                        rid = f"{i:05d}" if split == "train" else f"{i:05d}_L{level}"
-                        rec = Annotation(
-                            id=rid,
-                            image="",
-                            category=cat,
-                            azimuth=float(pose[0]),
-                            elevation=float(pose[1]),
-                            theta=float(pose[2]),
-                            distance=float(pose[3]),
-                            focal=focal,
-                            principal=[float(pr[0]), float(pr[1])],
-                            bbox=bbox,
-                            height=h,
-                            width=w,
-                            instance=names[inst],
-                            source=source,
-                            occlusion_level=int(level),
-                            occlusion=float(frac),
-                            extra={"light": light, "base_image": f"{i:05d}", **draw.extra},
-                        )
-                        writer.add(
-                            rec, Image.fromarray(im), split=split, mask=Image.fromarray((mask * 255).astype(np.uint8))
-                        )
-                    bar.update(1)
-            renderer.ctx.release()
+            _render_category(writer, cat, meshes, shapes, cfg, generator, source, bg_train, bg_test, bar)
         bar.close()
         generator["build_seconds"] = round(time.perf_counter() - t0, 1)
     return out
