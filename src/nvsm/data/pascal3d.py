@@ -44,20 +44,19 @@ The output is written atomically (:class:`~nvsm.data.format.DatasetWriter`).
 The category's cuboid, the per-axis 99%-coverage box of all its CAD vertices
 (:func:`nvsm.mesh.cuboid_dimensions_from_points`), is stored in the dataset's generator metadata
 under ``cuboid_ranges``.
+
+The release's files (OFF meshes, ``.mat`` records) are read by :mod:`nvsm.data.pascal3d_release`;
+its names are importable from here too.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import re
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from nvsm.data.format import (
     CROP_SIZES,
@@ -71,9 +70,29 @@ from nvsm.data.format import (
     read_text_lines,
     write_conversion,
 )
+from nvsm.data.pascal3d_release import (
+    VIEWPOINT_FIELDS,
+    PascalObject,
+    PascalRecord,
+    category_cuboid_ranges,
+    load_off,
+    parse_record,
+    read_annotation,
+)
 from nvsm.geometry import CANONICAL_DISTANCE, CANONICAL_FOCAL, normalise_crop
-from nvsm.io import UnsafeFileError, open_regular
-from nvsm.mesh import cuboid_dimensions_from_points
+
+__all__ = [
+    "SPLIT_LISTS",
+    "IMAGE_EXTENSIONS",
+    "VIEWPOINT_FIELDS",
+    "load_off",
+    "category_cuboid_ranges",
+    "PascalObject",
+    "PascalRecord",
+    "parse_record",
+    "read_annotation",
+    "convert_pascal3d",
+]
 
 log = logging.getLogger(__name__)
 
@@ -82,264 +101,6 @@ SPLIT_LISTS: dict[str, str] = {"train": "train", "test": "val"}
 
 IMAGE_EXTENSIONS = (".JPEG", ".jpg", ".jpeg", ".JPG", ".png", ".PNG")
 """Image file extensions tried, in this order."""
-
-VIEWPOINT_FIELDS = ("azimuth", "elevation", "theta", "distance", "focal", "px", "py", "viewport")
-"""Viewpoint fields every annotated object must have."""
-
-
-# --------------------------------------------------------------------------------------------
-# OFF meshes
-# --------------------------------------------------------------------------------------------
-
-
-def load_off(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read an OFF mesh (PASCAL3D+'s CAD format).
-
-    Accepts the header ``OFF`` on its own line or followed by the counts (``OFF 8 12 0``), ``#``
-    comments and blank lines, and polygon faces (triangulated as fans); extra per-face values
-    (colours) are ignored.
-
-    Args:
-        path: the ``.off`` file.
-
-    Returns:
-        ``vertices`` ``(N, 3)`` float64 and ``faces`` ``(M, 3)`` int64 (0-based vertex indices).
-
-    Raises:
-        DatasetError: a missing file or a malformed mesh; the message names the file (and line).
-    """
-    path = Path(path)
-    text = read_text_lines(path, "OFF file")
-    lines = [(i, ln.split("#", 1)[0].strip()) for i, ln in enumerate(text, 1)]
-    lines = [(i, ln) for i, ln in lines if ln]
-    if not lines or not lines[0][1].startswith("OFF"):
-        raise DatasetError(f"{path}: not an OFF file (the first line must start with 'OFF')")
-    head = lines[0][1][3:].split()
-    body = lines[1:]
-    if not head:
-        if not body:
-            raise DatasetError(f"{path}: OFF header lacks the vertex/face counts")
-        lineno, counts_line = body[0]
-        head = counts_line.split()
-        body = body[1:]
-    else:
-        lineno = lines[0][0]
-    try:
-        nv, nf = int(head[0]), int(head[1])
-    except (ValueError, IndexError):
-        raise DatasetError(
-            f"{path}:{lineno}: expected 'n_vertices n_faces [n_edges]', got {' '.join(head)!r}"
-        ) from None
-    if nv < 0 or nf < 0:
-        raise DatasetError(f"{path}:{lineno}: negative counts {nv} {nf}")
-    if len(body) < nv + nf:
-        raise DatasetError(
-            f"{path}: truncated: header announces {nv} vertices and {nf} faces, file has {len(body)} data lines"
-        )
-    verts = np.empty((nv, 3), dtype=np.float64)
-    for k in range(nv):
-        i, ln = body[k]
-        parts = ln.split()
-        try:
-            if len(parts) < 3:
-                raise ValueError
-            verts[k] = [float(x) for x in parts[:3]]
-        except ValueError:
-            raise DatasetError(f"{path}:{i}: vertex {k}: expected 3 numbers, got {ln!r}") from None
-    if not np.isfinite(verts).all():
-        raise DatasetError(f"{path}: vertices contain NaN or inf")
-    faces: list[list[int]] = []
-    for k in range(nf):
-        i, ln = body[nv + k]
-        toks = ln.split()
-        try:
-            n = int(toks[0])
-            idx = [int(t) for t in toks[1 : 1 + n]]
-        except (ValueError, IndexError):
-            raise DatasetError(f"{path}:{i}: face {k}: expected 'n i1 ... in', got {ln!r}") from None
-        if n < 3 or len(idx) < n:
-            raise DatasetError(f"{path}:{i}: face {k}: expected 'n i1 ... in' with n >= 3, got {ln!r}")
-        if min(idx) < 0 or max(idx) >= nv:
-            raise DatasetError(f"{path}:{i}: face {k}: vertex index out of range [0, {nv})")
-        faces.extend([idx[0], idx[j], idx[j + 1]] for j in range(1, len(idx) - 1))
-    return verts, np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-
-
-def category_cuboid_ranges(cad_dir: str | Path, coverage: float = 0.99) -> tuple[tuple[float, float], ...]:
-    """The cuboid box of a category from its CAD models ``<cad_dir>/NN.off``.
-
-    Only files named by digits (``01.off``, ``02.off``, ...) are read, as in NeMo.
-
-    Raises:
-        DatasetError: no CAD folder or no models in it, or a malformed model (naming the file).
-    """
-    cad_dir = Path(cad_dir)
-    if not cad_dir.is_dir():
-        raise DatasetError(f"{cad_dir}: CAD folder not found")
-    files = sorted(p for p in cad_dir.iterdir() if re.fullmatch(r"\d+\.off", p.name))
-    if not files:
-        raise DatasetError(f"{cad_dir}: no CAD models (NN.off) found")
-    return cuboid_dimensions_from_points([load_off(p)[0] for p in files], coverage)
-
-
-# --------------------------------------------------------------------------------------------
-# .mat annotations
-# --------------------------------------------------------------------------------------------
-
-
-def _plain(x: Any) -> Any:
-    """Turn what ``scipy.io.loadmat`` returns (with any ``squeeze_me``/``struct_as_record``) into
-    Python values: structs -> dict, struct arrays and cells -> list, 1-element arrays -> scalar,
-    empty arrays -> ``None``, char arrays -> ``str``, numeric arrays -> 1-D float arrays."""
-    from scipy.io.matlab import mat_struct
-
-    if isinstance(x, mat_struct):
-        return {k: _plain(getattr(x, k)) for k in x._fieldnames}
-    if isinstance(x, np.ndarray):
-        if x.dtype.names is not None:
-            items = [{k: _plain(e[k]) for k in x.dtype.names} for e in x.reshape(-1)]
-            return items[0] if len(items) == 1 else items
-        if x.size == 0:
-            return None
-        if x.dtype.kind == "O":
-            items = [_plain(e) for e in x.reshape(-1)]
-            return items[0] if len(items) == 1 else items
-        if x.dtype.kind in "US":
-            return "".join(str(e) for e in x.reshape(-1))
-        if x.size == 1:
-            return x.reshape(-1)[0].item()
-        return x.astype(np.float64).reshape(-1)
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, bytes):
-        return x.decode()
-    return x
-
-
-@dataclass
-class PascalObject:
-    """One object of a PASCAL3D+ record (values as stored, except ``index`` which is 0-based).
-
-    ``viewpoint`` is ``None`` for an object without viewpoint annotation, else a dict with at least
-    :data:`VIEWPOINT_FIELDS` (degrees for the angles, MATLAB pixel coordinates for ``px, py``).
-    """
-
-    index: int
-    cls: str
-    bbox: tuple[float, float, float, float] | None
-    cad_index: int | None
-    truncated: bool
-    occluded: bool
-    difficult: bool
-    viewpoint: dict[str, float] | None
-
-
-@dataclass
-class PascalRecord:
-    """The parts of a PASCAL3D+ ``record`` the converter uses."""
-
-    path: Path
-    width: int
-    height: int
-    objects: list[PascalObject] = field(default_factory=list)
-
-
-def _number(v: Any) -> float | None:
-    if v is None:
-        return None
-    try:
-        return float(np.asarray(v, dtype=np.float64).reshape(-1)[0])
-    except (TypeError, ValueError, IndexError):
-        return None
-
-
-def _flag(v: Any) -> bool:
-    return bool(v) if isinstance(v, (int, float, bool)) else False
-
-
-def parse_record(raw: Any, path: str | Path = "<record>") -> PascalRecord:
-    """Parse the ``record`` variable of a PASCAL3D+ ``.mat`` file, as returned by ``loadmat`` with
-    any ``squeeze_me`` / ``struct_as_record`` options.
-
-    Viewpoint fields that are missing or empty become ``None`` (the converter rejects such objects
-    only if they are of the category being converted).
-
-    Raises:
-        DatasetError: a structural problem (no ``imgsize`` or ``objects``, objects without a
-            ``viewpoint`` field, a malformed ``bbox``).
-    """
-    path = Path(path)
-    rec = _plain(raw)
-    if isinstance(rec, list) and len(rec) == 1:
-        rec = rec[0]
-    if not isinstance(rec, dict):
-        raise DatasetError(f"{path}: 'record' is not a struct")
-    size = rec.get("imgsize")
-    if size is None or np.size(size) < 2:
-        raise DatasetError(f"{path}: record.imgsize missing or malformed")
-    size = np.asarray(size, dtype=np.float64).reshape(-1)
-    objs = rec.get("objects")
-    if objs is None:
-        raise DatasetError(f"{path}: record.objects missing")
-    if isinstance(objs, dict):
-        objs = [objs]
-    out = PascalRecord(path=path, width=int(size[0]), height=int(size[1]))
-    for k, o in enumerate(objs):
-        if not isinstance(o, dict):
-            raise DatasetError(f"{path}: record.objects({k + 1}) is not a struct")
-        if "viewpoint" not in o:
-            raise DatasetError(f"{path}: record.objects({k + 1}) has no viewpoint field")
-        vp = o["viewpoint"]
-        if vp is not None:
-            if not isinstance(vp, dict):
-                raise DatasetError(f"{path}: record.objects({k + 1}).viewpoint is not a struct")
-            # a missing or empty field becomes None; _check_viewpoint rejects it for kept objects only
-            vp = {f: _number(vp.get(f)) for f in VIEWPOINT_FIELDS}
-        bbox = o.get("bbox")
-        bbox_t = None
-        if bbox is not None:
-            b = np.asarray(bbox, dtype=np.float64).reshape(-1)
-            if b.size != 4:
-                raise DatasetError(f"{path}: record.objects({k + 1}).bbox needs 4 values, got {b.size}")
-            bbox_t = tuple(float(v) for v in b)
-        cad = _number(o.get("cad_index"))
-        out.objects.append(
-            PascalObject(
-                index=k,
-                cls=str(o.get("class") or ""),
-                bbox=bbox_t,  # type: ignore[arg-type]
-                cad_index=None if cad is None or not math.isfinite(cad) else int(cad),
-                truncated=_flag(o.get("truncated")),
-                occluded=_flag(o.get("occluded")),
-                difficult=_flag(o.get("difficult")),
-                viewpoint=vp,
-            )
-        )
-    return out
-
-
-def read_annotation(path: str | Path) -> PascalRecord:
-    """Read and parse a PASCAL3D+ ``.mat`` annotation file.
-
-    Raises:
-        DatasetError: a missing, unreadable or malformed file (the message names it).
-    """
-    import scipy.io
-
-    path = Path(path)
-    try:
-        with open_regular(path, "annotation") as fh:
-            mat = scipy.io.loadmat(fh, squeeze_me=True, struct_as_record=False)
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: annotation not found") from None
-    except UnsafeFileError as exc:
-        raise DatasetError(str(exc)) from None
-    except Exception as exc:  # scipy raises ValueError, TypeError, MatReadError, ... on bad files
-        raise DatasetError(f"{path}: cannot read .mat file ({type(exc).__name__}: {exc})") from exc
-    if "record" not in mat:
-        raise DatasetError(f"{path}: no 'record' variable")
-    return parse_record(mat["record"], path)
-
 
 # --------------------------------------------------------------------------------------------
 # Conversion
@@ -433,6 +194,66 @@ def _check_viewpoint(path: Path, obj: PascalObject) -> str | None:
     return None
 
 
+def _check_request(root: Path, out: Path, subset: str, scale: float, on_error: str, overwrite: bool) -> ErrorPolicy:
+    """Refuse a conversion before any work (a bad argument, no release at ``root``, an existing
+    ``out``); return the error policy of ``on_error``.
+
+    Raises:
+        ValueError: a subset other than ``imagenet``, a non-positive scale, an unknown ``on_error``.
+        DatasetError: ``root`` has no ``Annotations`` folder.
+        FileExistsError: ``out`` exists and ``overwrite`` is false.
+    """
+    if subset != "imagenet":
+        raise ValueError(f"subset: only 'imagenet' is supported (NeMo's choice), got {subset!r}")
+    if not scale > 0:
+        raise ValueError(f"scale: must be positive, got {scale}")
+    errors = ErrorPolicy(on_error)
+    if not (root / "Annotations").is_dir():
+        raise DatasetError(f"{root / 'Annotations'}: not found; is {root} a PASCAL3D+ release?")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
+    return errors
+
+
+def _plan_jobs(
+    root: Path, subset: str, categories: Sequence[str], errors: ErrorPolicy
+) -> tuple[list[tuple[str, str, str]], dict[str, list[list[float]]], dict[str, dict[str, str]]]:
+    """What to convert: ``(category, split, image name)`` for every image of each category's train
+    and test lists, the categories' cuboid ranges (from their CAD models), and the lists read
+    (relative to ``root``). A category or list that cannot be read is handled by ``errors``."""
+    jobs: list[tuple[str, str, str]] = []  # (category, split, image name)
+    cuboids: dict[str, list[list[float]]] = {}
+    lists: dict[str, dict[str, str]] = {}
+    for cat in categories:
+        ann_dir = root / "Annotations" / f"{cat}_{subset}"
+        if cat not in CROP_SIZES:
+            errors(f"{ann_dir}: unknown category {cat!r}; known: {sorted(CROP_SIZES)}")
+            continue
+        if not ann_dir.is_dir():
+            errors(f"{ann_dir}: annotation folder of category {cat!r} not found")
+            continue
+        try:
+            cuboids[cat] = [list(r) for r in category_cuboid_ranges(root / "CAD" / cat)]
+        except DatasetError as exc:
+            errors.caught(exc)
+            continue
+        split_names: dict[str, list[str]] = {}
+        for split, suffix in SPLIT_LISTS.items():
+            list_path = root / "Image_sets" / f"{cat}_{subset}_{suffix}.txt"
+            try:
+                names = _read_list(list_path, errors)
+            except DatasetError as exc:
+                errors.caught(exc)
+                continue
+            lists.setdefault(cat, {})[split] = str(list_path.relative_to(root))
+            split_names[split] = list(dict.fromkeys(names))
+            jobs.extend((cat, split, n) for n in split_names[split])
+        both = set(split_names.get("train", ())) & set(split_names.get("test", ()))
+        if both:
+            log.warning("%s: %d images are listed for both train and test (e.g. %s)", cat, len(both), min(both))
+    return jobs, cuboids, lists
+
+
 def convert_pascal3d(
     root: str | Path,
     out: str | Path,
@@ -469,52 +290,14 @@ def convert_pascal3d(
         ValueError: bad arguments.
     """
     root, out = Path(root), Path(out)
-    if subset != "imagenet":
-        raise ValueError(f"subset: only 'imagenet' is supported (NeMo's choice), got {subset!r}")
-    if not scale > 0:
-        raise ValueError(f"scale: must be positive, got {scale}")
-    errors = ErrorPolicy(on_error)
-    if not (root / "Annotations").is_dir():
-        raise DatasetError(f"{root / 'Annotations'}: not found; is {root} a PASCAL3D+ release?")
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
+    errors = _check_request(root, out, subset, scale, on_error, overwrite)
     if categories is None:
         suffix = f"_{subset}"
         categories = sorted(
             p.name[: -len(suffix)] for p in (root / "Annotations").iterdir() if p.is_dir() and p.name.endswith(suffix)
         )
     categories = list(dict.fromkeys(categories))
-
-    jobs: list[tuple[str, str, str]] = []  # (category, split, image name)
-    cuboids: dict[str, list[list[float]]] = {}
-    lists: dict[str, dict[str, str]] = {}
-    for cat in categories:
-        ann_dir = root / "Annotations" / f"{cat}_{subset}"
-        if cat not in CROP_SIZES:
-            errors(f"{ann_dir}: unknown category {cat!r}; known: {sorted(CROP_SIZES)}")
-            continue
-        if not ann_dir.is_dir():
-            errors(f"{ann_dir}: annotation folder of category {cat!r} not found")
-            continue
-        try:
-            cuboids[cat] = [list(r) for r in category_cuboid_ranges(root / "CAD" / cat)]
-        except DatasetError as exc:
-            errors.caught(exc)
-            continue
-        split_names: dict[str, list[str]] = {}
-        for split, suffix in SPLIT_LISTS.items():
-            list_path = root / "Image_sets" / f"{cat}_{subset}_{suffix}.txt"
-            try:
-                names = _read_list(list_path, errors)
-            except DatasetError as exc:
-                errors.caught(exc)
-                continue
-            lists.setdefault(cat, {})[split] = str(list_path.relative_to(root))
-            split_names[split] = list(dict.fromkeys(names))
-            jobs.extend((cat, split, n) for n in split_names[split])
-        both = set(split_names.get("train", ())) & set(split_names.get("test", ()))
-        if both:
-            log.warning("%s: %d images are listed for both train and test (e.g. %s)", cat, len(both), min(both))
+    jobs, cuboids, lists = _plan_jobs(root, subset, categories, errors)
     if not jobs:
         raise DatasetError(f"{root}: nothing to convert (categories {categories})")
 
