@@ -83,8 +83,8 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -96,9 +96,9 @@ from nvsm.data.format import (
     ErrorPolicy,
     crop_size,
     open_photo,
-    read_text_lines,
     write_conversion,
 )
+from nvsm.data.photo_index import INDEX_FIELDS, POSE_KEYS, PhotoEntry, parse_index_line, read_index
 from nvsm.geometry import (
     CANONICAL_DISTANCE,
     CANONICAL_FOCAL,
@@ -108,9 +108,28 @@ from nvsm.geometry import (
     normalise_crop,
     project_points,
 )
-from nvsm.io import json_object_line
 from nvsm.mesh import CATEGORY_DIMENSIONS
-from nvsm.metrics import VIEWPOINTS
+
+__all__ = [
+    "DEFAULT_FOV_DEG",
+    "REFERENCE_ELEVATION_DEG",
+    "FITS",
+    "SPLIT_BY",
+    "INDEX_FIELDS",
+    "POSE_KEYS",
+    "default_focal",
+    "reference_box",
+    "PhotoEntry",
+    "parse_index_line",
+    "read_index",
+    "clip_box",
+    "crop_scale_for_box",
+    "PhotoCrop",
+    "photo_crop",
+    "convert_photos",
+    "fit_ratios",
+    "parse_aspect_for",
+]
 
 log = logging.getLogger(__name__)
 
@@ -122,19 +141,6 @@ REFERENCE_ELEVATION_DEG = 0.0
 
 FITS = ("object", "crop")
 SPLIT_BY = ("label", "dataset")
-INDEX_FIELDS = (
-    "file",
-    "bbox",
-    "viewpoint",
-    "azimuth_deg",
-    "elevation_deg",
-    "theta_deg",
-    "dataset",
-    "width",
-    "height",
-    "id",
-)
-POSE_KEYS = ("azimuth_deg", "elevation_deg", "theta_deg")
 
 
 def default_focal(width: float, height: float, fov_deg: float = DEFAULT_FOV_DEG) -> float:
@@ -171,105 +177,6 @@ def reference_box(
     uv, _ = project_points(corners, poses, cam)  # (72, 8, 2)
     ext = uv.amax(1) - uv.amin(1)
     return float(ext[:, 0].max()), float(ext[:, 1].max())
-
-
-@dataclass
-class PhotoEntry:
-    """One parsed index line (``line`` 1-based; angles of ``pose`` in radians)."""
-
-    line: int
-    file: str
-    bbox: tuple[float, float, float, float] | None
-    viewpoint: str | None
-    pose: tuple[float, float, float] | None
-    dataset: str
-    width: int | None
-    height: int | None
-    id: str
-    rest: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def label(self) -> str:
-        return "pose" if self.pose is not None else ("viewpoint" if self.viewpoint is not None else "none")
-
-
-def _finite(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def parse_index_line(text: str, line: int, where: str) -> PhotoEntry:
-    """Parse one index line.
-
-    Raises:
-        DatasetError: not a JSON object, or a bad field; the message starts with ``where``.
-    """
-    d = json_object_line(text, where, "an index line", DatasetError)
-    f = d.get("file")
-    if not isinstance(f, str) or not f.strip():
-        raise DatasetError(f"{where}: needs 'file', a non-empty path relative to the root")
-    pp = PurePosixPath(f)
-    if pp.is_absolute() or ".." in pp.parts or "\\" in f:
-        raise DatasetError(f"{where}: file {f!r} must be a relative path inside the root (no '..', no absolute path)")
-    box = d.get("bbox")
-    if box is not None:
-        if not isinstance(box, list) or len(box) != 4 or not all(_finite(v) for v in box):
-            raise DatasetError(f"{where}: bbox must be null or 4 finite numbers [x0, y0, x1, y1], got {box!r}")
-        if not (box[2] > box[0] and box[3] > box[1]):
-            raise DatasetError(f"{where}: bbox {box} is empty (needs x1 > x0 and y1 > y0)")
-        box = tuple(float(v) for v in box)
-    vp = d.get("viewpoint")
-    if vp is not None and vp not in VIEWPOINTS:
-        raise DatasetError(f"{where}: viewpoint {vp!r} is not one of {list(VIEWPOINTS)} (or null)")
-    given = [k for k in POSE_KEYS if d.get(k) is not None]
-    pose = None
-    if given:
-        if len(given) != 3 or not all(_finite(d[k]) for k in POSE_KEYS):
-            raise DatasetError(
-                f"{where}: a pose needs all of {list(POSE_KEYS)} as finite numbers (degrees), got {given}"
-            )
-        if vp is not None:
-            raise DatasetError(f"{where}: give a pose or a viewpoint, not both")
-        a, e, t = (math.radians(float(d[k])) for k in POSE_KEYS)
-        pose = (a % (2 * math.pi), e, math.atan2(math.sin(t), math.cos(t)))
-    ds = d.get("dataset", "photos")
-    if not isinstance(ds, str) or not ds:
-        raise DatasetError(f"{where}: dataset must be a non-empty string, got {ds!r}")
-    size = {}
-    for k in ("width", "height"):
-        v = d.get(k)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
-            raise DatasetError(f"{where}: {k} must be a positive integer, got {v!r}")
-        size[k] = v
-    rid = d.get("id", pp.stem)
-    if not isinstance(rid, str) or not rid or "/" in rid or rid.startswith("."):
-        raise DatasetError(f"{where}: id must be a non-empty string without '/', got {rid!r}")
-    rest = {k: v for k, v in d.items() if k not in INDEX_FIELDS}
-    return PhotoEntry(line, f, box, vp, pose, ds, size["width"], size["height"], rid, rest)
-
-
-def read_index(path: str | Path, errors: ErrorPolicy | None = None) -> list[PhotoEntry]:
-    """Read an index file; a bad line (or a repeated file) raises naming ``path:LINE`` or, with a
-    ``skip`` policy, is dropped.
-
-    Raises:
-        DatasetError: a missing or unreadable index, or a bad line with a ``stop`` policy.
-    """
-    path = Path(path)
-    errors = errors or ErrorPolicy("stop")
-    out: list[PhotoEntry] = []
-    seen: dict[str, int] = {}
-    for k, text in enumerate(read_text_lines(path, "photo index"), 1):
-        if not text.strip():
-            continue
-        try:
-            e = parse_index_line(text, k, f"{path}:{k}")
-            if e.file in seen:
-                raise DatasetError(f"{path}:{k}: file {e.file!r} repeats line {seen[e.file]}")
-            seen[e.file] = k
-            out.append(e)
-        except DatasetError as exc:
-            errors.caught(exc)
-    return out
 
 
 def clip_box(
@@ -425,16 +332,7 @@ def convert_photos(
     """
     index, root, out = Path(index), Path(root), Path(out)
     errors = ErrorPolicy(on_error)
-    if split_by not in SPLIT_BY:
-        raise ValueError(f"split_by: must be one of {SPLIT_BY}, got {split_by!r}")
-    if split_name is not None and (not split_name or "/" in split_name or split_name.startswith(".")):
-        raise ValueError(f"split_name: a folder name, got {split_name!r}")
-    if not scale > 0:
-        raise ValueError(f"scale: must be positive, got {scale}")
-    aspect_for = dict(aspect_for or {})
-    for k, v in [("*", aspect), *aspect_for.items()]:
-        if not (v > 0 and math.isfinite(v)):
-            raise ValueError(f"aspect ({k}): must be a positive number, got {v}")
+    aspect_for = _check_options(split_by, split_name, scale, aspect, aspect_for)
     out_size = crop_size(category, scale)
     reference = reference_box(category, scale, reference_elevation_deg) if fit == "object" else None
     crop_scale_for_box((1.0, 1.0), category, scale, fit, fill, reference)  # validates fit and fill early
@@ -445,6 +343,56 @@ def convert_photos(
     entries = read_index(index, errors)
     counts: Counter[str] = Counter()
     counts["index_lines"] = len(entries)
+    entries = _select_entries(entries, datasets, aspect_for, index)
+    job = _PhotoConversion(
+        index, root, category, scale, fit, fill, aspect, aspect_for, reference, out_size, split_by, split_name
+    )
+    kinds = job.label_kinds(entries)
+    return write_conversion(
+        out,
+        "photos",
+        job.generator(kinds, datasets, reference_elevation_deg, on_error),
+        entries,
+        lambda writer, e: job.convert(writer, e, counts),
+        errors,
+        counts,
+        nothing_kept=f"{index}: no photo converted; nothing written to {out}",
+        overwrite=overwrite,
+        progress=progress,
+        unit="photo",
+        root=root,
+    )
+
+
+def _check_options(
+    split_by: str, split_name: str | None, scale: float, aspect: float, aspect_for: dict[str, float] | None
+) -> dict[str, float]:
+    """Refuse :func:`convert_photos`'s bad split, scale and aspect options; return ``aspect_for`` as a dict.
+
+    Raises:
+        ValueError: naming the option.
+    """
+    if split_by not in SPLIT_BY:
+        raise ValueError(f"split_by: must be one of {SPLIT_BY}, got {split_by!r}")
+    if split_name is not None and (not split_name or "/" in split_name or split_name.startswith(".")):
+        raise ValueError(f"split_name: a folder name, got {split_name!r}")
+    if not scale > 0:
+        raise ValueError(f"scale: must be positive, got {scale}")
+    aspect_for = dict(aspect_for or {})
+    for k, v in [("*", aspect), *aspect_for.items()]:
+        if not (v > 0 and math.isfinite(v)):
+            raise ValueError(f"aspect ({k}): must be a positive number, got {v}")
+    return aspect_for
+
+
+def _select_entries(
+    entries: list[PhotoEntry], datasets: Sequence[str] | None, aspect_for: dict[str, float], index: Path
+) -> list[PhotoEntry]:
+    r"""The entries of the index ``dataset``\ s asked for (all with ``datasets=None``).
+
+    Raises:
+        ValueError: a dataset asked for (or given an aspect) that no selected entry has.
+    """
     if datasets is not None:
         known = {e.dataset for e in entries}
         unknown = sorted(set(datasets) - known)
@@ -454,64 +402,118 @@ def convert_photos(
     unknown_aspect = sorted(set(aspect_for) - {e.dataset for e in entries})
     if unknown_aspect:
         raise ValueError(f"aspect_for: no selected photo has dataset {unknown_aspect}")
+    return entries
 
-    def split_of(e: PhotoEntry) -> str:
-        if split_name is not None:
-            return split_name
-        if split_by == "dataset":
+
+@dataclass(frozen=True)
+class _PhotoConversion:
+    """The settings every photo of one :func:`convert_photos` run is converted with."""
+
+    index: Path
+    root: Path
+    category: str
+    scale: float
+    fit: str
+    fill: float
+    aspect: float
+    aspect_for: dict[str, float]
+    reference: tuple[float, float] | None
+    out_size: tuple[int, int]
+    split_by: str
+    split_name: str | None
+
+    def split_of(self, e: PhotoEntry) -> str:
+        if self.split_name is not None:
+            return self.split_name
+        if self.split_by == "dataset":
             return e.dataset
         return "train" if e.label == "none" else "test"
 
-    kinds: dict[str, Counter[str]] = {}
-    for e in entries:
-        kinds.setdefault(split_of(e), Counter())[e.label] += 1
-    for s, c in sorted(kinds.items()):
-        if len(c) > 1:
-            log.warning("split %r mixes label kinds: %s", s, dict(sorted(c.items())))
-    generator: dict[str, Any] = {
-        "converter": "nvsm.data.photos.convert_photos",
-        "index": str(index),
-        "root": str(root),
-        "category": category,
-        "scale": scale,
-        "crop": list(out_size),
-        "fit": fit,
-        "fill": fill,
-        "reference_box": list(reference) if reference else None,
-        "reference_elevation_deg": reference_elevation_deg,
-        "aspect": aspect,
-        "aspect_for": aspect_for,
-        "datasets": list(datasets) if datasets is not None else None,
-        "split_by": split_by if split_name is None else None,
-        "split_name": split_name,
-        "default_fov_deg": DEFAULT_FOV_DEG,
-        "labels_per_split": {s: dict(sorted(c.items())) for s, c in sorted(kinds.items())},
-        "on_error": on_error,
-    }
+    def label_kinds(self, entries: Sequence[PhotoEntry]) -> dict[str, Counter[str]]:
+        """The label kinds of ``entries`` per split (a split mixing kinds is logged as a warning)."""
+        kinds: dict[str, Counter[str]] = {}
+        for e in entries:
+            kinds.setdefault(self.split_of(e), Counter())[e.label] += 1
+        for s, c in sorted(kinds.items()):
+            if len(c) > 1:
+                log.warning("split %r mixes label kinds: %s", s, dict(sorted(c.items())))
+        return kinds
 
-    def convert(writer: DatasetWriter, e: PhotoEntry) -> None:
-        where = f"{index}:{e.line}"
-        image = open_photo(root / e.file)  # upright, as nvsm predict reads photos
+    def generator(
+        self,
+        kinds: dict[str, Counter[str]],
+        datasets: Sequence[str] | None,
+        reference_elevation_deg: float,
+        on_error: str,
+    ) -> dict[str, Any]:
+        """The dataset card's ``generator`` entry (``kinds``: label kinds per split)."""
+        reference = self.reference
+        return {
+            "converter": "nvsm.data.photos.convert_photos",
+            "index": str(self.index),
+            "root": str(self.root),
+            "category": self.category,
+            "scale": self.scale,
+            "crop": list(self.out_size),
+            "fit": self.fit,
+            "fill": self.fill,
+            "reference_box": list(reference) if reference else None,
+            "reference_elevation_deg": reference_elevation_deg,
+            "aspect": self.aspect,
+            "aspect_for": self.aspect_for,
+            "datasets": list(datasets) if datasets is not None else None,
+            "split_by": self.split_by if self.split_name is None else None,
+            "split_name": self.split_name,
+            "default_fov_deg": DEFAULT_FOV_DEG,
+            "labels_per_split": {s: dict(sorted(c.items())) for s, c in sorted(kinds.items())},
+            "on_error": on_error,
+        }
+
+    def convert(self, writer: DatasetWriter, e: PhotoEntry, counts: Counter[str]) -> None:
+        """Crop the photo of entry ``e``, write its record, and count it in ``counts``.
+
+        Raises:
+            DatasetError: an unreadable photo, a size other than the index says, or a bad box
+                (naming the index line).
+        """
+        where = f"{self.index}:{e.line}"
+        image = open_photo(self.root / e.file)  # upright, as nvsm predict reads photos
         if (e.width is not None and e.width != image.width) or (e.height is not None and e.height != image.height):
             raise DatasetError(
                 f"{where}: {e.file} is {image.width}x{image.height}, the index says {e.width}x{e.height}"
             )
-        a = aspect_for.get(e.dataset, aspect)
+        a = self.aspect_for.get(e.dataset, self.aspect)
         try:
-            pc = photo_crop(image, e.bbox, category, scale, fit=fit, fill=fill, aspect=a, reference=reference)
+            pc = photo_crop(
+                image,
+                e.bbox,
+                self.category,
+                self.scale,
+                fit=self.fit,
+                fill=self.fill,
+                aspect=a,
+                reference=self.reference,
+            )
         except ValueError as exc:
             raise DatasetError(f"{where}: {exc}") from None
-        h, w = out_size
+        writer.add(self.record(e, image, pc, a), pc.crop, split=self.split_of(e))
+        counts["kept"] += 1
+        counts[f"label_{e.label}"] += 1
+        counts["box_clipped"] += int(pc.clipped)
+
+    def record(self, e: PhotoEntry, image, pc: PhotoCrop, a: float) -> Annotation:
+        """The record of entry ``e``'s crop ``pc`` of ``image`` (stretched by aspect ``a``)."""
+        h, w = self.out_size
         az, el, th = e.pose if e.pose is not None else (None, None, None)
-        rec = Annotation(
+        return Annotation(
             id=e.id,
             image="",
-            category=category,
+            category=self.category,
             azimuth=az,
             elevation=el,
             theta=th,
             distance=CANONICAL_DISTANCE,
-            focal=CANONICAL_FOCAL * scale,
+            focal=CANONICAL_FOCAL * self.scale,
             principal=[w / 2.0, h / 2.0],
             bbox=[float(v) for v in pc.info.bbox],
             height=h,
@@ -534,25 +536,6 @@ def convert_photos(
                 "index": e.rest,
             },
         )
-        writer.add(rec, pc.crop, split=split_of(e))
-        counts["kept"] += 1
-        counts[f"label_{e.label}"] += 1
-        counts["box_clipped"] += int(pc.clipped)
-
-    return write_conversion(
-        out,
-        "photos",
-        generator,
-        entries,
-        convert,
-        errors,
-        counts,
-        nothing_kept=f"{index}: no photo converted; nothing written to {out}",
-        overwrite=overwrite,
-        progress=progress,
-        unit="photo",
-        root=root,
-    )
 
 
 def fit_ratios(records: Sequence[Annotation], reference: tuple[float, float]) -> list[float]:
