@@ -81,107 +81,158 @@ def _rewrite_ac(spec: AssetSpec, work: Path) -> list[Material]:
         raise AssetError(f"{spec.path}: cannot read: {error}") from error
     if not lines or not lines[0].startswith("AC3D"):
         raise AssetError(f"{spec.path}: not an AC3D file (header {lines[:1]!r})")
-
-    source_materials: list[tuple[str, tuple[float, float, float], float, str]] = []
-    body: list[str] = []
-    table: list[Material] = []
-    index: dict[tuple[int, int, str | None], int] = {}
-    textures: dict[str, str | None] = {}
-    drop_obj = re.compile(spec.drop_objects) if spec.drop_objects else None
-    drop_tex = re.compile(spec.drop_textures) if spec.drop_textures else None
-    object_id, object_name, texture_name, seen_texture = -1, "", None, False
-    texrep, texoff = (1.0, 1.0), (0.0, 0.0)
-    i = 1
+    rewrite = _AcRewrite(spec, work, lines)
     try:
-        while i < len(lines):
-            line = lines[i]
-            token = line.split(maxsplit=1)[0] if line.strip() else ""
-            if token == "MATERIAL":
-                source_materials.append(_parse_material(line, spec.path))
-            elif token == "MAT":
-                raise AssetError(f"{spec.path}: AC3D 'MAT ... ENDMAT' materials are not supported")
-            elif token == "OBJECT":
-                object_id, object_name, texture_name, seen_texture = object_id + 1, "", None, False
-                texrep, texoff = (1.0, 1.0), (0.0, 0.0)
-                body.append(line)
-            elif token == "name":
-                match = _QUOTED_RE.match(line)
-                object_name = match.group(2) if match else line.split(maxsplit=1)[-1]
-                body.append(line)
-            elif token == "data":  # free text of the given length, possibly over several lines
-                body.append(line)
-                remaining = int(line.split()[1])
-                while remaining > 0 and i + 1 < len(lines):
-                    i += 1
-                    body.append(lines[i])
-                    remaining -= len(lines[i]) + 1
-            elif token == "texture":
-                if not seen_texture:  # TORCS' .acc repeats it for extra texture units
-                    seen_texture = True
-                    match = _QUOTED_RE.match(line)
-                    texture_name = match.group(2) if match else line.split()[1]
-                    if texture_name not in textures:
-                        textures[texture_name] = _copy_texture(texture_name, spec, work, len(textures))
-                    local = textures[texture_name]
-                    if local is not None:
-                        body.append(f'texture "{local}"')
-            elif token in ("texrep", "texoff"):  # assimp keeps these out of the OBJ: bake them
-                values = [float(v) for v in line.split()[1:3]]
-                if token == "texrep":
-                    texrep = (values[0], values[1])
-                else:
-                    texoff = (values[0], values[1])
-            elif token == "numvert":
-                count = int(line.split()[1])
-                body.extend(lines[i : i + count + 1])
-                i += count
-            elif token == "refs":
-                count = int(line.split()[1])
-                body.append(line)
-                for ref in lines[i + 1 : i + count + 1]:
-                    body.append(_transform_ref(ref, texrep, texoff))
-                i += count
-            elif token == "mat":
-                mat = int(line.split()[1])
-                key = (object_id, mat, texture_name)
-                if key not in index:
-                    if not 0 <= mat < len(source_materials):
-                        raise AssetError(
-                            f"{spec.path}: object {object_name!r} uses material {mat} of {len(source_materials)}"
-                        )
-                    _, colour, transparency, _ = source_materials[mat]
-                    dropped = bool(
-                        (drop_obj is not None and drop_obj.search(object_name))
-                        or (drop_tex is not None and texture_name and drop_tex.search(texture_name))
-                    )
-                    index[key] = len(table)
-                    table.append(
-                        Material(
-                            name=f"p{len(table):04d}",
-                            object=object_name,
-                            colour=colour,
-                            transparency=transparency,
-                            texture=textures.get(texture_name or ""),
-                            texture_source=texture_name,
-                            dropped=dropped,
-                            ac_material=mat,
-                        )
-                    )
-                body.append(f"mat {index[key]}")
-            else:
-                body.append(line)
-            i += 1
+        rewrite.run()
     except (ValueError, IndexError) as error:
-        raise AssetError(f"{spec.path}: cannot parse line {i + 1}: {error}") from error
-
+        raise AssetError(f"{spec.path}: cannot parse line {rewrite.i + 1}: {error}") from error
+    table, source_materials = rewrite.table, rewrite.source_materials
     header = [lines[0]]
     for material in table:
         rest = source_materials[material.ac_material][3]
         header.append(f'MATERIAL "{material.name}"{rest}')
     if not table:  # keep assimp happy on models without surfaces
         header.append('MATERIAL "p0000" rgb 1 1 1 amb 1 1 1 emis 0 0 0 spec 0 0 0 shi 0 trans 0')
-    (work / "model.ac").write_text("\n".join(header + body) + "\n", encoding="latin-1")
+    (work / "model.ac").write_text("\n".join(header + rewrite.body) + "\n", encoding="latin-1")
     return table
+
+
+class _AcRewrite:
+    """One pass of :func:`_rewrite_ac` over an AC3D file's lines: the lines of the body to write
+    (:attr:`body`), the materials made (:attr:`table`) and the file's own (:attr:`source_materials`).
+    :meth:`run` reads line :attr:`i` onwards; each token's step may consume the lines that follow it."""
+
+    def __init__(self, spec: AssetSpec, work: Path, lines: list[str]) -> None:
+        self.spec, self.work, self.lines = spec, work, lines
+        self.source_materials: list[tuple[str, tuple[float, float, float], float, str]] = []
+        self.body: list[str] = []
+        self.table: list[Material] = []
+        self.index: dict[tuple[int, int, str | None], int] = {}
+        self.textures: dict[str, str | None] = {}
+        self.drop_obj = re.compile(spec.drop_objects) if spec.drop_objects else None
+        self.drop_tex = re.compile(spec.drop_textures) if spec.drop_textures else None
+        self.object_id, self.object_name, self.texture_name, self.seen_texture = -1, "", None, False
+        self.texrep, self.texoff = (1.0, 1.0), (0.0, 0.0)
+        self.i = 1
+
+    def run(self) -> None:
+        """Rewrite every line after the header.
+
+        Raises:
+            AssetError: ``MAT ... ENDMAT`` materials, or an object using a material the file lacks.
+            ValueError, IndexError: a line that cannot be parsed (at line :attr:`i`).
+        """
+        steps = {
+            "MATERIAL": self._material,
+            "MAT": self._mat_block,
+            "OBJECT": self._object,
+            "name": self._name,
+            "data": self._data,
+            "texture": self._texture,
+            "texrep": self._tex_transform,
+            "texoff": self._tex_transform,
+            "numvert": self._numvert,
+            "refs": self._refs,
+            "mat": self._mat,
+        }
+        while self.i < len(self.lines):
+            line = self.lines[self.i]
+            token = line.split(maxsplit=1)[0] if line.strip() else ""
+            step = steps.get(token)
+            if step is None:
+                self.body.append(line)
+            else:
+                step(line)
+            self.i += 1
+
+    def _material(self, line: str) -> None:
+        self.source_materials.append(_parse_material(line, self.spec.path))
+
+    def _mat_block(self, line: str) -> None:
+        raise AssetError(f"{self.spec.path}: AC3D 'MAT ... ENDMAT' materials are not supported")
+
+    def _object(self, line: str) -> None:
+        self.object_id, self.object_name, self.texture_name, self.seen_texture = self.object_id + 1, "", None, False
+        self.texrep, self.texoff = (1.0, 1.0), (0.0, 0.0)
+        self.body.append(line)
+
+    def _name(self, line: str) -> None:
+        match = _QUOTED_RE.match(line)
+        self.object_name = match.group(2) if match else line.split(maxsplit=1)[-1]
+        self.body.append(line)
+
+    def _data(self, line: str) -> None:
+        """Free text of the given length, possibly over several lines."""
+        self.body.append(line)
+        remaining = int(line.split()[1])
+        while remaining > 0 and self.i + 1 < len(self.lines):
+            self.i += 1
+            self.body.append(self.lines[self.i])
+            remaining -= len(self.lines[self.i]) + 1
+
+    def _texture(self, line: str) -> None:
+        if self.seen_texture:  # TORCS' .acc repeats it for extra texture units
+            return
+        self.seen_texture = True
+        match = _QUOTED_RE.match(line)
+        self.texture_name = match.group(2) if match else line.split()[1]
+        if self.texture_name not in self.textures:
+            self.textures[self.texture_name] = _copy_texture(
+                self.texture_name, self.spec, self.work, len(self.textures)
+            )
+        local = self.textures[self.texture_name]
+        if local is not None:
+            self.body.append(f'texture "{local}"')
+
+    def _tex_transform(self, line: str) -> None:
+        """``texrep`` and ``texoff``: assimp keeps these out of the OBJ, so they are baked into the refs."""
+        values = [float(v) for v in line.split()[1:3]]
+        if line.split(maxsplit=1)[0] == "texrep":
+            self.texrep = (values[0], values[1])
+        else:
+            self.texoff = (values[0], values[1])
+
+    def _numvert(self, line: str) -> None:
+        count = int(line.split()[1])
+        self.body.extend(self.lines[self.i : self.i + count + 1])
+        self.i += count
+
+    def _refs(self, line: str) -> None:
+        count = int(line.split()[1])
+        self.body.append(line)
+        for ref in self.lines[self.i + 1 : self.i + count + 1]:
+            self.body.append(_transform_ref(ref, self.texrep, self.texoff))
+        self.i += count
+
+    def _mat(self, line: str) -> None:
+        """The object's material: one of :attr:`table` per (object, AC3D material, texture)."""
+        mat = int(line.split()[1])
+        key = (self.object_id, mat, self.texture_name)
+        if key not in self.index:
+            if not 0 <= mat < len(self.source_materials):
+                raise AssetError(
+                    f"{self.spec.path}: object {self.object_name!r} uses material {mat} of {len(self.source_materials)}"
+                )
+            _, colour, transparency, _ = self.source_materials[mat]
+            texture_name = self.texture_name
+            dropped = bool(
+                (self.drop_obj is not None and self.drop_obj.search(self.object_name))
+                or (self.drop_tex is not None and texture_name and self.drop_tex.search(texture_name))
+            )
+            self.index[key] = len(self.table)
+            self.table.append(
+                Material(
+                    name=f"p{len(self.table):04d}",
+                    object=self.object_name,
+                    colour=colour,
+                    transparency=transparency,
+                    texture=self.textures.get(texture_name or ""),
+                    texture_source=texture_name,
+                    dropped=dropped,
+                    ac_material=mat,
+                )
+            )
+        self.body.append(f"mat {self.index[key]}")
 
 
 def _transform_ref(line: str, texrep: tuple[float, float], texoff: tuple[float, float]) -> str:
