@@ -124,6 +124,55 @@ def _new_pool_records(
     return sp, out
 
 
+def _check_unique_ids(sources: list[tuple[Split, list[Annotation]]]) -> None:
+    """Refuse record ids that repeat across the protocol dataset's sources (each a split and the
+    records taken from it).
+
+    Raises:
+        DatasetError: naming the id and the two splits that hold it.
+    """
+    seen: dict[str, Path] = {}
+    for sp, recs in sources:
+        for r in recs:
+            if r.id in seen:
+                raise DatasetError(
+                    f"record id {r.id!r} is in both {seen[r.id]} and {sp.root}: the sources of a protocol dataset "
+                    "need unique ids"
+                )
+            seen[r.id] = sp.root
+
+
+def _first_cuboid(datasets: list[str | Path], category: str) -> Any:
+    """The model's cuboid: the ``cuboid_ranges`` of the first dataset that names one for ``category``
+    (``nvsm.train.model_config_for`` reads it), or ``None``."""
+    for p in datasets:
+        ranges = Dataset(p).meta.get("generator", {}).get("cuboid_ranges", {}).get(category)
+        if ranges is not None:
+            return ranges
+    return None
+
+
+def _copy_sources(
+    w: DatasetWriter,
+    train: Split,
+    test: Split,
+    labelled_ids: set[str],
+    extras: list[Split],
+    pools: list[tuple[Split, list[Annotation]]],
+    progress: bool,
+) -> None:
+    """Copy every source's records into the protocol dataset's splits: the labelled cars and the
+    extra labelled poses into ``train``, the other cars and the extra pools (unlabelled) into the pool,
+    the held-out cars into ``test``."""
+    _copy(w, train, [r for r in train.records if r.id in labelled_ids], "train", None, progress)
+    for sp in extras:
+        _copy(w, sp, [r for r in sp.records if r.label == "pose"], "train", None, progress)
+    _copy(w, train, [r for r in train.records if r.id not in labelled_ids], POOL_SPLIT, None, progress)
+    for sp, recs in pools:
+        _copy(w, sp, recs, POOL_SPLIT, "none", progress)
+    _copy(w, test, list(test.records), "test", None, progress)
+
+
 def protocol_dataset(
     data: str | Path,
     out: str | Path,
@@ -172,17 +221,7 @@ def protocol_dataset(
     for sp, what in pools:
         check_same_crops(train, sp, f"--extra-unlabelled {what}")
     pools = [(_new_pool_records(sp, what, train, test, data), what) for sp, what in pools]
-    seen: dict[str, Path] = {}
-    for sp, recs in [(s_, s_.records) for s_ in [train, test] + [s for s, _ in extras]] + [
-        (s_, r_) for (s_, r_), _ in pools
-    ]:
-        for r in recs:
-            if r.id in seen:
-                raise DatasetError(
-                    f"record id {r.id!r} is in both {seen[r.id]} and {sp.root}: the sources of a protocol dataset "
-                    "need unique ids"
-                )
-            seen[r.id] = sp.root
+    _check_unique_ids([(s_, s_.records) for s_ in [train, test] + [s for s, _ in extras]] + [sr for sr, _ in pools])
     DatasetWriter.check_target(out, overwrite)
     generator: dict[str, Any] = {
         "converter": "nvsm.data.protocol.protocol_dataset",
@@ -196,21 +235,12 @@ def protocol_dataset(
         "extra_unlabelled": [w for _, w in pools],
         "test_split": test_split,
     }
-    # the model's cuboid: the first source's that names one (nvsm.train.model_config_for reads it)
-    for p in [data, *[p for _, p in extras]]:
-        ranges = Dataset(p).meta.get("generator", {}).get("cuboid_ranges", {}).get(category)
-        if ranges is not None:
-            generator["cuboid_ranges"] = {category: ranges}
-            break
+    ranges = _first_cuboid([data, *[p for _, p in extras]], category)
+    if ranges is not None:
+        generator["cuboid_ranges"] = {category: ranges}
     src = Dataset(data).meta.get("source", "kitti")
     with DatasetWriter(out, source=src, generator=generator, overwrite=overwrite, image_format="png") as w:
-        _copy(w, train, [r for r in train.records if r.id in labelled_ids], "train", None, progress)
-        for sp, _ in extras:
-            _copy(w, sp, [r for r in sp.records if r.label == "pose"], "train", None, progress)
-        _copy(w, train, [r for r in train.records if r.id not in labelled_ids], POOL_SPLIT, None, progress)
-        for (sp, recs), _ in pools:
-            _copy(w, sp, recs, POOL_SPLIT, "none", progress)
-        _copy(w, test, list(test.records), "test", None, progress)
+        _copy_sources(w, train, test, labelled_ids, [s for s, _ in extras], [sr for sr, _ in pools], progress)
     save_split(out, info)
     log.info(
         "protocol dataset %s: %d labelled of %d (+%d extra labelled), pool %d, test %d",
