@@ -336,6 +336,28 @@ def split_frames(frames: list[str], test_fraction: float, seed: int) -> dict[str
     return {"train": [f for f in frames if f not in test], "test": sorted(test)}
 
 
+def _list_frames(root: Path, out: Path, scale: float, metres_per_unit: float, overwrite: bool) -> list[str]:
+    """The frames of a KITTI object folder (its ``label_2/*.txt``, sorted), after refusing bad
+    arguments and an output the writer would refuse.
+
+    Raises:
+        ValueError: a non-positive ``scale`` or ``metres_per_unit``.
+        DatasetError: no ``label_2`` folder, or no label file in it.
+        FileExistsError: ``out`` exists and ``overwrite`` is false.
+    """
+    if not scale > 0 or not metres_per_unit > 0:
+        raise ValueError(f"scale and metres_per_unit must be positive, got {scale}, {metres_per_unit}")
+    label_dir = root / "label_2"
+    if not label_dir.is_dir():
+        raise DatasetError(f"{label_dir}: not found; is {root} a KITTI object folder (image_2, label_2, calib)?")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
+    frames = sorted(p.stem for p in label_dir.glob("*.txt"))
+    if not frames:
+        raise DatasetError(f"{label_dir}: no label files")
+    return frames
+
+
 def convert_kitti(
     root: str | Path,
     out: str | Path,
@@ -374,16 +396,7 @@ def convert_kitti(
     """
     root, out = Path(root), Path(out)
     errors = ErrorPolicy(on_error)
-    if not scale > 0 or not metres_per_unit > 0:
-        raise ValueError(f"scale and metres_per_unit must be positive, got {scale}, {metres_per_unit}")
-    label_dir = root / "label_2"
-    if not label_dir.is_dir():
-        raise DatasetError(f"{label_dir}: not found; is {root} a KITTI object folder (image_2, label_2, calib)?")
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: exists; pass --overwrite to replace it")
-    frames = sorted(p.stem for p in label_dir.glob("*.txt"))
-    if not frames:
-        raise DatasetError(f"{label_dir}: no label files")
+    frames = _list_frames(root, out, scale, metres_per_unit, overwrite)
     splits = split_frames(frames, test_fraction, seed)
     split_of = {f: s for s, fs in splits.items() for f in fs}
     out_size = crop_size("car", scale)
