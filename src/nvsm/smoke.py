@@ -25,6 +25,30 @@ log = logging.getLogger(__name__)
 __all__ = ["run_smoke", "smoke_ok"]
 
 
+def _recover_pose(
+    mesh, feats: torch.Tensor, gt: torch.Tensor, grid: Camera, backend: str, steps: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Render-and-compare on rendered features: the best of 12 azimuths, then ``steps`` Adam steps on
+    the angles towards the feature map of the pose ``gt (1, 4)``; returns the starting pose ``(4,)``
+    and the pose found ``(1, 4)``."""
+    target = render_features(mesh.vertices, mesh.faces, feats, gt, grid, backend=backend).features.detach()
+    init = make_poses(torch.arange(12) * (2 * math.pi / 12), math.radians(10), 0.0, 5.0)
+    with torch.no_grad():
+        cand = render_features(mesh.vertices, mesh.faces, feats, init, grid, backend=backend).features
+        score = (cand * target).sum(-1).mean((1, 2))
+    start = init[score.argmax()].clone()
+    angles = start[:3].clone().requires_grad_(True)
+    opt = torch.optim.Adam([angles], lr=0.02)
+    for _ in range(steps):
+        p = torch.cat([angles, start[3:]])[None]
+        out = render_features(mesh.vertices, mesh.faces, feats, p, grid, backend=backend).features
+        loss = 1.0 - (out * target).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return start, torch.cat([angles.detach(), start[3:]])[None]
+
+
 def run_smoke(
     out: str | Path = "runs/smoke", steps: int = 100, seed: int = 0, skip_data: bool = False
 ) -> dict[str, Any]:
@@ -63,22 +87,7 @@ def run_smoke(
     # render-and-compare: recover a known pose from its rendered feature map
     backend = backends[-1]
     gt = make_poses(math.radians(40), math.radians(15), math.radians(5), 5.0)
-    target = render_features(mesh.vertices, mesh.faces, feats, gt, grid, backend=backend).features.detach()
-    init = make_poses(torch.arange(12) * (2 * math.pi / 12), math.radians(10), 0.0, 5.0)
-    with torch.no_grad():
-        cand = render_features(mesh.vertices, mesh.faces, feats, init, grid, backend=backend).features
-        score = (cand * target).sum(-1).mean((1, 2))
-    start = init[score.argmax()].clone()
-    angles = start[:3].clone().requires_grad_(True)
-    opt = torch.optim.Adam([angles], lr=0.02)
-    for _ in range(steps):
-        p = torch.cat([angles, start[3:]])[None]
-        out = render_features(mesh.vertices, mesh.faces, feats, p, grid, backend=backend).features
-        loss = 1.0 - (out * target).sum(-1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    pred = torch.cat([angles.detach(), start[3:]])[None]
+    start, pred = _recover_pose(mesh, feats, gt, grid, backend, steps)
 
     # the data pipeline: a tiny rendered car set (the Debian models if installed, else procedural)
     if not skip_data:

@@ -426,6 +426,21 @@ def _list_fg_ships(root: Path, include_military: bool) -> list[AssetSpec]:
 # ---------------------------------------------------------------------------- loading
 
 
+def _cache_settings(spec: AssetSpec, max_texture_size: int, max_atlas_size: int) -> dict[str, Any]:
+    """What a cached mesh of ``spec`` must have been made with to be reused (its ``mesh.json``)."""
+    settings = {
+        "version": CACHE_VERSION,
+        "source": file_stamp(spec.path),
+        "spec": spec_json(spec),
+        "max_texture_size": max_texture_size,
+        "max_atlas_size": max_atlas_size,
+    }
+    if isinstance(spec, GltfSpec):  # its own version: bumping it leaves the cached TORCS meshes alone
+        settings["gltf_loader"] = GLTF_LOADER_VERSION
+        settings = json.loads(json.dumps(settings))  # as read back from mesh.json (tuples become lists)
+    return settings
+
+
 def load_instance(
     spec: AssetSpec,
     cache_dir: Path | str | None = None,
@@ -452,16 +467,7 @@ def load_instance(
     work = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     work = work / spec.category / spec.key
     work.mkdir(parents=True, exist_ok=True)
-    settings = {
-        "version": CACHE_VERSION,
-        "source": file_stamp(spec.path),
-        "spec": spec_json(spec),
-        "max_texture_size": max_texture_size,
-        "max_atlas_size": max_atlas_size,
-    }
-    if isinstance(spec, GltfSpec):  # its own version: bumping it leaves the cached TORCS meshes alone
-        settings["gltf_loader"] = GLTF_LOADER_VERSION
-        settings = json.loads(json.dumps(settings))  # as read back from mesh.json (tuples become lists)
+    settings = _cache_settings(spec, max_texture_size, max_atlas_size)
     if not refresh:
         cached = read_cached_mesh(work, spec, settings)
         if cached is not None:
