@@ -187,6 +187,21 @@ def predict_upload(
     return out
 
 
+def _about(
+    run: LoadedRun, detector: Any, cfg: ServeConfig, detector_error: str | None, name: str | None
+) -> dict[str, Any]:
+    """What ``GET /info`` answers: the run, its method and category, the detector and the upload limits."""
+    return {
+        "run": name or str(run.path.parent if run.path.name == "model.pt" else run.path),
+        "method": run.method,
+        "category": run.category,
+        "detector": detector_name(detector),
+        "detector_error": detector_error,
+        "max_upload_mb": cfg.max_upload_mb,
+        "max_pixels": cfg.max_pixels,
+    }
+
+
 def create_app(
     run: LoadedRun,
     detector: Any = None,
@@ -213,15 +228,7 @@ def create_app(
     app.config["MAX_CONTENT_LENGTH"] = int(cfg.max_upload_mb * 2**20)
     lock = threading.Lock()
     page = resources.files("nvsm.app").joinpath("page.html").read_text()
-    about = {  # GET /info
-        "run": name or str(run.path.parent if run.path.name == "model.pt" else run.path),
-        "method": run.method,
-        "category": run.category,
-        "detector": detector_name(detector),
-        "detector_error": detector_error,
-        "max_upload_mb": cfg.max_upload_mb,
-        "max_pixels": cfg.max_pixels,
-    }
+    about = _about(run, detector, cfg, detector_error, name)
 
     def fail(message: str, status: int):
         log.warning("%d: %s", status, message)
