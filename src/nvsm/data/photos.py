@@ -75,6 +75,8 @@ error. Bad index lines (not JSON, missing ``file``, a bad field, an unknown view
 file, a photo that cannot be read or whose size differs from ``width``/``height``) raise
 :class:`~nvsm.data.format.DatasetError` naming ``index.jsonl:LINE`` with ``on_error="stop"``, or are
 logged and skipped with ``on_error="skip"``. The output is written atomically.
+
+The index is parsed by :mod:`nvsm.data.photo_index` (its names are importable from here too).
 """
 
 from __future__ import annotations
