@@ -7,10 +7,10 @@ import json
 import pytest
 import yaml
 
+from common import run_sections
 from nvsm.baselines.classification import ClassifierConfig
 from nvsm.cli import build_parser, main, train_config_from_args
 from nvsm.config import RunConfig, preset_path
-from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.nvsm import NVSMConfig
 from nvsm.settings import read_yaml
 from nvsm.train import TrainConfig, train
@@ -140,20 +140,7 @@ def test_method_flag_over_a_file_of_another_method(tmp_path, caplog):
     assert cfg.method == "nvsm" and cfg.options.tau == 0.7 and cfg.pool["unlabelled"] == "p"
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("cfg") / "ds"
-    build_synth(
-        out, SynthConfig(categories=("car",), n_train=8, n_test=2, scale=0.25, seed=4, procedural=True), progress=False
-    )
-    return out
-
-
-TINY = {
-    "model": {"pretrained": False, "dim": 16, "n_vertices": 300, "clutter_size": 64},
-    "loss": {"bg_per_image": 4},
-    "optimisation": {"batch_size": 4, "epochs": 1},
-}
+TINY = run_sections(epochs=1)
 
 
 def test_train_from_a_run_file_with_flags_over_it(tiny_data, tmp_path):

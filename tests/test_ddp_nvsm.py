@@ -23,9 +23,9 @@ import torch.multiprocessing as mp
 import torch.nn.functional as F
 
 import nvsm
+from common import train_flags
 from nvsm import dist
 from nvsm.cli import main
-from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.geometry import Camera, make_poses
 from nvsm.mesh import make_cuboid
 from nvsm.nvsm import (
@@ -220,20 +220,11 @@ AUDIT = textwrap.dedent(
 )
 
 TINY = [
-    "--category", "car", "--shots", "3", "--batch-size", "4", "--dim", "16",
-    "--n-vertices", "300", "--clutter-size", "64", "--bg-per-image", "4", "--steps-per-round", "2",
+    "--category", "car", "--shots", "3", *train_flags(pretrained=True), "--steps-per-round", "2",
     "--elevation-offsets-deg", "0", "--refine-steps", "3", "--warmup-steps", "1", "--no-progress",
 ]  # fmt: skip
 """A tiny NVSM on the ImageNet trunk (the package's offline weights): a random trunk is so
 ill-conditioned that one process with 1 or 2 threads already trains apart (docs/distributed.md)."""
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ddpnvsm") / "ds"
-    cfg = SynthConfig(categories=("car",), n_train=8, n_test=3, scale=0.25, seed=2, procedural=True)
-    build_synth(out, cfg, progress=False)
-    return out
 
 
 def torchrun_nvsm(

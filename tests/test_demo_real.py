@@ -5,10 +5,12 @@ says so; with ``../shared`` (or ``$NVSM_SHARED``) a few real photos and the KITT
 converted and every model is measured on them."""
 
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 
-from nvsm.data.synth import SynthConfig, build_synth
+from common import tiny_train_kwargs
 from nvsm.demo_real import RealDemoProfile, convert_description, em_rounds_lines, run_demo_real, shared_root
 
 TINY = dict(
@@ -22,18 +24,15 @@ TINY = dict(
     eval_levels=(0,),
     photo_limit=12,
     pool_limit=8,
-    train_kwargs=dict(batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4),
+    train_kwargs=tiny_train_kwargs(),
     nvsm_kwargs=dict(elevation_offsets_deg=(0.0,), refine_steps=2),
 )
 
 
 @pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("dr") / "synth"
-    build_synth(
-        out, SynthConfig(categories=("car",), n_train=12, n_test=3, scale=0.25, seed=3, procedural=True), progress=False
-    )
-    return out
+def tiny_data(tiny_data, tmp_path_factory):
+    """A copy of the tiny dataset in a folder of its own: the demo writes its datasets beside it."""
+    return Path(shutil.copytree(tiny_data, tmp_path_factory.mktemp("dr") / "synth"))
 
 
 def test_demo_real_without_shared_skips_real_pieces(tiny_data, tmp_path, monkeypatch):

@@ -31,10 +31,10 @@ import torch.nn.functional as F
 from torch.overrides import TorchFunctionMode
 
 import nvsm
+from common import tiny_train_config
 from nvsm.api import load_run
 from nvsm.cli import main
 from nvsm.data.format import Dataset
-from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.devices import feature_autocast
 from nvsm.geometry import make_poses, pose_error
 from nvsm.mesh import CATEGORY_DIMENSIONS
@@ -43,13 +43,12 @@ from nvsm.nvsm import NVSMConfig, azimuth_offsets, score_poses, train_nvsm
 from nvsm.pose import PoseConfig
 from nvsm.render import get_rasterizer, gl_available, gl_error, rasterize
 from nvsm.render.raster_torch import TorchRasterizer
-from nvsm.train import TrainConfig, evaluate, train, vertex_targets
+from nvsm.train import evaluate, train, vertex_targets
 
 SRC = Path(nvsm.__file__).parent
 HAS_CUDA = torch.cuda.is_available()
 DEVICES = ["cpu"] + (["cuda"] if HAS_CUDA else [])
 needs_cuda = pytest.mark.skipif(not HAS_CUDA, reason="needs a CUDA GPU")
-TINY = dict(pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4)
 
 FACTORIES = {
     torch.zeros,
@@ -261,17 +260,15 @@ def test_cuda_autocast_features_agree_with_float32():
 
 @pytest.mark.cuda
 @needs_cuda
-def test_cuda_train_evaluate_predict_end_to_end(tmp_path):
+def test_cuda_train_evaluate_predict_end_to_end(tmp_path, request):
     """NeMo and one NVSM round trained on CUDA, evaluated there and predicting there (tiny rendered data:
     needs moderngl on EGL to build it)."""
     if not gl_available():
         pytest.skip(f"the tiny dataset is rendered with moderngl on EGL, unavailable here: {gl_error()}")
-    data = tmp_path / "ds"
-    build_synth(data, SynthConfig(categories=("car",), n_train=8, n_test=2, scale=0.25, seed=1, procedural=True))
-    tiny = dict(data=str(data), category="car", batch_size=4, device="cuda", **TINY)
-    nemo = train(TrainConfig(epochs=2, **tiny), tmp_path / "nemo", progress=False)
+    data = request.getfixturevalue("tiny_data")
+    nemo = train(tiny_train_config(data, epochs=2, device="cuda"), tmp_path / "nemo", progress=False)
     nv = train_nvsm(
-        TrainConfig(method="nvsm", shots=3, **tiny),
+        tiny_train_config(data, method="nvsm", shots=3, device="cuda"),
         NVSMConfig(rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,)),
         tmp_path / "nvsm",
         progress=False,

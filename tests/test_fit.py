@@ -11,26 +11,13 @@ import yaml
 from PIL import Image
 
 import nvsm
+from common import run_sections
 from nvsm.api import LoadedRun, PosePrediction, train_run
 from nvsm.cli import main
 from nvsm.config import RunConfig
 from nvsm.data.format import Dataset
-from nvsm.data.synth import SynthConfig, build_synth
 
-TINY = {
-    "model": {"pretrained": False, "dim": 16, "n_vertices": 300, "clutter_size": 64},
-    "loss": {"bg_per_image": 4},
-    "optimisation": {"batch_size": 4, "epochs": 1},
-}
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("fit") / "ds"
-    build_synth(
-        out, SynthConfig(categories=("car",), n_train=8, n_test=2, scale=0.25, seed=4, procedural=True), progress=False
-    )
-    return out
+TINY = run_sections(epochs=1)
 
 
 def run_file(tiny_data, method: str = "nemo", **sections) -> dict:

@@ -9,8 +9,8 @@ import math
 
 import pytest
 
+from common import tiny_train_kwargs
 from nvsm.data.format import Dataset, DatasetWriter
-from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.kitti_protocol import ProtocolProfile, binomial_se, kitti_scores, run_protocol, train_kitti7
 
 TINY = ProtocolProfile(
@@ -19,7 +19,7 @@ TINY = ProtocolProfile(
     warmup_steps=1,
     rounds=1,
     steps_per_round=2,
-    train_kwargs=dict(batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4),
+    train_kwargs=tiny_train_kwargs(),
     nvsm_kwargs=dict(elevation_offsets_deg=(0.0,), refine_steps=2),
 )
 
@@ -39,14 +39,9 @@ def test_kitti_scores_known_answers():
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
+def tiny(tiny_data, tmp_path_factory):
     root = tmp_path_factory.mktemp("kp")
-    real = root / "real"
-    build_synth(
-        real,
-        SynthConfig(categories=("car",), n_train=12, n_test=3, scale=0.25, seed=3, procedural=True),
-        progress=False,
-    )
+    real = tiny_data
     # "rendered labels" and more unlabelled images: copies with their own ids (the pipeline only)
     return (
         real,

@@ -14,7 +14,6 @@ from nvsm.backbones import FeatureExtractor, register_backbone
 from nvsm.baselines.classification import ClassifierConfig, PoseClassifier
 from nvsm.bench import BenchConfig, plan_jobs, run_bench
 from nvsm.data.format import Dataset
-from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.geometry import pose_error
 from nvsm.methods import Evaluation, Method, get_method, list_methods, register_method
 from nvsm.methods.classifiers import metrics_by_level
@@ -61,15 +60,6 @@ def fifth_method(monkeypatch):
             return FrontPredictor()
 
     return Front
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("methods") / "ds"
-    build_synth(
-        out, SynthConfig(categories=("car",), n_train=6, n_test=3, scale=0.25, seed=5, procedural=True), progress=False
-    )
-    return out
 
 
 def test_a_fifth_method_runs_in_the_bench(fifth_method, tiny_data, tmp_path):

@@ -23,24 +23,12 @@ import pytest
 import torch
 from PIL import Image
 
+from common import tiny_train_config, tiny_train_kwargs
 from nvsm.cli import main
 from nvsm.data.format import Dataset, DatasetError, DatasetWriter
-from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.io import CheckpointError, FolderInUseError, WriteError, load_checkpoint, run_lock, save_checkpoint
 from nvsm.model import PoseModel
 from nvsm.train import TrainConfig, train
-
-TINY = dict(
-    category="car",
-    method="nemo",
-    batch_size=4,
-    pretrained=False,
-    dim=16,
-    n_vertices=300,
-    clutter_size=64,
-    bg_per_image=4,
-)
-
 
 # ------------------------------------------------------------------------------------------ helpers
 
@@ -94,18 +82,14 @@ def plant(path: Path, marker: Path, base: dict | None = None) -> None:
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("rb") / "ds"
-    build_synth(
-        out, SynthConfig(categories=("car",), n_train=6, n_test=1, scale=0.25, seed=5, procedural=True), progress=False
-    )
-    return out
+def data(tiny_data) -> Path:
+    return tiny_data
 
 
 @pytest.fixture(scope="module")
 def run(data, tmp_path_factory) -> Path:
     """A finished tiny NeMo run (2 epochs)."""
-    return train(TrainConfig(data=str(data), epochs=2, **TINY), tmp_path_factory.mktemp("rb") / "run", progress=False)
+    return train(tiny_train_config(data, epochs=2), tmp_path_factory.mktemp("rb") / "run", progress=False)
 
 
 @pytest.fixture
@@ -178,13 +162,13 @@ def test_payload_model_refused_by_every_loader(run_copy, data, tmp_path, caplog)
 def test_payload_checkpoint_refused_on_resume(data, tmp_path, caplog):
     marker = tmp_path / "marker"
     out = tmp_path / "r"
-    train(TrainConfig(data=str(data), epochs=1, **TINY), out, progress=False)
+    train(tiny_train_config(data, epochs=1), out, progress=False)
     ck = out / "checkpoint.pt"
     plant(ck, marker, load_checkpoint(ck))
     (out / "model.pt").unlink()  # an unfinished run: train resumes it
     before = snapshot(out)
     with pytest.raises(CheckpointError, match="refused"):
-        train(TrainConfig(data=str(data), epochs=2, **TINY), out, progress=False)
+        train(tiny_train_config(data, epochs=2), out, progress=False)
     # the command, as someone handed the folder would run it (a planted file needs no config.json)
     (out / "config.json").unlink()
     before = snapshot(out)
@@ -205,7 +189,7 @@ def test_payload_refused_by_nvsm_resume(data, tmp_path):
     plant(out / "checkpoint.pt", marker, {"round": 1})
     with pytest.raises(CheckpointError, match="checkpoint.pt"):
         train_nvsm(
-            TrainConfig(data=str(data), **{**TINY, "method": "nvsm", "shots": 3}),
+            tiny_train_config(data, method="nvsm", shots=3),
             NVSMConfig(rounds=1, steps_per_round=1),
             out,
             progress=False,
@@ -217,7 +201,7 @@ def test_own_checkpoints_load_safely(run, data, tmp_path):
     # model.pt, checkpoint.pt, and a checkpoint whose settings hold a Path (TrainConfig.data given as one)
     for name in ("model.pt", "checkpoint.pt"):
         assert "state" in load_checkpoint(run / name)
-    r = train(TrainConfig(data=data, epochs=1, **TINY), tmp_path / "p", progress=False)
+    r = train(TrainConfig(data=data, **tiny_train_kwargs(category="car", epochs=1)), tmp_path / "p", progress=False)
     model, ck = PoseModel.load(r / "model.pt")
     assert Path(ck["train_config"]["data"]) == data
 
@@ -383,12 +367,12 @@ def test_busy_run_folder_is_refused(run_copy, data, other_process, caplog):
     one_line_error(caplog, str(run_copy), "in use", f"process {other_process.pid}")
     assert snapshot(run_copy) == before
     with pytest.raises(FolderInUseError, match=f"process {other_process.pid}"):
-        train(TrainConfig(data=str(data), epochs=3, **TINY), run_copy, progress=False)
+        train(tiny_train_config(data, epochs=3), run_copy, progress=False)
     with pytest.raises(FolderInUseError):
         from nvsm.nvsm import NVSMConfig, train_nvsm
 
         train_nvsm(
-            TrainConfig(data=str(data), **{**TINY, "method": "nvsm", "shots": 3}),
+            tiny_train_config(data, method="nvsm", shots=3),
             NVSMConfig(rounds=1),
             run_copy,
             progress=False,
@@ -400,7 +384,7 @@ def test_stale_lock_is_taken_over(run_copy, data):
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     (run_copy / "nvsm.lock").write_text(f"{dead.pid}\n")
-    train(TrainConfig(data=str(data), epochs=3, **TINY), run_copy, progress=False)
+    train(tiny_train_config(data, epochs=3), run_copy, progress=False)
     rows = [json.loads(x) for x in (run_copy / "log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [1, 2, 3] and not (run_copy / "nvsm.lock").exists()
 
@@ -581,7 +565,7 @@ def test_truncated_checkpoint(run_copy, data, caplog):
     ck.write_bytes(ck.read_bytes()[:1000])
     (run_copy / "model.pt").unlink()
     with pytest.raises(CheckpointError, match="truncated"):
-        train(TrainConfig(data=str(data), epochs=3, **TINY), run_copy, progress=False)
+        train(tiny_train_config(data, epochs=3), run_copy, progress=False)
     (run_copy / "config.json").unlink()  # the command's default settings are not the tiny run's
     before = snapshot(run_copy)
     assert (
@@ -660,7 +644,7 @@ def test_failed_checkpoint_write(run_copy, data, monkeypatch, caplog):
     with pytest.raises(WriteError, match="checkpoint.pt"):
         save_checkpoint({"x": 1}, ck)
     with pytest.raises(WriteError) as exc:
-        train(TrainConfig(data=str(data), epochs=3, **TINY), run_copy, progress=False)
+        train(tiny_train_config(data, epochs=3), run_copy, progress=False)
     assert str(ck) in str(exc.value) and "free disk space" in str(exc.value) and "inline_container" in str(exc.value)
     # the command: one line, exit 2 (a fresh run folder, whose first checkpoint cannot be written)
     new = run_copy.parent / "new"
@@ -691,26 +675,26 @@ def test_run_killed_before_first_checkpoint_starts_over(data, tmp_path, monkeypa
 
     monkeypatch.setattr(nvsm.train, "train_pass", die_in_epoch_2)  # the first checkpoint comes after 30 s or at the end
     with pytest.raises(KeyboardInterrupt):
-        train(TrainConfig(data=str(data), epochs=3, **TINY), tmp_path / "r", progress=False)
+        train(tiny_train_config(data, epochs=3), tmp_path / "r", progress=False)
     assert (
         not (tmp_path / "r" / "checkpoint.pt").exists() and (tmp_path / "r" / "log.jsonl").read_text().count("\n") == 1
     )
     assert not (tmp_path / "r" / "nvsm.lock").exists()
     monkeypatch.setattr(nvsm.train, "train_pass", real)
-    train(TrainConfig(data=str(data), epochs=3, **TINY), tmp_path / "r", progress=False)
+    train(tiny_train_config(data, epochs=3), tmp_path / "r", progress=False)
     assert [json.loads(x)["epoch"] for x in (tmp_path / "r" / "log.jsonl").read_text().splitlines()] == [1, 2, 3]
 
 
 def test_finished_run_with_other_epochs(run_copy, data, caplog):
     before = snapshot(run_copy)
     with caplog.at_level(logging.INFO):
-        train(TrainConfig(data=str(data), epochs=1, **TINY), run_copy, progress=False)
+        train(tiny_train_config(data, epochs=1), run_copy, progress=False)
     assert "already trained for 2 epochs" in caplog.text
     assert snapshot(run_copy) == before  # the 2-epoch model is not re-stamped "epochs: 1"
     _, ck = PoseModel.load(run_copy / "model.pt")
     assert ck["train_config"]["epochs"] == 2
     # more epochs: it continues to the new count, and every record says so
-    train(TrainConfig(data=str(data), epochs=3, **TINY), run_copy, progress=False)
+    train(tiny_train_config(data, epochs=3), run_copy, progress=False)
     _, ck = PoseModel.load(run_copy / "model.pt")
     assert ck["train_config"]["epochs"] == 3 and load_checkpoint(run_copy / "checkpoint.pt")["done"] == 3
     assert json.loads((run_copy / "config.json").read_text())["train"]["epochs"] == 3
@@ -720,14 +704,14 @@ def test_finished_run_with_other_epochs(run_copy, data, caplog):
 def test_checkpoint_past_the_count_without_model_is_refused(run_copy, data):
     (run_copy / "model.pt").unlink()
     with pytest.raises(ValueError, match="holds a run of 2 epochs, more than the 1"):
-        train(TrainConfig(data=str(data), epochs=1, **TINY), run_copy, progress=False)
+        train(tiny_train_config(data, epochs=1), run_copy, progress=False)
     assert not (run_copy / "model.pt").exists()
 
 
 def test_finished_nvsm_run_is_left_alone(data, tmp_path, caplog):
     from nvsm.nvsm import NVSMConfig, train_nvsm
 
-    tc = TrainConfig(data=str(data), **{**TINY, "method": "nvsm", "shots": 3})
+    tc = tiny_train_config(data, method="nvsm", shots=3)
     out = train_nvsm(
         tc, NVSMConfig(rounds=2, steps_per_round=1, elevation_offsets_deg=(0.0,)), tmp_path / "nv", progress=False
     )

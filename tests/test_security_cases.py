@@ -33,27 +33,12 @@ import torch
 from PIL import Image
 
 import nvsm.io
+from common import train_flags
 from nvsm.cli import main
-from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.io import load_checkpoint
 
 SRC = str(Path(__file__).parents[1] / "src")
-TINY_FLAGS = [
-    "--category",
-    "car",
-    "--batch-size",
-    "4",
-    "--no-pretrained",
-    "--dim",
-    "16",
-    "--n-vertices",
-    "300",
-    "--clutter-size",
-    "64",
-    "--bg-per-image",
-    "4",
-    "--no-progress",
-]
+TINY_FLAGS = ["--category", "car", *train_flags(), "--no-progress"]
 
 
 def snapshot(folder: Path) -> dict[str, str]:
@@ -79,12 +64,8 @@ def one_line_error(caplog) -> str:
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("sec") / "ds"
-    build_synth(
-        out, SynthConfig(categories=("car",), n_train=6, n_test=2, scale=0.25, seed=5, procedural=True), progress=False
-    )
-    return out
+def data(tiny_data) -> Path:
+    return tiny_data
 
 
 @pytest.fixture(scope="module")

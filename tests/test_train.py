@@ -8,39 +8,18 @@ import numpy as np
 import pytest
 import torch
 
+from common import tiny_train_config
 from nvsm.cli import main
 from nvsm.data.format import Dataset
-from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.geometry import pose_error, project_points
 from nvsm.mesh import vertex_visibility
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig
-from nvsm.train import TrainConfig, evaluate, train
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("tr") / "ds"
-    build_synth(
-        out, SynthConfig(categories=("car",), n_train=12, n_test=3, scale=0.25, seed=1, procedural=True), progress=False
-    )
-    return out
+from nvsm.train import evaluate, train
 
 
 def cfg(data, **kw):
-    base = dict(
-        data=str(data),
-        category="car",
-        epochs=1,
-        batch_size=6,
-        pretrained=False,
-        dim=16,
-        n_vertices=300,
-        clutter_size=64,
-        bg_per_image=4,
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    return tiny_train_config(data, **{"epochs": 1, "batch_size": 6, **kw})
 
 
 @pytest.mark.slow

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from common import tiny_train_config
 from nvsm.cli import _shots, main
 from nvsm.data.format import Dataset
 from nvsm.data.photos import convert_photos
 from nvsm.nvsm import NVSMConfig, train_nvsm
-from nvsm.train import TrainConfig, train
+from nvsm.train import train
 
 SCALE = 0.25
 
@@ -43,20 +44,7 @@ ROWS = [{"file": f"u{i}.jpg"} for i in range(4)] + [
 
 
 def tcfg(data, **kw):
-    base = dict(
-        data=str(data),
-        category="car",
-        method="nvsm",
-        shots=None,
-        batch_size=4,
-        pretrained=False,
-        dim=16,
-        n_vertices=300,
-        clutter_size=64,
-        bg_per_image=4,
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    return tiny_train_config(data, **{"method": "nvsm", "shots": None, **kw})
 
 
 NCFG = dict(rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,), min_pseudo=1)

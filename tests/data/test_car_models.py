@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import re
 import zipfile
 from pathlib import Path
@@ -15,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common import shared_data
 from nvsm.data import car_models as C
 from nvsm.data.asset_types import AssetError, TexturedMesh
 from nvsm.data.assets import load_instance
@@ -360,14 +360,13 @@ def test_card_lists_every_model(tmp_path):
 # ------------------------------------------------------------------------------ every real model
 
 
-def _shared() -> Path:
-    return Path(os.environ.get("NVSM_SHARED", Path(__file__).resolve().parents[3] / "shared"))
-
-
 def _real_specs(source: str) -> list:
     try:
         if source == "folder":
-            return C.list_car_models([f"folder:{_shared() / 'data' / 'car_models'}"])
+            folder = shared_data("data", "car_models")
+            if folder is None:
+                pytest.skip("folder: no car models ($NVSM_SHARED/data/car_models)")
+            return C.list_car_models([f"folder:{folder}"])
         return C.list_car_models([source])
     except AssetError as error:
         pytest.skip(f"{source}: {error}")

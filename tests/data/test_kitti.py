@@ -1,5 +1,5 @@
 """KITTI conversion: known answers on a tiny KITTI-format folder the tests write (runs everywhere), and
-the same exactness checks on the real sample frames (skipped when ../shared is absent).
+the same exactness checks on the real sample frames (skipped when ``$NVSM_SHARED`` has none).
 
 The written folder has four frames in KITTI's layout (``image_2/*.png``, ``label_2/*.txt``,
 ``calib/*.txt``) with cars placed by hand, each given by its box centre ``c`` in camera 2's frame, so
@@ -24,12 +24,14 @@ import torch
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
+from common import shared_data
 from nvsm.data.format import Dataset, DatasetError, crop_size
 from nvsm.data.kitti import convert_kitti, look_at_rotation, read_labels, read_p2, split_frames
 from nvsm.geometry import Camera, make_poses, project_points
 
-SHARED = Path(os.environ.get("NVSM_SHARED", Path(__file__).resolve().parents[3] / "shared"))
-SAMPLE = Path(os.environ.get("NVSM_KITTI_SAMPLE", SHARED / "data" / "kitti_sample"))
+SAMPLE = (
+    Path(os.environ["NVSM_KITTI_SAMPLE"]) if "NVSM_KITTI_SAMPLE" in os.environ else shared_data("data", "kitti_sample")
+)
 
 SCALE = 0.5
 MIN_SIDE = 15  # the sample's cars are small; the default (100) keeps only one of them
@@ -378,7 +380,7 @@ def test_virtual_camera_stretch():
 
 @pytest.fixture(scope="module")
 def sample() -> Path:
-    if not (SAMPLE / "label_2").is_dir():
+    if SAMPLE is None or not (SAMPLE / "label_2").is_dir():
         pytest.skip(f"KITTI sample not found at {SAMPLE} (set NVSM_SHARED or NVSM_KITTI_SAMPLE)")
     return SAMPLE
 

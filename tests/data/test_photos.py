@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +11,7 @@ import pytest
 import torch
 from PIL import Image
 
+from common import shared_data
 from nvsm.cli import main
 from nvsm.data.format import Annotation, Dataset, DatasetError, crop_size
 from nvsm.data.photos import clip_box, convert_photos, crop_scale_for_box, reference_box
@@ -20,7 +20,7 @@ from nvsm.pose import PoseConfig
 from nvsm.train import evaluate, metrics_markdown
 
 SCALE = 0.25  # car crop 64 x 168
-SHARED = Path(os.environ.get("NVSM_SHARED", Path(__file__).resolve().parents[3] / "shared"))
+REAL_PHOTOS = shared_data("data", "real_car_photos")
 
 
 def photo(path: Path, size=(80, 60), colour=(200, 40, 40)) -> None:
@@ -397,10 +397,11 @@ def test_eval_coarse_report(photos, tmp_path):
 
 @pytest.mark.slow  # ~7-15 s: decodes 1813 photos
 @pytest.mark.skipif(
-    not (SHARED / "data/real_car_photos/index.jsonl").is_file(), reason=f"real photos not found under {SHARED}"
+    REAL_PHOTOS is None or not (REAL_PHOTOS / "index.jsonl").is_file(),
+    reason="real photos not found ($NVSM_SHARED/data/real_car_photos)",
 )
 def test_convert_real_car_photos(tmp_path):
-    src = SHARED / "data/real_car_photos"
+    src = REAL_PHOTOS
     ds = Dataset(convert_photos(src / "index.jsonl", src, tmp_path / "real", progress=False))
     splits = ds.meta["categories"]["car"]["splits"]
     assert splits["train"]["images"] == 588 and splits["train"]["labels"] == {"none": 588}

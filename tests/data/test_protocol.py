@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
+from common import shared_data
 from nvsm.cli import main
 from nvsm.data.format import Annotation, Dataset, DatasetError, DatasetWriter
 from nvsm.data.kitti import convert_kitti
@@ -167,12 +168,12 @@ def test_extra_pool_leaves_out_known_cars_and_refuses_held_out_ones(sources, tmp
         protocol_dataset(real, tmp_path / "q", "car", 7, extra_unlabelled=[f"{loose}:test"])
 
 
-KITTI_DEV = Path(os.environ.get("NVSM_SHARED", Path(__file__).resolve().parents[3] / "shared")) / "data" / "kitti_dev"
+KITTI_DEV = shared_data("data", "kitti_dev")
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(
-    not (KITTI_CARS / "dataset.json").is_file() or not (KITTI_DEV / "label_2").is_dir(),
+    not (KITTI_CARS / "dataset.json").is_file() or KITTI_DEV is None or not (KITTI_DEV / "label_2").is_dir(),
     reason="the KITTI dev frames and their converted cars are not here",
 )
 def test_real_kitti_more_unlabelled_cars(tmp_path):

@@ -6,17 +6,16 @@ import pytest
 import torch
 from PIL import Image
 
+from common import TINY_CAR_BOAT, tiny_synth_config
 from nvsm.data.format import Dataset, DatasetError
 from nvsm.data.synth import OCCLUSION_RANGES, SynthConfig, build_synth, load_instances
 from nvsm.geometry import Camera, make_poses, project_points
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    out = tmp_path_factory.mktemp("synth") / "ds"
-    cfg = SynthConfig(categories=("car", "boat"), n_train=10, n_test=4, scale=0.25, seed=3, procedural=True)
-    build_synth(out, cfg, progress=False)
-    return out, cfg
+def tiny(tiny_data_car_boat):
+    """The session's two-category dataset and the settings it was built with."""
+    return tiny_data_car_boat, tiny_synth_config(**TINY_CAR_BOAT)
 
 
 def test_layout_counts_and_levels(tiny):
@@ -26,7 +25,7 @@ def test_layout_counts_and_levels(tiny):
     assert ds.meta["source"] == "procedural" and "PROCEDURAL" in ds.meta["generator"]["warning"]
     for cat in ds.categories:
         tr, te = ds.split(cat, "train"), ds.split(cat, "test")
-        assert len(tr) == 10 and len(te) == 4 * len(cfg.occlusion_levels)
+        assert len(tr) == cfg.n_train == 10 and len(te) == cfg.n_test * len(cfg.occlusion_levels) == 12
         # splits by instance
         assert not ({r.instance for r in tr} & {r.instance for r in te})
         assert set(ds.meta["generator"]["instances"][cat]["test"]) >= {r.instance for r in te}
