@@ -9,26 +9,15 @@ import pytest
 import torch
 import yaml
 
-from nvsm.baselines.classification import bins_to_pose, pose_to_bins
+from common import tiny_train_kwargs
 from nvsm.bench import BenchConfig, run_bench, validate
 from nvsm.cli import main
-from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.geometry import make_poses
-from nvsm.pseudo import select_confident
 
 
 @pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("bench") / "ds"
-    build_synth(
-        out,
-        SynthConfig(categories=("car", "boat"), n_train=10, n_test=3, scale=0.25, seed=3, procedural=True),
-        progress=False,
-    )
-    return out
-
-
-TINY_TRAIN = dict(batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4)
+def tiny_data(tiny_data_car_boat):
+    """The bench's data: two categories (``gene`` pools them)."""
+    return tiny_data_car_boat
 
 
 def tiny_profile(data, out, **kw):
@@ -40,7 +29,7 @@ def tiny_profile(data, out, **kw):
         categories=["car", "boat"],
         shots=[3],
         seeds=[0],
-        train=TINY_TRAIN,
+        train=tiny_train_kwargs(),
         nemo={"epochs": 1, "final_passes": 8},
         nvsm={"rounds": 1, "steps_per_round": 1, "elevation_offsets_deg": [0.0]},
         classifier={"steps": 2, "batch_size": 4, "pretrained": False},
@@ -53,17 +42,6 @@ def write(tmp_path, d):
     p = tmp_path / f"{d['name']}.yaml"
     p.write_text(yaml.safe_dump(d))
     return p
-
-
-def test_bins_roundtrip_and_confidence():
-    poses = make_poses(
-        torch.tensor([0.05, 3.0, 6.2]), torch.tensor([0.1, -0.4, 1.2]), torch.tensor([0.0, 0.2, -0.3]), 5.0
-    )
-    back = bins_to_pose(pose_to_bins(poses.double(), 15.0), 15.0)
-    assert torch.all((back[:, :3] - poses[:, :3]).abs() <= torch.tensor(7.5).deg2rad() + 1e-6)
-    keep = select_confident(torch.tensor([0.1, 0.5, 0.95, 1.0]), tau=0.9)
-    assert keep.tolist() == [False, False, True, True]
-    assert select_confident(torch.tensor([0.3, 0.5]), tau=0.9, calibrated=False).sum() == 0
 
 
 @pytest.mark.slow
@@ -134,7 +112,7 @@ def test_bench_failed_run_is_recorded(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="tau_min"):  # caught by the validation, before training
         validate(BenchConfig.load(str(write(tmp_path, d))))
     d["nvsm"] = {"rounds": 1, "steps_per_round": 1, "elevation_offsets_deg": [0.0], "region": "object"}
-    d["train"] = {**TINY_TRAIN, "device": "no-such-device"}
+    d["train"] = tiny_train_kwargs(device="no-such-device")
     res = json.loads(run_bench(BenchConfig.load(str(write(tmp_path, d))), progress=False).read_text())
     assert res["runs"]["spec/car/shots3_seed0"]["status"] == "ok"
     assert res["runs"]["nvsm/car/shots3_seed0"]["status"] == "failed" and res["runs"]["nvsm/car/shots3_seed0"]["error"]

@@ -9,9 +9,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from common import tiny_train_config, tiny_train_kwargs
 from nvsm.cli import main
 from nvsm.data.format import Dataset
-from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.geometry import Camera, make_poses, pose_error
 from nvsm.mesh import make_cuboid
 from nvsm.model import PoseModel
@@ -27,9 +27,7 @@ from nvsm.nvsm import (
     synthesize_views,
     train_nvsm,
 )
-from nvsm.pseudo import select_pseudo_labels
 from nvsm.render import render_features
-from nvsm.train import TrainConfig
 
 
 @pytest.fixture(scope="module")
@@ -117,51 +115,8 @@ def test_matching_known_best_match(scene):
         match_scores(views, pool[:, :8])
 
 
-def test_select_pseudo_labels():
-    poses = make_poses(torch.tensor([0.0, 1.0, 2.0]), torch.zeros(3), torch.zeros(3), 5.0)
-    scores = torch.tensor(
-        [
-            [0.95, 0.97, 0.20, 0.99, 0.50],
-            [0.10, 0.98, 0.93, 0.30, 0.40],
-            [0.00, 0.00, 0.91, 0.00, 0.60],
-        ]
-    )
-    pl = select_pseudo_labels(scores, poses, tau=0.9, per_pose=20, min_pseudo=1)
-    assert pl.index.tolist() == [0, 1, 2, 3]
-    assert pl.view.tolist() == [0, 1, 1, 0]  # image 1 is claimed by views 0 and 1: it goes to view 1
-    assert torch.allclose(pl.poses, poses[pl.view])
-    capped = select_pseudo_labels(scores, poses, tau=0.9, per_pose=1, min_pseudo=1)
-    assert capped.index.tolist() == [1, 3]  # view 0 keeps image 3 (0.99), view 1 image 1 (0.98)
-    lowered = select_pseudo_labels(scores, poses, tau=0.995, per_pose=20, min_pseudo=2, tau_min=0.5, tau_decrement=0.05)
-    assert lowered.lowered and lowered.tau < 0.995 and len(lowered) >= 2
-    none = select_pseudo_labels(scores - 2.0, poses, tau=0.9, tau_min=0.8)
-    assert len(none) == 0 and none.tau == pytest.approx(0.8)
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("nv") / "ds"
-    build_synth(
-        out, SynthConfig(categories=("car",), n_train=12, n_test=5, scale=0.25, seed=2, procedural=True), progress=False
-    )
-    return out
-
-
 def tcfg(data, **kw):
-    base = dict(
-        data=str(data),
-        category="car",
-        method="nvsm",
-        shots=3,
-        batch_size=4,
-        pretrained=False,
-        dim=16,
-        n_vertices=300,
-        clutter_size=64,
-        bg_per_image=4,
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    return tiny_train_config(data, **{"method": "nvsm", "shots": 3, **kw})
 
 
 @pytest.mark.slow
@@ -296,7 +251,7 @@ def test_demo_pipeline_tiny(tiny_data, tmp_path):
         nvsm_steps_per_round=2,
         eval_levels=(0,),
         matching_anchors=2,
-        train_kwargs=dict(batch_size=4, pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4),
+        train_kwargs=tiny_train_kwargs(),
         nvsm_kwargs=dict(elevation_offsets_deg=(0.0,)),
     )
     report = run_demo(tmp_path / "demo", data=tiny_data, shots=3, progress=False, profile=tiny)
