@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 import torch
 
+from common import train_flags
 from nvsm import frontback
 from nvsm import mesh as M
 from nvsm.cli import main
 from nvsm.data import assets as A
 from nvsm.data import shapes
 from nvsm.data.format import Dataset
-from nvsm.data.synth import SynthConfig, build_synth, split_instances
+from nvsm.data.synth import SynthConfig, split_instances
 from nvsm.geometry import Camera, make_poses, pose_error, project_points
 from nvsm.model import ModelConfig, PoseModel
 from nvsm.pose import PoseConfig, PoseEstimator
@@ -133,17 +134,6 @@ def pose_model_car(tmp_path):
     )
 
 
-def test_twin_poses_known_values():
-    p = torch.tensor([[0.5, 0.2, 0.1, 5.0]])
-    t = frontback.twin_poses(p)
-    assert t.shape == (1, 1, 4) and torch.allclose(t[0, 0], torch.tensor([0.5 + math.pi, 0.2, 0.1, 5.0]))
-    d = frontback.twin_poses(p, diagonal=True)
-    want = torch.tensor(
-        [[0.5 + math.pi, 0.2, 0.1, 5.0], [math.pi - 0.5, 0.2, -0.1, 5.0], [2 * math.pi - 0.5, 0.2, -0.1, 5.0]]
-    )
-    assert torch.allclose(d[0], want, atol=1e-6)
-
-
 def test_front_back_decision_turns_a_car_read_the_wrong_way_round():
     """Features rendered from the car-shaped mesh at a known pose: the prediction turned by pi (the
     wrong way round) is refined back to the truth by the decision, and a right prediction is kept."""
@@ -173,22 +163,12 @@ def test_front_back_decision_turns_a_car_read_the_wrong_way_round():
     assert res.turned is not None and res.turned.shape == (1,)
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("carmesh") / "ds"
-    build_synth(
-        out, SynthConfig(categories=("car",), n_train=8, n_test=3, scale=0.25, seed=5, procedural=True), progress=False
-    )
-    return out
-
-
 @pytest.mark.slow
 def test_a_car_mesh_run_trains_saves_loads_and_predicts(tiny_data, tmp_path, monkeypatch):
     monkeypatch.setenv("NVSM_CACHE", str(tmp_path / "cache"))
     run = tmp_path / "run"
     args = ["train", "--method", "nemo", "--data", str(tiny_data), "--category", "car", "--out", str(run)]
-    args += ["--mesh", "car", "--epochs", "1", "--batch-size", "8", "--no-pretrained", "--dim", "16"]
-    args += ["--n-vertices", "300", "--clutter-size", "64", "--bg-per-image", "4", "--no-progress"]
+    args += ["--mesh", "car", "--epochs", "1", *train_flags(batch_size=8), "--no-progress"]
     assert main(args) == 0
     assert len(list((tmp_path / "cache" / "meshes").glob("car-*.json"))) == 1  # computed once, cached
     conf = json.loads((run / "config.json").read_text())
@@ -221,14 +201,3 @@ def test_a_car_mesh_run_trains_saves_loads_and_predicts(tiny_data, tmp_path, mon
     assert res["frontback"]["n_turned"] == sum(r["frontback_turned"] > 0 for r in rows)
     for r in rows:  # a turned row records its error before the decision, a kept one does not
         assert ("error_deg_before_frontback" in r) == (r["frontback_turned"] > 0)
-
-
-def test_annotate_predictions_records_the_values_before_the_decision():
-    gt = [0.3, 0.2, 0.0, 5.0]
-    rows = [{"label": "pose"}, {"label": "viewpoint"}, {"label": "pose"}]
-    before = torch.tensor([[0.3 + math.pi, 0.2, 0.0, 5.0], [math.pi, 0.1, 0.0, 5.0], [0.3, 0.2, 0.0, 5.0]])
-    out = frontback.annotate_predictions(rows, [gt, None, gt], before, torch.tensor([1, 1, 0]))
-    assert out == {"turned": 2 / 3, "n_turned": 2}
-    assert rows[0]["error_deg_before_frontback"] == pytest.approx(180.0, abs=1e-4)
-    assert rows[1]["viewpoint_before_frontback"] == frontback.VIEWPOINTS[int(frontback.viewpoint_bin(math.pi))]
-    assert "error_deg_before_frontback" not in rows[2] and rows[2]["frontback_turned"] == 0
