@@ -20,12 +20,11 @@ from pathlib import Path
 import pytest
 import torch
 
+from common import train_flags
 from nvsm import dist
 from nvsm.cli import main
-from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.io import read_jsonl, run_lock
 from nvsm.model import PoseModel
-from nvsm.parallel import GlobalBatchNorm, global_batch_norm
 from nvsm.train import TrainConfig, train
 
 HERE = Path(__file__).parent
@@ -37,15 +36,6 @@ def _load_steps():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ddp") / "ds"
-    build_synth(
-        out, SynthConfig(categories=("car",), n_train=12, n_test=3, scale=0.25, seed=1, procedural=True), progress=False
-    )
-    return out
 
 
 def _env() -> dict[str, str]:
@@ -140,8 +130,7 @@ def test_torchrun_nvsm_train_resumes_in_one_process_and_evaluates(tiny_data, tmp
     """``torchrun --nproc-per-node 2 -m nvsm train --method nemo`` stops on every rank when the folder is
     in use, trains (rank 0 alone writes); the run resumes in one process for a second epoch and evaluates."""
     run = tmp_path / "run"
-    opts = ["--data", str(tiny_data), "--category", "car", "--batch-size", "5", "--dim", "16"]
-    opts += ["--n-vertices", "300", "--clutter-size", "64", "--bg-per-image", "4", "--no-pretrained", "--no-progress"]
+    opts = ["--data", str(tiny_data), "--category", "car", *train_flags(batch_size=5), "--no-progress"]
     train = ["-m", "nvsm", "train", "--method", "nemo", "--out", str(run), "--epochs", "1", *opts]
     with run_lock(run):  # another process holds the folder: rank 0 says so and every rank stops
         refused = torchrun(*train, check=False)
@@ -194,22 +183,3 @@ def test_a_global_batch_smaller_than_the_world_is_refused(tiny_data, tmp_path, m
     with pytest.raises(ValueError, match="batch_size: a global batch of 3 images cannot be split over 4 processes"):
         train(cfg, tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
-
-
-def test_global_batch_norm_is_batch_norm_in_one_process():
-    """The converted layers keep their state-dict keys and, without a process group, compute what
-    BatchNorm computes (torch's and timm's BatchNormAct2d, whose activation follows)."""
-    from timm.layers import BatchNormAct2d
-
-    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4), BatchNormAct2d(4))
-    ref = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4), BatchNormAct2d(4))
-    ref.load_state_dict(net.state_dict())
-    keys = list(net.state_dict())
-    assert global_batch_norm(net) == 2 and global_batch_norm(net) == 0
-    assert isinstance(net[1], GlobalBatchNorm) and isinstance(net[2], BatchNormAct2d)
-    assert list(net.state_dict()) == keys
-    x = torch.randn(2, 3, 9, 9)
-    assert torch.equal(net.train()(x), ref.train()(x))
-    assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), ref.state_dict().values()))
-    with pytest.raises(ValueError, match="not a 2-D BatchNorm"):
-        global_batch_norm(torch.nn.BatchNorm1d(3))
