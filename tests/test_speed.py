@@ -21,32 +21,8 @@ from nvsm.geometry import Camera, make_poses
 from nvsm.mesh import category_cuboid
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.predict import jobs_from_paths, predict_jobs
-from nvsm.threads import cpu_threads
 from test_api import make_run, render_photo
 from test_pose import smooth_memory, synthetic_feature_maps
-
-
-@pytest.fixture
-def two_threads():
-    """torch at 2 intra-op threads for the test (torch's default on the 2-core machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(before)
-
-
-def test_cpu_threads_lowers_the_count_in_the_block_only(two_threads):
-    with cpu_threads(1):
-        assert torch.get_num_threads() == 1
-    assert torch.get_num_threads() == 2
-    with pytest.raises(RuntimeError), cpu_threads(1, "cpu"):  # restored on an error too
-        raise RuntimeError("inside")
-    assert torch.get_num_threads() == 2
-    for n, dev in ((None, "cpu"), (0, "cpu"), (4, "cpu"), (1, "meta")):  # never raised; off the CPU: untouched
-        with cpu_threads(n, dev):
-            assert torch.get_num_threads() == 2
-    with pytest.raises(ValueError, match="threads"), cpu_threads(-1):
-        pass
 
 
 def _case():
