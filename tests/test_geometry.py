@@ -226,3 +226,51 @@ def test_bad_inputs_raise_clear_errors():
         G.Camera(1.0, (0, 10))
     with pytest.raises(ValueError, match="distance"):
         G.normalisation_scale(0.0, 3000.0)
+
+
+# ------------------------------------------------------------------------------ gradients
+# What training and the pose refinement differentiate (nvsm.pose refines (B, 4) poses by Adam through
+# the projection; the vertex targets come from projected points): analytic gradients against finite
+# differences, in double precision.
+
+
+def _poses(*rows):
+    return torch.tensor(rows, dtype=torch.float64, requires_grad=True)
+
+
+def test_gradcheck_camera_rotation_and_centre():
+    az, el, th = (
+        torch.tensor(x, dtype=torch.float64, requires_grad=True) for x in ([0.3, 2.9], [0.2, -0.4], [0.1, 0.5])
+    )
+    assert torch.autograd.gradcheck(G.camera_rotation, (az, el, th))
+    d = torch.tensor([5.0, 7.5], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(G.camera_center, (az, el, d))
+    poses = _poses([0.3, 0.2, 0.1, 5.0], [4.0, 1.1, -0.7, 9.0])
+    assert torch.autograd.gradcheck(G.pose_to_rotation, (poses,))
+    assert torch.autograd.gradcheck(G.pose_to_extrinsics, (poses,))
+
+
+def test_gradcheck_projection_in_points_and_poses():
+    g = torch.Generator().manual_seed(0)
+    points = (torch.rand(6, 3, generator=g, dtype=torch.float64) - 0.5).requires_grad_(True)
+    poses = _poses([0.3, 0.2, 0.1, 5.0], [2.5, 0.9, -0.3, 4.0])
+    cam = G.Camera(300.0, (64, 96), torch.tensor([48.0, 30.0], dtype=torch.float64))
+    assert torch.autograd.gradcheck(G.transform_points, (points, poses))
+    assert torch.autograd.gradcheck(lambda p, q: G.project_points(p, q, cam), (points, poses))
+    # per-pose points (B, N, 3) and per-pose focal and principal point
+    cam2 = G.Camera(
+        torch.tensor([300.0, 200.0], dtype=torch.float64),
+        (64, 96),
+        torch.tensor([[48.0, 30.0], [40.0, 33.0]], dtype=torch.float64),
+    )
+    both = points.detach().expand(2, -1, -1).clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda p, q: G.project_points(p, q, cam2), (both, poses))
+
+
+def test_gradcheck_rotation_error_away_from_zero():
+    """The docstring's promise: a finite, correct gradient away from exactly 0 (the atan2 form), at a
+    small error (1e-3 rad) and at ordinary ones."""
+    pred = _poses([0.3, 0.2, 0.1, 5.0], [1.0, 0.4, -0.2, 5.0], [2.0, -0.1, 0.3, 5.0])
+    gt = torch.tensor([[0.301, 0.2, 0.1, 5.0], [1.5, 0.1, 0.2, 5.0], [0.5, 0.3, -0.4, 5.0]], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda p: G.rotation_error(G.pose_to_rotation(p), G.pose_to_rotation(gt)), (pred,))
+    assert torch.autograd.gradcheck(lambda p: G.pose_error(p, gt), (pred,))

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from nvsm.losses import vertex_contrastive_loss
+from nvsm.losses import vertex_contrastive_loss, vertex_contrastive_terms
 
 
 def setup(v=4, b=1):
@@ -52,3 +52,36 @@ def test_only_visible_rows_count_and_gradients_reach_features_only():
         vertex_contrastive_loss(feats, torch.zeros(2, 4, dtype=torch.bool), mem, uv)
     with pytest.raises(ValueError, match="memory"):
         vertex_contrastive_loss(feats, vis, mem[:3], uv)
+
+
+# ------------------------------------------------------------------------------ gradients
+
+
+def test_gradcheck_contrastive_terms_in_double():
+    """Both terms' analytic gradients equal finite differences with respect to the vertex features and
+    the background features (the only inputs with gradients), with some neighbours excluded (``-inf``
+    logits) and a clutter bank: a wrong backward through the masking or the clutter offset fails."""
+    g = torch.Generator().manual_seed(0)
+    b, v, d = 2, 5, 6
+    mem = torch.nn.functional.normalize(torch.randn(v, d, generator=g, dtype=torch.float64), dim=1)
+    clutter = torch.nn.functional.normalize(torch.randn(3, d, generator=g, dtype=torch.float64), dim=1)
+    feats = torch.randn(b, v, d, generator=g, dtype=torch.float64, requires_grad=True)
+    bg = torch.randn(b, 4, d, generator=g, dtype=torch.float64, requires_grad=True)
+    uv = torch.tensor([[0.0, 0.0], [10.0, 0.0], [100.0, 0.0], [105.0, 5.0], [300.0, 0.0]], dtype=torch.float64)
+    uv = uv.expand(b, -1, -1)
+    vis = torch.tensor([[True, True, True, True, False], [True, False, True, True, True]])
+
+    def terms(f, bgf):
+        ce, rep, _ = vertex_contrastive_terms(f, vis, mem, uv, clutter, bgf, 0.5, 20.0, 5e-3, 0.1)
+        return ce, rep
+
+    assert torch.autograd.gradcheck(terms, (feats, bg))
+
+    def loss(f, bgf):
+        return vertex_contrastive_loss(f, vis, mem, uv, clutter, bgf, temperature=0.5, radius=20.0)[0]
+
+    assert torch.autograd.gradcheck(loss, (feats, bg))
+    # the neighbour exclusion is active here: a radius that excludes nothing gives another loss
+    assert loss(feats, bg).item() != pytest.approx(
+        vertex_contrastive_loss(feats, vis, mem, uv, clutter, bg, temperature=0.5, radius=0.0)[0].item()
+    )
