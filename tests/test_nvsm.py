@@ -9,9 +9,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from common import tiny_train_config, tiny_train_kwargs
+from common import tiny_synth_config, tiny_train_config, tiny_train_kwargs
 from nvsm.cli import main
 from nvsm.data.format import Dataset
+from nvsm.data.synth import build_synth
 from nvsm.geometry import Camera, make_poses, pose_error
 from nvsm.mesh import make_cuboid
 from nvsm.model import PoseModel
@@ -238,8 +239,15 @@ def test_em_bad_input(tiny_data, tmp_path, caplog):
     )
 
 
+@pytest.fixture(scope="module")
+def demo_data(tmp_path_factory):
+    """The demo's matching retrieves the top 3 of the test images at level 0 for each anchor: it needs
+    4 or more of them, and the session dataset has 3. This one has 5 (data seed 2)."""
+    return build_synth(tmp_path_factory.mktemp("demo") / "ds", tiny_synth_config(n_test=5, seed=2), progress=False)
+
+
 @pytest.mark.slow
-def test_demo_pipeline_tiny(tiny_data, tmp_path):
+def test_demo_pipeline_tiny(demo_data, tmp_path):
     from nvsm.demo import DemoProfile, run_demo
 
     tiny = DemoProfile(
@@ -254,7 +262,7 @@ def test_demo_pipeline_tiny(tiny_data, tmp_path):
         train_kwargs=tiny_train_kwargs(),
         nvsm_kwargs=dict(elevation_offsets_deg=(0.0,)),
     )
-    report = run_demo(tmp_path / "demo", data=tiny_data, shots=3, progress=False, profile=tiny)
+    report = run_demo(tmp_path / "demo", data=demo_data, shots=3, progress=False, profile=tiny)
     text = report.read_text()
     assert "| NVSM |" in text and "| NeMo |" in text and "NVSM - NeMo at L0" in text
     for f in (
@@ -274,7 +282,7 @@ def test_demo_pipeline_tiny(tiny_data, tmp_path):
     )
     # a second call reuses everything and rewrites the same report
     assert (
-        run_demo(tmp_path / "demo", data=tiny_data, shots=3, progress=False, profile=tiny)
+        run_demo(tmp_path / "demo", data=demo_data, shots=3, progress=False, profile=tiny)
         .read_text()
         .split("## Machine")[0]
         == text.split("## Machine")[0]
