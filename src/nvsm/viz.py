@@ -1,10 +1,12 @@
-"""Pictures people would rather look at than read: feature maps as RGB, image grids."""
+"""Pictures people would rather look at than read: feature maps as RGB, image grids, cuboids drawn on
+crops, and the plot of an NVSM run's pseudo-labels per EM round (:func:`plot_em`)."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -144,3 +146,38 @@ def draw_cuboid_in_camera(image, ranges, rotation, translation, camera, box=None
         img = img.copy()
         ImageDraw.Draw(img).rectangle([float(b) for b in box], outline=(255, 220, 0), width=max(1, width - 1))
     return draw_cuboid_edges(img, uv.numpy(), colour, width, visible=(depth > 1e-6).tolist())
+
+
+def plot_em(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -> Path:
+    """The EM plot: pseudo-labelled images per round (bars) and, where ground truth exists, their
+    accuracy within pi/6 and median error (lines)."""
+    import matplotlib  # imported on use: about a second of start-up that only plots need
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = [row["round"] for row in rows]
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    ax.bar(r, [row["n_pseudo"] for row in rows], color="#9ecae1", label="pseudo-labelled images")
+    ax.set_xlabel("EM round (synthesis half-range in degrees)")
+    ax.set_xticks(r, [f"{row['round']}\n({row['range_deg']:.0f})" for row in rows])
+    ax.set_ylabel("pseudo-labelled images")
+    if rows and rows[0].get("pool"):
+        ax.set_ylim(0, rows[0]["pool"])
+    ax2 = ax.twinx()
+    if any(row.get("pseudo_acc_pi_6") is not None for row in rows):
+        acc = [100 * row["pseudo_acc_pi_6"] if row.get("pseudo_acc_pi_6") is not None else float("nan") for row in rows]
+        med = [
+            row.get("pseudo_median_error_deg") if row.get("pseudo_median_error_deg") is not None else float("nan")
+            for row in rows
+        ]
+        ax2.plot(r, acc, "o-", color="#d62728", label="accuracy within pi/6 (%)")
+        ax2.plot(r, med, "s--", color="#555555", label="median error (deg)")
+        ax2.axhline(80, color="#d62728", lw=0.6, ls=":")
+        ax2.set_ylim(0, 100)
+        ax2.set_ylabel("% / degrees")
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, loc="lower right", fontsize=8)
+    ax.set_title(title or "NVSM pseudo-labels per EM round", fontsize=10)
+    return save_figure(fig, path)
