@@ -3,8 +3,9 @@
     python benchmarks/first_round.py --data DATA --category CAT [--shots 7] [--seed 0]
         [--strides 8,16 16,32 ...] [--range 10] [--out FILE]
 
-Repeats round 1 of :func:`nvsm.nvsm.train_nvsm` without training: the labelled images (the
-few-shot split of ``--shots`` with ``--seed``, mirrored as NVSM does) give the cuboid's features,
+Round 1 of :func:`nvsm.nvsm.train_nvsm`'s E-step through :class:`nvsm.nvsm.EStep`'s steps, without
+training: the labelled images (the few-shot split of ``--shots`` with ``--seed``, mirrored as NVSM
+does) give the cuboid's features,
 views are synthesized within ``--range`` degrees of azimuth of them (NVSMConfig's elevation
 offsets), every unlabelled image of the training split is matched, and the calibrated threshold
 (tau 0.9, NVSMConfig's defaults) selects pseudo-labels. Per stride set it prints, against the ground
@@ -26,15 +27,7 @@ from nvsm.data.format import Dataset
 from nvsm.geometry import pose_error
 from nvsm.io import json_text, write_json
 from nvsm.model import PoseModel
-from nvsm.nvsm import (
-    NVSMConfig,
-    anchor_mesh_features,
-    anchor_views,
-    calibrate,
-    score_poses,
-    select_pseudo_labels,
-    synthesis_poses,
-)
+from nvsm.nvsm import EStep, NVSMConfig, anchor_views
 from nvsm.train import PoseImages, TrainConfig, extract, model_config_for, select_records
 
 
@@ -60,8 +53,9 @@ def main(argv=None) -> dict:
     ids = {r.id for r in anchors}
     pool = [r for r in split.records if r.id not in ids]
     model = PoseModel(model_config_for(cfg, ds, split), pretrained=True).eval()
+    es = EStep(ncfg, model.mesh, model.crop_camera(), model.stride, model.vertices, model.faces)
     poses, principal = anchor_views(anchors, ncfg.flip_anchors)
-    syn, _ = synthesis_poses(poses, args.range, ncfg.sample_step_deg, ncfg.elevation_offsets_deg)
+    syn, _ = es.views(poses, args.range)
     gt = torch.tensor([r.pose for r in pool], dtype=torch.float64)
     a_data, p_data = PoseImages(split, anchors), PoseImages(split, pool)
     out = {
@@ -87,18 +81,10 @@ def main(argv=None) -> dict:
         if ncfg.flip_anchors:
             fa = torch.cat([fa, extract(fn, a_data, flip=True)])
         fp = extract(fn, p_data)
-        sigma, _ = anchor_mesh_features(fa, poses, principal, model.mesh, model.crop_camera(), model.stride)
-        scores = score_poses(model.vertices, model.faces, sigma, syn, model.grid_camera(), fp, region=ncfg.region)
+        sigma, _ = es.mesh_features(fa, poses, principal)
+        scores = es.match(sigma, syn, fp)
         best = scores.max(0).values
-        pl = select_pseudo_labels(
-            scores / calibrate(best, ncfg.reference_quantile),
-            syn,
-            tau=ncfg.tau,
-            per_pose=ncfg.per_pose,
-            min_pseudo=ncfg.min_pseudo,
-            tau_min=ncfg.tau_min,
-            tau_decrement=ncfg.tau_decrement,
-        )
+        pl = es.select(scores, syn, es.calibrate(scores))
         err = pose_error(syn[scores.argmax(0)].double(), gt)
         ok = err < math.pi / 6
         order = torch.argsort(best, descending=True)

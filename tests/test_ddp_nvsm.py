@@ -1,5 +1,6 @@
 """NVSM over 2 gloo processes: eq. 7, the matching over the unlabelled pool and the refinement split
-over the ranks give what one process gives; ``torchrun --nproc-per-node 2 -m nvsm train --method nvsm``
+over the ranks (the E-step's steps, nvsm.nvsm.EStep, and the rank functions under them) give what one
+process gives; ``torchrun --nproc-per-node 2 -m nvsm train --method nvsm``
 picks the pseudo-labels of one process, its rank 1 writes nothing in the run folder, the run
 resumes in one process and evaluates."""
 
@@ -29,7 +30,10 @@ from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.geometry import Camera, make_poses
 from nvsm.mesh import make_cuboid
 from nvsm.nvsm import (
+    Anchors,
+    EStep,
     NVSMConfig,
+    PseudoLabels,
     anchor_mesh_features,
     anchor_mesh_features_ranks,
     pool_match_scores,
@@ -112,7 +116,7 @@ class Maps(torch.utils.data.Dataset):
         return (self.maps[i],)
 
 
-def features(data, flip):
+def features(data, flip=False, desc="features"):
     x = torch.stack([data[i][0] for i in range(len(data))])
     return x.flip(-1) if flip else x
 
@@ -123,7 +127,8 @@ def fake_refine(poses, fmaps):
 
 
 def matching_job():
-    """This rank's eq. 7, pool scores and refined poses, each from its share only."""
+    """This rank's eq. 7, pool scores and refined poses, each from its share only: through the rank
+    functions, and through the E-step's steps."""
     mesh, crop, grid, _, a_poses, a_maps, principal, p_maps = scene()
     poses = torch.cat([a_poses, a_poses])  # "mirrored" copies: the flipped maps with the same poses
     sigma, seen = anchor_mesh_features_ranks(
@@ -135,7 +140,23 @@ def matching_job():
     scores = pool_match_scores(mesh.vertices, mesh.faces, sigma, syn, grid, mine, p_maps.shape[0])
     index = torch.tensor([0, 2, 3, 4])  # sorted, as pseudo-labels are; rank 0 owns 0-2, rank 1 3-4
     refined = refine_owned(index, syn[:4].clone(), mine, p_maps.shape[0], fake_refine)
-    return {"sigma": sigma, "seen": seen, "scores": scores, "refined": refined, "share": len(share)}
+    anchors = Anchors(Maps(a_maps), poses.double(), torch.cat([principal, principal]), flip=True)
+    es = EStep(
+        NVSMConfig(elevation_offsets_deg=(0.0,), refine_steps=2), mesh, crop, 8, anchors=anchors, pool=Maps(p_maps)
+    )
+    es_sigma, es_seen = es.anchor_features(features)
+    es_views, _ = es.views(a_poses, 20.0)
+    es_scores = es.match(es_sigma, es_views, es.pool_features(features))
+    labels = PseudoLabels(index, syn[:4].clone(), torch.ones(4), torch.arange(4), 0.9)
+    es_refined = es.refine(labels, es.pool_features(features), es_sigma, None).poses
+    return {
+        "sigma": sigma,
+        "seen": seen,
+        "scores": scores,
+        "refined": refined,
+        "share": len(share),
+        "estep": (es_sigma, es_seen, es_views, es_scores, es_refined),
+    }
 
 
 JOBS = {"matching": matching_job}
@@ -152,6 +173,10 @@ def test_sharded_matching_equals_one_process(tmp_path):
     refined = fake_refine(syn[:4], p_maps[[0, 2, 3, 4]])
     one = matching_job()  # no process group: the one-process path is the function on everything
     assert torch.equal(one["sigma"], sigma) and torch.equal(one["scores"], scores) and one["share"] == 5
+    es_sigma, es_seen, es_views, es_scores, es_refined = one["estep"]  # the E-step's steps: the same functions
+    assert torch.equal(es_sigma, sigma) and torch.equal(es_seen, seen) and torch.equal(es_views, syn)
+    assert torch.equal(es_scores, scores)
+    assert not torch.equal(es_refined, syn[:4])  # two render-and-compare steps moved the poses
     ranks = spawn("matching", tmp_path)
     assert [r["share"] for r in ranks] == [3, 2]
     for r in ranks:  # every rank holds the whole result, equal to one process's to float tolerance
@@ -163,6 +188,11 @@ def test_sharded_matching_equals_one_process(tmp_path):
         assert torch.allclose(r["scores"][finite], scores[finite], atol=1e-5)
         assert torch.equal(r["scores"].argmax(0), scores.argmax(0))
         assert torch.allclose(r["refined"], refined, atol=1e-4)
+        r_sigma, r_seen, r_views, r_scores, r_refined = r["estep"]  # the E-step over the ranks: one process's
+        assert torch.equal(r_seen, seen) and torch.allclose(r_sigma, sigma, atol=1e-6) and torch.equal(r_views, syn)
+        assert torch.equal(torch.isfinite(r_scores), finite)
+        assert torch.allclose(r_scores[finite], scores[finite], atol=1e-5)
+        assert torch.allclose(r_refined, es_refined, atol=1e-4)
     assert not math.isclose(float(ranks[0]["refined"][3, 0]), float(syn[3, 0]))  # the refinement did something
 
 

@@ -146,14 +146,15 @@ def test_the_recorder_sees_a_move():
     assert rec.moves == []
     with CpuMoves() as rec:
         azimuth_offsets(30.0)  # builds its offsets with torch.arange on the CPU (they are moved by the caller)
-    assert rec.moves and rec.moves[0].startswith("nvsm.py:") and "arange without device" in rec.moves[0]
+    assert rec.moves and rec.moves[0].startswith("nvsm/synthesis.py:") and "arange without device" in rec.moves[0]
 
 
-CHECKED = ["pose.py", "model.py", "train.py", "nvsm.py", "api.py", "predict.py", "mesh.py", "memory.py"]
+CHECKED = ["pose.py", "model.py", "train.py", "api.py", "predict.py", "mesh.py", "memory.py"]
 
 
 def test_every_cpu_move_of_the_pose_path_says_why():
     files = [SRC / n for n in CHECKED if n.endswith(".py")] + sorted((SRC / "render").glob("*.py"))
+    files += sorted((SRC / "nvsm").glob("*.py"))
     bad = []
     for path in files:
         for i, line in enumerate(path.read_text().splitlines(), 1):

@@ -216,9 +216,9 @@ def test_em_warmup_on_labels(tiny_data, tmp_path):
 
 
 def test_em_warmup_is_not_redone_on_resume(tiny_data, tmp_path, monkeypatch):
-    import nvsm.nvsm
+    import nvsm.nvsm.em  # the M-step (nvsm.nvsm.em.m_step) calls train_pass
 
-    real, calls = nvsm.nvsm.train_pass, []
+    real, calls = nvsm.nvsm.em.train_pass, []
 
     def stop_in_round_1(*a, **kw):
         calls.append(a[-2] if len(a) > 7 else kw.get("desc"))
@@ -226,7 +226,7 @@ def test_em_warmup_is_not_redone_on_resume(tiny_data, tmp_path, monkeypatch):
             raise RuntimeError("stopped")
         return real(*a, **kw)
 
-    monkeypatch.setattr(nvsm.nvsm, "train_pass", stop_in_round_1)
+    monkeypatch.setattr(nvsm.nvsm.em, "train_pass", stop_in_round_1)
     ncfg = NVSMConfig(
         rounds=1, steps_per_round=2, elevation_offsets_deg=(0.0,), warmup_steps=2, initial_features="model"
     )

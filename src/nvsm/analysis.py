@@ -3,9 +3,9 @@ mesh features (section 4.4) and qualitative overlays of predicted poses.
 
 * :func:`matching_quality`: for each of ``n_anchors`` anchor images, mesh features from that one
   image (eq. 1), synthesized views at azimuth offsets (-60..60 degrees by default, elevation and
-  in-plane rotation kept), the ``top`` best-matching other images of the pool retrieved by
-  :func:`nvsm.nvsm.match_scores`, and the mean rotation error between the synthesized pose and the
-  retrieved images' true poses. Curves (mean over anchors) for every feature extractor given, e.g.
+  in-plane rotation kept), the ``top`` best-matching other images of the pool retrieved by the
+  E-step's matching (:class:`nvsm.nvsm.EStep`), and the mean rotation error between the synthesized
+  pose and the retrieved images' true poses. Curves (mean over anchors) for every feature extractor given, e.g.
   the ImageNet trunk and a trained model: the paper's figure 4(a). Errors in degrees.
 * :func:`pca_figure`: an image, its feature map in PCA colours, and the learned mesh features
   rendered at its pose with the same PCA basis (figure 5).
@@ -27,7 +27,7 @@ import torch
 from nvsm.data.format import Annotation, Split
 from nvsm.data.images import PoseImages
 from nvsm.geometry import make_poses, pose_error
-from nvsm.nvsm import anchor_mesh_features, score_poses
+from nvsm.nvsm import EStep, NVSMConfig
 from nvsm.render import render_features
 from nvsm.train import extract
 from nvsm.viz import draw_cuboid, pca_rgb, save_figure, save_grid
@@ -77,14 +77,14 @@ def matching_quality(
     data = PoseImages(split, recs)
     gt = torch.tensor([r.pose for r in recs], dtype=torch.float64)
     offs = torch.tensor([math.radians(o) for o in offsets_deg], dtype=torch.float64)
-    grid = crop_camera.for_stride(8)
+    es = EStep(NVSMConfig(region=region), mesh, crop_camera, stride=8)
     curves, medians, per_anchor = {}, {}, {}
     for name, fn in features.items():
         fm = extract(fn, data, progress=progress, desc=f"matching: {name} features")
         errs = []
         for a in anchors:
-            sigma, _ = anchor_mesh_features(
-                fm[a : a + 1], gt[a : a + 1], torch.tensor([recs[a].principal], dtype=torch.float64), mesh, crop_camera
+            sigma, _ = es.mesh_features(
+                fm[a : a + 1], gt[a : a + 1], torch.tensor([recs[a].principal], dtype=torch.float64)
             )
             p = gt[a]
             poses = make_poses(
@@ -94,7 +94,7 @@ def matching_quality(
                 5.0,
                 dtype=torch.float32,
             )
-            sc = score_poses(mesh.vertices, mesh.faces, sigma, poses, grid, fm, region=region)
+            sc = es.match(sigma, poses, fm)
             sc[:, a] = float("-inf")
             idx = sc.topk(top, dim=1).indices  # (O, top)
             e = pose_error(poses.double()[:, None].expand(-1, top, -1).reshape(-1, 4), gt[idx.reshape(-1)]).reshape(
