@@ -183,6 +183,9 @@ def test_a_whole_round_labels_the_pool_at_its_poses(scene):
     bank = (scene["sigma"], torch.ones(scene["sigma"].shape[0], dtype=torch.long))
     er2 = es.run(1, 40.0, identity_features, imagenet=False, bank=bank)
     assert er2.round == 2 and er2.features == "trained" and torch.equal(er2.sigma, scene["sigma"])
+    bare = EStep(es.ncfg, scene["mesh"], scene["crop"])  # the steps on tensors work without them; a round does not
+    with pytest.raises(ValueError, match="needs the labelled views"):
+        bare.run(0, 40.0, identity_features, imagenet=True)
 
 
 def test_the_rounds_record(scene):

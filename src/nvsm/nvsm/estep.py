@@ -295,7 +295,13 @@ class EStep:
     ) -> ERound:
         """Round ``rnd`` (0-based) of pseudo-labelling with ``features``: mesh features from the
         anchors (``bank=None``) or the given bank ``(sigma, seen)``, views, matching, selection,
-        refinement (with the ``clutter`` mean feature, or none) and the mirror check."""
+        refinement (with the ``clutter`` mean feature, or none) and the mirror check.
+
+        Raises:
+            ValueError: the E-step was built without labelled views or pool.
+        """
+        if self.anchors is None or self.pool is None:
+            raise ValueError("EStep.run: needs the labelled views (anchors) and the unlabelled pool (pool)")
         sigma, seen = self.anchor_features(features) if bank is None else bank
         fp = self.pool_features(features, desc=f"round {rnd + 1}: unlabelled features")
         views, on_grid = self.views(self.anchors.poses, half_range_deg)
