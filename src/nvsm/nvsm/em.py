@@ -7,7 +7,11 @@ features by moving average, eq. 8), with a checkpoint after every round.
 The M-step is one call, ``m_step(trainer, stage)``: a :class:`Stage` says what to train on (the
 warm-up's labelled images, or a round's labelled plus pseudo-labelled ones, with their sampling
 weights, seed and number of steps) and a :class:`Trainer` holds what trains (model, optimiser,
-scaler, settings, the data-parallel backbone)."""
+scaler, settings, the data-parallel backbone).
+
+Under ``torchrun`` the E-step's steps run over the ranks (:mod:`nvsm.nvsm.ranks`) and the warm-up
+and the rounds train through the data-parallel step of :mod:`nvsm.train` on the same global batches;
+rank 0 alone writes the run folder. In one process every collective returns its input."""
 
 from __future__ import annotations
 
@@ -288,9 +292,10 @@ def train_nvsm(
 
     One process at a time trains in a folder (:func:`nvsm.io.run_lock`); a finished run asked for no
     more rounds than it has is left as it is. Under ``torchrun`` (``WORLD_SIZE`` > 1) it trains
-    data-parallel (module docstring): ``cfg.batch_size`` is the global batch, rank 0 alone holds and
-    writes ``out`` (``config.json`` records ``parallel``: the world size and the ranks' seeds; each
-    log row its ``processes``), and the run resumes under any number of processes.
+    data-parallel (:mod:`nvsm.nvsm.ranks`, docs/distributed.md): ``cfg.batch_size`` is the global
+    batch, rank 0 alone holds and writes ``out`` (``config.json`` records ``parallel``: the world
+    size and the ranks' seeds; each log row its ``processes``), and the run resumes under any number
+    of processes.
 
     Raises:
         ValueError: no ``shots``, too few labelled images, unreadable labelled images, an empty
