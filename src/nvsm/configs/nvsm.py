@@ -14,7 +14,7 @@ from nvsm.settings import setting, validate
 __all__ = ["REGIONS", "NVSMConfig"]
 
 REGIONS = ("object", "full")
-"""The cells a matching score averages (:func:`nvsm.nvsm.match_scores`): the object's, or all."""
+"""The cells a matching score averages (:func:`nvsm.nvsm.matching.match_scores`): the object's, or all."""
 
 
 @dataclass
@@ -34,7 +34,7 @@ class NVSMConfig:
         tau_min, tau_decrement, min_pseudo: how ``tau`` is lowered when fewer than ``min_pseudo``
             images pass.
         per_pose: at most this many pseudo-labels per synthesized view (the paper: 20-50).
-        region: ``"object"`` or ``"full"`` (see :func:`nvsm.nvsm.match_scores`).
+        region: ``"object"`` or ``"full"`` (see :func:`nvsm.nvsm.matching.match_scores`).
         flip_anchors: add the mirrored anchors as labelled views.
         initial_features: ``"imagenet"`` (the trunk's ImageNet features in the first round) or
             ``"model"`` (the model's own features, random decoder included).
