@@ -381,7 +381,8 @@ def test_virtual_camera_stretch():
 @pytest.fixture(scope="module")
 def sample() -> Path:
     if SAMPLE is None or not (SAMPLE / "label_2").is_dir():
-        pytest.skip(f"KITTI sample not found at {SAMPLE} (set NVSM_SHARED or NVSM_KITTI_SAMPLE)")
+        where = SAMPLE or "$NVSM_SHARED/data/kitti_sample"
+        pytest.skip(f"KITTI sample not found at {where} (set NVSM_SHARED or NVSM_KITTI_SAMPLE)")
     return SAMPLE
 
 
