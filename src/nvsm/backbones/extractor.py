@@ -12,22 +12,7 @@ from torch import nn
 
 from nvsm.backbones.decoders import _upsample_to
 from nvsm.checks import check_shape
-
-PRETRAINED_STRIDES = (8, 16)
-"""The trunk strides :meth:`FeatureExtractor.pretrained_features` concatenates by default."""
-
-
-def check_strides(strides: Sequence[int], name: str = "strides") -> tuple[int, ...]:
-    """``strides`` as a tuple of ints after checking they are distinct values among 8, 16, 32.
-
-    Raises:
-        ValueError: empty, repeated, or another stride (the message names ``name``).
-    """
-    out = tuple(int(x) for x in strides)
-    if not out or any(x not in (8, 16, 32) for x in out) or len(set(out)) != len(out):
-        raise ValueError(f"{name}: distinct values among (8, 16, 32), got {out}")
-    return out
-
+from nvsm.configs.model import PRETRAINED_STRIDES, check_strides  # noqa: F401  (re-exported)
 
 STRIDE = 8
 
