@@ -22,58 +22,23 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
-from nvsm.config import RunConfig
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.experiments import Run, write_experiment_config
+from nvsm.experiments.demo import PROFILES, DemoProfile
 from nvsm.io import load_checkpoint, machine, read_jsonl, write_json, write_text
-from nvsm.methods import get_method
 from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig
 from nvsm.report import provenance_lines, settings_lines, stage_times
-from nvsm.train import TrainConfig, check_device, evaluate, metrics_markdown
+from nvsm.train import check_device, metrics_markdown
+
+__all__ = ["PROFILES", "DemoProfile", "demo_command", "run_demo", "write_report"]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class DemoProfile:
-    """What the demo trains and measures (``default`` and ``quick``)."""
-
-    name: str
-    data_train: int
-    data_test: int
-    nemo_steps: int
-    nvsm_rounds: int | None
-    nvsm_steps_per_round: int
-    eval_levels: tuple[int, ...] | None
-    """Occlusion levels evaluated (``None``: all)."""
-    matching_anchors: int
-    train_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Extra :class:`nvsm.train.TrainConfig` fields (tests: tiny random models)."""
-    nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Extra :class:`nvsm.nvsm.NVSMConfig` fields."""
-
-
-PROFILES = {
-    "default": DemoProfile(
-        "default",
-        600,
-        200,
-        nemo_steps=300,
-        nvsm_rounds=None,
-        nvsm_steps_per_round=100,
-        eval_levels=None,
-        matching_anchors=20,
-    ),
-    "quick": DemoProfile(
-        "quick", 160, 40, nemo_steps=40, nvsm_rounds=2, nvsm_steps_per_round=25, eval_levels=(0,), matching_anchors=8
-    ),
-}
 
 
 def _ensure_data(path: Path, prof: DemoProfile, category: str, progress: bool) -> dict[str, Any]:
@@ -93,19 +58,20 @@ def _ensure_data(path: Path, prof: DemoProfile, category: str, progress: bool) -
     return {"built": True, "seconds": time.perf_counter() - t}
 
 
-def _eval(run: Path, data: Path, prof: DemoProfile, progress: bool, device: str = "cpu") -> dict[str, Any]:
+def _eval(spec: Run, run: Path, data: Path, prof: DemoProfile, progress: bool, device: str = "cpu") -> dict[str, Any]:
+    """``spec``'s model in ``run`` evaluated on the test split's levels of ``prof`` (through the
+    method registry), cached in ``run/eval_test.json`` (and ``.md``)."""
     path = run / "eval_test.json"
     if path.exists():
         return json.loads(path.read_text())
-    model, ck = PoseModel.load(run / "model.pt")
-    split = Dataset(data).split(model.config.category, "test")
+    predictor = spec.load(run)
+    category = spec.configs["train"].category
+    split = Dataset(data).split(category, "test")
     recs = [r for r in split.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
-    res = evaluate(model, split, device=device, progress=progress, records=recs)
-    res.update({"run": str(run), "data": str(data), "method": ck["method"]})
+    res = predictor.evaluate(split, device=device, progress=progress, records=recs, save=False).result
+    res.update({"run": str(run), "data": str(data), "method": spec.method})
     write_json(path, res, "evaluation")
-    write_text(
-        run / "eval_test.md", metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/test"), "report"
-    )
+    write_text(run / "eval_test.md", metrics_markdown(res, f"{spec.method} on {data} {category}/test"), "report")
     return res
 
 
@@ -129,27 +95,25 @@ def run_demo(
         ValueError: a bad ``device`` (before any work), or a ``data`` folder without the category.
     """
     check_device(device, "device")
-    prof = profile or PROFILES["quick" if quick else "default"]
+    prof = profile or PROFILES["quick" if quick else "default"]  # the registry's demo/quick, demo/default
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     data = Path(data) if data is not None else Path("data/synth-quick" if quick else "data/synth")
     times, stage = stage_times(out / "times.json")
+    runs = prof.runs(data, category, shots, seed, device)  # the two runs, checked before anything trains
+    context = dict(data=str(data), category=category, shots=shots, seed=seed, device=device)
+    write_experiment_config(out, prof, {k: r.to_dict() for k, r in runs.items()}, **context)
 
     t = time.perf_counter()
     built = _ensure_data(data, prof, category, progress)
     if built["built"]:
         stage("data", t)
 
-    base = dict(data=str(data), category=category, shots=shots, seed=seed, split_seed=seed, **prof.train_kwargs)
-    base["device"] = device
     nemo_dir, nvsm_dir = out / "nemo", out / "nvsm"
     if not (nemo_dir / "model.pt").exists():
         t = time.perf_counter()
         log.info("training NeMo on %d labelled images (%d steps)", shots, prof.nemo_steps)
-        # with `shots` <= batch size, one epoch is one step
-        get_method("nemo").train(
-            RunConfig("nemo", TrainConfig(method="nemo", epochs=prof.nemo_steps, **base)), nemo_dir, progress=progress
-        )
+        runs["nemo"].fit(nemo_dir, progress=progress)
         stage("nemo_train", t)
     nvsm_done = (nvsm_dir / "model.pt").exists() and not load_checkpoint(nvsm_dir / "model.pt", "model").get(
         "stopped_early", False
@@ -157,14 +121,14 @@ def run_demo(
     if not nvsm_done:
         t = time.perf_counter()
         log.info("training NVSM on %d labelled + the unlabelled rest of the split", shots)
-        ncfg = NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs)
-        get_method("nvsm").train(
-            RunConfig("nvsm", TrainConfig(method="nvsm", **base), ncfg), nvsm_dir, progress=progress
-        )
+        runs["nvsm"].fit(nvsm_dir, progress=progress)
         stage("nvsm_train", t)
     t = time.perf_counter()
     fresh_eval = not ((nemo_dir / "eval_test.json").exists() and (nvsm_dir / "eval_test.json").exists())
-    res = {"NeMo": _eval(nemo_dir, data, prof, progress, device), "NVSM": _eval(nvsm_dir, data, prof, progress, device)}
+    res = {
+        "NeMo": _eval(runs["nemo"], nemo_dir, data, prof, progress, device),
+        "NVSM": _eval(runs["nvsm"], nvsm_dir, data, prof, progress, device),
+    }
     if fresh_eval:
         stage("eval", t)
 

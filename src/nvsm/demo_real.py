@@ -46,7 +46,6 @@ import json
 import logging
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -57,19 +56,20 @@ from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo_real_report import LABELS, convert_description, em_rounds_lines, write_report_real
+from nvsm.experiments import Run, write_experiment_config
+from nvsm.experiments.demo_real import MODELS, PROFILES, WEB_ASPECT, WEB_FILL, RealDemoProfile
 from nvsm.io import load_checkpoint, write_json, write_text
-from nvsm.kitti_protocol import ProtocolProfile, train_kitti7
-from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
-from nvsm.pose import PoseConfig
+from nvsm.kitti_protocol import ensure_protocol_data, kitti_scores
 from nvsm.report import stage_times
-from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
+from nvsm.train import metrics_markdown
 
 __all__ = [
     "LABELS",
     "MODELS",
     "PROFILES",
     "RealDemoProfile",
+    "WEB_ASPECT",
+    "WEB_FILL",
     "convert_description",
     "em_rounds_lines",
     "run_demo_real",
@@ -78,116 +78,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-MODELS = ("anchors", "nemo", "nvsm", "nvsm-kitti7", "nvsm-rendered")
-"""The demo's models (their folder names under ``--out``), in the order they are trained and reported."""
-
-
-@dataclass
-class RealDemoProfile:
-    """What ``nvsm demo --real`` trains and measures (``default`` and ``quick``)."""
-
-    name: str
-    data_train: int
-    """Rendered training images when the demo builds the rendered data (``quick``: a small set)."""
-    data_test: int
-    nemo_steps: int
-    """NeMo's training steps (batches) on all rendered labels."""
-    nvsm_shots: int
-    nvsm_rounds: int | None
-    nvsm_steps_per_round: int
-    real_rounds: int
-    real_steps_per_round: int
-    real_warmup_steps: int = 0
-    """The real-pool NVSM's steps on the rendered labels alone before its first round, which then
-    matches with the warmed-up model's features (``initial_features="model"``); 0: the paper's start
-    from ImageNet features."""
-    freeze_stages: int = -1
-    """:attr:`nvsm.train.TrainConfig.freeze_stages` of every trained model (-1: the whole trunk)."""
-    eval_levels: tuple[int, ...] | None = None
-    """Rendered test occlusion levels evaluated (``None``: all)."""
-    photo_limit: int | None = None
-    """Convert (and evaluate on) at most this many labelled photos (``None``: all; a seeded choice
-    spread over the views); only when the demo converts the photos itself."""
-    pool_limit: int | None = None
-    """Convert at most this many unlabelled photos for the pool (``None``: all)."""
-    pool_convert: dict[str, Any] = field(default_factory=dict)
-    """:func:`nvsm.data.photos.convert_photos` options of the conversion whose ``train`` split (the
-    unlabelled photos) is the pool (default: none; Stanford Cars' boxes are tight, their pixels square)."""
-    photo_convert: dict[str, Any] = field(default_factory=dict)
-    """The options of the conversion whose ``test`` split (the labelled photos) is measured."""
-    train_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Extra :class:`nvsm.train.TrainConfig` fields (tests: tiny random models)."""
-    nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Extra :class:`nvsm.nvsm.NVSMConfig` fields."""
-    real_train_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Extra :class:`nvsm.train.TrainConfig` fields of the real-pool model ``nvsm``, on top of
-    ``train_kwargs`` (the KITTI-label model keeps ``train_kwargs``: its protocol dataset lists no
-    rendered models to build the car-shaped mesh from)."""
-    real_nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Extra :class:`nvsm.nvsm.NVSMConfig` fields of those two models, on top of ``nvsm_kwargs``."""
-    pose_kwargs: dict[str, Any] = field(default_factory=dict)
-    """:class:`nvsm.pose.PoseConfig` fields of every evaluation (default: its defaults)."""
-    kitti_steps: tuple[int, int, int] = (300, 3, 100)
-    """``nvsm-kitti7``: NVSM's warm-up steps, EM rounds and steps per round."""
-    kitti_seed: int = 0
-    """The seed of the KITTI cars' frame split and of the choice of the 7 labelled cars."""
-    real_synth: dict[str, Any] = field(default_factory=dict)
-    """:class:`nvsm.data.synth.SynthConfig` fields of a second rendered training set for the two
-    models meant for real photos (``data/synth-cars`` beside ``--data``; empty: they train on
-    ``--data``), e.g. more car-model sources; ``folder:<shared>`` in ``car_models`` stands for the
-    shared folder's ``data/car_models`` (left out when it is not there). Its train split must not
-    hold ``--data``'s test models (``nvsm data synth`` keeps the TORCS split whatever else is added)."""
-    unseen_test: int = 0
-    """Renders of unseen car models to build and measure on (0: none); needs their models installed."""
-    unseen_synth: dict[str, Any] = field(default_factory=dict)
-    """:class:`nvsm.data.synth.SynthConfig` fields of those renders (their car-model source)."""
-
-
-WEB_ASPECT = 1.9
-"""The web photos of ``real_car_photos`` were squashed to 256 x 256 from unknown originals; the
-demo stretches them back by the median width/height of the tight car boxes of the unlabelled pool
-(588 Stanford Cars photos: 1.90; 10th-90th percentile 1.42-2.63), a label-free estimate."""
-WEB_FILL = 0.75
-"""The web photos show their car with a margin (they are whole photos, not box crops): the car is
-taken to span 0.75 of the photo. Chosen among 1 and 0.75 with the labelled web photos in view (see
-docs/results-real.md), so their accuracy with it is optimistic."""
-
-PROFILES = {
-    "default": RealDemoProfile(
-        "default",
-        600,
-        200,
-        nemo_steps=300,
-        nvsm_shots=7,
-        nvsm_rounds=None,
-        nvsm_steps_per_round=100,
-        real_rounds=3,
-        real_steps_per_round=100,
-        real_warmup_steps=300,
-        photo_convert=dict(aspect_for={"vehicle_orientation_web": WEB_ASPECT}, fill=WEB_FILL),
-        real_synth=dict(n_train=600, n_test=4, car_models=("torcs", "metadrive", "smarts", "folder:<shared>")),
-        real_train_kwargs=dict(mesh="car"),
-        unseen_test=200,
-        unseen_synth=dict(car_models=("trigger-rally",), occlusion_levels=(0,)),
-    ),
-    "quick": RealDemoProfile(
-        "quick",
-        48,
-        8,
-        nemo_steps=4,
-        nvsm_shots=3,
-        nvsm_rounds=1,
-        nvsm_steps_per_round=3,
-        real_rounds=1,
-        real_steps_per_round=3,
-        eval_levels=(0,),
-        photo_limit=24,
-        pool_limit=24,
-        train_kwargs=dict(batch_size=8, dim=32, n_vertices=300, clutter_size=128, bg_per_image=4),
-        nvsm_kwargs=dict(elevation_offsets_deg=(0.0,)),
-    ),
-}
 
 
 def shared_root() -> Path | None:
@@ -361,26 +251,26 @@ def prepare_unseen(out: Path, prof: RealDemoProfile, category: str, scale: float
 
 def evaluate_on(
     run: Path,
+    spec: Run,
     name: str,
     data: Path,
     split: str,
     records: list | None,
     progress: bool,
-    pose: dict[str, Any] | None = None,
+    prof: RealDemoProfile,
 ) -> dict[str, Any]:
-    """Evaluate ``run`` on ``data``'s ``split`` (the given records; ``pose``: :class:`PoseConfig`
-    fields), cached in ``run/eval_<name>.json``."""
+    """Evaluate ``spec``'s model in ``run`` (through the method registry) on ``data``'s ``split``
+    (the given records; the profile's pose settings), cached in ``run/eval_<name>.json`` (and ``.md``)."""
     path = run / f"eval_{name}.json"
     if path.exists():
         return json.loads(path.read_text())
-    model, ck = PoseModel.load(run / "model.pt")
-    sp = Dataset(data).split(model.config.category, split)
-    res = evaluate(model, sp, pose_config=PoseConfig(**(pose or {})), progress=progress, records=records)
-    res.update({"run": str(run), "data": str(data), "split": split, "method": ck["method"]})
+    category = spec.configs["train"].category
+    sp = Dataset(data).split(category, split)
+    ev = spec.load(run).evaluate(sp, progress=progress, records=records, pose_config=prof.pose_config(), save=False)
+    res = ev.result
+    res.update({"run": str(run), "data": str(data), "split": split, "method": spec.method})
     write_json(path, res, "evaluation")
-    (run / f"eval_{name}.md").write_text(
-        metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/{split}")
-    )
+    (run / f"eval_{name}.md").write_text(metrics_markdown(res, f"{spec.method} on {data} {category}/{split}"))
     return res
 
 
@@ -405,7 +295,8 @@ def run_demo_real(
         real_pool: photos with an ``index.jsonl`` (converted here) or a converted dataset whose
             ``<category>/train`` is the unlabelled pool and whose ``<category>/test`` holds the
             coarse-labelled photos; default :func:`default_pool`.
-        profile: replaces the ``default``/``quick`` profiles (tests use a tiny one).
+        profile: replaces the ``default``/``quick`` profiles (the registry's ``demo-real/default``
+            and ``demo-real/quick``; tests use a tiny one).
         write_docs: also write the report there (without its pictures).
 
     Raises:
@@ -415,6 +306,10 @@ def run_demo_real(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     data = Path(data) if data is not None else Path("data/synth-quick" if quick else "data/synth")
+    context = dict(
+        data=str(data), real_pool=None if real_pool is None else str(real_pool), category=category, seed=seed
+    )
+    write_experiment_config(out, prof, **context)  # the runs' settings are added once the data are there
     times, stage = stage_times(out / "times.json")
     t = time.perf_counter()
     if ensure_rendered(data, prof, category, progress):
@@ -423,25 +318,25 @@ def run_demo_real(
     t = time.perf_counter()
     src = _real_sources(data, real_pool, prof, category, scale, seed, progress)
     stage("real_data", t)
-    photos = src["photos"]
-    pool_split = None
-    if photos is not None:
-        ds = Dataset(photos)
-        pool_split = "train" if category in ds.categories and "train" in ds.splits(category) else None
+    src["kitti7_data"] = out / "data-kitti7" if src["kitti"] is not None else None
+    runs = prof.runs(
+        data, category, seed, real_synth=src["real_synth"], pool=_pool(src, category), kitti7_data=src["kitti7_data"]
+    )
+    write_experiment_config(out, prof, {k: r.to_dict() for k, r in runs.items()}, **context)
     evals = _eval_sets(data, src, prof, category)
-    todo = [m for m in MODELS if (m != "nvsm" or pool_split is not None) and (m != "nvsm-kitti7" or src["kitti"])]
+    todo = [m for m in MODELS if m in runs]
     res: dict[str, dict[str, Any]] = {}
     report = out / "report.md"
     for m in todo:
         d = out / m
         if not _done(d):
             t = time.perf_counter()
-            _fit(m, d, prof, data, src, category, seed, progress)
+            _fit(runs[m], d, prof, data, src, progress)
             stage(f"{m}_train", t)
         t = time.perf_counter()
         res[m] = {
             name: evaluate_on(
-                d, f"{name}_test" if name in ("rendered", "photos") else name, *e, progress, prof.pose_kwargs
+                d, runs[m], f"{name}_test" if name in ("rendered", "photos") else name, *e, progress, prof
             )
             for name, e in evals.items()
             if name != "kitti_train" or m != "nvsm-kitti7"
@@ -454,6 +349,35 @@ def run_demo_real(
             write_text(Path(write_docs), text + "\n", "results page")
     log.info("report: %s", report)
     return report
+
+
+def _fit(spec: Run, d: Path, prof: RealDemoProfile, data: Path, src: dict[str, Any], progress: bool) -> None:
+    """Train the demo's run ``spec`` into ``d`` through the method registry; ``nvsm-kitti7`` first
+    makes its protocol dataset (7 real KITTI labels + every rendered label; pool: the other KITTI
+    training cars and the real photos) and is then scored on the held-out cars (``eval_test.json``)."""
+    log.info("training %s (%s)", spec.folder, LABELS[spec.folder].format(shots=prof.nvsm_shots))
+    if spec.folder == "nvsm-kitti7":
+        pool = [f"{src['photos']}:train"] if src["photos"] is not None else []
+        rendered = Path(src.get("real_synth") or data)
+        ensure_protocol_data(src["kitti"], src["kitti7_data"], 7, prof.kitti_seed, [rendered], pool, progress)
+    spec.fit(d, progress=progress)
+    if spec.folder == "nvsm-kitti7" and not (d / "eval_test.json").exists():
+        kdata = Path(src["kitti7_data"])
+        ev = spec.load(d).evaluate(Dataset(kdata).split("car", "test"), progress=progress, save=False)
+        res = ev.result
+        res.update({"run": str(d), "data": str(kdata), "split": "test", "method": spec.method})
+        res["kitti_scores"] = kitti_scores(res)
+        write_json(d / "eval_test.json", res, "evaluation")
+        write_text(d / "eval_test.md", metrics_markdown(res, f"{spec.method} on {kdata} test"), "evaluation")
+
+
+def _pool(src: dict[str, Any], category: str) -> Path | None:
+    """The real photos as the unlabelled pool (their ``<category>/train``), ``None`` without one."""
+    photos = src["photos"]
+    if photos is None:
+        return None
+    ds = Dataset(photos)
+    return photos if category in ds.categories and "train" in ds.splits(category) else None
 
 
 def _done(d: Path) -> bool:
@@ -528,67 +452,3 @@ def _eval_sets(data: Path, src: dict[str, Any], prof: RealDemoProfile, category:
         sets["kitti_test"] = (src["kitti"], "test", None)
         sets["kitti_train"] = (src["kitti"], "train", None)  # not for the model trained on them
     return sets
-
-
-def _fit(
-    m: str,
-    d: Path,
-    prof: RealDemoProfile,
-    data: Path,
-    src: dict[str, Any],
-    category: str,
-    seed: int,
-    progress: bool,
-) -> None:
-    """Train the demo's model ``m`` into ``d``."""
-    base = dict(data=str(data), category=category, seed=seed, split_seed=seed, freeze_stages=prof.freeze_stages)
-    base.update(prof.train_kwargs)
-    real = {**base, "data": str(src.get("real_synth") or data), **prof.real_train_kwargs}
-    if m == "anchors":
-        fit_anchors(TrainConfig(method="anchors", shots=None, **base), d, progress=progress)
-    elif m == "nemo":
-        n_train = len(Dataset(data).split(category, "train").records)
-        bs = base.get("batch_size", TrainConfig.batch_size)
-        epochs = max(1, -(-prof.nemo_steps * bs // n_train))  # ceil(steps * batch / images)
-        log.info("training NeMo on all %d rendered labels (%d epochs)", n_train, epochs)
-        train(TrainConfig(method="nemo", shots=None, epochs=epochs, **base), d, progress=progress)
-    elif m == "nvsm":
-        log.info("training NVSM on all rendered labels + the real pool of %s", src["photos"])
-        ncfg = NVSMConfig(
-            rounds=prof.real_rounds,
-            steps_per_round=prof.real_steps_per_round,
-            warmup_steps=prof.real_warmup_steps,
-            initial_features="model" if prof.real_warmup_steps > 0 else "imagenet",
-            **{**prof.nvsm_kwargs, **prof.real_nvsm_kwargs},
-        )
-        cfg = TrainConfig(method="nvsm", shots=None, **real)
-        train_nvsm(cfg, ncfg, d, progress=progress, unlabelled=src["photos"], unlabelled_split="train")
-    elif m == "nvsm-kitti7":
-        log.info("training NVSM on 7 real KITTI labels + all rendered labels + the real pool")
-        warm, rounds, steps = prof.kitti_steps
-        kprof = ProtocolProfile(
-            "demo",
-            warmup_steps=warm,
-            rounds=rounds,
-            steps_per_round=steps,
-            freeze_stages=prof.freeze_stages,
-            train_kwargs={
-                k: v for k, v in base.items() if k not in ("data", "category", "seed", "split_seed", "freeze_stages")
-            },
-            nvsm_kwargs={**prof.nvsm_kwargs, **prof.real_nvsm_kwargs},
-        )
-        pool = [f"{src['photos']}:train"] if src["photos"] is not None else []
-        train_kitti7(
-            src["kitti"],
-            Path(src.get("real_synth") or data),
-            d,
-            pool=pool,
-            data_dir=d.parent / "data-kitti7",
-            seed=prof.kitti_seed,
-            profile=kprof,
-            progress=progress,
-        )
-    else:
-        log.info("training NVSM on %d rendered labels + the rendered pool", prof.nvsm_shots)
-        ncfg = NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs)
-        train_nvsm(TrainConfig(method="nvsm", shots=prof.nvsm_shots, **base), ncfg, d, progress=progress)

@@ -15,8 +15,9 @@ from nvsm import backbones
 from nvsm.bench.config import RESULTS_FORMAT, BenchConfig, Job
 from nvsm.bench.launch import check_launch
 from nvsm.data.format import Dataset
+from nvsm.experiments import Run
 from nvsm.io import json_text
-from nvsm.methods import get_method, list_methods
+from nvsm.methods import Task, get_method, list_methods
 
 log = logging.getLogger(__name__)
 
@@ -195,6 +196,15 @@ def method_configs(cfg: BenchConfig, job: Job) -> dict[str, Any]:
     "final_passes": int}`` for NeMo (its stage 1, and the image passes of its final training), and
     ``{"train": TrainConfig, "nvsm": NVSMConfig}`` for NVSM."""
     return get_method(job.method).configs(cfg, job.category, job.shots, job.seed)
+
+
+def job_run(cfg: BenchConfig, job: Job) -> Run:
+    """The job as a run of the experiment (:class:`nvsm.experiments.Run`): its folder
+    ``runs/<key>``, its method, what it learns from (every category of the profile for a method
+    that pools them) and its configuration objects (:func:`method_configs`)."""
+    cats = tuple(cfg.categories) if get_method(job.method).pools_categories else (job.category,)
+    task = Task(cfg.data, cats, job.shots, job.seed, cfg.tau)
+    return Run(f"runs/{job.key}", job.method, task, method_configs(cfg, job))
 
 
 def resolved_settings(cfg: BenchConfig, job: Job) -> dict[str, Any]:

@@ -21,8 +21,8 @@ from tqdm import tqdm
 from nvsm.bench.config import RESULTS_FORMAT, BenchConfig, Job
 from nvsm.bench.launch import make_launcher, runs_in_workers, slots, threads_per_run
 from nvsm.bench.plan import (
+    job_run,
     legacy_settings,
-    method_configs,
     resolved_settings,
     run_settings,
     stale_runs,
@@ -31,8 +31,9 @@ from nvsm.bench.plan import (
 from nvsm.bench.tables import write_tables
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.experiments import write_experiment_config
 from nvsm.io import json_text, machine, run_lock
-from nvsm.methods import Task, get_method, list_methods
+from nvsm.methods import list_methods
 from nvsm.version import __version__
 
 log = logging.getLogger(__name__)
@@ -43,19 +44,17 @@ def run_job(cfg: BenchConfig, job: Job, progress: bool = False, seconds_before: 
 
     ``seconds_before``: time earlier, interrupted calls spent on this run (see :class:`RunClock`),
     counted in the records' ``train_seconds`` (an interrupted call never reached the evaluation)."""
-    run = cfg.out_dir / "runs" / job.key
+    spec = job_run(cfg, job)
+    run = cfg.out_dir / spec.folder
     run.mkdir(parents=True, exist_ok=True)
     ds = Dataset(cfg.data)
     t0 = time.perf_counter()
-    method = get_method(job.method)
-    cats = tuple(cfg.categories) if method.pools_categories else (job.category,)
-    configs = method_configs(cfg, job)
-    stats = method.fit(Task(cfg.data, cats, job.shots, job.seed, cfg.tau), configs, run, progress=progress)
+    stats = spec.fit(run, progress=progress)
     train_s = seconds_before + time.perf_counter() - t0
-    predictor = method.load(run, configs)
+    predictor = spec.load(run)
     recs: list[dict[str, Any]] = []
     base = dict(method=job.method, shots=job.shots, seed=job.seed)
-    for c in cats:
+    for c in spec.task.categories:
         ev = predictor.evaluate(ds.split(c, "test"), device=cfg.device, progress=progress)
         for lv, m in ev.levels.items():
             recs.append(
@@ -239,6 +238,8 @@ def _run_bench_locked(
     rerun_stale: bool,
     rerun: tuple[str, ...] = (),
 ) -> Path:
+    # the profile and every run's resolved configuration, before anything trains
+    write_experiment_config(out, cfg, {j.key: job_run(cfg, j).to_dict() for j in jobs})
     if (rerun_stale or rerun) and (out / "results.json").exists():
         res = _load_results(out / "results.json")
         stale = stale_runs(cfg, res) if rerun_stale else {}

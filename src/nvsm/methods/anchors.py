@@ -27,26 +27,23 @@ class Anchors(Method):
     def configs(self, profile, category: str, shots: int, seed: int) -> dict[str, Any]:
         return {"train": train_config(profile, "anchors", category, shots, seed)}
 
+    def run_configs(self, config) -> dict[str, Any]:
+        """``config.train``'s labelled images (``--shots all``: every one)."""
+        return {"train": config.train}
+
     def fit(
         self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True
     ) -> dict[str, dict[str, Any] | None]:
-        """:func:`nvsm.nvsm.fit_anchors` (no pseudo-labels: ``None``)."""
-        if not (run / "model.pt").exists():
-            fit_anchors(configs["train"], run, progress=progress)
+        """:func:`nvsm.nvsm.fit_anchors` (no training, so nothing to resume: it is made afresh; no
+        pseudo-labels: ``None``).
+
+        Raises:
+            RuntimeError: launched by torchrun with more than one process.
+        """
+        dist.require_one_process("--method anchors")  # no training to spread: one process
+        fit_anchors(configs["train"], run, progress=progress)
         return {task.categories[0]: None}
 
     def load(self, run: Path, configs: dict[str, Any]) -> PoseModelPredictor:
         model, _ = PoseModel.load(run / "model.pt")
         return PoseModelPredictor(model, run)
-
-    def train(self, config, out: str | Path, progress: bool = True) -> Path:
-        """:func:`nvsm.nvsm.fit_anchors` on ``config.train``'s labelled images (``--shots all``: every one).
-
-        Raises:
-            ValueError: ``config`` names an unlabelled pool (NVSM's only).
-            RuntimeError: launched by torchrun with more than one process.
-        """
-        if config.pool.get("unlabelled") is not None:
-            raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
-        dist.require_one_process("--method anchors")  # no training to spread: one process
-        return fit_anchors(config.train, out, progress=progress)

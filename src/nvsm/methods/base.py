@@ -24,8 +24,11 @@ and implements
 * :meth:`Method.load` -- the trained predictor of a run folder, whose :meth:`Predictor.evaluate`
   gives the metrics per occlusion level of a test split;
 
-and, when ``nvsm train`` can train it on its own (``options_class``: its own settings section, or
-``None``), :meth:`Method.train` -- one run from a :class:`nvsm.config.RunConfig`.
+and, when ``nvsm train`` (and the demos, :mod:`nvsm.experiments`) can train it from a run file
+(``options_class``: its own settings section, or ``None``), :meth:`Method.run_configs` -- the
+objects :meth:`Method.fit` takes, from a :class:`nvsm.config.RunConfig`. :meth:`Method.train` (one
+run of ``nvsm train``) is then :meth:`Method.fit` of those: one training path for the benchmark,
+the demos and ``nvsm train``.
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ from typing import Any, ClassVar, Protocol
 
 from nvsm.data.format import Split
 from nvsm.io import json_text
+from nvsm.nvsm import NVSMConfig
+from nvsm.settings import default_of
 
 __all__ = [
     "Evaluation",
@@ -53,18 +58,26 @@ __all__ = [
 ]
 
 
+DEFAULT_TAU: float = default_of(next(f for f in dataclasses.fields(NVSMConfig) if f.name == "tau"))
+"""The pseudo-label threshold's one default: :attr:`nvsm.nvsm.NVSMConfig.tau`'s (the baselines'
+protocol and the bench profiles use the same)."""
+
+
 @dataclass(frozen=True)
 class Task:
     """What one run learns from: ``data`` (a dataset folder), its ``categories`` (one, or all of a
     profile's for a method that pools them), ``shots`` labelled images per category (drawn with
-    ``seed``, :func:`nvsm.data.splits.select_records`; the rest of each training split is the
-    unlabelled pool), and ``tau``, the pseudo-label threshold."""
+    ``seed``, :func:`nvsm.data.splits.select_records`; ``None``: every one; the rest of each training
+    split is the unlabelled pool), ``tau``, the pseudo-label threshold, and ``unlabelled``, another
+    dataset whose ``<category>/<unlabelled_split>`` is the unlabelled pool instead (NVSM's only)."""
 
     data: str
     categories: tuple[str, ...]
-    shots: int
+    shots: int | None
     seed: int
-    tau: float = 0.9
+    tau: float = DEFAULT_TAU
+    unlabelled: str | None = None
+    unlabelled_split: str = "train"
 
 
 @dataclass
@@ -74,6 +87,9 @@ class Evaluation:
 
     levels: dict[int, dict[str, Any]]
     seconds_per_image: float
+    result: dict[str, Any] | None = None
+    """The whole evaluation where the method has one (a pose model's :func:`nvsm.train.evaluate`
+    result: every prediction, by occlusion level, coarse viewpoints), else ``None``."""
 
 
 class Predictor(Protocol):
@@ -97,6 +113,8 @@ class Method:
     """``True`` when a run's ``model.pt`` is a :class:`~nvsm.model.PoseModel` (:func:`nvsm.load_run` loads it)."""
     options_class: ClassVar[type | None] = None
     """The method's own settings (a section of a run file named after the method), or ``None``."""
+    takes_pool: ClassVar[bool] = False
+    """``True`` when a run file may name another dataset as the unlabelled pool (``pool`` section)."""
 
     def configs(self, profile: Any, category: str, shots: int, seed: int) -> dict[str, Any]:
         """The configuration objects (one per section of :attr:`config_classes`) of the run for
@@ -124,17 +142,49 @@ class Method:
         """The trained predictor in ``run``."""
         raise NotImplementedError
 
-    def train(self, config: Any, out: str | Path, progress: bool = True) -> Path:
-        """Train one run (``nvsm train``) from ``config`` (a :class:`nvsm.config.RunConfig`) into
-        the run folder ``out``; returns the folder.
+    def run_configs(self, config: Any) -> dict[str, Any]:
+        """The configuration objects :meth:`fit` takes (one per section of :attr:`config_classes`)
+        for the run file ``config`` (a :class:`nvsm.config.RunConfig`). Implemented by the methods
+        that ``nvsm train`` and the demos train (:func:`trainable_methods`).
 
         Raises:
-            ValueError: the method is not trained on its own (a benchmark baseline).
+            ValueError: the method is not trained from a run file (a benchmark baseline).
         """
         raise ValueError(
             f"method: {self.name!r} is not trained with `nvsm train` (it runs in `nvsm bench`); "
             f"`nvsm train` trains {trainable_methods()}"
         )
+
+    def task(self, config: Any) -> Task:
+        """The :class:`Task` of the run file ``config``: its data, category, budget and split seed,
+        and its unlabelled pool.
+
+        Raises:
+            ValueError: ``config`` names an unlabelled pool and the method takes none.
+        """
+        pool = config.pool or {}
+        if pool.get("unlabelled") is not None and not self.takes_pool:
+            raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
+        tr = config.train
+        return Task(
+            str(tr.data),
+            (tr.category,),
+            tr.shots,
+            tr.split_seed,
+            unlabelled=None if pool.get("unlabelled") is None else str(pool["unlabelled"]),
+            unlabelled_split=pool.get("unlabelled_split", "train"),
+        )
+
+    def train(self, config: Any, out: str | Path, progress: bool = True) -> Path:
+        """Train one run (``nvsm train``) from ``config`` (a :class:`nvsm.config.RunConfig`) into
+        the run folder ``out``: :meth:`fit` of :meth:`task` and :meth:`run_configs`; returns the folder.
+
+        Raises:
+            ValueError: the method is not trained on its own (a benchmark baseline), or takes no pool.
+        """
+        configs = self.run_configs(config)
+        self.fit(self.task(config), configs, Path(out), progress=progress)
+        return Path(out)
 
 
 _REGISTRY: dict[str, Method] = {}
@@ -166,8 +216,8 @@ def list_methods() -> list[str]:
 
 
 def trainable_methods() -> list[str]:
-    """The registered methods that ``nvsm train`` trains (those implementing :meth:`Method.train`)."""
-    return [m for m, obj in _REGISTRY.items() if type(obj).train is not Method.train]
+    """The registered methods that ``nvsm train`` trains (those implementing :meth:`Method.run_configs`)."""
+    return [m for m, obj in _REGISTRY.items() if type(obj).run_configs is not Method.run_configs]
 
 
 def pose_model_methods() -> list[str]:

@@ -11,25 +11,38 @@ from nvsm.data.format import Split
 from nvsm.io import write_json
 from nvsm.methods.base import Evaluation, Method, Task, register_method
 from nvsm.model import PoseModel
+from nvsm.pose import PoseConfig
 from nvsm.train import TrainConfig, evaluate, train
 
 
 class PoseModelPredictor:
-    """A trained :class:`~nvsm.model.PoseModel` (NeMo, NVSM) as a predictor; its evaluation
-    (:func:`nvsm.train.evaluate`) is also written to ``<run>/eval_<split>.json``."""
+    """A trained :class:`~nvsm.model.PoseModel` (NeMo, NVSM, anchors) as a predictor."""
 
     def __init__(self, model: PoseModel, run: Path):
         self.model = model
         self.run = run
 
-    def evaluate(self, split: Split, device: str = "cpu", progress: bool = False) -> Evaluation:
-        res = evaluate(self.model, split, device=device, progress=progress)
-        write_json(self.run / f"eval_{split.name}.json", res, "evaluation")
+    def evaluate(
+        self,
+        split: Split,
+        device: str = "cpu",
+        progress: bool = False,
+        *,
+        records: list | None = None,
+        pose_config: PoseConfig | None = None,
+        save: bool = True,
+    ) -> Evaluation:
+        """:func:`nvsm.train.evaluate` on ``records`` of ``split`` (default: all of them) with the
+        pose settings ``pose_config`` (default: :class:`~nvsm.pose.PoseConfig`'s); with ``save``
+        the result is also written to ``<run>/eval_<split>.json``. :attr:`Evaluation.result` holds it."""
+        res = evaluate(self.model, split, device=device, progress=progress, records=records, pose_config=pose_config)
+        if save:
+            write_json(self.run / f"eval_{split.name}.json", res, "evaluation")
         levels = {
             int(lv[1:]): {k: m[k] for k in ("n", "acc_pi_6", "acc_pi_18", "median_error_deg")}
-            for lv, m in res["by_occlusion"].items()
+            for lv, m in res.get("by_occlusion", {}).items()  # none for photos with coarse viewpoints only
         }
-        return Evaluation(levels, sum(res["seconds_per_image"].values()))
+        return Evaluation(levels, sum(res["seconds_per_image"].values()), res)
 
 
 def train_config(profile, method: str, category: str, shots: int, seed: int, **extra: Any) -> TrainConfig:
@@ -72,9 +85,20 @@ class NeMo(Method):
         out["nemo"] = {**out["nemo"], "final_passes": profile.final_passes}
         return out
 
+    def run_configs(self, config) -> dict[str, Any]:
+        """NeMo on the labelled images of ``config.train`` alone (``final_passes`` ``None``: no
+        pseudo-label stage)."""
+        return {"train": config.train, "final_passes": None}
+
     def fit(
         self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True
     ) -> dict[str, dict[str, Any] | None]:
+        """:func:`nvsm.baselines.protocol.nemo_with_pseudo_labels` (the bench's protocol), or with
+        ``configs["final_passes"]`` ``None`` :func:`nvsm.train.train` on the labelled images alone
+        (``nvsm train``, the demos; no pseudo-labels: ``None``)."""
+        if configs.get("final_passes") is None:
+            train(configs["train"], run, progress=progress)
+            return {task.categories[0]: None}
         _, stats = nemo_with_pseudo_labels(
             configs["train"], run, tau=task.tau, final_passes=configs["final_passes"], progress=progress
         )
@@ -83,13 +107,3 @@ class NeMo(Method):
     def load(self, run: Path, configs: dict[str, Any]) -> PoseModelPredictor:
         model, _ = PoseModel.load(run / "model.pt")
         return PoseModelPredictor(model, run)
-
-    def train(self, config, out: str | Path, progress: bool = True) -> Path:
-        """NeMo on the labelled images of ``config.train`` (:func:`nvsm.train.train`; no pseudo-labels).
-
-        Raises:
-            ValueError: ``config`` names an unlabelled pool (NVSM's only).
-        """
-        if config.pool.get("unlabelled") is not None:
-            raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
-        return train(config.train, out, progress=progress)

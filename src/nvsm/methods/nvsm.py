@@ -23,6 +23,7 @@ class NVSM(Method):
     config_classes = {"train": TrainConfig, "nvsm": NVSMConfig}
     sections = ("data", "tau", "backbone", "train", "nvsm")
     options_class = NVSMConfig
+    takes_pool = True
     pose_model = True
 
     def configs(self, profile, category: str, shots: int, seed: int) -> dict[str, Any]:
@@ -34,8 +35,16 @@ class NVSM(Method):
     def fit(
         self, task: Task, configs: dict[str, Any], run: Path, progress: bool = True
     ) -> dict[str, dict[str, Any] | None]:
-        """:func:`nvsm.nvsm.train_nvsm`; the statistics are its last round's (``em_log.jsonl``)."""
-        train_nvsm(configs["train"], configs["nvsm"], run, progress=progress)
+        """:func:`nvsm.nvsm.train_nvsm` (with the task's unlabelled pool; under ``torchrun``,
+        data-parallel: docs/distributed.md); the statistics are its last round's (``em_log.jsonl``)."""
+        train_nvsm(
+            configs["train"],
+            configs["nvsm"],
+            run,
+            progress=progress,
+            unlabelled=task.unlabelled,
+            unlabelled_split=task.unlabelled_split,
+        )
         rows = read_jsonl(run / "em_log.jsonl")
         last = rows[-1] if rows else {}
         stats = {
@@ -51,14 +60,6 @@ class NVSM(Method):
         model, _ = PoseModel.load(run / "model.pt")
         return PoseModelPredictor(model, run)
 
-    def train(self, config, out: str | Path, progress: bool = True) -> Path:
-        """:func:`nvsm.nvsm.train_nvsm` with ``config``'s training and NVSM settings and pool (under
-        ``torchrun``, data-parallel: docs/distributed.md)."""
-        return train_nvsm(
-            config.train,
-            config.options or NVSMConfig(),
-            out,
-            progress=progress,
-            unlabelled=config.pool.get("unlabelled"),
-            unlabelled_split=config.pool.get("unlabelled_split", "train"),
-        )
+    def run_configs(self, config) -> dict[str, Any]:
+        """``config``'s training and NVSM settings (the defaults without an ``nvsm`` section)."""
+        return {"train": config.train, "nvsm": config.options or NVSMConfig()}

@@ -7,12 +7,10 @@ methods: [spec, gene, nemo, nvsm]
 categories: [car, aeroplane, boat]
 shots: [7, 20, 50]
 seeds: [0, 1, 2]
-tau: 0.9
 # Two runs at once, each with half the threads: more runs per hour on a CPU than one run with all of
 # them (benchmarks/parallel_runs.py; docs/commands.md). `--parallel 1` to run them one by one.
 parallel: 2
 nemo: {epochs: 300}
-final_passes: 8000  # image passes of NeMo's final training under the pseudo-label protocol
 # The first round matches with the trunk's stride-16 and -32 ImageNet maps: on the rendered aeroplanes
 # and boats they match poses about twice as well as the library default (8, 16), on cars as well (docs/method.md).
 # NVSM starts from a model trained on the labels alone (300 steps, as NeMo's training on the labels)

@@ -6,7 +6,6 @@ methods: [spec, nemo, nvsm]
 categories: [car]
 shots: [7, 20, 50]
 seeds: [0]
-tau: 0.9
 device: cuda
 backbone: resnet50
 nemo: {epochs: 800, batch_size: 32}

@@ -6,7 +6,6 @@ methods: [spec, gene, nemo, nvsm]
 categories: [aeroplane, bicycle, boat, bus, car, motorbike]
 shots: [7, 20, 50]
 seeds: [0]
-tau: 0.9
 device: cuda
 backbone: resnet50
 nemo: {epochs: 800, batch_size: 32}

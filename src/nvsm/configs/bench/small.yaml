@@ -6,7 +6,6 @@ methods: [spec, nemo, nvsm]
 categories: [car]
 shots: [7, 20]
 seeds: [0]
-tau: 0.9
 nemo: {epochs: 200}
 final_passes: 4800  # image passes of NeMo's final training under the pseudo-label protocol
 nvsm: {steps_per_round: 60}
