@@ -109,7 +109,33 @@ def run_demo(
     if built["built"]:
         stage("data", t)
 
+    res = _train_and_evaluate(runs, out, data, prof, progress, device, stage)
+    split = Dataset(data).split(category, "test")
+    test0 = [r for r in split.records if r.occlusion_level == 0]
+    nvsm_model, _ = PoseModel.load(out / "nvsm" / "model.pt")
+    nvsm_model.eval()
+    if not (out / "matching.json").exists():
+        t = time.perf_counter()
+        _matching(out, nvsm_model, runs, split, test0, prof, shots, seed, progress)
+        stage("matching", t)
+    mq = json.loads((out / "matching.json").read_text())
+    show = test0[:: max(1, len(test0) // 6)][:6]
+    preds = {name: {p["id"]: p["pose"] for p in r["predictions"]} for name, r in res.items()}
+    overlay_figure(split, show, preds, nvsm_model.mesh.ranges, nvsm_model.crop_camera, out / "overlays.png", cols=3)
+    pca_figure(nvsm_model, split, show[:3], out / "pca.png")
+    command = demo_command(out, data, quick, category, shots, seed, profile, device)
+    report = write_report(out, res, mq, prof, data, shots, times, command)
+    log.info("report: %s", report)
+    return report
+
+
+def _train_and_evaluate(
+    runs: dict[str, Run], out: Path, data: Path, prof: DemoProfile, progress: bool, device: str, stage
+) -> dict[str, dict[str, Any]]:
+    """Train the demo's runs not yet trained (``nemo``, then ``nvsm``; through the method registry)
+    and evaluate both: ``{"NeMo": evaluation, "NVSM": evaluation}``."""
     nemo_dir, nvsm_dir = out / "nemo", out / "nvsm"
+    shots = runs["nemo"].task.shots
     if not (nemo_dir / "model.pt").exists():
         t = time.perf_counter()
         log.info("training NeMo on %d labelled images (%d steps)", shots, prof.nemo_steps)
@@ -131,45 +157,41 @@ def run_demo(
     }
     if fresh_eval:
         stage("eval", t)
+    return res
 
-    ds = Dataset(data)
-    split = ds.split(category, "test")
-    test0 = [r for r in split.records if r.occlusion_level == 0]
-    nvsm_model, _ = PoseModel.load(nvsm_dir / "model.pt")
-    nvsm_model.eval()
-    if not (out / "matching.json").exists():
-        t = time.perf_counter()
-        fresh = PoseModel(nvsm_model.config, pretrained=prof.train_kwargs.get("pretrained", True)).eval()
-        nemo_model, _ = PoseModel.load(nemo_dir / "model.pt")
-        nemo_model.eval()
-        mq = matching_quality(
-            {
-                "ImageNet features": fresh.backbone.pretrained_features,
-                f"NeMo, {shots} labels": nemo_model.features,
-                f"NVSM, {shots} labels": nvsm_model.features,
-            },
-            split,
-            nvsm_model.mesh,
-            nvsm_model.crop_camera(),
-            records=test0,
-            n_anchors=prof.matching_anchors,
-            seed=seed,
-            progress=progress,
-        )
-        write_json(out / "matching.json", mq, "matching report")
-        plot_matching(
-            mq, out / "matching.png", f"Matching quality: {mq['n_anchors']} anchors, {mq['pool']} test L0 images"
-        )
-        stage("matching", t)
-    mq = json.loads((out / "matching.json").read_text())
-    show = test0[:: max(1, len(test0) // 6)][:6]
-    preds = {name: {p["id"]: p["pose"] for p in r["predictions"]} for name, r in res.items()}
-    overlay_figure(split, show, preds, nvsm_model.mesh.ranges, nvsm_model.crop_camera, out / "overlays.png", cols=3)
-    pca_figure(nvsm_model, split, show[:3], out / "pca.png")
-    command = demo_command(out, data, quick, category, shots, seed, profile, device)
-    report = write_report(out, res, mq, prof, data, shots, times, command)
-    log.info("report: %s", report)
-    return report
+
+def _matching(
+    out: Path,
+    nvsm_model: PoseModel,
+    runs: dict[str, Run],
+    split,
+    test0: list,
+    prof: DemoProfile,
+    shots: int,
+    seed: int,
+    progress: bool,
+) -> None:
+    """``matching.json`` and ``matching.png``: the matching quality of ImageNet features (a fresh
+    model's), NeMo's and NVSM's on the test split's L0 images."""
+    fresh = PoseModel(nvsm_model.config, pretrained=runs["nvsm"].configs["train"].pretrained).eval()
+    nemo_model, _ = PoseModel.load(out / "nemo" / "model.pt")
+    nemo_model.eval()
+    mq = matching_quality(
+        {
+            "ImageNet features": fresh.backbone.pretrained_features,
+            f"NeMo, {shots} labels": nemo_model.features,
+            f"NVSM, {shots} labels": nvsm_model.features,
+        },
+        split,
+        nvsm_model.mesh,
+        nvsm_model.crop_camera(),
+        records=test0,
+        n_anchors=prof.matching_anchors,
+        seed=seed,
+        progress=progress,
+    )
+    write_json(out / "matching.json", mq, "matching report")
+    plot_matching(mq, out / "matching.png", f"Matching quality: {mq['n_anchors']} anchors, {mq['pool']} test L0 images")
 
 
 def demo_command(
@@ -239,6 +261,28 @@ def write_report(
         res["NVSM"]["by_occlusion"][levels[0]]["acc_pi_6"] - res["NeMo"]["by_occlusion"][levels[0]]["acc_pi_6"]
     )
     lines += ["", f"NVSM - NeMo at {levels[0]}: **{gap:+.1f} points** of Acc@pi/6.", ""]
+    lines += _em_lines(em)
+    lines += _matching_lines(mq)
+    lines += [
+        "",
+        "## Poses and features",
+        "",
+        "Test crops: ground truth (white), NeMo's and NVSM's predictions (red; the front face green):",
+        "",
+        "![overlays](overlays.png)",
+        "",
+        "PCA of NVSM's features and of its mesh features rendered at the true pose:",
+        "",
+        "![pca](pca.png)",
+    ]
+    lines += settings_lines("Machine and time", times, asdict(prof))
+    path = write_text(out / "report.md", "\n".join(lines), "demo report")
+    return path
+
+
+def _em_lines(em: list[dict[str, Any]]) -> list[str]:
+    """Markdown: NVSM's EM rounds (``em_log.jsonl`` rows) and the pseudo-labels' accuracy over them."""
+    lines: list[str] = []
     accs = [row["pseudo_acc_pi_6"] for row in em if row.get("pseudo_acc_pi_6") is not None]
     lines += [
         "## EM rounds",
@@ -266,6 +310,12 @@ def write_report(
             "(best), "
             f"{100 * pooled:.1f}% over all pseudo-labels.",
         ]
+    return lines
+
+
+def _matching_lines(mq: dict[str, Any]) -> list[str]:
+    """Markdown: the matching quality curves (``matching.json``)."""
+    lines: list[str] = []
     lines += [
         "",
         "## Matching quality",
@@ -284,18 +334,4 @@ def write_report(
         lines.append(f"| {name}, mean | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
     for name, ys in mq.get("median_curves", {}).items():
         lines.append(f"| {name}, median | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
-    lines += [
-        "",
-        "## Poses and features",
-        "",
-        "Test crops: ground truth (white), NeMo's and NVSM's predictions (red; the front face green):",
-        "",
-        "![overlays](overlays.png)",
-        "",
-        "PCA of NVSM's features and of its mesh features rendered at the true pose:",
-        "",
-        "![pca](pca.png)",
-    ]
-    lines += settings_lines("Machine and time", times, asdict(prof))
-    path = write_text(out / "report.md", "\n".join(lines), "demo report")
-    return path
+    return lines

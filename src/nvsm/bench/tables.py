@@ -85,7 +85,21 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     def star(rs) -> str:
         return "*" if missing and not want <= {(r["category"], r["seed"]) for r in rs} else ""
 
-    lines += [
+    lines += _table1(recs, methods, shots, star)
+    lines += _per_category(recs, methods, shots, cats, star)
+    lines += _against_nvsm(recs, methods, shots)
+    lines += _table2(recs, methods, shots, levels, star)
+    lines += _pseudo_lines(res, planned)
+    lines += _tail_lines(res)
+    (out / "tables.md").write_text("\n".join(lines))
+    if recs:  # nothing to plot before a run has finished
+        _plots(recs, methods, shots, levels, out)
+    return out / "tables.md"
+
+
+def _table1(recs, methods, shots, star) -> list[str]:
+    """Markdown: table 1, the mean over categories at L0 per budget (``star`` marks partial means)."""
+    lines = [
         "## Table 1: mean over categories, L0",
         "",
         "| method | " + " | ".join(f"{s} labels: Acc@pi/6 | Acc@pi/18 | median (deg)" for s in shots) + " |",
@@ -105,7 +119,12 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
                 else ["-"] * 3
             )
         lines.append(f"| {get_method(m).title} | " + " | ".join(cells) + " |")
-    lines += [
+    return lines
+
+
+def _per_category(recs, methods, shots, cats, star) -> list[str]:
+    """Markdown: Acc@pi/6 at L0 per category, method and budget."""
+    lines = [
         "",
         "## Per category: Acc@pi/6 (%) at L0",
         "",
@@ -121,9 +140,13 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
                 + " | ".join(f"{100 * v:.1f}" if not math.isnan(v) else "-" for v in vals)
                 + (f" | {100 * _mean(vals):.1f}{star(rs)} |" if rs else " | - |")
             )
-    lines += _against_nvsm(recs, methods, shots)
+    return lines
+
+
+def _table2(recs, methods, shots, levels, star) -> list[str]:
+    """Markdown: table 2, Acc@pi/6 per occlusion level (and the share of L0 kept at the top level)."""
     top = levels[-1] if levels else 0  # no level without a finished run (every run failed)
-    lines += [
+    lines = [
         "",
         "## Table 2: Acc@pi/6 (%) per occlusion level, mean over categories",
         "",
@@ -144,7 +167,12 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
                     else "-"
                 )
             lines.append(f"| {get_method(m).title} | {s} | " + " | ".join(cells) + " |")
-    order = {j.key: i for i, j in enumerate(plan_jobs(cfg))}
+    return lines
+
+
+def _pseudo_lines(res: dict[str, Any], planned: list) -> list[str]:
+    """Markdown: every finished run's pseudo-labels (in plan order, re-runs included)."""
+    order = {j.key: i for i, j in enumerate(planned)}
     pl = sorted(
         (
             (k, run)
@@ -153,27 +181,34 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
         ),
         key=lambda kv: order.get(kv[0], len(order)),
     )  # in the order the runs are planned, re-runs included
-    if pl:
-        lines += [
-            "",
-            "## Pseudo-labels (training pool; accuracy against the ground truth the training never sees)",
-            "",
-            "| run | pseudo-labelled | within pi/6 (%) | median error (deg) |",
-            "|---|---|---|---|",
-        ]
-        for k, run in pl:
-            seen = set()
-            for r in run["records"]:
-                p = r["pseudo"]
-                if r["category"] in seen or not p:
-                    continue
-                seen.add(r["category"])
-                acc = f"{100 * p['pseudo_acc_pi_6']:.1f}" if p.get("pseudo_acc_pi_6") is not None else "-"
-                med = f"{p['pseudo_median_error_deg']:.1f}" if p.get("pseudo_median_error_deg") is not None else "-"
-                lines.append(
-                    f"| {k}{'' if k.split('/')[1] != 'all' else ' ' + r['category']} | {p.get('n_pseudo')} / "
-                    f"{p.get('pool')} | {acc} | {med} |"
-                )
+    if not pl:
+        return []
+    lines = [
+        "",
+        "## Pseudo-labels (training pool; accuracy against the ground truth the training never sees)",
+        "",
+        "| run | pseudo-labelled | within pi/6 (%) | median error (deg) |",
+        "|---|---|---|---|",
+    ]
+    for k, run in pl:
+        seen = set()
+        for r in run["records"]:
+            p = r["pseudo"]
+            if r["category"] in seen or not p:
+                continue
+            seen.add(r["category"])
+            acc = f"{100 * p['pseudo_acc_pi_6']:.1f}" if p.get("pseudo_acc_pi_6") is not None else "-"
+            med = f"{p['pseudo_median_error_deg']:.1f}" if p.get("pseudo_median_error_deg") is not None else "-"
+            lines.append(
+                f"| {k}{'' if k.split('/')[1] != 'all' else ' ' + r['category']} | {p.get('n_pseudo')} / "
+                f"{p.get('pool')} | {acc} | {med} |"
+            )
+    return lines
+
+
+def _tail_lines(res: dict[str, Any]) -> list[str]:
+    """Markdown: the failed runs, the summed run time and the machine."""
+    lines = []
     failed = [k for k, run in res["runs"].items() if run["status"] != "ok"]
     if failed:
         lines += ["", f"Failed runs ({len(failed)}): " + ", ".join(failed) + " (see their error.txt)."]
@@ -181,17 +216,13 @@ def write_tables(res: dict[str, Any], out: Path, cfg: BenchConfig) -> Path:
     mach = next((run["machine"] for run in res["runs"].values() if "machine" in run), {})
     shared = any(ran_beside_others(run) for run in res["runs"].values())
     side = " (some ran side by side, `parallel`, each on a share of the threads: their times overlap)" if shared else ""
-    lines += [
+    return lines + [
         "",
         f"Run time summed over the runs: {secs / 60:.1f} minutes{side}, on {mach.get('cpus')} CPUs "
         f"({mach.get('processor')}, GPU: {mach.get('cuda')}); "
         f"results in `results.json`, plots `accuracy_vs_labels.png`, `accuracy_vs_occlusion.png`.",
         "",
     ]
-    (out / "tables.md").write_text("\n".join(lines))
-    if recs:  # nothing to plot before a run has finished
-        _plots(recs, methods, shots, levels, out)
-    return out / "tables.md"
 
 
 def ran_beside_others(run: dict[str, Any]) -> bool:
