@@ -13,6 +13,11 @@ Stages (each skipped when its output exists, so an interrupted demo resumes wher
 6. ``report.md``: the table, the EM plot, the matching plot and the overlays, with the machine,
    the settings and the time of every stage.
 
+The profiles (``default``, ``quick``) are the experiments ``demo/default`` and ``demo/quick`` of
+:mod:`nvsm.experiments` (:class:`~nvsm.experiments.demo.DemoProfile`); their two runs train and are
+evaluated through the method registry (:meth:`nvsm.methods.Method.fit`, :meth:`nvsm.methods.Method.load`),
+and ``config.yaml``, written before anything else, holds the profile and both runs' resolved settings.
+
 With ``device="cuda"`` (``nvsm demo --device cuda``) stages 2-4 run on the GPU (training,
 feature extraction, pose estimation: :mod:`nvsm.devices`); the analyses of stage 5 run on the CPU.
 """

@@ -36,6 +36,13 @@ interrupted demo resumes):
    machine, the command, the data and the settings; with ``write_docs`` the same page also goes
    there.
 
+The profiles are the experiments ``demo-real/default`` and ``demo-real/quick`` of :mod:`nvsm.experiments`
+(:class:`~nvsm.experiments.demo_real.RealDemoProfile`); every model is a run of the method registry
+(:meth:`RealDemoProfile.runs <nvsm.experiments.demo_real.RealDemoProfile.runs>`), trained with
+:meth:`nvsm.methods.Method.fit` and evaluated through :meth:`nvsm.methods.Method.load`. ``config.yaml``
+is written first (the profile and the command's settings), then again with every run's resolved
+settings once the data are there, before any model trains.
+
 Only the ``nvsm-kitti7`` model uses real labels (7 KITTI training cars); the web photos' labels and
 the held-out KITTI cars only score the finished models.
 """

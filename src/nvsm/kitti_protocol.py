@@ -8,7 +8,8 @@ labelled cars, the rest of the training cars unlabelled, scored on held-out test
     <out>/summary.json          the scores of every run (kitti_scores)
     <out>/report.md             the same as a table, with the command, data, machine and settings
 
-Training follows a profile (:data:`PROFILES`; ``default`` is ``nvsm demo --real``'s: the ImageNet
+Training follows a profile (:data:`PROFILES`, the experiments ``kitti-protocol/<name>`` of
+:mod:`nvsm.experiments`; ``default`` is ``nvsm demo --real``'s: the ImageNet
 trunk frozen, NeMo 300 steps, NVSM 300 warm-up steps on the labels then 3 EM rounds of 100 steps
 with the pool of unlabelled cars; ``short``: half of it, NeMo 150 steps, NVSM 150 warm-up steps
 and 2 rounds of 60). NeMo trains on every record of the dataset's ``train`` split
@@ -29,59 +30,25 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from nvsm.data.format import Dataset
-from nvsm.data.protocol import POOL_SPLIT, protocol_dataset
+from nvsm.data.protocol import protocol_dataset
+from nvsm.experiments import write_experiment_config
+from nvsm.experiments.kitti import METHODS, PROFILES, ProtocolProfile, fewshot_run
 from nvsm.io import load_checkpoint, machine, write_json, write_text
 from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig, train_nvsm
 from nvsm.report import provenance_lines
-from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
+from nvsm.train import evaluate, metrics_markdown
 
 log = logging.getLogger(__name__)
 
-METHODS = ("nemo", "nvsm")
 SHOTS = (7, 20, 50)
 """The paper's KITTI budgets."""
 WRONG_WAY_DEG = 150.0
 """A car whose rotation error exceeds this is counted as read the wrong way round."""
-
-
-@dataclass
-class ProtocolProfile:
-    """How the protocol's models train (``default``: ``nvsm demo --real``'s settings)."""
-
-    name: str
-    nemo_steps: int = 300
-    """NeMo's training steps (batches) on the labelled split."""
-    warmup_steps: int = 300
-    """NVSM's steps on the labelled split before its first round (0: the paper's ImageNet start)."""
-    rounds: int = 3
-    steps_per_round: int = 100
-    freeze_stages: int = -1
-    """:attr:`nvsm.train.TrainConfig.freeze_stages` (-1: the whole ImageNet trunk frozen)."""
-    train_kwargs: dict[str, Any] = field(default_factory=dict)
-    """More :class:`nvsm.train.TrainConfig` fields (tests: tiny random models)."""
-    nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
-    """More :class:`nvsm.nvsm.NVSMConfig` fields (e.g. the real-pool options)."""
-
-
-PROFILES = {
-    "default": ProtocolProfile("default"),
-    "short": ProtocolProfile("short", nemo_steps=150, warmup_steps=150, rounds=2, steps_per_round=60),
-    "quick": ProtocolProfile(
-        "quick",
-        nemo_steps=4,
-        warmup_steps=2,
-        rounds=1,
-        steps_per_round=3,
-        train_kwargs=dict(batch_size=8, dim=32, n_vertices=300, clutter_size=128, bg_per_image=4),
-        nvsm_kwargs=dict(elevation_offsets_deg=(0.0,)),
-    ),
-}
 
 
 def binomial_se(p: float, n: int) -> float:
@@ -125,44 +92,14 @@ def _finished(run: Path) -> bool:
 def train_fewshot(
     method: str, data: str | Path, run: str | Path, prof: ProtocolProfile, seed: int = 0, progress: bool = True
 ) -> Path:
-    """Train ``method`` (``nemo`` or ``nvsm``) on a protocol dataset into the run folder ``run``.
+    """Train ``method`` (``nemo`` or ``nvsm``) on a protocol dataset into the run folder ``run``,
+    through the method registry (the run of :func:`nvsm.experiments.kitti.fewshot_run`).
 
     Raises:
         ValueError: an unknown method.
     """
-    if method not in METHODS:
-        raise ValueError(f"method: must be one of {METHODS}, got {method!r}")
-    data = Path(data)
-    base = dict(
-        data=str(data),
-        category=_category(data),
-        shots=None,
-        seed=seed,
-        split_seed=seed,
-        freeze_stages=prof.freeze_stages,
-        **prof.train_kwargs,
-    )
-    if method == "nemo":
-        n_train = len(Dataset(data).split(base["category"], "train").records)
-        bs = base.get("batch_size", TrainConfig.batch_size)
-        epochs = max(1, -(-prof.nemo_steps * bs // n_train))  # ceil(steps * batch / images)
-        return train(TrainConfig(method="nemo", epochs=epochs, **base), run, progress=progress)
-    ncfg = NVSMConfig(
-        rounds=prof.rounds,
-        steps_per_round=prof.steps_per_round,
-        warmup_steps=prof.warmup_steps,
-        initial_features="model" if prof.warmup_steps > 0 else "imagenet",
-        **prof.nvsm_kwargs,
-    )
-    cfg = TrainConfig(method="nvsm", **base)
-    return train_nvsm(cfg, ncfg, run, progress=progress, unlabelled=data, unlabelled_split=POOL_SPLIT)
-
-
-def _category(data: Path) -> str:
-    cats = Dataset(data).categories
-    if len(cats) != 1:
-        raise ValueError(f"{data}: a protocol dataset holds one category, this one has {cats}")
-    return cats[0]
+    fewshot_run(method, data, prof, seed).fit(Path(run), progress=progress)
+    return Path(run)
 
 
 def evaluate_test(run: Path, data: Path, progress: bool = True) -> dict[str, Any]:
@@ -273,6 +210,9 @@ def run_protocol(
         raise ValueError(f"--methods: unknown {bad}; choose from {METHODS}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    context = dict(real=str(real), shots=list(shots), methods=list(methods), seed=seed)
+    context.update(extra_labelled=[str(p) for p in extra_labelled], extra_unlabelled=[str(p) for p in extra_unlabelled])
+    write_experiment_config(out, prof, **context)
     rows = []
     for n in shots:
         data = ensure_protocol_data(

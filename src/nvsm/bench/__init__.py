@@ -21,6 +21,11 @@ against occlusion level). Methods:
 * ``nemo``: NeMo with the same protocol;
 * ``nvsm``: NVSM's EM (:mod:`nvsm.nvsm`).
 
+A profile is an experiment of the registry :mod:`nvsm.experiments` (``bench/<profile>``): each job
+resolves into a run of the method registry (:func:`job_run`) trained with
+:meth:`nvsm.methods.Method.fit` and evaluated through :meth:`nvsm.methods.Method.load`; ``<out>/config.yaml``,
+written before anything trains, holds the profile and every run's resolved configuration.
+
 Runs go one after another, side by side in processes (``parallel``), one per GPU (``devices``), or
 as SLURM jobs through submitit (``executor``; :mod:`nvsm.bench.launch`). Finished runs are skipped
 on a re-run; a failing run is recorded with ``status: failed`` and the rest go on. The configuration
@@ -33,6 +38,7 @@ from nvsm.bench.launch import EXECUTORS, SLURM_SETTINGS, check_launch, parse_dev
 from nvsm.bench.plan import (
     VOLATILE,
     config_classes,
+    job_run,
     legacy_settings,
     library_default,
     method_configs,
@@ -59,6 +65,7 @@ __all__ = [
     "check_launch",
     "config_classes",
     "flat_records",
+    "job_run",
     "legacy_settings",
     "library_default",
     "method_configs",

@@ -9,6 +9,7 @@ into the runs it trains, each a registered method with its typed configuration o
     bench/<profile>   BenchConfig (nvsm/configs/bench/<profile>.yaml): methods x categories x budgets x seeds
     demo/<profile>    DemoProfile: NeMo and NVSM from the same few labels (default, quick)
     demo-real/<prof>  RealDemoProfile: five models of cars measured on real photos (default, quick)
+    kitti-protocol/<prof>  ProtocolProfile: NeMo and NVSM from 7/20/50 real KITTI labels (default, short, quick)
 
 Settings an experiment does not name are the library defaults (the configuration classes' own:
 one default per setting). :func:`list_experiments` lists the names, :func:`get_experiment` gives
@@ -27,11 +28,14 @@ from nvsm.experiments.demo import PROFILES as DEMO_PROFILES
 from nvsm.experiments.demo import DemoProfile
 from nvsm.experiments.demo_real import PROFILES as REAL_DEMO_PROFILES
 from nvsm.experiments.demo_real import RealDemoProfile
+from nvsm.experiments.kitti import PROFILES as PROTOCOL_PROFILES
+from nvsm.experiments.kitti import ProtocolProfile
 
 __all__ = [
     "BenchConfig",
     "DemoProfile",
     "Experiment",
+    "ProtocolProfile",
     "RealDemoProfile",
     "Run",
     "check_section",
@@ -81,6 +85,8 @@ def _register_builtin() -> None:
         register_experiment(f"demo/{name}", lambda prof=prof: copy.deepcopy(prof))
     for name, prof in REAL_DEMO_PROFILES.items():
         register_experiment(f"demo-real/{name}", lambda prof=prof: copy.deepcopy(prof))
+    for name, prof in PROTOCOL_PROFILES.items():
+        register_experiment(f"kitti-protocol/{name}", lambda prof=prof: copy.deepcopy(prof))
 
 
 _register_builtin()

@@ -3,7 +3,7 @@ runs of the method registry (:meth:`DemoProfile.runs`)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -29,6 +29,7 @@ class DemoProfile(Experiment):
     data_train: int
     """Rendered training images per occlusion level when the demo builds a small car-only set (``quick``)."""
     data_test: int
+    _: KW_ONLY  # the rest by name
     nemo_steps: int
     """NeMo's training steps (epochs of the few labels: one step each when ``shots`` <= batch size)."""
     nvsm_rounds: int | None

@@ -3,15 +3,15 @@ labels (one also from 7 real KITTI labels), as runs of the method registry (:met
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
 from nvsm.data.format import Dataset
 from nvsm.data.photos import convert_photos
-from nvsm.data.protocol import POOL_SPLIT
 from nvsm.data.synth import SynthConfig
 from nvsm.experiments.base import Experiment, Run, check_section
+from nvsm.experiments.kitti import ProtocolProfile, fewshot_run
 from nvsm.methods import Task
 from nvsm.nvsm import NVSMConfig
 from nvsm.pose import PoseConfig
@@ -40,6 +40,7 @@ class RealDemoProfile(Experiment):
     data_train: int
     """Rendered training images when the demo builds the rendered data (``quick``: a small set)."""
     data_test: int
+    _: KW_ONLY  # the rest by name
     nemo_steps: int
     """NeMo's training steps (batches) on all rendered labels."""
     nvsm_shots: int
@@ -171,30 +172,19 @@ class RealDemoProfile(Experiment):
     def _kitti7_run(self, data: Path, nvsm_kwargs: dict[str, Any]) -> Run:
         """NVSM on the protocol dataset ``data`` (:func:`nvsm.kitti_protocol.ensure_protocol_data`:
         its ``train`` split the labels, its pool split the unlabelled cars and photos), seeded with
-        :attr:`kitti_seed` (the settings of :func:`nvsm.kitti_protocol.train_fewshot`)."""
+        :attr:`kitti_seed`: :func:`~nvsm.experiments.kitti.fewshot_run` with this profile's steps."""
         warm, rounds, steps = self.kitti_steps
         skip = ("data", "category", "seed", "split_seed", "freeze_stages")
-        extra = {k: v for k, v in self.train_kwargs.items() if k not in skip}
-        s = self.kitti_seed
-        cfg = TrainConfig(
-            data=str(data),
-            category="car",  # a protocol dataset holds the KITTI cars
-            method="nvsm",
-            shots=None,
-            seed=s,
-            split_seed=s,
-            freeze_stages=self.freeze_stages,
-            **extra,
-        )
-        ncfg = NVSMConfig(
+        kprof = ProtocolProfile(
+            "demo",
+            warmup_steps=warm,
             rounds=rounds,
             steps_per_round=steps,
-            warmup_steps=warm,
-            initial_features="model" if warm > 0 else "imagenet",
-            **nvsm_kwargs,
+            freeze_stages=self.freeze_stages,
+            train_kwargs={k: v for k, v in self.train_kwargs.items() if k not in skip},
+            nvsm_kwargs=nvsm_kwargs,
         )
-        task = Task(str(data), ("car",), None, s, unlabelled=str(data), unlabelled_split=POOL_SPLIT)
-        return Run("nvsm-kitti7", "nvsm", task, {"train": cfg, "nvsm": ncfg})
+        return fewshot_run("nvsm", data, kprof, self.kitti_seed, category="car", folder="nvsm-kitti7")
 
 
 def _placeholder(opts: dict[str, Any]) -> dict[str, Any]:

@@ -216,8 +216,13 @@ def list_methods() -> list[str]:
 
 
 def trainable_methods() -> list[str]:
-    """The registered methods that ``nvsm train`` trains (those implementing :meth:`Method.run_configs`)."""
-    return [m for m, obj in _REGISTRY.items() if type(obj).run_configs is not Method.run_configs]
+    """The registered methods that ``nvsm train`` trains (those implementing :meth:`Method.run_configs`,
+    or :meth:`Method.train` itself)."""
+    return [
+        m
+        for m, obj in _REGISTRY.items()
+        if type(obj).run_configs is not Method.run_configs or type(obj).train is not Method.train
+    ]
 
 
 def pose_model_methods() -> list[str]:
