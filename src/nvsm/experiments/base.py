@@ -93,4 +93,5 @@ def write_experiment_config(
     if runs:
         doc["runs"] = runs
     doc = json.loads(json_text(doc, default=json_default))
+    Path(out).mkdir(parents=True, exist_ok=True)
     return write_text(Path(out) / "config.yaml", yaml.safe_dump(doc, sort_keys=False), "experiment configuration")
