@@ -8,7 +8,8 @@ labelled cars, the rest of the training cars unlabelled, scored on held-out test
     <out>/summary.json          the scores of every run (kitti_scores)
     <out>/report.md             the same as a table, with the command, data, machine and settings
 
-Training follows a profile (:data:`PROFILES`; ``default`` is ``nvsm demo --real``'s: the ImageNet
+Training follows a profile (:data:`PROFILES`, the experiments ``kitti-protocol/<name>`` of
+:mod:`nvsm.experiments`; ``default`` is ``nvsm demo --real``'s: the ImageNet
 trunk frozen, NeMo 300 steps, NVSM 300 warm-up steps on the labels then 3 EM rounds of 100 steps
 with the pool of unlabelled cars; ``short``: half of it, NeMo 150 steps, NVSM 150 warm-up steps
 and 2 rounds of 60). NeMo trains on every record of the dataset's ``train`` split
@@ -33,14 +34,14 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from nvsm.configs.kitti_protocol import METHODS, PROFILES, SHOTS, ProtocolProfile
 from nvsm.data.format import Dataset
-from nvsm.data.protocol import POOL_SPLIT, protocol_dataset
+from nvsm.data.protocol import protocol_dataset
+from nvsm.experiments import write_experiment_config
+from nvsm.experiments.kitti import METHODS, PROFILES, SHOTS, ProtocolProfile, fewshot_run
 from nvsm.io import load_checkpoint, machine, write_json, write_text
 from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig, train_nvsm
 from nvsm.report import provenance_lines
-from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
+from nvsm.train import evaluate, metrics_markdown
 
 log = logging.getLogger(__name__)
 
@@ -89,44 +90,14 @@ def _finished(run: Path) -> bool:
 def train_fewshot(
     method: str, data: str | Path, run: str | Path, prof: ProtocolProfile, seed: int = 0, progress: bool = True
 ) -> Path:
-    """Train ``method`` (``nemo`` or ``nvsm``) on a protocol dataset into the run folder ``run``.
+    """Train ``method`` (``nemo`` or ``nvsm``) on a protocol dataset into the run folder ``run``,
+    through the method registry (the run of :func:`nvsm.experiments.kitti.fewshot_run`).
 
     Raises:
         ValueError: an unknown method.
     """
-    if method not in METHODS:
-        raise ValueError(f"method: must be one of {METHODS}, got {method!r}")
-    data = Path(data)
-    base = dict(
-        data=str(data),
-        category=_category(data),
-        shots=None,
-        seed=seed,
-        split_seed=seed,
-        freeze_stages=prof.freeze_stages,
-        **prof.train_kwargs,
-    )
-    if method == "nemo":
-        n_train = len(Dataset(data).split(base["category"], "train").records)
-        bs = base.get("batch_size", TrainConfig.batch_size)
-        epochs = max(1, -(-prof.nemo_steps * bs // n_train))  # ceil(steps * batch / images)
-        return train(TrainConfig(method="nemo", epochs=epochs, **base), run, progress=progress)
-    ncfg = NVSMConfig(
-        rounds=prof.rounds,
-        steps_per_round=prof.steps_per_round,
-        warmup_steps=prof.warmup_steps,
-        initial_features="model" if prof.warmup_steps > 0 else "imagenet",
-        **prof.nvsm_kwargs,
-    )
-    cfg = TrainConfig(method="nvsm", **base)
-    return train_nvsm(cfg, ncfg, run, progress=progress, unlabelled=data, unlabelled_split=POOL_SPLIT)
-
-
-def _category(data: Path) -> str:
-    cats = Dataset(data).categories
-    if len(cats) != 1:
-        raise ValueError(f"{data}: a protocol dataset holds one category, this one has {cats}")
-    return cats[0]
+    fewshot_run(method, data, prof, seed).fit(Path(run), progress=progress)
+    return Path(run)
 
 
 def evaluate_test(run: Path, data: Path, progress: bool = True) -> dict[str, Any]:
@@ -237,6 +208,9 @@ def run_protocol(
         raise ValueError(f"--methods: unknown {bad}; choose from {METHODS}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    context = dict(real=str(real), shots=list(shots), methods=list(methods), seed=seed)
+    context.update(extra_labelled=[str(p) for p in extra_labelled], extra_unlabelled=[str(p) for p in extra_unlabelled])
+    write_experiment_config(out, prof, **context)
     rows = []
     for n in shots:
         data = ensure_protocol_data(

@@ -8,7 +8,7 @@ import logging
 from pathlib import Path
 
 from nvsm.configs.kitti_protocol import METHODS as PROTOCOL_METHODS
-from nvsm.configs.kitti_protocol import PROFILES as PROTOCOL_PROFILES
+from nvsm.configs.kitti_protocol import PROFILE_NAMES as PROTOCOL_PROFILES
 from nvsm.configs.kitti_protocol import SHOTS as PROTOCOL_SHOTS
 from nvsm.configs.launch import EXECUTORS
 
