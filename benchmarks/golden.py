@@ -97,7 +97,12 @@ from typing import Any
 log = logging.getLogger("golden")
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_SHARED = Path(os.environ.get("NVSM_SHARED", str(REPO.parent / "shared")))
+DEFAULT_SHARED = Path(
+    os.environ.get("NVSM_SHARED")
+    or next((str(p) for p in (REPO.parent / "shared", REPO.parent.parent / "shared") if p.is_dir()), "../shared")
+)
+"""The shared data of demo-real: ``$NVSM_SHARED``, else ``../shared`` beside the repository or beside
+its folder (a worktree under ``/work/wt``)."""
 FORMAT = 1
 """Version of the files this script writes (``manifest.json``)."""
 
@@ -599,7 +604,7 @@ def stage_demo(ws: Workspace) -> dict[str, Any]:
 
 def stage_demo_real(ws: Workspace) -> dict[str, Any]:
     if ws.shared is None or not ws.shared.is_dir():
-        raise RuntimeError(f"demo-real needs the shared data folder (--shared; {ws.shared} is not one)")
+        raise RuntimeError(f"demo-real needs the shared data folder: --shared DIR or $NVSM_SHARED ({DEFAULT_SHARED})")
     ws.nvsm(Commands.DEMO_REAL)
     return {**_datasets(ws), **ws.folder(ws.work / "runs" / "demo-real", "demo-real", "demo-real", keep_values=False)}
 
