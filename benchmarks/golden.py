@@ -113,6 +113,9 @@ VOLATILE = re.compile(
 """Keys whose values vary between two runs of the same code (times, memory, dates, hosts, pids);
 dropped wherever they occur. ``max_minutes`` (a setting, the same in both) goes with them."""
 
+VOLATILE_LINE = re.compile(r"(?i)(^- machine:|run time|\b\d+(\.\d+)?\s*(s|sec|secs|seconds|min|minutes|h|hours)\b)")
+"""Lines of a markdown table page that carry the machine or a duration (dropped from ``tables.md``)."""
+
 RUN_FILES = {
     "json": ("*.json",),
     "jsonl": ("*.jsonl",),
@@ -584,8 +587,13 @@ def stage_classifiers(ws: Workspace) -> dict[str, Any]:
 def stage_bench(ws: Workspace) -> dict[str, Any]:
     items = _bench(ws, "golden-bench", ["spec", "gene", "nemo", "nvsm"], keep_values=False)
     tables = ws.work / "runs" / "golden-bench" / "tables.md"
-    items["bench/tables.md"] = clean(tables.read_text().splitlines(), ws.subs)
+    items["bench/tables.md"] = table_lines(clean(tables.read_text().splitlines(), ws.subs))
     return items
+
+
+def table_lines(lines: list[str]) -> list[str]:
+    """A markdown page's lines without those of :data:`VOLATILE_LINE`."""
+    return [x for x in lines if not VOLATILE_LINE.search(x)]
 
 
 def _datasets(ws: Workspace, exclude: tuple[str, ...] = ()) -> dict[str, Any]:
