@@ -195,7 +195,9 @@ def test_config_classes_live_in_torch_free_modules_and_keep_their_old_names():
     assert TrainConfig is C.TrainConfig and NVSMConfig is C.NVSMConfig and PoseConfig is C.PoseConfig
     assert ClassifierConfig is C.ClassifierConfig and nvsm.detect.DetectConfig is C.DetectConfig
     assert nvsm.app.ServeConfig is C.ServeConfig
-    assert nvsm.kitti_protocol.PROFILES is C.kitti_protocol.PROFILES
+    assert (
+        nvsm.kitti_protocol.METHODS is C.kitti_protocol.METHODS and nvsm.kitti_protocol.SHOTS is C.kitti_protocol.SHOTS
+    )
     assert PoseConfig.nemo().steps == 300 and PoseConfig().initial_poses().shape == (144, 4)
 
 
