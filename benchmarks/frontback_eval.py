@@ -21,9 +21,9 @@ from pathlib import Path
 
 from nvsm.api import load_run
 from nvsm.data.format import Dataset
+from nvsm.evaluation import evaluate
 from nvsm.io import write_json
 from nvsm.pose import PoseConfig
-from nvsm.train import evaluate
 
 
 def main() -> None:

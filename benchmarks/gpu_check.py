@@ -46,11 +46,13 @@ from nvsm.data.assets import missing_requirements
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo import PROFILES
+from nvsm.devices import check_device
+from nvsm.evaluation import evaluate
 from nvsm.io import json_text, machine, read_jsonl
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, train_nvsm
 from nvsm.pose import PoseConfig
-from nvsm.train import TrainConfig, check_device, evaluate, train
+from nvsm.train import TrainConfig, train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_MODEL = dict(pretrained=False, dim=16, n_vertices=300, clutter_size=64, bg_per_image=4, batch_size=4)

@@ -17,11 +17,12 @@ import time
 import torch
 
 from nvsm.data.format import Dataset
+from nvsm.devices import peak_rss_mb
+from nvsm.evaluation import extract_features
 from nvsm.geometry import pose_error, pose_metrics
 from nvsm.io import json_text
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig
-from nvsm.train import extract_features, peak_rss_mb
 
 
 def main(argv=None) -> dict:

@@ -36,6 +36,7 @@ from nvsm.cli import main
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.devices import feature_autocast
+from nvsm.evaluation import evaluate
 from nvsm.geometry import make_poses, pose_error
 from nvsm.mesh import CATEGORY_DIMENSIONS
 from nvsm.model import ModelConfig, PoseModel
@@ -43,7 +44,7 @@ from nvsm.nvsm import NVSMConfig, azimuth_offsets, score_poses, train_nvsm
 from nvsm.pose import PoseConfig
 from nvsm.render import get_rasterizer, gl_available, gl_error, rasterize
 from nvsm.render.raster_torch import TorchRasterizer
-from nvsm.train import TrainConfig, evaluate, train, vertex_targets
+from nvsm.train import TrainConfig, train, vertex_targets
 
 SRC = Path(nvsm.__file__).parent
 HAS_CUDA = torch.cuda.is_available()

@@ -352,10 +352,12 @@ def test_fit_anchors_is_eq7_on_imagenet_features(tiny_data, tmp_path):
     """The anchors method: features are the trunk's ImageNet maps (152 channels at strides 8+16), the
     vertex bank is eq. 7's mean over the labelled views (mirrored ones included), the clutter bank
     holds background cells, and the run evaluates like any other."""
+    from nvsm.data.images import PoseImages
+    from nvsm.data.splits import select_records
+    from nvsm.evaluation import evaluate, extract
     from nvsm.model import PoseModel
     from nvsm.nvsm import anchor_mesh_features, anchor_views, fit_anchors
     from nvsm.pose import PoseConfig
-    from nvsm.train import PoseImages, evaluate, extract, select_records
 
     cfg = tcfg(tiny_data, shots=None, method="anchors")
     run = fit_anchors(cfg, tmp_path / "anch", progress=False)

@@ -11,11 +11,12 @@ import torch
 from nvsm.cli import main
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.evaluation import evaluate
 from nvsm.geometry import pose_error, project_points
 from nvsm.mesh import vertex_visibility
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig
-from nvsm.train import TrainConfig, evaluate, train
+from nvsm.train import TrainConfig, train
 
 
 @pytest.fixture(scope="module")

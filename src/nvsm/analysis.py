@@ -26,10 +26,10 @@ import torch
 
 from nvsm.data.format import Annotation, Split
 from nvsm.data.images import PoseImages
+from nvsm.evaluation import extract
 from nvsm.geometry import make_poses, pose_error
 from nvsm.nvsm import anchor_mesh_features, score_poses
 from nvsm.render import render_features
-from nvsm.train import extract
 from nvsm.viz import draw_cuboid, pca_rgb, save_figure, save_grid
 
 log = logging.getLogger(__name__)

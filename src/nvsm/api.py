@@ -57,7 +57,9 @@ from nvsm.config import RunConfig
 from nvsm.data.format import CROP_SIZES, Dataset, crop_size, open_photo
 from nvsm.data.photos import clip_box, default_focal, photo_crop, reference_box
 from nvsm.detect import Detector
+from nvsm.devices import check_device as train_check_device
 from nvsm.devices import feature_autocast
+from nvsm.evaluation import evaluate as evaluate_model
 from nvsm.geometry import (
     CANONICAL_DISTANCE,
     CANONICAL_FOCAL,
@@ -71,8 +73,6 @@ from nvsm.methods import get_method, pose_model_methods
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.threads import cpu_threads
-from nvsm.train import check_device as train_check_device
-from nvsm.train import evaluate as evaluate_model
 
 log = logging.getLogger(__name__)
 

@@ -30,12 +30,14 @@ from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_mat
 from nvsm.config import RunConfig
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.devices import check_device
+from nvsm.evaluation import evaluate, metrics_markdown
 from nvsm.io import load_checkpoint, machine, read_jsonl, write_json, write_text
 from nvsm.methods import get_method
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig
 from nvsm.report import provenance_lines, settings_lines, stage_times
-from nvsm.train import TrainConfig, check_device, evaluate, metrics_markdown
+from nvsm.train import TrainConfig
 
 log = logging.getLogger(__name__)
 

@@ -57,13 +57,14 @@ from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo_real_report import LABELS, convert_description, em_rounds_lines, write_report_real
+from nvsm.evaluation import evaluate, metrics_markdown
 from nvsm.io import load_checkpoint, write_json, write_text
 from nvsm.kitti_protocol import ProtocolProfile, train_kitti7
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, fit_anchors, train_nvsm
 from nvsm.pose import PoseConfig
 from nvsm.report import stage_times
-from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
+from nvsm.train import TrainConfig, train
 
 __all__ = [
     "LABELS",

@@ -35,11 +35,12 @@ from typing import Any
 
 from nvsm.data.format import Dataset
 from nvsm.data.protocol import POOL_SPLIT, protocol_dataset
+from nvsm.evaluation import evaluate, metrics_markdown
 from nvsm.io import load_checkpoint, machine, write_json, write_text
 from nvsm.model import PoseModel
 from nvsm.nvsm import NVSMConfig, train_nvsm
 from nvsm.report import provenance_lines
-from nvsm.train import TrainConfig, evaluate, metrics_markdown, train
+from nvsm.train import TrainConfig, train
 
 log = logging.getLogger(__name__)
 

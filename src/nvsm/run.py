@@ -133,19 +133,34 @@ class RunDir:
         unit: what ``done`` counts: ``"epoch"`` or ``"round"`` (also the log rows' key).
         finished: set by :meth:`resume` when the run is already trained as far as asked.
         writes: whether this process writes the folder (rank 0; always in one process).
+        model_name: the final model's file (``model.pt``; the classifiers' ``classifier.pt``), whose
+            presence with enough units done makes a run finished.
     """
 
-    def __init__(self, path: str | Path, log_name: str = "log.jsonl", unit: str = "epoch", writes: bool = True) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        log_name: str = "log.jsonl",
+        unit: str = "epoch",
+        writes: bool = True,
+        model_name: str = "model.pt",
+    ) -> None:
         self.path = Path(path)
         self.log_name = log_name
         self.unit = unit
         self.finished = False
         self.writes = writes
+        self.model_name = model_name
 
     @classmethod
     @contextlib.contextmanager
     def open(
-        cls, path: str | Path, what: str = "nvsm train", log_name: str = "log.jsonl", unit: str = "epoch"
+        cls,
+        path: str | Path,
+        what: str = "nvsm train",
+        log_name: str = "log.jsonl",
+        unit: str = "epoch",
+        model_name: str = "model.pt",
     ) -> Iterator[RunDir]:
         """Hold the run folder ``path`` (created if missing) for this process while the block runs.
 
@@ -164,13 +179,13 @@ class RunDir:
                 raise ValueError(f"--out: {path} is a file, not a run folder; choose another path")
             with run_lock(path, what):
                 clean_temporaries(path)  # what a killed writer left (.checkpoint.pt.tmp-PID, ...)
-                yield cls(path, log_name, unit)
+                yield cls(path, log_name, unit, model_name=model_name)
             return
         if not dist.is_main():
             refused = dist.broadcast_object(None)
             if refused is not None:
                 raise RuntimeError(f"{path}: rank 0 could not open the run folder: {refused}")
-            yield cls(path, log_name, unit, writes=False)
+            yield cls(path, log_name, unit, writes=False, model_name=model_name)
             return
         with contextlib.ExitStack() as stack:
             try:
@@ -182,7 +197,7 @@ class RunDir:
                 dist.broadcast_object(str(exc) or type(exc).__name__)
                 raise
             dist.broadcast_object(None)
-            yield cls(path, log_name, unit)
+            yield cls(path, log_name, unit, model_name=model_name)
 
     @property
     def config_path(self) -> Path:
@@ -264,15 +279,16 @@ class RunDir:
 
     def _finished(self, done: int, target: int) -> bool:
         """Whether the run (``done`` units in its checkpoint) is finished for a call asking for
-        ``target``: it has ``model.pt`` and ``done >= target``; nothing is changed then.
+        ``target``: it has its final model (:attr:`model_name`, ``model.pt``) and ``done >= target``;
+        nothing is changed then.
 
         Raises:
-            ValueError: ``done > target`` without a ``model.pt``.
+            ValueError: ``done > target`` without a final model.
         """
         unit = f"{self.unit}s"
         if done < target:
             return False
-        if (self.path / "model.pt").exists():
+        if (self.path / self.model_name).exists():
             log.info(
                 "%s: already trained for %d %s (asked for %d); nothing to do (ask for more %s to continue)",
                 self.path,

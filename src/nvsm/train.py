@@ -1,4 +1,5 @@
-"""Contrastive training of the pose model on labelled images (NeMo), and its evaluation.
+"""Contrastive training of the pose model on labelled images (NeMo), through the engine
+(:mod:`nvsm.engine`); the evaluation is in :mod:`nvsm.evaluation`.
 
 One training step (NeMo's recipe, paper eqs. 4-5):
 
@@ -18,12 +19,9 @@ principal point mirrored. Every run folder holds ``config.json`` (the resolved c
 
 from __future__ import annotations
 
+import json
 import logging
-import math
-import resource
-import time
-from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -32,24 +30,46 @@ import torch
 from tqdm import tqdm
 
 from nvsm import dist
-from nvsm.data.format import Annotation, Dataset, DatasetError, Split
+from nvsm.data.format import Annotation, Dataset, Split
 from nvsm.data.images import PoseImages
 from nvsm.data.shapes import mesh_radial_for
 from nvsm.data.splits import select_records
-from nvsm.devices import feature_autocast
-from nvsm.frontback import annotate_predictions
-from nvsm.geometry import pose_error, pose_metrics, project_points
+from nvsm.devices import check_device, peak_rss_mb
+from nvsm.engine import Engine, parallel_info
+from nvsm.evaluation import check_crops, evaluate, extract, extract_features, metrics_markdown
+from nvsm.geometry import project_points
+from nvsm.io import json_default, json_text
 from nvsm.losses import vertex_contrastive_terms
 from nvsm.memory import sample_features
 from nvsm.mesh import CATEGORY_DIMENSIONS, MESH_KINDS, vertex_visibility
-from nvsm.metrics import VIEWPOINTS, coarse_markdown, coarse_viewpoint_metrics, viewpoint_bin
 from nvsm.model import ModelConfig, PoseModel
-from nvsm.parallel import data_parallel
-from nvsm.pose import PoseConfig
 from nvsm.render import rasterize
-from nvsm.run import RunDir
-from nvsm.settings import defaults_of, setting, validate
+from nvsm.settings import defaults_of, section_fields, setting, validate
 from nvsm.validate import check_finite_loss
+
+__all__ = [
+    "CHECKPOINT_SECONDS",
+    "RESUME_FREE",
+    "EpochStage",
+    "TrainConfig",
+    "build_optimizer",
+    "model_config_for",
+    "run_file_sections",
+    "train",
+    "train_pass",
+    "train_step",
+    "vertex_targets",
+    # moved to modules of their own (nvsm.devices, nvsm.engine, nvsm.evaluation), importable from
+    # here as before (nvsm.nvsm imports them from here)
+    "check_crops",
+    "check_device",
+    "evaluate",
+    "extract",
+    "extract_features",
+    "metrics_markdown",
+    "parallel_info",
+    "peak_rss_mb",
+]
 
 log = logging.getLogger(__name__)
 
@@ -140,36 +160,6 @@ class TrainConfig:
         validate(self)  # every field's type and range, naming the field (nvsm.settings)
 
 
-def check_device(name: str, what: str = "device") -> torch.device:
-    """The :class:`torch.device` ``name``, if this machine has it.
-
-    Raises:
-        ValueError: not a device name, or CUDA/MPS asked for where there is none (naming ``what``).
-    """
-    try:
-        dev = torch.device(name)
-    except (RuntimeError, TypeError) as exc:
-        raise ValueError(f"{what}: {name!r} is not a device (cpu, cuda, cuda:0, ...): {exc}") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(
-                f"{what}: {name!r} asked for, but CUDA is not available on this machine "
-                f"(torch {torch.__version__}); use --device cpu"
-            )
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ValueError(
-                f"{what}: {name!r} asked for, but this machine has {torch.cuda.device_count()} CUDA device(s)"
-            )
-    if dev.type == "mps" and not torch.backends.mps.is_available():
-        raise ValueError(f"{what}: {name!r} asked for, but MPS is not available on this machine; use --device cpu")
-    return dev
-
-
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process so far, in MiB (Linux ``ru_maxrss``)."""
-    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
-
-
 def model_config_for(cfg: TrainConfig, ds: Dataset, split: Split) -> ModelConfig:
     gen = ds.meta.get("generator", {})
     ranges = gen.get("cuboid_ranges", {}).get(cfg.category)
@@ -195,23 +185,6 @@ def model_config_for(cfg: TrainConfig, ds: Dataset, split: Split) -> ModelConfig
         momentum=cfg.momentum,
         clutter_size=cfg.clutter_size,
     )
-
-
-def check_crops(mcfg: ModelConfig, split: Split, records: Sequence[Annotation], what: str) -> None:
-    """Check that the records' crops have the model's crop size and focal (the same crop scale).
-
-    Raises:
-        ValueError: naming the split, ``what`` it is, both sizes and the fix.
-    """
-    h, w = mcfg.crop_size
-    bad = [r for r in records if (r.height, r.width) != (h, w) or abs(r.focal - mcfg.focal) > 1e-6 * mcfg.focal]
-    if bad:
-        r = bad[0]
-        raise ValueError(
-            f"{split.root}: the {what}'s crops are {r.height}x{r.width} with focal {r.focal:g} ({len(bad)} of "
-            f"{len(records)} records, e.g. {r.id}); the model's are {h}x{w} with focal {mcfg.focal:g}: "
-            f"convert the data at crop scale {mcfg.focal / 3000.0:g} (--scale)"
-        )
 
 
 def vertex_targets(
@@ -460,6 +433,59 @@ RESUME_FREE = ("epochs", "max_minutes", "device", "num_workers")
 """Settings a resumed run may change (how long and where it trains, not what it learns)."""
 
 
+class EpochStage:
+    """NeMo's stage (:class:`nvsm.engine.Stage`): every unit one :func:`train_pass` over the
+    labelled images, shuffled (the loader's seed comes from torch's global generator, which every
+    checkpoint keeps) and mirrored with probability 0.5 (``data.rng``); the background cells come
+    from ``gen``. Both generators are saved in each checkpoint (``flip_rng``, ``background_rng``):
+    a resumed run draws what the uninterrupted one would (checkpoints from before they were saved
+    re-seed them per start epoch)."""
+
+    def __init__(self, cfg: TrainConfig, split: Split, records: Sequence[Annotation], scale: float, start: int):
+        self.cfg, self.scale = cfg, scale
+        self.data = PoseImages(split, records, flip=cfg.flip, seed=cfg.seed + start)
+        self.loader = torch.utils.data.DataLoader(
+            self.data,
+            batch_size=min(cfg.batch_size, len(self.data)),
+            shuffle=True,
+            drop_last=len(self.data) > cfg.batch_size,
+            num_workers=cfg.num_workers,
+        )
+        self.gen = torch.Generator().manual_seed(cfg.seed + 1000 * start)
+
+    def run_unit(self, engine: Engine, unit: int) -> dict[str, float]:
+        cfg = self.cfg
+        desc = f"{cfg.method} {cfg.category} epoch {unit + 1}/{cfg.epochs}"
+        return train_pass(
+            engine.model,
+            self.loader,
+            cfg,
+            self.scale,
+            self.gen,
+            engine.optimizer,
+            engine.scaler,
+            desc,
+            engine.progress,
+            engine.net,
+        )
+
+    def state(self) -> dict[str, Any]:
+        return {"flip_rng": self.data.rng.bit_generator.state, "background_rng": self.gen.get_state()}
+
+    def load_state(self, checkpoint: Mapping[str, Any]) -> None:
+        if "flip_rng" in checkpoint:
+            self.data.rng.bit_generator.state = checkpoint["flip_rng"]
+            self.gen.set_state(checkpoint["background_rng"])
+
+
+def run_file_sections(cfg: TrainConfig) -> dict[str, Any]:
+    """The run file of a NeMo run (``config.yaml``, what :meth:`nvsm.config.RunConfig.to_dict`
+    writes): ``method`` and every setting by section, as JSON values."""
+    flat = json.loads(json_text(asdict(cfg), default=json_default))
+    by_section = section_fields(type(cfg))
+    return {"method": cfg.method, **{sec: {f.name: flat[f.name] for f in fs} for sec, fs in by_section.items()}}
+
+
 def train(
     cfg: TrainConfig,
     out: str | Path,
@@ -467,20 +493,22 @@ def train(
     records: Sequence[Annotation] | None = None,
     model: PoseModel | None = None,
 ) -> Path:
-    """Train (or resume) a run in ``out``; returns the run folder (:class:`nvsm.run.RunDir`).
+    """Train (or resume) a NeMo run in ``out`` through the engine (:class:`nvsm.engine.Engine`);
+    returns the run folder.
 
-    One process at a time trains in a folder (:func:`nvsm.io.run_lock`). A run killed before its
-    first checkpoint starts over with a fresh ``log.jsonl``; a finished run asked for no more epochs
-    than it has is left as it is (a log line says so).
+    One process at a time trains in a folder (:func:`nvsm.io.run_lock`); ``config.json`` and
+    ``config.yaml`` are written before the first epoch. A run killed before its first checkpoint
+    starts over with a fresh ``log.jsonl``; a finished run asked for no more epochs than it has is
+    left as it is (a log line says so). ``records`` replaces the few-shot selection of ``cfg`` (the
+    protocol's labelled + pseudo-labelled images); ``model`` an initial model.
 
     Under ``torchrun --nproc-per-node N`` (``WORLD_SIZE`` > 1) it trains data-parallel
-    (docs/distributed.md): the process group starts here (:func:`nvsm.dist.init_from_env`; gloo on
-    the CPU, NCCL with one GPU per process on CUDA), ``cfg.batch_size`` is the global batch, every
-    rank iterates the same shuffled global batches (the same seeds on every rank) and takes its
-    shard (:func:`train_step`), so N processes train the model one process would, to float
-    rounding. Only rank 0 holds the folder and writes in it; ``config.json`` records the world size
-    and the ranks' seeds (:func:`nvsm.dist.rank_seed`). The checkpoint holds global state only: a
-    run resumes under any number of processes.
+    (docs/distributed.md): ``cfg.batch_size`` is the global batch, every rank iterates the same
+    shuffled global batches (the same seeds on every rank) and takes its shard (:func:`train_step`),
+    so N processes train the model one process would, to float rounding. Only rank 0 writes in the
+    folder; ``config.json`` records the world size and the ranks' seeds
+    (:func:`nvsm.engine.parallel_info`). The checkpoint holds global state only: a run resumes under
+    any number of processes.
 
     Raises:
         ValueError: ``cfg.method`` is not ``"nemo"``, a resumed run folder whose config differs, an
@@ -493,34 +521,22 @@ def train(
             f"method: train() trains NeMo, but TrainConfig.method is {cfg.method!r}; train that method with "
             f"nvsm.methods.get_method({cfg.method!r}).train (or `nvsm train --method {cfg.method}`)"
         )
-    if Path(out).exists() and not Path(out).is_dir():
-        raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
-    check_device(cfg.device)
-    dev = dist.init_from_env(cfg.device)
-    with RunDir.open(out, "nvsm train", log_name="log.jsonl", unit="epoch") as run:
-        path = _train_in(run, cfg, progress, records, model, dev)
-    dist.barrier()  # every rank returns once rank 0 has written the model
-    return path
+    opened = Engine.open(
+        out,
+        "nvsm train",
+        log_name="log.jsonl",
+        unit="epoch",
+        device=cfg.device,
+        progress=progress,
+        max_minutes=cfg.max_minutes,
+        checkpoint_seconds=CHECKPOINT_SECONDS,
+    )
+    with opened as eng:
+        _train_in(eng, cfg, records, model)
+    return Path(out)
 
 
-def parallel_info(seed: int) -> dict[str, Any]:
-    """What a run's ``config.json`` records of a data-parallel launch (``{}`` in one process):
-    ``{"world_size": N, "rank_seeds": [dist.rank_seed(seed, r) for r < N]}``. Every rank draws the
-    global batch's random numbers from the run's ``seed`` (so N ranks reproduce one process); the
-    derived per-rank seeds are those of anything a rank draws for itself alone (NeMo's step draws
-    nothing of the kind)."""
-    n = dist.world_size()
-    return {} if n == 1 else {"world_size": n, "rank_seeds": [dist.rank_seed(seed, r) for r in range(n)]}
-
-
-def _train_in(
-    run: RunDir,
-    cfg: TrainConfig,
-    progress: bool,
-    records: Sequence[Annotation] | None,
-    model: PoseModel | None,
-    dev: torch.device,
-) -> Path:
+def _train_in(eng: Engine, cfg: TrainConfig, records: Sequence[Annotation] | None, model: PoseModel | None) -> None:
     ds = Dataset(cfg.data)
     if cfg.category not in ds.categories:
         raise ValueError(f"category: {cfg.category!r} is not in {cfg.data} (it has {ds.categories})")
@@ -533,341 +549,19 @@ def _train_in(
             f"batch_size: a global batch of {min(cfg.batch_size, len(recs))} images cannot be split over {world} "
             "processes; launch fewer (torchrun --nproc-per-node) or raise --batch-size"
         )
-    ck = run.resume(resolved, ("train",), RESUME_FREE, cfg.epochs, dev, {"train": defaults_of(TrainConfig)})
-    if run.finished:
-        return run.path
+    mcfg = model_config_for(cfg, ds, split)  # from the data alone (the car mesh's sampling has its own seeds)
+    defaults = {"train": defaults_of(TrainConfig)}
+    sections = run_file_sections(cfg)
+    if not eng.begin(resolved, ("train",), RESUME_FREE, cfg.epochs, defaults, sections, mcfg.to_dict(), cfg.seed):
+        return
     if world > 1:  # this rank's device (cuda:LOCAL_RANK); the recorded settings keep the one asked for
-        cfg = replace(cfg, device=str(dev))
-    run.seed(cfg.seed)  # the same on every rank: the shuffle and the model's initialisation are global
-    mcfg = model_config_for(cfg, ds, split)
-    scale = mcfg.focal / 3000.0
+        cfg = replace(cfg, device=str(eng.device))
+    eng.seed(cfg.seed)  # the same on every rank: the shuffle and the model's initialisation are global
     if model is None:
         model = PoseModel(mcfg, pretrained=cfg.pretrained)
     opt, scaler = build_optimizer(model, cfg)
-    start_epoch, elapsed_before = run.restore(ck, model, opt)  # checkpoints can lag the log: its later rows go
-    net = data_parallel(model, dev)  # None in one process
-    run.write_config({**resolved, "model": mcfg.to_dict(), **({"parallel": parallel_info(cfg.seed)} if net else {})})
-    data = PoseImages(split, recs, flip=cfg.flip, seed=cfg.seed + start_epoch)
-    loader = torch.utils.data.DataLoader(
-        data,
-        batch_size=min(cfg.batch_size, len(data)),
-        shuffle=True,
-        drop_last=len(data) > cfg.batch_size,
-        num_workers=cfg.num_workers,
-    )
-    gen = torch.Generator().manual_seed(cfg.seed + 1000 * start_epoch)
-    if ck is not None and "flip_rng" in ck:  # the generators where the checkpointed run left them: a resumed
-        data.rng.bit_generator.state = ck["flip_rng"]  # run trains as the uninterrupted one (checkpoints
-        gen.set_state(ck["background_rng"])  # from before they were saved: re-seeded per start epoch)
-    t0 = last_save = time.perf_counter()
-    stopped = False
-    for epoch in range(start_epoch, cfg.epochs):
-        means = train_pass(
-            model,
-            loader,
-            cfg,
-            scale,
-            gen,
-            opt,
-            scaler,
-            f"{cfg.method} {cfg.category} epoch {epoch + 1}/{cfg.epochs}",
-            progress,
-            net,
-        )
-        secs = elapsed_before + time.perf_counter() - t0
-        row = {"epoch": epoch + 1, "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb(), **means}
-        run.log_row(row)
-        every = max(
-            1, cfg.epochs // 20
-        )  # at most ~20 INFO lines (7 labels x 300 one-step epochs otherwise flood the log)
-        log.log(
-            logging.INFO if (epoch + 1) % every == 0 or epoch + 1 == cfg.epochs else logging.DEBUG,
-            "epoch %d: %s",
-            epoch + 1,
-            {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()},
-        )
-        stop = cfg.max_minutes is not None and secs > 60 * cfg.max_minutes
-        stop = bool(dist.broadcast_object(stop))  # rank 0's clock decides for every rank
-        # a checkpoint at most every CHECKPOINT_SECONDS (few-shot runs have hundreds of one-step
-        # epochs), and always after the last epoch
-        if stop or epoch + 1 == cfg.epochs or time.perf_counter() - last_save >= CHECKPOINT_SECONDS:
-            run.save_checkpoint(
-                model, opt, epoch + 1, secs, flip_rng=data.rng.bit_generator.state, background_rng=gen.get_state()
-            )
-            last_save = time.perf_counter()
-        if stop:
-            log.warning("stopping after %.1f minutes (max_minutes=%s)", secs / 60, cfg.max_minutes)
-            stopped = True
-            break
-    if dist.is_main():
-        model.save(
-            run.path / "model.pt",
-            cfg.method,
-            {
-                "train_config": asdict(cfg),
-                "train_seconds": elapsed_before + time.perf_counter() - t0,
-                "stopped_early": stopped,
-            },
-        )
-    return run.path
-
-
-# ------------------------------------------------------------------------------------ evaluation
-
-
-@torch.no_grad()
-def extract(
-    fn,
-    images: torch.utils.data.Dataset,
-    flip: bool = False,
-    batch_size: int = 16,
-    progress: bool = False,
-    desc: str = "features",
-) -> torch.Tensor:
-    """``(N, C, h, w)`` features ``fn(batch)`` of a dataset's images (items ``(image, ...)``,
-    optionally mirrored), as float32 on the CPU."""
-    out = []
-    for s in tqdm(range(0, len(images), batch_size), desc=desc, disable=not progress, leave=False):
-        x = torch.stack([images[i][0] for i in range(s, min(s + batch_size, len(images)))])
-        if flip:
-            x = x.flip(-1)
-        out.append(fn(x).float().cpu())  # cpu: stored (a whole split's maps); batches go back to the device
-    return torch.cat(out) if out else torch.zeros(0)
-
-
-def extract_features(
-    model: PoseModel,
-    split: Split,
-    records: Sequence[Annotation],
-    device: str = "cpu",
-    batch_size: int = 16,
-    progress: bool = True,
-    unreadable: dict[str, str] | None = None,
-    flip: bool = False,
-    amp: bool = True,
-) -> torch.Tensor:
-    """``(N, D, h, w)`` float32 feature maps of the records' crops (eval mode; with ``flip``, of the
-    crops mirrored horizontally), computed on ``device`` (the model is moved there; with ``amp`` on
-    CUDA the backbone runs under float16 autocast, :func:`nvsm.devices.feature_autocast`) and kept on
-    the CPU (they are many: the pose loop moves each batch back to the estimator's device). With
-    ``unreadable`` (a dict), images that cannot be read are listed there instead of raising (see
-    :class:`PoseImages`)."""
-    model.eval().to(device)
-    data = PoseImages(split, records, labelled=False, unreadable=unreadable)
-
-    def fn(x: torch.Tensor) -> torch.Tensor:
-        with feature_autocast(device, amp):
-            return model.features(x.to(device))
-
-    desc = "mirrored" if flip else "features"
-    return extract(fn, data, flip=flip, batch_size=batch_size, progress=progress, desc=desc)
-
-
-def evaluate(
-    model: PoseModel,
-    split: Split,
-    pose_config: PoseConfig | None = None,
-    device: str = "cpu",
-    progress: bool = True,
-    records: Sequence[Annotation] | None = None,
-    amp: bool = True,
-) -> dict[str, Any]:
-    """Estimate every labelled record's pose; return metrics by label kind, with timings.
-
-    Everything runs on ``device`` (the model is moved there): the backbone (under float16 autocast
-    on CUDA with ``amp``; ignored on the CPU), then the render-and-compare estimator
-    (:meth:`nvsm.model.PoseModel.estimator`: scoring and refinement in float32, ``backend="auto"``
-    rasterising with ``torch`` on CUDA). Feature maps wait on the CPU between the two stages and
-    each batch's results come back to the CPU for the report. ``seconds_per_image`` times the two
-    stages (synchronised on CUDA); ``device`` and ``amp`` (whether autocast was used) are recorded.
-
-    Records with a full pose (format label ``"pose"``) give today's metrics: ``overall``,
-    ``by_occlusion`` (with the share of misses that are front/back flips) and ``by_instance``.
-    Records with only a coarse viewpoint (label ``"viewpoint"``) give ``coarse_viewpoint``, the 8-bin
-    accuracy of the predicted azimuth per view with its confusion matrix
-    (:func:`nvsm.metrics.coarse_viewpoint_metrics`). Records without a label are skipped and counted
-    in ``skipped_unlabelled``; ``labels`` counts the records of each kind evaluated.
-    Images whose pose estimation fails are reported in ``failed`` and counted with error pi/2 (a
-    wrong bin for coarse records); so are images that cannot be read (missing, truncated, or of
-    another size than their record says), which are also listed with their message in ``unreadable``.
-    Each record's row in ``predictions`` holds its ``pose`` ``[azimuth, elevation, theta, distance]``
-    (radians), or ``None`` where none was estimated (an unreadable image, a failed estimation).
-
-    Raises:
-        DatasetError: no records to evaluate (an empty split).
-        ValueError: no record carries a pose or a viewpoint (an unlabelled pool cannot be evaluated).
-    """
-    recs_all = list(records) if records is not None else list(split.records)
-    if not recs_all:
-        raise DatasetError(f"{split.root}: split {split.category}/{split.name} has no images to evaluate")
-    recs = [r for r in recs_all if r.label != "none"]
-    skipped = len(recs_all) - len(recs)
-    if not recs:
-        raise ValueError(
-            f"{split.root}: none of its {len(recs_all)} records carries a pose or a viewpoint (label 'none'): "
-            "an unlabelled split cannot be evaluated; evaluate a split with labels"
-        )
-    if skipped:
-        log.warning("%s: %d of %d records carry no label and are skipped", split.root, skipped, len(recs_all))
-    check_crops(model.config, split, recs, "evaluation data")
-    pc = pose_config or PoseConfig()
-    t0 = time.perf_counter()
-    unreadable: dict[str, str] = {}
-    dev = torch.device(device)
-    feats = extract_features(model, split, recs, device, progress=progress, unreadable=unreadable, amp=amp)
-    mirrored = None
-    if pc.flip_test:  # test-time mirroring (PoseConfig.flip_test); unreadable images are listed by the first pass
-        mirrored = extract_features(model, split, recs, device, progress=progress, unreadable={}, flip=True, amp=amp)
-    t_feat = time.perf_counter() - t0
-    est = model.estimator(pc)  # on the model's device: extract_features moved it to `device`
-    t1 = time.perf_counter()
-    preds, confs, failed, fb = [], [], [], []
-    for s in tqdm(range(0, len(recs), pc.batch_size), desc="pose", disable=not progress, leave=False):
-        fm = feats[s : s + pc.batch_size].to(est.device)
-        fmm = None if mirrored is None else mirrored[s : s + pc.batch_size].to(est.device)
-        try:
-            res = est(fm, fmm)
-            preds.append(res.poses.cpu())  # cpu: the report
-            confs.append(res.confidence.cpu())  # cpu: the report
-            if res.turned is not None:  # the front/back decision (nvsm.frontback): what it changed
-                fb.append((s, res.before.cpu(), res.turned.cpu()))  # cpu: the report
-            failed += [recs[s + i].id for i in torch.nonzero(res.failed).flatten().tolist()]
-        except Exception as exc:  # a batch never lost: fall back to one image at a time
-            log.warning("pose batch at %d failed (%s); retrying image by image", s, exc)
-            for i in range(fm.shape[0]):
-                try:
-                    r1 = est(fm[i : i + 1], None if fmm is None else fmm[i : i + 1])
-                    preds.append(r1.poses.cpu())  # cpu: the report
-                    confs.append(r1.confidence.cpu())  # cpu: the report
-                except Exception as exc1:
-                    log.error("pose estimation failed for %s: %s", recs[s + i].id, exc1)
-                    failed.append(recs[s + i].id)
-                    preds.append(torch.full((1, 4), float("nan")))
-                    confs.append(torch.zeros(1))
-    t_pose = time.perf_counter() - t1
-    pred = torch.cat(preds)
-    conf = torch.cat(confs)
-    if unreadable:  # no pose for an image that was never seen
-        bad = torch.tensor([r.id in unreadable for r in recs])
-        pred[bad] = float("nan")
-        conf[bad] = 0.0
-        failed = sorted(set(failed) | set(unreadable))
-    n = len(recs)
-    is_pose = [r.has_pose for r in recs]
-    err = torch.full((n,), float("nan"), dtype=torch.float64)
-    out: dict[str, Any] = {}
-    if any(is_pose):
-        ip = torch.tensor(is_pose)
-        prec = [r for r in recs if r.has_pose]
-        err[ip] = pose_error(pred[ip], torch.tensor([r.pose for r in prec]))
-        out.update(_pose_report(prec, pred[ip], err[ip]))
-    vp_idx = [i for i, r in enumerate(recs) if r.label == "viewpoint"]
-    pred_bin: dict[int, str] = {}
-    if vp_idx:
-        az = pred[vp_idx, 0].double().numpy()
-        out["coarse_viewpoint"] = coarse_viewpoint_metrics(az, [recs[i].viewpoint for i in vp_idx])
-        pred_bin = {i: VIEWPOINTS[int(viewpoint_bin(a))] for i, a in zip(vp_idx, az) if math.isfinite(a)}
-    predictions = []
-    for i, r in enumerate(recs):
-        pose = pred[i].tolist() if bool(torch.isfinite(pred[i]).all()) else None  # no pose: written as null
-        row = {
-            "id": r.id,
-            "pose": pose,
-            "confidence": float(conf[i]),
-            "occlusion_level": r.occlusion_level,
-            "label": r.label,
-            "error_deg": _error_deg(err[i]) if r.has_pose else None,
-        }
-        if r.label == "viewpoint":
-            row.update({"viewpoint": r.viewpoint, "predicted_viewpoint": pred_bin.get(i)})
-        predictions.append(row)
-    if fb:
-        before, turned = pred.clone(), torch.zeros(n, dtype=torch.long)
-        for s, b, t in fb:
-            before[s : s + len(t)], turned[s : s + len(t)] = b, t
-        out["frontback"] = annotate_predictions(
-            predictions, [r.pose if r.has_pose else None for r in recs], before, turned
-        )
-    return {
-        **out,
-        "labels": dict(sorted(Counter(r.label for r in recs).items())),
-        "skipped_unlabelled": skipped,
-        "n_images": n,
-        "failed": failed,
-        "unreadable": dict(sorted(unreadable.items())),
-        "seconds_per_image": {"features": t_feat / n, "pose": t_pose / n},
-        "device": str(dev),
-        "amp": bool(amp and dev.type == "cuda"),
-        "peak_rss_mb": peak_rss_mb(),
-        "pose_config": asdict(pc),
-        "predictions": predictions,
-    }
-
-
-def _error_deg(err: torch.Tensor) -> float:
-    """A prediction's error in degrees for the JSON; a failed one (NaN) counts as pi/2, as in the metrics."""
-    e = float(err)
-    return math.degrees(e) if math.isfinite(e) else 90.0
-
-
-def _pose_report(recs: Sequence[Annotation], pred: torch.Tensor, err: torch.Tensor) -> dict[str, Any]:
-    """The pose metrics of :func:`evaluate` over records with a full pose (``pred (N, 4)``, ``err (N,)`` radians)."""
-    gt = torch.tensor([r.pose for r in recs])
-    levels = sorted({r.occlusion_level for r in recs})
-    # misses (error > pi/6) whose azimuth is off by more than 150 degrees: front/back confusions
-    daz = torch.remainder(pred[:, 0].double() - gt[:, 0].double() + math.pi, 2 * math.pi) - math.pi
-    flip = (daz.abs() > math.radians(150)) & (err > math.pi / 6)
-    level_mask = {lv: torch.tensor([r.occlusion_level == lv for r in recs]) for lv in levels}
-    by_level = {}
-    for lv, m in level_mask.items():
-        miss = (err[m] > math.pi / 6).sum().item()
-        by_level[f"L{lv}"] = {
-            **pose_metrics(err[m]).to_dict(),
-            "misses_front_back": (flip[m].sum().item() / miss) if miss else 0.0,
-        }
-    by_instance = {}
-    for inst in sorted({r.instance for r in recs}):
-        m = torch.tensor([r.instance == inst for r in recs])
-        by_instance[inst] = {f"L{lv}": pose_metrics(err[m & lm]).to_dict() for lv, lm in level_mask.items()}
-    return {"overall": pose_metrics(err).to_dict(), "by_occlusion": by_level, "by_instance": by_instance}
-
-
-COARSE_TITLE = "8-bin viewpoint accuracy of the predicted azimuth (coarse labels):"
-
-
-def metrics_markdown(result: dict[str, Any], title: str = "") -> str:
-    """A markdown table: Acc@pi/6, Acc@pi/18, median error per occlusion level and overall (records
-    with a pose), then the coarse viewpoint report (records with a coarse viewpoint) if any."""
-    lines = [title] if title else []
-    if result.get("skipped_unlabelled"):
-        lines += [f"({result['skipped_unlabelled']} records without a label skipped.)", ""]
-    if "overall" not in result:
-        if "coarse_viewpoint" in result:
-            lines.append(coarse_markdown(result["coarse_viewpoint"], COARSE_TITLE))
-        return "\n".join(lines) + "\n"
-    cols = list(result["by_occlusion"].items()) + [("all", result["overall"])]
-    lines += ["| metric | " + " | ".join(k for k, _ in cols) + " |", "|---|" + "---|" * len(cols)]
-    lines.append("| Acc@pi/6 (%) | " + " | ".join(f"{100 * m['acc_pi_6']:.1f}" for _, m in cols) + " |")
-    lines.append("| Acc@pi/18 (%) | " + " | ".join(f"{100 * m['acc_pi_18']:.1f}" for _, m in cols) + " |")
-    lines.append("| median error (deg) | " + " | ".join(f"{m['median_error_deg']:.1f}" for _, m in cols) + " |")
-    lines.append("| images | " + " | ".join(str(m["n"]) for _, m in cols) + " |")
-    if all("misses_front_back" in m for _, m in cols[:-1]):
-        lines.append(
-            "| misses that are front/back flips (%) | "
-            + " | ".join(f"{100 * m['misses_front_back']:.0f}" for _, m in cols[:-1])
-            + " | |"
-        )
-    if result.get("by_instance"):
-        lv0 = next(iter(result["by_occlusion"]))
-        lines.append("")
-        lines.append(
-            f"Acc@pi/6 at {lv0} per instance: "
-            + ", ".join(
-                f"{k} {100 * v[lv0]['acc_pi_6']:.0f}% ({v[lv0]['n']})"
-                for k, v in result["by_instance"].items()
-                if v[lv0]["n"]
-            )
-        )
-    if "coarse_viewpoint" in result:
-        lines += ["", coarse_markdown(result["coarse_viewpoint"], COARSE_TITLE)]
-    return "\n".join(lines) + "\n"
+    start_epoch, _ = eng.setup(model, opt, scaler)  # checkpoints can lag the log: its later rows go
+    stopped = eng.run_units(EpochStage(cfg, split, recs, mcfg.focal / 3000.0, start_epoch), cfg.epochs)
+    if eng.writes:
+        extra = {"train_config": asdict(cfg), "train_seconds": eng.elapsed(), "stopped_early": stopped}
+        model.save(eng.path / "model.pt", cfg.method, extra)

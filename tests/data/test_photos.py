@@ -15,9 +15,9 @@ from PIL import Image
 from nvsm.cli import main
 from nvsm.data.format import Annotation, Dataset, DatasetError, crop_size
 from nvsm.data.photos import clip_box, convert_photos, crop_scale_for_box, reference_box
+from nvsm.evaluation import evaluate, metrics_markdown
 from nvsm.model import ModelConfig, PoseModel
 from nvsm.pose import PoseConfig
-from nvsm.train import evaluate, metrics_markdown
 
 SCALE = 0.25  # car crop 64 x 168
 SHARED = Path(os.environ.get("NVSM_SHARED", Path(__file__).resolve().parents[3] / "shared"))

@@ -26,10 +26,11 @@ import torch
 from nvsm.baselines.classification import PoseClassifier, predict_records, train_classifier
 from nvsm.data.format import Dataset
 from nvsm.data.splits import select_records
+from nvsm.evaluation import evaluate
 from nvsm.io import write_json
 from nvsm.model import PoseModel
 from nvsm.pseudo import pseudo_record, pseudo_records, pseudo_stats, select_confident
-from nvsm.train import evaluate, train
+from nvsm.train import train
 
 log = logging.getLogger(__name__)
 

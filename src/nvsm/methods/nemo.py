@@ -8,10 +8,11 @@ from typing import Any
 
 from nvsm.baselines.protocol import nemo_with_pseudo_labels
 from nvsm.data.format import Split
+from nvsm.evaluation import evaluate
 from nvsm.io import write_json
 from nvsm.methods.base import Evaluation, Method, Task, register_method
 from nvsm.model import PoseModel
-from nvsm.train import TrainConfig, evaluate, train
+from nvsm.train import TrainConfig, train
 
 
 class PoseModelPredictor:
