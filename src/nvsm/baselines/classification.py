@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import logging
 import math
-import time
-from collections.abc import Sequence
+import tempfile
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +36,8 @@ from tqdm import tqdm
 from nvsm.backbones import build_pooled_trunk
 from nvsm.data.format import Annotation, Split
 from nvsm.data.images import PoseImages
-from nvsm.io import CheckpointError, json_text, load_checkpoint, save_checkpoint, write_text
+from nvsm.engine import Engine
+from nvsm.io import CheckpointError, load_checkpoint, save_checkpoint
 from nvsm.settings import setting, validate
 
 log = logging.getLogger(__name__)
@@ -154,51 +155,110 @@ class PoseClassifier(nn.Module):
         return m
 
 
-def train_classifier(
-    cfg: ClassifierConfig,
-    items: Sequence[tuple[Split, Annotation]],
-    out: str | Path | None = None,
-    progress: bool = True,
-) -> PoseClassifier:
-    """Train a classifier on ``(split, record)`` pairs (one category: Spec; several: Gene).
+RESUME_FREE = ("device",)
+"""Settings a resumed classifier run may change."""
+CHECKPOINT_SECONDS = 30.0
+"""Least time between two checkpoints of :func:`train_classifier` (the last step is always saved)."""
+LOG_EVERY = 20
+"""Steps between two rows of a classifier run's ``log.jsonl`` (and its last step)."""
 
-    Writes ``classifier.pt`` and ``log.jsonl`` into ``out`` when given.
 
-    Raises:
-        ValueError: no training images.
-    """
-    if not items:
-        raise ValueError("train_classifier: no training images")
-    torch.manual_seed(cfg.seed)
-    cats = sorted({s.category for s, _ in items})
-    model = PoseClassifier(cfg, cats).to(cfg.device)
-    data = PoseImages.from_items(items, cfg.flip, cfg.seed)
-    model.input_size = data.size
-    gen = torch.Generator().manual_seed(cfg.seed)
-    bs = min(cfg.batch_size, len(data))
-    sampler = torch.utils.data.RandomSampler(data, replacement=True, num_samples=cfg.steps * bs, generator=gen)
-    loader = torch.utils.data.DataLoader(data, batch_size=bs, sampler=sampler, drop_last=True)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    model.train()
-    t0 = time.perf_counter()
-    rows = []
-    bar = tqdm(loader, desc=f"classifier {'+'.join(cats)} ({len(data)} images)", disable=not progress, leave=False)
-    for step, (img, pose, _, _) in enumerate(bar):
+class ClassifierSteps:
+    """The classifier's stage (:class:`nvsm.engine.Stage`): every unit one cross-entropy step on a
+    batch drawn with replacement (``RandomSampler`` seeded with ``cfg.seed``), mirrored with
+    probability 0.5 (``data.rng``).
+
+    The whole run's image order is drawn up front, as the sampler draws it (its generator serves
+    nothing else), so a run resumed at step ``start`` takes the batches the uninterrupted run took
+    from there; the loader's iterator is made at once (it draws its base seed from torch's
+    generator, as the uninterrupted run did before its first step; a resumed run's torch generator
+    is then set from the checkpoint), and the flips' generator is saved in each checkpoint."""
+
+    def __init__(self, cfg: ClassifierConfig, data: PoseImages, start: int, desc: str, progress: bool) -> None:
+        self.cfg, self.data = cfg, data
+        bs = min(cfg.batch_size, len(data))
+        gen = torch.Generator().manual_seed(cfg.seed)
+        order = list(torch.utils.data.RandomSampler(data, replacement=True, num_samples=cfg.steps * bs, generator=gen))
+        loader = torch.utils.data.DataLoader(data, batch_size=bs, sampler=order[start * bs :], drop_last=True)
+        self.batches = iter(loader)
+        self.bar = tqdm(total=cfg.steps, initial=start, desc=desc, disable=not progress, leave=False)
+
+    def run_unit(self, engine: Engine, unit: int) -> dict[str, float] | None:
+        cfg, model, opt = self.cfg, engine.model, engine.optimizer
+        img, pose, _, _ = next(self.batches)
         target = pose_to_bins(pose.double(), cfg.bin_deg).to(cfg.device)
         logits = model(img.to(cfg.device))
         loss = sum(F.cross_entropy(lg, target[:, k]) for k, lg in enumerate(logits))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if step % 20 == 0 or step == cfg.steps - 1:
-            rows.append({"step": step + 1, "loss": float(loss.detach()), "seconds": round(time.perf_counter() - t0, 1)})
-            bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
-    model.eval()
-    if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_text(out / "log.jsonl", "".join(json_text(r) + "\n" for r in rows), "training log")
-        model.save(out / "classifier.pt", {"n_images": len(data), "train_seconds": time.perf_counter() - t0})
+        self.bar.update(1)
+        if unit % LOG_EVERY and unit != cfg.steps - 1:
+            return None
+        self.bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+        return {"loss": float(loss.detach())}
+
+    def state(self) -> dict[str, Any]:
+        return {"flip_rng": self.data.rng.bit_generator.state}
+
+    def load_state(self, checkpoint: Mapping[str, Any]) -> None:
+        if "flip_rng" in checkpoint:
+            self.data.rng.bit_generator.state = checkpoint["flip_rng"]
+
+
+def train_classifier(
+    cfg: ClassifierConfig,
+    items: Sequence[tuple[Split, Annotation]],
+    out: str | Path | None = None,
+    progress: bool = True,
+) -> PoseClassifier:
+    """Train (or resume) a classifier on ``(split, record)`` pairs (one category: Spec; several:
+    Gene) in the run folder ``out`` through the engine (:class:`nvsm.engine.Engine`): ``config.json``
+    at the start, ``checkpoint.pt`` at most every :data:`CHECKPOINT_SECONDS` and after the last step
+    (a run stopped and resumed trains as the uninterrupted one), ``log.jsonl`` (a row every
+    :data:`LOG_EVERY` steps) and ``classifier.pt``. A finished run is loaded, not retrained.
+    ``out=None`` trains in a temporary folder.
+
+    Raises:
+        ValueError: no training images, or ``out`` holds a run with other settings or images.
+        nvsm.io.FolderInUseError: another process trains in ``out``.
+    """
+    if not items:
+        raise ValueError("train_classifier: no training images")
+    if out is None:
+        with tempfile.TemporaryDirectory(prefix="nvsm-classifier-") as tmp:
+            return train_classifier(cfg, items, tmp, progress)
+    cats = sorted({s.category for s, _ in items})
+    resolved = {
+        "classifier": asdict(cfg),
+        "categories": cats,
+        "n_images": len(items),
+        "image_ids": sorted(f"{s.category}/{r.id}" for s, r in items),
+    }
+    opened = Engine.open(
+        out,
+        "classifier training",
+        unit="step",
+        device=cfg.device,
+        checkpoint_seconds=CHECKPOINT_SECONDS,
+        model_name="classifier.pt",
+    )
+    with opened as eng:
+        if not eng.begin(resolved, ("classifier",), RESUME_FREE, cfg.steps):
+            return PoseClassifier.load(eng.path / "classifier.pt").to(cfg.device)
+        eng.seed(cfg.seed)
+        model = PoseClassifier(cfg, cats).to(cfg.device)
+        data = PoseImages.from_items(items, cfg.flip, cfg.seed)
+        model.input_size = data.size
+        start = eng.checkpoint_in["done"] if eng.checkpoint_in is not None else 0
+        stage = ClassifierSteps(cfg, data, start, f"classifier {'+'.join(cats)} ({len(data)} images)", progress)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        eng.setup(model, opt, parallel=False)
+        model.train()
+        eng.run_units(stage, cfg.steps)
+        stage.bar.close()
+        model.eval()
+        model.save(eng.path / "classifier.pt", {"n_images": len(data), "train_seconds": eng.elapsed()})
     return model
 
 
