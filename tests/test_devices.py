@@ -150,7 +150,18 @@ def test_the_recorder_sees_a_move():
     assert rec.moves and rec.moves[0].startswith("nvsm.py:") and "arange without device" in rec.moves[0]
 
 
-CHECKED = ["pose.py", "model.py", "train.py", "nvsm.py", "api.py", "predict.py", "mesh.py", "memory.py"]
+CHECKED = [
+    "pose.py",
+    "model.py",
+    "train.py",
+    "evaluation.py",
+    "engine.py",
+    "nvsm.py",
+    "api.py",
+    "predict.py",
+    "mesh.py",
+    "memory.py",
+]
 
 
 def test_every_cpu_move_of_the_pose_path_says_why():

@@ -107,10 +107,10 @@ def restore_generators(ck: Mapping[str, Any], device: torch.device | None = None
             random.setstate((v, tuple(state), gauss))
         if "numpy_rng" in ck:
             s = ck["numpy_rng"]
-            key = s["key"].cpu().numpy().astype(np.uint32)
+            key = s["key"].cpu().numpy().astype(np.uint32)  # cpu: NumPy's state (the checkpoint may map to CUDA)
             np.random.set_state((s["name"], key, s["pos"], s["has_gauss"], s["cached_gaussian"]))
         if "cuda_rng" in ck and device is not None and device.type == "cuda":
-            torch.cuda.set_rng_state(ck["cuda_rng"].cpu(), device)
+            torch.cuda.set_rng_state(ck["cuda_rng"].cpu(), device)  # cpu: set_rng_state takes a CPU byte tensor
         if "scaler" in ck and scaler is not None:
             scaler.load_state_dict(ck["scaler"])
     except (RuntimeError, ValueError, TypeError, KeyError, IndexError) as exc:

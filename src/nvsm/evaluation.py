@@ -28,7 +28,7 @@ from nvsm.frontback import annotate_predictions
 from nvsm.geometry import pose_error, pose_metrics
 from nvsm.metrics import VIEWPOINTS, coarse_markdown, coarse_viewpoint_metrics, viewpoint_bin
 from nvsm.model import ModelConfig, PoseModel
-from nvsm.pose import PoseConfig
+from nvsm.pose import PoseConfig, PoseEstimator
 
 log = logging.getLogger(__name__)
 
@@ -158,10 +158,90 @@ def evaluate(
     t_feat = time.perf_counter() - t0
     est = model.estimator(pc)  # on the model's device: extract_features moved it to `device`
     t1 = time.perf_counter()
+    preds, confs, failed, fb = _estimate(est, feats, mirrored, recs, pc.batch_size, progress)
+    t_pose = time.perf_counter() - t1
+    pred = torch.cat(preds)
+    conf = torch.cat(confs)
+    if unreadable:  # no pose for an image that was never seen
+        bad = torch.tensor([r.id in unreadable for r in recs])
+        pred[bad] = float("nan")
+        conf[bad] = 0.0
+        failed = sorted(set(failed) | set(unreadable))
+    n = len(recs)
+    out, err, pred_bin = _label_metrics(recs, pred)
+    predictions = _prediction_rows(recs, pred, conf, err, pred_bin)
+    if fb:  # the front/back decision (nvsm.frontback): what it changed, in the rows and summed
+        out["frontback"] = _frontback_report(recs, predictions, pred, fb)
+    return {
+        **out,
+        "labels": dict(sorted(Counter(r.label for r in recs).items())),
+        "skipped_unlabelled": skipped,
+        "n_images": n,
+        "failed": failed,
+        "unreadable": dict(sorted(unreadable.items())),
+        "seconds_per_image": {"features": t_feat / n, "pose": t_pose / n},
+        "device": str(dev),
+        "amp": bool(amp and dev.type == "cuda"),
+        "peak_rss_mb": peak_rss_mb(),
+        "pose_config": asdict(pc),
+        "predictions": predictions,
+    }
+
+
+def _label_metrics(
+    recs: Sequence[Annotation], pred: torch.Tensor
+) -> tuple[dict[str, Any], torch.Tensor, dict[int, str]]:
+    """The metrics of the predicted poses ``pred (N, 4)`` by label kind (records with a pose:
+    :func:`_pose_report`; with a coarse viewpoint: ``coarse_viewpoint``), each record's error
+    ``(N,)`` radians (NaN without a pose) and the predicted 8-bin view of the coarse records."""
+    n = len(recs)
+    is_pose = [r.has_pose for r in recs]
+    err = torch.full((n,), float("nan"), dtype=torch.float64)
+    out: dict[str, Any] = {}
+    if any(is_pose):
+        ip = torch.tensor(is_pose)
+        prec = [r for r in recs if r.has_pose]
+        err[ip] = pose_error(pred[ip], torch.tensor([r.pose for r in prec]))
+        out.update(_pose_report(prec, pred[ip], err[ip]))
+    vp_idx = [i for i, r in enumerate(recs) if r.label == "viewpoint"]
+    pred_bin: dict[int, str] = {}
+    if vp_idx:
+        az = pred[vp_idx, 0].double().numpy()
+        out["coarse_viewpoint"] = coarse_viewpoint_metrics(az, [recs[i].viewpoint for i in vp_idx])
+        pred_bin = {i: VIEWPOINTS[int(viewpoint_bin(a))] for i, a in zip(vp_idx, az) if math.isfinite(a)}
+    return out, err, pred_bin
+
+
+def _frontback_report(
+    recs: Sequence[Annotation],
+    predictions: list[dict[str, Any]],
+    pred: torch.Tensor,
+    fb: Sequence[tuple[int, torch.Tensor, torch.Tensor]],
+) -> dict[str, Any]:
+    """:func:`nvsm.frontback.annotate_predictions` of the batches' decisions ``fb`` (``(start,
+    poses before (b, 4), turned (b,))``) over the final poses ``pred (N, 4)``."""
+    before, turned = pred.clone(), torch.zeros(len(recs), dtype=torch.long)
+    for s, b, t in fb:
+        before[s : s + len(t)], turned[s : s + len(t)] = b, t
+    return annotate_predictions(predictions, [r.pose if r.has_pose else None for r in recs], before, turned)
+
+
+def _estimate(
+    est: PoseEstimator,
+    feats: torch.Tensor,
+    mirrored: torch.Tensor | None,
+    recs: Sequence[Annotation],
+    batch_size: int,
+    progress: bool,
+) -> tuple[list[torch.Tensor], list[torch.Tensor], list[str], list[tuple[int, torch.Tensor, torch.Tensor]]]:
+    """Render-and-compare of the feature maps ``feats (N, D, h, w)`` (and ``mirrored``) batch by
+    batch; a failing batch is retried image by image (an image that fails gets a NaN pose). Returns
+    the poses ``(b, 4)`` and confidences ``(b,)`` per batch, the failed records' ids and the
+    front/back decision per batch ``(start, poses before, turned)`` (on the CPU)."""
     preds, confs, failed, fb = [], [], [], []
-    for s in tqdm(range(0, len(recs), pc.batch_size), desc="pose", disable=not progress, leave=False):
-        fm = feats[s : s + pc.batch_size].to(est.device)
-        fmm = None if mirrored is None else mirrored[s : s + pc.batch_size].to(est.device)
+    for s in tqdm(range(0, len(recs), batch_size), desc="pose", disable=not progress, leave=False):
+        fm = feats[s : s + batch_size].to(est.device)
+        fmm = None if mirrored is None else mirrored[s : s + batch_size].to(est.device)
         try:
             res = est(fm, fmm)
             preds.append(res.poses.cpu())  # cpu: the report
@@ -181,29 +261,14 @@ def evaluate(
                     failed.append(recs[s + i].id)
                     preds.append(torch.full((1, 4), float("nan")))
                     confs.append(torch.zeros(1))
-    t_pose = time.perf_counter() - t1
-    pred = torch.cat(preds)
-    conf = torch.cat(confs)
-    if unreadable:  # no pose for an image that was never seen
-        bad = torch.tensor([r.id in unreadable for r in recs])
-        pred[bad] = float("nan")
-        conf[bad] = 0.0
-        failed = sorted(set(failed) | set(unreadable))
-    n = len(recs)
-    is_pose = [r.has_pose for r in recs]
-    err = torch.full((n,), float("nan"), dtype=torch.float64)
-    out: dict[str, Any] = {}
-    if any(is_pose):
-        ip = torch.tensor(is_pose)
-        prec = [r for r in recs if r.has_pose]
-        err[ip] = pose_error(pred[ip], torch.tensor([r.pose for r in prec]))
-        out.update(_pose_report(prec, pred[ip], err[ip]))
-    vp_idx = [i for i, r in enumerate(recs) if r.label == "viewpoint"]
-    pred_bin: dict[int, str] = {}
-    if vp_idx:
-        az = pred[vp_idx, 0].double().numpy()
-        out["coarse_viewpoint"] = coarse_viewpoint_metrics(az, [recs[i].viewpoint for i in vp_idx])
-        pred_bin = {i: VIEWPOINTS[int(viewpoint_bin(a))] for i, a in zip(vp_idx, az) if math.isfinite(a)}
+    return preds, confs, failed, fb
+
+
+def _prediction_rows(
+    recs: Sequence[Annotation], pred: torch.Tensor, conf: torch.Tensor, err: torch.Tensor, pred_bin: dict[int, str]
+) -> list[dict[str, Any]]:
+    """:func:`evaluate`'s ``predictions``: one row per record (``pred (N, 4)``, ``conf (N,)``,
+    ``err (N,)`` radians, NaN without a pose; ``pred_bin``: the predicted 8-bin view of coarse records)."""
     predictions = []
     for i, r in enumerate(recs):
         pose = pred[i].tolist() if bool(torch.isfinite(pred[i]).all()) else None  # no pose: written as null
@@ -218,27 +283,7 @@ def evaluate(
         if r.label == "viewpoint":
             row.update({"viewpoint": r.viewpoint, "predicted_viewpoint": pred_bin.get(i)})
         predictions.append(row)
-    if fb:
-        before, turned = pred.clone(), torch.zeros(n, dtype=torch.long)
-        for s, b, t in fb:
-            before[s : s + len(t)], turned[s : s + len(t)] = b, t
-        out["frontback"] = annotate_predictions(
-            predictions, [r.pose if r.has_pose else None for r in recs], before, turned
-        )
-    return {
-        **out,
-        "labels": dict(sorted(Counter(r.label for r in recs).items())),
-        "skipped_unlabelled": skipped,
-        "n_images": n,
-        "failed": failed,
-        "unreadable": dict(sorted(unreadable.items())),
-        "seconds_per_image": {"features": t_feat / n, "pose": t_pose / n},
-        "device": str(dev),
-        "amp": bool(amp and dev.type == "cuda"),
-        "peak_rss_mb": peak_rss_mb(),
-        "pose_config": asdict(pc),
-        "predictions": predictions,
-    }
+    return predictions
 
 
 def _error_deg(err: torch.Tensor) -> float:

@@ -279,16 +279,8 @@ def train_step(
     dev = torch.device(cfg.device)
     world = dist.world_size()
     n_global = int(images.shape[0])
-    if world > 1:
-        if net is None:
-            raise ValueError("net: under torchrun train_step needs the data-parallel backbone (parallel.data_parallel)")
-        if n_global < world:
-            raise ValueError(
-                f"batch_size: a global batch of {n_global} images cannot be split over {world} processes; "
-                f"launch at most {n_global} (torchrun --nproc-per-node) or raise --batch-size"
-            )
-        part = dist.shard(n_global)
-        images, poses, principal = (t[part.start : part.stop] for t in (images, poses, principal))
+    part = _rank_part(n_global, net)
+    images, poses, principal = (t[part.start : part.stop] for t in (images, poses, principal))
     uv, vis, covered = vertex_targets(model, poses, principal)
     images = images.to(dev, non_blocking=True)
     if cfg.channels_last:
@@ -320,6 +312,35 @@ def train_step(
     else:
         loss = ce if rep is None else ce + cfg.bg_weight * rep
         stats["loss"] = float(loss.detach())
+    _optimizer_step(loss, optimizer, scaler)
+    model.memory.update(vf.detach(), vis.to(dev), across_ranks=True)
+    model.clutter.push(dist.all_gather_cat(bg.detach().reshape(-1, bg.shape[-1])))
+    return stats
+
+
+def _rank_part(n_global: int, net: torch.nn.Module | None) -> range:
+    """This rank's contiguous share of a global batch of ``n_global`` images (all of them in one
+    process, :func:`nvsm.dist.shard` under a process group).
+
+    Raises:
+        ValueError: under a process group, fewer images than ranks, or no data-parallel ``net``.
+    """
+    world = dist.world_size()
+    if world == 1:
+        return range(n_global)
+    if net is None:
+        raise ValueError("net: under torchrun train_step needs the data-parallel backbone (parallel.data_parallel)")
+    if n_global < world:
+        raise ValueError(
+            f"batch_size: a global batch of {n_global} images cannot be split over {world} processes; "
+            f"launch at most {n_global} (torchrun --nproc-per-node) or raise --batch-size"
+        )
+    return dist.shard(n_global)
+
+
+def _optimizer_step(loss: torch.Tensor, optimizer, scaler=None) -> None:
+    """Back-propagate ``loss`` and step ``optimizer`` (through the ``GradScaler`` on CUDA, which skips
+    an overflowing step itself)."""
     optimizer.zero_grad(set_to_none=True)
     if scaler is not None:
         scaler.scale(loss).backward()
@@ -328,9 +349,6 @@ def train_step(
     else:
         loss.backward()
         optimizer.step()
-    model.memory.update(vf.detach(), vis.to(dev), across_ranks=True)
-    model.clutter.push(dist.all_gather_cat(bg.detach().reshape(-1, bg.shape[-1])))
-    return stats
 
 
 def _share_weighted_loss(
