@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+import yaml
 
 import nvsm.baselines.classification as cls_mod
 from nvsm.baselines.classification import ClassifierConfig, train_classifier
@@ -135,3 +136,11 @@ def test_a_killed_and_resumed_classifier_trains_as_the_uninterrupted_one(tiny_da
     assert all(torch.equal(a[k], again.state_dict()[k]) for k in a)
     with pytest.raises(ValueError, match="different configuration"):
         train_classifier(ClassifierConfig(steps=5, batch_size=3, pretrained=False, lr=1e-3), items, tmp_path / "whole")
+
+
+def test_nemo_s_run_file_at_the_start_is_the_one_nvsm_train_writes(tiny_data):
+    from nvsm.config import RunConfig
+    from nvsm.train import TrainConfig, run_file_sections
+
+    cfg = TrainConfig(data=str(tiny_data), category="car", epochs=3, pretrained=False, mesh="car")
+    assert yaml.safe_dump(run_file_sections(cfg), sort_keys=False) == RunConfig("nemo", cfg).to_yaml()

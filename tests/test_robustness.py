@@ -482,12 +482,12 @@ def test_out_that_is_a_file(run, data, tmp_path, caplog):
 def test_unwritable_output_is_found_before_the_work(run_copy, data, tmp_path, monkeypatch, caplog):
     import tempfile
 
-    import nvsm.train
+    import nvsm.api
 
     def never(*a, **kw):
         raise AssertionError("evaluated although the output cannot be written")
 
-    monkeypatch.setattr(nvsm.train, "evaluate", never)
+    monkeypatch.setattr(nvsm.api, "evaluate_model", never)  # what `nvsm eval` calls
     # a folder below a file can never be made
     (tmp_path / "f").write_text("x")
     assert main(eval_args(run_copy, data, "--out", str(tmp_path / "f" / "sub"))) == 2

@@ -559,12 +559,12 @@ def test_clean_temporaries_keeps_a_running_writers(tmp_path):
 
 
 def test_eval_on_a_full_disk_is_refused_before_the_work(run, data, tmp_path, monkeypatch, caplog):
-    import nvsm.train
+    import nvsm.api
 
     def never(*a, **kw):
         raise AssertionError("evaluated although the disk is full")
 
-    monkeypatch.setattr(nvsm.train, "evaluate", never)
+    monkeypatch.setattr(nvsm.api, "evaluate_model", never)  # what `nvsm eval` calls
     real = shutil.disk_usage
     monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=1000))
     out = tmp_path / "ev"
