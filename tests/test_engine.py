@@ -16,7 +16,8 @@ import nvsm.baselines.classification as cls_mod
 from nvsm.baselines.classification import ClassifierConfig, train_classifier
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
-from nvsm.engine import Engine
+from nvsm.engine import Engine, generator_states, restore_generators
+from nvsm.io import CheckpointError
 
 
 class Noisy:
@@ -97,6 +98,20 @@ def test_the_time_budget_stops_after_a_unit_with_a_checkpoint(tmp_path):
     _, losses = toy_run(tmp_path / "r", 5, max_minutes=1e-9)
     ck = torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)
     assert len(losses) == 1 and ck["done"] == 1
+
+
+def test_the_generators_and_the_gradient_scaler_come_back_from_a_checkpoint(tmp_path):
+    scaler = torch.amp.GradScaler("cpu", init_scale=8.0)
+    random.seed(1), np.random.seed(2)
+    saved = generator_states(torch.device("cpu"), scaler)
+    torch.save(saved, tmp_path / "ck.pt")
+    want = (random.random(), float(np.random.rand()))
+    scaler.load_state_dict({**saved["scaler"], "scale": 2.0})  # the run goes on: the scale moves
+    random.random(), np.random.rand()
+    restore_generators(torch.load(tmp_path / "ck.pt", weights_only=True), torch.device("cpu"), scaler)
+    assert (random.random(), float(np.random.rand())) == want and scaler.get_scale() == 8.0
+    with pytest.raises(CheckpointError, match="generator state"):
+        restore_generators({"numpy_rng": {"name": "MT19937"}})
 
 
 @pytest.fixture(scope="module")
