@@ -496,12 +496,19 @@ class EpochStage:
             self.gen.set_state(checkpoint["background_rng"])
 
 
-def run_file_sections(cfg: TrainConfig) -> dict[str, Any]:
-    """The run file of a NeMo run (``config.yaml``, what :meth:`nvsm.config.RunConfig.to_dict`
-    writes): ``method`` and every setting by section, as JSON values."""
+def run_file_sections(cfg: TrainConfig, options: Any = None, pool: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The run file of a run (``config.yaml``, what :meth:`nvsm.config.RunConfig.to_dict` writes):
+    ``method``, every training setting by section, the method's own settings (``options``, a
+    dataclass, in a section named after the method) and the unlabelled ``pool`` (when it names
+    one), as JSON values."""
     flat = json.loads(json_text(asdict(cfg), default=json_default))
     by_section = section_fields(type(cfg))
-    return {"method": cfg.method, **{sec: {f.name: flat[f.name] for f in fs} for sec, fs in by_section.items()}}
+    out = {"method": cfg.method, **{sec: {f.name: flat[f.name] for f in fs} for sec, fs in by_section.items()}}
+    if options is not None:
+        out[cfg.method] = json.loads(json_text(asdict(options), default=json_default))
+    if pool and pool.get("unlabelled") is not None:
+        out["pool"] = json.loads(json_text(dict(pool), default=json_default))
+    return out
 
 
 def train(
