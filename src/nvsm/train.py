@@ -12,9 +12,11 @@ One training step (NeMo's recipe, paper eqs. 4-5):
    the background features into the clutter bank.
 
 Images are flipped horizontally with probability 0.5, with the pose ``(2 pi - a, e, -theta)`` and the
-principal point mirrored. Every run folder holds ``config.json`` (the resolved configuration),
-``checkpoint.pt`` (the latest epoch, with the optimiser, for resuming), ``model.pt`` (the final model),
-``log.jsonl`` (one line of statistics per epoch) and the evaluations' JSON and markdown.
+principal point mirrored. Every run folder holds ``config.json`` (the resolved configuration) and
+``config.yaml`` (the run file: ``nvsm train --config`` reruns it), both written before the first
+epoch, ``checkpoint.pt`` (the latest epoch, with the optimiser and every generator's state, for
+resuming), ``model.pt`` (the final model), ``log.jsonl`` (one line of statistics per epoch) and the
+evaluations' JSON and markdown.
 """
 
 from __future__ import annotations
