@@ -145,6 +145,7 @@ class Engine:
         max_minutes: the time budget (``None``: none); the run stops, saved, after the unit that
             passes it.
         checkpoint_seconds: least time between two checkpoints (``0``: after every unit).
+        log: where the units' log lines go (the method's logger).
         checkpoint_in: the checkpoint the run resumes from (``None``: a fresh run).
         model, optimizer, scaler, net: what :meth:`setup` was given, and the data-parallel backbone.
         done: units finished so far.
@@ -157,8 +158,10 @@ class Engine:
         progress: bool = True,
         max_minutes: float | None = None,
         checkpoint_seconds: float = 30.0,
+        logger: logging.Logger | None = None,
     ) -> None:
         self.run = run
+        self.log = logger or log
         self.device = device
         self.progress = progress
         self.max_minutes = max_minutes
@@ -185,9 +188,11 @@ class Engine:
         max_minutes: float | None = None,
         checkpoint_seconds: float = 30.0,
         model_name: str = "model.pt",
+        logger: logging.Logger | None = None,
     ) -> Iterator[Engine]:
         """Check ``device``, start the process group under ``torchrun`` and hold the run folder
-        ``out`` while the block runs; every rank waits for rank 0 when the block ends.
+        ``out`` while the block runs; every rank waits for rank 0 when the block ends. The units'
+        log lines and the time budget's warning go to ``logger`` (the method's; ``nvsm.engine``).
 
         Raises:
             ValueError: ``out`` is a file, or ``device`` is not on this machine.
@@ -198,7 +203,7 @@ class Engine:
         check_device(device)
         dev = dist.init_from_env(device)
         with RunDir.open(out, what, log_name=log_name, unit=unit, model_name=model_name) as run:
-            yield cls(run, dev, progress, max_minutes, checkpoint_seconds)
+            yield cls(run, dev, progress, max_minutes, checkpoint_seconds, logger)
         dist.barrier()  # every rank returns once rank 0 has written the model
 
     @property
@@ -303,7 +308,7 @@ class Engine:
             every = max(1, target // 20)  # at most ~20 INFO lines (hundreds of one-step epochs otherwise)
             level = logging.INFO if done % every == 0 or done == target else logging.DEBUG
             shown = {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}
-            log.log(level, "%s %d: %s", self.run.unit, done, shown)
+            self.log.log(level, "%s %d: %s", self.run.unit, done, shown)
         stop = self.max_minutes is not None and secs > 60 * self.max_minutes
         stop = bool(dist.broadcast_object(stop))  # rank 0's clock decides for every rank
         due = time.perf_counter() - self._last_save >= self.checkpoint_seconds
@@ -311,7 +316,7 @@ class Engine:
             self.save(done, **dict(state or {}))
         self.done = done
         if stop:
-            log.warning("stopping after %.1f minutes (max_minutes=%s)", secs / 60, self.max_minutes)
+            self.log.warning("stopping after %.1f minutes (max_minutes=%s)", secs / 60, self.max_minutes)
         return stop
 
     def run_units(self, stage: Stage, target: int) -> bool:

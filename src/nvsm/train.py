@@ -557,6 +557,7 @@ def train(
         progress=progress,
         max_minutes=cfg.max_minutes,
         checkpoint_seconds=CHECKPOINT_SECONDS,
+        logger=log,
     )
     with opened as eng:
         _train_in(eng, cfg, records, model)

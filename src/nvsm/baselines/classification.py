@@ -242,6 +242,7 @@ def train_classifier(
         device=cfg.device,
         checkpoint_seconds=CHECKPOINT_SECONDS,
         model_name="classifier.pt",
+        logger=log,
     )
     with opened as eng:
         if not eng.begin(resolved, ("classifier",), RESUME_FREE, cfg.steps):
