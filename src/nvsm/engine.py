@@ -293,20 +293,21 @@ class Engine:
         self, done: int, row: dict[str, Any] | None, target: int, state: Mapping[str, Any] | None = None
     ) -> bool:
         """After unit ``done`` (1-based) of ``target``: log ``row`` (the unit, ``seconds`` and
-        ``peak_rss_mb`` first, then the row's statistics; a row that holds the unit's key as it is;
-        ``None``: no row), check the time budget and checkpoint (with ``state``: the stage's
-        generators) when due.
+        ``peak_rss_mb`` first, then the row's statistics, an INFO line for at most ~20 of them; a row
+        that holds the unit's key is logged as it is, its line at DEBUG; ``None``: no row), check the
+        time budget and checkpoint (with ``state``: the stage's generators) when due.
 
         Returns:
             Whether to stop now (the time budget is spent; the checkpoint is written).
         """
         secs = self.elapsed()
         if row is not None:
-            if self.run.unit not in row:  # a row the method made whole (NVSM's rounds) is logged as it is
+            whole = self.run.unit in row  # a row the method made whole (NVSM's rounds; it says them itself)
+            if not whole:
                 row = {self.run.unit: done, "seconds": round(secs, 1), "peak_rss_mb": peak_rss_mb(), **row}
             self.run.log_row(row)
             every = max(1, target // 20)  # at most ~20 INFO lines (hundreds of one-step epochs otherwise)
-            level = logging.INFO if done % every == 0 or done == target else logging.DEBUG
+            level = logging.INFO if not whole and (done % every == 0 or done == target) else logging.DEBUG
             shown = {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}
             self.log.log(level, "%s %d: %s", self.run.unit, done, shown)
         stop = self.max_minutes is not None and secs > 60 * self.max_minutes
