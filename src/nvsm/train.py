@@ -21,7 +21,6 @@ evaluations' JSON and markdown.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
@@ -37,16 +36,15 @@ from nvsm.data.images import PoseImages
 from nvsm.data.shapes import mesh_radial_for
 from nvsm.data.splits import select_records
 from nvsm.devices import check_device, peak_rss_mb
-from nvsm.engine import Engine, parallel_info
+from nvsm.engine import Engine, parallel_info, run_file_sections
 from nvsm.evaluation import check_crops, evaluate, extract, extract_features, metrics_markdown
 from nvsm.geometry import project_points
-from nvsm.io import json_default, json_text
 from nvsm.losses import vertex_contrastive_terms
 from nvsm.memory import sample_features
 from nvsm.mesh import CATEGORY_DIMENSIONS, MESH_KINDS, vertex_visibility
 from nvsm.model import ModelConfig, PoseModel
 from nvsm.render import rasterize
-from nvsm.settings import defaults_of, section_fields, setting, validate
+from nvsm.settings import defaults_of, setting, validate
 from nvsm.validate import check_finite_loss
 
 __all__ = [
@@ -56,7 +54,6 @@ __all__ = [
     "TrainConfig",
     "build_optimizer",
     "model_config_for",
-    "run_file_sections",
     "train",
     "train_pass",
     "train_step",
@@ -71,6 +68,7 @@ __all__ = [
     "metrics_markdown",
     "parallel_info",
     "peak_rss_mb",
+    "run_file_sections",
 ]
 
 log = logging.getLogger(__name__)
@@ -496,21 +494,6 @@ class EpochStage:
         if "flip_rng" in checkpoint:
             self.data.rng.bit_generator.state = checkpoint["flip_rng"]
             self.gen.set_state(checkpoint["background_rng"])
-
-
-def run_file_sections(cfg: TrainConfig, options: Any = None, pool: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The run file of a run (``config.yaml``, what :meth:`nvsm.config.RunConfig.to_dict` writes):
-    ``method``, every training setting by section, the method's own settings (``options``, a
-    dataclass, in a section named after the method) and the unlabelled ``pool`` (when it names
-    one), as JSON values."""
-    flat = json.loads(json_text(asdict(cfg), default=json_default))
-    by_section = section_fields(type(cfg))
-    out = {"method": cfg.method, **{sec: {f.name: flat[f.name] for f in fs} for sec, fs in by_section.items()}}
-    if options is not None:
-        out[cfg.method] = json.loads(json_text(asdict(options), default=json_default))
-    if pool and pool.get("unlabelled") is not None:
-        out["pool"] = json.loads(json_text(dict(pool), default=json_default))
-    return out
 
 
 def train(
