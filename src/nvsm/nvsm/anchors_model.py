@@ -14,6 +14,7 @@ from nvsm.backbones import PRETRAINED_STRIDES, check_strides
 from nvsm.data.format import Dataset
 from nvsm.data.images import PoseImages
 from nvsm.data.splits import select_records
+from nvsm.evaluation import extract
 from nvsm.geometry import Camera
 from nvsm.io import json_default, json_text, write_text
 from nvsm.model import ModelConfig, PoseModel
@@ -21,7 +22,7 @@ from nvsm.nvsm.anchors import anchor_mesh_features, anchor_views
 from nvsm.nvsm.inputs import readable
 from nvsm.render import rasterize
 from nvsm.run import seed_everything
-from nvsm.train import extract, model_config_for
+from nvsm.train import model_config_for
 
 log = logging.getLogger(__package__)
 

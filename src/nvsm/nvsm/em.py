@@ -26,16 +26,16 @@ import torch
 from nvsm import dist
 from nvsm.data.format import Annotation
 from nvsm.data.images import PoseImages
-from nvsm.devices import feature_autocast
+from nvsm.devices import feature_autocast, peak_rss_mb
+from nvsm.engine import Engine
+from nvsm.evaluation import extract
 from nvsm.model import PoseModel
 from nvsm.nvsm.config import RESUME_FREE, NVSMConfig
 from nvsm.nvsm.estep import Anchors, ERound, EStep, FeatureFn
 from nvsm.nvsm.inputs import Inputs, load_inputs
-from nvsm.nvsm.record import log_round, warn_once, write_round
-from nvsm.parallel import data_parallel
-from nvsm.run import RunDir
+from nvsm.nvsm.record import log_round, write_round
 from nvsm.settings import defaults_of
-from nvsm.train import build_optimizer, check_device, extract, parallel_info, peak_rss_mb, train_pass
+from nvsm.train import build_optimizer, run_file_sections, train_pass
 from nvsm.viz import plot_em
 
 log = logging.getLogger(__package__)
@@ -139,70 +139,59 @@ def e_step(es: EStep, trainer: Trainer, rnd: int, half_range_deg: float) -> ERou
     return es.run(rnd, half_range_deg, features, imagenet, bank=bank, clutter=clutter)
 
 
-def start_training(run: RunDir, cfg, inp: Inputs, ck, dev: torch.device, progress: bool):
-    """Seed, build (or restore) the model and optimiser and write ``config.json``: returns
-    ``(trainer, rounds done, seconds trained before, warmed up)``."""
-    run.seed(cfg.seed)  # the same on every rank: the model's initialisation and every draw are global
+def start_training(eng: Engine, cfg, inp: Inputs, progress: bool) -> tuple[Trainer, int, bool]:
+    """Seed, build the model and optimiser and let the engine restore them (and every generator)
+    from the checkpoint: returns ``(trainer, rounds done, warmed up)``."""
+    eng.seed(cfg.seed)  # the same on every rank: the model's initialisation and every draw are global
     model = PoseModel(inp.mcfg, pretrained=cfg.pretrained)
     opt, scaler = build_optimizer(model, cfg)
-    start, secs_before = run.restore(ck, model, opt)  # the log is cut back to the checkpoint
+    start, _ = eng.setup(model, opt, scaler)  # the log is cut back to the checkpoint; the backbone wrapped
+    ck = eng.checkpoint_in
     warmed = start > 0 or bool(ck is not None and ck.get("warmed_up", False))
-    net = data_parallel(model, dev)  # the data-parallel backbone under torchrun; None in one process
-    parallel = {"parallel": parallel_info(cfg.seed)} if net else {}
-    run.write_config({**inp.resolved, "model": inp.mcfg.to_dict(), **parallel})
-    trainer = Trainer(model, opt, scaler, cfg, inp.mcfg.focal / 3000.0, net, dev, progress)
-    return trainer, start, secs_before, warmed
+    trainer = Trainer(model, opt, scaler, cfg, inp.mcfg.focal / 3000.0, eng.net, eng.device, progress)
+    return trainer, start, warmed
 
 
-def finish_round(run: RunDir, trainer: Trainer, row: dict[str, Any], means: dict[str, float], tr: float, secs: float):
-    """Complete round ``row`` with the M-step's statistics and times, log it and checkpoint."""
+def finish_round(eng: Engine, row: dict[str, Any], means: dict[str, float], tr: float) -> dict[str, Any]:
+    """Complete round ``row`` with the M-step's statistics and times (its log row, whole)."""
     row.update({f"train_{k}": v for k, v in means.items()})
     row.update(
         {
             "round_seconds": round(time.perf_counter() - tr, 1),
-            "seconds": round(secs, 1),
+            "seconds": round(eng.elapsed(), 1),
             "peak_rss_mb": peak_rss_mb(),
             **({"processes": dist.world_size()} if dist.world_size() > 1 else {}),  # resumable under another number
         }
     )
-    run.log_row(row)
-    run.save_checkpoint(trainer.model, trainer.optimizer, row["round"], secs)
+    return row
 
 
-def run_em(
-    run: RunDir, es: EStep, trainer: Trainer, inp: Inputs, start: int, rows: list, secs_before: float, t0: float
-) -> list[dict[str, Any]]:
-    """Rounds ``start, ...`` of EM: E-step, its record, M-step, checkpoint; stops early (to resume)
-    past ``max_minutes``. Returns every round's log row."""
+def run_em(eng: Engine, es: EStep, trainer: Trainer, inp: Inputs, start: int, rows: list) -> list[dict[str, Any]]:
+    """Rounds ``start, ...`` of EM: E-step, its record, M-step, then the engine's end of a unit (log
+    row, checkpoint after every round, the time budget: past ``max_minutes`` it stops, to resume).
+    Returns every round's log row."""
     cfg, ncfg, n = trainer.cfg, es.ncfg, len(inp.ranges)
     for rnd in range(start, n):
         tr = time.perf_counter()
         rec = es.record(e_step(es, trainer, rnd, inp.ranges[rnd]), inp.pool)
-        if run.writes:
-            write_round(run.path, rec)
+        if eng.writes:
+            write_round(eng.path, rec)
         log_round(rec, len(inp.anchors))
         means = m_step(trainer, round_stage(cfg, ncfg, inp, rec.pseudo, rnd))
-        secs = secs_before + time.perf_counter() - t0
-        finish_round(run, trainer, rec.row, means, tr, secs)
-        rows.append(rec.row)
-        if run.writes:
+        row = finish_round(eng, rec.row, means, tr)
+        stop = eng.end_unit(rnd + 1, row, n)  # rank 0's clock decides for every rank
+        rows.append(row)
+        if eng.writes:
             title = f"NVSM {cfg.category}, {len(inp.anchors)} labels: pseudo-labels per round"
-            plot_em(rows, run.path / "em.png", title)
-        stop = cfg.max_minutes is not None and secs > 60 * cfg.max_minutes
-        if bool(dist.broadcast_object(stop)) and rnd + 1 < n:  # rank 0's clock decides for every rank
-            warn_once(
-                "stopping after round %d: %.1f minutes (max_minutes=%s); run again to resume",
-                rnd + 1,
-                secs / 60,
-                cfg.max_minutes,
-            )
+            plot_em(rows, eng.path / "em.png", title)
+        if stop:
             break
     return rows
 
 
-def save_model(run: RunDir, trainer: Trainer, ncfg: NVSMConfig, n_rounds: int, rows: list[dict[str, Any]]) -> None:
+def save_model(eng: Engine, trainer: Trainer, ncfg: NVSMConfig, n_rounds: int, rows: list[dict[str, Any]]) -> None:
     """Write ``model.pt`` (rank 0), saying how many rounds are done and whether the run stopped early."""
-    if not run.writes:
+    if not eng.writes:
         return
     done = bool(rows) and rows[-1]["round"] >= n_rounds
     info = {
@@ -213,38 +202,32 @@ def save_model(run: RunDir, trainer: Trainer, ncfg: NVSMConfig, n_rounds: int, r
         "train_seconds": rows[-1]["seconds"] if rows else 0.0,
         "stopped_early": not done,
     }
-    trainer.model.save(run.path / "model.pt", "nvsm", info)
+    trainer.model.save(eng.path / "model.pt", "nvsm", info)
 
 
-def _train_nvsm_in(
-    run: RunDir,
-    cfg,
-    ncfg: NVSMConfig,
-    progress: bool,
-    unlabelled=None,
-    unlabelled_split="train",
-    dev: torch.device | None = None,
-) -> Path:
-    """:func:`train_nvsm` in the open run folder ``run``: inputs, resume, warm-up, EM rounds, model."""
-    progress = progress and dist.is_main()  # one set of progress bars: rank 0's
-    inp = load_inputs(cfg, ncfg, run.path, unlabelled, unlabelled_split)
-    dev = torch.device(cfg.device) if dev is None else dev
+def _train_nvsm_in(eng: Engine, cfg, ncfg: NVSMConfig, unlabelled=None, unlabelled_split="train") -> Path:
+    """:func:`train_nvsm` through the open engine ``eng``: inputs, resume, warm-up, EM rounds, model."""
+    progress = eng.progress and dist.is_main()  # one set of progress bars: rank 0's
+    inp = load_inputs(cfg, ncfg, eng.path, unlabelled, unlabelled_split)
     defaults = {"train": defaults_of(type(cfg)), "nvsm": defaults_of(NVSMConfig)}
-    ck = run.resume(inp.resolved, ("train", "nvsm", "unlabelled"), RESUME_FREE, len(inp.ranges), dev, defaults)
-    if run.finished:
-        return run.path
-    if run.writes:  # rank 0 alone writes in the run folder
-        (run.path / "rounds").mkdir(parents=True, exist_ok=True)
+    pool = {"unlabelled": None if unlabelled is None else str(unlabelled), "unlabelled_split": unlabelled_split}
+    sections = run_file_sections(cfg, ncfg, pool)
+    parts = ("train", "nvsm", "unlabelled")
+    if not eng.begin(
+        inp.resolved, parts, RESUME_FREE, len(inp.ranges), defaults, sections, inp.mcfg.to_dict(), cfg.seed
+    ):
+        return eng.path
+    if eng.writes:  # rank 0 alone writes in the run folder
+        (eng.path / "rounds").mkdir(parents=True, exist_ok=True)
         if inp.unreadable:
-            (run.path / "unreadable.txt").write_text("\n".join(inp.unreadable) + "\n")
+            (eng.path / "unreadable.txt").write_text("\n".join(inp.unreadable) + "\n")
     if dist.world_size() > 1:  # this rank's device (cuda:LOCAL_RANK); the recorded settings keep the one asked for
-        cfg = replace(cfg, device=str(dev))
-    trainer, start, secs_before, warmed = start_training(run, cfg, inp, ck, dev, progress)
-    rows = run.read_log()
+        cfg = replace(cfg, device=str(eng.device))
+    trainer, start, warmed = start_training(eng, cfg, inp, progress)
+    rows = eng.run.read_log()
     anchors = Anchors(PoseImages(inp.split, inp.anchors, cache=inp.cache), inp.poses, inp.principal, ncfg.flip_anchors)
-    pool = PoseImages(inp.pool_split, inp.pool, cache=inp.cache, labelled=False)
-    es = EStep.for_model(trainer.model, ncfg, dev, anchors=anchors, pool=pool)  # matching and refinement on dev
-    t0 = time.perf_counter()
+    pool_data = PoseImages(inp.pool_split, inp.pool, cache=inp.cache, labelled=False)
+    es = EStep.for_model(trainer.model, ncfg, eng.device, anchors=anchors, pool=pool_data)  # matching on the device
     if not warmed and ncfg.warmup_steps > 0:  # training on the labels alone (redone if a run stopped in it)
         means = m_step(trainer, warmup_stage(cfg, ncfg, inp))
         log.info(
@@ -254,12 +237,10 @@ def _train_nvsm_in(
             means["loss"],
             means["vertex_accuracy"],
         )
-        secs_before += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        run.save_checkpoint(trainer.model, trainer.optimizer, 0, secs_before, warmed_up=True)  # resumes after it
-    rows = run_em(run, es, trainer, inp, start, rows, secs_before, t0)
-    save_model(run, trainer, ncfg, len(inp.ranges), rows)
-    return run.path
+        eng.save(0, warmed_up=True)  # a run stopped in round 1 resumes after the warm-up
+    rows = run_em(eng, es, trainer, inp, start, rows)
+    save_model(eng, trainer, ncfg, len(inp.ranges), rows)
+    return eng.path
 
 
 def train_nvsm(
@@ -305,13 +286,18 @@ def train_nvsm(
         nvsm.io.CheckpointError: ``out/checkpoint.pt`` is damaged or unsafe.
     """
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out: {out} is a file, not a run folder; choose another path")
     if cfg.method != "nvsm":
         raise ValueError(f"method: train_nvsm() trains NVSM, but TrainConfig.method is {cfg.method!r}")
-    check_device(cfg.device)
-    dev = dist.init_from_env(cfg.device)
-    with RunDir.open(out, "nvsm train", log_name="em_log.jsonl", unit="round") as run:
-        path = _train_nvsm_in(run, cfg, ncfg or NVSMConfig(), progress, unlabelled, unlabelled_split, dev)
-    dist.barrier()  # every rank returns once rank 0 has written the model
-    return path
+    opened = Engine.open(
+        out,
+        "nvsm train",
+        log_name="em_log.jsonl",
+        unit="round",
+        device=cfg.device,
+        progress=progress,
+        max_minutes=cfg.max_minutes,
+        checkpoint_seconds=0.0,  # after every round
+        logger=log,
+    )
+    with opened as eng:
+        return _train_nvsm_in(eng, cfg, ncfg or NVSMConfig(), unlabelled, unlabelled_split)

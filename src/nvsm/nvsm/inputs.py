@@ -18,12 +18,13 @@ from nvsm import dist
 from nvsm.data.format import Annotation, Dataset, Split
 from nvsm.data.images import cache_key
 from nvsm.data.splits import select_records
+from nvsm.evaluation import check_crops
 from nvsm.model import ModelConfig
 from nvsm.nvsm.anchors import anchor_views, max_spread_deg
 from nvsm.nvsm.config import NVSMConfig
 from nvsm.nvsm.record import warn_once
 from nvsm.nvsm.synthesis import coverage_range_deg, range_schedule
-from nvsm.train import check_crops, model_config_for
+from nvsm.train import model_config_for
 
 log = logging.getLogger(__package__)
 
