@@ -13,6 +13,11 @@ Stages (each skipped when its output exists, so an interrupted demo resumes wher
 6. ``report.md``: the table, the EM plot, the matching plot and the overlays, with the machine,
    the settings and the time of every stage.
 
+The profiles (``default``, ``quick``) are the experiments ``demo/default`` and ``demo/quick`` of
+:mod:`nvsm.experiments` (:class:`~nvsm.experiments.demo.DemoProfile`); their two runs train and are
+evaluated through the method registry (:meth:`nvsm.methods.Method.fit`, :meth:`nvsm.methods.Method.load`),
+and ``config.yaml``, written before anything else, holds the profile and both runs' resolved settings.
+
 With ``device="cuda"`` (``nvsm demo --device cuda``) stages 2-4 run on the GPU (training,
 feature extraction, pose estimation: :mod:`nvsm.devices`); the analyses of stage 5 run on the CPU.
 """
@@ -22,60 +27,24 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
-from nvsm.config import RunConfig
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.devices import check_device
-from nvsm.evaluation import evaluate, metrics_markdown
+from nvsm.evaluation import metrics_markdown
+from nvsm.experiments import Run, write_experiment_config
+from nvsm.experiments.demo import PROFILES, DemoProfile
 from nvsm.io import load_checkpoint, machine, read_jsonl, write_json, write_text
-from nvsm.methods import get_method
 from nvsm.model import PoseModel
-from nvsm.nvsm import NVSMConfig
 from nvsm.report import provenance_lines, settings_lines, stage_times
-from nvsm.train import TrainConfig
+
+__all__ = ["PROFILES", "DemoProfile", "demo_command", "run_demo", "write_report"]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class DemoProfile:
-    """What the demo trains and measures (``default`` and ``quick``)."""
-
-    name: str
-    data_train: int
-    data_test: int
-    nemo_steps: int
-    nvsm_rounds: int | None
-    nvsm_steps_per_round: int
-    eval_levels: tuple[int, ...] | None
-    """Occlusion levels evaluated (``None``: all)."""
-    matching_anchors: int
-    train_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Extra :class:`nvsm.train.TrainConfig` fields (tests: tiny random models)."""
-    nvsm_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Extra :class:`nvsm.nvsm.NVSMConfig` fields."""
-
-
-PROFILES = {
-    "default": DemoProfile(
-        "default",
-        600,
-        200,
-        nemo_steps=300,
-        nvsm_rounds=None,
-        nvsm_steps_per_round=100,
-        eval_levels=None,
-        matching_anchors=20,
-    ),
-    "quick": DemoProfile(
-        "quick", 160, 40, nemo_steps=40, nvsm_rounds=2, nvsm_steps_per_round=25, eval_levels=(0,), matching_anchors=8
-    ),
-}
 
 
 def _ensure_data(path: Path, prof: DemoProfile, category: str, progress: bool) -> dict[str, Any]:
@@ -95,19 +64,20 @@ def _ensure_data(path: Path, prof: DemoProfile, category: str, progress: bool) -
     return {"built": True, "seconds": time.perf_counter() - t}
 
 
-def _eval(run: Path, data: Path, prof: DemoProfile, progress: bool, device: str = "cpu") -> dict[str, Any]:
+def _eval(spec: Run, run: Path, data: Path, prof: DemoProfile, progress: bool, device: str = "cpu") -> dict[str, Any]:
+    """``spec``'s model in ``run`` evaluated on the test split's levels of ``prof`` (through the
+    method registry), cached in ``run/eval_test.json`` (and ``.md``)."""
     path = run / "eval_test.json"
     if path.exists():
         return json.loads(path.read_text())
-    model, ck = PoseModel.load(run / "model.pt")
-    split = Dataset(data).split(model.config.category, "test")
+    predictor = spec.load(run)
+    category = spec.configs["train"].category
+    split = Dataset(data).split(category, "test")
     recs = [r for r in split.records if prof.eval_levels is None or r.occlusion_level in prof.eval_levels]
-    res = evaluate(model, split, device=device, progress=progress, records=recs)
-    res.update({"run": str(run), "data": str(data), "method": ck["method"]})
+    res = predictor.evaluate(split, device=device, progress=progress, records=recs, save=False).result
+    res.update({"run": str(run), "data": str(data), "method": spec.method})
     write_json(path, res, "evaluation")
-    write_text(
-        run / "eval_test.md", metrics_markdown(res, f"{ck['method']} on {data} {model.config.category}/test"), "report"
-    )
+    write_text(run / "eval_test.md", metrics_markdown(res, f"{spec.method} on {data} {category}/test"), "report")
     return res
 
 
@@ -131,73 +101,28 @@ def run_demo(
         ValueError: a bad ``device`` (before any work), or a ``data`` folder without the category.
     """
     check_device(device, "device")
-    prof = profile or PROFILES["quick" if quick else "default"]
+    prof = profile or PROFILES["quick" if quick else "default"]  # the registry's demo/quick, demo/default
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     data = Path(data) if data is not None else Path("data/synth-quick" if quick else "data/synth")
     times, stage = stage_times(out / "times.json")
+    runs = prof.runs(data, category, shots, seed, device)  # the two runs, checked before anything trains
+    context = dict(data=str(data), category=category, shots=shots, seed=seed, device=device)
+    write_experiment_config(out, prof, {k: r.to_dict() for k, r in runs.items()}, **context)
 
     t = time.perf_counter()
     built = _ensure_data(data, prof, category, progress)
     if built["built"]:
         stage("data", t)
 
-    base = dict(data=str(data), category=category, shots=shots, seed=seed, split_seed=seed, **prof.train_kwargs)
-    base["device"] = device
-    nemo_dir, nvsm_dir = out / "nemo", out / "nvsm"
-    if not (nemo_dir / "model.pt").exists():
-        t = time.perf_counter()
-        log.info("training NeMo on %d labelled images (%d steps)", shots, prof.nemo_steps)
-        # with `shots` <= batch size, one epoch is one step
-        get_method("nemo").train(
-            RunConfig("nemo", TrainConfig(method="nemo", epochs=prof.nemo_steps, **base)), nemo_dir, progress=progress
-        )
-        stage("nemo_train", t)
-    nvsm_done = (nvsm_dir / "model.pt").exists() and not load_checkpoint(nvsm_dir / "model.pt", "model").get(
-        "stopped_early", False
-    )
-    if not nvsm_done:
-        t = time.perf_counter()
-        log.info("training NVSM on %d labelled + the unlabelled rest of the split", shots)
-        ncfg = NVSMConfig(rounds=prof.nvsm_rounds, steps_per_round=prof.nvsm_steps_per_round, **prof.nvsm_kwargs)
-        get_method("nvsm").train(
-            RunConfig("nvsm", TrainConfig(method="nvsm", **base), ncfg), nvsm_dir, progress=progress
-        )
-        stage("nvsm_train", t)
-    t = time.perf_counter()
-    fresh_eval = not ((nemo_dir / "eval_test.json").exists() and (nvsm_dir / "eval_test.json").exists())
-    res = {"NeMo": _eval(nemo_dir, data, prof, progress, device), "NVSM": _eval(nvsm_dir, data, prof, progress, device)}
-    if fresh_eval:
-        stage("eval", t)
-
-    ds = Dataset(data)
-    split = ds.split(category, "test")
+    res = _train_and_evaluate(runs, out, data, prof, progress, device, stage)
+    split = Dataset(data).split(category, "test")
     test0 = [r for r in split.records if r.occlusion_level == 0]
-    nvsm_model, _ = PoseModel.load(nvsm_dir / "model.pt")
+    nvsm_model, _ = PoseModel.load(out / "nvsm" / "model.pt")
     nvsm_model.eval()
     if not (out / "matching.json").exists():
         t = time.perf_counter()
-        fresh = PoseModel(nvsm_model.config, pretrained=prof.train_kwargs.get("pretrained", True)).eval()
-        nemo_model, _ = PoseModel.load(nemo_dir / "model.pt")
-        nemo_model.eval()
-        mq = matching_quality(
-            {
-                "ImageNet features": fresh.backbone.pretrained_features,
-                f"NeMo, {shots} labels": nemo_model.features,
-                f"NVSM, {shots} labels": nvsm_model.features,
-            },
-            split,
-            nvsm_model.mesh,
-            nvsm_model.crop_camera(),
-            records=test0,
-            n_anchors=prof.matching_anchors,
-            seed=seed,
-            progress=progress,
-        )
-        write_json(out / "matching.json", mq, "matching report")
-        plot_matching(
-            mq, out / "matching.png", f"Matching quality: {mq['n_anchors']} anchors, {mq['pool']} test L0 images"
-        )
+        _matching(out, nvsm_model, runs, split, test0, prof, shots, seed, progress)
         stage("matching", t)
     mq = json.loads((out / "matching.json").read_text())
     show = test0[:: max(1, len(test0) // 6)][:6]
@@ -208,6 +133,71 @@ def run_demo(
     report = write_report(out, res, mq, prof, data, shots, times, command)
     log.info("report: %s", report)
     return report
+
+
+def _train_and_evaluate(
+    runs: dict[str, Run], out: Path, data: Path, prof: DemoProfile, progress: bool, device: str, stage
+) -> dict[str, dict[str, Any]]:
+    """Train the demo's runs not yet trained (``nemo``, then ``nvsm``; through the method registry)
+    and evaluate both: ``{"NeMo": evaluation, "NVSM": evaluation}``."""
+    nemo_dir, nvsm_dir = out / "nemo", out / "nvsm"
+    shots = runs["nemo"].task.shots
+    if not (nemo_dir / "model.pt").exists():
+        t = time.perf_counter()
+        log.info("training NeMo on %d labelled images (%d steps)", shots, prof.nemo_steps)
+        runs["nemo"].fit(nemo_dir, progress=progress)
+        stage("nemo_train", t)
+    nvsm_done = (nvsm_dir / "model.pt").exists() and not load_checkpoint(nvsm_dir / "model.pt", "model").get(
+        "stopped_early", False
+    )
+    if not nvsm_done:
+        t = time.perf_counter()
+        log.info("training NVSM on %d labelled + the unlabelled rest of the split", shots)
+        runs["nvsm"].fit(nvsm_dir, progress=progress)
+        stage("nvsm_train", t)
+    t = time.perf_counter()
+    fresh_eval = not ((nemo_dir / "eval_test.json").exists() and (nvsm_dir / "eval_test.json").exists())
+    res = {
+        "NeMo": _eval(runs["nemo"], nemo_dir, data, prof, progress, device),
+        "NVSM": _eval(runs["nvsm"], nvsm_dir, data, prof, progress, device),
+    }
+    if fresh_eval:
+        stage("eval", t)
+    return res
+
+
+def _matching(
+    out: Path,
+    nvsm_model: PoseModel,
+    runs: dict[str, Run],
+    split,
+    test0: list,
+    prof: DemoProfile,
+    shots: int,
+    seed: int,
+    progress: bool,
+) -> None:
+    """``matching.json`` and ``matching.png``: the matching quality of ImageNet features (a fresh
+    model's), NeMo's and NVSM's on the test split's L0 images."""
+    fresh = PoseModel(nvsm_model.config, pretrained=runs["nvsm"].configs["train"].pretrained).eval()
+    nemo_model, _ = PoseModel.load(out / "nemo" / "model.pt")
+    nemo_model.eval()
+    mq = matching_quality(
+        {
+            "ImageNet features": fresh.backbone.pretrained_features,
+            f"NeMo, {shots} labels": nemo_model.features,
+            f"NVSM, {shots} labels": nvsm_model.features,
+        },
+        split,
+        nvsm_model.mesh,
+        nvsm_model.crop_camera(),
+        records=test0,
+        n_anchors=prof.matching_anchors,
+        seed=seed,
+        progress=progress,
+    )
+    write_json(out / "matching.json", mq, "matching report")
+    plot_matching(mq, out / "matching.png", f"Matching quality: {mq['n_anchors']} anchors, {mq['pool']} test L0 images")
 
 
 def demo_command(
@@ -277,6 +267,28 @@ def write_report(
         res["NVSM"]["by_occlusion"][levels[0]]["acc_pi_6"] - res["NeMo"]["by_occlusion"][levels[0]]["acc_pi_6"]
     )
     lines += ["", f"NVSM - NeMo at {levels[0]}: **{gap:+.1f} points** of Acc@pi/6.", ""]
+    lines += _em_lines(em)
+    lines += _matching_lines(mq)
+    lines += [
+        "",
+        "## Poses and features",
+        "",
+        "Test crops: ground truth (white), NeMo's and NVSM's predictions (red; the front face green):",
+        "",
+        "![overlays](overlays.png)",
+        "",
+        "PCA of NVSM's features and of its mesh features rendered at the true pose:",
+        "",
+        "![pca](pca.png)",
+    ]
+    lines += settings_lines("Machine and time", times, asdict(prof))
+    path = write_text(out / "report.md", "\n".join(lines), "demo report")
+    return path
+
+
+def _em_lines(em: list[dict[str, Any]]) -> list[str]:
+    """Markdown: NVSM's EM rounds (``em_log.jsonl`` rows) and the pseudo-labels' accuracy over them."""
+    lines: list[str] = []
     accs = [row["pseudo_acc_pi_6"] for row in em if row.get("pseudo_acc_pi_6") is not None]
     lines += [
         "## EM rounds",
@@ -304,6 +316,12 @@ def write_report(
             "(best), "
             f"{100 * pooled:.1f}% over all pseudo-labels.",
         ]
+    return lines
+
+
+def _matching_lines(mq: dict[str, Any]) -> list[str]:
+    """Markdown: the matching quality curves (``matching.json``)."""
+    lines: list[str] = []
     lines += [
         "",
         "## Matching quality",
@@ -322,18 +340,4 @@ def write_report(
         lines.append(f"| {name}, mean | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
     for name, ys in mq.get("median_curves", {}).items():
         lines.append(f"| {name}, median | " + " | ".join(f"{y:.0f}" for y in ys) + " |")
-    lines += [
-        "",
-        "## Poses and features",
-        "",
-        "Test crops: ground truth (white), NeMo's and NVSM's predictions (red; the front face green):",
-        "",
-        "![overlays](overlays.png)",
-        "",
-        "PCA of NVSM's features and of its mesh features rendered at the true pose:",
-        "",
-        "![pca](pca.png)",
-    ]
-    lines += settings_lines("Machine and time", times, asdict(prof))
-    path = write_text(out / "report.md", "\n".join(lines), "demo report")
-    return path
+    return lines
