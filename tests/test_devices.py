@@ -36,6 +36,7 @@ from nvsm.api import load_run
 from nvsm.cli import main
 from nvsm.data.format import Dataset
 from nvsm.devices import feature_autocast
+from nvsm.evaluation import evaluate
 from nvsm.geometry import make_poses, pose_error
 from nvsm.mesh import CATEGORY_DIMENSIONS
 from nvsm.model import ModelConfig, PoseModel
@@ -43,7 +44,7 @@ from nvsm.nvsm import NVSMConfig, azimuth_offsets, score_poses, train_nvsm
 from nvsm.pose import PoseConfig
 from nvsm.render import get_rasterizer, gl_available, gl_error, rasterize
 from nvsm.render.raster_torch import TorchRasterizer
-from nvsm.train import evaluate, train, vertex_targets
+from nvsm.train import train, vertex_targets
 
 SRC = Path(nvsm.__file__).parent
 HAS_CUDA = torch.cuda.is_available()
@@ -148,7 +149,17 @@ def test_the_recorder_sees_a_move():
     assert rec.moves and rec.moves[0].startswith("nvsm/synthesis.py:") and "arange without device" in rec.moves[0]
 
 
-CHECKED = ["pose.py", "model.py", "train.py", "api.py", "predict.py", "mesh.py", "memory.py"]
+CHECKED = [
+    "pose.py",
+    "model.py",
+    "train.py",
+    "evaluation.py",
+    "engine.py",
+    "api.py",
+    "predict.py",
+    "mesh.py",
+    "memory.py",
+]
 
 
 def test_every_cpu_move_of_the_pose_path_says_why():

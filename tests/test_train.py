@@ -11,11 +11,12 @@ import torch
 from common import tiny_train_config
 from nvsm.cli import main
 from nvsm.data.format import Dataset
+from nvsm.evaluation import evaluate
 from nvsm.geometry import pose_error, project_points
 from nvsm.mesh import vertex_visibility
 from nvsm.model import PoseModel
 from nvsm.pose import PoseConfig
-from nvsm.train import evaluate, train
+from nvsm.train import train
 
 
 def cfg(data, **kw):

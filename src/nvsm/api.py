@@ -56,7 +56,9 @@ from nvsm.config import RunConfig
 from nvsm.data.format import CROP_SIZES, Dataset, crop_size
 from nvsm.data.photos import default_focal, photo_crop, reference_box
 from nvsm.detect import Detector
+from nvsm.devices import check_device as train_check_device
 from nvsm.devices import feature_autocast
+from nvsm.evaluation import evaluate as evaluate_model
 from nvsm.geometry import (
     CANONICAL_FOCAL,
 )
@@ -66,8 +68,6 @@ from nvsm.model import PoseModel
 from nvsm.photo_pose import MIN_BOX_SIDE, Box, PosePrediction, PreparedCrop, _boxes_for, _focals_for, as_pil, check_box
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.threads import cpu_threads
-from nvsm.train import check_device as train_check_device
-from nvsm.train import evaluate as evaluate_model
 
 __all__ = [
     "MIN_BOX_SIDE",

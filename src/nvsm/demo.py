@@ -34,12 +34,13 @@ from typing import Any
 from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.devices import check_device
+from nvsm.evaluation import metrics_markdown
 from nvsm.experiments import Run, write_experiment_config
 from nvsm.experiments.demo import PROFILES, DemoProfile
 from nvsm.io import load_checkpoint, machine, read_jsonl, write_json, write_text
 from nvsm.model import PoseModel
 from nvsm.report import provenance_lines, settings_lines, stage_times
-from nvsm.train import check_device, metrics_markdown
 
 __all__ = ["PROFILES", "DemoProfile", "demo_command", "run_demo", "write_report"]
 

@@ -64,12 +64,12 @@ from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.demo_real_report import LABELS, convert_description, em_rounds_lines, write_report_real
+from nvsm.evaluation import metrics_markdown
 from nvsm.experiments import Run, write_experiment_config
 from nvsm.experiments.demo_real import MODELS, PROFILES, WEB_ASPECT, WEB_FILL, RealDemoProfile
 from nvsm.io import load_checkpoint, write_json, write_text
 from nvsm.kitti_protocol import ensure_protocol_data, kitti_scores
 from nvsm.report import stage_times
-from nvsm.train import metrics_markdown
 
 __all__ = [
     "LABELS",

@@ -36,12 +36,12 @@ from typing import Any
 
 from nvsm.data.format import Dataset
 from nvsm.data.protocol import protocol_dataset
+from nvsm.evaluation import evaluate, metrics_markdown
 from nvsm.experiments import write_experiment_config
 from nvsm.experiments.kitti import METHODS, PROFILES, SHOTS, ProtocolProfile, fewshot_run
 from nvsm.io import load_checkpoint, machine, write_json, write_text
 from nvsm.model import PoseModel
 from nvsm.report import provenance_lines
-from nvsm.train import evaluate, metrics_markdown
 
 log = logging.getLogger(__name__)
 

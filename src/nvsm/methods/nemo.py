@@ -33,10 +33,10 @@ class PoseModelPredictor:
         pose_config: PoseConfig | None = None,
         save: bool = True,
     ) -> Evaluation:
-        """:func:`nvsm.train.evaluate` on ``records`` of ``split`` (default: all of them) with the
+        """:func:`nvsm.evaluation.evaluate` on ``records`` of ``split`` (default: all of them) with the
         pose settings ``pose_config`` (default: :class:`~nvsm.pose.PoseConfig`'s); with ``save``
         the result is also written to ``<run>/eval_<split>.json``. :attr:`Evaluation.result` holds it."""
-        from nvsm.train import evaluate
+        from nvsm.evaluation import evaluate
 
         res = evaluate(self.model, split, device=device, progress=progress, records=records, pose_config=pose_config)
         if save:
