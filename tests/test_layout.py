@@ -1,0 +1,93 @@
+"""The package's shape: no module over about 600 lines, no function over about 80 (a few lines of
+slack for docstrings), and no import cycle among the modules' top-level imports."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+MODULES = sorted((SRC / "nvsm").rglob("*.py"))
+MAX_MODULE_LINES = 600
+MAX_FUNCTION_LINES = 90
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(SRC).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def test_no_module_over_600_lines():
+    big = {str(p.relative_to(SRC)): n for p in MODULES if (n := p.read_text().count("\n")) > MAX_MODULE_LINES}
+    assert big == {}
+
+
+def test_no_function_over_about_80_lines():
+    long = {}
+    for p in MODULES:
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    long[f"{p.relative_to(SRC)}:{node.name}"] = n
+    assert long == {}
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the nvsm modules its top-level imports name (``TYPE_CHECKING`` blocks left out)."""
+    names = {module_name(p): p for p in MODULES}
+    graph = {}
+    for name, path in names.items():
+        body = ast.parse(path.read_text()).body
+        nodes = body + [
+            n for b in body if isinstance(b, ast.If) and "TYPE_CHECKING" not in ast.unparse(b.test) for n in b.body
+        ]
+        edges = set()
+        for n in nodes:
+            if isinstance(n, ast.Import):
+                edges.update(a.name for a in n.names if a.name in names)
+            elif isinstance(n, ast.ImportFrom) and n.module and n.module.startswith("nvsm"):
+                for a in n.names:
+                    sub = f"{n.module}.{a.name}"
+                    edges.add(sub if sub in names else n.module)
+        graph[name] = {e for e in edges if e in names and e != name}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in graph:
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_cycle_check_finds_a_cycle():
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_no_import_cycle():
+    assert cycles(import_graph()) == []
