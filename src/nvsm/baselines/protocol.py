@@ -13,6 +13,7 @@ which for NeMo's score selects nothing).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -24,19 +25,31 @@ from typing import Any
 import torch
 
 from nvsm.baselines.classification import PoseClassifier, predict_records, train_classifier
+from nvsm.configs.nvsm import NVSMConfig
 from nvsm.data.format import Dataset
 from nvsm.data.splits import select_records
 from nvsm.evaluation import evaluate
 from nvsm.io import write_json
 from nvsm.model import PoseModel
 from nvsm.pseudo import pseudo_record, pseudo_records, pseudo_stats, select_confident
+from nvsm.settings import default_of
 from nvsm.train import train
 
 log = logging.getLogger(__name__)
 
+TAU: float = default_of(next(f for f in dataclasses.fields(NVSMConfig) if f.name == "tau"))
+"""The pseudo-label threshold's default: :attr:`nvsm.nvsm.NVSMConfig.tau`'s, one default for every method."""
+FINAL_PASSES = 8000
+"""The default image passes of NeMo's final training under the pseudo-label protocol."""
+
 
 def nemo_with_pseudo_labels(
-    cfg, out: str | Path, tau: float = 0.9, calibrated: bool = True, final_passes: int = 8000, progress: bool = True
+    cfg,
+    out: str | Path,
+    tau: float = TAU,
+    calibrated: bool = True,
+    final_passes: int = FINAL_PASSES,
+    progress: bool = True,
 ) -> tuple[Path, dict[str, Any]]:
     """NeMo under the protocol: ``out/stage1`` (``cfg``: labelled only), then ``out`` (final model,
     trained for about ``final_passes`` image passes: NVSM's default budget is 5 rounds x 100 steps
@@ -85,7 +98,7 @@ def classifier_with_pseudo_labels(
     shots: int,
     split_seed: int,
     out: str | Path,
-    tau: float = 0.9,
+    tau: float = TAU,
     calibrated: bool = True,
     progress: bool = True,
 ):

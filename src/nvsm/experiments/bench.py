@@ -10,6 +10,7 @@ from typing import Any, ClassVar
 import yaml
 
 from nvsm.baselines.classification import ClassifierConfig
+from nvsm.baselines.protocol import FINAL_PASSES
 from nvsm.experiments.base import Experiment, check_section
 from nvsm.methods.base import DEFAULT_TAU
 from nvsm.nvsm import NVSMConfig
@@ -19,8 +20,6 @@ from nvsm.train import TrainConfig
 __all__ = ["FINAL_PASSES", "PROFILE_DIR", "BenchConfig", "shipped_profiles"]
 
 PROFILE_DIR = Path(__file__).parents[1] / "configs" / "bench"
-FINAL_PASSES = 8000
-"""The default image passes of NeMo's final training under the pseudo-label protocol."""
 _TRAIN_DEFAULTS = defaults_of(TrainConfig)
 
 
