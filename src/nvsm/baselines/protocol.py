@@ -13,7 +13,6 @@ which for NeMo's score selects nothing).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import math
@@ -25,20 +24,17 @@ from typing import Any
 import torch
 
 from nvsm.baselines.classification import PoseClassifier, predict_records, train_classifier
-from nvsm.configs.nvsm import NVSMConfig
+from nvsm.configs.nvsm import DEFAULT_TAU
 from nvsm.data.format import Dataset
 from nvsm.data.splits import select_records
 from nvsm.evaluation import evaluate
 from nvsm.io import write_json
 from nvsm.model import PoseModel
 from nvsm.pseudo import pseudo_record, pseudo_records, pseudo_stats, select_confident
-from nvsm.settings import default_of
 from nvsm.train import train
 
 log = logging.getLogger(__name__)
 
-TAU: float = default_of(next(f for f in dataclasses.fields(NVSMConfig) if f.name == "tau"))
-"""The pseudo-label threshold's default: :attr:`nvsm.nvsm.NVSMConfig.tau`'s, one default for every method."""
 FINAL_PASSES = 8000
 """The default image passes of NeMo's final training under the pseudo-label protocol."""
 
@@ -46,7 +42,7 @@ FINAL_PASSES = 8000
 def nemo_with_pseudo_labels(
     cfg,
     out: str | Path,
-    tau: float = TAU,
+    tau: float = DEFAULT_TAU,
     calibrated: bool = True,
     final_passes: int = FINAL_PASSES,
     progress: bool = True,
@@ -98,7 +94,7 @@ def classifier_with_pseudo_labels(
     shots: int,
     split_seed: int,
     out: str | Path,
-    tau: float = TAU,
+    tau: float = DEFAULT_TAU,
     calibrated: bool = True,
     progress: bool = True,
 ):

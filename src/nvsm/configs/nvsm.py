@@ -6,12 +6,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from nvsm.configs.model import PRETRAINED_STRIDES, check_strides
-from nvsm.settings import setting, validate
+from nvsm.settings import default_of, setting, validate
 
-__all__ = ["REGIONS", "NVSMConfig"]
+__all__ = ["DEFAULT_TAU", "REGIONS", "NVSMConfig"]
 
 REGIONS = ("object", "full")
 """The cells a matching score averages (:func:`nvsm.nvsm.matching.match_scores`): the object's, or all."""
@@ -149,3 +150,7 @@ class NVSMConfig:
         if not self.grid_elevations_deg or self.max_views < 1:
             raise ValueError("grid_elevations_deg: needs at least one elevation, and max_views at least 1")
         self.imagenet_strides = check_strides(self.imagenet_strides, "imagenet_strides")
+
+
+DEFAULT_TAU: float = default_of(next(f for f in dataclasses.fields(NVSMConfig) if f.name == "tau"))
+"""The pseudo-label threshold's one default (:attr:`NVSMConfig.tau`'s), shared by every method and the bench."""

@@ -40,9 +40,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
-from nvsm.configs.nvsm import NVSMConfig
+from nvsm.configs.nvsm import DEFAULT_TAU
 from nvsm.io import json_text
-from nvsm.settings import default_of
 
 if TYPE_CHECKING:  # the registry imports no torch (nor numpy): nvsm train --help lists the methods
     from nvsm.data.format import Split
@@ -60,7 +59,6 @@ __all__ = [
 ]
 
 
-DEFAULT_TAU: float = default_of(next(f for f in dataclasses.fields(NVSMConfig) if f.name == "tau"))
 """The pseudo-label threshold's one default: :attr:`nvsm.nvsm.NVSMConfig.tau`'s (the baselines'
 protocol and the bench profiles use the same)."""
 
