@@ -91,6 +91,7 @@ def test_demo_real_with_shared_photos_and_kitti(tiny_data, tmp_path):
         real_train_kwargs=dict(mesh="car"),
         unseen_test=3,
         unseen_synth=dict(procedural=True, seed=5, occlusion_levels=(0,)),
+        kitti_steps=(1, 1, 2),  # the KITTI-label model's warm-up, rounds, steps per round (default 300, 3, 100)
     )
     prof = RealDemoProfile("tiny", 12, 3, **TINY, **extra)
     report = run_demo_real(tmp_path / "demo", data=tiny_data, progress=False, profile=prof)
