@@ -449,8 +449,17 @@ def test_bench_over_devices(tiny_data, tmp_path):
         assert _comparable(runs[k]) == _comparable(serial[k]) and runs[k]["records"]
 
 
+@pytest.fixture
+def prompt_lost_jobs(monkeypatch):
+    """submitit waits up to 15 s (``Job._results_timeout_s``, for slow shared file systems) for the result
+    file of a job that ended without one before it calls the job failed; the jobs here write on this
+    machine's disk before they end, so 1 s is plenty (submitit's own tests set it to 0)."""
+    submitit = pytest.importorskip("submitit")
+    monkeypatch.setattr(submitit.core.core.Job, "_results_timeout_s", 1)
+
+
 @pytest.mark.slow
-def test_bench_through_submitit_local(tiny_data, tmp_path):
+def test_bench_through_submitit_local(tiny_data, tmp_path, prompt_lost_jobs):
     # the runs as submitit jobs (its local executor: the cluster's code path without SLURM): a job that dies
     # without a result is the same failed-run record as a worker that died; a re-run runs it, then skips it
     pytest.importorskip("submitit")
@@ -600,7 +609,7 @@ def fake_slurm(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_bench_through_slurm(tiny_data, tmp_path, fake_slurm, monkeypatch):
+def test_bench_through_slurm(tiny_data, tmp_path, fake_slurm, prompt_lost_jobs, monkeypatch):
     # --executor submitit against a stand-in SLURM: the job scripts carry the profile's and the command
     # line's settings, a run's job goes through sbatch/srun and comes back, a lost job is a failed run
     pytest.importorskip("submitit")
