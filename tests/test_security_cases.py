@@ -494,7 +494,8 @@ def test_kill_during_a_checkpoint_write_leaves_nothing_after_the_next_run(name, 
 
 PAUSE_IN_SYNTH = """
 import time
-from nvsm.data import format as F
+import numpy as np
+from nvsm.data import format as F, synth as S
 real = F.DatasetWriter.add
 def paused(self, *a, **kw):
     out = real(self, *a, **kw)
@@ -502,6 +503,8 @@ def paused(self, *a, **kw):
         time.sleep(600)  # killed here, half-way through the dataset
     return out
 F.DatasetWriter.add = paused
+# one grey background, not the ~70 installed photos (decoding them takes seconds): this run is killed
+S.load_backgrounds = lambda *a, **kw: [S.Background("grey", np.full((256, 256, 3), 128, np.uint8))]
 from nvsm.cli import main
 main({argv!r})
 """
