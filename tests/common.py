@@ -3,7 +3,9 @@ once. ``conftest.py`` builds the datasets (session fixtures ``tiny_data`` and ``
 the training settings come in every form a test needs, all from :data:`TINY_TRAIN`: a
 :class:`~nvsm.train.TrainConfig` (:func:`tiny_train_config`), the keyword arguments of a demo or bench
 profile (:func:`tiny_train_kwargs`), the sections of a run file (:func:`run_sections`) and ``nvsm
-train`` flags (:func:`train_flags`).
+train`` flags (:func:`train_flags`). Also a random model's run folder (:func:`make_run`), renders of
+its cuboid (:func:`render_photo`, :func:`write_tiny_dataset`) and a large PNG of a few kB
+(:func:`png_header_only`), for the tests of ``nvsm.api``, ``nvsm predict``, the app and the detector.
 
 Import it as ``from common import ...`` (pytest puts ``tests/`` on ``sys.path``, as for
 ``conftest.py``).
@@ -85,3 +87,94 @@ def shared_data(*parts: str) -> Path | None:
         return None
     path = Path(root).joinpath(*parts)
     return path if path.exists() else None
+
+
+# A random model's run folder and renders of its cuboid (tests of nvsm.api, nvsm predict, the app,
+# the detector, the speed report and the docs): no training, so what is checked does not depend on
+# the weights.
+
+CROP = (64, 168)
+"""The crop size ``(H, W)`` of :func:`make_run`'s model: car crops at scale 0.25."""
+FOCAL = 750.0
+"""The focal length (pixels) of :func:`make_run`'s model and of :func:`render_photo`'s renders."""
+
+
+def make_run(folder: Path, method: str = "nemo") -> Path:
+    """A run folder ``folder`` holding ``model.pt``: a randomly initialised car model (seed 0, 16
+    feature channels, 300 vertices, :data:`CROP`, :data:`FOCAL`) saved as ``method``; returns ``folder``."""
+    import torch
+
+    from nvsm.mesh import CATEGORY_DIMENSIONS
+    from nvsm.model import ModelConfig, PoseModel
+
+    torch.manual_seed(0)
+    cfg = ModelConfig("car", CATEGORY_DIMENSIONS["car"], CROP, FOCAL, dim=16, n_vertices=300, clutter_size=64)
+    model = PoseModel(cfg, pretrained=False)
+    folder.mkdir(parents=True, exist_ok=True)
+    model.save(folder / "model.pt", method)
+    return folder
+
+
+def render_photo(run, size: tuple[int, int], focal: float, azimuth_deg: float = 60.0):
+    """A render of the cuboid of ``run`` (a :class:`~nvsm.api.LoadedRun`; its vertex features as
+    colours) on black at ``azimuth_deg``, elevation 10 degrees, theta 0.1, distance 5: ``(H, W, 3)`` uint8."""
+    import math
+
+    from nvsm.geometry import Camera, make_poses
+    from nvsm.render import render_features
+    from nvsm.viz import pca_rgb
+
+    m = run.model
+    pose = make_poses(math.radians(azimuth_deg), math.radians(10), 0.1, 5.0)
+    out = render_features(m.vertices, m.faces, m.memory.features, pose, Camera(focal, size), backend="torch")
+    return pca_rgb(out.features, out.mask)[0]
+
+
+def write_tiny_dataset(run, out: Path) -> Path:
+    """Three rendered crops (:func:`render_photo`) of the cuboid of ``run`` with their poses, in the
+    dataset format at ``out`` (car, test split, occlusion levels 0, 1, 0); returns ``out``."""
+    import math
+
+    from PIL import Image
+
+    from nvsm.data.format import Annotation, DatasetWriter
+    from nvsm.mesh import CATEGORY_DIMENSIONS
+
+    with DatasetWriter(out, source="synthetic", generator={"cuboid_ranges": {"car": CATEGORY_DIMENSIONS["car"]}}) as w:
+        for k, az in enumerate((30.0, 150.0, 260.0)):
+            img = render_photo(run, CROP, FOCAL, az)
+            rec = Annotation(
+                id=f"r{k}",
+                image="",
+                category="car",
+                azimuth=math.radians(az),
+                elevation=math.radians(10),
+                theta=0.1,
+                distance=5.0,
+                focal=FOCAL,
+                principal=[CROP[1] / 2, CROP[0] / 2],
+                bbox=[0.0, 0.0, float(CROP[1]), float(CROP[0])],
+                height=CROP[0],
+                width=CROP[1],
+                instance=f"i{k}",
+                source="synthetic",
+                occlusion_level=k % 2,
+            )
+            w.add(rec, Image.fromarray(img), split="test")
+    return out
+
+
+def png_header_only(path: Path, width: int, height: int) -> Path:
+    """A valid 1-bit greyscale PNG of ``width x height`` (all black) written row by row (a few kB)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    comp = zlib.compressobj(9)
+    row = b"\x00" + bytes((width + 7) // 8)
+    idat = b"".join(comp.compress(row) for _ in range(height)) + comp.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+    return path

@@ -11,10 +11,8 @@ import csv
 import json
 import math
 import os
-import struct
 import subprocess
 import sys
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -23,46 +21,21 @@ import torch
 from PIL import Image
 
 import nvsm
+from common import CROP, make_run, png_header_only, render_photo, write_tiny_dataset
 from nvsm.api import MIN_BOX_SIDE, LoadedRun, load_run
 from nvsm.cli import main
-from nvsm.data.format import Annotation, DatasetWriter
 from nvsm.data.kitti import KITTI_TO_PASCAL_CAMERA, KITTI_TO_PASCAL_OBJECT, KittiLabel, car_view, kitti_box_corners
 from nvsm.data.photos import default_focal
 from nvsm.geometry import (
     CV_FROM_PASCAL_CAMERA,
-    Camera,
     camera_rotation_to_viewpoint,
-    make_poses,
     pose_to_rotation,
     project_camera_points,
     ray_rotation,
     viewpoint_to_camera_rotation,
 )
-from nvsm.mesh import CATEGORY_DIMENSIONS
-from nvsm.model import ModelConfig, PoseModel
-from nvsm.render import render_features
-from nvsm.viz import pca_rgb
 
-CROP = (64, 168)  # car crops at scale 0.25
-FOCAL = 750.0
 SRC = Path(__file__).resolve().parents[1] / "src"
-
-
-def make_run(folder: Path, method: str = "nemo") -> Path:
-    torch.manual_seed(0)
-    cfg = ModelConfig("car", CATEGORY_DIMENSIONS["car"], CROP, FOCAL, dim=16, n_vertices=300, clutter_size=64)
-    model = PoseModel(cfg, pretrained=False)
-    folder.mkdir(parents=True, exist_ok=True)
-    model.save(folder / "model.pt", method)
-    return folder
-
-
-def render_photo(run: LoadedRun, size: tuple[int, int], focal: float, azimuth_deg: float = 60.0) -> np.ndarray:
-    """A render of the run's cuboid (its vertex features as colours) on black, ``(H, W, 3)`` uint8."""
-    m = run.model
-    pose = make_poses(math.radians(azimuth_deg), math.radians(10), 0.1, 5.0)
-    out = render_features(m.vertices, m.faces, m.memory.features, pose, Camera(focal, size), backend="torch")
-    return pca_rgb(out.features, out.mask)[0]
 
 
 @pytest.fixture(scope="module")
@@ -75,20 +48,6 @@ def run(run_dir) -> LoadedRun:
     r = load_run(run_dir)
     r.pose_config.steps = 10
     return r
-
-
-def png_header_only(path: Path, width: int, height: int) -> Path:
-    """A valid 1-bit greyscale PNG of ``width x height`` (all black) written row by row (a few kB)."""
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-
-    comp = zlib.compressobj(9)
-    row = b"\x00" + bytes((width + 7) // 8)
-    idat = b"".join(comp.compress(row) for _ in range(height)) + comp.flush()
-    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
-    return path
 
 
 # ------------------------------------------------------------------------------------------ crops
@@ -326,32 +285,6 @@ def test_python_c_predict(run_dir, tmp_path):
 
 
 # ------------------------------------------------------------------------------------ evaluate
-
-
-def write_tiny_dataset(run: LoadedRun, out: Path) -> Path:
-    """Three rendered crops of the run's cuboid with their poses, in the dataset format."""
-    with DatasetWriter(out, source="synthetic", generator={"cuboid_ranges": {"car": CATEGORY_DIMENSIONS["car"]}}) as w:
-        for k, az in enumerate((30.0, 150.0, 260.0)):
-            img = render_photo(run, CROP, FOCAL, az)
-            rec = Annotation(
-                id=f"r{k}",
-                image="",
-                category="car",
-                azimuth=math.radians(az),
-                elevation=math.radians(10),
-                theta=0.1,
-                distance=5.0,
-                focal=FOCAL,
-                principal=[CROP[1] / 2, CROP[0] / 2],
-                bbox=[0.0, 0.0, float(CROP[1]), float(CROP[0])],
-                height=CROP[0],
-                width=CROP[1],
-                instance=f"i{k}",
-                source="synthetic",
-                occlusion_level=k % 2,
-            )
-            w.add(rec, Image.fromarray(img), split="test")
-    return out
 
 
 @pytest.fixture(scope="module")

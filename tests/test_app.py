@@ -22,12 +22,12 @@ from PIL import Image
 
 pytest.importorskip("flask", reason="nvsm serve needs Flask (pip install 'nvsm[app]')")
 
+from common import make_run, png_header_only, render_photo  # noqa: E402
 from nvsm.api import load_run  # noqa: E402
 from nvsm.app import ServeConfig, create_app, require_flask, serve  # noqa: E402
 from nvsm.app import server as server_module  # noqa: E402
 from nvsm.cli import main  # noqa: E402
 from nvsm.detect import Detection  # noqa: E402
-from test_api import make_run, png_header_only, render_photo  # noqa: E402
 
 BOX = (150.0, 100.0, 380.0, 190.0)
 """Where the test photo's object is, and what the stub detector finds."""

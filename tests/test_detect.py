@@ -18,6 +18,7 @@ import pytest
 import torch
 from PIL import Image
 
+from common import make_run, render_photo
 from nvsm import detect
 from nvsm.api import load_run
 from nvsm.cli import main
@@ -33,7 +34,6 @@ from nvsm.detect import (
     weights_file,
     weights_url,
 )
-from test_api import make_run, render_photo
 
 CAR_BIAS = 8.0
 """Added to the box head's ``car`` logit: its softmax over 91 near-zero logits is about 0.97."""

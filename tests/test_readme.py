@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from common import CROP, FOCAL, make_run, render_photo, write_tiny_dataset
 from nvsm.api import load_run
 from nvsm.data.format import Annotation, DatasetWriter
 from nvsm.mesh import CATEGORY_DIMENSIONS
-from test_api import CROP, FOCAL, make_run, render_photo, write_tiny_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 PLACEHOLDERS = ("runs/nvsm_car7", "photo.jpg", "data/synth")

@@ -16,12 +16,12 @@ import torch.nn.functional as F
 from PIL import Image
 
 import nvsm.pose
+from common import make_run, render_photo
 from nvsm.api import load_run
 from nvsm.geometry import Camera, make_poses
 from nvsm.mesh import category_cuboid
 from nvsm.pose import PoseConfig, PoseEstimator
 from nvsm.predict import jobs_from_paths, predict_jobs
-from test_api import make_run, render_photo
 from test_pose import smooth_memory, synthetic_feature_maps
 
 
