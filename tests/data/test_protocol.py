@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import pytest
@@ -134,17 +133,28 @@ def test_cli_protocol_dataset(sources, tmp_path, caplog):
     )
 
 
-KITTI_CARS = Path(os.environ.get("NVSM_KITTI_DEV_CARS", "/work/data/kitti_dev_cars"))
+KITTI_DEV = shared_data("data", "kitti_dev")
+
+
+@pytest.fixture(scope="module")
+def kitti_cars(tmp_path_factory) -> Path:
+    """The cars of the shared KITTI dev frames (``$NVSM_SHARED/data/kitti_dev``) that the KITTI protocol
+    keeps (``nvsm data kitti --min-box-side 40 --max-truncation 0.3``, frame split seed 0: 89 cars, 64 of
+    them in the training frames), converted here at a quarter of the crop scale: small crops to copy."""
+    if KITTI_DEV is None or not (KITTI_DEV / "label_2").is_dir():
+        pytest.skip("the KITTI dev frames are not here ($NVSM_SHARED/data/kitti_dev: image_2, label_2, calib)")
+    out = tmp_path_factory.mktemp("kitti") / "cars"
+    return convert_kitti(KITTI_DEV, out, scale=0.25, min_box_side=40, max_truncation=0.3, progress=False)
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (KITTI_CARS / "dataset.json").is_file(), reason="the converted KITTI dev cars are not here")
-def test_real_kitti_cars_protocol(tmp_path):
+def test_real_kitti_cars_protocol(kitti_cars, tmp_path):
     """On the 89 real cars: the labelled cars never come from a test frame, and the pool is the rest."""
-    src = Dataset(KITTI_CARS)
+    src = Dataset(kitti_cars)
+    assert len(src.split("car", "train").records) == 64 and len(src.split("car", "test").records) == 25
     test_frames = set(src.meta["generator"]["frames"]["test"])
     for shots in (7, 20, 50):
-        ds = Dataset(protocol_dataset(KITTI_CARS, tmp_path / f"k{shots}", "car", shots, progress=False))
+        ds = Dataset(protocol_dataset(kitti_cars, tmp_path / f"k{shots}", "car", shots, progress=False))
         lab = ds.split("car", "train").records
         assert len(lab) == shots and not {r.id.split("_")[0] for r in lab} & test_frames
         assert len(ds.split("car", POOL_SPLIT).records) == 64 - shots
@@ -168,19 +178,14 @@ def test_extra_pool_leaves_out_known_cars_and_refuses_held_out_ones(sources, tmp
         protocol_dataset(real, tmp_path / "q", "car", 7, extra_unlabelled=[f"{loose}:test"])
 
 
-KITTI_DEV = shared_data("data", "kitti_dev")
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(
-    not (KITTI_CARS / "dataset.json").is_file() or KITTI_DEV is None or not (KITTI_DEV / "label_2").is_dir(),
-    reason="the KITTI dev frames and their converted cars are not here",
-)
-def test_real_kitti_more_unlabelled_cars(tmp_path):
+def test_real_kitti_more_unlabelled_cars(kitti_cars, tmp_path):
     """The frames' other cars (looser filters, same frame split) join the pool; none of a test frame."""
-    loose = convert_kitti(KITTI_DEV, tmp_path / "loose", scale=0.5, min_box_side=20, max_truncation=0.6, progress=False)
-    ds = Dataset(protocol_dataset(KITTI_CARS, tmp_path / "p", "car", 7, extra_unlabelled=[str(loose)], progress=False))
-    test_frames = set(Dataset(KITTI_CARS).meta["generator"]["frames"]["test"])
+    loose = convert_kitti(
+        KITTI_DEV, tmp_path / "loose", scale=0.25, min_box_side=20, max_truncation=0.6, progress=False
+    )
+    ds = Dataset(protocol_dataset(kitti_cars, tmp_path / "p", "car", 7, extra_unlabelled=[str(loose)], progress=False))
+    test_frames = set(Dataset(kitti_cars).meta["generator"]["frames"]["test"])
     pool = ds.split("car", POOL_SPLIT).records
     assert len(pool) == len(Dataset(loose).split("car", "train").records) - 7 > 64 - 7
     assert not {r.id.split("_")[0] for r in pool} & test_frames
