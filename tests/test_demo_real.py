@@ -28,6 +28,7 @@ TINY = dict(
     pool_limit=8,
     train_kwargs=tiny_train_kwargs(),
     nvsm_kwargs=dict(elevation_offsets_deg=(0.0,), refine_steps=2),
+    pose_kwargs=dict(steps=3),  # every evaluation's refinement (default 30 steps)
 )
 
 
