@@ -62,7 +62,15 @@ from nvsm.settings import section_fields
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Engine", "Stage", "generator_states", "parallel_info", "restore_generators", "run_file_sections"]
+__all__ = [
+    "Engine",
+    "Stage",
+    "generator_states",
+    "parallel_info",
+    "restore_generators",
+    "run_file_sections",
+    "write_run_file",
+]
 
 
 def parallel_info(seed: int) -> dict[str, Any]:
@@ -133,6 +141,15 @@ def run_file_sections(cfg: Any, options: Any = None, pool: dict[str, Any] | None
     if pool and pool.get("unlabelled") is not None:
         out["pool"] = json.loads(json_text(dict(pool), default=json_default))
     return out
+
+
+def write_run_file(folder: str | Path, sections: Mapping[str, Any]) -> Path:
+    """Write ``folder/config.yaml``: a run's nested settings ``sections`` (JSON values, in their
+    order), what every run folder holds from its start (:meth:`Engine.begin`; a run without
+    training units, :func:`nvsm.nvsm.fit_anchors`, before its work)."""
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    text = yaml.safe_dump(dict(sections), sort_keys=False)
+    return write_text(Path(folder) / "config.yaml", text, "run configuration")
 
 
 class Stage(Protocol):
@@ -264,7 +281,7 @@ class Engine:
             {**resolved, **({"model": model} if model is not None else {}), **({"parallel": par} if par else {})}
         )
         if sections is not None and self.writes:
-            write_text(self.path / "config.yaml", yaml.safe_dump(sections, sort_keys=False), "run configuration")
+            write_run_file(self.path, sections)
         return True
 
     def seed(self, seed: int) -> None:

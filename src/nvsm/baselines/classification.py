@@ -20,6 +20,7 @@ weights (see :mod:`nvsm.backbones`).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import tempfile
@@ -38,7 +39,7 @@ from nvsm.configs.classifier import ClassifierConfig, n_bins
 from nvsm.data.format import Annotation, Split
 from nvsm.data.images import PoseImages
 from nvsm.engine import Engine
-from nvsm.io import CheckpointError, load_checkpoint, save_checkpoint
+from nvsm.io import CheckpointError, json_default, json_text, load_checkpoint, save_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -171,6 +172,13 @@ class ClassifierSteps:
             self.data.rng.bit_generator.state = checkpoint["flip_rng"]
 
 
+def run_file(cfg: ClassifierConfig, categories: Sequence[str], n_images: int) -> dict[str, Any]:
+    """What a classifier run's ``config.yaml`` holds: every setting of ``cfg`` (section
+    ``classifier``), the categories it classifies and how many labelled images it trains on."""
+    settings = json.loads(json_text(asdict(cfg), default=json_default))
+    return {"classifier": settings, "categories": list(categories), "n_images": n_images}
+
+
 def train_classifier(
     cfg: ClassifierConfig,
     items: Sequence[tuple[Split, Annotation]],
@@ -179,7 +187,8 @@ def train_classifier(
 ) -> PoseClassifier:
     """Train (or resume) a classifier on ``(split, record)`` pairs (one category: Spec; several:
     Gene) in the run folder ``out`` through the engine (:class:`nvsm.engine.Engine`): ``config.json``
-    at the start, ``checkpoint.pt`` at most every :data:`CHECKPOINT_SECONDS` and after the last step
+    and ``config.yaml`` (:func:`run_file`) at the start, ``checkpoint.pt`` at most every
+    :data:`CHECKPOINT_SECONDS` and after the last step
     (a run stopped and resumed trains as the uninterrupted one), ``log.jsonl`` (a row every
     :data:`LOG_EVERY` steps) and ``classifier.pt``. A finished run is loaded, not retrained.
     ``out=None`` trains in a temporary folder.
@@ -210,7 +219,7 @@ def train_classifier(
         logger=log,
     )
     with opened as eng:
-        if not eng.begin(resolved, ("classifier",), RESUME_FREE, cfg.steps):
+        if not eng.begin(resolved, ("classifier",), RESUME_FREE, cfg.steps, sections=run_file(cfg, cats, len(items))):
             return PoseClassifier.load(eng.path / "classifier.pt").to(cfg.device)
         eng.seed(cfg.seed)
         model = PoseClassifier(cfg, cats).to(cfg.device)

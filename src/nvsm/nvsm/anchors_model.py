@@ -14,6 +14,7 @@ from nvsm.backbones import PRETRAINED_STRIDES, check_strides
 from nvsm.data.format import Dataset
 from nvsm.data.images import PoseImages
 from nvsm.data.splits import select_records
+from nvsm.engine import run_file_sections, write_run_file
 from nvsm.evaluation import extract
 from nvsm.geometry import Camera
 from nvsm.io import json_default, json_text, write_text
@@ -68,7 +69,8 @@ def fit_anchors(
     measurements in docs/results-real.md found these features carry
     pose from renders to real KITTI cars where features trained on renders do not.
 
-    Writes ``config.json`` and ``model.pt`` (method ``"anchors"``) in ``out``; returns ``out``.
+    Writes ``config.yaml`` (the run file, :func:`nvsm.engine.run_file_sections`) before its work,
+    then ``config.json`` and ``model.pt`` (method ``"anchors"``) in ``out``; returns ``out``.
 
     Raises:
         ValueError: an unknown category, an unreadable labelled image, no labelled image.
@@ -84,6 +86,7 @@ def fit_anchors(
         raise ValueError(f"{len(bad)} labelled image(s) cannot be read, e.g. {bad[0]}; fix or remove them")
     if not anchors:
         raise ValueError(f"{cfg.data}: no labelled images in {cfg.category}/train")
+    write_run_file(out, run_file_sections(cfg))  # the run file first, as every run folder holds it
     seed_everything(cfg.seed)
     base = model_config_for(cfg, ds, split)
     mcfg = ModelConfig(**{**asdict(base), "feature_source": "imagenet", "imagenet_strides": check_strides(strides)})
@@ -101,7 +104,6 @@ def fit_anchors(
     bg = background_cells(model, fa, poses, principal, clutter_per_image, cfg.seed)
     if bg is not None:
         model.clutter.push(bg)
-    out.mkdir(parents=True, exist_ok=True)
     resolved = {
         "train": asdict(cfg),
         "method": "anchors",
