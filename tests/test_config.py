@@ -208,3 +208,20 @@ def test_override_arguments_refuse_what_they_cannot_generate():
         add_override_arguments(argparse.ArgumentParser(), PoseConfig, ("stepz",))
     with pytest.raises(ValueError, match="PoseConfig.use_clutter: a switch that overrides must default to off"):
         add_override_arguments(argparse.ArgumentParser(), PoseConfig, ("use_clutter",))
+
+
+def test_options_outside_the_config_classes_take_their_defaults_from_them():
+    """One default per setting: nvsm.evaluate's PoseConfig options, `nvsm analyse matching --region`
+    and nvsm.analysis.matching_quality's region default to the configuration classes' own."""
+    import inspect
+
+    import nvsm
+    from nvsm.analysis import matching_quality
+
+    params = inspect.signature(nvsm.evaluate).parameters
+    pose = PoseConfig()
+    pairs = {"backend": "backend", "flip_test": "flip_test", "front_back": "frontback"}
+    pairs["front_back_diagonal"] = "frontback_diagonal"
+    assert {p: params[p].default for p in pairs} == {p: getattr(pose, f) for p, f in pairs.items()}
+    region = build_parser().parse_args(["analyse", "matching", "--data", "d"]).region
+    assert region == inspect.signature(matching_quality).parameters["region"].default == NVSMConfig().region

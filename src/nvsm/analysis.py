@@ -45,7 +45,7 @@ def matching_quality(
     n_anchors: int = 20,
     offsets_deg: Sequence[float] = tuple(range(-60, 61, 10)),
     top: int = 3,
-    region: str = "object",
+    region: str = NVSMConfig.region,
     seed: int = 0,
     progress: bool = True,
 ) -> dict[str, Any]:

@@ -360,14 +360,14 @@ def evaluate(
     schedule: str = "default",
     steps: int | None = None,
     starts: int | None = None,
-    backend: str = "auto",
+    backend: str = PoseConfig.backend,
     limit: int | None = None,
     device: str = "cpu",
     progress: bool = True,
     amp: bool = True,
-    flip_test: bool = False,
-    front_back: bool = False,
-    front_back_diagonal: bool = False,
+    flip_test: bool = PoseConfig.flip_test,
+    front_back: bool = PoseConfig.frontback,
+    front_back_diagonal: bool = PoseConfig.frontback_diagonal,
 ) -> dict[str, Any]:
     """Evaluate a run on a dataset split: the metrics dict ``nvsm eval`` writes as JSON.
 
@@ -377,7 +377,9 @@ def evaluate(
         split: the split name.
         schedule: ``"default"`` (144 initial poses + ``steps`` Adam steps, 30 unless given) or
             ``"nemo"`` (NeMo's 300 steps).
-        steps, starts, backend: :class:`~nvsm.pose.PoseConfig` overrides.
+        steps, starts, backend: :class:`~nvsm.pose.PoseConfig` overrides (``backend``, ``flip_test``,
+            ``front_back`` and ``front_back_diagonal`` default to the :class:`~nvsm.pose.PoseConfig` fields'
+            defaults, read from the class: one default per setting).
         flip_test: test-time mirroring of the initial grid (:attr:`nvsm.pose.PoseConfig.flip_test`).
         front_back, front_back_diagonal: the front/back decision (:attr:`nvsm.pose.PoseConfig.frontback`,
             :mod:`nvsm.frontback`) and its mirrored candidates.

@@ -39,6 +39,7 @@ from nvsm.configs.classifier import ClassifierConfig, n_bins
 from nvsm.data.format import Annotation, Split
 from nvsm.data.images import PoseImages
 from nvsm.engine import Engine
+from nvsm.geometry import CANONICAL_DISTANCE
 from nvsm.io import CheckpointError, json_default, json_text, load_checkpoint, save_checkpoint
 
 log = logging.getLogger(__name__)
@@ -55,7 +56,7 @@ def pose_to_bins(poses: torch.Tensor, bin_deg: float) -> torch.Tensor:
     return torch.stack([ia, ie, it], 1)
 
 
-def bins_to_pose(bins: torch.Tensor, bin_deg: float, distance: float = 5.0) -> torch.Tensor:
+def bins_to_pose(bins: torch.Tensor, bin_deg: float, distance: float = CANONICAL_DISTANCE) -> torch.Tensor:
     """``(B, 3)`` bin indices -> ``(B, 4)`` poses at the bin centres."""
     b = math.radians(bin_deg)
     c = (bins.double() + 0.5) * b

@@ -7,6 +7,8 @@ import argparse
 import logging
 from pathlib import Path
 
+from nvsm.configs.nvsm import REGIONS, NVSMConfig
+
 log = logging.getLogger("nvsm")
 
 
@@ -92,7 +94,12 @@ def add_analysis_commands(sub) -> None:
     p.add_argument("--runs", nargs="*", default=[], help="trained runs whose features to compare with ImageNet's")
     p.add_argument("--anchors", type=int, default=20)
     p.add_argument("--top", type=int, default=3)
-    p.add_argument("--region", choices=["object", "full"], default="object")
+    p.add_argument(
+        "--region",
+        choices=REGIONS,
+        default=NVSMConfig.region,
+        help="cells averaged by the matching score (NVSMConfig.region)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/analysis")
     p.add_argument("--no-progress", action="store_true")
