@@ -118,3 +118,18 @@ def test_the_cli_knows_every_protocol_profile():
     from nvsm.experiments.kitti import PROFILES
 
     assert tuple(sorted(PROFILES)) == PROFILE_NAMES
+
+
+def test_protocol_profiles_are_made_from_their_torch_free_settings():
+    """The protocol's profiles are written once, as data (nvsm.configs.kitti_protocol): the registry
+    makes each from its settings over ProtocolProfile's defaults, and `--profile` offers those names."""
+    from nvsm.cli import build_parser
+    from nvsm.configs.kitti_protocol import PROFILE_SETTINGS
+
+    assert list_experiments("kitti-protocol") == [f"kitti-protocol/{n}" for n in PROFILE_SETTINGS]
+    for name, settings in PROFILE_SETTINGS.items():
+        prof = get_experiment(f"kitti-protocol/{name}")
+        assert {k: getattr(prof, k) for k in settings} == settings and prof == ProtocolProfile(name, **settings)
+    action = next(a for a in build_parser()._actions if a.dest == "command").choices["kitti-protocol"]
+    choices = next(a.choices for a in action._actions if a.dest == "profile")
+    assert set(choices) == set(PROFILE_SETTINGS)

@@ -1,16 +1,35 @@
-"""The paper's KITTI protocol (:mod:`nvsm.kitti_protocol`): its methods and budgets (torch-free, as
-every module of :mod:`nvsm.configs`). Its profiles are experiments of the one registry
-(:mod:`nvsm.experiments.kitti`); the names are also importable from :mod:`nvsm.kitti_protocol`.
+"""The paper's KITTI protocol (:mod:`nvsm.kitti_protocol`): its methods, budgets and profiles
+(torch-free, as every module of :mod:`nvsm.configs`). Its profiles are experiments of the one
+registry (:class:`nvsm.experiments.kitti.ProtocolProfile`, built from :data:`PROFILE_SETTINGS`); the
+names are also importable from :mod:`nvsm.kitti_protocol`.
 """
 
 from __future__ import annotations
 
-__all__ = ["METHODS", "PROFILE_NAMES", "SHOTS"]
+from typing import Any
+
+__all__ = ["METHODS", "PROFILE_NAMES", "PROFILE_SETTINGS", "SHOTS"]
 
 METHODS = ("nemo", "nvsm")
 """The methods the protocol trains and compares."""
 SHOTS = (7, 20, 50)
 """The paper's KITTI budgets."""
-PROFILE_NAMES = ("default", "quick", "short")
-"""The names of :data:`nvsm.experiments.kitti.PROFILES` (``nvsm kitti-protocol --profile``'s choices
-without importing the experiments; a test checks that the two agree)."""
+
+PROFILE_SETTINGS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "short": dict(nemo_steps=150, warmup_steps=150, rounds=2, steps_per_round=60),
+    "quick": dict(
+        nemo_steps=4,
+        warmup_steps=2,
+        rounds=1,
+        steps_per_round=3,
+        train_kwargs=dict(batch_size=8, dim=32, n_vertices=300, clutter_size=128, bg_per_image=4),
+        nvsm_kwargs=dict(elevation_offsets_deg=(0.0,)),
+    ),
+}
+"""``nvsm kitti-protocol --profile``'s profiles: each one's settings over
+:class:`~nvsm.experiments.kitti.ProtocolProfile`'s defaults (``default``: ``nvsm demo --real``'s
+settings; ``quick``: a tiny random model for tests). Plain data, so that the command's options
+need no torch; :data:`nvsm.experiments.kitti.PROFILES` makes (and checks) them."""
+PROFILE_NAMES = tuple(sorted(PROFILE_SETTINGS))
+"""The profiles' names (``nvsm kitti-protocol --profile``'s choices)."""

@@ -3,11 +3,12 @@ KITTI labels, each a run of the method registry (:func:`fewshot_run`)."""
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from nvsm.configs.kitti_protocol import METHODS, SHOTS
+from nvsm.configs.kitti_protocol import METHODS, PROFILE_SETTINGS, SHOTS
 from nvsm.configs.nvsm import NVSMConfig
 from nvsm.configs.train import TrainConfig
 from nvsm.experiments.base import Experiment, Run, check_section
@@ -48,20 +49,8 @@ class ProtocolProfile(Experiment):
         check_section("nvsm_kwargs", self.nvsm_kwargs, NVSMConfig, own)
 
 
-PROFILES = {
-    "default": ProtocolProfile("default"),
-    "short": ProtocolProfile("short", nemo_steps=150, warmup_steps=150, rounds=2, steps_per_round=60),
-    "quick": ProtocolProfile(
-        "quick",
-        nemo_steps=4,
-        warmup_steps=2,
-        rounds=1,
-        steps_per_round=3,
-        train_kwargs=dict(batch_size=8, dim=32, n_vertices=300, clutter_size=128, bg_per_image=4),
-        nvsm_kwargs=dict(elevation_offsets_deg=(0.0,)),
-    ),
-}
-"""``nvsm kitti-protocol --profile``'s profiles."""
+PROFILES = {name: ProtocolProfile(name, **copy.deepcopy(kw)) for name, kw in PROFILE_SETTINGS.items()}
+"""``nvsm kitti-protocol --profile``'s profiles (:data:`nvsm.configs.kitti_protocol.PROFILE_SETTINGS`, checked)."""
 
 
 def fewshot_run(
