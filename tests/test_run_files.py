@@ -112,3 +112,24 @@ def test_the_demos_and_the_protocol_write_their_configuration_first(tiny_data, t
         kitti_protocol.run_protocol(tmp_path / "kitti-data", tmp_path / "kitti", profile="quick", progress=False)
     assert [d["experiment"] for d in seen] == ["demo/quick", "demo-real/quick", "kitti-protocol/quick"]
     assert list(seen[0]["runs"]) == ["nemo", "nvsm"] and seen[1]["real_pool"] == str(tmp_path / "photos")
+
+
+def test_the_two_quick_demos_build_their_data_in_folders_of_their_own(tmp_path, monkeypatch):
+    """`nvsm demo --quick` and `nvsm demo --real --quick` build different small sets, so each has its
+    own default folder; both default profiles use the whole rendered benchmark, data/synth."""
+    import nvsm.demo as demo
+    import nvsm.demo_real as demo_real
+    from nvsm.experiments import get_experiment
+
+    quick, real_quick = get_experiment("demo/quick"), get_experiment("demo-real/quick")
+    assert (quick.data_train, quick.data_test) != (real_quick.data_train, real_quick.data_test)
+    monkeypatch.chdir(tmp_path)
+    seen = []
+    stop_when(monkeypatch, demo, "_ensure_data", tmp_path / "demo", seen)
+    with pytest.raises(Stopped):
+        demo.run_demo(tmp_path / "demo", quick=True, progress=False)
+    stop_when(monkeypatch, demo_real, "ensure_rendered", tmp_path / "real", seen)
+    with pytest.raises(Stopped):
+        demo_real.run_demo_real(tmp_path / "real", real_pool=tmp_path / "photos", quick=True)
+    assert [d["data"] for d in seen] == ["data/synth-quick", "data/synth-real-quick"]
+    assert demo.demo_data("default") == demo_real.demo_data("default", real=True) == "data/synth"

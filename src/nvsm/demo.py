@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
+from nvsm.configs.demo import demo_data
 from nvsm.data.format import Dataset
 from nvsm.data.synth import SynthConfig, build_synth
 from nvsm.devices import check_device
@@ -104,7 +105,7 @@ def run_demo(
     prof = profile or PROFILES["quick" if quick else "default"]  # the registry's demo/quick, demo/default
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    data = Path(data) if data is not None else Path("data/synth-quick" if quick else "data/synth")
+    data = Path(data) if data is not None else Path(demo_data(prof.name))
     times, stage = stage_times(out / "times.json")
     runs = prof.runs(data, category, shots, seed, device)  # the two runs, checked before anything trains
     context = dict(data=str(data), category=category, shots=shots, seed=seed, device=device)
@@ -215,7 +216,7 @@ def demo_command(
     cmd = "nvsm demo" + (" --quick" if quick else "")
     if Path(out) != Path("runs/demo"):
         cmd += f" --out {out}"
-    if Path(data) != Path("data/synth-quick" if quick else "data/synth"):
+    if Path(data) != Path(demo_data(profile.name if profile is not None else "quick" if quick else "default")):
         cmd += f" --data {data}"
     for flag, value, default in (("--shots", shots, 7), ("--seed", seed, 0), ("--device", device, "cpu")):
         if value != default:

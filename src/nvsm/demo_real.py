@@ -59,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from nvsm.configs.demo import demo_data
 from nvsm.data.format import Dataset
 from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
@@ -321,8 +322,9 @@ def run_demo_real(
 
     Args:
         out: the demo folder (one subfolder per model).
-        data: the rendered dataset (default ``data/synth``, ``data/synth-quick`` with ``quick``;
-            built if missing). The other datasets are made beside it.
+        data: the rendered dataset (default :func:`nvsm.configs.demo.demo_data` of the profile:
+            ``data/synth``, ``data/synth-real-quick`` with ``quick``, a set of its own; built if
+            missing). The other datasets are made beside it.
         real_pool: photos with an ``index.jsonl`` (converted here) or a converted dataset whose
             ``<category>/train`` is the unlabelled pool and whose ``<category>/test`` holds the
             coarse-labelled photos; default :func:`default_pool`.
@@ -337,7 +339,7 @@ def run_demo_real(
     prof = profile or PROFILES["quick" if quick else "default"]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    data = Path(data) if data is not None else Path("data/synth-quick" if quick else "data/synth")
+    data = Path(data) if data is not None else Path(demo_data(prof.name, real=True))
     context = dict(
         data=str(data), real_pool=None if real_pool is None else str(real_pool), category=category, seed=seed
     )

@@ -7,6 +7,7 @@ import argparse
 import logging
 from pathlib import Path
 
+from nvsm.configs.demo import demo_data
 from nvsm.configs.kitti_protocol import METHODS as PROTOCOL_METHODS
 from nvsm.configs.kitti_protocol import PROFILE_NAMES as PROTOCOL_PROFILES
 from nvsm.configs.kitti_protocol import SHOTS as PROTOCOL_SHOTS
@@ -135,7 +136,10 @@ def add_demo_command(sub) -> None:
         "$NVSM_SHARED/data/real_car_photos; with neither, the command stops and says so)",
     )
     p.add_argument(
-        "--data", default=None, help="dataset (default: data/synth, or data/synth-quick with --quick; built if missing)"
+        "--data",
+        default=None,
+        help=f"dataset (default: {demo_data('default')}; with --quick {demo_data('quick')}, with --real --quick "
+        f"{demo_data('quick', real=True)}: each a small set of its own; built if missing)",
     )
     p.add_argument("--quick", action="store_true", help="a smoke run of a few minutes (small data, short training)")
     p.add_argument("--shots", type=int, default=7)
