@@ -204,8 +204,8 @@ class Commands:
 
     DEMO = "demo --quick --out runs/demo --no-progress".split()
     DEMO_REAL = "demo --real --quick --out runs/demo-real --no-progress".split()
-    """The demos with their default data folders (``data/synth-quick`` and the real datasets beside
-    it, in the working folder); the real demo reads the shared data from ``$NVSM_SHARED``."""
+    """The demos with their default data folders (``data/synth-quick``; ``data/synth-real-quick`` and the
+    real datasets beside it, in the working folder); the real demo reads the shared data from ``$NVSM_SHARED``."""
 
 
 # ------------------------------------------------------------------------------- normalising
