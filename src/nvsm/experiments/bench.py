@@ -31,7 +31,26 @@ def shipped_profiles() -> list[str]:
 @dataclass
 class BenchConfig(Experiment):
     """A benchmark profile (:mod:`nvsm.bench`): which methods, categories, budgets and seeds, and
-    each method's settings over the library defaults (sections checked against their classes)."""
+    each method's settings over the library defaults (sections checked against their classes).
+
+    The method sections (``train``, ``nemo``, ``nvsm``, ``classifier``) are sparse overrides: the
+    settings the profile names, as the YAML file names them, checked when the profile is made by
+    building their typed class over its defaults (:func:`~nvsm.experiments.base.check_section`:
+    names, types, ranges). The typed objects are the runs' (:func:`nvsm.bench.plan.method_configs`:
+    one :class:`~nvsm.train.TrainConfig`, :class:`~nvsm.nvsm.NVSMConfig` or
+    :class:`~nvsm.baselines.classification.ClassifierConfig` per run, every setting resolved), and
+    that is the shape on purpose, because a finished run records both, and ``--rerun-stale``
+    (:func:`nvsm.bench.plan.stale_runs`) tells them apart:
+
+    * ``settings``, the profile's sections as written: a run is stale when the profile changed;
+    * ``resolved``, every setting of the run's typed objects: a run is stale when a library default
+      it used changed, while a setting added to the library since the run, at its default, is no
+      change.
+
+    A section stored as a whole typed object would record every default as if the profile had
+    chosen it: a changed library default would read as a profile change, and every new setting
+    would make every finished run stale.
+    """
 
     kind: ClassVar[str] = "bench"
 
