@@ -105,3 +105,53 @@ def test_eval_and_predict_pose_options_are_pose_configs_settings(capsys):
         assert msg in capsys.readouterr().err
     args = ap.parse_args(["predict", "--run", "r", "a.jpg", "--front-back"])
     assert args.front_back and not args.front_back_diagonal
+
+
+def test_data_synth_options_are_synth_configs_settings(capsys):
+    """`nvsm data synth`'s options are generated from SynthConfig (torch-free, nvsm.configs.synth):
+    the same flags as before, each setting's help and default the class's; not given, they leave the
+    class's defaults; given, each sets its setting, checked as SynthConfig checks it."""
+    from nvsm.cli.data import synth_config
+    from nvsm.configs.synth import SynthConfig
+
+    ap = build_parser()
+    assert synth_config(ap.parse_args(["data", "synth"])) == SynthConfig()
+    flags = "--categories car boat --train 3 --test 1 --scale 0.25 --seed 2 --max-instances 5 --procedural "
+    flags += "--elevation 7 5 --elevation-range 0 15 --colour-jitter 0.1 --blur 1 --noise 2 --jpeg-quality 80 --lamps "
+    flags += "--car-models torcs,smarts --body-paint 0.5 --body-hsv-jitter 0.2 --body-pattern 0.1 --specular 0.3 "
+    flags += "--lighting wide --background-dir bg --background-share 0.5 --elevation-dist street --stretch 0.1"
+    got = synth_config(ap.parse_args(["data", "synth", *flags.split()]))
+    assert got == SynthConfig(
+        categories=("car", "boat"),
+        n_train=3,
+        n_test=1,
+        scale=0.25,
+        seed=2,
+        max_instances=5,
+        procedural=True,
+        elevation_mean_deg=7.0,
+        elevation_std_deg=5.0,
+        elevation_range_deg=(0.0, 15.0),
+        body_colour_jitter=0.1,
+        blur_max=1.0,
+        noise_max=2.0,
+        jpeg_quality_min=80,
+        lamps=True,
+        car_models=("torcs", "smarts"),
+        body_paint=0.5,
+        body_hsv_jitter=0.2,
+        body_pattern=0.1,
+        specular_max=0.3,
+        lighting="wide",
+        background_dir="bg",
+        background_share=0.5,
+        elevation_dist="street",
+        stretch_max=0.1,
+    )
+    with pytest.raises(SystemExit):
+        ap.parse_args(["data", "synth", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"focal 3000; default {SynthConfig().scale})" in text and "--lighting {default,wide}" in text
+    with pytest.raises(SystemExit):
+        ap.parse_args(["data", "synth", "--lighting", "sun"])
+    assert "must be one of ['default', 'wide'], got 'sun'" in capsys.readouterr().err

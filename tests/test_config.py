@@ -225,3 +225,16 @@ def test_options_outside_the_config_classes_take_their_defaults_from_them():
     assert {p: params[p].default for p in pairs} == {p: getattr(pose, f) for p, f in pairs.items()}
     region = build_parser().parse_args(["analyse", "matching", "--data", "d"]).region
     assert region == inspect.signature(matching_quality).parameters["region"].default == NVSMConfig().region
+
+
+def test_synth_config_is_a_typed_setting_in_a_torch_free_module():
+    """SynthConfig lives in nvsm.configs.synth (nvsm.data.synth keeps the name) and is checked when
+    built, naming the field."""
+    import nvsm.configs as C
+    import nvsm.data.synth
+
+    assert nvsm.data.synth.SynthConfig is C.SynthConfig and nvsm.data.synth.SYNTH_CROPS is C.synth.SYNTH_CROPS
+    assert C.SynthConfig(categories=["car"]).categories == ("car",)  # lists become tuples
+    for kw, msg in ((dict(n_train=-1), "SynthConfig.n_train: must be >= 0"), (dict(scale="big"), "SynthConfig.scale")):
+        with pytest.raises(ValueError, match=msg):
+            C.SynthConfig(**kw)

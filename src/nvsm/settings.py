@@ -31,6 +31,7 @@ __all__ = [
     "defaults_of",
     "given_options",
     "merge",
+    "override_values",
     "read_yaml",
     "section_fields",
     "setting",
@@ -49,6 +50,7 @@ def setting(
     low_open: bool = False,
     cli: bool = True,
     flag: str | None = None,
+    metavar: str | tuple[str, ...] | None = None,
     default_factory: Any = MISSING,
 ) -> Any:
     """A dataclass field with its help text, section and allowed values (checked by :func:`validate`).
@@ -62,6 +64,8 @@ def setting(
             ``low_open``.
         cli: whether ``nvsm train`` has an option for it.
         flag: that option's name (default ``--<name with dashes>``).
+        metavar: how ``--help`` names the option's value (a tuple: one name per element of a
+            fixed-length tuple field).
     """
     meta = {
         "help": help,
@@ -72,6 +76,7 @@ def setting(
         "low_open": low_open,
         "cli": cli,
         "flag": flag,
+        "metavar": metavar,
     }
     if default_factory is not MISSING:
         return field(default_factory=default_factory, metadata=meta)
@@ -279,11 +284,14 @@ def add_arguments(parser: Any, cls: type, titles: dict[str, str] | None = None) 
 def add_override_arguments(parser: Any, cls: type, names: tuple[str, ...]) -> None:
     """Add to the argparse ``parser`` (in this order) an option for each field ``names`` of the
     configuration class ``cls`` that overrides it when given (:func:`add_arguments` is for whole
-    configurations): the field's ``flag`` (default ``--<name with dashes>``) and help text, where
-    ``{default}`` stands for the class's default (one source of defaults); values are checked as
-    :func:`validate` checks the field. A ``bool`` field that defaults to off is a switch
-    (``store_true``); any other option is ``None`` when not given. The namespace's name of each option
-    is argparse's own (from the flag: ``--front-back`` -> ``front_back``).
+    configurations): the field's ``flag`` (default ``--<name with dashes>``), help text (where
+    ``{default}`` stands for the class's default: one source of defaults) and ``metavar`` (default: its
+    choices, ``{a,b}``, or argparse's); values are
+    checked as :func:`validate` checks the field. A ``bool`` field that defaults to off is a switch
+    (``store_true``); a tuple field takes its elements (as many as a fixed-length tuple has, else one
+    or more); any other option is ``None`` when not given. The namespace's name of each option is
+    argparse's own (from the flag: ``--front-back`` -> ``front_back``); :func:`override_values`
+    collects those given.
 
     Raises:
         ValueError: a name that is no field of ``cls``, or a ``bool`` field that defaults to on.
@@ -295,17 +303,43 @@ def add_override_arguments(parser: Any, cls: type, names: tuple[str, ...]) -> No
             raise ValueError(f"{cls.__name__} has no setting {name!r}")
         f = by_name[name]
         meta = dict(f.metadata)
-        flag = meta.get("flag") or "--" + name.replace("_", "-")
+        flag = _override_flag(f)
         help_text = meta.get("help", "").replace("{default}", _fmt_default(default_of(f))).replace("%", "%%")
         tp = hints.get(name, Any)
+        kw: dict[str, Any] = {"help": help_text or None}
+        if meta.get("metavar") is not None:
+            kw["metavar"] = meta["metavar"]
+        elif meta.get("choices"):
+            kw["metavar"] = "{" + ",".join(map(str, meta["choices"])) + "}"
         if tp is bool:
             if default_of(f) is not False:
                 raise ValueError(f"{cls.__name__}.{name}: a switch that overrides must default to off")
-            parser.add_argument(flag, action="store_true", help=help_text or None)
+            parser.add_argument(flag, action="store_true", **kw)
+        elif typing.get_origin(tp) is tuple:
+            args = typing.get_args(tp)
+            fixed = bool(args) and Ellipsis not in args
+            elem = args[0] if args else str
+            kw["nargs"] = len(args) if fixed else "+"
+            parser.add_argument(flag, type=_parser(f"{cls.__name__}.{name}", elem, meta), default=None, **kw)
         else:
-            parser.add_argument(
-                flag, type=_parser(f"{cls.__name__}.{name}", tp, meta), default=None, help=help_text or None
-            )
+            parser.add_argument(flag, type=_parser(f"{cls.__name__}.{name}", tp, meta), default=None, **kw)
+
+
+def _override_flag(f: dataclasses.Field) -> str:
+    return f.metadata.get("flag") or "--" + f.name.replace("_", "-")
+
+
+def override_values(namespace: Any, cls: type, names: tuple[str, ...]) -> dict[str, Any]:
+    """``{field: value}`` of the options :func:`add_override_arguments` added for ``names`` that
+    were given (a switch: when on; a tuple field's elements as a tuple), to build ``cls`` with:
+    the settings not given keep the class's defaults."""
+    by_name = {f.name: f for f in fields(cls)}
+    out: dict[str, Any] = {}
+    for name in names:
+        value = getattr(namespace, _override_flag(by_name[name]).lstrip("-").replace("-", "_"))
+        if value is not None and value is not False:
+            out[name] = tuple(value) if isinstance(value, list) else value
+    return out
 
 
 def given_options(namespace: Any) -> dict[str, dict[str, Any]]:

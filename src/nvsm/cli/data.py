@@ -8,8 +8,35 @@ import logging
 from pathlib import Path
 
 from nvsm.cli import args as A
+from nvsm.configs.synth import CATEGORIES, SynthConfig
+from nvsm.settings import add_override_arguments, override_values
 
 log = logging.getLogger("nvsm")
+
+SYNTH_OPTIONS = ("categories", "n_train", "n_test", "scale", "seed", "max_instances", "procedural")
+"""The :class:`~nvsm.configs.synth.SynthConfig` settings ``nvsm data synth`` has an option for (in this
+order), besides its realism options (:data:`SYNTH_REALISM_OPTIONS`), ``--elevation MEAN STD`` (two
+settings: ``elevation_mean_deg``, ``elevation_std_deg``) and ``--car-models`` (comma-separated)."""
+SYNTH_REALISM_OPTIONS = (
+    "elevation_range_deg",
+    "body_colour_jitter",
+    "blur_max",
+    "noise_max",
+    "jpeg_quality_min",
+    "lamps",
+    "body_paint",
+    "body_hsv_jitter",
+    "body_pattern",
+    "specular_max",
+    "lighting",
+    "background_dir",
+    "background_share",
+    "elevation_dist",
+    "stretch_max",
+)
+"""The realism settings ``nvsm data synth`` has an option for (its "realism" group, in this order)."""
+SHEET_OPTIONS = ("categories", "scale", "max_instances", "procedural")
+"""The :class:`~nvsm.configs.synth.SynthConfig` settings ``nvsm data sheet`` has an option for."""
 
 
 def car_models_given(args: argparse.Namespace) -> dict:
@@ -24,37 +51,20 @@ def cmd_data_install(args: argparse.Namespace) -> int:
     return install_assets(args.categories, wheels=args.wheels)
 
 
-def cmd_data_synth(args: argparse.Namespace) -> int:
-    from nvsm.data.synth import SynthConfig, build_synth
+def synth_config(args: argparse.Namespace) -> SynthConfig:
+    """The :class:`~nvsm.configs.synth.SynthConfig` of ``nvsm data synth``'s options: those given
+    over the class's defaults."""
+    kw = override_values(args, SynthConfig, SYNTH_OPTIONS + SYNTH_REALISM_OPTIONS)
+    if args.elevation is not None:
+        kw["elevation_mean_deg"], kw["elevation_std_deg"] = args.elevation
+    return SynthConfig(**kw, **car_models_given(args))
 
-    cfg = SynthConfig(
-        categories=tuple(args.categories),
-        n_train=args.train,
-        n_test=args.test,
-        scale=args.scale,
-        seed=args.seed,
-        procedural=args.procedural,
-        max_instances=args.max_instances,
-        elevation_mean_deg=args.elevation[0],
-        elevation_std_deg=args.elevation[1],
-        elevation_range_deg=tuple(args.elevation_range),
-        body_colour_jitter=args.colour_jitter,
-        blur_max=args.blur,
-        noise_max=args.noise,
-        jpeg_quality_min=args.jpeg_quality,
-        lamps=args.lamps,
-        **car_models_given(args),
-        body_paint=args.body_paint,
-        body_hsv_jitter=args.body_hsv_jitter,
-        body_pattern=args.body_pattern,
-        specular_max=args.specular,
-        lighting=args.lighting,
-        background_dir=args.background_dir,
-        background_share=args.background_share,
-        elevation_dist=args.elevation_dist,
-        stretch_max=args.stretch,
-    )
-    if args.procedural:
+
+def cmd_data_synth(args: argparse.Namespace) -> int:
+    from nvsm.data.synth import build_synth
+
+    cfg = synth_config(args)
+    if cfg.procedural:
         log.warning("PROCEDURAL FALLBACK: parametric vehicles; results on it are never the benchmark")
     out = build_synth(args.out, cfg, overwrite=args.overwrite, progress=not args.no_progress)
     _write_card(out)
@@ -65,21 +75,19 @@ def cmd_data_sheet(args: argparse.Namespace) -> int:
     import math
 
     from nvsm.data.card import contact_sheet
-    from nvsm.data.synth import SynthConfig, load_instances
+    from nvsm.data.synth import load_instances
 
-    cfg = SynthConfig(
-        scale=args.scale, procedural=args.procedural, max_instances=args.max_instances, **car_models_given(args)
-    )
+    cfg = SynthConfig(**override_values(args, SynthConfig, SHEET_OPTIONS), **car_models_given(args))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for cat in args.categories:
+    for cat in cfg.categories:
         meshes = load_instances(cat, cfg)
         h, w = cfg.crop(cat)
         pages = math.ceil(len(meshes) / args.per_page)
         for k in range(pages):
             page = meshes[k * args.per_page : (k + 1) * args.per_page]
             name = f"{cat}.png" if pages == 1 else f"{cat}_{k + 1:02d}.png"
-            contact_sheet(page, (h, w), 3000.0 * args.scale).save(out / name)
+            contact_sheet(page, (h, w), 3000.0 * cfg.scale).save(out / name)
             log.info("wrote %s (%d instances)", out / name, len(page))
     return 0
 
@@ -211,9 +219,8 @@ def add_data_commands(sub) -> None:
     data = sub.add_parser("data", help="datasets: build, convert, inspect, split").add_subparsers(
         dest="data_command", required=True
     )
-    cats = ["car", "aeroplane", "boat"]
-    _add_install_command(data, cats)
-    _add_synth_command(data, cats)
+    _add_install_command(data, list(CATEGORIES))
+    _add_synth_command(data)
     _add_converters(data)
     _add_split_command(data)
 
@@ -226,67 +233,32 @@ def _add_install_command(data, cats: list[str]) -> None:
     p.set_defaults(func=cmd_data_install)
 
 
-def _add_synth_command(data, cats: list[str]) -> None:
+def _add_synth_command(data) -> None:
     """``nvsm data synth`` and ``nvsm data sheet``: the rendered benchmark, contact sheets of its 3D models."""
     p = data.add_parser("synth", help="build the rendered benchmark")
     p.add_argument("--out", default="data/synth")
-    p.add_argument("--categories", nargs="+", default=cats, choices=cats)
-    p.add_argument("--train", type=A.count, default=600, help="training images per category")
-    p.add_argument("--test", type=A.count, default=200, help="test images per category (each at every occlusion level)")
-    p.add_argument("--scale", type=A.positive, default=0.5, help="crop scale (1 = NeMo's crops, focal 3000)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-instances", type=A.at_least_1, default=48)
-    p.add_argument(
-        "--procedural",
-        action="store_true",
-        help="parametric vehicles instead of the Debian models (fallback; never the benchmark)",
-    )
+    add_override_arguments(p, SynthConfig, SYNTH_OPTIONS)  # help texts, defaults and ranges: SynthConfig's
     g = p.add_argument_group("realism", "options toward real photographs (defaults: the benchmark as it was)")
+    mean, std = SynthConfig.elevation_mean_deg, SynthConfig.elevation_std_deg
     g.add_argument(
         "--elevation",
         type=A.finite,
         nargs=2,
-        default=[12.0, 12.0],
+        default=None,
         metavar=("MEAN", "STD"),
-        help="camera elevation prior, normal(MEAN, STD) degrees (street photos: e.g. 7 5)",
+        help=f"camera elevation prior, normal(MEAN, STD) degrees (default {mean} {std}; street photos: e.g. 7 5)",
     )
-    g.add_argument(
-        "--elevation-range",
-        type=A.finite,
-        nargs=2,
-        default=[-15.0, 60.0],
-        metavar=("LO", "HI"),
-        help="elevations are clipped to this range, degrees (street photos: e.g. 0 15)",
-    )
-    g.add_argument(
-        "--colour-jitter", type=A.nonnegative, default=0.0, help="body hue/saturation randomisation, 0-0.5 (0: off)"
-    )
-    g.add_argument(
-        "--blur", type=A.nonnegative, default=0.0, help="Gaussian blur sigma up to this many pixels (0: off)"
-    )
-    g.add_argument("--noise", type=A.nonnegative, default=0.0, help="sensor noise std up to this, 0-255 units (0: off)")
-    g.add_argument("--jpeg-quality", type=int, default=None, help="re-encode as JPEG at quality between this and 95")
-    g.add_argument("--lamps", action="store_true", help="cars: red tail lamps and pale head lamps on every model")
+    lamps = SYNTH_REALISM_OPTIONS.index("lamps") + 1
+    add_override_arguments(g, SynthConfig, SYNTH_REALISM_OPTIONS[:lamps])
     _add_car_models(p)
-    g.add_argument("--body-paint", type=float, default=0.0, help="share of images repainted in a real car colour")
-    g.add_argument("--body-hsv-jitter", type=float, default=0.0, help="else the livery's hue/sat/value jitter, 0-1")
-    g.add_argument("--body-pattern", type=float, default=0.0, help="share of images with a random body pattern")
-    g.add_argument("--specular", type=float, default=0.0, help="metallic-like highlight strength up to this (0: off)")
-    g.add_argument("--lighting", choices=("default", "wide"), default="default", help="light direction/strength range")
-    g.add_argument("--background-dir", default=None, help="street photos (or KITTI image_2 + label_2) as backgrounds")
-    g.add_argument("--background-share", type=float, default=1.0, help="share of images on --background-dir photos")
-    g.add_argument("--elevation-dist", choices=("normal", "street"), default="normal", help="street: 80%% in 0-20 deg")
-    g.add_argument("--stretch", type=float, default=0.0, help="per-axis model stretch U(1-s, 1+s) (e.g. 0.1)")
+    add_override_arguments(g, SynthConfig, SYNTH_REALISM_OPTIONS[lamps:])
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_data_synth)
     p = data.add_parser("sheet", help="contact sheets of the 3D models")
     p.add_argument("--out", default="data/sheets")
-    p.add_argument("--categories", nargs="+", default=cats, choices=cats)
-    p.add_argument("--scale", type=float, default=0.5)
+    add_override_arguments(p, SynthConfig, SHEET_OPTIONS)
     p.add_argument("--per-page", type=int, default=12)
-    p.add_argument("--max-instances", type=int, default=48)
-    p.add_argument("--procedural", action="store_true")
     _add_car_models(p)
     p.set_defaults(func=cmd_data_sheet)
 
@@ -322,8 +294,10 @@ def _add_converters(data) -> None:
     p.add_argument(
         "--scale",
         type=A.positive,
-        default=0.5,
-        help="crop scale; must match the models' data (nvsm data synth's default 0.5: car 128x336)",
+        default=SynthConfig.scale,
+        help="crop scale; must match the models' data (nvsm data synth's default {}: car {}x{})".format(
+            SynthConfig.scale, *SynthConfig().crop("car")
+        ),
     )
     p.add_argument(
         "--fit",

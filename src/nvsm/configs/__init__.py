@@ -8,11 +8,14 @@ tools that read or write run files start without torch.
 * :class:`~nvsm.configs.pose.PoseConfig`: render-and-compare (``nvsm eval``, ``nvsm predict``);
 * :class:`~nvsm.configs.detect.DetectConfig`: the detector of ``--detect`` and ``nvsm serve``;
 * :class:`~nvsm.configs.serve.ServeConfig`: where ``nvsm serve`` listens;
-* :mod:`nvsm.configs.model`, :mod:`nvsm.configs.kitti_protocol`, :mod:`nvsm.configs.launch`: the
-  choices and profiles these and the commands validate against.
+* :class:`~nvsm.configs.synth.SynthConfig`: the rendered benchmark (``nvsm data synth``);
+* :mod:`nvsm.configs.model`, :mod:`nvsm.configs.kitti_protocol`, :mod:`nvsm.configs.launch`,
+  :mod:`nvsm.configs.demo`: the choices, profiles and default folders these and the commands
+  validate against.
 
 Each class is also importable from the module that uses it (:mod:`nvsm.train`, :mod:`nvsm.nvsm`,
-:mod:`nvsm.baselines.classification`, :mod:`nvsm.pose`, :mod:`nvsm.detect`, :mod:`nvsm.app`).
+:mod:`nvsm.baselines.classification`, :mod:`nvsm.pose`, :mod:`nvsm.detect`, :mod:`nvsm.app`,
+:mod:`nvsm.data.synth`).
 A whole run file is :class:`nvsm.config.RunConfig`. The folders ``bench/`` and ``presets/`` beside
 these modules hold the shipped bench profiles and run presets (YAML).
 """
@@ -22,6 +25,7 @@ from nvsm.configs.detect import DetectConfig
 from nvsm.configs.nvsm import NVSMConfig
 from nvsm.configs.pose import PoseConfig
 from nvsm.configs.serve import ServeConfig
+from nvsm.configs.synth import SynthConfig
 from nvsm.configs.train import TrainConfig
 
-__all__ = ["ClassifierConfig", "DetectConfig", "NVSMConfig", "PoseConfig", "ServeConfig", "TrainConfig"]
+__all__ = ["ClassifierConfig", "DetectConfig", "NVSMConfig", "PoseConfig", "ServeConfig", "SynthConfig", "TrainConfig"]

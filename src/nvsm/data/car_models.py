@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nvsm.configs.synth import DEFAULT_CAR_MODELS
 from nvsm.data import assets as A
 from nvsm.data.asset_types import AssetError, AssetSpec
 from nvsm.data.gltf import GltfSpec
@@ -57,7 +58,6 @@ logger = logging.getLogger(__name__)
 
 #: The sources :func:`parse_car_models` accepts (``folder:PATH`` besides these).
 SOURCES: tuple[str, ...] = ("torcs", "metadrive", "smarts", "trigger-rally")
-DEFAULT_CAR_MODELS: tuple[str, ...] = ("torcs",)
 UNSEEN_SOURCES: tuple[str, ...] = ("trigger-rally",)
 """Sources never used for training: the check on car models never seen."""
 

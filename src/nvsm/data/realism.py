@@ -40,11 +40,11 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from nvsm.configs.synth import ELEVATION_DISTS
 from nvsm.data.asset_types import AssetError
 from nvsm.data.backgrounds import Background
 from nvsm.data.lamps import HEAD_RGB, TAIL_RGB
 
-ELEVATION_DISTS = ("normal", "street")
 """``normal``: the PASCAL3D+-like normal of ``SynthConfig.elevation_*`` (the benchmark);
 ``street``: see :func:`sample_elevation`."""
 STREET_SHARE = 0.8

@@ -42,12 +42,12 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from nvsm.configs.synth import DEFAULT_CAR_MODELS, SYNTH_CROPS, SynthConfig
 from nvsm.data import assets as A
 from nvsm.data import realism as R
 from nvsm.data.backgrounds import APT_PACKAGES as BG_PACKAGES
 from nvsm.data.backgrounds import Background, load_backgrounds, random_crop, split_backgrounds
 from nvsm.data.car_models import (
-    DEFAULT_CAR_MODELS,
     check_sources,
     debian_car_packages,
     list_car_models,
@@ -83,81 +83,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-SYNTH_CROPS: dict[str, tuple[int, int]] = {"car": (256, 672), "aeroplane": (384, 672), "boat": (320, 672)}
-"""Crop ``(H, W)`` per rendered category at scale 1 (NeMo's car crop; the others fit these models)."""
-
-
-@dataclass
-class SynthConfig:
-    """Settings of the rendered benchmark (every field is recorded in the manifest)."""
-
-    categories: tuple[str, ...] = ("car", "aeroplane", "boat")
-    n_train: int = 600
-    """Training images per category (the unlabelled pool from which labelled subsets are drawn)."""
-    n_test: int = 200
-    """Test images per category, each at every occlusion level."""
-    scale: float = 0.5
-    """Crop scale: 1 gives NeMo's crops (car 256x672, focal 3000); 0.5 halves both, for CPU work."""
-    seed: int = 0
-    occlusion_levels: tuple[int, ...] = (0, 1, 2, 3)
-    test_instance_fraction: float = 0.25
-    max_instances: int = 48
-    """At most this many instances per category (a seeded choice), to bound build time."""
-    elevation_mean_deg: float = 12.0
-    elevation_std_deg: float = 12.0
-    elevation_range_deg: tuple[float, float] = (-15.0, 60.0)
-    theta_std_deg: float = 5.0
-    theta_max_deg: float = 15.0
-    distance_jitter: float = 0.1
-    """Distance uniform in ``5 * [1 - j, 1 + j]``."""
-    principal_jitter: float = 0.03
-    """Principal point offset uniform in ``+-j * (W, H)`` around the crop centre."""
-    supersample: int = 2
-    procedural: bool = False
-    """Use parametric vehicles instead of the Debian models (a fallback, never the benchmark)."""
-    image_format: str = "jpg"
-    body_colour_jitter: float = 0.0
-    """Photometric realism options (ours; 0 = off, the benchmark as before): rotate the hue of the
-    rendered vehicle by up to this fraction of the colour circle (uniform in ``[-j, j]``) and scale
-    its saturation by ``U(1 - j, 1 + j)``, so body colours are not only the models' own liveries."""
-    blur_max: float = 0.0
-    """Gaussian blur of the whole image with sigma ``U(0, blur_max)`` pixels (defocus, motion)."""
-    noise_max: float = 0.0
-    """Gaussian sensor noise with a standard deviation ``U(0, noise_max)`` (in 0-255 units)."""
-    jpeg_quality_min: int | None = None
-    """Re-encode each image as JPEG at a quality ``U(jpeg_quality_min, 95)`` before it is stored."""
-    lamps: bool = False
-    """Cars only: red tail lamps and pale head lamps on every car model (:mod:`nvsm.data.lamps`),
-    the front/back cue of real cars that the models' liveries often lack."""
-    car_models: tuple[str, ...] = DEFAULT_CAR_MODELS
-    """Cars only: the car-model sources (:mod:`nvsm.data.car_models`): ``torcs`` (the benchmark),
-    ``metadrive``, ``smarts``, ``folder:PATH`` (Kenney and OpenMATERIAL), ``trigger-rally`` (the
-    renders of unseen car models, never for training)."""
-    # Renders that transfer (:mod:`nvsm.data.realism`; every default: off, the benchmark as it was).
-    body_paint: float = 0.0
-    """Share of images whose body is repainted in a real car paint colour (lamps, glass kept)."""
-    body_hsv_jitter: float = 0.0
-    """Else the body's own livery: hue ``U(-j, j)`` of the circle, saturation and value scaled."""
-    body_pattern: float = 0.0
-    """Share of images whose body gets a random two-colour procedural pattern."""
-    specular_max: float = 0.0
-    """Metallic-like highlight strength ``U(0, specular_max)`` (0: matte, as before)."""
-    lighting: str = "default"
-    """``default`` (:func:`sample_light`) or ``wide`` (:func:`nvsm.data.realism.sample_wide_light`)."""
-    background_dir: str | None = None
-    """A folder of street photos (or KITTI-style ``image_2/`` + ``label_2/``: crops avoid the boxes)."""
-    background_share: float = 1.0
-    """With ``background_dir``: the share of images on its photos (the rest: the default photos)."""
-    elevation_dist: str = "normal"
-    """``normal`` (the ``elevation_*`` fields) or ``street`` (80% in 0-20 degrees, 20% in 20-40)."""
-    stretch_max: float = 0.0
-    """Per-image stretch of the model's width, length and height, each ``U(1 - s, 1 + s)``."""
-
-    def crop(self, category: str) -> tuple[int, int]:
-        h, w = SYNTH_CROPS[category]
-        return (max(8, int(round(h * self.scale / 8)) * 8), max(8, int(round(w * self.scale / 8)) * 8))
-
 
 # ------------------------------------------------------------------------------------ photometric degradation
 
