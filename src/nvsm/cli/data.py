@@ -8,7 +8,7 @@ import logging
 from pathlib import Path
 
 from nvsm.cli import args as A
-from nvsm.configs.synth import CATEGORIES, SynthConfig
+from nvsm.configs.synth import CATEGORIES, RENDERED_DATA, SynthConfig
 from nvsm.settings import add_override_arguments, override_values
 
 log = logging.getLogger("nvsm")
@@ -236,7 +236,7 @@ def _add_install_command(data, cats: list[str]) -> None:
 def _add_synth_command(data) -> None:
     """``nvsm data synth`` and ``nvsm data sheet``: the rendered benchmark, contact sheets of its 3D models."""
     p = data.add_parser("synth", help="build the rendered benchmark")
-    p.add_argument("--out", default="data/synth")
+    p.add_argument("--out", default=RENDERED_DATA)
     add_override_arguments(p, SynthConfig, SYNTH_OPTIONS)  # help texts, defaults and ranges: SynthConfig's
     g = p.add_argument_group("realism", "options toward real photographs (defaults: the benchmark as it was)")
     mean, std = SynthConfig.elevation_mean_deg, SynthConfig.elevation_std_deg

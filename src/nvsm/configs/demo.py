@@ -5,15 +5,14 @@ Each demo profile other than ``default`` builds a small set of its own, so each 
 ``nvsm demo --quick`` (160 + 40 images per occlusion level) and ``nvsm demo --real --quick`` (48 + 8)
 build different sets and never reuse each other's. Both ``default`` profiles use the whole rendered
 benchmark (:class:`nvsm.data.synth.SynthConfig`'s defaults, what ``nvsm data synth`` builds), the same
-data, in :data:`RENDERED_DATA`.
+data, in :data:`nvsm.configs.synth.RENDERED_DATA`.
 """
 
 from __future__ import annotations
 
-__all__ = ["RENDERED_DATA", "demo_data"]
+from nvsm.configs.synth import RENDERED_DATA
 
-RENDERED_DATA = "data/synth"
-"""The whole rendered benchmark's folder (``nvsm data synth``'s ``--out``)."""
+__all__ = ["RENDERED_DATA", "demo_data"]
 
 
 def demo_data(profile: str, real: bool = False) -> str:

@@ -14,7 +14,19 @@ from dataclasses import dataclass
 
 from nvsm.settings import setting, validate
 
-__all__ = ["CATEGORIES", "DEFAULT_CAR_MODELS", "ELEVATION_DISTS", "LIGHTINGS", "SYNTH_CROPS", "SynthConfig"]
+__all__ = [
+    "CATEGORIES",
+    "DEFAULT_CAR_MODELS",
+    "ELEVATION_DISTS",
+    "LIGHTINGS",
+    "RENDERED_DATA",
+    "SYNTH_CROPS",
+    "SynthConfig",
+]
+
+RENDERED_DATA = "data/synth"
+"""Where the whole rendered benchmark is built unless told otherwise (``nvsm data synth --out``), and
+read from (``nvsm bench``'s profiles, both demos' ``default`` profiles)."""
 
 SYNTH_CROPS: dict[str, tuple[int, int]] = {"car": (256, 672), "aeroplane": (384, 672), "boat": (320, 672)}
 """Crop ``(H, W)`` per rendered category at scale 1 (NeMo's car crop; the others fit these models)."""

@@ -11,6 +11,7 @@ import yaml
 
 from nvsm.baselines.classification import ClassifierConfig
 from nvsm.baselines.protocol import FINAL_PASSES
+from nvsm.configs.synth import RENDERED_DATA
 from nvsm.experiments.base import Experiment, check_section
 from nvsm.methods.base import DEFAULT_TAU
 from nvsm.nvsm import NVSMConfig
@@ -55,7 +56,7 @@ class BenchConfig(Experiment):
     kind: ClassVar[str] = "bench"
 
     name: str
-    data: str = "data/synth"
+    data: str = RENDERED_DATA
     build_data: bool = False
     """Build the default rendered benchmark into ``data`` when it is missing."""
     methods: tuple[str, ...] = ("spec", "nemo", "nvsm")
