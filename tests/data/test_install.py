@@ -7,8 +7,6 @@ from __future__ import annotations
 import logging
 import subprocess
 
-import pytest
-
 from nvsm.data import assets as A
 from nvsm.data import install as I
 from nvsm.data.backgrounds import APT_PACKAGES as BG_PACKAGES
