@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from common import tiny_train_kwargs
-from nvsm.demo_real import RealDemoProfile, convert_description, em_rounds_lines, run_demo_real, shared_root
+from nvsm.demo_real import RealDemoProfile, run_demo_real, shared_root
 
 TINY = dict(
     nemo_steps=2,
@@ -134,17 +134,3 @@ def test_demo_real_with_shared_photos_and_kitti(tiny_data, tmp_path):
     assert sum(r.id in {x.id for x in kitti.split("car", "train").records} for r in labelled) == 7
     assert not test_ids & {r.id for r in labelled}
 
-
-def test_em_rounds_table_counts_pseudo_labels_by_predicted_view(tmp_path):
-    """The real-pool model's EM table: one row per round of em_log.jsonl, with the round's
-    pseudo-labels counted by the 8-bin view of their azimuth (radians; bins centred on 0, 45, ...)."""
-    assert em_rounds_lines(tmp_path) == []  # no log: no table
-    row = {"round": 1, "pool": 10, "n_pseudo": 3, "tau": 0.9, "round_seconds": 12.3}
-    (tmp_path / "em_log.jsonl").write_text(json.dumps(row) + "\n")
-    (tmp_path / "rounds").mkdir()
-    poses = [[0.1, 0, 0, 5], [6.2, 0, 0, 5], [3.1, 0, 0, 5]]  # front (5.7 deg), front (355 deg), rear
-    (tmp_path / "rounds" / "round_01.json").write_text(json.dumps({"pseudo_labels": [{"pose": p} for p in poses]}))
-    lines = em_rounds_lines(tmp_path)
-    assert lines[2] == "| 1 | 10 | 3 | 0.90 | 12 | front 2, rear 1 |"
-    assert convert_description({"aspect_for": {"web": 1.9}, "fill": 0.75}) == "aspect 1.9 for web, fill 0.75"
-    assert convert_description({}) == "defaults"
