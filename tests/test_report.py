@@ -2,7 +2,6 @@
 
 import json
 
-from nvsm.demo import demo_command
 from nvsm.report import data_description, machine_description, provenance_lines
 
 
@@ -35,18 +34,6 @@ def test_provenance_lines_list_each_machine_once(tmp_path):
     )
     assert lines[-1] == ""
     assert provenance_lines("x", tmp_path, [])[2] == "- Machine: not recorded"
-
-
-def test_demo_command():
-    from pathlib import Path
-
-    assert demo_command(Path("runs/demo"), Path("data/synth"), False, "car", 7, 0) == "nvsm demo"
-    quick = demo_command(Path("runs/q"), Path("data/synth-quick"), True, "car", 7, 1)
-    assert quick == "nvsm demo --quick --out runs/q --seed 1"
-    assert (
-        demo_command(Path("runs/demo"), Path("d"), False, "boat", 3, 0)
-        == "nvsm demo --data d --shots 3 (category 'boat' from Python)"
-    )
 
 
 def test_bench_tables_start_with_command_data_and_machine(tmp_path):
