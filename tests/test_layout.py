@@ -1,5 +1,5 @@
-"""The package's shape: no module over about 600 lines, no function over about 80 (a few lines of
-slack for docstrings), and no import cycle among the modules' top-level imports."""
+"""The package's shape: no module over 600 lines, no function over 80 (docstring included), and no
+import cycle among the modules' top-level imports."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / "src"
 MODULES = sorted((SRC / "nvsm").rglob("*.py"))
 MAX_MODULE_LINES = 600
-MAX_FUNCTION_LINES = 90
+MAX_FUNCTION_LINES = 80
 
 
 def module_name(path: Path) -> str:
@@ -22,7 +22,7 @@ def test_no_module_over_600_lines():
     assert big == {}
 
 
-def test_no_function_over_about_80_lines():
+def test_no_function_over_80_lines():
     long = {}
     for p in MODULES:
         for node in ast.walk(ast.parse(p.read_text())):

@@ -134,18 +134,7 @@ def evaluate(
         DatasetError: no records to evaluate (an empty split).
         ValueError: no record carries a pose or a viewpoint (an unlabelled pool cannot be evaluated).
     """
-    recs_all = list(records) if records is not None else list(split.records)
-    if not recs_all:
-        raise DatasetError(f"{split.root}: split {split.category}/{split.name} has no images to evaluate")
-    recs = [r for r in recs_all if r.label != "none"]
-    skipped = len(recs_all) - len(recs)
-    if not recs:
-        raise ValueError(
-            f"{split.root}: none of its {len(recs_all)} records carries a pose or a viewpoint (label 'none'): "
-            "an unlabelled split cannot be evaluated; evaluate a split with labels"
-        )
-    if skipped:
-        log.warning("%s: %d of %d records carry no label and are skipped", split.root, skipped, len(recs_all))
+    recs, skipped = _labelled_records(split, records)
     check_crops(model.config, split, recs, "evaluation data")
     pc = pose_config or PoseConfig()
     t0 = time.perf_counter()
@@ -186,6 +175,29 @@ def evaluate(
         "pose_config": asdict(pc),
         "predictions": predictions,
     }
+
+
+def _labelled_records(split: Split, records: Sequence[Annotation] | None) -> tuple[list[Annotation], int]:
+    """The records of ``records`` (default: all of ``split``'s) that carry a label, and how many were
+    left out (label ``"none"``, logged).
+
+    Raises:
+        DatasetError: no records at all.
+        ValueError: none carries a pose or a viewpoint.
+    """
+    recs_all = list(records) if records is not None else list(split.records)
+    if not recs_all:
+        raise DatasetError(f"{split.root}: split {split.category}/{split.name} has no images to evaluate")
+    recs = [r for r in recs_all if r.label != "none"]
+    skipped = len(recs_all) - len(recs)
+    if not recs:
+        raise ValueError(
+            f"{split.root}: none of its {len(recs_all)} records carries a pose or a viewpoint (label 'none'): "
+            "an unlabelled split cannot be evaluated; evaluate a split with labels"
+        )
+    if skipped:
+        log.warning("%s: %d of %d records carry no label and are skipped", split.root, skipped, len(recs_all))
+    return recs, skipped
 
 
 def _label_metrics(

@@ -419,19 +419,7 @@ def convert_kitti(
         "kitti",
         generator,
         frames,
-        lambda writer, frame: _convert_frame(
-            root,
-            frame,
-            split_of[frame],
-            scale,
-            out_size,
-            min_box_side,
-            max_truncation,
-            metres_per_unit,
-            writer,
-            counts,
-            errors,
-        ),
+        lambda writer, frame: _convert_frame(root, frame, split_of[frame], generator, out_size, writer, counts, errors),
         errors,
         counts,
         nothing_kept=f"{root}: no car passed the filters; nothing written to {out}",
@@ -446,15 +434,14 @@ def _convert_frame(
     root: Path,
     frame: str,
     split: str,
-    scale: float,
+    settings: dict[str, Any],
     out_size: tuple[int, int],
-    min_box_side: float,
-    max_truncation: float,
-    metres_per_unit: float,
     writer: DatasetWriter,
     counts: Counter[str],
     errors: ErrorPolicy,
 ) -> None:
+    """Write the kept cars of KITTI frame ``frame`` into ``split``, with the filters and scale of
+    ``settings`` (:func:`convert_kitti`'s recorded ``generator``), counting what is left out."""
     label_path = root / "label_2" / f"{frame}.txt"
     keep = []
     for lab in read_labels(label_path, errors):
@@ -464,9 +451,9 @@ def _convert_frame(
         x1, y1, x2, y2 = lab.bbox
         if lab.occluded not in (0, 1, 2):
             counts["occlusion_unknown"] += 1
-        elif lab.truncated > max_truncation:
+        elif lab.truncated > settings["max_truncation"]:
             counts["truncated"] += 1
-        elif min(x2 - x1, y2 - y1) < min_box_side:
+        elif min(x2 - x1, y2 - y1) < settings["min_box_side"]:
             counts["small"] += 1
         else:
             keep.append(lab)
@@ -478,14 +465,14 @@ def _convert_frame(
     for lab in keep:
         where = f"{label_path}, line {lab.line + 1}"
         try:
-            view = car_view(lab, p2, metres_per_unit)
+            view = car_view(lab, p2, settings["metres_per_unit"])
         except ValueError as exc:
             log.info("%s: skipped (%s)", where, exc)
             counts["behind_camera"] += 1
             continue
         bbox_src = tuple(float(b) + 0.5 for b in lab.bbox)
         crop, info = normalise_crop(
-            image, view.principal, view.distance, float(p2[0, 0]), out_size, bbox_src, out_scale=scale
+            image, view.principal, view.distance, float(p2[0, 0]), out_size, bbox_src, out_scale=settings["scale"]
         )
         rid = f"{frame}_{lab.line}"
         rec = Annotation(
@@ -496,7 +483,7 @@ def _convert_frame(
             elevation=view.elevation,
             theta=view.theta,
             distance=CANONICAL_DISTANCE,
-            focal=CANONICAL_FOCAL * scale,
+            focal=CANONICAL_FOCAL * settings["scale"],
             principal=[w / 2.0, h / 2.0],
             bbox=[float(b) for b in info.bbox],  # type: ignore[union-attr]
             height=h,
