@@ -1,5 +1,6 @@
-"""The package's shape: no module over 600 lines, no function over 80 (docstring included), and no
-import cycle among the modules' top-level imports."""
+"""The package's shape: no module over 600 lines, no function over 80 (docstring included), no
+import cycle among the modules' top-level imports, and strict layering of the subpackages and top
+modules (no import, lazy ones included, from a lower one to a higher one)."""
 
 from __future__ import annotations
 
@@ -91,3 +92,44 @@ def test_the_cycle_check_finds_a_cycle():
 
 def test_no_import_cycle():
     assert cycles(import_graph()) == []
+
+
+def unit_of(module: str) -> str:
+    """The layering unit of a module: its first-level subpackage or top module (``nvsm.data.kitti``
+    -> ``data``, ``nvsm.train`` -> ``train``); the package's ``__init__`` is ``<root>``."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "<root>"
+
+
+def unit_graph() -> dict[str, set[str]]:
+    """Unit -> the units it imports anything from: every import statement, at the top, inside a
+    function (the lazy imports that keep ``nvsm --help`` torch-free) or under ``TYPE_CHECKING``."""
+    names = {module_name(p) for p in MODULES}
+    graph: dict[str, set[str]] = {unit_of(n): set() for n in names}
+    for path in MODULES:
+        unit = unit_of(module_name(path))
+        for n in ast.walk(ast.parse(path.read_text())):
+            if isinstance(n, ast.Import):
+                targets = [a.name for a in n.names]
+            elif isinstance(n, ast.ImportFrom) and n.module and n.level == 0:
+                targets = [f"nvsm.{a.name}" for a in n.names] if n.module == "nvsm" else [n.module]
+            else:
+                continue
+            graph[unit] |= {unit_of(t) for t in targets if t.split(".")[0] == "nvsm"} - {unit}
+    return graph
+
+
+def test_the_layering_check_finds_an_upward_import():
+    assert unit_of("nvsm.data.kitti") == "data" and unit_of("nvsm") == "<root>"
+    assert cycles({"io": set(), "data": {"io"}, "train": {"data"}}) == []
+    assert cycles({"io": {"train"}, "data": {"io"}, "train": {"data"}}) == [["data", "io", "train"]]
+
+
+def test_the_subpackages_and_modules_are_layered():
+    """Strict layering: the units can be ordered so that every import, lazy ones included, goes to
+    a unit lower down (a lower unit never imports a higher one, even inside a function)."""
+    graph = unit_graph()
+    assert {"io", "geometry", "render", "data", "model", "engine", "nvsm", "methods", "cli"} <= set(graph)
+    assert cycles(graph) == []
+    # the bottom layers import nothing of the package's
+    assert graph["io"] == graph["settings"] == graph["version"] == set()
