@@ -133,4 +133,3 @@ def test_demo_real_with_shared_photos_and_kitti(tiny_data, tmp_path):
     test_ids = {r.id for r in kitti.split("car", "test").records}
     assert sum(r.id in {x.id for x in kitti.split("car", "train").records} for r in labelled) == 7
     assert not test_ids & {r.id for r in labelled}
-
