@@ -33,8 +33,9 @@ def test_gl_projection_gives_pascal3ds_pixels_and_depth_range():
         assert clip[2] / clip[3] == pytest.approx(depth)
 
 
-@pytest.mark.skipif(not gl_available(), reason="no OpenGL (EGL) context here")
 def test_a_flat_square_renders_its_colour_inside_its_projected_outline():
+    if not gl_available():  # asked here, not at collection: the context is made only when this runs
+        pytest.skip("no OpenGL (EGL) context here")
     from nvsm.data.mesh_renderer import MeshRenderer
 
     # a square in the object's x-z plane (facing -y: azimuth 0 looks at it), half a unit each way
