@@ -9,7 +9,6 @@ a rendered photo, three rendered crops) and runs the block with those three stri
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import subprocess
@@ -21,9 +20,7 @@ import pytest
 from PIL import Image
 
 from nvsm.api import load_run
-from nvsm.data.format import Annotation, DatasetWriter
-from nvsm.mesh import CATEGORY_DIMENSIONS
-from test_api import CROP, FOCAL, make_run, render_photo, write_tiny_dataset
+from test_api import make_run, write_tiny_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 PLACEHOLDERS = ("runs/nvsm_car7", "photo.jpg", "data/synth")
@@ -71,46 +68,77 @@ def test_readme_and_docs_show_the_same_example():
     assert python_block(ROOT / "README.md", "## Python") == python_block(ROOT / "docs/python-api.md", None)
 
 
-@pytest.mark.slow  # 12 s on 2 shared cores (a fresh interpreter, the ImageNet trunk)
-def test_adding_a_method_skeleton_runs_in_the_bench(tmp_path):
-    """docs/adding-a-method.md's worked skeleton, registered as its page says (here by executing the
-    block in a fresh interpreter, so the registry of this process is left alone), trains and is
-    evaluated by `nvsm bench`'s runner, which writes its row."""
-    code = python_block(ROOT / "docs/adding-a-method.md", "## Worked skeleton")
-    (tmp_path / "nearest_doc.py").write_text(code)
-    run = load_run(make_run(tmp_path / "model"))
-    data = tmp_path / "data"
-    with DatasetWriter(data, source="synthetic", generator={"cuboid_ranges": {"car": CATEGORY_DIMENSIONS["car"]}}) as w:
-        for k, (az, split) in enumerate([(30.0, "train"), (150.0, "train"), (260.0, "train"), (90.0, "test")]):
-            rec = Annotation(
-                id=f"r{k}",
-                image="",
-                category="car",
-                azimuth=math.radians(az),
-                elevation=0.2,
-                theta=0.0,
-                distance=5.0,
-                focal=FOCAL,
-                principal=[CROP[1] / 2, CROP[0] / 2],
-                bbox=[0.0, 0.0, float(CROP[1]), float(CROP[0])],
-                height=CROP[0],
-                width=CROP[1],
-                instance=f"{split}{k}",
-                source="synthetic",
-                occlusion_level=0,
-            )
-            w.add(rec, Image.fromarray(render_photo(run, CROP, FOCAL, az)), split=split)
-    script = (
-        "import json, sys\n"
-        "import nearest_doc  # registers 'nearest'\n"
-        "from nvsm.bench import BenchConfig, run_bench\n"
-        f"cfg = BenchConfig(name='doc', data={str(data)!r}, out={str(tmp_path / 'bench')!r}, methods=('nearest',),\n"
-        "                  categories=('car',), shots=(2,), seeds=(0,))\n"
-        "print(json.dumps(json.loads(run_bench(cfg, progress=False).read_text())['runs']))\n"
-    )
+SKELETON_RUN = r"""
+import json, os, sys
+from pathlib import Path
+
+import torch
+
+import selftrain_doc  # registers 'selftrain', as the import line in nvsm/methods/__init__.py would
+import nvsm
+from nvsm.bench import BenchConfig, run_bench
+from nvsm.bench.plan import job_run, plan_jobs
+from nvsm.engine import Engine
+from nvsm.methods import trainable_methods
+
+data, out = sys.argv[1:3]
+cfg = BenchConfig(name="doc", data=data, out=out, methods=("selftrain",), categories=("car",), shots=(3,), seeds=(0,))
+facts = {"runs": json.loads(run_bench(cfg, progress=False).read_text())["runs"]}
+run = Path(out, "runs/selftrain/car/shots3_seed0")
+spec = job_run(cfg, plan_jobs(cfg)[0])
+facts["files"] = sorted(os.listdir(run))
+facts["trainable"] = "selftrain" in trainable_methods()
+
+# killed after a checkpoint in stage 2, then resumed: it ends as the uninterrupted run did
+end_unit = Engine.end_unit
+def killed(eng, done, row, target, state=None):
+    stop = end_unit(eng, done, row, target, state)
+    if done == 250:
+        eng.save(done, **state)
+        raise KeyboardInterrupt
+    return stop
+Engine.end_unit = killed
+again = Path(out, "killed")
+try:
+    spec.fit(again, progress=False)
+except KeyboardInterrupt:
+    facts["killed_files"] = sorted(os.listdir(again))
+Engine.end_unit = end_unit
+spec.fit(again, progress=False)
+heads = [torch.load(Path(p, "head.pt"), weights_only=True) for p in (run, again)]
+facts["same_head"] = all(torch.equal(heads[0][k], heads[1][k]) for k in heads[0])
+losses = [[json.loads(r)["loss"] for r in Path(p, "log.jsonl").read_text().splitlines()] for p in (run, again)]
+facts["same_losses"] = losses[0] == losses[1] and len(losses[0]) == 400
+
+# nvsm.fit (nvsm train --config) of the run's config.yaml: the finished run is left alone
+before = Path(run, "head.pt").stat().st_mtime_ns, Path(run, "log.jsonl").read_text()
+facts["fit"] = str(nvsm.fit(run / "config.yaml", out=run, progress=False))
+facts["left_alone"] = before == (Path(run, "head.pt").stat().st_mtime_ns, Path(run, "log.jsonl").read_text())
+print(json.dumps(facts))
+"""
+
+
+def test_adding_a_method_skeleton_runs_in_the_bench(tiny_data, tmp_path):
+    """docs/adding-a-method.md's worked skeleton, registered as its page says (here imported in a
+    fresh interpreter, so the registry of this process is left alone), trains through the engine and
+    is evaluated by `nvsm bench`'s runner, which writes its row: the run folder holds what the engine
+    writes at the start (config.json, config.yaml) and its checkpoint; a run killed in stage 2
+    resumes to the uninterrupted run's model; `nvsm.fit` of the run's config.yaml leaves it alone."""
+    (tmp_path / "selftrain_doc.py").write_text(python_block(ROOT / "docs/adding-a-method.md", "## Worked skeleton"))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), str(tmp_path)]), "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    cmd = [sys.executable, "-c", SKELETON_RUN, str(tiny_data), str(tmp_path / "bench")]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
-    runs = json.loads(done.stdout.strip().splitlines()[-1])
-    assert list(runs) == ["nearest/car/shots2_seed0"] and runs["nearest/car/shots2_seed0"]["status"] == "ok", runs
-    assert "| Nearest |" in (tmp_path / "bench" / "tables.md").read_text()
+    facts = json.loads(done.stdout.strip().splitlines()[-1])
+    runs = facts["runs"]
+    assert list(runs) == ["selftrain/car/shots3_seed0"] and runs["selftrain/car/shots3_seed0"]["status"] == "ok", runs
+    records = runs["selftrain/car/shots3_seed0"]["records"]
+    assert sorted(r["occlusion_level"] for r in records) == [0, 1, 2, 3]
+    assert all(r["pseudo"]["pool"] == 9 for r in records)  # 12 training images, 3 labelled
+    assert "| Self-training |" in (tmp_path / "bench" / "tables.md").read_text()
+    assert {"config.json", "config.yaml", "checkpoint.pt", "log.jsonl", "head.pt"} <= set(facts["files"])
+    assert {"config.json", "config.yaml", "checkpoint.pt"} <= set(facts["killed_files"])
+    assert "head.pt" not in facts["killed_files"]
+    assert facts["same_head"] and facts["same_losses"]
+    assert facts["trainable"] and facts["left_alone"]
+    assert facts["fit"] == str(tmp_path / "bench/runs/selftrain/car/shots3_seed0")  # not a pose model: the folder
