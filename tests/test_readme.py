@@ -9,10 +9,9 @@ a rendered photo, three rendered crops) and runs the block with those three stri
 from __future__ import annotations
 
 import json
-import os
 import re
-import subprocess
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -68,77 +67,65 @@ def test_readme_and_docs_show_the_same_example():
     assert python_block(ROOT / "README.md", "## Python") == python_block(ROOT / "docs/python-api.md", None)
 
 
-SKELETON_RUN = r"""
-import json, os, sys
-from pathlib import Path
+def test_adding_a_method_skeleton_runs_in_the_bench(tiny_data, tmp_path, monkeypatch):
+    """docs/adding-a-method.md's worked skeleton, registered as its page says (here as the module
+    ``selftrain_doc`` in a copy of the registry), trains through the engine and is evaluated by `nvsm
+    bench`'s runner, which writes its row; the run folder holds what the engine writes at the start
+    (config.json, config.yaml) and its checkpoint; a run killed in stage 2 resumes to the
+    uninterrupted run's model; `nvsm.fit` of the run's config.yaml leaves the finished run alone."""
+    import torch
 
-import torch
+    import nvsm
+    import nvsm.methods.base as mb
+    from nvsm.bench import BenchConfig, run_bench
+    from nvsm.bench.plan import job_run, plan_jobs
+    from nvsm.engine import Engine
+    from nvsm.methods import trainable_methods
 
-import selftrain_doc  # registers 'selftrain', as the import line in nvsm/methods/__init__.py would
-import nvsm
-from nvsm.bench import BenchConfig, run_bench
-from nvsm.bench.plan import job_run, plan_jobs
-from nvsm.engine import Engine
-from nvsm.methods import trainable_methods
+    monkeypatch.setattr(mb, "_REGISTRY", dict(mb._REGISTRY))
+    module = types.ModuleType("selftrain_doc")
+    monkeypatch.setitem(sys.modules, module.__name__, module)
+    code = python_block(ROOT / "docs/adding-a-method.md", "## Worked skeleton")
+    exec(compile(code, "docs/adding-a-method.md (worked skeleton)", "exec"), module.__dict__)
+    assert "selftrain" in trainable_methods()
 
-data, out = sys.argv[1:3]
-cfg = BenchConfig(name="doc", data=data, out=out, methods=("selftrain",), categories=("car",), shots=(3,), seeds=(0,))
-facts = {"runs": json.loads(run_bench(cfg, progress=False).read_text())["runs"]}
-run = Path(out, "runs/selftrain/car/shots3_seed0")
-spec = job_run(cfg, plan_jobs(cfg)[0])
-facts["files"] = sorted(os.listdir(run))
-facts["trainable"] = "selftrain" in trainable_methods()
-
-# killed after a checkpoint in stage 2, then resumed: it ends as the uninterrupted run did
-end_unit = Engine.end_unit
-def killed(eng, done, row, target, state=None):
-    stop = end_unit(eng, done, row, target, state)
-    if done == 250:
-        eng.save(done, **state)
-        raise KeyboardInterrupt
-    return stop
-Engine.end_unit = killed
-again = Path(out, "killed")
-try:
-    spec.fit(again, progress=False)
-except KeyboardInterrupt:
-    facts["killed_files"] = sorted(os.listdir(again))
-Engine.end_unit = end_unit
-spec.fit(again, progress=False)
-heads = [torch.load(Path(p, "head.pt"), weights_only=True) for p in (run, again)]
-facts["same_head"] = all(torch.equal(heads[0][k], heads[1][k]) for k in heads[0])
-losses = [[json.loads(r)["loss"] for r in Path(p, "log.jsonl").read_text().splitlines()] for p in (run, again)]
-facts["same_losses"] = losses[0] == losses[1] and len(losses[0]) == 400
-
-# nvsm.fit (nvsm train --config) of the run's config.yaml: the finished run is left alone
-before = Path(run, "head.pt").stat().st_mtime_ns, Path(run, "log.jsonl").read_text()
-facts["fit"] = str(nvsm.fit(run / "config.yaml", out=run, progress=False))
-facts["left_alone"] = before == (Path(run, "head.pt").stat().st_mtime_ns, Path(run, "log.jsonl").read_text())
-print(json.dumps(facts))
-"""
-
-
-def test_adding_a_method_skeleton_runs_in_the_bench(tiny_data, tmp_path):
-    """docs/adding-a-method.md's worked skeleton, registered as its page says (here imported in a
-    fresh interpreter, so the registry of this process is left alone), trains through the engine and
-    is evaluated by `nvsm bench`'s runner, which writes its row: the run folder holds what the engine
-    writes at the start (config.json, config.yaml) and its checkpoint; a run killed in stage 2
-    resumes to the uninterrupted run's model; `nvsm.fit` of the run's config.yaml leaves it alone."""
-    (tmp_path / "selftrain_doc.py").write_text(python_block(ROOT / "docs/adding-a-method.md", "## Worked skeleton"))
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), str(tmp_path)]), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-c", SKELETON_RUN, str(tiny_data), str(tmp_path / "bench")]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
-    facts = json.loads(done.stdout.strip().splitlines()[-1])
-    runs = facts["runs"]
+    out = tmp_path / "bench"
+    cfg = BenchConfig(
+        name="doc", data=str(tiny_data), out=str(out), methods=("selftrain",), categories=("car",), shots=(3,)
+    )
+    runs = json.loads(run_bench(cfg, progress=False).read_text())["runs"]
     assert list(runs) == ["selftrain/car/shots3_seed0"] and runs["selftrain/car/shots3_seed0"]["status"] == "ok", runs
     records = runs["selftrain/car/shots3_seed0"]["records"]
     assert sorted(r["occlusion_level"] for r in records) == [0, 1, 2, 3]
     assert all(r["pseudo"]["pool"] == 9 for r in records)  # 12 training images, 3 labelled
-    assert "| Self-training |" in (tmp_path / "bench" / "tables.md").read_text()
-    assert {"config.json", "config.yaml", "checkpoint.pt", "log.jsonl", "head.pt"} <= set(facts["files"])
-    assert {"config.json", "config.yaml", "checkpoint.pt"} <= set(facts["killed_files"])
-    assert "head.pt" not in facts["killed_files"]
-    assert facts["same_head"] and facts["same_losses"]
-    assert facts["trainable"] and facts["left_alone"]
-    assert facts["fit"] == str(tmp_path / "bench/runs/selftrain/car/shots3_seed0")  # not a pose model: the folder
+    assert "| Self-training |" in (out / "tables.md").read_text()
+    run = out / "runs/selftrain/car/shots3_seed0"
+    assert {"config.json", "config.yaml", "checkpoint.pt", "log.jsonl", "head.pt"} <= {p.name for p in run.iterdir()}
+
+    # killed after a checkpoint in stage 2 (step 250 of 2 x 200), then resumed: it ends as the uninterrupted run
+    end_unit = Engine.end_unit
+
+    def killed(eng, done, row, target, state=None):
+        stop = end_unit(eng, done, row, target, state)
+        if done == 250:
+            eng.save(done, **state)
+            raise KeyboardInterrupt
+        return stop
+
+    spec, again = job_run(cfg, plan_jobs(cfg)[0]), tmp_path / "killed"
+    monkeypatch.setattr(Engine, "end_unit", killed)
+    with pytest.raises(KeyboardInterrupt):
+        spec.fit(again, progress=False)
+    monkeypatch.setattr(Engine, "end_unit", end_unit)
+    assert {p.name for p in again.iterdir()} >= {"config.json", "config.yaml", "checkpoint.pt"}  # at the start
+    assert not (again / "head.pt").exists()
+    spec.fit(again, progress=False)
+    heads = [torch.load(p / "head.pt", weights_only=True) for p in (run, again)]
+    assert all(torch.equal(heads[0][k], heads[1][k]) for k in heads[0])
+    losses = [[json.loads(r)["loss"] for r in (p / "log.jsonl").read_text().splitlines()] for p in (run, again)]
+    assert losses[0] == losses[1] and len(losses[0]) == 400
+
+    # nvsm.fit (nvsm train --config) of the run's config.yaml: the finished run is left alone
+    before = (run / "head.pt").stat().st_mtime_ns, (run / "log.jsonl").read_text()
+    assert nvsm.fit(run / "config.yaml", out=run, progress=False) == run  # not a pose model: the run folder
+    assert before == ((run / "head.pt").stat().st_mtime_ns, (run / "log.jsonl").read_text())
