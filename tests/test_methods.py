@@ -112,3 +112,25 @@ def test_a_registered_backbone_serves_the_classifiers(monkeypatch):
     assert [x.shape for x in logits] == [(2, 24), (2, 12), (2, 12)]
     with pytest.raises(ValueError, match="unknown backbone 'nope'"):
         PoseClassifier(ClassifierConfig(backbone="nope", pretrained=False), ["car"])
+
+
+def test_a_registered_method_that_takes_a_pool_gets_nvsm_trains_unlabelled(monkeypatch):
+    """``nvsm train --unlabelled`` follows the registry (:attr:`Method.takes_pool`), not a method's name."""
+    from nvsm.cli import build_parser
+    from nvsm.cli.training import train_config_from_args
+
+    monkeypatch.setattr(mb, "_REGISTRY", dict(mb._REGISTRY))
+
+    @register_method("selfpool")
+    class SelfPool(Method):
+        takes_pool = True
+
+        def run_configs(self, config):
+            return {"train": config.train}
+
+    argv = ["train", "--data", "d", "--category", "car", "--out", "o", "--unlabelled", "photos"]
+    cfg = train_config_from_args(build_parser().parse_args([*argv, "--method", "selfpool"]))
+    assert cfg.method == "selfpool" and cfg.pool["unlabelled"] == "photos"
+    assert mb.pool_methods() == ["nvsm", "selfpool"]
+    with pytest.raises(ValueError, match=r"method nemo takes no unlabelled pool .*\['nvsm', 'selfpool'\]"):
+        train_config_from_args(build_parser().parse_args([*argv, "--method", "nemo"]))

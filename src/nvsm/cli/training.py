@@ -19,7 +19,7 @@ from nvsm.configs.detect import DetectConfig
 from nvsm.configs.nvsm import NVSMConfig
 from nvsm.configs.pose import PoseConfig
 from nvsm.configs.train import TrainConfig
-from nvsm.methods import trainable_methods
+from nvsm.methods import get_method, pool_methods, trainable_methods
 from nvsm.settings import add_arguments, add_override_arguments, given_options, merge, read_yaml
 
 log = logging.getLogger("nvsm")
@@ -51,7 +51,8 @@ def train_config_from_args(args: argparse.Namespace) -> RunConfig:
         over["method"] = args.method
         read = raw.get("method", "nemo")
         # --method over a file of another method: not that method's settings (nor NVSM's pool)
-        drop = [k for k in (read, "pool" if args.method != "nvsm" else None) if read != args.method and k in raw]
+        pool = None if get_method(args.method).takes_pool else "pool"
+        drop = [k for k in (read, pool) if read != args.method and k in raw]
         if drop:
             log.warning(
                 "--method %s: leaving out the %s section(s) of %s (method %s's settings)",
@@ -62,11 +63,13 @@ def train_config_from_args(args: argparse.Namespace) -> RunConfig:
             )
             raw = {k: v for k, v in raw.items() if k not in drop}
     raw = merge(raw, over)
-    if raw.get("method", "nemo") != "nvsm":
-        if "nvsm" in over:
-            raise ValueError(f"--{next(iter(over['nvsm'])).replace('_', '-')}: an NVSM option; add --method nvsm")
-        if "pool" in over:
-            raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
+    method = raw.get("method", "nemo")
+    if method != "nvsm" and "nvsm" in over:
+        raise ValueError(f"--{next(iter(over['nvsm'])).replace('_', '-')}: an NVSM option; add --method nvsm")
+    if "pool" in over and not get_method(method).takes_pool:
+        raise ValueError(
+            f"--unlabelled: method {method} takes no unlabelled pool (the methods that do: {pool_methods()})"
+        )
     return RunConfig.from_dict(raw, args.config or args.preset or "nvsm train")
 
 
@@ -203,7 +206,7 @@ def add_train_command(sub) -> None:
     p.add_argument("--no-progress", action="store_true")
     add_arguments(p, TrainConfig)
     add_arguments(p, NVSMConfig, {"nvsm": "NVSM's EM training (--method nvsm; nvsm.nvsm.NVSMConfig)"})
-    g = p.add_argument_group("pool", "NVSM's unlabelled pool (--method nvsm)")
+    g = p.add_argument_group("pool", "the unlabelled pool of a method that takes one (nvsm.methods.pool_methods)")
     g.add_argument(
         "--unlabelled",
         dest="cfg:pool:unlabelled",

@@ -53,14 +53,11 @@ __all__ = [
     "Task",
     "get_method",
     "list_methods",
+    "pool_methods",
     "pose_model_methods",
     "register_method",
     "trainable_methods",
 ]
-
-
-"""The pseudo-label threshold's one default: :attr:`nvsm.nvsm.NVSMConfig.tau`'s (the baselines'
-protocol and the bench profiles use the same)."""
 
 
 @dataclass(frozen=True)
@@ -164,7 +161,9 @@ class Method:
         """
         pool = config.pool or {}
         if pool.get("unlabelled") is not None and not self.takes_pool:
-            raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
+            raise ValueError(
+                f"--unlabelled: method {self.name} takes no unlabelled pool (the methods that do: {pool_methods()})"
+            )
         tr = config.train
         return Task(
             str(tr.data),
@@ -213,6 +212,12 @@ def register_method(name: str) -> Callable[[type[Method]], type[Method]]:
 def list_methods() -> list[str]:
     """The registered methods' names, in registration order (the tables' row order)."""
     return list(_REGISTRY)
+
+
+def pool_methods() -> list[str]:
+    """The registered methods that take another dataset as their unlabelled pool
+    (:attr:`Method.takes_pool`: ``pool:`` in a run file, ``nvsm train --unlabelled``)."""
+    return [m for m, obj in _REGISTRY.items() if obj.takes_pool]
 
 
 def trainable_methods() -> list[str]:
