@@ -13,32 +13,19 @@ A run folder holds
   starts with a fresh one;
 * ``model.pt`` (the final model, written by the method) and whatever else the method writes.
 
-:class:`RunDir` holds the folder's lock (:func:`nvsm.io.run_lock`) while a method trains in it,
-refuses to resume a run whose configuration changed (outside the settings a resumed run may change,
-such as how long and where it trains), leaves a finished run alone, seeds the random generators
-and writes checkpoints atomically (:func:`nvsm.io.save_checkpoint`). Checkpoints written before
-this schema (NeMo's ``epoch``/``train_seconds``, NVSM's ``round``/``seconds``) are read too.
+:class:`RunDir` is the folder's part of a run's life: it holds the folder's lock
+(:func:`nvsm.io.run_lock`), refuses to resume a run whose configuration changed (outside the
+settings a resumed run may change, such as how long and where it trains), tells a finished run,
+writes the configuration, the log rows and the checkpoints atomically (:func:`nvsm.io.save_checkpoint`)
+and seeds the random generators. Checkpoints written before this schema (NeMo's
+``epoch``/``train_seconds``, NVSM's ``round``/``seconds``) are read too. Methods do not drive it
+themselves: :class:`nvsm.engine.Engine` (one engine per training run) opens it, and a method plugs
+into the engine what it trains on (``docs/adding-a-method.md``).
 
 Under ``torchrun`` (:mod:`nvsm.dist`) only rank 0 holds the lock and writes: the other ranks get a
 read-only view of the folder (:attr:`RunDir.writes` false: they read the configuration and the
 checkpoint, and the writing methods do nothing), once rank 0 holds the lock (a refusal reaches every
 rank). A checkpoint holds the global state only, so a run resumes under any number of processes.
-
-Example (what a method's training does)::
-
-    with RunDir.open(out, log_name="log.jsonl", unit="epoch") as run:
-        resolved = {"train": asdict(cfg), ...}
-        ck = run.resume(resolved, parts=("train",), free=RESUME_FREE, target=cfg.epochs, device=dev)
-        if run.finished:
-            return run.path
-        run.seed(cfg.seed)
-        model, opt = ..., ...
-        done, seconds = run.restore(ck, model, opt)
-        run.write_config({**resolved, "model": model.config.to_dict()})
-        for epoch in range(done, cfg.epochs):
-            ...
-            run.log_row({"epoch": epoch + 1, ...})
-            run.save_checkpoint(model, opt, epoch + 1, seconds)
 """
 
 from __future__ import annotations
