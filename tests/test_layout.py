@@ -133,3 +133,37 @@ def test_the_subpackages_and_modules_are_layered():
     assert cycles(graph) == []
     # the bottom layers import nothing of the package's
     assert graph["io"] == graph["settings"] == graph["version"] == set()
+
+
+TESTS = Path(__file__).resolve().parent
+
+
+def missing_test_files(modules: list[str], tests: set[str]) -> list[str]:
+    """The modules (``nvsm.a.b`` names) without a test file by the mirroring rule of tests/README.md:
+    ``nvsm.m`` -> ``test_m.py``; a subpackage ``nvsm.p`` and its modules -> ``test_p.py`` (or
+    ``test_<module>.py`` of its own); ``nvsm.data.m`` -> ``data/test_m.py``. ``tests`` holds the
+    test files' paths relative to tests/. The package's and ``nvsm.data``'s ``__init__`` and
+    ``__main__`` modules are tested by tests/test_package.py."""
+    out = []
+    for m in modules:
+        parts = m.split(".")[1:]
+        if not parts or parts[-1] == "__main__" or parts == ["data"]:
+            continue
+        if parts[0] == "data":
+            wanted = {f"data/test_{parts[1]}.py"}
+        else:
+            wanted = {f"test_{parts[0]}.py", f"test_{parts[-1]}.py"}
+        if not wanted & tests:
+            out.append(m)
+    return out
+
+
+def test_the_mirror_check_finds_a_module_without_tests():
+    tests = {"test_geometry.py", "test_estep.py", "data/test_kitti.py", "test_train.py"}
+    modules = ["nvsm", "nvsm.data", "nvsm.data.kitti", "nvsm.data.photos", "nvsm.geometry.poses", "nvsm.nvsm.estep"]
+    assert missing_test_files([*modules, "nvsm.train", "nvsm.smoke"], tests) == ["nvsm.data.photos", "nvsm.smoke"]
+
+
+def test_every_module_has_a_test_file():
+    tests = {str(p.relative_to(TESTS)) for p in TESTS.rglob("test_*.py")}
+    assert missing_test_files([module_name(p) for p in MODULES], tests) == []
