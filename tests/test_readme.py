@@ -9,11 +9,9 @@ a rendered photo, three rendered crops) and runs the block with those three stri
 from __future__ import annotations
 
 import json
-import math
-import os
 import re
-import subprocess
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +19,7 @@ import pytest
 from PIL import Image
 
 from nvsm.api import load_run
-from nvsm.data.format import Annotation, DatasetWriter
-from nvsm.mesh import CATEGORY_DIMENSIONS
-from test_api import CROP, FOCAL, make_run, render_photo, write_tiny_dataset
+from test_api import make_run, write_tiny_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 PLACEHOLDERS = ("runs/nvsm_car7", "photo.jpg", "data/synth")
@@ -71,46 +67,65 @@ def test_readme_and_docs_show_the_same_example():
     assert python_block(ROOT / "README.md", "## Python") == python_block(ROOT / "docs/python-api.md", None)
 
 
-@pytest.mark.slow  # 12 s on 2 shared cores (a fresh interpreter, the ImageNet trunk)
-def test_adding_a_method_skeleton_runs_in_the_bench(tmp_path):
-    """docs/adding-a-method.md's worked skeleton, registered as its page says (here by executing the
-    block in a fresh interpreter, so the registry of this process is left alone), trains and is
-    evaluated by `nvsm bench`'s runner, which writes its row."""
+def test_adding_a_method_skeleton_runs_in_the_bench(tiny_data, tmp_path, monkeypatch):
+    """docs/adding-a-method.md's worked skeleton, registered as its page says (here as the module
+    ``selftrain_doc`` in a copy of the registry), trains through the engine and is evaluated by `nvsm
+    bench`'s runner, which writes its row; the run folder holds what the engine writes at the start
+    (config.json, config.yaml) and its checkpoint; a run killed in stage 2 resumes to the
+    uninterrupted run's model; `nvsm.fit` of the run's config.yaml leaves the finished run alone."""
+    import torch
+
+    import nvsm
+    import nvsm.methods.base as mb
+    from nvsm.bench import BenchConfig, run_bench
+    from nvsm.bench.plan import job_run, plan_jobs
+    from nvsm.engine import Engine
+    from nvsm.methods import trainable_methods
+
+    monkeypatch.setattr(mb, "_REGISTRY", dict(mb._REGISTRY))
+    module = types.ModuleType("selftrain_doc")
+    monkeypatch.setitem(sys.modules, module.__name__, module)
     code = python_block(ROOT / "docs/adding-a-method.md", "## Worked skeleton")
-    (tmp_path / "nearest_doc.py").write_text(code)
-    run = load_run(make_run(tmp_path / "model"))
-    data = tmp_path / "data"
-    with DatasetWriter(data, source="synthetic", generator={"cuboid_ranges": {"car": CATEGORY_DIMENSIONS["car"]}}) as w:
-        for k, (az, split) in enumerate([(30.0, "train"), (150.0, "train"), (260.0, "train"), (90.0, "test")]):
-            rec = Annotation(
-                id=f"r{k}",
-                image="",
-                category="car",
-                azimuth=math.radians(az),
-                elevation=0.2,
-                theta=0.0,
-                distance=5.0,
-                focal=FOCAL,
-                principal=[CROP[1] / 2, CROP[0] / 2],
-                bbox=[0.0, 0.0, float(CROP[1]), float(CROP[0])],
-                height=CROP[0],
-                width=CROP[1],
-                instance=f"{split}{k}",
-                source="synthetic",
-                occlusion_level=0,
-            )
-            w.add(rec, Image.fromarray(render_photo(run, CROP, FOCAL, az)), split=split)
-    script = (
-        "import json, sys\n"
-        "import nearest_doc  # registers 'nearest'\n"
-        "from nvsm.bench import BenchConfig, run_bench\n"
-        f"cfg = BenchConfig(name='doc', data={str(data)!r}, out={str(tmp_path / 'bench')!r}, methods=('nearest',),\n"
-        "                  categories=('car',), shots=(2,), seeds=(0,))\n"
-        "print(json.dumps(json.loads(run_bench(cfg, progress=False).read_text())['runs']))\n"
+    exec(compile(code, "docs/adding-a-method.md (worked skeleton)", "exec"), module.__dict__)
+    assert "selftrain" in trainable_methods()
+
+    out = tmp_path / "bench"
+    cfg = BenchConfig(
+        name="doc", data=str(tiny_data), out=str(out), methods=("selftrain",), categories=("car",), shots=(3,)
     )
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), str(tmp_path)]), "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
-    runs = json.loads(done.stdout.strip().splitlines()[-1])
-    assert list(runs) == ["nearest/car/shots2_seed0"] and runs["nearest/car/shots2_seed0"]["status"] == "ok", runs
-    assert "| Nearest |" in (tmp_path / "bench" / "tables.md").read_text()
+    runs = json.loads(run_bench(cfg, progress=False).read_text())["runs"]
+    assert list(runs) == ["selftrain/car/shots3_seed0"] and runs["selftrain/car/shots3_seed0"]["status"] == "ok", runs
+    records = runs["selftrain/car/shots3_seed0"]["records"]
+    assert sorted(r["occlusion_level"] for r in records) == [0, 1, 2, 3]
+    assert all(r["pseudo"]["pool"] == 9 for r in records)  # 12 training images, 3 labelled
+    assert "| Self-training |" in (out / "tables.md").read_text()
+    run = out / "runs/selftrain/car/shots3_seed0"
+    assert {"config.json", "config.yaml", "checkpoint.pt", "log.jsonl", "head.pt"} <= {p.name for p in run.iterdir()}
+
+    # killed after a checkpoint in stage 2 (step 250 of 2 x 200), then resumed: it ends as the uninterrupted run
+    end_unit = Engine.end_unit
+
+    def killed(eng, done, row, target, state=None):
+        stop = end_unit(eng, done, row, target, state)
+        if done == 250:
+            eng.save(done, **state)
+            raise KeyboardInterrupt
+        return stop
+
+    spec, again = job_run(cfg, plan_jobs(cfg)[0]), tmp_path / "killed"
+    monkeypatch.setattr(Engine, "end_unit", killed)
+    with pytest.raises(KeyboardInterrupt):
+        spec.fit(again, progress=False)
+    monkeypatch.setattr(Engine, "end_unit", end_unit)
+    assert {p.name for p in again.iterdir()} >= {"config.json", "config.yaml", "checkpoint.pt"}  # at the start
+    assert not (again / "head.pt").exists()
+    spec.fit(again, progress=False)
+    heads = [torch.load(p / "head.pt", weights_only=True) for p in (run, again)]
+    assert all(torch.equal(heads[0][k], heads[1][k]) for k in heads[0])
+    losses = [[json.loads(r)["loss"] for r in (p / "log.jsonl").read_text().splitlines()] for p in (run, again)]
+    assert losses[0] == losses[1] and len(losses[0]) == 400
+
+    # nvsm.fit (nvsm train --config) of the run's config.yaml: the finished run is left alone
+    before = (run / "head.pt").stat().st_mtime_ns, (run / "log.jsonl").read_text()
+    assert nvsm.fit(run / "config.yaml", out=run, progress=False) == run  # not a pose model: the run folder
+    assert before == ((run / "head.pt").stat().st_mtime_ns, (run / "log.jsonl").read_text())
