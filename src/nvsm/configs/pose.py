@@ -14,7 +14,10 @@ from typing import Any
 
 from nvsm.settings import setting, validate
 
-__all__ = ["INIT_SCORES", "PoseConfig"]
+__all__ = ["BACKENDS", "INIT_SCORES", "PoseConfig"]
+
+BACKENDS = ("auto", "torch", "gl")
+"""The rasteriser backends (:attr:`PoseConfig.backend`, :func:`nvsm.render.get_rasterizer`)."""
 
 INIT_SCORES = ("auto", "loss", "object")
 """How the initial grid poses are ranked (:attr:`PoseConfig.init_score`)."""
@@ -58,7 +61,12 @@ class PoseConfig:
     distance: float = setting(5.0, "initial distance (crops are normalised to 5)", section="pose", low=0, low_open=True)
     use_clutter: bool = setting(True, "use the clutter vector in the loss (NeMo's default)", section="pose")
     batch_size: int = setting(16, "images refined together", section="pose", low=1)
-    backend: str = setting("auto", "", section="pose")
+    backend: str = setting(
+        "auto",
+        "rasteriser: auto (gl on the CPU where its EGL context opens, else torch), torch or gl",
+        section="pose",
+        choices=BACKENDS,
+    )
     starts: int = setting(1, "grid poses refined per image (default {default}, as NeMo)", section="pose", low=1)
     """Refine this many grid poses per image (the best, then the next best at least
     ``start_separation_deg`` away in rotation) and keep the lowest final loss. NeMo refines one."""

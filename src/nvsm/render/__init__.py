@@ -28,13 +28,12 @@ from dataclasses import dataclass
 import torch
 
 from nvsm.checks import check_shape
+from nvsm.configs.pose import BACKENDS
 from nvsm.geometry import Camera, check_poses, project_points
 from nvsm.render.base import Fragments, Rasterizer, barycentrics, interpolate_features
 from nvsm.render.raster_torch import TorchRasterizer
 
 log = logging.getLogger(__name__)
-
-BACKENDS = ("auto", "torch", "gl")
 
 _GL_INSTANCE = None
 _GL_FAILED: str | None = None
