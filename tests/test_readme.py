@@ -126,6 +126,7 @@ def test_adding_a_method_skeleton_runs_in_the_bench(tiny_data, tmp_path, monkeyp
     assert losses[0] == losses[1] and len(losses[0]) == 400
 
     # nvsm.fit (nvsm train --config) of the run's config.yaml: the finished run is left alone
-    before = (run / "head.pt").stat().st_mtime_ns, (run / "log.jsonl").read_text()
+    files = ("head.pt", "log.jsonl", "config.yaml")  # nothing rewritten: its model file is head.pt
+    before = [(run / f).stat().st_mtime_ns for f in files], (run / "log.jsonl").read_text()
     assert nvsm.fit(run / "config.yaml", out=run, progress=False) == run  # not a pose model: the run folder
-    assert before == ((run / "head.pt").stat().st_mtime_ns, (run / "log.jsonl").read_text())
+    assert before == ([(run / f).stat().st_mtime_ns for f in files], (run / "log.jsonl").read_text())

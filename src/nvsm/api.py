@@ -444,10 +444,10 @@ def as_run_config(config: RunConfig | dict[str, Any] | str | Path) -> RunConfig:
     raise TypeError(f"config: a RunConfig, a dict of run-file sections or a YAML path, got {type(config).__name__}")
 
 
-def _model_stamp(out: Path) -> tuple[int, int, int] | None:
-    """``out/model.pt``'s (inode, size, mtime), ``None`` without one: whether training wrote it."""
+def _model_stamp(out: Path, model_file: str) -> tuple[int, int, int] | None:
+    """``out/model_file``'s (inode, size, mtime), ``None`` without one: whether training wrote it."""
     try:
-        st = (out / "model.pt").stat()
+        st = (out / model_file).stat()
     except OSError:
         return None
     return (st.st_ino, st.st_size, st.st_mtime_ns)
@@ -478,9 +478,10 @@ def train_run(config: RunConfig | dict[str, Any] | str | Path, out: str | Path, 
             changed configuration over an existing checkpoint.
     """
     cfg = as_run_config(config)
-    before = _model_stamp(Path(out))
-    run = Path(get_method(cfg.method).train(cfg, out, progress=progress))
-    if before is not None and _model_stamp(run) == before:
+    method = get_method(cfg.method)
+    before = _model_stamp(Path(out), method.model_file)
+    run = Path(method.train(cfg, out, progress=progress))
+    if before is not None and _model_stamp(run, method.model_file) == before:
         return run  # a finished run left alone (or refused): nothing written
     if dist.is_main():  # under torchrun, rank 0 alone writes in the run folder
         write_text(run / "config.yaml", cfg.to_yaml(), "run configuration")

@@ -112,6 +112,9 @@ class Method:
     """The method's own settings (a section of a run file named after the method), or ``None``."""
     takes_pool: ClassVar[bool] = False
     """``True`` when a run file may name another dataset as the unlabelled pool (``pool`` section)."""
+    model_file: ClassVar[str] = "model.pt"
+    """The file of a run folder that holds the final model: its presence marks the run finished
+    (:func:`nvsm.api.train_run` leaves a run whose model file it did not write as it was)."""
 
     def configs(self, profile: Any, category: str, shots: int, seed: int) -> dict[str, Any]:
         """The configuration objects (one per section of :attr:`config_classes`) of the run for

@@ -54,6 +54,7 @@ class ClassifierPredictor:
 class _Classifier(Method):
     config_classes = {"classifier": ClassifierConfig}
     sections = ("data", "tau", "backbone", "classifier")
+    model_file = "classifier.pt"
 
     def configs(self, profile, category: str, shots: int, seed: int) -> dict[str, Any]:
         return {
@@ -84,7 +85,7 @@ class _Classifier(Method):
     def load(self, run: Path, configs: dict[str, Any]) -> ClassifierPredictor:
         from nvsm.baselines.classification import PoseClassifier
 
-        return ClassifierPredictor(PoseClassifier.load(run / "classifier.pt").to(configs["classifier"].device))
+        return ClassifierPredictor(PoseClassifier.load(run / self.model_file).to(configs["classifier"].device))
 
 
 @register_method("spec")
