@@ -360,14 +360,14 @@ def evaluate(
     schedule: str = "default",
     steps: int | None = None,
     starts: int | None = None,
-    backend: str = "auto",
+    backend: str = PoseConfig.backend,
     limit: int | None = None,
     device: str = "cpu",
     progress: bool = True,
     amp: bool = True,
-    flip_test: bool = False,
-    front_back: bool = False,
-    front_back_diagonal: bool = False,
+    flip_test: bool = PoseConfig.flip_test,
+    front_back: bool = PoseConfig.frontback,
+    front_back_diagonal: bool = PoseConfig.frontback_diagonal,
 ) -> dict[str, Any]:
     """Evaluate a run on a dataset split: the metrics dict ``nvsm eval`` writes as JSON.
 
@@ -377,7 +377,9 @@ def evaluate(
         split: the split name.
         schedule: ``"default"`` (144 initial poses + ``steps`` Adam steps, 30 unless given) or
             ``"nemo"`` (NeMo's 300 steps).
-        steps, starts, backend: :class:`~nvsm.pose.PoseConfig` overrides.
+        steps, starts, backend: :class:`~nvsm.pose.PoseConfig` overrides (``backend``, ``flip_test``,
+            ``front_back`` and ``front_back_diagonal`` default to the :class:`~nvsm.pose.PoseConfig` fields'
+            defaults, read from the class: one default per setting).
         flip_test: test-time mirroring of the initial grid (:attr:`nvsm.pose.PoseConfig.flip_test`).
         front_back, front_back_diagonal: the front/back decision (:attr:`nvsm.pose.PoseConfig.frontback`,
             :mod:`nvsm.frontback`) and its mirrored candidates.
@@ -442,10 +444,10 @@ def as_run_config(config: RunConfig | dict[str, Any] | str | Path) -> RunConfig:
     raise TypeError(f"config: a RunConfig, a dict of run-file sections or a YAML path, got {type(config).__name__}")
 
 
-def _model_stamp(out: Path) -> tuple[int, int, int] | None:
-    """``out/model.pt``'s (inode, size, mtime), ``None`` without one: whether training wrote it."""
+def _model_stamp(out: Path, model_file: str) -> tuple[int, int, int] | None:
+    """``out/model_file``'s (inode, size, mtime), ``None`` without one: whether training wrote it."""
     try:
-        st = (out / "model.pt").stat()
+        st = (out / model_file).stat()
     except OSError:
         return None
     return (st.st_ino, st.st_size, st.st_mtime_ns)
@@ -476,9 +478,10 @@ def train_run(config: RunConfig | dict[str, Any] | str | Path, out: str | Path, 
             changed configuration over an existing checkpoint.
     """
     cfg = as_run_config(config)
-    before = _model_stamp(Path(out))
-    run = Path(get_method(cfg.method).train(cfg, out, progress=progress))
-    if before is not None and _model_stamp(run) == before:
+    method = get_method(cfg.method)
+    before = _model_stamp(Path(out), method.model_file)
+    run = Path(method.train(cfg, out, progress=progress))
+    if before is not None and _model_stamp(run, method.model_file) == before:
         return run  # a finished run left alone (or refused): nothing written
     if dist.is_main():  # under torchrun, rank 0 alone writes in the run folder
         write_text(run / "config.yaml", cfg.to_yaml(), "run configuration")

@@ -53,14 +53,11 @@ __all__ = [
     "Task",
     "get_method",
     "list_methods",
+    "pool_methods",
     "pose_model_methods",
     "register_method",
     "trainable_methods",
 ]
-
-
-"""The pseudo-label threshold's one default: :attr:`nvsm.nvsm.NVSMConfig.tau`'s (the baselines'
-protocol and the bench profiles use the same)."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +112,9 @@ class Method:
     """The method's own settings (a section of a run file named after the method), or ``None``."""
     takes_pool: ClassVar[bool] = False
     """``True`` when a run file may name another dataset as the unlabelled pool (``pool`` section)."""
+    model_file: ClassVar[str] = "model.pt"
+    """The file of a run folder that holds the final model: its presence marks the run finished
+    (:func:`nvsm.api.train_run` leaves a run whose model file it did not write as it was)."""
 
     def configs(self, profile: Any, category: str, shots: int, seed: int) -> dict[str, Any]:
         """The configuration objects (one per section of :attr:`config_classes`) of the run for
@@ -164,7 +164,9 @@ class Method:
         """
         pool = config.pool or {}
         if pool.get("unlabelled") is not None and not self.takes_pool:
-            raise ValueError("--unlabelled: an unlabelled pool is for --method nvsm only")
+            raise ValueError(
+                f"--unlabelled: method {self.name} takes no unlabelled pool (the methods that do: {pool_methods()})"
+            )
         tr = config.train
         return Task(
             str(tr.data),
@@ -213,6 +215,12 @@ def register_method(name: str) -> Callable[[type[Method]], type[Method]]:
 def list_methods() -> list[str]:
     """The registered methods' names, in registration order (the tables' row order)."""
     return list(_REGISTRY)
+
+
+def pool_methods() -> list[str]:
+    """The registered methods that take another dataset as their unlabelled pool
+    (:attr:`Method.takes_pool`: ``pool:`` in a run file, ``nvsm train --unlabelled``)."""
+    return [m for m, obj in _REGISTRY.items() if obj.takes_pool]
 
 
 def trainable_methods() -> list[str]:
