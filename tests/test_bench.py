@@ -452,10 +452,11 @@ def test_bench_over_devices(tiny_data, tmp_path):
 @pytest.fixture
 def prompt_lost_jobs(monkeypatch):
     """submitit waits up to 15 s (``Job._results_timeout_s``, for slow shared file systems) for the result
-    file of a job that ended without one before it calls the job failed; the jobs here write on this
-    machine's disk before they end, so 1 s is plenty (submitit's own tests set it to 0)."""
+    file of a job that ended without one before it calls the job failed; the jobs here write it on this
+    machine's disk before they end (the stand-in SLURM marks a job done once its script has ended), so
+    there is nothing to wait for (submitit's own tests set it to 0 too)."""
     submitit = pytest.importorskip("submitit")
-    monkeypatch.setattr(submitit.core.core.Job, "_results_timeout_s", 1)
+    monkeypatch.setattr(submitit.core.core.Job, "_results_timeout_s", 0)
 
 
 @pytest.mark.slow
