@@ -255,3 +255,41 @@ def test_resnet50_without_internet_raises_clear_error(monkeypatch, error):
     assert "internet" in msg and "cached" in msg
     assert "--backbone effnet-lite0" in msg
     assert isinstance(info.value.__cause__, type(error))
+
+
+def test_resnet50_stalled_download_gives_up_after_the_timeout(tmp_path, monkeypatch):
+    """A server that takes the connection and never answers (hung up after 3 s, so that code without
+    a timeout fails instead of hanging): torchvision's download gives up after ``DOWNLOAD_TIMEOUT``
+    seconds, with one line naming the URL, the cache path and the timeout."""
+    import socket
+    import threading
+    import time
+
+    import torch.hub
+    import torchvision.models._api as tv_api
+
+    from nvsm import detect
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(4)
+    guard = threading.Timer(3.0, server.close)
+    guard.start()
+    url = f"http://127.0.0.1:{server.getsockname()[1]}/resnet50-0676ba61.pth"
+    real = torch.hub.load_state_dict_from_url
+    monkeypatch.setattr(tv_api, "load_state_dict_from_url", lambda _url, *a, **k: real(url, *a, **k))
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "hub"))
+    monkeypatch.setattr(detect, "DOWNLOAD_TIMEOUT", 0.2, raising=False)
+    before = socket.getdefaulttimeout()
+    start = time.monotonic()
+    try:
+        with pytest.raises(RuntimeError) as info:
+            build_backbone("resnet50", pretrained=True)
+    finally:
+        guard.cancel()
+        server.close()
+    assert time.monotonic() - start < 2.0
+    msg = str(info.value)
+    assert "\n" not in msg and "0.2 s" in msg
+    assert f"{tmp_path}/hub/checkpoints/resnet50-0676ba61.pth" in msg and "--backbone effnet-lite0" in msg
+    assert socket.getdefaulttimeout() == before

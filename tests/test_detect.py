@@ -205,3 +205,53 @@ def test_predict_command_refuses_mixed_detection_options(run_dir, tmp_path, capl
     photo().save(img)
     assert main(["predict", "--run", str(run_dir), str(img), *extra]) == 2
     assert match in caplog.text
+
+
+@pytest.fixture
+def stalled_url():
+    """The URL of a local server that takes the connection and never answers (hung up after 3 s,
+    so that code without a timeout fails instead of hanging)."""
+    import socket
+    import threading
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(4)  # connections wait in the backlog: connected, never answered
+    guard = threading.Timer(3.0, server.close)
+    guard.start()
+    yield f"http://127.0.0.1:{server.getsockname()[1]}/fasterrcnn_mobilenet_v3_large_fpn-fb6a3cc7.pth"
+    guard.cancel()
+    server.close()
+
+
+def test_a_stalled_download_gives_up_after_the_timeout_in_one_line(tmp_path, monkeypatch, stalled_url):
+    """A server (or a firewall that drops packets) that never answers: the download gives up after
+    ``DOWNLOAD_TIMEOUT`` seconds, with one line naming the URL, where to put the file and the
+    timeout; the process's socket timeout is restored."""
+    import socket
+    import time
+
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "hub"))
+    monkeypatch.setattr(detect, "weights_url", lambda name: stalled_url)
+    monkeypatch.setattr(detect, "DOWNLOAD_TIMEOUT", 0.2, raising=False)
+    before = socket.getdefaulttimeout()
+    start = time.monotonic()
+    with pytest.raises(DetectorWeightsError) as err:
+        weights_file(DetectConfig())
+    assert time.monotonic() - start < 2.0
+    msg = str(err.value)
+    want = tmp_path / "hub" / "checkpoints" / "fasterrcnn_mobilenet_v3_large_fpn-fb6a3cc7.pth"
+    assert "\n" not in msg and stalled_url in msg and str(want) in msg and "0.2 s" in msg
+    assert socket.getdefaulttimeout() == before and not list(want.parent.glob("*"))
+
+
+def test_download_timeout_scope_restores_the_socket_timeout():
+    import socket
+
+    before = socket.getdefaulttimeout()
+    with pytest.raises(KeyError), detect.download_timeout(0.5):
+        assert socket.getdefaulttimeout() == 0.5
+        raise KeyError("inside")
+    assert socket.getdefaulttimeout() == before
+    with pytest.raises(ValueError, match="positive"), detect.download_timeout(0):
+        pass

@@ -1,5 +1,7 @@
 """ResNet-50, the paper's backbone: torchvision's network with ``IMAGENET1K_V1`` weights (downloaded at
-run time) and NeMo's decoder (:class:`~nvsm.backbones.decoders.NeMoResNetDecoder`).
+run time into torch's hub cache, ``$TORCH_HOME/hub/checkpoints``, waiting at most
+:data:`nvsm.detect.DOWNLOAD_TIMEOUT` seconds for the server) and NeMo's decoder
+(:class:`~nvsm.backbones.decoders.NeMoResNetDecoder`).
 """
 
 from __future__ import annotations
@@ -17,23 +19,34 @@ class _ResNet50Body(nn.Module):
     """
 
     def __init__(self, pretrained: bool) -> None:
+        """The network, with torchvision's ImageNet weights when ``pretrained``.
+
+        Raises:
+            RuntimeError: ``pretrained`` and the weights are neither cached nor downloadable (no
+                internet, a server that stalls :data:`nvsm.detect.DOWNLOAD_TIMEOUT` seconds, a
+                corrupt file); one line naming the URL, the cache path and the offline backbone.
+        """
         super().__init__()
         from torchvision.models import ResNet50_Weights, resnet50
+
+        from nvsm.detect import download_timeout, is_timeout
 
         net = resnet50(weights=None)
         if pretrained:
             weights = ResNet50_Weights.IMAGENET1K_V1
-            try:
-                state = weights.get_state_dict(progress=False, check_hash=True)
-            except Exception as exc:  # no internet, no cache, corrupt download, ...
-                filename = weights.url.rsplit("/", 1)[-1]
-                raise RuntimeError(
-                    "could not load the ImageNet weights of the 'resnet50' backbone "
-                    f"(torchvision ResNet50_Weights.IMAGENET1K_V1, {weights.url}): {exc!r}. "
-                    "They download at run time, so this needs internet access or a cached copy "
-                    f"at {torch.hub.get_dir()}/checkpoints/{filename}. Without internet, use the "
-                    "offline backbone instead: --backbone effnet-lite0"
-                ) from exc
+            with download_timeout() as seconds:
+                try:
+                    state = weights.get_state_dict(progress=False, check_hash=True)
+                except Exception as exc:  # no internet, no cache, stalled or corrupt download, ...
+                    filename = weights.url.rsplit("/", 1)[-1]
+                    why = f"no answer from the server in {seconds:g} s" if is_timeout(exc) else repr(exc)
+                    raise RuntimeError(
+                        "could not load the ImageNet weights of the 'resnet50' backbone "
+                        f"(torchvision ResNet50_Weights.IMAGENET1K_V1, {weights.url}): {' '.join(why.split())}. "
+                        "They download at run time, so this needs internet access or a cached copy "
+                        f"at {torch.hub.get_dir()}/checkpoints/{filename}. Without internet, use the "
+                        "offline backbone instead: --backbone effnet-lite0"
+                    ) from exc
             net.load_state_dict(state, strict=True)
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool)
         self.layer1, self.layer2, self.layer3, self.layer4 = (
