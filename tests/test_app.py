@@ -286,3 +286,14 @@ def test_serve_refuses_a_detector_asked_for_that_cannot_load(run, tmp_path, capl
     with pytest.raises(SystemExit) as bad:  # argparse: a port out of range
         main(["serve", "--run", str(run.path), "--port", "70000"])
     assert bad.value.code == 2
+
+
+def test_a_request_leaves_the_servers_thread_count_as_it_was(two_threads, client, photo):
+    """The request handler predicts under the pose settings' thread count and hands the server's
+    (here 2) back, for a good request and for a bad one."""
+    import torch
+
+    assert post(client, png(photo), box="150,100,380,190").status_code == 200
+    assert torch.get_num_threads() == 2
+    assert post(client, png(photo), box="150,100,140,190").status_code == 400
+    assert torch.get_num_threads() == 2

@@ -42,3 +42,35 @@ def test_threads_of_config_runs_the_method_under_its_objects_count(two_threads):
     assert Counter(1).seen(plus=10) == 11
     assert Counter(None).seen() == 2 and Counter(1, "meta").seen() == 2
     assert Counter.seen.__name__ == "seen" and "thread count" in Counter.seen.__doc__  # functools.wraps
+
+
+def test_library_calls_leave_the_callers_thread_count_as_it_was(two_threads, tmp_path, tiny_data):
+    """load_run, predict (one photo, a list, a bad box), predict_prepared and evaluate run their
+    small-tensor work under fewer threads, and hand the caller's count back (here 2: above the
+    pose settings' 1, so the scoped change happens)."""
+    import numpy as np
+
+    import nvsm
+    from test_api import make_run
+
+    run = nvsm.load_run(make_run(tmp_path / "run"))
+    assert torch.get_num_threads() == 2
+    run.pose_config.steps = 2
+    photo = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    seen = []
+    real = run.model.features
+
+    def features(x):
+        seen.append(torch.get_num_threads())
+        return real(x)
+
+    run.model.features = features
+    run.predict(photo, box=(20, 30, 140, 90))
+    assert seen and set(seen) == {1} and torch.get_num_threads() == 2  # lowered inside, restored
+    run.predict([photo, photo])
+    run.predict_prepared([run.prepare(photo, None)])
+    with pytest.raises(ValueError):
+        run.predict(photo, box=(20, 30, 10, 90))
+    assert torch.get_num_threads() == 2
+    nvsm.evaluate(run, tiny_data, "test", limit=1, steps=2, progress=False)
+    assert torch.get_num_threads() == 2

@@ -11,8 +11,11 @@ Measured with ``benchmarks/predict_speed.py`` on the project's 2-core VM: with t
 :func:`cpu_threads` runs a block with a given number of intra-op threads and restores the previous
 setting afterwards (:func:`threads_of_config`: the same around a method, the count from the object's
 settings); the backbone (large convolutions, where threads do help) keeps the caller's
-setting. ``torch.set_num_threads`` is process-wide: a program that runs other PyTorch work in other
-threads at the same time sees the setting too while the block runs.
+setting. ``torch.set_num_threads`` is not scoped to the block by torch: with torch's OpenMP build it
+sets the calling thread's count and the count that threads started meanwhile begin with (threads
+already running keep theirs). The library changes the count only here, so a library call
+(``nvsm.load_run``, ``LoadedRun.predict``, ``nvsm.evaluate``, a request to ``nvsm serve``) leaves
+the caller's count as it was; only the workers of ``nvsm bench`` (processes of their own) set theirs.
 """
 
 from __future__ import annotations
