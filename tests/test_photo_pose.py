@@ -98,3 +98,29 @@ def test_to_dict_is_in_degrees_and_names_the_detector_only_when_there_was_one():
     assert "detector_score" not in d
     p.score, p.label = 0.9, "car"
     assert p.to_dict()["detector_score"] == 0.9 and p.to_dict()["detector_label"] == "car"
+
+
+@pytest.mark.parametrize("category", ["car", "bus", "aeroplane", "boat", "bicycle", "motorbike"])
+def test_a_tall_box_fits_the_crop_by_its_height(category):
+    """A box far taller than the crop (a van: height/width 3 and 6.7, a car crop's is 0.38) is scaled
+    by its limiting side, its height, to the category's reference height: the whole drawn box lies
+    inside the crop, centred, with a margin, as :meth:`nvsm.api.LoadedRun.prepare` cuts it at scale 0.5."""
+    from nvsm.api import LoadedRun
+    from nvsm.data.format import crop_size
+    from nvsm.data.photos import reference_box
+
+    ref_w, ref_h = reference_box(category, 0.5)
+    run = SimpleNamespace(category=category, crop_scale=0.5, reference_box=(ref_w, ref_h))
+    h, w = crop_size(category, 0.5)
+    for bw, bh in ((100, 300), (60, 400)):
+        img = np.zeros((700, 900, 3), np.uint8)
+        img[150 : 150 + bh, 300 : 300 + bw] = 255
+        prepared = LoadedRun.prepare(run, img, (300, 150, 300 + bw, 150 + bh), focal=800.0)
+        white = np.asarray(prepared.crop)[..., 0] > 127
+        assert white.shape == (h, w)
+        rows, cols = np.nonzero(white)
+        assert rows.min() >= 1 and rows.max() <= h - 2 and cols.min() >= 1 and cols.max() <= w - 2  # inside
+        assert abs((rows.max() + 1 - rows.min()) - ref_h) <= 1.5 and ref_h < h  # height -> the reference's
+        assert abs((cols.max() + 1 - cols.min()) - ref_h * bw / bh) <= 1.5  # the aspect kept
+        assert abs((rows.min() + rows.max() + 1) / 2 - h / 2) <= 1 and abs((cols.min() + cols.max() + 1) / 2 - w / 2) <= 1
+        assert prepared.info.scale == pytest.approx(ref_h / bh)
