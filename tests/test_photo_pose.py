@@ -122,5 +122,6 @@ def test_a_tall_box_fits_the_crop_by_its_height(category):
         assert rows.min() >= 1 and rows.max() <= h - 2 and cols.min() >= 1 and cols.max() <= w - 2  # inside
         assert abs((rows.max() + 1 - rows.min()) - ref_h) <= 1.5 and ref_h < h  # height -> the reference's
         assert abs((cols.max() + 1 - cols.min()) - ref_h * bw / bh) <= 1.5  # the aspect kept
-        assert abs((rows.min() + rows.max() + 1) / 2 - h / 2) <= 1 and abs((cols.min() + cols.max() + 1) / 2 - w / 2) <= 1
+        assert abs((rows.min() + rows.max() + 1) / 2 - h / 2) <= 1  # centred
+        assert abs((cols.min() + cols.max() + 1) / 2 - w / 2) <= 1
         assert prepared.info.scale == pytest.approx(ref_h / bh)
