@@ -255,3 +255,11 @@ def test_download_timeout_scope_restores_the_socket_timeout():
     assert socket.getdefaulttimeout() == before
     with pytest.raises(ValueError, match="positive"), detect.download_timeout(0):
         pass
+
+
+def test_a_timeout_is_told_from_other_network_errors():
+    """Stalled while connecting (urllib wraps the timeout) or while reading: a timeout; else not."""
+    assert detect.is_timeout(urllib.error.URLError(TimeoutError("timed out")))
+    assert detect.is_timeout(TimeoutError("The read operation timed out"))
+    assert not detect.is_timeout(urllib.error.URLError("Name or service not known"))
+    assert not detect.is_timeout(ConnectionResetError(104, "Connection reset by peer"))
