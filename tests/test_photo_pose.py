@@ -125,3 +125,26 @@ def test_a_tall_box_fits_the_crop_by_its_height(category):
         assert abs((rows.min() + rows.max() + 1) / 2 - h / 2) <= 1  # centred
         assert abs((cols.min() + cols.max() + 1) / 2 - w / 2) <= 1
         assert prepared.info.scale == pytest.approx(ref_h / bh)
+
+
+def test_a_category_without_a_default_cuboid_matches_boxes_to_the_models_cuboid():
+    """A chair run (no default cuboid in :data:`nvsm.mesh.CATEGORY_DIMENSIONS`) cuts photo crops with
+    the reference box of its model's own cuboid; a car run keeps the category's default cuboid."""
+    from nvsm.api import LoadedRun
+    from nvsm.data.format import crop_size
+    from nvsm.data.photos import reference_box
+
+    own = ((-0.4, 0.4), (-0.5, 0.5), (-0.4, 0.4))
+
+    def stand_in(category):
+        model = SimpleNamespace(config=SimpleNamespace(cuboid_ranges=own))
+        return SimpleNamespace(category=category, crop_scale=0.5, model=model, _reference=None)
+
+    with pytest.raises(ValueError, match="no default cuboid for 'chair'"):
+        reference_box("chair", 0.5)
+    chair = stand_in("chair")
+    assert LoadedRun.reference_box.fget(chair) == reference_box("chair", 0.5, ranges=own)
+    assert LoadedRun.reference_box.fget(stand_in("car")) == reference_box("car", 0.5)
+    chair.reference_box = LoadedRun.reference_box.fget(chair)
+    prepared = LoadedRun.prepare(chair, np.zeros((400, 500, 3), np.uint8), (200, 100, 300, 300), focal=800.0)
+    assert np.asarray(prepared.crop).shape[:2] == crop_size("chair", 0.5)

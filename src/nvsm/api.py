@@ -63,6 +63,7 @@ from nvsm.geometry import (
     CANONICAL_FOCAL,
 )
 from nvsm.io import write_text
+from nvsm.mesh import CATEGORY_DIMENSIONS
 from nvsm.methods import get_method, pose_model_methods
 from nvsm.model import PoseModel
 from nvsm.photo_pose import MIN_BOX_SIDE, Box, PosePrediction, PreparedCrop, _boxes_for, _focals_for, as_pil, check_box
@@ -150,9 +151,12 @@ class LoadedRun:
 
     @property
     def reference_box(self) -> tuple[float, float]:
-        """``(W_ref, H_ref)`` crop pixels a box is matched to (:func:`nvsm.data.photos.reference_box`)."""
+        """``(W_ref, H_ref)`` crop pixels a box is matched to (:func:`nvsm.data.photos.reference_box`):
+        of the category's default cuboid, or for a category without one (chair, sofa, ...) of the
+        model's own cuboid (:attr:`nvsm.model.ModelConfig.cuboid_ranges`)."""
         if self._reference is None:
-            self._reference = reference_box(self.category, self.crop_scale)
+            own = None if self.category in CATEGORY_DIMENSIONS else self.model.config.cuboid_ranges
+            self._reference = reference_box(self.category, self.crop_scale, ranges=own)
         return self._reference
 
     def estimator(self) -> PoseEstimator:
