@@ -268,7 +268,7 @@ def test_resnet50_stalled_download_gives_up_after_the_timeout(tmp_path, monkeypa
     import torch.hub
     import torchvision.models._api as tv_api
 
-    from nvsm import detect
+    from nvsm.io import downloads
 
     server = socket.socket()
     server.bind(("127.0.0.1", 0))
@@ -279,7 +279,7 @@ def test_resnet50_stalled_download_gives_up_after_the_timeout(tmp_path, monkeypa
     real = torch.hub.load_state_dict_from_url
     monkeypatch.setattr(tv_api, "load_state_dict_from_url", lambda _url, *a, **k: real(url, *a, **k))
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "hub"))
-    monkeypatch.setattr(detect, "DOWNLOAD_TIMEOUT", 0.2, raising=False)
+    monkeypatch.setattr(downloads, "DOWNLOAD_TIMEOUT", 0.2)
     before = socket.getdefaulttimeout()
     start = time.monotonic()
     try:

@@ -33,6 +33,7 @@ from nvsm.detect import (
     weights_file,
     weights_url,
 )
+from nvsm.io import downloads
 from test_api import make_run, render_photo
 
 CAR_BIAS = 8.0
@@ -233,7 +234,7 @@ def test_a_stalled_download_gives_up_after_the_timeout_in_one_line(tmp_path, mon
 
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "hub"))
     monkeypatch.setattr(detect, "weights_url", lambda name: stalled_url)
-    monkeypatch.setattr(detect, "DOWNLOAD_TIMEOUT", 0.2, raising=False)
+    monkeypatch.setattr(downloads, "DOWNLOAD_TIMEOUT", 0.2)
     before = socket.getdefaulttimeout()
     start = time.monotonic()
     with pytest.raises(DetectorWeightsError) as err:

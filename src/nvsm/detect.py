@@ -10,9 +10,9 @@ hub cache (``$TORCH_HOME/hub/checkpoints``, by default ``~/.cache/torch/hub/chec
 there on first use from the URL torchvision gives (:func:`weights_url`) and checked against the hash
 in its name. ``DetectConfig.detector_weights`` names an offline copy instead. Without either (no
 internet) :func:`load_detector` raises :class:`DetectorWeightsError`, one line that says where to get
-them or to give the box by hand. A download waits at most :data:`DOWNLOAD_TIMEOUT` seconds for the
+them or to give the box by hand. A download waits at most :data:`nvsm.io.DOWNLOAD_TIMEOUT` seconds for the
 server (to connect, and for each read): behind a firewall that drops packets it gives up instead of
-hanging (:func:`download_timeout`). Weights are loaded without running code from the file
+hanging (:func:`nvsm.io.download_timeout`). Weights are loaded without running code from the file
 (:func:`nvsm.io.load_checkpoint`, ``torch.load(weights_only=True)``).
 
 **Classes** (:data:`COCO_CLASSES`): a detection counts for a run whose category is listed when its
@@ -29,9 +29,6 @@ from __future__ import annotations
 
 import logging
 import re
-import socket
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +38,7 @@ import torch
 
 from nvsm.configs.detect import DEFAULT_DETECTOR, DETECTORS, DetectConfig  # noqa: F401  (re-exported)
 from nvsm.io import load_checkpoint
+from nvsm.io.downloads import DOWNLOAD_TIMEOUT, download_timeout, is_timeout  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -62,10 +60,6 @@ COCO_CLASSES: dict[str, tuple[str, ...]] = {
 
 MERGE_IOU = 0.7
 """Detections overlapping more than this (intersection over union) are one object."""
-
-DOWNLOAD_TIMEOUT = 60.0
-"""Seconds a weights download (the detector's, the ResNet-50 backbone's) waits for the server: to
-connect, and for each read; then it fails (:func:`download_timeout`)."""
 
 
 @dataclass
@@ -102,35 +96,10 @@ def cached_weights_path(name: str) -> Path:
     return Path(torch.hub.get_dir()) / "checkpoints" / url.rsplit("/", 1)[-1]
 
 
-@contextmanager
-def download_timeout(seconds: float | None = None) -> Iterator[float]:
-    """Run the block (a download through ``urllib``, such as torch.hub's, which sets no timeout of
-    its own) with sockets that wait at most ``seconds`` (``None``: :data:`DOWNLOAD_TIMEOUT`) for
-    the server to connect or send; yields the timeout. A stalled connection then raises
-    ``TimeoutError`` (an ``OSError``; ``urllib.error.URLError`` while connecting).
-
-    This sets the process's default socket timeout (``socket.setdefaulttimeout``) while the block
-    runs and restores the previous one afterwards, errors included: sockets other threads open
-    meanwhile get the timeout too.
-
-    Raises:
-        ValueError: a timeout that is not positive.
-    """
-    seconds = DOWNLOAD_TIMEOUT if seconds is None else float(seconds)
-    if not seconds > 0:
-        raise ValueError(f"download timeout: a positive number of seconds, got {seconds}")
-    before = socket.getdefaulttimeout()
-    socket.setdefaulttimeout(seconds)
-    try:
-        yield seconds
-    finally:
-        socket.setdefaulttimeout(before)
-
-
 def download_weights(url: str, path: Path, timeout: float | None = None) -> None:
     """Download ``url`` to ``path``, checking the hash prefix in the file name (as torch.hub does),
-    waiting at most ``timeout`` seconds (``None``: :data:`DOWNLOAD_TIMEOUT`) for the server to
-    connect or send (:func:`download_timeout`).
+    waiting at most ``timeout`` seconds (``None``: :data:`nvsm.io.DOWNLOAD_TIMEOUT`) for the server to
+    connect or send (:func:`nvsm.io.download_timeout`).
 
     Raises:
         OSError: no connection, or the server stalled (``TimeoutError``, its message names the timeout).
@@ -148,18 +117,13 @@ def download_weights(url: str, path: Path, timeout: float | None = None) -> None
             raise TimeoutError(f"no answer from the server in {seconds:g} s") from exc
 
 
-def is_timeout(exc: BaseException) -> bool:
-    """Whether ``exc`` is a socket timeout (``TimeoutError``, or urllib's ``URLError`` wrapping one)."""
-    return isinstance(exc, TimeoutError) or isinstance(getattr(exc, "reason", None), TimeoutError)
-
-
 def weights_file(config: DetectConfig) -> Path:
     """The weights file to load: ``config.detector_weights``, or torchvision's in the hub cache
     (downloaded there first when missing).
 
     Raises:
         DetectorWeightsError: the given file does not exist, or the download failed or stalled for
-            :data:`DOWNLOAD_TIMEOUT` seconds (one line saying where to get the weights or to give
+            :data:`nvsm.io.DOWNLOAD_TIMEOUT` seconds (one line saying where to get the weights or to give
             the box by hand).
     """
     if config.detector_weights is not None:

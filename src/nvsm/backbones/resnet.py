@@ -1,6 +1,6 @@
 """ResNet-50, the paper's backbone: torchvision's network with ``IMAGENET1K_V1`` weights (downloaded at
 run time into torch's hub cache, ``$TORCH_HOME/hub/checkpoints``, waiting at most
-:data:`nvsm.detect.DOWNLOAD_TIMEOUT` seconds for the server) and NeMo's decoder
+:data:`nvsm.io.DOWNLOAD_TIMEOUT` seconds for the server) and NeMo's decoder
 (:class:`~nvsm.backbones.decoders.NeMoResNetDecoder`).
 """
 
@@ -23,13 +23,13 @@ class _ResNet50Body(nn.Module):
 
         Raises:
             RuntimeError: ``pretrained`` and the weights are neither cached nor downloadable (no
-                internet, a server that stalls :data:`nvsm.detect.DOWNLOAD_TIMEOUT` seconds, a
+                internet, a server that stalls :data:`nvsm.io.DOWNLOAD_TIMEOUT` seconds, a
                 corrupt file); one line naming the URL, the cache path and the offline backbone.
         """
         super().__init__()
         from torchvision.models import ResNet50_Weights, resnet50
 
-        from nvsm.detect import download_timeout, is_timeout
+        from nvsm.io import download_timeout, is_timeout
 
         net = resnet50(weights=None)
         if pretrained:

@@ -2,7 +2,7 @@
 
 The package holds :mod:`~nvsm.io.files` (atomic writes, free space, clean-up after a kill),
 :mod:`~nvsm.io.checkpoints`, :mod:`~nvsm.io.jsonfiles`, :mod:`~nvsm.io.locks` and
-:mod:`~nvsm.io.received` (opening received files); every name is importable from ``nvsm.io``.
+:mod:`~nvsm.io.received` (opening received files), :mod:`~nvsm.io.downloads`; every name is importable from ``nvsm.io``.
 
 Everything nvsm reads from a run folder may come from someone else (a colleague's trained model, a
 downloaded results folder), so:
@@ -20,6 +20,8 @@ downloaded results folder), so:
   FIFO, which would block the reader, a device or a socket), and inside :func:`confined` (or with
   ``root``) only one whose resolved path lies inside the root (a symbolic link leaving it is refused).
   :data:`MAX_IMAGE_PIXELS` and :data:`MAX_FILE_BYTES` bound what one image may cost to decode.
+* :func:`download_timeout` bounds a download's wait for a server that stalls (``urllib`` and
+  ``torch.hub`` set no timeout): :data:`DOWNLOAD_TIMEOUT` seconds to connect and for each read.
 * :func:`clean_temporaries` removes what a killed writer left (``.NAME.tmp-PID`` of a process that
   no longer runs); :func:`check_free_space` finds a full disk before the work.
 * Every JSON file nvsm writes is strict JSON (:func:`json_text`, :func:`write_json`): a missing number
@@ -30,6 +32,7 @@ downloaded results folder), so:
 from __future__ import annotations
 
 from nvsm.io.checkpoints import SAFE_GLOBALS, CheckpointError, load_checkpoint, machine, save_checkpoint
+from nvsm.io.downloads import DOWNLOAD_TIMEOUT, download_timeout, is_timeout
 from nvsm.io.files import WriteError, check_free_space, check_writable, clean_temporaries, process_alive, write_text
 from nvsm.io.jsonfiles import (
     append_jsonl,
@@ -45,6 +48,9 @@ from nvsm.io.locks import FolderInUseError, run_lock
 from nvsm.io.received import MAX_FILE_BYTES, MAX_IMAGE_PIXELS, UnsafeFileError, check_regular, confined, open_regular
 
 __all__ = [
+    "DOWNLOAD_TIMEOUT",
+    "download_timeout",
+    "is_timeout",
     "CheckpointError",
     "WriteError",
     "FolderInUseError",
