@@ -10,7 +10,9 @@ hub cache (``$TORCH_HOME/hub/checkpoints``, by default ``~/.cache/torch/hub/chec
 there on first use from the URL torchvision gives (:func:`weights_url`) and checked against the hash
 in its name. ``DetectConfig.detector_weights`` names an offline copy instead. Without either (no
 internet) :func:`load_detector` raises :class:`DetectorWeightsError`, one line that says where to get
-them or to give the box by hand. Weights are loaded without running code from the file
+them or to give the box by hand. A download waits at most :data:`nvsm.io.DOWNLOAD_TIMEOUT` seconds for the
+server (to connect, and for each read): behind a firewall that drops packets it gives up instead of
+hanging (:func:`nvsm.io.download_timeout`). Weights are loaded without running code from the file
 (:func:`nvsm.io.load_checkpoint`, ``torch.load(weights_only=True)``).
 
 **Classes** (:data:`COCO_CLASSES`): a detection counts for a run whose category is listed when its
@@ -36,6 +38,7 @@ import torch
 
 from nvsm.configs.detect import DEFAULT_DETECTOR, DETECTORS, DetectConfig  # noqa: F401  (re-exported)
 from nvsm.io import load_checkpoint
+from nvsm.io.downloads import DOWNLOAD_TIMEOUT, download_timeout, is_timeout  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -93,12 +96,25 @@ def cached_weights_path(name: str) -> Path:
     return Path(torch.hub.get_dir()) / "checkpoints" / url.rsplit("/", 1)[-1]
 
 
-def download_weights(url: str, path: Path) -> None:
-    """Download ``url`` to ``path``, checking the hash prefix in the file name (as torch.hub does)."""
+def download_weights(url: str, path: Path, timeout: float | None = None) -> None:
+    """Download ``url`` to ``path``, checking the hash prefix in the file name (as torch.hub does),
+    waiting at most ``timeout`` seconds (``None``: :data:`nvsm.io.DOWNLOAD_TIMEOUT`) for the server to
+    connect or send (:func:`nvsm.io.download_timeout`).
+
+    Raises:
+        OSError: no connection, or the server stalled (``TimeoutError``, its message names the timeout).
+        RuntimeError: the file's hash does not match its name.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     found = re.search(r"-([a-f0-9]+)\.", path.name)
     log.info("downloading the detector's weights from %s to %s", url, path)
-    torch.hub.download_url_to_file(url, str(path), hash_prefix=found.group(1) if found else None, progress=True)
+    with download_timeout(timeout) as seconds:
+        try:
+            torch.hub.download_url_to_file(url, str(path), hash_prefix=found.group(1) if found else None, progress=True)
+        except OSError as exc:
+            if not is_timeout(exc):
+                raise
+            raise TimeoutError(f"no answer from the server in {seconds:g} s") from exc
 
 
 def weights_file(config: DetectConfig) -> Path:
@@ -106,8 +122,9 @@ def weights_file(config: DetectConfig) -> Path:
     (downloaded there first when missing).
 
     Raises:
-        DetectorWeightsError: the given file does not exist, or the download failed (one line saying
-            where to get the weights or to give the box by hand).
+        DetectorWeightsError: the given file does not exist, or the download failed or stalled for
+            :data:`nvsm.io.DOWNLOAD_TIMEOUT` seconds (one line saying where to get the weights or to give
+            the box by hand).
     """
     if config.detector_weights is not None:
         p = Path(config.detector_weights)
