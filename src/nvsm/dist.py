@@ -13,6 +13,7 @@ back the single-process order.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 from collections.abc import Sequence
@@ -128,9 +129,18 @@ def init_from_env(device: str = "cpu") -> torch.device:
 
 
 def shutdown() -> None:
-    """Destroy the process group, if any."""
+    """Destroy the process group, if any, with the garbage collected before and after.
+
+    Without the collections a rank sometimes died at exit with SIGABRT ("terminate called without
+    an active exception") after finishing its work: about 1 run in 4 of the two-rank E-step test
+    with refinement (tests/test_ddp_nvsm.py), none of 100 with a collection. What a reference cycle
+    still holds is otherwise freed during the interpreter's finalization, with the group's last
+    references.
+    """
     if td.is_available() and td.is_initialized():
+        gc.collect()
         td.destroy_process_group()
+        gc.collect()
 
 
 def barrier() -> None:
