@@ -32,9 +32,9 @@ from pathlib import Path
 from typing import Any
 
 from nvsm.analysis import matching_quality, overlay_figure, pca_figure, plot_matching
-from nvsm.configs.demo import demo_data
+from nvsm.configs.demo import DemoSettings, demo_data, demo_synth_config
 from nvsm.data.format import Dataset
-from nvsm.data.synth import SynthConfig, build_synth
+from nvsm.data.synth import build_synth
 from nvsm.devices import check_device
 from nvsm.evaluation import metrics_markdown
 from nvsm.experiments import Run, write_experiment_config
@@ -43,22 +43,26 @@ from nvsm.io import load_checkpoint, machine, read_jsonl, write_json, write_text
 from nvsm.model import PoseModel
 from nvsm.report import provenance_lines, settings_lines, stage_times
 
-__all__ = ["PROFILES", "DemoProfile", "demo_command", "run_demo", "write_report"]
+__all__ = ["PROFILES", "DemoProfile", "DemoSettings", "demo_command", "demo_data", "run_demo", "write_report"]
 
 log = logging.getLogger(__name__)
 
 
 def _ensure_data(path: Path, prof: DemoProfile, category: str, progress: bool) -> dict[str, Any]:
+    """Reuse the dataset at ``path`` or build what the profile asks for there
+    (:func:`nvsm.configs.demo.demo_synth_config`: ``default``, the whole rendered benchmark; any other
+    profile, a small set of the category).
+
+    Raises:
+        ValueError: ``path`` holds a dataset without the category.
+    """
     if (path / "dataset.json").exists():
         ds = Dataset(path)
         if category not in ds.categories:
             raise ValueError(f"{path}: holds a dataset without {category!r} ({ds.categories}); pass another --data")
         log.info("reusing the dataset in %s", path)
         return {"built": False}
-    if prof.name == "quick":
-        cfg = SynthConfig(categories=(category,), n_train=prof.data_train, n_test=prof.data_test)
-    else:
-        cfg = SynthConfig()  # the default rendered benchmark (all categories), as `nvsm data synth`
+    cfg = demo_synth_config(prof.name, category, prof.data_train, prof.data_test)
     log.info("building the rendered benchmark in %s (%s)", path, ", ".join(cfg.categories))
     t = time.perf_counter()
     build_synth(path, cfg, progress=progress)
@@ -83,29 +87,38 @@ def _eval(spec: Run, run: Path, data: Path, prof: DemoProfile, progress: bool, d
 
 
 def run_demo(
-    out: str | Path = "runs/demo",
+    out: str | Path | None = None,
     data: str | Path | None = None,
-    quick: bool = False,
-    category: str = "car",
-    shots: int = 7,
-    seed: int = 0,
+    quick: bool | None = None,
+    category: str | None = None,
+    shots: int | None = None,
+    seed: int | None = None,
     progress: bool = True,
     profile: DemoProfile | None = None,
-    device: str = "cpu",
+    device: str | None = None,
 ) -> Path:
     """Run the demo (see the module docstring); returns the path of ``report.md``.
 
-    ``profile`` replaces the ``default``/``quick`` profiles (tests use a tiny one); ``device`` is where
-    the models train and are evaluated.
+    The settings left ``None`` are :class:`~nvsm.configs.demo.DemoSettings`' defaults (``nvsm demo``'s;
+    ``data``: the profile's :func:`~nvsm.configs.demo.demo_data`). ``profile`` replaces the
+    ``default``/``quick`` profiles (tests use a tiny one); ``device`` is where the models train and are
+    evaluated.
 
     Raises:
-        ValueError: a bad ``device`` (before any work), or a ``data`` folder without the category.
+        ValueError: a bad setting or ``device`` (before any work), or a ``data`` folder without the category.
     """
+    s = DemoSettings.given(out=out, data=data, quick=quick, category=category, shots=shots, seed=seed, device=device)
+    return _run_demo(s, progress, profile)
+
+
+def _run_demo(s: DemoSettings, progress: bool, profile: DemoProfile | None) -> Path:
+    """:func:`run_demo` of the settings ``s``."""
+    category, shots, seed, device = s.category, s.shots, s.seed, s.device
     check_device(device, "device")
-    prof = profile or PROFILES["quick" if quick else "default"]  # the registry's demo/quick, demo/default
-    out = Path(out)
+    prof = profile or PROFILES[s.profile]  # the registry's demo/quick, demo/default
+    out = s.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    data = Path(data) if data is not None else Path(demo_data(prof.name))
+    data = s.data_dir(prof.name)
     times, stage = stage_times(out / "times.json")
     runs = prof.runs(data, category, shots, seed, device)  # the two runs, checked before anything trains
     context = dict(data=str(data), category=category, shots=shots, seed=seed, device=device)
@@ -130,8 +143,7 @@ def run_demo(
     preds = {name: {p["id"]: p["pose"] for p in r["predictions"]} for name, r in res.items()}
     overlay_figure(split, show, preds, nvsm_model.mesh.ranges, nvsm_model.crop_camera, out / "overlays.png", cols=3)
     pca_figure(nvsm_model, split, show[:3], out / "pca.png")
-    command = demo_command(out, data, quick, category, shots, seed, profile, device)
-    report = write_report(out, res, mq, prof, data, shots, times, command)
+    report = write_report(out, res, mq, prof, data, shots, times, s.command(None if profile is None else profile.name))
     log.info("report: %s", report)
     return report
 
@@ -202,29 +214,20 @@ def _matching(
 
 
 def demo_command(
-    out: Path,
-    data: Path,
-    quick: bool,
-    category: str,
-    shots: int,
-    seed: int,
+    out: str | Path | None = None,
+    data: str | Path | None = None,
+    quick: bool | None = None,
+    category: str | None = None,
+    shots: int | None = None,
+    seed: int | None = None,
     profile: DemoProfile | None = None,
-    device: str = "cpu",
+    device: str | None = None,
 ) -> str:
-    """The ``nvsm demo`` command line with these settings (defaults left out); what only Python can
-    pass (another category, a ``profile``) is named after it."""
-    cmd = "nvsm demo" + (" --quick" if quick else "")
-    if Path(out) != Path("runs/demo"):
-        cmd += f" --out {out}"
-    if Path(data) != Path(demo_data(profile.name if profile is not None else "quick" if quick else "default")):
-        cmd += f" --data {data}"
-    for flag, value, default in (("--shots", shots, 7), ("--seed", seed, 0), ("--device", device, "cpu")):
-        if value != default:
-            cmd += f" {flag} {value}"
-    python_only = [f"category {category!r}"] if category != "car" else []
-    if profile is not None:
-        python_only.append(f"profile {profile.name!r}")
-    return cmd + (f" ({', '.join(python_only)} from Python)" if python_only else "")
+    """The ``nvsm demo`` command line with these settings (:meth:`nvsm.configs.demo.DemoSettings.command`:
+    ``None`` and defaults left out); what only Python can pass (another category, a ``profile``) is
+    named after it."""
+    s = DemoSettings.given(out=out, data=data, quick=quick, category=category, shots=shots, seed=seed, device=device)
+    return s.command(None if profile is None else profile.name)
 
 
 def _acc(m: dict[str, Any]) -> str:

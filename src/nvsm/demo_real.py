@@ -59,7 +59,7 @@ from typing import Any
 
 import numpy as np
 
-from nvsm.configs.demo import demo_data
+from nvsm.configs.demo import DemoSettings, demo_data, demo_synth_config
 from nvsm.data.format import Dataset
 from nvsm.data.kitti import convert_kitti
 from nvsm.data.photos import convert_photos
@@ -82,6 +82,7 @@ __all__ = [
     "WEB_FILL",
     "check_real_sources",
     "convert_description",
+    "demo_data",
     "em_rounds_lines",
     "run_demo_real",
     "shared_root",
@@ -133,8 +134,9 @@ def default_pool() -> Path | None:
 
 
 def ensure_rendered(path: Path, prof: RealDemoProfile, category: str, progress: bool) -> bool:
-    """Reuse the rendered dataset at ``path`` or build it (``default``: ``nvsm data synth``'s default
-    benchmark; other profiles: a small one of the category only). Returns whether it was built.
+    """Reuse the rendered dataset at ``path`` or build what the profile asks for there
+    (:func:`nvsm.configs.demo.demo_synth_config`: ``default``, ``nvsm data synth``'s default benchmark;
+    other profiles, a small one of the category only). Returns whether it was built.
 
     Raises:
         ValueError: ``path`` holds a dataset without the category.
@@ -143,11 +145,7 @@ def ensure_rendered(path: Path, prof: RealDemoProfile, category: str, progress: 
         if category not in Dataset(path).categories:
             raise ValueError(f"{path}: holds a dataset without {category!r}; pass another --data")
         return False
-    cfg = (
-        SynthConfig()
-        if prof.name == "default"
-        else SynthConfig(categories=(category,), n_train=prof.data_train, n_test=prof.data_test)
-    )
+    cfg = demo_synth_config(prof.name, category, prof.data_train, prof.data_test)
     log.info("building the rendered benchmark in %s", path)
     build_synth(path, cfg, progress=progress)
     return True
@@ -308,20 +306,23 @@ def evaluate_on(
 
 
 def run_demo_real(
-    out: str | Path = "runs/demo-real",
+    out: str | Path | None = None,
     data: str | Path | None = None,
     real_pool: str | Path | None = None,
-    quick: bool = False,
-    category: str = "car",
-    seed: int = 0,
+    quick: bool | None = None,
+    category: str | None = None,
+    seed: int | None = None,
     progress: bool = True,
     profile: RealDemoProfile | None = None,
-    command: str = "nvsm demo --real",
+    command: str | None = None,
 ) -> Path:
     """Run the real-photo demo (see the module docstring); returns the path of ``report.md``.
 
+    The settings left ``None`` are :class:`~nvsm.configs.demo.DemoSettings`' defaults (``nvsm demo
+    --real``'s).
+
     Args:
-        out: the demo folder (one subfolder per model).
+        out: the demo folder (one subfolder per model; default ``runs/demo-real``).
         data: the rendered dataset (default :func:`nvsm.configs.demo.demo_data` of the profile:
             ``data/synth``, ``data/synth-real-quick`` with ``quick``, a set of its own; built if
             missing). The other datasets are made beside it.
@@ -330,16 +331,22 @@ def run_demo_real(
             coarse-labelled photos; default :func:`default_pool`.
         profile: replaces the ``default``/``quick`` profiles (the registry's ``demo-real/default``
             and ``demo-real/quick``; tests use a tiny one).
+        command: the command line the report names (default: that of these settings,
+            :meth:`DemoSettings.command <nvsm.configs.demo.DemoSettings.command>`).
 
     Raises:
-        ValueError: a ``real_pool`` that is neither photos with an index nor a dataset; no
-            ``real_pool`` and no ``$NVSM_SHARED`` (:func:`check_real_sources`, before any work).
+        ValueError: a bad setting; a ``real_pool`` that is neither photos with an index nor a dataset;
+            no ``real_pool`` and no ``$NVSM_SHARED`` (:func:`check_real_sources`, before any work).
     """
+    given = dict(out=out, data=data, real_pool=real_pool, quick=quick, category=category, seed=seed)
+    s = DemoSettings.given(real=True, **given)
+    command = command if command is not None else s.command(None if profile is None else profile.name)
+    category, seed = s.category, s.seed
     check_real_sources(real_pool)
-    prof = profile or PROFILES["quick" if quick else "default"]
-    out = Path(out)
+    prof = profile or PROFILES[s.profile]
+    out = s.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    data = Path(data) if data is not None else Path(demo_data(prof.name, real=True))
+    data = s.data_dir(prof.name)
     context = dict(
         data=str(data), real_pool=None if real_pool is None else str(real_pool), category=category, seed=seed
     )

@@ -7,13 +7,20 @@ import argparse
 import logging
 from pathlib import Path
 
-from nvsm.configs.demo import demo_data
+from nvsm.configs.demo import DEMO_OPTIONS, DemoSettings
 from nvsm.configs.kitti_protocol import METHODS as PROTOCOL_METHODS
 from nvsm.configs.kitti_protocol import PROFILE_NAMES as PROTOCOL_PROFILES
 from nvsm.configs.kitti_protocol import SHOTS as PROTOCOL_SHOTS
 from nvsm.configs.launch import EXECUTORS
+from nvsm.settings import add_override_arguments, override_values
 
 log = logging.getLogger("nvsm")
+
+
+def demo_settings(args: argparse.Namespace) -> DemoSettings:
+    """The :class:`~nvsm.configs.demo.DemoSettings` of ``nvsm demo``'s options: those given over the
+    class's defaults."""
+    return DemoSettings(**override_values(args, DemoSettings, DEMO_OPTIONS))
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -21,39 +28,34 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from nvsm.demo_real import run_demo_real
     from nvsm.train import check_device
 
-    if args.real and args.device != "cpu":
+    s = demo_settings(args)
+    if s.real and s.device != DemoSettings.device:
         log.error("--device: nvsm demo --real runs on the CPU; --device is for the rendered-car demo")
         return 2
-    if args.real:
-        out = args.out if args.out is not None else "runs/demo-real"
-        cmd = "nvsm demo --real" + (" --quick" if args.quick else "")
-        cmd += f" --real-pool {args.real_pool}" if args.real_pool else ""
-        cmd += f" --data {args.data}" if args.data else ""
-        cmd += f" --out {args.out}" if args.out is not None else ""
+    if s.real:
         report = run_demo_real(
-            out=out,
-            data=args.data,
-            real_pool=args.real_pool,
-            quick=args.quick,
-            seed=args.seed,
+            out=s.out,
+            data=s.data,
+            real_pool=s.real_pool,
+            quick=s.quick,
+            seed=s.seed,
             progress=not args.no_progress,
-            command=cmd,
         )
         print(Path(report).read_text())
         print(f"report: {report}")
         return 0
-    if args.real_pool is not None:
+    if s.real_pool is not None:
         log.error("--real-pool: for nvsm demo --real only")
         return 2
-    check_device(args.device, "--device")
+    check_device(s.device, "--device")
     report = run_demo(
-        out=args.out or "runs/demo",
-        data=args.data,
-        quick=args.quick,
-        shots=args.shots,
-        seed=args.seed,
+        out=s.out,
+        data=s.data,
+        quick=s.quick,
+        shots=s.shots,
+        seed=s.seed,
         progress=not args.no_progress,
-        device=args.device,
+        device=s.device,
     )
     print(Path(report).read_text())
     print(f"report: {report}")
@@ -120,35 +122,11 @@ def cmd_kitti_protocol(args: argparse.Namespace) -> int:
 
 
 def add_demo_command(sub) -> None:
-    """``nvsm demo``."""
-    p = sub.add_parser("demo", help="NVSM vs NeMo from 7 labels on the rendered cars, with a report")
-    p.add_argument("--out", default=None, help="output folder (default runs/demo, or runs/demo-real with --real)")
-    p.add_argument(
-        "--real",
-        action="store_true",
-        help="the real-photo demo: models from rendered labels (and real unlabelled photos) on real photos",
+    """``nvsm demo``: its options are :class:`~nvsm.configs.demo.DemoSettings`'s (help texts, defaults, ranges)."""
+    p = sub.add_parser(
+        "demo", help=f"NVSM vs NeMo from {DemoSettings.shots} labels on the rendered cars, with a report"
     )
-    p.add_argument(
-        "--real-pool",
-        default=None,
-        metavar="DIR",
-        help="with --real: photos with an index.jsonl or a converted dataset (default: "
-        "$NVSM_SHARED/data/real_car_photos; with neither, the command stops and says so)",
-    )
-    p.add_argument(
-        "--data",
-        default=None,
-        help=f"dataset (default: {demo_data('default')}; with --quick {demo_data('quick')}, with --real --quick "
-        f"{demo_data('quick', real=True)}: each a small set of its own; built if missing)",
-    )
-    p.add_argument("--quick", action="store_true", help="a smoke run of a few minutes (small data, short training)")
-    p.add_argument("--shots", type=int, default=7)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--device",
-        default="cpu",
-        help="where the models train and are evaluated (cpu, cuda, ...; not with --real, which runs on the CPU)",
-    )
+    add_override_arguments(p, DemoSettings, DEMO_OPTIONS)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_demo)
 
