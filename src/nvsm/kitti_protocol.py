@@ -34,11 +34,12 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from nvsm.configs.kitti_protocol import ProtocolSettings
 from nvsm.data.format import Dataset
 from nvsm.data.protocol import protocol_dataset
 from nvsm.evaluation import evaluate, metrics_markdown
 from nvsm.experiments import write_experiment_config
-from nvsm.experiments.kitti import METHODS, PROFILES, SHOTS, ProtocolProfile, fewshot_run
+from nvsm.experiments.kitti import METHODS, PROFILES, SHOTS, ProtocolProfile, fewshot_run  # noqa: F401 (SHOTS)
 from nvsm.io import load_checkpoint, machine, write_json, write_text
 from nvsm.model import PoseModel
 from nvsm.report import provenance_lines
@@ -187,17 +188,18 @@ def train_kitti7(
 
 def run_protocol(
     real: str | Path,
-    out: str | Path = "runs/kitti-protocol",
-    shots: tuple[int, ...] = SHOTS,
-    methods: tuple[str, ...] = METHODS,
-    extra_labelled: list | tuple = (),
-    extra_unlabelled: list | tuple = (),
-    seed: int = 0,
-    profile: str | ProtocolProfile = "default",
+    out: str | Path = ProtocolSettings.out,
+    shots: tuple[int, ...] = ProtocolSettings.shots,
+    methods: tuple[str, ...] = ProtocolSettings.methods,
+    extra_labelled: list | tuple = ProtocolSettings.extra_labelled,
+    extra_unlabelled: list | tuple = ProtocolSettings.extra_unlabelled,
+    seed: int = ProtocolSettings.seed,
+    profile: str | ProtocolProfile = ProtocolSettings.profile,
     progress: bool = True,
     command: str = "nvsm kitti-protocol",
 ) -> Path:
-    """The whole protocol (see the module docstring); returns the path of ``report.md``.
+    """The whole protocol (see the module docstring); returns the path of ``report.md``. The defaults
+    are :class:`~nvsm.configs.kitti_protocol.ProtocolSettings`' (``nvsm kitti-protocol``'s).
 
     Raises:
         ValueError: an unknown method or profile; a bad source (:func:`nvsm.data.protocol.protocol_dataset`).

@@ -8,9 +8,7 @@ import logging
 from pathlib import Path
 
 from nvsm.configs.demo import DEMO_OPTIONS, DemoSettings
-from nvsm.configs.kitti_protocol import METHODS as PROTOCOL_METHODS
-from nvsm.configs.kitti_protocol import PROFILE_NAMES as PROTOCOL_PROFILES
-from nvsm.configs.kitti_protocol import SHOTS as PROTOCOL_SHOTS
+from nvsm.configs.kitti_protocol import PROTOCOL_OPTIONS, ProtocolSettings
 from nvsm.configs.launch import EXECUTORS
 from nvsm.settings import add_override_arguments, override_values
 
@@ -105,15 +103,16 @@ def cmd_kitti_protocol(args: argparse.Namespace) -> int:
 
     from nvsm.kitti_protocol import run_protocol
 
+    s = ProtocolSettings(**override_values(args, ProtocolSettings, PROTOCOL_OPTIONS))
     report = run_protocol(
         args.data,
-        args.out,
-        shots=tuple(args.shots),
-        methods=tuple(args.methods),
-        extra_labelled=args.extra_labelled,
-        extra_unlabelled=args.extra_unlabelled,
-        seed=args.seed,
-        profile=args.profile,
+        s.out,
+        shots=s.shots,
+        methods=s.methods,
+        extra_labelled=s.extra_labelled,
+        extra_unlabelled=s.extra_unlabelled,
+        seed=s.seed,
+        profile=s.profile,
         progress=not args.no_progress,
         command="nvsm kitti-protocol " + " ".join(sys.argv[2:]),
     )
@@ -190,15 +189,11 @@ def add_bench_command(sub) -> None:
 
 
 def add_protocol_command(sub) -> None:
-    """``nvsm kitti-protocol``: the paper's KITTI few-shot protocol (nvsm.kitti_protocol)."""
-    p = sub.add_parser("kitti-protocol", help="NeMo and NVSM from 7/20/50 labelled real cars, on held-out cars")
+    """``nvsm kitti-protocol``: the paper's KITTI few-shot protocol (nvsm.kitti_protocol); its options
+    besides ``--data`` are :class:`~nvsm.configs.kitti_protocol.ProtocolSettings`'s."""
+    shots = "/".join(map(str, ProtocolSettings.shots))
+    p = sub.add_parser("kitti-protocol", help=f"NeMo and NVSM from {shots} labelled real cars, on held-out cars")
     p.add_argument("--data", required=True, help="converted KITTI cars (nvsm data kitti): car/train and car/test")
-    p.add_argument("--out", default="runs/kitti-protocol")
-    p.add_argument("--shots", type=int, nargs="+", default=list(PROTOCOL_SHOTS))
-    p.add_argument("--methods", nargs="+", default=list(PROTOCOL_METHODS), choices=PROTOCOL_METHODS)
-    p.add_argument("--extra-labelled", nargs="+", default=[], metavar="DATA", help="e.g. rendered labels (same scale)")
-    p.add_argument("--extra-unlabelled", nargs="+", default=[], metavar="DATA[:SPLIT]", help="more pool images")
-    p.add_argument("--profile", choices=sorted(PROTOCOL_PROFILES), default="default")
-    p.add_argument("--seed", type=int, default=0)
+    add_override_arguments(p, ProtocolSettings, PROTOCOL_OPTIONS)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_kitti_protocol)

@@ -6,9 +6,12 @@ names are also importable from :mod:`nvsm.kitti_protocol`.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["METHODS", "PROFILE_NAMES", "PROFILE_SETTINGS", "SHOTS"]
+from nvsm.settings import setting, validate
+
+__all__ = ["METHODS", "PROFILE_NAMES", "PROFILE_SETTINGS", "PROTOCOL_OPTIONS", "SHOTS", "ProtocolSettings"]
 
 METHODS = ("nemo", "nvsm")
 """The methods the protocol trains and compares."""
@@ -33,3 +36,25 @@ settings; ``quick``: a tiny random model for tests). Plain data, so that the com
 need no torch; :data:`nvsm.experiments.kitti.PROFILES` makes (and checks) them."""
 PROFILE_NAMES = tuple(sorted(PROFILE_SETTINGS))
 """The profiles' names (``nvsm kitti-protocol --profile``'s choices)."""
+
+
+@dataclass(frozen=True)
+class ProtocolSettings:
+    """The settings of one protocol run (``nvsm kitti-protocol``) besides its data, validated when
+    built (:func:`nvsm.settings.validate`): the one source of their defaults, those of the command's
+    options (:func:`nvsm.settings.add_override_arguments`) and of :func:`nvsm.kitti_protocol.run_protocol`."""
+
+    out: str = setting("runs/kitti-protocol", "output folder (default: {default})")
+    shots: tuple[int, ...] = setting(SHOTS, "labelled real cars per budget (default: {default})", low=1)
+    methods: tuple[str, ...] = setting(METHODS, "the methods to train (default: {default})", choices=METHODS)
+    extra_labelled: tuple[str, ...] = setting((), "e.g. rendered labels (same scale)", metavar="DATA")
+    extra_unlabelled: tuple[str, ...] = setting((), "more pool images", metavar="DATA[:SPLIT]")
+    profile: str = setting("default", "how the models train (default: {default})", choices=PROFILE_NAMES)
+    seed: int = setting(0, "seed of the labelled cars' choice and of training (default: {default})")
+
+    def __post_init__(self) -> None:
+        validate(self)  # every field's type, range and choices, naming the field
+
+
+PROTOCOL_OPTIONS = tuple(ProtocolSettings.__dataclass_fields__)
+"""The :class:`ProtocolSettings` fields ``nvsm kitti-protocol`` has an option for (all, in this order)."""
