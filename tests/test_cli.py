@@ -155,3 +155,67 @@ def test_data_synth_options_are_synth_configs_settings(capsys):
     with pytest.raises(SystemExit):
         ap.parse_args(["data", "synth", "--lighting", "sun"])
     assert "must be one of ['default', 'wide'], got 'sun'" in capsys.readouterr().err
+
+
+def test_demo_and_kitti_protocol_options_are_their_settings_classes(capsys, tmp_path, monkeypatch):
+    """`nvsm demo`'s options are generated from nvsm.configs.demo.DemoSettings and `nvsm kitti-protocol`'s
+    (besides --data) from nvsm.configs.kitti_protocol.ProtocolSettings: each field's flag, help text and
+    default; not given, they leave the classes' defaults, which the command passes on (run_demo,
+    run_demo_real, run_protocol get exactly the default settings)."""
+    import dataclasses
+
+    import nvsm.demo
+    import nvsm.demo_real
+    import nvsm.kitti_protocol
+    from nvsm.cli.experiments import demo_settings
+    from nvsm.configs.demo import DEMO_OPTIONS, DemoSettings
+    from nvsm.configs.kitti_protocol import PROTOCOL_OPTIONS, ProtocolSettings
+    from nvsm.settings import _fmt_default, default_of, override_values
+
+    ap = build_parser()
+    assert demo_settings(ap.parse_args(["demo"])) == DemoSettings()
+    flags = "--out o --real --real-pool p --data d --quick --shots 3 --seed 2 --device cuda"
+    assert demo_settings(ap.parse_args(["demo", *flags.split()])) == DemoSettings(
+        out="o", real=True, real_pool="p", data="d", quick=True, shots=3, seed=2, device="cuda"
+    )
+    for cmd, cls, names in (
+        ("demo", DemoSettings, DEMO_OPTIONS),
+        ("kitti-protocol", ProtocolSettings, PROTOCOL_OPTIONS),
+    ):
+        with pytest.raises(SystemExit):
+            ap.parse_args([cmd, "--help"])
+        text = "".join(capsys.readouterr().out.split())  # argparse wraps lines at spaces and hyphens
+        for f in dataclasses.fields(cls):
+            if f.name in names:
+                assert f"--{f.name.replace('_', '-')}" in text
+                shown = f.metadata["help"].replace("{default}", _fmt_default(default_of(f)))  # the class's default
+                assert "".join(shown.split()) in text, f.name
+    with pytest.raises(SystemExit):
+        ap.parse_args(["demo", "--shots", "0"])
+    assert "must be >= 1, got 0" in capsys.readouterr().err
+    args = ap.parse_args(["kitti-protocol", "--data", "k"])
+    assert ProtocolSettings(**override_values(args, ProtocolSettings, PROTOCOL_OPTIONS)) == ProtocolSettings()
+
+    seen = {}
+
+    def fake(name):
+        def run(*a, **kw):
+            seen[name] = (a, kw)
+            report = tmp_path / f"{name}.md"
+            report.write_text("report")
+            return report
+
+        return run
+
+    monkeypatch.setattr(nvsm.demo, "run_demo", fake("demo"))
+    monkeypatch.setattr(nvsm.demo_real, "run_demo_real", fake("real"))
+    monkeypatch.setattr(nvsm.kitti_protocol, "run_protocol", fake("protocol"))
+    assert main(["demo", "--no-progress"]) == main(["demo", "--real", "--no-progress"]) == 0
+    assert main(["kitti-protocol", "--data", "k", "--no-progress"]) == 0
+    kw = {k: v for k, v in seen["demo"][1].items() if k != "progress"}
+    assert DemoSettings.given(**kw) == DemoSettings()
+    kw = {k: v for k, v in seen["real"][1].items() if k != "progress"}
+    assert DemoSettings.given(real=True, **kw) == DemoSettings(real=True)
+    (data, out), kw = seen["protocol"]
+    kw = {k: v for k, v in kw.items() if k not in ("progress", "command")}
+    assert data == "k" and ProtocolSettings(out=out, **kw) == ProtocolSettings()

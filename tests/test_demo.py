@@ -84,3 +84,43 @@ def test_report_tables_hold_the_evaluations_em_rounds_and_matching(tmp_path):
         and "| ImageNet features, median | 30 | 12 | 28 |" in lines
     )
     assert "top-3 retrieved images" in text and "20 anchors" in text and "pool 200 test L0 images" in text
+
+
+def test_run_demo_and_demo_command_take_their_defaults_from_demo_settings(monkeypatch):
+    """run_demo's keyword defaults are nvsm.configs.demo.DemoSettings' (``None``: the class's default),
+    and demo_command of the default settings, or of each default written out, is exactly `nvsm demo`."""
+    import inspect
+
+    import nvsm.demo as demo
+    from nvsm.configs.demo import DemoSettings
+
+    seen = []
+    monkeypatch.setattr(demo, "_run_demo", lambda s, progress, profile: seen.append((s, progress, profile)))
+    demo.run_demo()
+    demo.run_demo(shots=3, data=Path("d"))
+    assert seen == [(DemoSettings(), True, None), (DemoSettings(shots=3, data="d"), True, None)]
+    names = {f for f in DemoSettings.__dataclass_fields__} & set(inspect.signature(demo.run_demo).parameters)
+    assert names == {"out", "data", "quick", "category", "shots", "seed", "device"}
+    assert all(inspect.signature(f).parameters[n].default is None for f in (demo.run_demo, demo_command) for n in names)
+    s = DemoSettings()
+    assert demo_command() == "nvsm demo"
+    assert demo_command(s.out_dir, s.data_dir(), s.quick, s.category, s.shots, s.seed, None, s.device) == "nvsm demo"
+
+
+def test_a_demo_without_data_builds_the_benchmark_for_the_default_profile_only(tmp_path, monkeypatch):
+    """_ensure_data, for every demo profile of the registry and a test's tiny one: the whole rendered
+    benchmark (nvsm data synth's) for `default`, a small set of the category for any other profile
+    (it used to build the whole benchmark for every profile not named `quick`)."""
+    import nvsm.demo as demo
+    from nvsm.data.synth import SynthConfig
+    from nvsm.experiments import get_experiment, list_experiments
+
+    built = []
+    monkeypatch.setattr(demo, "build_synth", lambda path, cfg, progress: built.append(cfg))
+    quick = {k: v for k, v in vars(PROFILES["quick"]).items() if k != "name"}
+    profiles = [get_experiment(k) for k in list_experiments("demo")] + [demo.DemoProfile("tiny", **quick)]
+    assert [p.name for p in profiles] == ["default", "quick", "tiny"]
+    for prof in profiles:
+        assert demo._ensure_data(tmp_path / prof.name, prof, "car", False)["built"]
+    small = SynthConfig(categories=("car",), n_train=PROFILES["quick"].data_train, n_test=PROFILES["quick"].data_test)
+    assert built == [SynthConfig(), small, small]

@@ -133,3 +133,36 @@ def test_demo_real_with_shared_photos_and_kitti(tiny_data, tmp_path):
     test_ids = {r.id for r in kitti.split("car", "test").records}
     assert sum(r.id in {x.id for x in kitti.split("car", "train").records} for r in labelled) == 7
     assert not test_ids & {r.id for r in labelled}
+
+
+def test_run_demo_real_takes_its_defaults_from_demo_settings(tmp_path, monkeypatch):
+    """run_demo_real's keyword defaults are nvsm.configs.demo.DemoSettings(real=True)'s, its report's
+    command line that of its settings (`nvsm demo --real` for the defaults), and what it builds where
+    it finds no data is the benchmark for the `default` profile only (a small car set for the others)."""
+    import nvsm.demo_real as demo_real
+    from nvsm.configs.demo import DemoSettings
+    from nvsm.data.synth import SynthConfig
+    from nvsm.experiments import get_experiment, list_experiments
+
+    seen = []
+    monkeypatch.setattr(demo_real, "_run_demo_real", lambda s, progress, profile, command: seen.append((s, command)))
+    run_demo_real()
+    run_demo_real(quick=True, seed=2, real_pool=Path("p"))
+    run_demo_real(command="given")
+    assert seen == [
+        (DemoSettings(real=True), "nvsm demo --real"),
+        (DemoSettings(real=True, quick=True, seed=2, real_pool="p"), "nvsm demo --real --quick --real-pool p --seed 2"),
+        (DemoSettings(real=True), "given"),
+    ]
+    built = []
+    monkeypatch.setattr(demo_real, "build_synth", lambda path, cfg, progress: built.append(cfg))
+    profiles = [get_experiment(k) for k in list_experiments("demo-real")] + [RealDemoProfile("tiny", 12, 3, **TINY)]
+    for prof in profiles:
+        assert demo_real.ensure_rendered(tmp_path / prof.name, prof, "car", False)
+    quick = profiles[1]
+    assert [p.name for p in profiles] == ["default", "quick", "tiny"]
+    assert built == [
+        SynthConfig(),
+        SynthConfig(categories=("car",), n_train=quick.data_train, n_test=quick.data_test),
+        SynthConfig(categories=("car",), n_train=12, n_test=3),
+    ]

@@ -341,7 +341,12 @@ def run_demo_real(
     given = dict(out=out, data=data, real_pool=real_pool, quick=quick, category=category, seed=seed)
     s = DemoSettings.given(real=True, **given)
     command = command if command is not None else s.command(None if profile is None else profile.name)
-    category, seed = s.category, s.seed
+    return _run_demo_real(s, progress, profile, command)
+
+
+def _run_demo_real(s: DemoSettings, progress: bool, profile: RealDemoProfile | None, command: str) -> Path:
+    """:func:`run_demo_real` of the settings ``s``."""
+    category, seed, real_pool = s.category, s.seed, s.real_pool
     check_real_sources(real_pool)
     prof = profile or PROFILES[s.profile]
     out = s.out_dir
