@@ -3,7 +3,8 @@
 Stages (each skipped when its output exists, so an interrupted demo resumes where it stopped):
 
 1. the data: reuse ``--data`` if it holds a dataset, else build the rendered benchmark there
-   (``--quick``: a small car-only one, 160 training and 40 test images per occlusion level);
+   (``--quick``, and any profile but ``default``: a small car-only one, the profile's
+   ``data_train`` and ``data_test`` images per occlusion level, 160 and 40 for ``quick``);
 2. NeMo trained on the ``shots`` labelled images only (``nemo/``);
 3. NVSM trained on the same labelled images plus the rest of the training split, unlabelled
    (``nvsm/``; its EM log and plot);
@@ -17,6 +18,8 @@ The profiles (``default``, ``quick``) are the experiments ``demo/default`` and `
 :mod:`nvsm.experiments` (:class:`~nvsm.experiments.demo.DemoProfile`); their two runs train and are
 evaluated through the method registry (:meth:`nvsm.methods.Method.fit`, :meth:`nvsm.methods.Method.load`),
 and ``config.yaml``, written before anything else, holds the profile and both runs' resolved settings.
+The run's own settings (folder, data, shots, seed, device, category) are
+:class:`~nvsm.configs.demo.DemoSettings`, whose defaults are ``nvsm demo``'s and :func:`run_demo`'s.
 
 With ``device="cuda"`` (``nvsm demo --device cuda``) stages 2-4 run on the GPU (training,
 feature extraction, pose estimation: :mod:`nvsm.devices`); the analyses of stage 5 run on the CPU.
