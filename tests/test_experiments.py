@@ -130,6 +130,8 @@ def test_protocol_profiles_are_made_from_their_torch_free_settings():
     for name, settings in PROFILE_SETTINGS.items():
         prof = get_experiment(f"kitti-protocol/{name}")
         assert {k: getattr(prof, k) for k in settings} == settings and prof == ProtocolProfile(name, **settings)
-    action = next(a for a in build_parser()._actions if a.dest == "command").choices["kitti-protocol"]
-    choices = next(a.choices for a in action._actions if a.dest == "profile")
-    assert set(choices) == set(PROFILE_SETTINGS)
+    ap = build_parser()
+    for name in PROFILE_SETTINGS:  # --profile takes each name (ProtocolSettings.profile's choices), no other
+        assert ap.parse_args(["kitti-protocol", "--data", "d", "--profile", name]).profile == name
+    with pytest.raises(SystemExit):
+        ap.parse_args(["kitti-protocol", "--data", "d", "--profile", "paper"])
