@@ -86,7 +86,7 @@ def test_demo_and_protocol_settings_check_their_fields_and_write_the_command_lin
     assert DemoSettings(out=DEMO_OUT[False], data=demo_data("default"), shots=7, seed=0, device="cpu").command() == (
         "nvsm demo"
     )
-    real = DemoSettings(real=True, quick=True, real_pool="p", out="o", data="d", seed=2)
+    real = DemoSettings(real=True, quick=True, real_pool="p", out="o", data="d", seed=2, shots=3)  # shots: unused
     assert real.command() == "nvsm demo --real --quick --real-pool p --out o --data d --seed 2"
     assert DemoSettings.given(out=Path("o"), shots=None, quick=None) == DemoSettings(out="o")
     assert DemoSettings(category="boat").command("tiny") == "nvsm demo (category 'boat', profile 'tiny' from Python)"

@@ -106,8 +106,9 @@ class DemoSettings:
 
     def command(self, profile: str | None = None) -> str:
         """The ``nvsm demo`` command line of these settings, each option only where it is not the
-        default (the default settings: ``nvsm demo``); what only Python can pass (another category, a
-        ``profile`` in place of the one ``--quick`` picks: its name) is named after it."""
+        default (the default settings: ``nvsm demo``) and the demo uses it (``--real`` uses neither
+        ``shots`` nor ``device``); what only Python can pass (another category, a ``profile`` in place
+        of the one ``--quick`` picks: its name) is named after it."""
         cmd = "nvsm demo" + (" --real" if self.real else "") + (" --quick" if self.quick else "")
         if self.real_pool is not None:
             cmd += f" --real-pool {self.real_pool}"
@@ -116,7 +117,7 @@ class DemoSettings:
         if self.data_dir(profile) != Path(demo_data(profile or self.profile, real=self.real)):
             cmd += f" --data {self.data}"
         default = DemoSettings()
-        for name in ("shots", "seed", "device"):
+        for name in ("seed",) if self.real else ("shots", "seed", "device"):  # the real demo's: seed only
             if getattr(self, name) != getattr(default, name):
                 cmd += f" --{name} {getattr(self, name)}"
         python_only = [f"category {self.category!r}"] if self.category != default.category else []
