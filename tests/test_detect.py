@@ -18,6 +18,7 @@ import pytest
 import torch
 from PIL import Image
 
+from common import make_run, render_photo
 from nvsm import detect
 from nvsm.api import load_run
 from nvsm.cli import main
@@ -33,7 +34,7 @@ from nvsm.detect import (
     weights_file,
     weights_url,
 )
-from test_api import make_run, render_photo
+from nvsm.io import downloads
 
 CAR_BIAS = 8.0
 """Added to the box head's ``car`` logit: its softmax over 91 near-zero logits is about 0.97."""
@@ -233,7 +234,7 @@ def test_a_stalled_download_gives_up_after_the_timeout_in_one_line(tmp_path, mon
 
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "hub"))
     monkeypatch.setattr(detect, "weights_url", lambda name: stalled_url)
-    monkeypatch.setattr(detect, "DOWNLOAD_TIMEOUT", 0.2, raising=False)
+    monkeypatch.setattr(downloads, "DOWNLOAD_TIMEOUT", 0.2)
     before = socket.getdefaulttimeout()
     start = time.monotonic()
     with pytest.raises(DetectorWeightsError) as err:

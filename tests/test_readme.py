@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from common import make_run, write_tiny_dataset
 from nvsm.api import load_run
-from test_api import make_run, write_tiny_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 PLACEHOLDERS = ("runs/nvsm_car7", "photo.jpg", "data/synth")

@@ -51,7 +51,7 @@ def test_library_calls_leave_the_callers_thread_count_as_it_was(two_threads, tmp
     import numpy as np
 
     import nvsm
-    from test_api import make_run
+    from common import make_run
 
     run = nvsm.load_run(make_run(tmp_path / "run"))
     assert torch.get_num_threads() == 2
