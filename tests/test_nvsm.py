@@ -171,7 +171,9 @@ def test_em_warmup_on_labels(tiny_data, tmp_path):
     assert json.loads((warm / "config.json").read_text())["nvsm"]["warmup_steps"] == 3
 
 
-def test_em_warmup_is_not_redone_on_resume(tiny_data, tmp_path, monkeypatch):
+def test_em_warmup_is_not_redone_on_resume_and_the_resumed_run_is_the_uninterrupted_one(
+    tiny_data, tmp_path, monkeypatch
+):
     import nvsm.nvsm.em  # the M-step (nvsm.nvsm.em.m_step) calls train_pass
 
     real, calls = nvsm.nvsm.em.train_pass, []
@@ -192,6 +194,15 @@ def test_em_warmup_is_not_redone_on_resume(tiny_data, tmp_path, monkeypatch):
     calls.clear()
     train_nvsm(tcfg(tiny_data), ncfg, tmp_path / "run", progress=False)
     assert len(calls) == 1 and "round 1" in str(calls[0])  # round 1's training only, no second warm-up
+    # and the resumed run is the uninterrupted one: weights and pseudo-labels equal
+    monkeypatch.setattr(nvsm.nvsm.em, "train_pass", real)
+    whole = train_nvsm(tcfg(tiny_data), ncfg, tmp_path / "whole", progress=False)
+    a, b = (torch.load(p / "model.pt", weights_only=False)["state"] for p in (whole, tmp_path / "run"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    labels = [
+        json.loads((p / "rounds" / "round_01.json").read_text())["pseudo_labels"] for p in (whole, tmp_path / "run")
+    ]
+    assert labels[0] == labels[1] and labels[0]
 
 
 def test_em_bad_input(tiny_data, tmp_path, caplog):
