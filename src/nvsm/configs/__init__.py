@@ -9,6 +9,8 @@ tools that read or write run files start without torch.
 * :class:`~nvsm.configs.detect.DetectConfig`: the detector of ``--detect`` and ``nvsm serve``;
 * :class:`~nvsm.configs.serve.ServeConfig`: where ``nvsm serve`` listens;
 * :class:`~nvsm.configs.synth.SynthConfig`: the rendered benchmark (``nvsm data synth``);
+* :class:`~nvsm.configs.demo.DemoSettings`: ``nvsm demo``'s run settings;
+* :class:`~nvsm.configs.kitti_protocol.ProtocolSettings`: ``nvsm kitti-protocol``'s run settings;
 * :mod:`nvsm.configs.model`, :mod:`nvsm.configs.kitti_protocol`, :mod:`nvsm.configs.launch`,
   :mod:`nvsm.configs.demo`: the choices, profiles and default folders these and the commands
   validate against.
@@ -21,11 +23,23 @@ these modules hold the shipped bench profiles and run presets (YAML).
 """
 
 from nvsm.configs.classifier import ClassifierConfig
+from nvsm.configs.demo import DemoSettings
 from nvsm.configs.detect import DetectConfig
+from nvsm.configs.kitti_protocol import ProtocolSettings
 from nvsm.configs.nvsm import NVSMConfig
 from nvsm.configs.pose import PoseConfig
 from nvsm.configs.serve import ServeConfig
 from nvsm.configs.synth import SynthConfig
 from nvsm.configs.train import TrainConfig
 
-__all__ = ["ClassifierConfig", "DetectConfig", "NVSMConfig", "PoseConfig", "ServeConfig", "SynthConfig", "TrainConfig"]
+__all__ = [
+    "ClassifierConfig",
+    "DemoSettings",
+    "DetectConfig",
+    "NVSMConfig",
+    "PoseConfig",
+    "ProtocolSettings",
+    "ServeConfig",
+    "SynthConfig",
+    "TrainConfig",
+]
