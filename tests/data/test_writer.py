@@ -11,6 +11,7 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
+from test_format import record as format_record
 
 from nvsm.data import writer as W
 from nvsm.data.records import Annotation, DatasetError
@@ -18,23 +19,8 @@ from nvsm.data.writer import SPLITS_DIR, DatasetWriter, hash_tree
 
 
 def record(i: int, **kw) -> Annotation:
-    base = dict(
-        id=f"r{i}",
-        image="",
-        category="car",
-        azimuth=0.5,
-        elevation=0.2,
-        theta=0.0,
-        distance=5.0,
-        focal=750.0,
-        principal=[21.0, 8.0],
-        bbox=[2.0, 1.0, 40.0, 15.5],
-        height=16,
-        width=42,
-        instance="i",
-        source="synthetic",
-    )
-    return Annotation(**{**base, **kw})
+    """:func:`test_format.record` with this file's id, pose and instance, and no extra fields."""
+    return format_record(i, **{"id": f"r{i}", "azimuth": 0.5, "theta": 0.0, "instance": "i", "extra": {}, **kw})
 
 
 def picture() -> Image.Image:
