@@ -44,6 +44,7 @@ from nvsm.nvsm import (
 )
 from nvsm.render import render_features
 from nvsm.train import TrainConfig
+from test_estep import Maps, identity_features  # the E-step's stand-ins: feature maps as a dataset
 
 
 def free_port() -> int:
@@ -103,24 +104,6 @@ def scene():
     return mesh, crop, grid, sigma, a_poses, a_maps, principal, p_maps
 
 
-class Maps(torch.utils.data.Dataset):
-    """Feature maps served as dataset items ``(map,)`` (what :func:`nvsm.train.extract` reads)."""
-
-    def __init__(self, maps):
-        self.maps = maps
-
-    def __len__(self):
-        return self.maps.shape[0]
-
-    def __getitem__(self, i):
-        return (self.maps[i],)
-
-
-def features(data, flip=False, desc="features"):
-    x = torch.stack([data[i][0] for i in range(len(data))])
-    return x.flip(-1) if flip else x
-
-
 def fake_refine(poses, fmaps):
     """A stand-in refinement whose result depends on each pose and its own image's map."""
     return poses + fmaps.flatten(1).sum(1, keepdim=True)
@@ -132,7 +115,7 @@ def matching_job():
     mesh, crop, grid, _, a_poses, a_maps, principal, p_maps = scene()
     poses = torch.cat([a_poses, a_poses])  # "mirrored" copies: the flipped maps with the same poses
     sigma, seen = anchor_mesh_features_ranks(
-        features, Maps(a_maps), poses.double(), torch.cat([principal, principal]), mesh, crop, 8, flip=True
+        identity_features, Maps(a_maps), poses.double(), torch.cat([principal, principal]), mesh, crop, 8, flip=True
     )
     syn, _ = synthesis_poses(a_poses, 20.0)
     share = dist.shard(p_maps.shape[0])
@@ -144,11 +127,11 @@ def matching_job():
     es = EStep(
         NVSMConfig(elevation_offsets_deg=(0.0,), refine_steps=2), mesh, crop, 8, anchors=anchors, pool=Maps(p_maps)
     )
-    es_sigma, es_seen = es.anchor_features(features)
+    es_sigma, es_seen = es.anchor_features(identity_features)
     es_views, _ = es.views(a_poses, 20.0)
-    es_scores = es.match(es_sigma, es_views, es.pool_features(features))
+    es_scores = es.match(es_sigma, es_views, es.pool_features(identity_features))
     labels = PseudoLabels(index, syn[:4].clone(), torch.ones(4), torch.arange(4), 0.9)
-    es_refined = es.refine(labels, es.pool_features(features), es_sigma, None).poses
+    es_refined = es.refine(labels, es.pool_features(identity_features), es_sigma, None).poses
     return {
         "sigma": sigma,
         "seen": seen,

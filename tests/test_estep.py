@@ -32,7 +32,8 @@ within 0.7 rad of one."""
 
 
 class Maps(torch.utils.data.Dataset):
-    """Feature maps served as dataset items ``(map,)``."""
+    """Feature maps served as dataset items ``(map,)`` (what :func:`nvsm.train.extract` reads; also
+    used by ``test_ddp_nvsm.py``)."""
 
     def __init__(self, maps):
         self.maps = maps
@@ -67,6 +68,7 @@ def record(i: int, pose=None) -> Annotation:
 
 
 def identity_features(data, flip=False, desc="features"):
+    """A stand-in for :func:`nvsm.train.extract`: the items' maps themselves (mirrored with ``flip``)."""
     x = torch.stack([data[i][0] for i in range(len(data))])
     return x.flip(-1) if flip else x
 
