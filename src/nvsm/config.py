@@ -21,7 +21,6 @@ stays fast.
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +28,7 @@ from typing import Any
 import yaml
 
 from nvsm.configs.train import TrainConfig
-from nvsm.io import json_default, json_text
+from nvsm.run_file import run_file_sections
 from nvsm.settings import merge, read_yaml, section_fields
 
 __all__ = ["PRESET_DIR", "RunConfig", "preset_path"]
@@ -128,15 +127,7 @@ class RunConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Every setting, nested by section (JSON/YAML values)."""
-        flat = json.loads(json_text(dataclasses.asdict(self.train), default=json_default))
-        out: dict[str, Any] = {"method": self.method}
-        for sec, fs in section_fields(type(self.train)).items():
-            out[sec] = {f.name: flat[f.name] for f in fs}
-        if self.options is not None:
-            out[self.method] = json.loads(json_text(dataclasses.asdict(self.options), default=json_default))
-        if self.pool.get("unlabelled") is not None:
-            out["pool"] = dict(self.pool)
-        return out
+        return run_file_sections(self.train, self.options, self.pool, method=self.method)
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)

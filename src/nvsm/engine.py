@@ -40,12 +40,10 @@ Example (NeMo, :func:`nvsm.train.train`)::
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import random
 import time
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -55,10 +53,10 @@ import yaml
 
 from nvsm import dist
 from nvsm.devices import check_device, peak_rss_mb
-from nvsm.io import CheckpointError, json_default, json_text, write_text
+from nvsm.io import CheckpointError, write_text
 from nvsm.parallel import data_parallel
 from nvsm.run import RunDir, seed_everything
-from nvsm.settings import section_fields
+from nvsm.run_file import run_file_sections  # noqa: F401  (re-exported: what begin() writes)
 
 log = logging.getLogger(__name__)
 
@@ -126,21 +124,6 @@ def restore_generators(ck: Mapping[str, Any], device: torch.device | None = None
             scaler.load_state_dict(ck["scaler"])
     except (RuntimeError, ValueError, TypeError, KeyError, IndexError) as exc:
         raise CheckpointError(f"a generator state in the checkpoint does not fit ({exc}); use another --out") from None
-
-
-def run_file_sections(cfg: Any, options: Any = None, pool: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The run file of a run (``config.yaml``, what :meth:`nvsm.config.RunConfig.to_dict` writes):
-    ``method``, every training setting of ``cfg`` (a :class:`~nvsm.train.TrainConfig`) by section,
-    the method's own settings (``options``, a dataclass, in a section named after the method) and
-    the unlabelled ``pool`` (when it names one), as JSON values."""
-    flat = json.loads(json_text(asdict(cfg), default=json_default))
-    by_section = section_fields(type(cfg))
-    out = {"method": cfg.method, **{sec: {f.name: flat[f.name] for f in fs} for sec, fs in by_section.items()}}
-    if options is not None:
-        out[cfg.method] = json.loads(json_text(asdict(options), default=json_default))
-    if pool and pool.get("unlabelled") is not None:
-        out["pool"] = json.loads(json_text(dict(pool), default=json_default))
-    return out
 
 
 def write_run_file(folder: str | Path, sections: Mapping[str, Any]) -> Path:

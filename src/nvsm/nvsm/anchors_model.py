@@ -69,7 +69,7 @@ def fit_anchors(
     measurements in docs/results-real.md found these features carry
     pose from renders to real KITTI cars where features trained on renders do not.
 
-    Writes ``config.yaml`` (the run file, :func:`nvsm.engine.run_file_sections`) before its work,
+    Writes ``config.yaml`` (the run file, :func:`nvsm.run_file.run_file_sections`) before its work,
     then ``config.json`` and ``model.pt`` (method ``"anchors"``) in ``out``; returns ``out``.
 
     Raises:
